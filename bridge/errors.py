@@ -1,0 +1,23 @@
+"""Exceptions of the bridge package.
+
+BridgeError
+ +-- UsageError      bad arguments or configuration: the CLI prints one line and exits 2
+ |    +-- ConfigError   a config key or value is invalid; the message names the key path
+ +-- SourceError     a source (bus, port, file) failed; the service reopens it with backoff
+"""
+
+
+class BridgeError(Exception):
+    """Base of every exception raised by `bridge`."""
+
+
+class UsageError(BridgeError):
+    """A user mistake in arguments, files named on the command line, or configuration."""
+
+
+class ConfigError(UsageError):
+    """An invalid configuration key or value; str() starts with the key path."""
+
+
+class SourceError(BridgeError):
+    """A frame source could not be opened or failed while running."""

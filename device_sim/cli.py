@@ -1,0 +1,224 @@
+"""`accelbridge sim`: run simulated boards over a transport.
+
+Prints one JSON line `{"event": "ready", ...}` when the transport is up (with the pty path or
+TCP port to connect to) and `{"event": "done", ...}` at the end. Ctrl-C or SIGTERM end the
+run cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import pathlib
+import signal
+import sys
+from typing import Any
+
+from bridge.errors import UsageError
+from protocol import Mode
+
+from . import scenarios
+from .board import SimBoard, Timing
+from .runner import TruthWriter, run_boards
+from .sensor import PROFILES, SensorConfig, profile
+from .transports import (
+    FILE_SUFFIXES,
+    CanBusLink,
+    FileLink,
+    Link,
+    SlcanPty,
+    SocketcandServer,
+    UartPty,
+    UartTcpServer,
+)
+
+TRANSPORTS = ("virtual", "socketcand", "slcan", "socketcan", "uart-pty", "uart-tcp", "file")
+SOCKETCAND_PORT = 29536  # socketcand's own default
+DEFAULT_PERIOD_US = 10000
+DEFAULT_OVERSAMPLE = 8
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("sim", help="run simulated boards over CAN, UART or into a file")
+    p.add_argument("--list", action="store_true", help="list scenarios and sensor profiles")
+    p.add_argument("--scenario", default="stop_and_go", help="a name from --list, or a .csv file")
+    p.add_argument("--node", type=int, action="append", help="node id 1..127 (repeat for several)")
+    p.add_argument("--mode", choices=("raw", "position"), default="raw")
+    p.add_argument("--period-us", type=int, help=f"sample period (default {DEFAULT_PERIOD_US})")
+    p.add_argument("--timing", choices=("seed",), help="seed: 842.5 us per triple, period = n triples")
+    p.add_argument("--oversample", type=int, help=f"conversions per sample 1..64 (default {DEFAULT_OVERSAMPLE}, seed 64)")
+    p.add_argument("--profile", default="datasheet", help="sensor error profile (see --list)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a sensor field")
+    p.add_argument("--listing-compatible", action="store_true", help="reproduce the seed listing's bugs")
+    p.add_argument("--temp-start", type=float, default=25.0, help="degC at the start")
+    p.add_argument("--temp-ramp", type=float, default=0.0, help="degC per minute")
+    p.add_argument("--transport", choices=TRANSPORTS, default="uart-pty")
+    p.add_argument("--channel", help="python-can channel (virtual, socketcan) or socketcand bus name")
+    p.add_argument("--host", default="127.0.0.1", help="bind address of TCP transports")
+    p.add_argument("--port", type=int, help="TCP port (socketcand default 29536, uart-tcp default: any free)")
+    p.add_argument("--wait-client", action="store_true", help="TCP transports: start once a client connects")
+    p.add_argument("--out", type=pathlib.Path, help="file transport: .log (candump), .asc, .blf or .bin (UART)")
+    p.add_argument("--truth", type=pathlib.Path, help="write ground truth here (.csv or .npz)")
+    p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--start-time", type=float, help="epoch of the first frame (fast runs: 1700000000)")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--realtime", dest="realtime", action="store_true", default=None)
+    pace.add_argument("--fast", dest="realtime", action="store_false")
+    p.set_defaults(func=run)
+
+
+def _sensor(args: argparse.Namespace) -> SensorConfig:
+    try:
+        cfg = profile(args.profile)
+    except KeyError:
+        raise UsageError(f"unknown profile {args.profile!r} (choose from {', '.join(PROFILES)})") from None
+    overrides: dict[str, Any] = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise UsageError(f"--set wants FIELD=VALUE, got {item!r}")
+        overrides[key.strip()] = value.strip()
+    try:
+        return cfg.with_overrides(overrides)
+    except KeyError as exc:
+        raise UsageError(f"--set: unknown sensor field {exc.args[0]!r}") from None
+    except ValueError as exc:
+        raise UsageError(f"--set: {exc}") from None
+
+
+def _timing(args: argparse.Namespace) -> Timing:
+    n = args.oversample if args.oversample is not None else (64 if args.timing == "seed" else DEFAULT_OVERSAMPLE)
+    if not 1 <= n <= 64:
+        raise UsageError(f"--oversample must be 1..64 (got {n})")
+    if args.timing == "seed":
+        if args.period_us is not None:
+            raise UsageError("--timing seed and --period-us exclude each other")
+        return Timing.seed(n)
+    period = args.period_us if args.period_us is not None else DEFAULT_PERIOD_US
+    if not 100 <= period <= 10_000_000:
+        raise UsageError(f"--period-us must be 100..10000000 (got {period})")
+    return Timing(period, n)
+
+
+def _link(args: argparse.Namespace) -> Link:
+    t = args.transport
+    if t == "file":
+        if args.out is None or args.out.suffix.lower() not in FILE_SUFFIXES:
+            raise UsageError(f"--transport file needs --out with a suffix of {', '.join(FILE_SUFFIXES)}")
+        return FileLink(args.out)
+    if args.out is not None:
+        raise UsageError("--out goes with --transport file")
+    if t == "virtual":
+        return CanBusLink(interface="virtual", channel=args.channel or "accelbridge")
+    if t == "socketcan":
+        return CanBusLink(interface="socketcan", channel=args.channel or "vcan0")
+    if t == "socketcand":
+        return SocketcandServer(args.host, SOCKETCAND_PORT if args.port is None else args.port, args.channel or "vcan0")
+    if t == "uart-tcp":
+        return UartTcpServer(args.host, args.port or 0)
+    if t == "slcan":
+        return SlcanPty()
+    return UartPty()
+
+
+def build_boards(args: argparse.Namespace) -> list[SimBoard]:
+    nodes = args.node or [1]
+    for node in nodes:
+        if not 1 <= node <= 127:
+            raise UsageError(f"--node must be 1..127 (got {node})")
+    if len(set(nodes)) != len(nodes):
+        raise UsageError("--node values must differ")
+    sensor, timing = _sensor(args), _timing(args)
+    boards = []
+    for node in nodes:
+        try:
+            scenario = scenarios.get(args.scenario, seed=args.seed + node, duration_s=args.duration)
+        except KeyError:
+            raise UsageError(f"unknown scenario {args.scenario!r} (see --list)") from None
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"scenario {args.scenario}: {exc}") from exc
+        boards.append(
+            SimBoard(
+                node=node,
+                scenario=scenario,
+                sensor=sensor,
+                timing=timing,
+                mode=Mode.RAW if args.mode == "raw" else Mode.POSITION,
+                seed=args.seed,
+                listing_compatible=args.listing_compatible,
+                temperature=(args.temp_start, args.temp_ramp),
+            )
+        )
+    return boards
+
+
+def _print_list() -> int:
+    print("scenarios:")
+    for name, (text, _) in scenarios.SCENARIOS.items():
+        print(f"  {name:22} {text}")
+    print("  FILE.csv               t,ax,ay,az or t,px,py,pz rows (world frame)")
+    print("profiles:")
+    for name, text in PROFILES.items():
+        print(f"  {name:22} {text}")
+    return 0
+
+
+def _emit(obj: dict[str, Any]) -> None:
+    print(json.dumps(obj), flush=True)
+
+
+async def _main(args: argparse.Namespace, boards: list[SimBoard], link: Link, truth: TruthWriter | None) -> int:
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    try:
+        info = await link.start()
+    except OSError as exc:
+        raise UsageError(f"cannot open {args.transport}: {exc.strerror or exc}") from exc
+    realtime = args.realtime if args.realtime is not None else args.transport != "file"
+    _emit({"event": "ready", "transport": args.transport, "nodes": [b.node for b in boards], **info})
+    try:
+        if args.wait_client and isinstance(link, (SocketcandServer, UartTcpServer)):
+            waiter = asyncio.ensure_future(link.wait_for_client())
+            stopper = asyncio.ensure_future(stop.wait())
+            await asyncio.wait({waiter, stopper}, return_when=asyncio.FIRST_COMPLETED)
+            waiter.cancel()
+            stopper.cancel()
+        duration = args.duration if args.duration is not None else max(b.scenario.duration_s for b in boards)
+        result = await run_boards(boards, link, duration_s=duration, realtime=realtime,
+                                  epoch=args.start_time, truth=truth, stop=stop)  # fmt: skip
+    finally:
+        await link.close()
+        if truth is not None:
+            truth.close()
+    _emit({"event": "done", "seconds": round(result.sim_seconds, 6),
+           "frames": {str(k): v for k, v in sorted(result.frames.items())},
+           "samples": {str(k): v for k, v in sorted(result.samples.items())},
+           "commands": result.commands, "counters": dict(link.counters)})  # fmt: skip
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.list:
+        return _print_list()
+    boards = build_boards(args)
+    link = _link(args)
+    truth = None
+    if args.truth is not None:
+        if args.truth.suffix.lower() not in (".csv", ".npz"):
+            raise UsageError("--truth must end in .csv or .npz")
+        try:
+            truth = TruthWriter(args.truth)
+        except OSError as exc:
+            raise UsageError(f"--truth {args.truth}: {exc.strerror}") from exc
+    try:
+        return asyncio.run(_main(args, boards, link, truth))
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        sys.stdout.flush()
