@@ -1,0 +1,398 @@
+"""Configuration: one TOML file, parsed once at start into frozen dataclasses.
+
+Every key is checked here and nowhere else: an unknown key, a wrong type or a value out of
+range raises ConfigError naming the key path (`mqtt.qos: must be 0, 1 or 2`). Nothing deeper
+in the bridge reads the environment, except the two places the config points at on purpose
+(`mqtt.password_env`, python-can's own config for keys a CAN source leaves out). See
+config/bridge.example.toml for every key with its default.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import pathlib
+import socket
+import tomllib
+import urllib.parse
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Final, TypeVar
+
+from protocol import Opcode
+
+from .errors import ConfigError
+
+T = TypeVar("T")
+HOST_COMMANDS: Final = frozenset({"recalibrate"})
+COMMAND_NAMES: Final = frozenset(o.name.lower() for o in Opcode) | HOST_COMMANDS
+
+
+@dataclass(frozen=True, slots=True)
+class AnalogConfig:
+    """How counts become g for one node: `g = (count - zero_g_counts) / counts_per_g`."""
+
+    counts_per_g: tuple[float, float, float] = (204.8, 204.8, 204.8)
+    zero_g_counts: tuple[float, float, float] = (512.0, 512.0, 512.0)
+
+
+@dataclass(frozen=True, slots=True)
+class PipelineConfig:
+    calibration_s: float = 1.0
+    #: white-noise jerk spectral density, (m/s^3)^2/Hz; see docs/estimator.md for the choice
+    qc: float = 10.0
+    zupt_sd_mps: float = 0.002
+    position_sd_m: float = 0.01  # measurement sd of a position-mode node's on-board position
+    rest_window_s: float = 0.25
+    rest_min_s: float = 0.3
+    rest_accel_mps2: float = 0.15  # |mean acceleration| below this...
+    rest_var_factor: float = 6.0  # ...and variance below this many times the calibration noise
+    smoothing: bool = True
+    max_segment_s: float = 120.0  # longer motion segments are not smoothed
+    node_timeout_s: float = 3.0
+
+
+@dataclass(frozen=True, slots=True)
+class MqttConfig:
+    enabled: bool = True
+    host: str = "127.0.0.1"
+    port: int = 1883
+    tls: bool = False
+    base_topic: str = "accelbridge"
+    client_id: str = ""
+    qos: int = 1
+    username: str | None = None
+    password: str | None = field(default=None, repr=False)  # never logged
+    ca_file: str | None = None
+    cert_file: str | None = None
+    key_file: str | None = None
+    keepalive_s: int = 30
+    publish_rate_hz: float = 100.0
+    buffer_size: int = 10000
+    state_interval_s: float = 5.0
+
+    @property
+    def url(self) -> str:
+        return f"{'mqtts' if self.tls else 'mqtt'}://{self.host}:{self.port}"
+
+
+@dataclass(frozen=True, slots=True)
+class CommandsConfig:
+    enabled: bool = False
+    allow: frozenset[str] = frozenset({"start", "stop", "request_status"})
+    nodes: frozenset[int] = frozenset()  # empty: every node
+    rate_per_s: float = 2.0
+    burst: int = 5
+
+
+@dataclass(frozen=True, slots=True)
+class SourceConfig:
+    type: str  # "can" or "uart"
+    name: str
+    # can
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+    options: tuple[tuple[str, Any], ...] = ()
+    # uart
+    port: str | None = None
+    baudrate: int = 115200
+
+
+@dataclass(frozen=True, slots=True)
+class RecordConfig:
+    path: pathlib.Path
+    max_bytes: int = 0
+    max_seconds: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Config:
+    sources: tuple[SourceConfig, ...] = ()
+    mqtt: MqttConfig = MqttConfig()
+    commands: CommandsConfig = CommandsConfig()
+    pipeline: PipelineConfig = PipelineConfig()
+    default_analog: AnalogConfig = AnalogConfig()
+    node_analog: tuple[tuple[int, AnalogConfig], ...] = ()
+    state_dir: pathlib.Path = pathlib.Path(".accelbridge-state")
+    record: RecordConfig | None = None
+    log_level: str = "info"
+    log_format: str = "text"
+    metrics_port: int | None = None
+
+    def analog(self, node: int) -> AnalogConfig:
+        return dict(self.node_analog).get(node, self.default_analog)
+
+
+# --- a small checked reader for nested tables ----------------------------------------------
+
+
+class _Table:
+    def __init__(self, data: Any, path: str) -> None:
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path or 'config'}: must be a table")
+        self.data = data
+        self.path = path
+        self.used: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.path}.{name}" if self.path else name
+
+    def get(self, name: str, kind: type[T] | tuple[type, ...], default: T,
+            check: Callable[[Any], str | None] | None = None) -> T:  # fmt: skip
+        self.used.add(name)
+        if name not in self.data:
+            return default
+        value = self.data[name]
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
+            names = " or ".join(k.__name__ for k in kinds)
+            raise ConfigError(f"{self.key(name)}: must be {names} (got {type(value).__name__})")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{self.key(name)}: must be finite")
+        if check is not None and (problem := check(value)) is not None:
+            raise ConfigError(f"{self.key(name)}: {problem}")
+        return value  # type: ignore[return-value]
+
+    def sub(self, name: str) -> _Table:
+        self.used.add(name)
+        return _Table(self.data.get(name, {}), self.key(name))
+
+    def done(self) -> None:
+        extra = sorted(set(self.data) - self.used)
+        if extra:
+            raise ConfigError(f"{self.key(extra[0])}: unknown key")
+
+
+def _positive(v: float) -> str | None:
+    return None if v > 0 else "must be > 0"
+
+
+def _non_negative(v: float) -> str | None:
+    return None if v >= 0 else "must be >= 0"
+
+
+def _port(v: int) -> str | None:
+    return None if 0 < v < 65536 else "must be 1..65535"
+
+
+def _triple(table: _Table, name: str, default: tuple[float, float, float]) -> tuple[float, float, float]:
+    value = table.get(name, (int, float, list), default)  # type: ignore[arg-type]
+    if isinstance(value, tuple):
+        return value
+    if isinstance(value, (int, float)):
+        return (float(value),) * 3  # type: ignore[return-value]
+    if len(value) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        raise ConfigError(f"{table.key(name)}: must be a number or a list of 3 numbers")
+    return tuple(float(v) for v in value)  # type: ignore[return-value]
+
+
+def _analog(table: _Table, base: AnalogConfig) -> AnalogConfig:
+    cpg = _triple(table, "counts_per_g", base.counts_per_g)
+    if any(c <= 0 for c in cpg):
+        raise ConfigError(f"{table.key('counts_per_g')}: must be > 0")
+    zero = _triple(table, "zero_g_counts", base.zero_g_counts)
+    table.done()
+    return AnalogConfig(cpg, zero)
+
+
+def _secret(t: _Table) -> str | None:
+    password = t.get("password", str, None)  # type: ignore[arg-type]
+    env = t.get("password_env", str, None)  # type: ignore[arg-type]
+    path = t.get("password_file", str, None)  # type: ignore[arg-type]
+    given = [k for k, v in (("password", password), ("password_env", env), ("password_file", path)) if v]
+    if len(given) > 1:
+        raise ConfigError(f"{t.key(given[1])}: give only one of password, password_env, password_file")
+    if env:
+        if env not in os.environ:
+            raise ConfigError(f"{t.key('password_env')}: environment variable {env} is not set")
+        return os.environ[env]
+    if path:
+        try:
+            return pathlib.Path(path).read_text().strip()
+        except OSError as exc:
+            raise ConfigError(f"{t.key('password_file')}: cannot read {path}: {exc.strerror}") from exc
+    return password
+
+
+def _mqtt(t: _Table) -> MqttConfig:
+    d = MqttConfig()
+    url = t.get("url", str, d.url)
+    parsed = urllib.parse.urlsplit(url)
+    if parsed.scheme not in ("mqtt", "mqtts") or not parsed.hostname:
+        raise ConfigError(f"{t.key('url')}: must look like mqtt://host:port or mqtts://host:port")
+    tls = parsed.scheme == "mqtts"
+    try:
+        port = parsed.port or (8883 if tls else 1883)
+    except ValueError:
+        raise ConfigError(f"{t.key('url')}: bad port") from None
+    qos = t.get("qos", int, d.qos, lambda v: None if v in (0, 1, 2) else "must be 0, 1 or 2")
+    base = t.get("base_topic", str, d.base_topic,
+                 lambda v: None if v and not set(v) & set("#+") and not v.endswith("/") else
+                 "must be non-empty, without + or # or a trailing /")  # fmt: skip
+    cfg = MqttConfig(
+        enabled=t.get("enabled", bool, d.enabled),
+        host=parsed.hostname,
+        port=port,
+        tls=tls,
+        base_topic=base,
+        client_id=t.get("client_id", str, "") or f"accelbridge-{socket.gethostname()}-{os.getpid()}",
+        qos=qos,
+        username=t.get("username", str, parsed.username or None),  # type: ignore[arg-type]
+        password=_secret(t) or parsed.password or None,
+        ca_file=t.get("ca_file", str, None),  # type: ignore[arg-type]
+        cert_file=t.get("cert_file", str, None),  # type: ignore[arg-type]
+        key_file=t.get("key_file", str, None),  # type: ignore[arg-type]
+        keepalive_s=t.get("keepalive_s", int, d.keepalive_s, _positive),
+        publish_rate_hz=t.get("publish_rate_hz", float, d.publish_rate_hz, _positive),
+        buffer_size=t.get("buffer_size", int, d.buffer_size, _positive),
+        state_interval_s=t.get("state_interval_s", float, d.state_interval_s, _positive),
+    )
+    for name in ("ca_file", "cert_file", "key_file"):
+        value = getattr(cfg, name)
+        if value is not None and not pathlib.Path(value).is_file():
+            raise ConfigError(f"{t.key(name)}: no such file {value}")
+    if (cfg.ca_file or cfg.cert_file) and not cfg.tls:
+        raise ConfigError(f"{t.key('url')}: certificates are set, so the URL must be mqtts://")
+    t.done()
+    return cfg
+
+
+def _commands(t: _Table) -> CommandsConfig:
+    d = CommandsConfig()
+
+    def names(v: list[Any]) -> str | None:
+        bad = [x for x in v if x not in COMMAND_NAMES]
+        return None if not bad else f"unknown command {bad[0]!r} (known: {', '.join(sorted(COMMAND_NAMES))})"
+
+    def nodes(v: list[Any]) -> str | None:
+        ok = all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= 127 for x in v)
+        return None if ok else "must be node ids 0..127"
+
+    cfg = CommandsConfig(
+        enabled=t.get("enabled", bool, d.enabled),
+        allow=frozenset(t.get("allow", list, sorted(d.allow), names)),
+        nodes=frozenset(t.get("nodes", list, [], nodes)),
+        rate_per_s=t.get("rate_per_s", float, d.rate_per_s, _positive),
+        burst=t.get("burst", int, d.burst, _positive),
+    )
+    t.done()
+    return cfg
+
+
+def _pipeline(t: _Table) -> PipelineConfig:
+    d = PipelineConfig()
+    values = {}
+    for name in PipelineConfig.__dataclass_fields__:
+        default = getattr(d, name)
+        if isinstance(default, bool):
+            values[name] = t.get(name, bool, default)
+        else:
+            values[name] = t.get(name, float, float(default), _positive)
+    if values["rest_min_s"] < values["rest_window_s"] / 2:
+        raise ConfigError(f"{t.key('rest_min_s')}: must be at least half of rest_window_s")
+    t.done()
+    return PipelineConfig(**values)  # type: ignore[arg-type]
+
+
+def _source(t: _Table, index: int, names: set[str]) -> SourceConfig:
+    kind = t.get("type", str, "", lambda v: None if v in ("can", "uart") else "must be 'can' or 'uart'")
+    if not kind:
+        raise ConfigError(f"{t.key('type')}: missing (can or uart)")
+    name = t.get("name", str, f"{kind}{index}")
+    if name in names:
+        raise ConfigError(f"{t.key('name')}: duplicate source name {name!r}")
+    names.add(name)
+    if kind == "can":
+        interface = t.get("interface", str, None)  # type: ignore[arg-type]
+        channel = t.get("channel", (str, int), None)  # type: ignore[arg-type]
+        bitrate = t.get("bitrate", int, None, _positive)  # type: ignore[arg-type]
+        options = t.get("options", dict, {})
+        if interface == "udp_multicast":
+            raise ConfigError(f"{t.key('interface')}: udp_multicast is not supported (it leaves the host)")
+        t.done()
+        return SourceConfig("can", name, interface, None if channel is None else str(channel), bitrate,
+                            tuple(sorted(options.items())))  # fmt: skip
+    port = t.get("port", str, "")
+    if not port:
+        raise ConfigError(f"{t.key('port')}: missing (a device path or socket://host:port)")
+    if port.startswith("socket://"):
+        parsed = urllib.parse.urlsplit(port)
+        if not parsed.hostname or not parsed.port:
+            raise ConfigError(f"{t.key('port')}: socket:// URLs need host and port")
+    baudrate = t.get("baudrate", int, 115200, _positive)
+    t.done()
+    return SourceConfig("uart", name, port=port, baudrate=baudrate)
+
+
+def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> Config:
+    root = _Table(data, "")
+    bridge = root.sub("bridge")
+    state_dir = pathlib.Path(bridge.get("state_dir", str, ".accelbridge-state"))
+    log_level = bridge.get("log_level", str, "info",
+                           lambda v: None if v in ("debug", "info", "warning", "error") else
+                           "must be debug, info, warning or error")  # fmt: skip
+    log_format = bridge.get("log_format", str, "text", lambda v: None if v in ("text", "json") else "must be text or json")
+    metrics_port = bridge.get("metrics_port", int, None, _port)  # type: ignore[arg-type]
+    bridge.done()
+
+    sources_raw = root.get("sources", list, [])
+    names: set[str] = set()
+    sources = tuple(_source(_Table(s, f"sources[{i}]"), i, names) for i, s in enumerate(sources_raw))
+
+    nodes = root.sub("nodes")
+    default_analog = _analog(nodes.sub("default"), AnalogConfig())
+    node_analog = []
+    for key in sorted(k for k in nodes.data if k != "default"):
+        if not key.isdigit() or not 1 <= int(key) <= 127:
+            raise ConfigError(f"{nodes.key(key)}: node tables are 'default' or a node id 1..127")
+        node_analog.append((int(key), _analog(nodes.sub(key), default_analog)))
+    nodes.done()
+
+    record = None
+    if "record" in data:
+        rt = root.sub("record")
+        path = rt.get("path", str, "")
+        if not path:
+            raise ConfigError(f"{rt.key('path')}: missing")
+        suffix = pathlib.Path(path).suffix.lower()
+        if suffix not in (".log", ".asc", ".blf", ".csv"):
+            raise ConfigError(f"{rt.key('path')}: must end in .log, .asc, .blf or .csv")
+        record = RecordConfig(
+            path=(base_dir / path),
+            max_bytes=rt.get("max_bytes", int, 0, _non_negative),
+            max_seconds=rt.get("max_seconds", float, 0.0, _non_negative),
+        )
+        rt.done()
+
+    cfg = Config(
+        sources=sources,
+        mqtt=_mqtt(root.sub("mqtt")),
+        commands=_commands(root.sub("commands")),
+        pipeline=_pipeline(root.sub("pipeline")),
+        default_analog=default_analog,
+        node_analog=tuple(node_analog),
+        state_dir=state_dir if state_dir.is_absolute() else base_dir / state_dir,
+        record=record,
+        log_level=log_level,
+        log_format=log_format,
+        metrics_port=metrics_port,
+    )
+    root.done()
+    return cfg
+
+
+def load(path: pathlib.Path) -> Config:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    return parse(data, path.resolve().parent)

@@ -1,0 +1,37 @@
+"""Routes decoded events to per-node pipelines; the one stage shared by live runs and replay."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+from protocol import Command, FrameError, Message
+
+from .config import Config
+from .pipeline import Estimate, NodePipeline
+from .pipeline.calibration import CalibrationStore
+
+
+class Dispatcher:
+    def __init__(self, config: Config, *, store: CalibrationStore | None = None) -> None:
+        self.config = config
+        self.store = store if store is not None else CalibrationStore(config.state_dir)
+        self.pipelines: dict[int, NodePipeline] = {}
+        self.errors: Counter[str] = Counter()
+        self.frames: Counter[str] = Counter()
+
+    def pipeline(self, node: int) -> NodePipeline:
+        pipe = self.pipelines.get(node)
+        if pipe is None:
+            pipe = NodePipeline(node, config=self.config.pipeline, analog=self.config.analog(node), store=self.store)
+            self.pipelines[node] = pipe
+        return pipe
+
+    def feed(self, t: float, event: Message | FrameError) -> list[Estimate]:
+        if isinstance(event, FrameError):
+            self.errors[event.kind.value] += 1
+            return []
+        if isinstance(event, Command):  # another host on the bus; not ours to act on
+            self.frames["command"] += 1
+            return []
+        self.frames[type(event).__name__] += 1
+        return self.pipeline(event.node).on_message(event, t)

@@ -1,0 +1,44 @@
+"""The estimate record: what the bridge publishes on MQTT and replay writes as JSON lines.
+
+Units: metres, m/s, m/s^2, seconds (epoch); axes of the sensor frame; origin where the node
+was when it was calibrated. `std` is the 1-sigma position uncertainty per axis. The JSON
+Schema is bridge/estimate.schema.json.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import orjson
+
+Vec = tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    node: int
+    t: float
+    seq: int
+    kind: str  # "filtered" (causal, live) or "smoothed" (RTS over a motion segment that ended in a rest)
+    position: Vec
+    velocity: Vec
+    acceleration: Vec
+    std: Vec
+    stationary: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "node": self.node,
+            "t": round(self.t, 6),
+            "seq": self.seq,
+            "kind": self.kind,
+            "position": list(self.position),
+            "velocity": list(self.velocity),
+            "acceleration": list(self.acceleration),
+            "std": list(self.std),
+            "stationary": self.stationary,
+        }
+
+    def to_json(self) -> bytes:
+        return orjson.dumps(self.to_dict())

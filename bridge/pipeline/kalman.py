@@ -1,0 +1,123 @@
+"""The seed's Kalman model, per axis: state [p, v, a], constant acceleration, white-noise jerk.
+
+    F = [[1, dt, dt^2/2], [0, 1, dt], [0, 0, 1]]
+    Q = qc * [[dt^5/20, dt^4/8, dt^3/6], [dt^4/8, dt^3/3, dt^2/2], [dt^3/6, dt^2/2, dt]]
+
+(Q is filterpy's `Q_continuous_white_noise(3, dt, qc)`.) The seed writes one 9-state filter;
+with block-diagonal F, Q, R and per-axis measurements it is exactly three independent 3-state
+filters, which is what this runs, vectorised over the axes: x is (3 axes, 3 states), P is
+(3, 3, 3). Measurements pick one state component for all three axes (acceleration from the
+sensor, velocity = 0 at rest, position from a position-mode node or an external fix); each is a
+scalar update per axis, so no matrix is inverted. tests/pipeline/test_kalman.py holds this to a
+plain filterpy KalmanFilter on the same input.
+
+RTS smoothing keeps each step's prior and posterior and runs backwards over a segment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Final
+
+import numpy as np
+
+P, V, A = 0, 1, 2
+#: Any posterior variance above this (m^2, (m/s)^2, (m/s^2)^2) means the filter has diverged.
+DIVERGED_VAR: Final = 1e12
+
+
+@lru_cache(maxsize=64)
+def transition(dt: float) -> np.ndarray:
+    m = np.array([[1.0, dt, dt * dt / 2], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    m.setflags(write=False)
+    return m
+
+
+@lru_cache(maxsize=64)
+def process_noise(dt: float, qc: float) -> np.ndarray:
+    q = qc * np.array(
+        [
+            [dt**5 / 20, dt**4 / 8, dt**3 / 6],
+            [dt**4 / 8, dt**3 / 3, dt**2 / 2],
+            [dt**3 / 6, dt**2 / 2, dt],
+        ]
+    )
+    q.setflags(write=False)
+    return q
+
+
+@dataclass
+class Step:
+    """What RTS needs of one step: F used to get here, prior and posterior."""
+
+    f: np.ndarray
+    x_prior: np.ndarray
+    p_prior: np.ndarray
+    x_post: np.ndarray
+    p_post: np.ndarray
+
+
+@dataclass
+class AxisKalman:
+    qc: float
+    x: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    p: np.ndarray = field(default_factory=lambda: np.zeros((3, 3, 3)))
+    _f: np.ndarray = field(default_factory=lambda: np.eye(3))
+    _x_prior: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    _p_prior: np.ndarray = field(default_factory=lambda: np.zeros((3, 3, 3)))
+
+    @classmethod
+    def at_rest(cls, qc: float, accel_var: np.ndarray, pos_var: float = 0.0, vel_var: float = 0.0) -> AxisKalman:
+        """A filter that knows the node is at the origin and still; acceleration variance given."""
+        kf = cls(qc=qc)
+        for axis in range(3):
+            kf.p[axis] = np.diag([pos_var, vel_var, float(accel_var[axis])])
+        return kf
+
+    def predict(self, dt: float) -> None:
+        f = transition(dt)
+        self._f = f
+        self.x = self.x @ f.T
+        self.p = f @ self.p @ f.T + process_noise(dt, self.qc)
+        self._x_prior = self.x.copy()
+        self._p_prior = self.p.copy()
+
+    def update(self, component: int, z: np.ndarray, r: np.ndarray) -> None:
+        """Scalar measurement of state `component` on each axis: z (3,), variance r (3,)."""
+        p = self.p
+        s = p[:, component, component] + r
+        k = p[:, :, component] / s[:, None]  # (3 axes, 3 states)
+        innovation = z - self.x[:, component]
+        self.x = self.x + k * innovation[:, None]
+        self.p = p - k[:, :, None] * p[:, component, None, :]
+        # keep P symmetric against round-off
+        self.p = (self.p + np.swapaxes(self.p, 1, 2)) / 2
+
+    def step_record(self) -> Step:
+        return Step(self._f, self._x_prior, self._p_prior, self.x.copy(), self.p.copy())
+
+    def position_std(self) -> np.ndarray:
+        return np.sqrt(np.clip(self.p[:, P, P], 0, None))
+
+    def diverged(self) -> bool:
+        return not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.p))) or bool(
+            np.any(np.diagonal(self.p, axis1=1, axis2=2) > DIVERGED_VAR)
+        )
+
+
+def rts(steps: list[Step]) -> tuple[np.ndarray, np.ndarray]:
+    """Rauch-Tung-Striebel over `steps`: smoothed x (N, 3, 3) and P (N, 3, 3, 3)."""
+    n = len(steps)
+    xs = np.stack([s.x_post for s in steps])
+    ps = np.stack([s.p_post for s in steps])
+    for k in range(n - 2, -1, -1):
+        nxt = steps[k + 1]
+        f = nxt.f
+        # C = P_k F^T P_prior_{k+1}^-1, per axis; solve instead of inverting
+        pft = steps[k].p_post @ f.T
+        c = np.linalg.solve(nxt.p_prior, np.swapaxes(pft, 1, 2))
+        c = np.swapaxes(c, 1, 2)
+        xs[k] = steps[k].x_post + np.einsum("aij,aj->ai", c, xs[k + 1] - nxt.x_prior)
+        ps[k] = steps[k].p_post + c @ (ps[k + 1] - nxt.p_prior) @ np.swapaxes(c, 1, 2)
+    return xs, ps

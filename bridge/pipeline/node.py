@@ -1,0 +1,336 @@
+"""NodePipeline: one node's messages in, estimates out.
+
+Theory of operation. A node is created when it first speaks. Until its first STATUS the
+pipeline knows neither oversample nor period, so samples are counted (`no_status`) and dropped
+(the service asks the node for a STATUS). Sample time is `anchor + k * period`, where `anchor`
+is the timestamp of the first sample frame seen and k counts samples from there (seq deltas,
+unwrapped), so transport jitter never enters the filter; a gap of m samples is predicted
+across in one step of (m + 1) periods. A reboot (STATUS with BOOTED, or seq jumping far back),
+a changed period, oversample or mode start the node again: new timeline, new filter. Raw nodes
+first rest-calibrate (calibration.py); position-mode nodes integrate on board, and their
+positions enter the filter as position measurements.
+
+Every refused input is counted in PipelineCounters; nothing here raises on remote input.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any, Final
+
+import numpy as np
+
+from protocol import Axis, IntegratorFlag, Mode, Position, RawSample, SeqEvent, SeqTracker, Status, StatusFlag, Velocity
+from protocol.messages import ADC_MAX, PROTOCOL_VERSION
+
+from ..config import AnalogConfig, PipelineConfig
+from .calibration import Calibration, CalibrationStore, RestAccumulator
+from .estimate import Estimate
+from .kalman import A, P, V, AxisKalman, Step, rts
+from .rest import RestDetector
+from .units import counts_to_mps2, integrator_to_m, mean_counts
+
+#: Position-mode frames of one seq are held until all six arrive or this many newer seqs show up.
+ASSEMBLY_DEPTH: Final = 4
+
+
+@dataclass
+class PipelineCounters:
+    samples: int = 0
+    estimates: int = 0
+    gaps: int = 0
+    missing: int = 0
+    duplicates: int = 0
+    late: int = 0
+    reboots: int = 0
+    restarts: int = 0  # period, oversample or mode changed
+    bad_value: int = 0
+    no_status: int = 0
+    diverged: int = 0
+    incomplete: int = 0
+    calibrations: int = 0
+    unsupported: int = 0
+
+
+class NodePipeline:
+    def __init__(
+        self,
+        node: int,
+        *,
+        config: PipelineConfig,
+        analog: AnalogConfig,
+        store: CalibrationStore | None = None,
+        six_position: Calibration | None = None,
+    ) -> None:
+        self.node = node
+        self.config = config
+        self.analog = analog
+        self.store = store or CalibrationStore(None)
+        self.six_position = six_position or self.store.load(node, "six_position")
+        self.counters = PipelineCounters()
+        self.status: Status | None = None
+        self.calibration: Calibration | None = None
+        self.state = "waiting_status"
+        self.last_seen = 0.0
+        self.changed = True  # the service republishes the node's state when set
+        self._r = np.ones(3)  # measurement variance per axis, set by calibration
+        self._new_timeline()
+
+    # --- lifecycle -------------------------------------------------------------------------
+
+    def _new_timeline(self) -> None:
+        self._seq = SeqTracker()
+        self._anchor: float | None = None
+        self._k = 0
+        self._k_prev: int | None = None
+        self._kf: AxisKalman | None = None
+        self._rest: RestDetector | None = None
+        self._history: list[tuple[Step, float, int, bool]] = []
+        self._segment_ok = True
+        self._assembly: dict[int, dict[str, Any]] = {}
+        self._accumulator: RestAccumulator | None = None
+        if self.status is not None:
+            if self.status.mode is Mode.RAW:
+                needed = max(2, math.ceil(self.config.calibration_s / self.period_s))
+                self._accumulator = RestAccumulator(needed)
+                self.state = "calibrating"
+            else:
+                self.state = "running" if self.status.mode is Mode.POSITION else "idle"
+        self.changed = True
+
+    def recalibrate(self) -> None:
+        """Run the rest calibration again from the next sample (the `recalibrate` command)."""
+        self.calibration = None
+        self._new_timeline()
+
+    @property
+    def period_s(self) -> float:
+        assert self.status is not None
+        return self.status.period_us * 1e-6
+
+    # --- input -----------------------------------------------------------------------------
+
+    def on_message(self, msg: Status | RawSample | Position | Velocity, t: float) -> list[Estimate]:
+        self.last_seen = t
+        if isinstance(msg, Status):
+            self._on_status(msg)
+            return []
+        if self.status is None:
+            self.counters.no_status += 1
+            return []
+        if self.state == "unsupported":
+            self.counters.unsupported += 1
+            return []
+        if isinstance(msg, RawSample):
+            return self._on_raw(msg, t)
+        return self._on_integrator(msg, t)
+
+    def _on_status(self, status: Status) -> None:
+        if status.version != PROTOCOL_VERSION:
+            if self.state != "unsupported":
+                self.state, self.changed = "unsupported", True
+            self.status = status
+            return
+        old = self.status
+        self.status = status
+        if old is None or self.state == "unsupported":
+            self._new_timeline()
+            return
+        if StatusFlag.BOOTED in status.flags:
+            self.counters.reboots += 1
+            self._new_timeline()
+        elif (old.mode, old.oversample, old.period_us) != (status.mode, status.oversample, status.period_us):
+            self.counters.restarts += 1
+            self._new_timeline()
+        elif old.flags != status.flags:
+            self.changed = True
+
+    def _timeline(self, seq: int, t: float) -> float | None:
+        """Sample time for `seq`, or None for a duplicate/late frame (counted)."""
+        event = self._seq.observe(seq)
+        if event is SeqEvent.FIRST:
+            self._anchor, self._k = t, 0
+        elif event is SeqEvent.NEXT:
+            self._k += 1
+        elif event is SeqEvent.GAP:
+            self._k += self._seq.last_missing + 1
+            self.counters.gaps += 1
+            self.counters.missing += self._seq.last_missing
+        elif event is SeqEvent.DUPLICATE:
+            self.counters.duplicates += 1
+            return None
+        elif event is SeqEvent.LATE:
+            self.counters.late += 1
+            return None
+        else:  # RESTART: the counter went far back without a BOOTED status: a reboot all the same
+            self.counters.reboots += 1
+            self._new_timeline()
+            self._seq.observe(seq)
+            self._anchor, self._k = t, 0
+        assert self._anchor is not None
+        return self._anchor + self._k * self.period_s
+
+    def _on_raw(self, msg: RawSample, t: float) -> list[Estimate]:
+        assert self.status is not None
+        n = self.status.oversample
+        limit = n * ADC_MAX
+        if msg.x > limit or msg.y > limit or msg.z > limit:
+            self.counters.bad_value += 1
+            return []
+        t_sample = self._timeline(msg.seq, t)
+        if t_sample is None:
+            return []
+        self.counters.samples += 1
+        counts = mean_counts((msg.x, msg.y, msg.z), n)
+        if self._accumulator is not None:
+            if self._accumulator.add(counts):
+                self._finish_calibration()
+            return []
+        if self.calibration is None:
+            return []
+        zero, cpg, gravity = self.calibration.arrays()
+        accel = counts_to_mps2(counts, zero, cpg, gravity)
+        return self._filter_step(msg.seq, t_sample, A, accel, self._r)
+
+    def _finish_calibration(self) -> None:
+        assert self._accumulator is not None and self.status is not None
+        n = self.status.oversample
+        fresh = self._accumulator.result(
+            oversample=n,
+            counts_per_g=np.array(self.analog.counts_per_g),
+            default_zero=np.array(self.analog.zero_g_counts),
+            sensitivity=self.six_position,
+        )
+        stored = self.store.load(self.node)
+        if fresh.at_rest or stored is None:
+            self.calibration = fresh
+            if fresh.at_rest:
+                self.store.save(self.node, fresh)
+        else:
+            # moving at start (a bridge restart mid-motion): the stored calibration is better
+            self.calibration = Calibration(**{**asdict(stored), "source": "stored"})
+        self.counters.calibrations += 1
+        self._accumulator = None
+        self._r = self.calibration.noise_var_for(n)
+        self._start_filter()
+        self.state = "running"
+        self.changed = True
+
+    def _start_filter(self) -> None:
+        cfg = self.config
+        accel_var = self._r if self.calibration is not None else np.full(3, 1.0)
+        pos_var = 0.0 if self.state != "diverged" else 1.0
+        self._kf = AxisKalman.at_rest(cfg.qc, accel_var, pos_var, pos_var)
+        window = max(2, round(cfg.rest_window_s / self.period_s))
+        self._rest = RestDetector(
+            window=window,
+            min_samples=max(1, round(cfg.rest_min_s / self.period_s)),
+            accel_mps2=cfg.rest_accel_mps2,
+            var_bound=cfg.rest_var_factor * float(np.sum(accel_var)),
+        )
+        self._k_prev = None
+
+    def _on_integrator(self, msg: Position | Velocity, t: float) -> list[Estimate]:
+        out: list[Estimate] = []
+        entry = self._assembly.setdefault(msg.seq, {"t": t, "p": [None] * 3, "v": [None] * 3, "end": [False] * 3})
+        if isinstance(msg, Position):
+            entry["p"][msg.axis] = msg.value
+        else:
+            entry["v"][msg.axis] = msg.value
+            entry["end"][msg.axis] = IntegratorFlag.MOVEMENT_END in msg.flags
+        if all(v is not None for v in entry["p"] + entry["v"]):
+            del self._assembly[msg.seq]
+            out += self._on_position_sample(msg.seq, entry)
+        while len(self._assembly) > ASSEMBLY_DEPTH:
+            seq = next(iter(self._assembly))
+            stale = self._assembly.pop(seq)
+            self.counters.incomplete += 1
+            if all(v is not None for v in stale["p"]):
+                out += self._on_position_sample(seq, stale)
+        return out
+
+    def _on_position_sample(self, seq: int, entry: dict[str, Any]) -> list[Estimate]:
+        t_sample = self._timeline(seq, entry["t"])
+        if t_sample is None:
+            return []
+        self.counters.samples += 1
+        if self._kf is None:
+            self._r = np.full(3, self.config.position_sd_m**2)
+            self._start_filter()
+            self.state, self.changed = "running", True
+        cpg = np.array(self.calibration.counts_per_g if self.calibration else self.analog.counts_per_g)
+        if self.six_position is not None:
+            cpg = np.array(self.six_position.counts_per_g)
+        pos = integrator_to_m(np.array(entry["p"], dtype=float), cpg, self.period_s, 2)
+        r = np.full(3, self.config.position_sd_m**2)
+        return self._filter_step(seq, t_sample, P, pos, r, board_rest=all(entry["end"]))
+
+    # --- the filter ------------------------------------------------------------------------
+
+    def _filter_step(self, seq: int, t_sample: float, component: int, z: np.ndarray, r: np.ndarray,
+                     board_rest: bool | None = None) -> list[Estimate]:  # fmt: skip
+        kf, rest = self._kf, self._rest
+        assert kf is not None and rest is not None
+        if self._k_prev is not None:
+            kf.predict((self._k - self._k_prev) * self.period_s)
+        self._k_prev = self._k
+        if not np.all(np.isfinite(z)):
+            self.counters.bad_value += 1
+            return []
+        kf.update(component, z, r)
+        stationary = rest.update(z) if board_rest is None else board_rest
+        if stationary:
+            kf.update(V, np.zeros(3), np.full(3, self.config.zupt_sd_mps**2))
+        if kf.diverged():
+            self.counters.diverged += 1
+            self.state = "diverged"
+            self._start_filter()
+            self.state, self.changed = "running", True
+            self._history.clear()
+            return []
+        out = [self._estimate(seq, t_sample, kf.x, kf.p, "filtered", stationary)]
+        if self.config.smoothing:
+            out += self._smooth(kf.step_record(), t_sample, seq, stationary)
+        self.counters.estimates += len(out)
+        return out
+
+    def _smooth(self, step: Step, t: float, seq: int, stationary: bool) -> list[Estimate]:
+        history = self._history
+        was_moving = len(history) > 1
+        history.append((step, t, seq, stationary))
+        limit = self.config.max_segment_s / self.period_s
+        if len(history) > limit:
+            history.clear()
+            self._segment_ok = False
+        if not stationary:
+            return []
+        out: list[Estimate] = []
+        if was_moving and self._segment_ok:
+            xs, ps = rts([h[0] for h in history])
+            out = [self._estimate(s, tt, xs[i], ps[i], "smoothed", st) for i, (_, tt, s, st) in enumerate(history)]
+        # the rest sample starts the next segment
+        history[:] = [history[-1]]
+        self._segment_ok = True
+        return out
+
+    def _estimate(self, seq: int, t: float, x: np.ndarray, p: np.ndarray, kind: str, stationary: bool) -> Estimate:
+        std = np.sqrt(np.clip(p[:, P, P], 0, None))
+        return Estimate(self.node, t, seq, kind, tuple(x[:, P].tolist()), tuple(x[:, V].tolist()),  # type: ignore[arg-type]
+                        tuple(x[:, A].tolist()), tuple(std.tolist()), bool(stationary))  # type: ignore[arg-type]  # fmt: skip
+
+    # --- reporting -------------------------------------------------------------------------
+
+    def describe(self, online: bool = True) -> dict[str, Any]:
+        """The retained `<base>/<node>/state` payload."""
+        st = self.status
+        out: dict[str, Any] = {"node": self.node, "state": self.state if online else "offline", "online": online}
+        if st is not None:
+            out.update(version=st.version, mode=st.mode.name.lower(), period_us=st.period_us,
+                       oversample=st.oversample, flags=int(st.flags))  # fmt: skip
+        out["calibration"] = None if self.calibration is None else self.calibration.summary()
+        out["counters"] = asdict(self.counters)
+        return out
+
+
+__all__ = ["Axis", "NodePipeline", "PipelineCounters"]
