@@ -53,10 +53,10 @@ class Calibration:
     def summary(self) -> dict[str, Any]:
         return {
             "source": self.source,
-            "at_rest": self.at_rest,
-            "zero_g_counts": [round(v, 3) for v in self.zero_g_counts],
-            "counts_per_g": [round(v, 3) for v in self.counts_per_g],
-            "gravity_g": [round(v, 4) for v in self.gravity_g],
+            "at_rest": bool(self.at_rest),
+            "zero_g_counts": [round(float(v), 3) for v in self.zero_g_counts],
+            "counts_per_g": [round(float(v), 3) for v in self.counts_per_g],
+            "gravity_g": [round(float(v), 4) for v in self.gravity_g],
             "noise_sd_mps2": [float(f"{np.sqrt(v):.4g}") for v in self.noise_var_mps2],
         }
 

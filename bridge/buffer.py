@@ -1,0 +1,111 @@
+"""Bounded buffers between stages. Every one drops the OLDEST item when full and counts it.
+
+python-can's AsyncBufferedReader has an unbounded queue (a known source of memory growth under
+overload); these never hold more than `maxlen`. Live data goes stale: when something must give,
+the oldest goes first.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from collections import deque
+from collections.abc import Callable, Iterable
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
+
+
+class DropOldest(Generic[T]):
+    """An asyncio buffer: put without waiting, get in batches."""
+
+    def __init__(self, maxlen: int) -> None:
+        if maxlen < 1:
+            raise ValueError("maxlen must be >= 1")
+        self.maxlen = maxlen
+        self._items: deque[T] = deque()
+        self._ready = asyncio.Event()
+        self.dropped = 0
+        self.high_water = 0
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def put_many(self, items: Iterable[T]) -> None:
+        q = self._items
+        q.extend(items)
+        over = len(q) - self.maxlen
+        if over > 0:
+            self.dropped += over
+            for _ in range(over):
+                q.popleft()
+        self.high_water = max(self.high_water, len(q))
+        if q:
+            self._ready.set()
+
+    def put(self, item: T) -> None:
+        self.put_many((item,))
+
+    def push_front(self, items: list[T]) -> None:
+        """Give back items taken but not delivered (kept ahead of newer ones, still capped)."""
+        self._items.extendleft(reversed(items))
+        over = len(self._items) - self.maxlen
+        if over > 0:  # the newest of the returned ones are older than what waits: drop from the front
+            self.dropped += over
+            for _ in range(over):
+                self._items.popleft()
+        if self._items:
+            self._ready.set()
+
+    def take(self, max_items: int) -> list[T]:
+        q = self._items
+        n = min(max_items, len(q))
+        out = [q.popleft() for _ in range(n)]
+        if not q:
+            self._ready.clear()
+        return out
+
+    async def get_batch(self, max_items: int) -> list[T]:
+        while not self._items:
+            self._ready.clear()
+            await self._ready.wait()
+        return self.take(max_items)
+
+
+class ThreadFeeder(Generic[T]):
+    """Hands items from a foreign thread (python-can's Notifier) to the event loop in batches.
+
+    One `call_soon_threadsafe` per batch, not per frame: while a drain is scheduled, further
+    items only join the thread-side deque. The deque is capped; overflow is counted.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, sink: Callable[[list[T]], None], maxlen: int) -> None:
+        self._loop = loop
+        self._sink = sink
+        self._items: deque[T] = deque()
+        self._maxlen = maxlen
+        self._scheduled = False
+        self._lock = threading.Lock()
+        self.dropped = 0
+
+    def push(self, item: T) -> None:  # any thread
+        with self._lock:
+            if len(self._items) >= self._maxlen:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            if self._scheduled:
+                return
+            self._scheduled = True
+        try:
+            self._loop.call_soon_threadsafe(self._drain)
+        except RuntimeError:  # the loop is closed: we are shutting down
+            pass
+
+    def _drain(self) -> None:  # the loop's thread
+        with self._lock:
+            self._scheduled = False
+            items = list(self._items)
+            self._items.clear()
+        if items:
+            self._sink(items)

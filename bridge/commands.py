@@ -1,0 +1,114 @@
+"""MQTT command topics to COMMAND frames: parsing, the allowlist and the rate limit.
+
+A command arrives on `<base>/<node>/cmd/<name>` with a small payload: empty for commands that
+take no argument, otherwise a decimal integer (`20000`) or, for `set_mode`, a mode name
+(`raw`, `position`, `idle`). `recalibrate` is a host command: it re-runs the bridge's own rest
+calibration for that node and sends nothing to the board. Anything else is refused with a
+reason; a refused command never reaches a bus.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Final
+
+from protocol import Command, Mode, Opcode, command_arg_problem
+
+from .config import HOST_COMMANDS, CommandsConfig
+
+MAX_PAYLOAD: Final = 32
+NODE_MAX: Final = 127
+
+
+class CommandRefused(Exception):
+    """Why a command message was not forwarded; the text is logged and counted."""
+
+    def __init__(self, reason: str, counter: str) -> None:
+        super().__init__(reason)
+        self.counter = counter
+
+
+@dataclass(frozen=True, slots=True)
+class HostCommand:
+    node: int
+    name: str
+
+
+def parse_command(node_text: str, name: str, payload: bytes) -> Command | HostCommand:
+    """The command a topic's node and name segments and a payload stand for, or CommandRefused."""
+    if not node_text.isdigit() or len(node_text) > 3 or not 0 <= int(node_text) <= NODE_MAX:
+        raise CommandRefused(f"node {node_text[:16]!r} is not 0..{NODE_MAX}", "bad_node")
+    node = int(node_text)
+    if len(payload) > MAX_PAYLOAD:
+        raise CommandRefused(f"payload longer than {MAX_PAYLOAD} bytes", "bad_payload")
+    try:
+        text = payload.decode("ascii").strip()
+    except UnicodeDecodeError:
+        raise CommandRefused("payload is not ASCII", "bad_payload") from None
+    if name in HOST_COMMANDS:
+        if text:
+            raise CommandRefused(f"{name} takes no argument", "bad_payload")
+        if node == 0:
+            raise CommandRefused(f"{name} needs a node id, not broadcast", "bad_node")
+        return HostCommand(node, name)
+    try:
+        opcode = Opcode[name.upper()]
+    except KeyError:
+        raise CommandRefused(f"unknown command {name[:32]!r}", "unknown_command") from None
+    if opcode is Opcode.SET_MODE and text.upper() in Mode.__members__:
+        arg = int(Mode[text.upper()])
+    elif text == "":
+        arg = 0
+    elif text.isdigit() and len(text) <= 10:
+        arg = int(text)
+    else:
+        raise CommandRefused(f"argument {text[:16]!r} is not a non-negative integer", "bad_payload")
+    problem = command_arg_problem(opcode, arg)
+    if problem is not None:
+        raise CommandRefused(problem, "bad_argument")
+    return Command(node, opcode, arg)
+
+
+class TokenBucket:
+    """`rate` tokens per second, at most `burst` saved up."""
+
+    def __init__(self, rate: float, burst: int, clock=time.monotonic) -> None:  # type: ignore[no-untyped-def]
+        self.rate, self.burst, self._clock = rate, burst, clock
+        self._tokens = float(burst)
+        self._last = clock()
+
+    def take(self) -> bool:
+        now = self._clock()
+        self._tokens = min(self.burst, self._tokens + (now - self._last) * self.rate)
+        self._last = now
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return True
+        return False
+
+
+class CommandGate:
+    """Applies the config: enabled, allowed names, allowed nodes, one rate limit per node."""
+
+    def __init__(self, config: CommandsConfig, clock=time.monotonic) -> None:  # type: ignore[no-untyped-def]
+        self.config = config
+        self._clock = clock
+        self._buckets: dict[int, TokenBucket] = {}
+
+    def check(self, node_text: str, name: str, payload: bytes, retained: bool) -> Command | HostCommand:
+        if not self.config.enabled:
+            raise CommandRefused("commands are disabled (commands.enabled = false)", "disabled")
+        if retained:
+            raise CommandRefused("retained command ignored (commands are never retained)", "retained")
+        if name not in self.config.allow:
+            raise CommandRefused(f"command {name[:32]!r} is not in commands.allow", "not_allowed")
+        cmd = parse_command(node_text, name, payload)
+        if self.config.nodes and cmd.node not in self.config.nodes:
+            raise CommandRefused(f"node {cmd.node} is not in commands.nodes", "not_allowed")
+        bucket = self._buckets.get(cmd.node)
+        if bucket is None:
+            bucket = self._buckets[cmd.node] = TokenBucket(self.config.rate_per_s, self.config.burst, self._clock)
+        if not bucket.take():
+            raise CommandRefused(f"rate limit for node {cmd.node} ({self.config.rate_per_s}/s)", "rate_limited")
+        return cmd

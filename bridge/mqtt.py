@@ -1,0 +1,207 @@
+"""Where an estimate is published: the MQTT side of the bridge (aiomqtt 2.x).
+
+Topics under the base (default `accelbridge`):
+
+    <base>/bridge/state        retained "online" / "offline" (the last will), online on every connect
+    <base>/bridge/stats        JSON counters every state_interval_s (not retained)
+    <base>/<node>/state        retained JSON: online/offline, version, mode, period, calibration, counters
+    <base>/<node>/position     one JSON estimate per sample ("kind": "filtered"), decimated to publish_rate_hz
+    <base>/<node>/smoothed     smoothed estimates of a motion segment once it ends in a rest
+    <base>/<node>/cmd/<name>   commands in (never retained; only when commands.enabled)
+
+Delivery: estimates wait in a bounded buffer (mqtt.buffer_size) that drops the oldest first
+and counts it, so a broker outage costs at most what the counter says; after a reconnect the
+buffer is delivered at the configured QoS. Node states are kept apart, latest per topic, and
+republished on every connect, so a retained state is never lost to overload. The client is
+built inside the running loop on each connection attempt, and the reconnect waits with capped,
+jittered backoff.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import ssl
+from collections import Counter
+from collections.abc import Callable
+from typing import Final
+
+import aiomqtt
+import orjson
+
+from .backoff import Backoff
+from .buffer import DropOldest
+from .config import MqttConfig
+from .pipeline import Estimate
+
+log = logging.getLogger("accelbridge.mqtt")
+
+BATCH: Final = 256
+PUBLISH_TIMEOUT_S: Final = 10.0
+DRAIN_TIMEOUT_S: Final = 3.0
+ONLINE: Final = b"online"
+OFFLINE: Final = b"offline"
+
+#: (topic, payload)
+Outgoing = tuple[str, bytes]
+CommandHandler = Callable[[str, str, bytes, bool], None]
+
+
+class MqttSink:
+    def __init__(self, config: MqttConfig, *, commands_enabled: bool = False,
+                 on_command: CommandHandler | None = None) -> None:  # fmt: skip
+        self.config = config
+        self.base = config.base_topic
+        self.commands_enabled = commands_enabled
+        self.on_command = on_command
+        self.queue: DropOldest[Outgoing] = DropOldest(config.buffer_size)
+        self.counters: Counter[str] = Counter()
+        self.connected = False
+        self._states: dict[str, bytes] = {}  # retained topics: republished on every connect
+        self._dirty: dict[str, bytes] = {}  # retained updates not yet sent
+        self._wake = asyncio.Event()
+        self._min_dt = 1.0 / config.publish_rate_hz
+        self._last_t: dict[tuple[int, str], float] = {}
+        self._client: aiomqtt.Client | None = None
+        self._idle = asyncio.Event()
+        self._idle.set()
+
+    # --- what the service calls ----------------------------------------------------------------
+
+    def publish_estimate(self, est: Estimate) -> None:
+        key = (est.node, est.kind)
+        last = self._last_t.get(key)
+        if last is not None and 0.0 <= est.t - last < self._min_dt * 0.999:
+            self.counters["decimated"] += 1
+            return
+        self._last_t[key] = est.t
+        leaf = "position" if est.kind == "filtered" else "smoothed"
+        self.queue.put((f"{self.base}/{est.node}/{leaf}", est.to_json()))
+        self._wake.set()
+
+    def set_retained(self, topic: str, payload: bytes) -> None:
+        self._states[topic] = payload
+        self._dirty[topic] = payload
+        self._wake.set()
+
+    def node_state(self, node: int, state: dict[str, object]) -> None:
+        self.set_retained(f"{self.base}/{node}/state", orjson.dumps(state))
+
+    def stats(self) -> dict[str, int]:
+        return {**self.counters, "buffered": len(self.queue), "dropped": self.queue.dropped,
+                "connected": int(self.connected)}  # fmt: skip
+
+    # --- connection ------------------------------------------------------------------------------
+
+    def _client_kwargs(self) -> dict[str, object]:
+        cfg = self.config
+        kwargs: dict[str, object] = dict(
+            hostname=cfg.host, port=cfg.port, identifier=cfg.client_id or None, keepalive=cfg.keepalive_s,
+            username=cfg.username, password=cfg.password, timeout=PUBLISH_TIMEOUT_S,
+            will=aiomqtt.Will(f"{self.base}/bridge/state", OFFLINE, qos=1, retain=True),
+        )  # fmt: skip
+        if cfg.tls:
+            context = ssl.create_default_context(cafile=cfg.ca_file)
+            if cfg.cert_file:
+                context.load_cert_chain(cfg.cert_file, cfg.key_file)
+            kwargs["tls_context"] = context
+        return kwargs
+
+    async def run(self) -> None:
+        """Connect, publish, reconnect: until cancelled."""
+        backoff = Backoff()
+        while True:
+            try:
+                client = aiomqtt.Client(**self._client_kwargs())  # type: ignore[arg-type]
+                client.pending_calls_threshold = BATCH * 2  # we batch on purpose: no warning per batch
+                async with client:
+                    self._client = client
+                    self.connected = True
+                    self.counters["connects"] += 1
+                    backoff.reset()
+                    log.info("mqtt: connected to %s", self.config.url)
+                    await self._session(client)
+            except Exception as exc:  # noqa: BLE001  (the connection failed: reconnect, never give up)
+                self.counters["disconnects"] += 1
+                root = _root(exc)
+                if isinstance(root, aiomqtt.MqttError | OSError | TimeoutError):
+                    log.warning("mqtt: %s; reconnecting", _first_line(root))
+                else:
+                    log.error("mqtt: unexpected error; reconnecting", exc_info=root)
+            finally:
+                self._client = None
+                self.connected = False
+            await asyncio.sleep(backoff.next_delay())
+
+    async def _session(self, client: aiomqtt.Client) -> None:
+        await client.publish(f"{self.base}/bridge/state", ONLINE, qos=1, retain=True)
+        self._dirty = dict(self._states)  # republish every retained state on every connect
+        if self.commands_enabled:
+            await client.subscribe(f"{self.base}/+/cmd/+", qos=1)
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self._sender(client), name="mqtt:send")
+            if self.commands_enabled:
+                tg.create_task(self._receiver(client), name="mqtt:receive")
+
+    async def _sender(self, client: aiomqtt.Client) -> None:
+        qos = self.config.qos
+        while True:
+            if not self._dirty and not len(self.queue):
+                self._idle.set()
+                self._wake.clear()
+                await self._wake.wait()
+            self._idle.clear()
+            if self._dirty:
+                states, self._dirty = self._dirty, {}
+                try:
+                    await asyncio.gather(*(client.publish(t, p, qos=1, retain=True) for t, p in states.items()))
+                except BaseException:
+                    self._dirty = {**states, **self._dirty}
+                    raise
+            batch = self.queue.take(BATCH)
+            if not batch:
+                continue
+            results = await asyncio.gather(*(client.publish(t, p, qos=qos) for t, p in batch),
+                                           return_exceptions=True)  # fmt: skip
+            failed = [item for item, r in zip(batch, results, strict=True) if isinstance(r, BaseException)]
+            self.counters["published"] += len(batch) - len(failed)
+            if failed:
+                self.queue.push_front(failed)  # delivered after the reconnect, still bounded
+                errors = [r for r in results if isinstance(r, BaseException)]
+                raise errors[0]
+
+    async def _receiver(self, client: aiomqtt.Client) -> None:
+        prefix = self.base.split("/")
+        async for message in client.messages:
+            parts = message.topic.value.split("/")
+            if len(parts) != len(prefix) + 3 or parts[-2] != "cmd":
+                continue
+            payload = message.payload if isinstance(message.payload, bytes) else str(message.payload or "").encode()
+            self.counters["commands_received"] += 1
+            if self.on_command is not None:
+                self.on_command(parts[-3], parts[-1], payload, bool(message.retain))
+
+    async def drain(self, final: dict[str, bytes], timeout: float = DRAIN_TIMEOUT_S) -> bool:
+        """Deliver what is queued plus `final` retained states, then `offline`. True if all went out."""
+        for topic, payload in final.items():
+            self.set_retained(topic, payload)
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(timeout):
+                while self.connected and (self._dirty or len(self.queue) or not self._idle.is_set()):
+                    await asyncio.sleep(0.02)
+                client = self._client
+                if client is not None and self.connected:
+                    await client.publish(f"{self.base}/bridge/state", OFFLINE, qos=1, retain=True)
+                    return True
+        return False
+
+
+def _root(exc: BaseException) -> BaseException:
+    while isinstance(exc, BaseExceptionGroup):
+        exc = exc.exceptions[0]
+    return exc
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc) or type(exc).__name__).splitlines()[0][:200]

@@ -1,0 +1,217 @@
+"""The live service: sources -> dispatcher -> MQTT, in one asyncio TaskGroup.
+
+    source:<name>   one task per configured source (sources.py): open, pump, reopen with backoff
+    dispatch        drains the bounded input buffer into the per-node pipelines (dispatch.py)
+    housekeeping    node offline timeouts, STATUS requests for nodes that never sent one, stats
+    mqtt            the broker connection (mqtt.py), outside the inner group so that it can
+                    deliver the final `offline` states after the sources have closed
+
+`Service.run(stop)` returns once `stop` is set: sources and buses are closed, every node's
+retained state says offline, and `<base>/bridge/state` says offline.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections import Counter
+from collections.abc import Callable
+from typing import Any, Final
+
+import orjson
+
+from protocol import Command, FrameError, Opcode, Position, RawSample, Status, Velocity
+
+from .buffer import DropOldest
+from .commands import CommandGate, CommandRefused, HostCommand
+from .config import Config
+from .dispatch import Dispatcher
+from .mqtt import MqttSink
+from .pipeline import Estimate
+from .pipeline.calibration import CalibrationStore
+from .recorder import Recorder
+from .sources import CanSource, Item, Source, make_source
+
+log = logging.getLogger("accelbridge.service")
+
+INPUT_BUFFER: Final = 200_000  # decoded frames between the sources and the pipelines
+DISPATCH_BATCH: Final = 4096
+HOUSEKEEPING_S: Final = 0.5
+STATUS_REQUEST_S: Final = 1.0
+
+EstimateListener = Callable[[Estimate], None]
+
+
+class _Stop(Exception):
+    pass
+
+
+class Service:
+    def __init__(self, config: Config, *, store: CalibrationStore | None = None) -> None:
+        self.config = config
+        self.input: DropOldest[Item] = DropOldest(INPUT_BUFFER)
+        self.sources: list[Source] = [make_source(s, self.input) for s in config.sources]
+        self.dispatcher = Dispatcher(config, store=store)
+        self.gate = CommandGate(config.commands)
+        self.counters: Counter[str] = Counter()
+        self.listeners: list[EstimateListener] = []
+        self.mqtt: MqttSink | None = None
+        if config.mqtt.enabled:
+            self.mqtt = MqttSink(config.mqtt, commands_enabled=config.commands.enabled, on_command=self.on_command)
+        self.recorder = Recorder(config.record) if config.record is not None else None
+        if self.recorder is not None:
+            for source in self.sources:
+                if isinstance(source, CanSource):
+                    source.listeners.append(self.recorder)
+        self.node_source: dict[int, Source] = {}
+        self.node_seen: dict[int, float] = {}  # loop time of the last frame
+        self.node_online: dict[int, bool] = {}
+        self._status_asked: dict[int, float] = {}
+        self._sends: set[asyncio.Task[None]] = set()
+        self._uart_names = {s.name for s in self.sources if not isinstance(s, CanSource)}
+
+    # --- the run -------------------------------------------------------------------------------
+
+    async def run(self, stop: asyncio.Event) -> None:
+        async with asyncio.TaskGroup() as outer:
+            mqtt_task = outer.create_task(self.mqtt.run(), name="mqtt") if self.mqtt is not None else None
+            try:
+                async with asyncio.TaskGroup() as tg:
+                    for source in self.sources:
+                        tg.create_task(source.run(), name=f"source:{source.name}")
+                    tg.create_task(self._dispatch(), name="dispatch")
+                    tg.create_task(self._housekeeping(), name="housekeeping")
+                    await stop.wait()
+                    raise _Stop
+            except* _Stop:
+                pass
+            for task in list(self._sends):
+                task.cancel()
+            if self.mqtt is not None and mqtt_task is not None:
+                final = {f"{self.mqtt.base}/{n}/state": orjson.dumps(p.describe(online=False))
+                         for n, p in self.dispatcher.pipelines.items()}  # fmt: skip
+                delivered = await self.mqtt.drain(final)
+                if not delivered:
+                    log.warning("mqtt: could not deliver the final states before shutdown")
+                mqtt_task.cancel()
+        if self.recorder is not None:
+            self.recorder.stop()
+        log.info("stopped")
+
+    async def _dispatch(self) -> None:
+        loop = asyncio.get_running_loop()
+        feed = self.dispatcher.feed
+        mqtt, listeners, recorder = self.mqtt, self.listeners, self.recorder
+        while True:
+            batch = await self.input.get_batch(DISPATCH_BATCH)
+            now = loop.time()
+            for name, t, event in batch:
+                if isinstance(event, Status | RawSample | Position | Velocity):
+                    node = event.node
+                    self.node_seen[node] = now
+                    source = self.node_source.get(node)
+                    if source is None or source.name != name:
+                        self.node_source[node] = self._source(name)
+                    if recorder is not None and name in self._uart_names:
+                        recorder.record_message(t, event, name)
+                elif isinstance(event, FrameError):
+                    self.counters[f"frame_error_{name}"] += 1
+                for est in feed(t, event):
+                    if mqtt is not None:
+                        mqtt.publish_estimate(est)
+                    for listener in listeners:
+                        listener(est)
+            self._publish_states()
+            await asyncio.sleep(0)  # let the sources and the sender run between batches
+
+    def _source(self, name: str) -> Source:
+        return next(s for s in self.sources if s.name == name)
+
+    def _publish_states(self) -> None:
+        for node, pipe in self.dispatcher.pipelines.items():
+            online = self.node_online.get(node)
+            if not online and node in self.node_seen:
+                self.node_online[node] = True
+                pipe.changed = True
+            if pipe.changed and self.node_online.get(node):
+                pipe.changed = False
+                if self.mqtt is not None:
+                    self.mqtt.node_state(node, pipe.describe())
+
+    async def _housekeeping(self) -> None:
+        loop = asyncio.get_running_loop()
+        last_stats = loop.time()
+        while True:
+            await asyncio.sleep(HOUSEKEEPING_S)
+            now = loop.time()
+            timeout = self.config.pipeline.node_timeout_s
+            for node, pipe in self.dispatcher.pipelines.items():
+                if self.node_online.get(node) and now - self.node_seen.get(node, now) > timeout:
+                    self.node_online[node] = False
+                    log.warning("node %d: offline (nothing for %.1f s)", node, timeout)
+                    if self.mqtt is not None:
+                        self.mqtt.node_state(node, pipe.describe(online=False))
+                if pipe.status is None and now - self._status_asked.get(node, -1e9) > STATUS_REQUEST_S:
+                    self._status_asked[node] = now
+                    self._send(Command(node, Opcode.REQUEST_STATUS, 0), self.node_source.get(node), "status_request")
+            if now - last_stats >= self.config.mqtt.state_interval_s:
+                last_stats = now
+                if self.mqtt is not None:
+                    self.mqtt.queue.put((f"{self.mqtt.base}/bridge/stats", orjson.dumps(self.stats())))
+
+    # --- commands ------------------------------------------------------------------------------
+
+    def on_command(self, node_text: str, name: str, payload: bytes, retained: bool) -> None:
+        """An MQTT command message; refused ones are logged and counted, never forwarded."""
+        try:
+            cmd = self.gate.check(node_text, name, payload, retained)
+            if isinstance(cmd, HostCommand):
+                pipe = self.dispatcher.pipelines.get(cmd.node)
+                if pipe is None:
+                    raise CommandRefused(f"node {cmd.node} has not been seen", "unknown_node")
+                pipe.recalibrate()
+                self.counters["commands_host"] += 1
+                log.info("node %d: recalibrating on command", cmd.node)
+                return
+            if cmd.node == 0:
+                targets = [s for s in self.sources if s.connected]
+            else:
+                source = self.node_source.get(cmd.node)
+                if source is None:
+                    raise CommandRefused(f"node {cmd.node} has not been seen", "unknown_node")
+                targets = [source]
+            for source in targets:
+                self._send(cmd, source, "commands_sent")
+        except CommandRefused as refused:
+            self.counters[f"commands_refused_{refused.counter}"] += 1
+            log.warning("command %s/%s refused: %s", node_text[:8], name[:32], refused)
+
+    def _send(self, cmd: Command, source: Source | None, counter: str) -> None:
+        if source is None:
+            return
+        task = asyncio.get_running_loop().create_task(self._send_one(cmd, source, counter), name=f"send:{source.name}")
+        self._sends.add(task)
+        task.add_done_callback(self._sends.discard)
+
+    async def _send_one(self, cmd: Command, source: Source, counter: str) -> None:
+        try:
+            await source.send(cmd)
+        except Exception as exc:  # noqa: BLE001  (a failed send is reported, the source reopens itself)
+            self.counters["send_failures"] += 1
+            log.warning("source %s: could not send %s to node %d: %s", source.name, cmd.opcode.name, cmd.node, exc)
+        else:
+            self.counters[counter] += 1
+
+    # --- reporting -----------------------------------------------------------------------------
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "input": {"buffered": len(self.input), "dropped": self.input.dropped, "high_water": self.input.high_water},
+            "sources": {s.name: {"connected": s.connected, **s.counters} for s in self.sources},
+            "frames": dict(self.dispatcher.frames),
+            "errors": dict(self.dispatcher.errors),
+            "service": dict(self.counters),
+            "mqtt": self.mqtt.stats() if self.mqtt is not None else None,
+            "nodes": {str(n): {"online": bool(self.node_online.get(n)), "state": p.state}
+                      for n, p in sorted(self.dispatcher.pipelines.items())},  # fmt: skip
+        }
