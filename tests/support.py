@@ -1,0 +1,136 @@
+"""Helpers shared by the tiers: free ports, a private Mosquitto, CLI subprocesses, truth files."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import os
+import pathlib
+import selectors
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+REPO = pathlib.Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_port(port: int, timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return
+        time.sleep(0.05)
+    raise TimeoutError(f"nothing listens on 127.0.0.1:{port}")
+
+
+class PrivateBroker:
+    """A Mosquitto of our own on a free loopback port; can be stopped and started again."""
+
+    def __init__(self, workdir: pathlib.Path) -> None:
+        self.port = free_port()
+        self.conf = workdir / "mosquitto.conf"
+        self.conf.write_text(f"listener {self.port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
+        self.log = workdir / "mosquitto.log"
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> None:
+        with self.log.open("ab") as log:
+            self.proc = subprocess.Popen([MOSQUITTO, "-c", str(self.conf)], stdout=log, stderr=log)
+        wait_port(self.port)
+
+    def stop(self) -> None:
+        if self.proc is not None:
+            self.proc.terminate()
+            self.proc.wait(10)
+            self.proc = None
+
+    @property
+    def url(self) -> str:
+        return f"mqtt://127.0.0.1:{self.port}"
+
+
+def cli(*args: str, **kwargs: Any) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "bridge.cli", *args], capture_output=True, text=True,
+                          timeout=kwargs.pop("timeout", 120), cwd=kwargs.pop("cwd", REPO), **kwargs)  # fmt: skip
+
+
+class Proc:
+    """A CLI subprocess whose stdout is read line by line (the simulator's JSON events)."""
+
+    def __init__(self, *args: str, stderr: pathlib.Path | None = None) -> None:
+        self._err = stderr.open("wb") if stderr is not None else subprocess.DEVNULL
+        self.proc = subprocess.Popen([sys.executable, "-m", "bridge.cli", *args], stdout=subprocess.PIPE,
+                                     stderr=self._err, cwd=REPO)  # fmt: skip
+        self._sel = selectors.DefaultSelector()
+        assert self.proc.stdout is not None
+        os.set_blocking(self.proc.stdout.fileno(), False)
+        self._sel.register(self.proc.stdout, selectors.EVENT_READ)
+        self._buf = b""
+
+    def event(self, name: str, timeout: float = 30.0) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout
+        assert self.proc.stdout is not None
+        while time.monotonic() < deadline:
+            while b"\n" in self._buf:
+                line, self._buf = self._buf.split(b"\n", 1)
+                with contextlib.suppress(ValueError):
+                    obj = json.loads(line)
+                    if obj.get("event") == name:
+                        return obj
+            if self._sel.select(0.1):
+                chunk = self.proc.stdout.read()
+                if not chunk and self.proc.poll() is not None:
+                    break
+                self._buf += chunk or b""
+        raise TimeoutError(f"no {name!r} event (exit code {self.proc.poll()})")
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+            if hasattr(self._err, "close"):
+                self._err.close()
+
+    def wait(self, timeout: float) -> int:
+        return self.proc.wait(timeout)
+
+
+def read_truth(path: pathlib.Path) -> dict[tuple[int, int], np.ndarray]:
+    """(node, seq) -> true position (m), from a simulator truth CSV."""
+    out = {}
+    with path.open() as fh:
+        for row in csv.DictReader(fh):
+            out[int(row["node"]), int(row["seq"])] = np.array([float(row[k]) for k in ("px", "py", "pz")])
+    return out
+
+
+def write_config(path: pathlib.Path, text: str) -> pathlib.Path:
+    path.write_text(text)
+    return path
+
+
+@contextlib.contextmanager
+def running(proc: Proc) -> Iterator[Proc]:
+    try:
+        yield proc
+    finally:
+        proc.stop()

@@ -1,0 +1,200 @@
+"""End to end across processes: simulator -> (socketcand TCP | UART pty | UART TCP) -> `accelbridge run`
+-> a private Mosquitto -> a subscriber that checks the schema and the truth."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import pathlib
+import signal
+from typing import Any
+
+import aiomqtt
+import jsonschema
+import numpy as np
+import pytest
+
+from tests.support import REPO, PrivateBroker, Proc, free_port, read_truth, write_config
+
+SCHEMA = json.loads((REPO / "bridge" / "estimate.schema.json").read_text())
+NODES = (3, 4)
+
+
+class Collector:
+    def __init__(self) -> None:
+        self.messages: list[tuple[str, bytes, bool]] = []
+
+    async def run(self, port: int, ready: asyncio.Event) -> None:
+        async with aiomqtt.Client("127.0.0.1", port) as client:
+            await client.subscribe("accelbridge/#", qos=1)
+            ready.set()
+            async for m in client.messages:
+                payload = m.payload if isinstance(m.payload, bytes) else str(m.payload).encode()
+                self.messages.append((m.topic.value, payload, bool(m.retain)))
+
+    def topic(self, topic: str) -> list[bytes]:
+        return [p for t, p, _ in self.messages if t == topic]
+
+    def estimates(self, leaf: str = "position") -> list[dict[str, Any]]:
+        return [json.loads(p) for t, p, _ in self.messages if t.endswith("/" + leaf)]
+
+
+def _config(tmp: pathlib.Path, broker: PrivateBroker, source: str, extra: str = "") -> pathlib.Path:
+    return write_config(tmp / "bridge.toml", f"""
+[bridge]
+state_dir = "state"
+[mqtt]
+url = "{broker.url}"
+state_interval_s = 0.5
+{extra}
+[[sources]]
+{source}
+""")
+
+
+async def _bridge_session(tmp: pathlib.Path, broker: PrivateBroker, sim_args: list[str], source_for: Any,
+                          duration: float = 9.0, extra: str = "", during: Any = None,
+                          before: Any = None) -> tuple[Collector, dict, dict]:  # fmt: skip
+    truth_path = tmp / "truth.csv"
+    sim = Proc("sim", *sim_args, "--realtime", "--duration", str(duration), "--truth", str(truth_path),
+               *[a for n in NODES for a in ("--node", str(n))], stderr=tmp / "sim.err")  # fmt: skip
+    try:
+        ready = sim.event("ready")
+        cfg = _config(tmp, broker, source_for(ready), extra)
+        collector = Collector()
+        subscribed = asyncio.Event()
+        sub = asyncio.create_task(collector.run(broker.port, subscribed))
+        await asyncio.wait_for(subscribed.wait(), 10)
+        if before is not None:
+            await before()
+        bridge = Proc("run", "--config", str(cfg), stderr=tmp / "bridge.err")
+        try:
+            if during is not None:
+                await during(collector, bridge)
+            done = await asyncio.to_thread(sim.event, "done", duration + 30)
+            await asyncio.sleep(1.0)
+            code = bridge.stop(signal.SIGINT)
+        finally:
+            bridge.stop()
+        await asyncio.sleep(0.5)
+        sub.cancel()
+        assert code == 0, (tmp / "bridge.err").read_text()[-2000:]
+        err = (tmp / "bridge.err").read_text()
+        assert "Traceback" not in err, err[-3000:]
+        stats = json.loads(err.strip().splitlines()[-1])
+        return collector, done, {"stats": stats, "truth": read_truth(truth_path)}
+    finally:
+        sim.stop()
+
+
+def _check_tracking(collector: Collector, truth: dict, samples: dict) -> None:
+    est = collector.estimates()
+    assert est, "no estimates arrived"
+    for e in est[:: max(1, len(est) // 200)]:
+        jsonschema.validate(e, SCHEMA)
+    for node in NODES:
+        mine = [e for e in est if e["node"] == node]
+        # calibration (1 s) and the first STATUS cost the first samples; the rest all arrive
+        assert len(mine) >= samples[str(node)] - 160, (node, len(mine), samples)
+        errors = [np.linalg.norm(np.subtract(e["position"], truth[node, e["seq"]])) for e in mine]
+        rms = float(np.sqrt(np.mean(np.square(errors))))
+        assert rms < 0.25, (node, rms)
+        travelled = max(np.linalg.norm(truth[node, e["seq"]]) for e in mine)
+        assert travelled > 0.3  # the scenario moved: tracking it is not trivially zero
+        seqs = [e["seq"] for e in mine]
+        assert seqs == sorted(seqs)
+
+
+def _check_states(collector: Collector) -> None:
+    states = collector.topic("accelbridge/bridge/state")
+    assert states[0] == b"online" and states[-1] == b"offline"
+    for node in NODES:
+        node_states = [json.loads(p) for p in collector.topic(f"accelbridge/{node}/state")]
+        running = [s for s in node_states if s["state"] == "running"]
+        assert running and running[-1]["calibration"]["at_rest"] is True
+        assert node_states[-1]["online"] is False  # the final state on a clean shutdown
+
+
+async def test_bridge_over_socketcand(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    port = free_port()
+    source = lambda ready: f"""type = "can"
+interface = "socketcand"
+channel = "{ready['channel']}"
+options = {{ host = "127.0.0.1", port = {ready['port']} }}"""  # noqa: E731
+    collector, done, info = await _bridge_session(
+        tmp_path, broker, ["--transport", "socketcand", "--port", str(port), "--wait-client"], source)
+    _check_tracking(collector, info["truth"], done["samples"])
+    _check_states(collector)
+    assert info["stats"]["errors"] == {}
+    assert info["stats"]["mqtt"]["dropped"] == 0
+
+
+async def test_bridge_over_uart_pty(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    source = lambda ready: f'type = "uart"\nport = "{ready["device"]}"'  # noqa: E731
+    collector, done, info = await _bridge_session(tmp_path, broker, ["--transport", "uart-pty"], source)
+    # the pty drops what nobody reads before the bridge opens it: compare what arrived
+    _check_tracking(collector, info["truth"], {k: v - 200 for k, v in done["samples"].items()})
+    _check_states(collector)
+
+
+async def test_bridge_over_uart_tcp_with_commands(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    """Commands reach the board: set_period changes the STATUS the board sends; bad ones never leave."""
+    source = lambda ready: f'type = "uart"\nport = "{ready["url"]}"'  # noqa: E731
+    extra = '[commands]\nenabled = true\nallow = ["set_period", "stop", "start", "request_status"]\nrate_per_s = 50.0\n'
+
+    async def during(collector: Collector, bridge: Proc) -> None:
+        async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+            for _ in range(100):  # until node 3 runs
+                if any(json.loads(p)["state"] == "running" for p in collector.topic("accelbridge/3/state")):
+                    break
+                await asyncio.sleep(0.1)
+            await client.publish("accelbridge/3/cmd/set_period", b"abc", qos=1)  # malformed
+            await client.publish("accelbridge/3/cmd/set_period", b"0", qos=1)  # out of range
+            await client.publish("accelbridge/3/cmd/calibrate", b"", qos=1)  # not allowed
+            await client.publish("accelbridge/3/cmd/set_period", b"20000", qos=1)
+            for _ in range(50):
+                if any(json.loads(p).get("period_us") == 20000 for p in collector.topic("accelbridge/3/state")):
+                    return
+                await asyncio.sleep(0.1)
+
+    async def before() -> None:  # a stale retained command waits on the broker when the bridge subscribes
+        async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+            await client.publish("accelbridge/3/cmd/stop", b" ", qos=1, retain=True)  # (empty would delete)
+
+    collector, done, info = await _bridge_session(
+        tmp_path, broker, ["--transport", "uart-tcp", "--wait-client"], source, extra=extra, during=during,
+        before=before)
+    states3 = [json.loads(p) for p in collector.topic("accelbridge/3/state")]
+    assert any(s.get("period_us") == 20000 for s in states3), "set_period did not reach the board"
+    assert all(json.loads(p).get("period_us") == 10000 for p in collector.topic("accelbridge/4/state")
+               if "period_us" in json.loads(p))  # fmt: skip
+    service = info["stats"]["service"]
+    assert service["commands_sent"] == 1
+    assert service["commands_refused_bad_payload"] == 1
+    assert service["commands_refused_bad_argument"] == 1
+    assert service["commands_refused_not_allowed"] == 1
+    assert service["commands_refused_retained"] == 1
+    assert done["commands"] >= 1
+    # node 3 kept streaming (the retained stops were ignored) at the new period
+    later = [e for e in collector.estimates() if e["node"] == 3]
+    gaps = np.diff([e["t"] for e in later[-50:]])
+    assert np.allclose(gaps, 0.02, atol=1e-6)
+
+
+async def test_last_will_when_the_bridge_dies(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    cfg = _config(tmp_path, broker, 'type = "uart"\nport = "socket://127.0.0.1:9"', "keepalive_s = 1\n")
+    bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
+    try:
+        async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+            await client.subscribe("accelbridge/bridge/state", qos=1)
+            seen = []
+            async with asyncio.timeout(30):
+                async for m in client.messages:
+                    seen.append(bytes(m.payload))  # type: ignore[arg-type]
+                    if seen[-1] == b"online":
+                        bridge.proc.send_signal(signal.SIGKILL)
+                    if seen[-1] == b"offline":
+                        break
+        assert seen[-2:] == [b"online", b"offline"]
+    finally:
+        bridge.stop()
