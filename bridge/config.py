@@ -45,7 +45,7 @@ class PipelineConfig:
     position_sd_m: float = 0.01  # measurement sd of a position-mode node's on-board position
     rest_window_s: float = 0.25
     rest_min_s: float = 0.3
-    rest_accel_mps2: float = 0.15  # |mean acceleration| below this...
+    rest_accel_mps2: float = 0.05  # |mean acceleration| below this (gentle moves peak near 0.1)
     rest_var_factor: float = 6.0  # ...and variance below this many times the calibration noise
     smoothing: bool = True
     max_segment_s: float = 120.0  # longer motion segments are not smoothed

@@ -96,7 +96,7 @@ def profile(name: str) -> SensorConfig:
     if name == "paper-errors":
         return replace(_IDEAL, zero_g_error_sd=0.099, sensitivity_error_sd=0.066, adc_noise_sd_v=0.0025)
     if name == "noise-only":
-        return replace(_IDEAL, noise_density_g_rthz=SensorConfig.noise_density_g_rthz)
+        return replace(_IDEAL, noise_density_g_rthz=SensorConfig().noise_density_g_rthz)
     raise KeyError(name)
 
 

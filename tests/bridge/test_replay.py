@@ -1,0 +1,97 @@
+"""Offline: the simulator writes a log, `accelbridge replay` runs the live pipeline over it."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import jsonschema
+import numpy as np
+import pytest
+
+from tests.support import REPO, cli, read_truth
+
+SCHEMA = json.loads((REPO / "bridge" / "estimate.schema.json").read_text())
+
+
+def _simulate(tmp: pathlib.Path, suffix: str, *extra: str) -> tuple[pathlib.Path, pathlib.Path]:
+    log, truth = tmp / f"run{suffix}", tmp / "truth.csv"
+    result = cli("sim", "--transport", "file", "--out", str(log), "--truth", str(truth), "--node", "5",
+                 "--node", "6", "--duration", "20", "--seed", "3", *extra)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    return log, truth
+
+
+def _lines(path: pathlib.Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".bin"])
+def test_replay_tracks_truth_and_is_deterministic(tmp_path: pathlib.Path, suffix: str) -> None:
+    log, truth_path = _simulate(tmp_path, suffix)
+    out1, out2 = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    r1 = cli("replay", str(log), "--out", str(out1))
+    r2 = cli("replay", str(log), "--out", str(out2))
+    assert r1.returncode == 0 and r2.returncode == 0, r1.stderr
+    assert out1.read_bytes() == out2.read_bytes()
+    summary = json.loads(r1.stderr.strip().splitlines()[-1])
+    assert summary["errors"] == {}
+    lines = _lines(out1)
+    for e in lines[::97]:
+        jsonschema.validate(e, SCHEMA)
+    truth = read_truth(truth_path)
+    for kind in ("filtered", "smoothed"):
+        for node in (5, 6):
+            mine = [e for e in lines if e["kind"] == kind and e["node"] == node]
+            assert len(mine) > 500, (kind, node, len(mine))
+            err = np.array([np.linalg.norm(np.subtract(e["position"], truth[node, e["seq"]])) for e in mine])
+            assert np.sqrt(np.mean(err**2)) < 0.3, (kind, node)
+    # every sample after the 1 s calibration has a filtered estimate, in order
+    filtered = [e["seq"] for e in lines if e["kind"] == "filtered" and e["node"] == 5]
+    assert filtered == list(range(filtered[0], filtered[0] + len(filtered)))
+    samples = sum(1 for node, _ in truth if node == 5)
+    assert len(filtered) == samples - 100
+
+
+def test_smoother_beats_the_filter(tmp_path: pathlib.Path) -> None:
+    """With noise alone (no scale errors, which no smoother can see), RTS over each motion segment
+    is closer to the truth than the causal filter."""
+    log, truth_path = _simulate(tmp_path, ".log", "--profile", "noise-only")
+    out = tmp_path / "a.jsonl"
+    assert cli("replay", str(log), "--out", str(out)).returncode == 0
+    truth, lines = read_truth(truth_path), _lines(out)
+    smoothed = {(e["node"], e["seq"]): e for e in lines if e["kind"] == "smoothed"}
+    filt = [e for e in lines if e["kind"] == "filtered" and (e["node"], e["seq"]) in smoothed]
+
+    def rms(items: list[dict]) -> float:
+        return float(np.sqrt(np.mean([np.sum(np.subtract(e["position"], truth[e["node"], e["seq"]]) ** 2) for e in items])))
+
+    assert rms([smoothed[e["node"], e["seq"]] for e in filt]) < rms(filt)
+
+
+def test_position_mode_replay(tmp_path: pathlib.Path) -> None:
+    log, truth_path = _simulate(tmp_path, ".log", "--mode", "position", "--profile", "ideal")
+    out = tmp_path / "p.jsonl"
+    result = cli("replay", str(log), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    truth, lines = read_truth(truth_path), [e for e in _lines(out) if e["kind"] == "filtered"]
+    assert len(lines) > 3000
+    err = [np.linalg.norm(np.subtract(e["position"], truth[e["node"], e["seq"]])) for e in lines]
+    assert np.sqrt(np.mean(np.square(err))) < 0.5
+
+
+def test_corrupt_tail_is_reported_not_fatal(tmp_path: pathlib.Path) -> None:
+    log, _ = _simulate(tmp_path, ".bin")
+    data = log.read_bytes()
+    noisy = tmp_path / "noisy.bin"
+    rng = np.random.default_rng(1)
+    buf = bytearray(data)
+    for i in rng.integers(0, len(buf), 200):
+        buf[i] ^= 1 << int(rng.integers(0, 8))
+    noisy.write_bytes(bytes(buf))
+    out = tmp_path / "n.jsonl"
+    result = cli("replay", str(noisy), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stderr.strip().splitlines()[-1])
+    assert sum(summary["errors"].values()) >= 100  # most flips hit a frame and are counted
+    assert len(out.read_text().splitlines()) > 3000  # the rest still goes through
