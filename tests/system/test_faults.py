@@ -1,0 +1,208 @@
+"""Faults injected into a running bridge: broker outage, links that drop, corrupt streams.
+
+Each test bounds its time, runs on loopback only, and checks what was delivered against what
+the bridge reports: nothing may go missing that a counter does not account for."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import pathlib
+import signal
+
+import aiomqtt
+import pytest
+
+from protocol import Mode, RawSample, Status, StatusFlag, encode_uart
+from tests.support import PrivateBroker, Proc, free_port, write_config
+
+
+class PersistentSubscriber:
+    """QoS 1 with a persistent session: survives the broker restart and gets what was queued."""
+
+    def __init__(self, port: int, topic: str) -> None:
+        self.port, self.topic = port, topic
+        self.messages: list[tuple[str, bytes]] = []
+        self.connects = 0
+        self.subscribed = asyncio.Event()
+
+    async def run(self) -> None:
+        while True:
+            try:
+                async with aiomqtt.Client("127.0.0.1", self.port, identifier="fault-test-sub",
+                                          clean_session=False) as client:  # fmt: skip
+                    self.connects += 1
+                    await client.subscribe(self.topic, qos=1)
+                    self.subscribed.set()
+                    async for m in client.messages:
+                        self.messages.append((m.topic.value, bytes(m.payload)))  # type: ignore[arg-type]
+            except aiomqtt.MqttError:
+                await asyncio.sleep(0.1)
+
+    def seqs(self, leaf: str) -> list[int]:
+        return [json.loads(p)["seq"] for t, p in self.messages if t.endswith(leaf)]
+
+
+def _cfg(tmp: pathlib.Path, broker_port: int, sources: str, extra: str = "") -> pathlib.Path:
+    return write_config(tmp / "bridge.toml", f"""
+[bridge]
+state_dir = "state"
+[mqtt]
+url = "mqtt://127.0.0.1:{broker_port}"
+buffer_size = 400
+state_interval_s = 1000.0
+{extra}
+[pipeline]
+smoothing = false
+{sources}
+""")
+
+
+@pytest.mark.slow
+async def test_broker_outage_loses_exactly_what_it_reports(tmp_path: pathlib.Path) -> None:
+    broker = PrivateBroker(tmp_path, persistent=True)
+    broker.start()
+    sim_port = free_port()
+    sim = Proc("sim", "--transport", "socketcand", "--port", str(sim_port), "--wait-client", "--node", "7",
+               "--realtime", "--duration", "26", "--scenario", "stop_and_go", stderr=tmp_path / "sim.err")  # fmt: skip
+    sub = PersistentSubscriber(broker.port, "accelbridge/#")
+    sub_task = asyncio.create_task(sub.run())
+    bridge = None
+    try:
+        ready = sim.event("ready")
+        await asyncio.wait_for(sub.subscribed.wait(), 10)
+        cfg = _cfg(tmp_path, broker.port, f"""[[sources]]
+type = "can"
+interface = "socketcand"
+channel = "{ready['channel']}"
+options = {{ host = "127.0.0.1", port = {ready['port']} }}""")
+        bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
+        await asyncio.sleep(7.0)
+        before = len(sub.seqs("/position"))
+        assert before > 300  # streaming before the outage
+        await asyncio.to_thread(broker.stop)
+        await asyncio.sleep(10.0)  # 1000 estimates at 100 Hz against a buffer of 400
+        await asyncio.to_thread(broker.start)
+        await asyncio.to_thread(sim.event, "done", 40)
+        await asyncio.sleep(3.0)
+        assert bridge.stop(signal.SIGINT) == 0
+        await asyncio.sleep(1.0)
+    finally:
+        if bridge is not None:
+            bridge.stop()
+        sim.stop()
+        sub_task.cancel()
+        broker.stop()
+    err = (tmp_path / "bridge.err").read_text()
+    assert "Traceback" not in err
+    stats = json.loads(err.strip().splitlines()[-1])
+    seqs = sub.seqs("/position")
+    unique = set(seqs)
+    expected = set(range(min(unique), max(unique) + 1))
+    lost = len(expected - unique)
+    dropped = stats["mqtt"]["dropped"]
+    assert dropped > 0, "the outage should have overflowed the 400-estimate buffer"
+    assert lost == dropped, (lost, dropped)
+    assert stats["mqtt"]["connects"] >= 2  # reconnected by itself
+    states = [p for t, p in sub.messages if t == "accelbridge/bridge/state"]
+    assert states.count(b"online") >= 2  # online again after the reconnect
+    assert max(unique) > max(seqs[:before]) + 1500  # it went on streaming to the end of the run
+
+
+def _frame(msg: object) -> bytes:
+    return encode_uart(msg)  # type: ignore[arg-type]
+
+
+async def test_corrupt_uart_stream_is_counted_and_resynced(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    """The test is the device: a TCP server sending crafted UART bytes to a `socket://` source."""
+    period = 10000
+    status = Status(11, 1, Mode.RAW, 8, StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED, period)
+    rest = (8 * 512, 8 * 512, 8 * 717)
+
+    def raw(seq: int) -> bytes:
+        return _frame(RawSample(11, seq & 0xFFFF, *rest))
+
+    stream = [_frame(status)] + [raw(s) for s in range(200)]  # 1 s calibration, then running
+    stream.append(bytes(range(256)) * 2)  # garbage
+    good = bytearray(raw(200))
+    good[3] ^= 0x10  # a bit flip: CRC catches it
+    stream += [bytes(good), raw(201), raw(201), raw(203), raw(202)]  # duplicate, reorder
+    stream += [raw(s) for s in range(204, 300)] + [raw(300)[:5]]  # truncated frame
+    stream += [raw(s) for s in range(310, 400)]  # a gap of 9
+    stream += [_frame(RawSample(11, 401, 8 * 1023 + 1, 0, 0))]  # a sum no 8 conversions can give
+    reboot = Status(11, 1, Mode.RAW, 8, StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED, period)
+    stream += [_frame(reboot)] + [raw(s) for s in range(0, 250)]  # reboot: seq from 0, a new calibration
+
+    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        for chunk in stream:
+            writer.write(chunk)
+            await writer.drain()
+            await asyncio.sleep(0.002)
+        await asyncio.sleep(30)
+
+    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    cfg = _cfg(tmp_path, broker.port, f'[[sources]]\ntype = "uart"\nport = "socket://127.0.0.1:{port}"')
+    bridge = Proc("run", "--config", str(cfg), "--duration", "6", stderr=tmp_path / "bridge.err")
+    try:
+        assert await asyncio.to_thread(bridge.wait, 30) == 0
+    finally:
+        bridge.stop()
+        server.close()
+    err = (tmp_path / "bridge.err").read_text()
+    assert "Traceback" not in err
+    stats = json.loads(err.strip().splitlines()[-1])
+    errors = stats["errors"]
+    assert errors.get("crc", 0) >= 1 and sum(errors.values()) >= 3, errors
+    node = json.loads((tmp_path / "state" / "node-11.rest.json").read_text())
+    assert node["at_rest"] is True
+    counters = stats["nodes"]["11"]
+    assert counters["state"] == "running"
+    frames = stats["frames"]
+    assert frames["Status"] == 2 and frames["RawSample"] >= 600
+
+
+@pytest.mark.parametrize("transport", ["uart-tcp", "socketcand"])
+async def test_sources_fail_and_come_back(tmp_path: pathlib.Path, broker: PrivateBroker, transport: str) -> None:
+    """A dead CAN source never stalls a live one; a server that goes away and comes back on the
+    same port is reconnected (socketcand: python-can's client does not see the TCP close, the
+    silence watchdog does) and the node's reboot re-initialises its filter."""
+    dead = free_port()  # nothing listens here
+    live_port = free_port()
+    sim_args = ["sim", "--transport", transport, "--port", str(live_port), "--node", "12", "--realtime", "--wait-client"]
+    sim = Proc(*sim_args, "--duration", "6", stderr=tmp_path / "sim1.err")
+    sim.event("ready")
+    live = (f'type = "uart"\nport = "socket://127.0.0.1:{live_port}"' if transport == "uart-tcp" else
+            f'type = "can"\ninterface = "socketcand"\nchannel = "vcan0"\n'
+            f'options = {{ host = "127.0.0.1", port = {live_port} }}')  # fmt: skip
+    cfg = _cfg(tmp_path, broker.port, f"""[[sources]]
+type = "can"
+name = "dead"
+interface = "socketcand"
+channel = "vcan0"
+options = {{ host = "127.0.0.1", port = {dead} }}
+[[sources]]
+name = "live"
+{live}
+""")
+    bridge = Proc("run", "--config", str(cfg), "--duration", "22", stderr=tmp_path / "bridge.err")
+    try:
+        await asyncio.to_thread(sim.event, "done", 20)
+        sim.stop()
+        await asyncio.sleep(1.5)
+        sim2 = Proc(*sim_args, "--duration", "6", "--seed", "1", stderr=tmp_path / "sim2.err")
+        sim2.event("ready")
+        await asyncio.to_thread(sim2.event, "done", 20)
+        sim2.stop()
+        assert await asyncio.to_thread(bridge.wait, 30) == 0
+    finally:
+        bridge.stop()
+        sim.stop()
+    err = (tmp_path / "bridge.err").read_text()
+    assert "Traceback" not in err
+    stats = json.loads(err.strip().splitlines()[-1])
+    live = stats["sources"]["live"]
+    assert live["connects"] >= 2 and live["failures"] >= 1
+    assert stats["sources"]["dead"].get("connects", 0) == 0 and stats["sources"]["dead"]["failures"] >= 1
+    assert stats["frames"]["RawSample"] > 900  # both runs' samples went through
+    assert "source live" in err and "source dead" in err  # one line per state change
