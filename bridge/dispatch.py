@@ -18,6 +18,7 @@ class Dispatcher:
         self.pipelines: dict[int, NodePipeline] = {}
         self.errors: Counter[str] = Counter()
         self.frames: Counter[str] = Counter()
+        self.node_frames: Counter[tuple[str, int]] = Counter()  # (type, node), for metrics
 
     def pipeline(self, node: int) -> NodePipeline:
         pipe = self.pipelines.get(node)
@@ -33,5 +34,7 @@ class Dispatcher:
         if isinstance(event, Command):  # another host on the bus; not ours to act on
             self.frames["command"] += 1
             return []
-        self.frames[type(event).__name__] += 1
+        kind = type(event).__name__
+        self.frames[kind] += 1
+        self.node_frames[kind, event.node] += 1
         return self.pipeline(event.node).on_message(event, t)

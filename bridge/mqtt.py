@@ -20,9 +20,11 @@ jittered backoff.
 from __future__ import annotations
 
 import asyncio
+import bisect
 import contextlib
 import logging
 import ssl
+import time
 from collections import Counter
 from collections.abc import Callable
 from typing import Final
@@ -43,8 +45,31 @@ DRAIN_TIMEOUT_S: Final = 3.0
 ONLINE: Final = b"online"
 OFFLINE: Final = b"offline"
 
-#: (topic, payload)
-Outgoing = tuple[str, bytes]
+#: (topic, payload, monotonic time queued)
+Outgoing = tuple[str, bytes, float]
+LATENCY_BUCKETS_S: Final = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
+
+
+class Histogram:
+    """Fixed buckets, cumulative on export (Prometheus style); observe() is a bisect and an add."""
+
+    def __init__(self, bounds: tuple[float, ...] = LATENCY_BUCKETS_S) -> None:
+        self.bounds = bounds
+        self.counts = [0] * (len(bounds) + 1)
+        self.sum = 0.0
+        self.count = 0
+
+    def observe(self, value: float) -> None:
+        self.counts[bisect.bisect_left(self.bounds, value)] += 1
+        self.sum += value
+        self.count += 1
+
+    def cumulative(self) -> list[tuple[str, int]]:
+        out, total = [], 0
+        for bound, n in zip((*map(str, self.bounds), "+Inf"), self.counts, strict=True):
+            total += n
+            out.append((bound, total))
+        return out
 CommandHandler = Callable[[str, str, bytes, bool], None]
 
 
@@ -66,6 +91,7 @@ class MqttSink:
         self._client: aiomqtt.Client | None = None
         self._idle = asyncio.Event()
         self._idle.set()
+        self.latency = Histogram()  # queued -> acknowledged (QoS 1/2) or written (QoS 0)
 
     # --- what the service calls ----------------------------------------------------------------
 
@@ -77,7 +103,12 @@ class MqttSink:
             return
         self._last_t[key] = est.t
         leaf = "position" if est.kind == "filtered" else "smoothed"
-        self.queue.put((f"{self.base}/{est.node}/{leaf}", est.to_json()))
+        self.queue.put((f"{self.base}/{est.node}/{leaf}", est.to_json(), time.monotonic()))
+        self._wake.set()
+
+    def publish(self, topic: str, payload: bytes) -> None:
+        """Anything else not retained (bridge/stats): queued like an estimate."""
+        self.queue.put((topic, payload, time.monotonic()))
         self._wake.set()
 
     def set_retained(self, topic: str, payload: bytes) -> None:
@@ -162,9 +193,15 @@ class MqttSink:
             batch = self.queue.take(BATCH)
             if not batch:
                 continue
-            results = await asyncio.gather(*(client.publish(t, p, qos=qos) for t, p in batch),
+            results = await asyncio.gather(*(client.publish(t, p, qos=qos) for t, p, _ in batch),
                                            return_exceptions=True)  # fmt: skip
-            failed = [item for item, r in zip(batch, results, strict=True) if isinstance(r, BaseException)]
+            now = time.monotonic()
+            failed = []
+            for item, r in zip(batch, results, strict=True):
+                if isinstance(r, BaseException):
+                    failed.append(item)
+                else:
+                    self.latency.observe(now - item[2])
             self.counters["published"] += len(batch) - len(failed)
             if failed:
                 self.queue.push_front(failed)  # delivered after the reconnect, still bounded

@@ -26,6 +26,7 @@ from .buffer import DropOldest
 from .commands import CommandGate, CommandRefused, HostCommand
 from .config import Config
 from .dispatch import Dispatcher
+from .errors import UsageError
 from .mqtt import MqttSink
 from .pipeline import Estimate
 from .pipeline.calibration import CalibrationStore
@@ -73,6 +74,14 @@ class Service:
     # --- the run -------------------------------------------------------------------------------
 
     async def run(self, stop: asyncio.Event) -> None:
+        if self.config.metrics_port is not None:
+            from . import metrics
+
+            try:
+                metrics.serve(self, self.config.metrics_port)
+            except OSError as exc:
+                raise UsageError(f"bridge.metrics_port {self.config.metrics_port}: {exc.strerror}") from None
+            log.info("metrics on http://127.0.0.1:%d/metrics", self.config.metrics_port)
         async with asyncio.TaskGroup() as outer:
             mqtt_task = outer.create_task(self.mqtt.run(), name="mqtt") if self.mqtt is not None else None
             try:
@@ -157,7 +166,7 @@ class Service:
             if now - last_stats >= self.config.mqtt.state_interval_s:
                 last_stats = now
                 if self.mqtt is not None:
-                    self.mqtt.queue.put((f"{self.mqtt.base}/bridge/stats", orjson.dumps(self.stats())))
+                    self.mqtt.publish(f"{self.mqtt.base}/bridge/stats", orjson.dumps(self.stats()))
 
     # --- commands ------------------------------------------------------------------------------
 

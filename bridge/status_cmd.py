@@ -1,0 +1,75 @@
+"""`accelbridge status`: what the bridge says on MQTT, as a table (retained states and stats)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import pathlib
+import sys
+from typing import Any
+
+import aiomqtt
+
+from . import config as config_mod
+from .errors import UsageError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("status", help="show every node's state and counters from the broker")
+    p.add_argument("--config", type=pathlib.Path, help="bridge config (for the broker and base topic)")
+    p.add_argument("--wait", type=float, default=2.0, help="seconds to listen (retained states come at once)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.set_defaults(func=run)
+
+
+async def collect(cfg: config_mod.MqttConfig, wait: float) -> dict[str, Any]:
+    base = cfg.base_topic
+    out: dict[str, Any] = {"bridge": None, "stats": None, "nodes": {}}
+    try:
+        async with aiomqtt.Client(cfg.host, cfg.port, username=cfg.username, password=cfg.password,
+                                  identifier=f"{cfg.client_id}-status") as client:  # fmt: skip
+            await client.subscribe([(f"{base}/+/state", 1), (f"{base}/bridge/stats", 0)])
+            with_timeout = asyncio.timeout(wait)
+            async with with_timeout:
+                async for m in client.messages:
+                    payload = bytes(m.payload)  # type: ignore[arg-type]
+                    leaf = m.topic.value[len(base) + 1:]
+                    if leaf == "bridge/state":
+                        out["bridge"] = payload.decode(errors="replace")
+                    elif leaf == "bridge/stats":
+                        out["stats"] = json.loads(payload)
+                    elif leaf.endswith("/state"):
+                        out["nodes"][leaf.split("/")[0]] = json.loads(payload)
+    except TimeoutError:
+        pass
+    except aiomqtt.MqttError as exc:
+        raise UsageError(f"cannot reach the broker at {cfg.url}: {exc}") from None
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_mod.load(args.config) if args.config else config_mod.parse({})
+    if not args.wait > 0:
+        raise UsageError("--wait must be > 0")
+    result = asyncio.run(collect(cfg.mqtt, args.wait))
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"bridge: {result['bridge'] or 'unknown'}  ({cfg.mqtt.url}/{cfg.mqtt.base_topic})")
+    for col in ("node", "online", "state", "mode", "period us", "n", "samples", "gaps", "reboots", "bad", "calibration"):
+        table.add_column(col, justify="right")
+    for node, st in sorted(result["nodes"].items(), key=lambda kv: int(kv[0]) if kv[0].isdigit() else 0):
+        c = st.get("counters", {})
+        cal = st.get("calibration") or {}
+        table.add_row(node, "yes" if st.get("online") else "no", st.get("state", "?"), st.get("mode", "-"),
+                      str(st.get("period_us", "-")), str(st.get("oversample", "-")), str(c.get("samples", 0)),
+                      str(c.get("gaps", 0)), str(c.get("reboots", 0)), str(c.get("bad_value", 0)),
+                      cal.get("source", "-"))  # fmt: skip
+    Console(file=sys.stdout).print(table)
+    if not result["nodes"]:
+        print("no node states on the broker (is a bridge running with this base topic?)")
+    return 0

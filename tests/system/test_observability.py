@@ -1,0 +1,64 @@
+"""Prometheus metrics and `accelbridge status` against a running bridge."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import pathlib
+import signal
+import urllib.request
+
+from tests.support import PrivateBroker, Proc, cli, free_port, write_config
+
+
+def _scrape(port: int) -> dict[str, float]:
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    out = {}
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            name, _, value = line.rpartition(" ")
+            out[name] = float(value)
+    return out
+
+
+async def test_metrics_and_status(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", "21", "--realtime", "--duration", "30",
+               stderr=tmp_path / "sim.err")  # fmt: skip
+    ready = sim.event("ready")
+    metrics_port = free_port()
+    cfg = write_config(tmp_path / "bridge.toml", f"""
+[bridge]
+state_dir = "state"
+metrics_port = {metrics_port}
+log_format = "json"
+[mqtt]
+url = "{broker.url}"
+[[sources]]
+type = "uart"
+name = "sim"
+port = "{ready['url']}"
+""")
+    bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
+    try:
+        await asyncio.sleep(4.0)
+        first = await asyncio.to_thread(_scrape, metrics_port)
+        await asyncio.sleep(1.0)
+        second = await asyncio.to_thread(_scrape, metrics_port)
+        status = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--json", "--wait", "1.5")
+    finally:
+        assert bridge.stop(signal.SIGTERM) == 0
+        sim.stop()
+    key = 'accelbridge_frames_total{node="21",type="RawSample"}'
+    assert first[key] > 200 and second[key] > first[key] + 50  # counting as frames arrive
+    assert second['accelbridge_source_connected{source="sim"}'] == 1.0
+    assert second["accelbridge_mqtt_connected"] == 1.0
+    assert second["accelbridge_publish_latency_seconds_count"] > 100
+    assert second['accelbridge_node_online{node="21"}'] == 1.0
+    assert status.returncode == 0, status.stderr
+    seen = json.loads(status.stdout)
+    assert seen["bridge"] == "online" and seen["nodes"]["21"]["state"] == "running"
+    # JSON logs: one object per line, state changes only (no line per frame)
+    lines = (tmp_path / "bridge.err").read_text().strip().splitlines()
+    records = [json.loads(x) for x in lines[:-1]]
+    assert records and all({"t", "level", "logger", "msg"} <= set(r) for r in records)
+    assert len(records) < 30
