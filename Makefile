@@ -24,6 +24,12 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.run
 
+fuzz: $(STAMP)
+	$(BIN)/python tools/fuzz.py --inputs $${FUZZ_INPUTS:-1000000}
+
+soak: $(STAMP)
+	$(BIN)/python tools/soak.py --minutes $${SOAK_MINUTES:-10}
+
 lint: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[dev]'
 	$(BIN)/ruff check protocol bridge device_sim tests tools

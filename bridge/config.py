@@ -49,6 +49,7 @@ class PipelineConfig:
     rest_var_factor: float = 6.0  # ...and variance below this many times the calibration noise
     smoothing: bool = True
     max_segment_s: float = 120.0  # longer motion segments are not smoothed
+    bias_walk_mps2: float = 0.001  # accelerometer bias random walk, m/s^2 per sqrt(s), re-estimated at rests
     node_timeout_s: float = 3.0
 
 

@@ -8,12 +8,14 @@ from protocol import Command, FrameError, Message
 
 from .config import Config
 from .pipeline import Estimate, NodePipeline
-from .pipeline.calibration import CalibrationStore
+from .pipeline.calibration import Calibration, CalibrationStore
 
 
 class Dispatcher:
-    def __init__(self, config: Config, *, store: CalibrationStore | None = None) -> None:
+    def __init__(self, config: Config, *, store: CalibrationStore | None = None,
+                 presets: dict[int, Calibration] | None = None) -> None:  # fmt: skip
         self.config = config
+        self.presets = presets or {}
         self.store = store if store is not None else CalibrationStore(config.state_dir)
         self.pipelines: dict[int, NodePipeline] = {}
         self.errors: Counter[str] = Counter()
@@ -23,7 +25,8 @@ class Dispatcher:
     def pipeline(self, node: int) -> NodePipeline:
         pipe = self.pipelines.get(node)
         if pipe is None:
-            pipe = NodePipeline(node, config=self.config.pipeline, analog=self.config.analog(node), store=self.store)
+            pipe = NodePipeline(node, config=self.config.pipeline, analog=self.config.analog(node), store=self.store,
+                                preset=self.presets.get(node))  # fmt: skip
             self.pipelines[node] = pipe
         return pipe
 

@@ -12,6 +12,8 @@ import signal
 import sys
 import time
 
+import aiomqtt
+
 from . import config as config_mod
 from .config import Config
 from .errors import UsageError
@@ -53,9 +55,20 @@ def quiet() -> None:
     logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
 
 
+def _exception_handler(loop: asyncio.AbstractEventLoop, context: dict[str, object]) -> None:
+    # aiomqtt leaves a failed future behind when a connection drops while we shut down; it was
+    # handled (the sink reconnects or stops), so it is not worth an ERROR with a traceback
+    exc = context.get("exception")
+    if isinstance(exc, aiomqtt.MqttError):
+        logging.getLogger("accelbridge.mqtt").debug("after disconnect: %s", exc)
+        return
+    loop.default_exception_handler(context)
+
+
 async def serve(service: Service, duration: float | None = None) -> None:
     """Run until SIGINT/SIGTERM (or `duration`), then shut down cleanly."""
     loop = asyncio.get_running_loop()
+    loop.set_exception_handler(_exception_handler)
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)

@@ -16,6 +16,7 @@ Every refused input is counted in PipelineCounters; nothing here raises on remot
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import asdict, dataclass
 from typing import Any, Final
 
@@ -51,6 +52,7 @@ class PipelineCounters:
     incomplete: int = 0
     calibrations: int = 0
     unsupported: int = 0
+    rewinds: int = 0  # rest ends whose lagging ZUPTs were taken back
 
 
 class NodePipeline:
@@ -62,6 +64,7 @@ class NodePipeline:
         analog: AnalogConfig,
         store: CalibrationStore | None = None,
         six_position: Calibration | None = None,
+        preset: Calibration | None = None,
     ) -> None:
         self.node = node
         self.config = config
@@ -74,6 +77,7 @@ class NodePipeline:
         self.state = "waiting_status"
         self.last_seen = 0.0
         self.changed = True  # the service republishes the node's state when set
+        self.preset = preset  # a calibration given from outside (the evaluation's truth): no rest needed
         self._r = np.ones(3)  # measurement variance per axis, set by calibration
         self._new_timeline()
 
@@ -90,8 +94,17 @@ class NodePipeline:
         self._segment_ok = True
         self._assembly: dict[int, dict[str, Any]] = {}
         self._accumulator: RestAccumulator | None = None
+        self._bias = np.zeros(3)
+        self._bias_var = np.zeros(3)
+        self._recent: deque[tuple[Any, ...]] = deque(maxlen=2)
+        self._bias_pending: deque[np.ndarray] = deque()
         if self.status is not None:
-            if self.status.mode is Mode.RAW:
+            if self.status.mode is Mode.RAW and self.preset is not None:
+                self.calibration = self.preset
+                self._r = self.preset.noise_var_for(self.status.oversample)
+                self._start_filter()
+                self.state = "running"
+            elif self.status.mode is Mode.RAW:
                 needed = max(2, math.ceil(self.config.calibration_s / self.period_s))
                 self._accumulator = RestAccumulator(needed)
                 self.state = "calibrating"
@@ -190,7 +203,7 @@ class NodePipeline:
         if self.calibration is None:
             return []
         zero, cpg, gravity = self.calibration.arrays()
-        accel = counts_to_mps2(counts, zero, cpg, gravity)
+        accel = counts_to_mps2(counts, zero, cpg, gravity) - self._bias
         return self._filter_step(msg.seq, t_sample, A, accel, self._r)
 
     def _finish_calibration(self) -> None:
@@ -211,8 +224,10 @@ class NodePipeline:
             # moving at start (a bridge restart mid-motion): the stored calibration is better
             self.calibration = Calibration(**{**asdict(stored), "source": "stored"})
         self.counters.calibrations += 1
+        rest_samples = self._accumulator.count
         self._accumulator = None
         self._r = self.calibration.noise_var_for(n)
+        self._bias_var = self._r / max(1, rest_samples)  # the rest mean's own uncertainty
         self._start_filter()
         self.state = "running"
         self.changed = True
@@ -226,9 +241,12 @@ class NodePipeline:
         self._rest = RestDetector(
             window=window,
             min_samples=max(1, round(cfg.rest_min_s / self.period_s)),
-            accel_mps2=cfg.rest_accel_mps2,
+            # the mean of `window` noisy samples wanders by sqrt(var/window): never call that motion
+            accel_mps2=cfg.rest_accel_mps2 + 3.0 * math.sqrt(float(np.sum(accel_var)) / window),
             var_bound=cfg.rest_var_factor * float(np.sum(accel_var)),
         )
+        self._recent = deque(maxlen=window)
+        self._bias_pending = deque()
         self._k_prev = None
 
     def _on_integrator(self, msg: Position | Velocity, t: float) -> list[Estimate]:
@@ -272,16 +290,25 @@ class NodePipeline:
                      board_rest: bool | None = None) -> list[Estimate]:  # fmt: skip
         kf, rest = self._kf, self._rest
         assert kf is not None and rest is not None
-        if self._k_prev is not None:
-            kf.predict((self._k - self._k_prev) * self.period_s)
-        self._k_prev = self._k
         if not np.all(np.isfinite(z)):
             self.counters.bad_value += 1
             return []
-        kf.update(component, z, r)
+        dt = 0.0 if self._k_prev is None else (self._k - self._k_prev) * self.period_s
+        self._k_prev = self._k
         stationary = rest.update(z) if board_rest is None else board_rest
+        if not stationary and self._recent:
+            self._rewind()  # the rest ended some samples ago: take back the ZUPTs the detector lagged into
+        before = (kf.x.copy(), kf.p.copy())
+        if dt > 0:
+            kf.predict(dt)
+            self._bias_var += self.config.bias_walk_mps2**2 * dt
+        kf.update(component, z, r)
         if stationary:
             kf.update(V, np.zeros(3), np.full(3, self.config.zupt_sd_mps**2))
+            if board_rest is None:
+                self._recent.append((*before, dt, component, z, r, seq, t_sample))
+                if component == A:
+                    self._learn_bias(z, r)
         if kf.diverged():
             self.counters.diverged += 1
             self.state = "diverged"
@@ -294,6 +321,40 @@ class NodePipeline:
             out += self._smooth(kf.step_record(), t_sample, seq, stationary)
         self.counters.estimates += len(out)
         return out
+
+    def _learn_bias(self, z: np.ndarray, r: np.ndarray) -> None:
+        """At rest the true acceleration is zero: what remains is bias. Samples are committed one
+        rest window late, so that the onset of a move (still called rest) never teaches it."""
+        self._bias_pending.append(z)
+        if len(self._bias_pending) > self._recent.maxlen:  # type: ignore[operator]
+            z_old = self._bias_pending.popleft()
+            gain = self._bias_var / (self._bias_var + r)
+            self._bias += gain * z_old
+            self._bias_var *= 1 - gain
+
+    def _rewind(self) -> None:
+        """Re-run the last rest window's samples without their zero-velocity updates.
+
+        The detector needs a window of evidence to say a rest is over, so the first samples of
+        a move were filtered as if at rest. Their estimates are out already (the live output is
+        causal) but the filter state, the smoother's segment and the bias learn the truth.
+        """
+        kf = self._kf
+        assert kf is not None
+        entries = list(self._recent)
+        self._recent.clear()
+        self._bias_pending.clear()
+        kf.x, kf.p = entries[0][0].copy(), entries[0][1].copy()
+        history = self._history
+        keep = history[: max(0, len(history) - len(entries))] if history else []
+        history[:] = keep[-1:] if keep else []
+        for _, _, dt, component, z, r, seq, t_sample in entries:
+            if dt > 0:
+                kf.predict(dt)
+            kf.update(component, z, r)
+            if self.config.smoothing:
+                history.append((kf.step_record(), t_sample, seq, False))
+        self.counters.rewinds += 1
 
     def _smooth(self, step: Step, t: float, seq: int, stationary: bool) -> list[Estimate]:
         history = self._history

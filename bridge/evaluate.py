@@ -1,0 +1,311 @@
+"""`accelbridge evaluate`: how far each estimator ends from the simulator's truth, per sampling rate.
+
+For every rate and seed a simulated board runs the scenario twice from the same random draw
+(same device, same noise): once in RAW mode and once in POSITION mode (the firmware integrating
+on board). Every frame goes through the protocol encoder and decoder, exactly as on a bus, and
+then through:
+
+  (a) firmware  the seed's method: the board's integer trapezoid integration with its dead band
+                and movement-end check, converted to metres (POSITION frames)
+  (b) paper-kf  the seed's Kalman configuration replicated: 9 states, accelerations observed only,
+                P0 = I, R = Q's scale (qc = sd^2 of the paper's 0.166 g per sample), no rest handling
+  (c) filtered  the bridge's real-time filter (the live `position` topic)
+  (d) smoothed  the bridge's output after RTS smoothing of each motion segment ending in a rest
+                (filtered where no segment has ended)
+  (e) floor     the white-noise floor: double integration of the measured per-sample noise s_a
+                gives s_a * T^1.5 * sqrt(dt/3) per axis after T seconds of motion; the mean 3-D
+                norm of three such axes is 2*sqrt(2/pi) (about 1.60) times that
+
+Printed per rate: mean and spread (sd over seeds) of the final 3-D error and of the RMS 3-D
+error over the run (metres). `--out` writes the table as Markdown or CSV, `--plot DIR` PNG
+figures like the paper's (position observed vs expected per axis, error over time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import math
+import pathlib
+import sys
+from collections.abc import Iterable
+from typing import Any, Final
+
+import numpy as np
+
+from device_sim import scenarios
+from device_sim.board import SimBoard, Timing
+from device_sim.sensor import ADC_CODES, PROFILES, profile
+from protocol import Axis, Mode, Position, RawSample, decode_can, encode_can
+
+from . import config as config_mod
+from .dispatch import Dispatcher
+from .errors import UsageError
+from .pipeline.calibration import Calibration, CalibrationStore
+from .pipeline.kalman import A, AxisKalman
+from .pipeline.units import G0, counts_to_mps2, integrator_to_m, mean_counts
+
+DEFAULT_RATES: Final = (1, 5, 10, 25, 50, 100, 500, 1000)
+METHODS: Final = ("firmware", "paper-kf", "filtered", "smoothed", "floor", "floor+cal")
+PAPER_NOISE_G: Final = 0.166
+PAPER_TABLE: Final = {1: 98.3, 5: 44.9, 10: 20.6, 25: 26.5, 50: 21.9, 100: 29.4, 500: 25.4, 1000: 26.5}
+EPOCH: Final = 1_700_000_000.0
+NODE: Final = 1
+MEAN_NORM_3D: Final = 2 * math.sqrt(2 / math.pi)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("evaluate", help="final and RMS position error per sampling rate, against truth")
+    p.add_argument("--scenario", default="paper_sine_xyz")
+    p.add_argument("--profile", default="paper", help=f"sensor profile ({', '.join(PROFILES)})")
+    p.add_argument("--rates", default=",".join(map(str, DEFAULT_RATES)), help="sampling rates in Hz")
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    p.add_argument("--oversample", type=int, default=8)
+    p.add_argument("--calibration", choices=("rest", "truth"), default="rest",
+                   help="rest: the bridge calibrates on the first second at rest, as live; truth: the "
+                        "simulator's exact zero-g, sensitivity and gravity (the paper's assumption)")
+    p.add_argument("--config", type=pathlib.Path, help="bridge config (pipeline settings)")
+    p.add_argument("--out", type=pathlib.Path, help="write the table: .md or .csv")
+    p.add_argument("--plot", type=pathlib.Path, help="write PNG figures into this directory")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+@dataclasses.dataclass
+class Run:
+    """One rate and seed: per method the error over time and the truth."""
+
+    rate: float
+    seed: int
+    t: np.ndarray  # (N,) seconds since the run start, samples after calibration
+    truth: np.ndarray  # (N, 3)
+    estimates: dict[str, np.ndarray]  # method -> (N, 3)
+    floor_axis: float  # per-axis sd of the white-noise floor at the end
+    bias_axis: float  # per-axis sd of the position error a rest calibration's bias leaves at the end
+    path_m: float | None
+
+    def final(self, method: str) -> float:
+        if method == "floor":
+            return MEAN_NORM_3D * self.floor_axis
+        if method == "floor+cal":
+            return MEAN_NORM_3D * math.hypot(self.floor_axis, self.bias_axis)
+        return float(np.linalg.norm(self.estimates[method][-1] - self.truth[-1]))
+
+    def rms(self, method: str) -> float:
+        if method.startswith("floor"):
+            return float("nan")
+        err = np.linalg.norm(self.estimates[method] - self.truth, axis=1)
+        return float(np.sqrt(np.mean(err**2)))
+
+
+def _wire(frames: Iterable[tuple[float, Any]]) -> Iterable[tuple[float, Any]]:
+    """Every frame through the CAN encoder and decoder: no shortcut around the protocol."""
+    for t, msg in frames:
+        can_id, data = encode_can(msg)
+        yield EPOCH + t, decode_can(can_id, data)
+
+
+def truth_calibration(board: SimBoard, sc: scenarios.Scenario, oversample: int) -> Calibration:
+    """What a perfect calibration would find: the drawn device's own zero-g, sensitivity and the
+    gravity it reads at the start (the scenario's attitude at t = 0)."""
+    dev = board.device
+    codes_per_v = ADC_CODES / dev.config.adc_input_range_v * dev.adc_gain
+    zero = dev.zero_g_v * codes_per_v + dev.adc_offset_lsb
+    force = sc.specific_force(np.array([0.0]))[0]
+    gravity = (force @ dev.mount.T) @ dev.coupling.T / G0
+    noise_g = dev.config.sample_noise_g**2 + (dev.config.noise_density_g_rthz**2 * math.pi / 2 * dev.config.bandwidth_hz
+                                              + (1 / 12) / dev.counts_per_g()**2) / oversample  # fmt: skip
+    return Calibration(tuple(zero), tuple(dev.counts_per_g()), tuple(gravity), tuple(np.broadcast_to(noise_g * G0**2, 3)),  # type: ignore[arg-type]
+                       oversample, "truth", True, 0.0)  # fmt: skip
+
+
+def run_case(scenario_name: str, sensor_name: str, rate: float, seed: int, duration: float | None,
+             oversample: int, cfg: config_mod.Config, calibration: str = "rest") -> Run:  # fmt: skip
+    sc = scenarios.get(scenario_name, seed=seed, duration_s=duration)
+    dur = duration if duration is not None else sc.duration_s
+    period_us = round(1e6 / rate)
+    n = max(1, min(oversample, 64))
+    sensor = profile(sensor_name)
+
+    def board(mode: Mode) -> SimBoard:
+        return SimBoard(node=NODE, scenario=sc, sensor=sensor, timing=Timing(period_us, n), mode=mode, seed=seed)
+
+    raw_board = board(Mode.RAW)
+    raw_frames = list(_wire(raw_board.advance(dur)))
+    truth = {row.seq: np.array(row.position) for row in raw_board.truth}
+    t_of = {row.seq: row.t for row in raw_board.truth}
+
+    presets = {NODE: truth_calibration(raw_board, sc, n)} if calibration == "truth" else None
+    dispatcher = Dispatcher(cfg, store=CalibrationStore(None), presets=presets)
+    filtered: dict[int, np.ndarray] = {}
+    smoothed: dict[int, np.ndarray] = {}
+    raws: list[RawSample] = []
+    for t, event in raw_frames:
+        if isinstance(event, RawSample):
+            raws.append(event)
+        for est in dispatcher.feed(t, event):
+            (filtered if est.kind == "filtered" else smoothed)[est.seq] = np.array(est.position)
+    pipe = dispatcher.pipelines[NODE]
+    if pipe.calibration is None or not filtered:
+        raise UsageError(f"rate {rate} Hz: the run is too short for the {cfg.pipeline.calibration_s} s calibration")
+    seqs = sorted(filtered)
+    period = period_us * 1e-6
+
+    # (b) the paper's Kalman filter on the same calibrated accelerations
+    zero, cpg, gravity = pipe.calibration.arrays()
+    qc_paper = (PAPER_NOISE_G * G0) ** 2
+    kf = AxisKalman.at_rest(qc_paper, np.ones(3), 1.0, 1.0)
+    paper: dict[int, np.ndarray] = {}
+    first = seqs[0]
+    for msg in raws:
+        if msg.seq < first:
+            continue
+        if msg.seq > first:
+            kf.predict(period)
+        accel = counts_to_mps2(mean_counts((msg.x, msg.y, msg.z), n), zero, cpg, gravity)
+        kf.update(A, accel, np.full(3, qc_paper))
+        paper[msg.seq] = kf.x[:, 0].copy()
+
+    # (a) the firmware's own integration, same device and noise
+    pos_board = board(Mode.POSITION)
+    firmware: dict[int, list[float]] = {}
+    for _, event in _wire(pos_board.advance(dur)):
+        if isinstance(event, Position):
+            firmware.setdefault(event.seq, [0.0, 0.0, 0.0])[int(event.axis)] = event.value
+    fw_cpg = np.array(cfg.analog(NODE).counts_per_g)
+
+    keep = [s for s in seqs if s in firmware and s in paper]
+    est = {
+        "firmware": np.array([integrator_to_m(np.array(firmware[s]), fw_cpg, period, 2) for s in keep]),
+        "paper-kf": np.array([paper[s] for s in keep]),
+        "filtered": np.array([filtered[s] for s in keep]),
+        "smoothed": np.array([smoothed.get(s, filtered[s]) for s in keep]),
+    }
+    t = np.array([t_of[s] for s in keep])
+    s_a = float(np.sqrt(np.mean(pipe.calibration.noise_var_for(n))))
+    moving = max(0.0, t[-1] - scenarios.REST_S)
+    floor = s_a * moving**1.5 * math.sqrt(period / 3)
+    # a rest calibration averages the lead rest: its mean keeps s_a / sqrt(N) of bias, which
+    # grows as b T^2 / 2 (zero when the calibration is given)
+    rest_samples = scenarios.REST_S / period
+    bias = 0.0 if calibration == "truth" else s_a / math.sqrt(rest_samples) * moving**2 / 2
+    return Run(rate, seed, t, np.array([truth[s] for s in keep]), est, floor, bias, getattr(sc, "path_length_m", None))
+
+
+def summarise(runs: list[Run]) -> list[dict[str, Any]]:
+    rows = []
+    for rate in sorted({r.rate for r in runs}):
+        mine = [r for r in runs if r.rate == rate]
+        row: dict[str, Any] = {"rate_hz": rate, "seeds": len(mine)}
+        for m in METHODS:
+            finals = np.array([r.final(m) for r in mine])
+            row[f"{m}_final"] = float(finals.mean())
+            row[f"{m}_final_sd"] = float(finals.std())
+            if not m.startswith("floor"):
+                row[f"{m}_rms"] = float(np.mean([r.rms(m) for r in mine]))
+        if mine[0].path_m:
+            row["path_m"] = float(np.mean([r.path_m for r in mine]))  # type: ignore[misc]
+        row["paper_table"] = PAPER_TABLE.get(int(rate))
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict[str, Any]], title: str) -> str:
+    head = ["rate (Hz)"] + [f"{m} final (m)" for m in METHODS] + ["paper's table (m)"]
+    lines = [f"{title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [f"{r['rate_hz']:g}"]
+        for m in METHODS:
+            cells.append(f"{r[f'{m}_final']:.3g} +- {r[f'{m}_final_sd']:.2g}")
+        cells.append("-" if r["paper_table"] is None else f"{r['paper_table']}")
+        lines.append("| " + " | ".join(cells) + " |")
+    est = [m for m in METHODS if not m.startswith("floor")]
+    lines += ["", "RMS 3-D error over the run (m), mean over seeds:", "",
+              "| rate (Hz) | " + " | ".join(est) + " |", "|---|" + "---|" * len(est)]  # fmt: skip
+    for r in rows:
+        lines.append(f"| {r['rate_hz']:g} | " + " | ".join(f"{r[f'{m}_rms']:.3g}" for m in est) + " |")
+    if "path_m" in rows[0]:
+        lines += ["", "Final 3-D error as a share of the path length:", "",
+                  "| rate (Hz) | path (m) | " + " | ".join(est) + " |", "|---|---|" + "---|" * len(est)]  # fmt: skip
+        for r in rows:
+            lines.append(f"| {r['rate_hz']:g} | {r['path_m']:.1f} | "
+                         + " | ".join(f"{100 * r[f'{m}_final'] / r['path_m']:.2f} %" for m in est) + " |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def plot(runs: list[Run], directory: pathlib.Path, title: str) -> list[pathlib.Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    directory.mkdir(parents=True, exist_ok=True)
+    out = []
+    for run_ in [r for r in runs if r.seed == runs[0].seed]:
+        fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+        for i, axis in enumerate(Axis):
+            ax = axes[i]
+            ax.plot(run_.t, run_.truth[:, i], "k", lw=2, label="expected (truth)")
+            for m in ("firmware", "paper-kf", "smoothed"):
+                ax.plot(run_.t, run_.estimates[m][:, i], lw=1, label=m)
+            ax.set_ylabel(f"{axis.name.lower()} (m)")
+        axes[0].legend(loc="upper left", fontsize=8)
+        for m in ("firmware", "paper-kf", "filtered", "smoothed"):
+            axes[3].semilogy(run_.t, np.linalg.norm(run_.estimates[m] - run_.truth, axis=1) + 1e-6, lw=1, label=m)
+        axes[3].set_ylabel("3-D error (m)")
+        axes[3].set_xlabel("t (s)")
+        axes[3].legend(loc="upper left", fontsize=8)
+        fig.suptitle(f"{title}: {run_.rate:g} Hz, seed {run_.seed}")
+        path = directory / f"{title.split()[0]}-{run_.rate:g}hz.png"
+        fig.savefig(path, dpi=80)
+        plt.close(fig)
+        out.append(path)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_mod.load(args.config) if args.config else config_mod.parse({})
+    try:
+        rates = [float(x) for x in args.rates.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"--rates {args.rates!r}: give numbers separated by commas") from None
+    if not rates or any(not 0 < r <= 10000 for r in rates):
+        raise UsageError("--rates must be within 0..10000 Hz")
+    if args.seeds < 1:
+        raise UsageError("--seeds must be >= 1")
+    try:
+        scenarios.get(args.scenario, seed=0, duration_s=args.duration)
+        profile(args.profile)
+    except KeyError as exc:
+        raise UsageError(f"unknown scenario or profile {exc.args[0]!r} (see accelbridge sim --list)") from None
+    if args.out is not None and args.out.suffix not in (".md", ".csv"):
+        raise UsageError("--out must end in .md or .csv")
+    cases = [(rate, seed) for rate in rates for seed in range(args.seeds)]
+    runs: list[Run] = []
+    from rich.progress import Progress
+
+    with Progress(transient=True, disable=args.no_progress or not sys.stderr.isatty()) as progress:
+        task = progress.add_task("evaluate", total=len(cases))
+        for rate, seed in cases:
+            runs.append(run_case(args.scenario, args.profile, rate, seed, args.duration, args.oversample, cfg,
+                                 args.calibration))  # fmt: skip
+            progress.advance(task)
+    rows = summarise(runs)
+    title = (f"{args.scenario} with the {args.profile} profile, {args.seeds} seeds, oversample {args.oversample}, "
+             f"calibration {args.calibration}")
+    text = markdown(rows, title)
+    print(text)
+    if args.out is not None:
+        if args.out.suffix == ".csv":
+            with args.out.open("w", newline="") as fh:
+                writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+                writer.writeheader()
+                writer.writerows(rows)
+        else:
+            args.out.write_text(text)
+    if args.plot is not None:
+        for path in plot(runs, args.plot, f"{args.scenario} {args.profile}"):
+            print(f"wrote {path}", file=sys.stderr)
+    return 0
