@@ -1,0 +1,59 @@
+"""Recording: what the live bridge records, `accelbridge replay` turns into the same estimates."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import pathlib
+import signal
+
+import aiomqtt
+
+from tests.support import PrivateBroker, Proc, cli, write_config
+
+
+async def test_recorded_log_replays_to_the_live_estimates(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", "31", "--realtime", "--duration", "6",
+               stderr=tmp_path / "sim.err")  # fmt: skip
+    ready = sim.event("ready")
+    cfg = write_config(tmp_path / "bridge.toml", f"""
+[bridge]
+state_dir = "state"
+[mqtt]
+url = "{broker.url}"
+[record]
+path = "rec/bridge.log"
+max_seconds = 3.0
+[[sources]]
+type = "uart"
+port = "{ready['url']}"
+""")
+    live: list[dict] = []
+    async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+        await client.subscribe("accelbridge/31/position", qos=1)
+        bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
+        try:
+            await asyncio.to_thread(sim.event, "done", 30)
+            async with asyncio.timeout(3):
+                async for m in client.messages:
+                    live.append(json.loads(bytes(m.payload)))  # type: ignore[arg-type]
+                    if len(live) >= 500:
+                        break
+            await asyncio.sleep(1.0)
+            assert bridge.stop(signal.SIGINT) == 0
+        except TimeoutError:
+            pass
+        finally:
+            bridge.stop()
+            sim.stop()
+    logs = sorted((tmp_path / "rec").glob("*.log"))
+    assert len(logs) >= 2, logs  # rotated by age (3 s) during a 6 s run
+    merged = tmp_path / "all.log"
+    merged.write_text("".join(p.read_text() for p in sorted(logs, key=lambda p: p.stat().st_mtime)))
+    out = tmp_path / "replay.jsonl"
+    result = cli("replay", str(merged), "--config", str(cfg), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    replayed = {e["seq"]: e for e in map(json.loads, out.read_text().splitlines()) if e["kind"] == "filtered"}
+    assert len(live) > 300
+    for e in live:
+        assert replayed[e["seq"]] == e  # bit for bit: same frames, same timestamps, same pipeline
