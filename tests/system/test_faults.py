@@ -9,6 +9,7 @@ import asyncio
 import json
 import pathlib
 import signal
+import time
 
 import aiomqtt
 import pytest
@@ -206,3 +207,45 @@ name = "live"
     assert stats["sources"]["dead"].get("connects", 0) == 0 and stats["sources"]["dead"]["failures"] >= 1
     assert stats["frames"]["RawSample"] > 900  # both runs' samples went through
     assert "source live" in err and "source dead" in err  # one line per state change
+
+
+async def test_overload_keeps_queues_bounded(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    """More estimates than the broker link takes: the outage buffer stays at its size, drops the
+    oldest and says so, and what arrives is recent (latency bounded by the buffer, not growing)."""
+    port = free_port()
+    nodes = [str(n) for n in range(41, 45)]
+    sim = Proc("sim", "--transport", "socketcand", "--port", str(port), "--wait-client", "--realtime",
+               "--period-us", "1000", "--duration", "12", *[a for n in nodes for a in ("--node", n)],
+               stderr=tmp_path / "sim.err")  # fmt: skip
+    ready = sim.event("ready")
+    cfg = _cfg(tmp_path, broker.port, f"""[[sources]]
+type = "can"
+interface = "socketcand"
+channel = "{ready['channel']}"
+options = {{ host = "127.0.0.1", port = {ready['port']} }}""", extra="publish_rate_hz = 10000.0\nqos = 2\n")
+    cfg.write_text(cfg.read_text().replace("buffer_size = 400", "buffer_size = 300"))
+    latencies: list[float] = []
+
+    async def listen() -> None:
+        async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+            await client.subscribe("accelbridge/+/position", qos=0)
+            async for m in client.messages:
+                latencies.append(time.time() - json.loads(bytes(m.payload))["t"])  # type: ignore[arg-type]
+
+    listener = asyncio.create_task(listen())
+    bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
+    try:
+        await asyncio.to_thread(sim.event, "done", 40)
+        await asyncio.sleep(1.0)
+        assert bridge.stop(signal.SIGINT) == 0
+    finally:
+        bridge.stop()
+        sim.stop()
+        listener.cancel()
+    stats = json.loads((tmp_path / "bridge.err").read_text().strip().splitlines()[-1])
+    mqtt = stats["mqtt"]
+    assert mqtt["dropped"] > 0  # QoS 2 at 4 kHz is more than this link takes: something had to give
+    assert mqtt["published"] + mqtt["dropped"] + mqtt["buffered"] >= 0.9 * 4 * 11000
+    assert len(latencies) > 1000
+    late = sorted(latencies[len(latencies) // 2:])  # the second half: steady overload
+    assert late[int(len(late) * 0.99)] < 2.0, late[-5:]  # p99 bounded by the 300-message buffer
