@@ -16,6 +16,8 @@ RTS smoothing keeps each step's prior and posterior and runs backwards over a se
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Final
@@ -23,6 +25,7 @@ from typing import Final
 import numpy as np
 
 P, V, A = 0, 1, 2
+_DIAG = [0, 1, 2]
 #: Any posterior variance above this (m^2, (m/s)^2, (m/s^2)^2) means the filter has diverged.
 DIVERGED_VAR: Final = 1e12
 
@@ -101,9 +104,9 @@ class AxisKalman:
         return np.sqrt(np.clip(self.p[:, P, P], 0, None))
 
     def diverged(self) -> bool:
-        return not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.p))) or bool(
-            np.any(np.diagonal(self.p, axis1=1, axis2=2) > DIVERGED_VAR)
-        )
+        # one sum catches any NaN or inf; the diagonal's maximum catches a covariance blow-up
+        total = float(self.x.sum()) + float(self.p.sum())
+        return not math.isfinite(total) or float(self.p[:, _DIAG, _DIAG].max()) > DIVERGED_VAR
 
 
 def rts(steps: list[Step]) -> tuple[np.ndarray, np.ndarray]:

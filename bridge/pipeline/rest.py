@@ -22,28 +22,43 @@ class RestDetector:
         self.min_samples = max(1, min_samples)
         self.accel = accel_mps2
         self.var_bound = var_bound
-        self._buf = np.zeros((self.window, 3))
+        self._buf = [(0.0, 0.0, 0.0)] * self.window
+        self._sum = [0.0, 0.0, 0.0]
+        self._sq = [0.0, 0.0, 0.0]
         self._n = 0
         self._i = 0
         self._quiet = 0
+        self._need = max(1, self.min_samples - self.window + 1)
         self.stationary = False
 
     def reset(self) -> None:
-        self._n = self._i = self._quiet = 0
-        self.stationary = False
+        self.__init__(window=self.window, min_samples=self.min_samples, accel_mps2=self.accel,  # type: ignore[misc]
+                      var_bound=self.var_bound)  # fmt: skip
 
     def update(self, a: np.ndarray) -> bool:
-        self._buf[self._i] = a
+        """One sample (3 axes); running sums keep this O(1) per sample."""
+        x, y, z = float(a[0]), float(a[1]), float(a[2])
+        ox, oy, oz = self._buf[self._i]
+        self._buf[self._i] = (x, y, z)
         self._i = (self._i + 1) % self.window
-        self._n = min(self._n + 1, self.window)
+        s, q = self._sum, self._sq
+        s[0] += x - ox
+        s[1] += y - oy
+        s[2] += z - oz
+        q[0] += x * x - ox * ox
+        q[1] += y * y - oy * oy
+        q[2] += z * z - oz * oz
         if self._n < self.window:
-            return self.stationary
-        mean = self._buf.mean(axis=0)
-        var = float(self._buf.var(axis=0).sum())
-        mag = float(np.sqrt(mean @ mean))
+            self._n += 1
+            if self._n < self.window:
+                return self.stationary
+        n = self.window
+        mx, my, mz = s[0] / n, s[1] / n, s[2] / n
+        var = max(0.0, q[0] / n - mx * mx) + max(0.0, q[1] / n - my * my) + max(0.0, q[2] / n - mz * mz)
+        mag = (mx * mx + my * my + mz * mz) ** 0.5
         scale = 2.0 if self.stationary else 1.0
         quiet = var < self.var_bound * scale and mag < self.accel * scale
         self._quiet = self._quiet + 1 if quiet else 0
         # a quiet window already spans `window` quiet samples; the rest must last min_samples
-        self.stationary = self._quiet >= max(1, self.min_samples - self.window + 1)
+        self.stationary = self._quiet >= self._need
         return self.stationary

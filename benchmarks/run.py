@@ -1,0 +1,361 @@
+"""`make bench`: the bridge side by side with the obvious implementation; figures to results.md.
+
+    python -m benchmarks.run [--quick] [--skip-e2e]
+
+Sections (none of this is a timed test; the test suite checks correctness, this measures speed):
+1. protocol   CAN frames/s through decode_can; UART MB/s through the incremental decoder fed in
+              64-byte chunks as a serial port delivers them
+2. pipeline   samples/s on one core through the full per-node pipeline (calibration, filter,
+              rest detection, bias, smoothing, JSON of every estimate) for 1, 8 and 64 nodes, and
+              the naive baseline in the same run: a filterpy 9-state KalmanFilter predict + update
+              per sample and json.dumps per estimate, same model and noise settings
+3. scaling    cost per sample from 100 Hz to 10 kHz per node
+4. replay     samples/s over a candump log, against python-can's LogReader + the naive filter
+5. e2e        simulator process (socketcand) -> `accelbridge run` -> Mosquitto -> subscriber:
+              loss, latency p50/p99 from the sample's timestamp, the bridge's CPU share and RSS
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import datetime
+import json
+import os
+import pathlib
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import tracemalloc
+from typing import Any
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from bridge import config as config_mod  # noqa: E402
+from bridge.dispatch import Dispatcher  # noqa: E402
+from bridge.pipeline.calibration import CalibrationStore  # noqa: E402
+from bridge.pipeline.units import counts_to_mps2, mean_counts  # noqa: E402
+from device_sim import scenarios  # noqa: E402
+from device_sim.board import SimBoard, Timing  # noqa: E402
+from device_sim.sensor import profile  # noqa: E402
+from protocol import RawSample, UartDecoder, decode_can, encode_can, encode_uart  # noqa: E402
+
+EPOCH = 1_700_000_000.0
+
+
+def frames_for(nodes: int, samples_per_node: int, period_us: int = 10000) -> list[tuple[float, Any]]:
+    out: list[tuple[float, Any]] = []
+    dur = samples_per_node * period_us * 1e-6 + 0.001
+    for node in range(1, nodes + 1):
+        board = SimBoard(node=node, scenario=scenarios.get("stop_and_go", seed=node, duration_s=dur + 5),
+                         sensor=profile("datasheet"), timing=Timing(period_us, 8), seed=0)  # fmt: skip
+        out += board.advance(dur)
+    out.sort(key=lambda item: item[0])
+    return [(EPOCH + t, m) for t, m in out]
+
+
+def timed(fn: Any, *args: Any) -> float:
+    t0 = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - t0
+
+
+# --- 1. protocol ---------------------------------------------------------------------------------
+
+
+def bench_protocol(n: int) -> list[dict[str, Any]]:
+    msgs = [m for _, m in frames_for(4, n // 4 + 10)][:n]
+    can_frames = [encode_can(m) for m in msgs]
+
+    def decode_all() -> None:
+        for can_id, data in can_frames:
+            decode_can(can_id, data)
+
+    t_can = timed(decode_all)
+    stream = b"".join(encode_uart(m) for m in msgs)
+    chunks = [stream[i:i + 64] for i in range(0, len(stream), 64)]
+
+    def uart_all() -> None:
+        dec = UartDecoder()
+        for c in chunks:
+            dec.feed(c)
+
+    t_uart = timed(uart_all)
+    return [
+        {"what": "CAN decode", "figure": f"{len(can_frames) / t_can:,.0f} frames/s"},
+        {"what": "UART decode (64-byte chunks)",
+         "figure": f"{len(stream) / t_uart / 1e6:.2f} MB/s = {len(msgs) / t_uart:,.0f} frames/s"},
+    ]  # fmt: skip
+
+
+# --- 2. pipeline ---------------------------------------------------------------------------------
+
+
+def run_pipeline(frames: list[tuple[float, Any]]) -> tuple[float, int, Dispatcher]:
+    cfg = config_mod.parse({})
+    disp = Dispatcher(cfg, store=CalibrationStore(None))
+    n_est = 0
+
+    def go() -> None:
+        nonlocal n_est
+        feed = disp.feed
+        for t, m in frames:
+            for est in feed(t, m):
+                est.to_json()
+                n_est += 1
+
+    return timed(go), n_est, disp
+
+
+def naive_inputs(frames: list[tuple[float, Any]], disp: Dispatcher) -> list[tuple[int, float, np.ndarray]]:
+    """The same samples as accelerations, with the calibration the pipeline found."""
+    out = []
+    for t, m in frames:
+        if isinstance(m, RawSample):
+            cal = disp.pipelines[m.node].calibration
+            assert cal is not None
+            zero, cpg, gravity = cal.arrays()
+            out.append((m.node, t, counts_to_mps2(mean_counts((m.x, m.y, m.z), 8), zero, cpg, gravity)))
+    return out
+
+
+def run_naive(inputs: list[tuple[int, float, np.ndarray]], dt: float) -> float:
+    from filterpy.common import Q_continuous_white_noise
+    from filterpy.kalman import KalmanFilter
+    from scipy.linalg import block_diag
+
+    f1 = np.array([[1.0, dt, dt * dt / 2], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    q = block_diag(*(Q_continuous_white_noise(3, dt, spectral_density=10.0),) * 3)
+    h = np.zeros((3, 9))
+    h[0, 2] = h[1, 5] = h[2, 8] = 1.0
+    filters: dict[int, KalmanFilter] = {}
+
+    def go() -> None:
+        for node, t, z in inputs:
+            kf = filters.get(node)
+            if kf is None:
+                kf = filters[node] = KalmanFilter(dim_x=9, dim_z=3)
+                kf.F, kf.Q, kf.H, kf.R = block_diag(f1, f1, f1), q, h, np.eye(3) * 1e-4
+                kf.P = np.eye(9) * 1e-4
+            kf.predict()
+            kf.update(z.reshape(3, 1))
+            x = kf.x[:, 0]
+            json.dumps({"node": node, "t": t, "position": x[0::3].tolist(), "velocity": x[1::3].tolist(),
+                        "acceleration": x[2::3].tolist()})  # fmt: skip
+
+    return timed(go)
+
+
+def bench_pipeline(samples: int) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    rows, scaling = [], []
+    for nodes in (1, 8, 64):
+        frames = frames_for(nodes, max(300, samples // nodes))
+        n = sum(isinstance(m, RawSample) for _, m in frames)
+        t, n_est, disp = run_pipeline(frames)
+        t_naive = run_naive(naive_inputs(frames, disp), 0.01)
+        tracemalloc.start()
+        _, _, disp2 = run_pipeline(frames[: max(1, len(frames) // 4)])
+        size = tracemalloc.get_traced_memory()[0]
+        tracemalloc.stop()
+        del disp2
+        rows.append({"nodes": nodes, "samples": n, "bridge samples/s": f"{n / t:,.0f}",
+                     "us/sample": f"{t / n * 1e6:.1f}", "naive samples/s": f"{n / t_naive:,.0f}",
+                     "speed-up": f"{t_naive / t:.2f}x", "state kB/node (traced)": f"{size / nodes / 1024:.0f}",
+                     "estimates": n_est})  # fmt: skip
+    for period_us in (10000, 1000, 100):  # one node, 6 s each: calibration, then stop-and-go motion
+        frames = frames_for(1, round(6.0 / (period_us * 1e-6)), period_us)
+        n = sum(isinstance(m, RawSample) for _, m in frames)
+        t, n_est, _ = run_pipeline(frames)
+        scaling.append({"rate per node": f"{1e6 / period_us:,.0f} Hz", "nodes": 1, "samples": n,
+                        "us/sample": f"{t / n * 1e6:.1f}", "estimates/sample": f"{n_est / n:.2f}"})  # fmt: skip
+    return rows, scaling
+
+
+# --- 4. replay -----------------------------------------------------------------------------------
+
+
+def bench_replay(samples: int, tmp: pathlib.Path) -> list[dict[str, Any]]:
+    import can
+
+    log = tmp / "replay.log"
+    nodes = 10
+    per_node_s = samples / nodes / 1000.0
+    t_gen = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "bridge.cli", "sim", "--transport", "file", "--out", str(log),
+                    "--period-us", "1000", "--duration", f"{per_node_s:.3f}", "--scenario", "stop_and_go",
+                    *[a for n in range(1, nodes + 1) for a in ("--node", str(n))]],
+                   check=True, capture_output=True, cwd=ROOT)  # fmt: skip
+    t_gen = time.perf_counter() - t_gen
+    out = tmp / "replay.jsonl"
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "bridge.cli", "replay", str(log), "--out", str(out), "--no-progress"],
+                   check=True, capture_output=True, cwd=ROOT)  # fmt: skip
+    t_replay = time.perf_counter() - t0
+    n = sum(1 for line in log.open() if " 18" in line[:40] or "#" in line)  # RAW_SAMPLE ids 0x181.. (type 3)
+
+    def parse_only() -> int:
+        return sum(1 for _ in can.LogReader(str(log)))
+
+    t_parse = timed(parse_only)
+    frames = []
+    for msg in can.LogReader(str(log)):
+        frames.append((msg.timestamp, decode_can(msg.arbitration_id, msg.data)))
+    _, _, disp = run_pipeline(frames[:30000])  # long enough for every node's calibration
+    inputs = naive_inputs([f for f in frames if f[1].__class__ is RawSample and f[1].node in disp.pipelines
+                           and disp.pipelines[f[1].node].calibration is not None], disp)  # fmt: skip
+    t_naive = t_parse + run_naive(inputs, 0.001)
+    raw = sum(1 for _, m in frames if isinstance(m, RawSample))
+    return [{"log": f"{log.stat().st_size / 1e6:.0f} MB candump, {len(frames):,} frames, {raw:,} samples",
+             "accelbridge replay": f"{raw / t_replay:,.0f} samples/s ({t_replay:.1f} s, whole process)",
+             "LogReader alone": f"{len(frames) / t_parse:,.0f} frames/s",
+             "naive (LogReader + filterpy)": f"{len(inputs) / t_naive:,.0f} samples/s",
+             "speed-up": f"{(t_naive / len(inputs)) / (t_replay / raw):.2f}x",
+             "generating the log": f"{t_gen:.0f} s", "_n": n}]  # fmt: skip
+
+
+# --- 5. end to end -------------------------------------------------------------------------------
+
+
+def _cpu_s(pid: int) -> float:
+    fields = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _rss_mb(pid: int) -> float:
+    for line in pathlib.Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return 0.0
+
+
+async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path) -> dict[str, Any]:
+    import aiomqtt
+
+    from tests.support import PrivateBroker, Proc, free_port, write_config
+
+    broker = PrivateBroker(tmp)
+    broker.start()
+    port = free_port()
+    sim = Proc("sim", "--transport", "socketcand", "--port", str(port), "--wait-client", "--realtime",
+               "--period-us", str(period_us), "--duration", str(seconds + 2),
+               *[a for n in range(1, nodes + 1) for a in ("--node", str(n))], stderr=tmp / "sim.err")  # fmt: skip
+    ready = sim.event("ready")
+    cfg = write_config(tmp / f"bridge-{nodes}-{period_us}.toml", f"""
+[bridge]
+state_dir = "state"
+[mqtt]
+url = "{broker.url}"
+[pipeline]
+smoothing = true
+[[sources]]
+type = "can"
+interface = "socketcand"
+channel = "{ready['channel']}"
+options = {{ host = "127.0.0.1", port = {ready['port']} }}
+""")
+    lat: list[float] = []
+    times: dict[int, set[int]] = {}  # sample slots (t / period) received per node
+
+    async def listen(ok: asyncio.Event) -> None:
+        async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+            await client.subscribe("accelbridge/+/position", qos=1)
+            ok.set()
+            async for m in client.messages:
+                now = time.time()
+                e = json.loads(bytes(m.payload))  # type: ignore[arg-type]
+                lat.append(now - e["t"])
+                times.setdefault(e["node"], set()).add(round(e["t"] * 100))  # 100 Hz publish slots
+
+    ok = asyncio.Event()
+    task = asyncio.create_task(listen(ok))
+    await ok.wait()
+    bridge = Proc("run", "--config", str(cfg), stderr=tmp / "bridge.err")
+    pid = bridge.proc.pid
+    await asyncio.sleep(3.0)  # connect, calibrate
+    c0, w0 = _cpu_s(pid), time.monotonic()
+    rss0 = _rss_mb(pid)
+    n0 = len(lat)
+    await asyncio.sleep(seconds - 4.0)
+    cpu = (_cpu_s(pid) - c0) / (time.monotonic() - w0)
+    rss1 = _rss_mb(pid)
+    steady = np.array(lat[n0:])
+    await asyncio.to_thread(sim.event, "done", 60)
+    await asyncio.sleep(1.5)
+    bridge.stop(signal.SIGINT)
+    sim.stop()
+    task.cancel()
+    broker.stop()
+    stats = json.loads((tmp / "bridge.err").read_text().strip().splitlines()[-1])
+    # published at 100 Hz per node (decimated): every 10 ms slot between the first and the last
+    missing = sum(max(s) - min(s) + 1 - len(s) for s in times.values()) if times else 0
+    rate = 1e6 / period_us
+    return {"nodes x rate": f"{nodes} x {rate:,.0f} Hz", "samples/s": f"{nodes * rate:,.0f}",
+            "published/s": f"{len(steady) / max(1e-9, seconds - 4.0):,.0f}",
+            "lost (100 Hz slots missing at subscriber)": missing,
+            "dropped (input/mqtt)": f"{stats['input']['dropped']}/{stats['mqtt']['dropped']}",
+            "latency p50/p99 ms": f"{np.percentile(steady, 50) * 1e3:.1f}/{np.percentile(steady, 99) * 1e3:.1f}"
+            if len(steady) else "-",
+            "bridge CPU": f"{cpu * 100:.0f} %", "RSS MB": f"{rss0:.0f} -> {rss1:.0f}"}  # fmt: skip
+
+
+def bench_e2e(tmp: pathlib.Path, seconds: float) -> list[dict[str, Any]]:
+    rows = []
+    for nodes, period_us in ((4, 1000), (16, 1000)):
+        d = tmp / f"e2e-{nodes}"
+        d.mkdir()
+        rows.append(asyncio.run(_e2e(nodes, period_us, seconds, d)))
+    return rows
+
+
+# --- report --------------------------------------------------------------------------------------
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    if not rows:
+        return ""
+    cols = [c for c in rows[0] if not c.startswith("_")]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="smaller inputs (a minute instead of several)")
+    ap.add_argument("--skip-e2e", action="store_true")
+    args = ap.parse_args()
+    scale = 0.1 if args.quick else 1.0
+    sections: list[tuple[str, list[dict[str, Any]]]] = []
+    with tempfile.TemporaryDirectory(prefix="accelbridge-bench-") as tmp_s:
+        tmp = pathlib.Path(tmp_s)
+        sections.append(("1. Protocol", bench_protocol(int(200_000 * scale))))
+        print(table(sections[-1][1]), flush=True)
+        pipe, scaling = bench_pipeline(int(60_000 * scale))
+        sections.append(("2. Pipeline (one core, full estimator, JSON per estimate)", pipe))
+        print(table(pipe), flush=True)
+        sections.append(("3. Scaling with the rate per node", scaling))
+        print(table(scaling), flush=True)
+        sections.append(("4. Replay", bench_replay(int(1_000_000 * scale), tmp)))
+        print(table(sections[-1][1]), flush=True)
+        if not args.skip_e2e:
+            sections.append(("5. End to end (socketcand -> bridge -> Mosquitto -> subscriber, QoS 1, 100 Hz per node published)",
+                             bench_e2e(tmp, 14.0 if not args.quick else 8.0)))  # fmt: skip
+            print(table(sections[-1][1]), flush=True)
+    cpu = next((line.split(":", 1)[1].strip() for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor())  # fmt: skip
+    head = (f"# Benchmark results\n\n{datetime.date.today().isoformat()}, {cpu}, {os.cpu_count()} cores, "
+            f"Python {platform.python_version()}; `make bench`{' (--quick)' if args.quick else ''}.\n")  # fmt: skip
+    body = "\n\n".join(f"## {title}\n\n{table(rows)}" for title, rows in sections)
+    (ROOT / "benchmarks" / "results.md").write_text(head + "\n" + body + "\n")
+    print(f"wrote {ROOT / 'benchmarks' / 'results.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
