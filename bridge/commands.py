@@ -9,6 +9,8 @@ reason; a refused command never reaches a bus.
 
 from __future__ import annotations
 
+import json
+import math
 import time
 from dataclasses import dataclass
 from typing import Final
@@ -96,6 +98,12 @@ class CommandGate:
         self._clock = clock
         self._buckets: dict[int, TokenBucket] = {}
 
+    def bucket(self, node: int) -> TokenBucket:
+        bucket = self._buckets.get(node)
+        if bucket is None:
+            bucket = self._buckets[node] = TokenBucket(self.config.rate_per_s, self.config.burst, self._clock)
+        return bucket
+
     def check(self, node_text: str, name: str, payload: bytes, retained: bool) -> Command | HostCommand:
         if not self.config.enabled:
             raise CommandRefused("commands are disabled (commands.enabled = false)", "disabled")
@@ -106,9 +114,45 @@ class CommandGate:
         cmd = parse_command(node_text, name, payload)
         if self.config.nodes and cmd.node not in self.config.nodes:
             raise CommandRefused(f"node {cmd.node} is not in commands.nodes", "not_allowed")
-        bucket = self._buckets.get(cmd.node)
-        if bucket is None:
-            bucket = self._buckets[cmd.node] = TokenBucket(self.config.rate_per_s, self.config.burst, self._clock)
-        if not bucket.take():
+        if not self.bucket(cmd.node).take():
             raise CommandRefused(f"rate limit for node {cmd.node} ({self.config.rate_per_s}/s)", "rate_limited")
         return cmd
+
+
+@dataclass(frozen=True, slots=True)
+class Fix:
+    """An external position fix: metres in the node's frame, 1-sigma per axis."""
+
+    node: int
+    position: tuple[float, float, float]
+    sd: tuple[float, float, float]
+
+
+MAX_FIX_PAYLOAD: Final = 512
+
+
+def parse_fix(node_text: str, payload: bytes) -> Fix:
+    """`{"position": [x, y, z], "sd": s}` (or `"sd": [sx, sy, sz]`) on `<base>/<node>/fix`."""
+    if not node_text.isdigit() or len(node_text) > 3 or not 1 <= int(node_text) <= NODE_MAX:
+        raise CommandRefused(f"node {node_text[:16]!r} is not 1..{NODE_MAX}", "bad_node")
+    if len(payload) > MAX_FIX_PAYLOAD:
+        raise CommandRefused(f"fix payload longer than {MAX_FIX_PAYLOAD} bytes", "bad_payload")
+    try:
+        data = json.loads(payload)
+    except (ValueError, UnicodeDecodeError):
+        raise CommandRefused("fix payload is not JSON", "bad_payload") from None
+    if not isinstance(data, dict) or set(data) - {"position", "sd", "t"}:
+        raise CommandRefused('fix must be {"position": [x, y, z], "sd": s}', "bad_payload")
+    pos, sd = data.get("position"), data.get("sd")
+    if isinstance(sd, int | float) and not isinstance(sd, bool):
+        sd = [sd, sd, sd]
+
+    def triple(v: object) -> bool:
+        return (isinstance(v, list) and len(v) == 3
+                and all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v))  # fmt: skip
+
+    if not triple(pos):
+        raise CommandRefused("fix position must be three finite numbers (metres)", "bad_value")
+    if not triple(sd) or not all(0 < x < 1e6 for x in sd):  # type: ignore[union-attr]
+        raise CommandRefused("fix sd must be a positive finite number or three of them (metres)", "bad_value")
+    return Fix(int(node_text), tuple(float(x) for x in pos), tuple(float(x) for x in sd))  # type: ignore[arg-type, union-attr]

@@ -84,6 +84,7 @@ class CommandsConfig:
     nodes: frozenset[int] = frozenset()  # empty: every node
     rate_per_s: float = 2.0
     burst: int = 5
+    fixes: bool = False  # accept external position fixes on <base>/<node>/fix
 
 
 @dataclass(frozen=True, slots=True)
@@ -278,6 +279,7 @@ def _commands(t: _Table) -> CommandsConfig:
         nodes=frozenset(t.get("nodes", list, [], nodes)),
         rate_per_s=t.get("rate_per_s", float, d.rate_per_s, _positive),
         burst=t.get("burst", int, d.burst, _positive),
+        fixes=t.get("fixes", bool, d.fixes),
     )
     t.done()
     return cfg

@@ -71,15 +71,19 @@ class Histogram:
             out.append((bound, total))
         return out
 CommandHandler = Callable[[str, str, bytes, bool], None]
+FixHandler = Callable[[str, bytes, bool], None]
 
 
 class MqttSink:
     def __init__(self, config: MqttConfig, *, commands_enabled: bool = False,
-                 on_command: CommandHandler | None = None) -> None:  # fmt: skip
+                 on_command: CommandHandler | None = None, fixes_enabled: bool = False,
+                 on_fix: FixHandler | None = None) -> None:  # fmt: skip
         self.config = config
         self.base = config.base_topic
         self.commands_enabled = commands_enabled
         self.on_command = on_command
+        self.fixes_enabled = fixes_enabled
+        self.on_fix = on_fix
         self.queue: DropOldest[Outgoing] = DropOldest(config.buffer_size)
         self.counters: Counter[str] = Counter()
         self.connected = False
@@ -170,9 +174,11 @@ class MqttSink:
         self._dirty = dict(self._states)  # republish every retained state on every connect
         if self.commands_enabled:
             await client.subscribe(f"{self.base}/+/cmd/+", qos=1)
+        if self.fixes_enabled:
+            await client.subscribe(f"{self.base}/+/fix", qos=1)
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self._sender(client), name="mqtt:send")
-            if self.commands_enabled:
+            if self.commands_enabled or self.fixes_enabled:
                 tg.create_task(self._receiver(client), name="mqtt:receive")
 
     async def _sender(self, client: aiomqtt.Client) -> None:
@@ -212,9 +218,14 @@ class MqttSink:
         prefix = self.base.split("/")
         async for message in client.messages:
             parts = message.topic.value.split("/")
+            payload = message.payload if isinstance(message.payload, bytes) else str(message.payload or "").encode()
+            if len(parts) == len(prefix) + 2 and parts[-1] == "fix":
+                self.counters["fixes_received"] += 1
+                if self.on_fix is not None:
+                    self.on_fix(parts[-2], payload, bool(message.retain))
+                continue
             if len(parts) != len(prefix) + 3 or parts[-2] != "cmd":
                 continue
-            payload = message.payload if isinstance(message.payload, bytes) else str(message.payload or "").encode()
             self.counters["commands_received"] += 1
             if self.on_command is not None:
                 self.on_command(parts[-3], parts[-1], payload, bool(message.retain))

@@ -18,12 +18,13 @@ from collections import Counter
 from collections.abc import Callable
 from typing import Any, Final
 
+import numpy as np
 import orjson
 
 from protocol import Command, FrameError, Opcode, Position, RawSample, Status, Velocity
 
 from .buffer import DropOldest
-from .commands import CommandGate, CommandRefused, HostCommand
+from .commands import CommandGate, CommandRefused, HostCommand, parse_fix
 from .config import Config
 from .dispatch import Dispatcher
 from .errors import UsageError
@@ -58,7 +59,8 @@ class Service:
         self.listeners: list[EstimateListener] = []
         self.mqtt: MqttSink | None = None
         if config.mqtt.enabled:
-            self.mqtt = MqttSink(config.mqtt, commands_enabled=config.commands.enabled, on_command=self.on_command)
+            self.mqtt = MqttSink(config.mqtt, commands_enabled=config.commands.enabled, on_command=self.on_command,
+                                 fixes_enabled=config.commands.fixes, on_fix=self.on_fix)  # fmt: skip
         self.recorder = Recorder(config.record) if config.record is not None else None
         if self.recorder is not None:
             for source in self.sources:
@@ -194,6 +196,24 @@ class Service:
         except CommandRefused as refused:
             self.counters[f"commands_refused_{refused.counter}"] += 1
             log.warning("command %s/%s refused: %s", node_text[:8], name[:32], refused)
+
+    def on_fix(self, node_text: str, payload: bytes, retained: bool) -> None:
+        """An external position fix; refused ones are logged and counted, never enter a filter."""
+        try:
+            if retained:
+                raise CommandRefused("retained fix ignored (a fix is only good when it is made)", "retained")
+            fix = parse_fix(node_text, payload)
+            pipe = self.dispatcher.pipelines.get(fix.node)
+            if pipe is None:
+                raise CommandRefused(f"node {fix.node} has not been seen", "unknown_node")
+            if not self.gate.bucket(fix.node).take():
+                raise CommandRefused(f"rate limit for node {fix.node}", "rate_limited")
+            if not pipe.apply_fix(np.array(fix.position), np.array(fix.sd)):
+                raise CommandRefused(f"node {fix.node} is not running a filter yet", "not_running")
+            self.counters["fixes_applied"] += 1
+        except CommandRefused as refused:
+            self.counters[f"fixes_refused_{refused.counter}"] += 1
+            log.warning("fix for %s refused: %s", node_text[:8], refused)
 
     def _send(self, cmd: Command, source: Source | None, counter: str) -> None:
         if source is None:

@@ -53,6 +53,7 @@ class PipelineCounters:
     calibrations: int = 0
     unsupported: int = 0
     rewinds: int = 0  # rest ends whose lagging ZUPTs were taken back
+    fixes: int = 0  # external position fixes applied
 
 
 class NodePipeline:
@@ -379,6 +380,18 @@ class NodePipeline:
         std = np.sqrt(np.clip(p[:, P, P], 0, None))
         return Estimate(self.node, t, seq, kind, tuple(x[:, P].tolist()), tuple(x[:, V].tolist()),  # type: ignore[arg-type]
                         tuple(x[:, A].tolist()), tuple(std.tolist()), bool(stationary))  # type: ignore[arg-type]  # fmt: skip
+
+    def apply_fix(self, position: np.ndarray, sd: np.ndarray) -> bool:
+        """An external position measurement (the paper's "recalibration points")."""
+        kf = self._kf
+        if kf is None or self.state != "running":
+            return False
+        kf.update(P, position, sd**2)
+        if self._history:  # the smoother sees the fix as part of the latest step
+            step = self._history[-1][0]
+            step.x_post, step.p_post = kf.x.copy(), kf.p.copy()
+        self.counters.fixes += 1
+        return True
 
     # --- reporting -------------------------------------------------------------------------
 
