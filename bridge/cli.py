@@ -23,7 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     from device_sim import cli as sim_cli
 
-    from . import decode_cmd, demo, evaluate, replay, run_cmd, status_cmd
+    from . import calibrate_cmd, decode_cmd, demo, evaluate, replay, run_cmd, status_cmd
 
     run_cmd.add_parser(sub)
     demo.add_parser(sub)
@@ -31,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_parser(sub)
     status_cmd.add_parser(sub)
     evaluate.add_parser(sub)
+    calibrate_cmd.add_parser(sub)
     decode_cmd.add_parser(sub)
     return parser
 

@@ -1,0 +1,161 @@
+"""`accelbridge calibrate --node N`: six-position calibration of offset and sensitivity per axis.
+
+Put the board on each of its six faces in turn (any order) and hold it still; the command reads
+the node's RAW samples from the configured sources (run it instead of the bridge, or beside it
+on a shared CAN bus), waits for a rest on each face, and fits per axis
+
+    zero = (up + down) / 2,   counts_per_g = (up - down) / 2
+
+from the mean counts with that axis pointing up (+1 g) and down (-1 g). The result goes to the
+state directory as `node-N.six_position.json`; the bridge then takes zero-g and sensitivity from
+it and measures only gravity's direction at its start-up rest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import pathlib
+import sys
+import time
+from collections import deque
+from typing import Any, Final
+
+import numpy as np
+
+from protocol import RawSample, Status
+
+from . import config as config_mod
+from .buffer import DropOldest
+from .errors import UsageError
+from .pipeline.calibration import Calibration, CalibrationStore
+from .pipeline.units import G0, mean_counts
+from .run_cmd import quiet
+from .sources import Item, make_source
+
+FACE_NAMES: Final = ("+x", "-x", "+y", "-y", "+z", "-z")
+REST_WINDOW_S: Final = 0.4
+REST_SD_COUNTS: Final = 1.0  # per axis, of per-conversion mean counts, over the window
+MIN_G: Final = 0.7  # the up axis must read at least this
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("calibrate", help="six-position calibration of a node (offset and sensitivity per axis)")
+    p.add_argument("--config", type=pathlib.Path, required=True, help="bridge config (sources, state_dir)")
+    p.add_argument("--node", type=int, required=True)
+    p.add_argument("--hold", type=float, default=1.0, help="seconds of rest needed on each face")
+    p.add_argument("--timeout", type=float, default=300.0, help="give up after this many seconds")
+    p.set_defaults(func=run)
+
+
+class FaceCollector:
+    """Feeds on one node's samples; captures the mean counts of each face held still."""
+
+    def __init__(self, cfg: config_mod.Config, node: int, hold_s: float) -> None:
+        self.analog = cfg.analog(node)
+        self.node = node
+        self.hold_s = hold_s
+        self.faces: dict[str, tuple[np.ndarray, np.ndarray, int]] = {}  # name -> (mean, var, n)
+        self.oversample: int | None = None
+        self.period_s: float | None = None
+        self._window: deque[np.ndarray] = deque()
+        self._rest: list[np.ndarray] = []
+        self.current: str | None = None
+
+    def feed(self, event: object) -> str | None:
+        """The face name when one has just been captured."""
+        if isinstance(event, Status) and event.node == self.node:
+            if (self.oversample, self.period_s) != (event.oversample, event.period_us * 1e-6):
+                self.oversample, self.period_s = event.oversample, event.period_us * 1e-6
+                self._window = deque(maxlen=max(5, round(REST_WINDOW_S / self.period_s)))
+                self._rest = []
+            return None
+        if not isinstance(event, RawSample) or event.node != self.node or self.oversample is None:
+            return None
+        assert self.period_s is not None
+        counts = mean_counts((event.x, event.y, event.z), self.oversample)
+        self._window.append(counts)
+        if len(self._window) < (self._window.maxlen or 0):
+            return None
+        win = np.array(self._window)
+        if np.any(win.std(axis=0) > REST_SD_COUNTS):
+            self._rest = []
+            self.current = None
+            return None
+        reading = (win.mean(axis=0) - np.array(self.analog.zero_g_counts)) / np.array(self.analog.counts_per_g)
+        axis = int(np.argmax(np.abs(reading)))
+        if abs(reading[axis]) < MIN_G:
+            return None
+        name = ("+" if reading[axis] > 0 else "-") + "xyz"[axis]
+        if name != self.current:
+            self.current, self._rest = name, []
+        self._rest.append(counts)
+        if name not in self.faces and len(self._rest) * self.period_s >= self.hold_s:
+            rest = np.array(self._rest)
+            self.faces[name] = (rest.mean(axis=0), rest.var(axis=0), len(rest))
+            return name
+        return None
+
+    def fit(self) -> Calibration:
+        assert self.oversample is not None
+        zero, cpg, var = np.zeros(3), np.zeros(3), np.zeros(3)
+        for i, axis in enumerate("xyz"):
+            up, down = self.faces["+" + axis][0][i], self.faces["-" + axis][0][i]
+            zero[i], cpg[i] = (up + down) / 2, (up - down) / 2
+        for mean, v, _ in self.faces.values():
+            var += v
+        noise = var / len(self.faces) / cpg**2 * G0**2  # per sample, (m/s^2)^2
+        return Calibration(tuple(zero), tuple(cpg), (0.0, 0.0, 0.0), tuple(noise), self.oversample,  # type: ignore[arg-type]
+                           "six_position", True, time.time())  # fmt: skip
+
+
+async def _collect(cfg: config_mod.Config, args: argparse.Namespace) -> FaceCollector:
+    quiet()
+    buffer: DropOldest[Item] = DropOldest(100_000)
+    sources = [make_source(s, buffer) for s in cfg.sources]
+    collector = FaceCollector(cfg, args.node, args.hold)
+    print(f"calibrating node {args.node}: put it on each of its six faces and hold it still "
+          f"for {args.hold:g} s ({', '.join(FACE_NAMES)})", file=sys.stderr, flush=True)  # fmt: skip
+    timed_out = False
+    async with asyncio.TaskGroup() as tg:
+        tasks = [tg.create_task(s.run(), name=f"source:{s.name}") for s in sources]
+        try:
+            async with asyncio.timeout(args.timeout):
+                while len(collector.faces) < 6:
+                    for _, _, event in await buffer.get_batch(4096):
+                        face = collector.feed(event)
+                        if face is not None:
+                            missing = [f for f in FACE_NAMES if f not in collector.faces]
+                            print(f"  face {face} captured ({len(collector.faces)}/6)"
+                                  + (f"; still to do: {', '.join(missing)}" if missing else ""),
+                                  file=sys.stderr, flush=True)  # fmt: skip
+        except TimeoutError:
+            timed_out = True
+        finally:
+            for task in tasks:
+                task.cancel()
+    if timed_out:
+        missing = [f for f in FACE_NAMES if f not in collector.faces]
+        raise UsageError(f"timed out after {args.timeout:g} s; faces not captured: {', '.join(missing)}")
+    return collector
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_mod.load(args.config)
+    if not 1 <= args.node <= 127:
+        raise UsageError("--node must be 1..127")
+    if not cfg.sources:
+        raise UsageError(f"{args.config}: no [[sources]] to read the node from")
+    if not args.hold > 0 or not args.timeout > 0:
+        raise UsageError("--hold and --timeout must be > 0")
+    collector = asyncio.run(_collect(cfg, args))
+    cal = collector.fit()
+    CalibrationStore(cfg.state_dir).save(args.node, cal, "six_position")
+    nominal = np.array(cfg.analog(args.node).counts_per_g)
+    out: dict[str, Any] = {"node": args.node, "zero_g_counts": [round(v, 3) for v in cal.zero_g_counts],
+                           "counts_per_g": [round(v, 3) for v in cal.counts_per_g],
+                           "sensitivity_vs_nominal_pct": [round(float(v), 2) for v in (np.array(cal.counts_per_g) / nominal - 1) * 100],
+                           "stored": str(cfg.state_dir / f"node-{args.node}.six_position.json")}  # fmt: skip
+    print(json.dumps(out))
+    return 0
