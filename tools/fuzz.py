@@ -15,8 +15,11 @@ import sys
 import time
 import traceback
 
+import binascii
+
 from bridge.commands import CommandRefused, parse_command
 from protocol import FrameError, UartDecoder, decode_can, encode_can, encode_uart
+from protocol.payload import decode_payload
 from protocol.vectors import CASES
 
 
@@ -25,6 +28,33 @@ def _seeds() -> list[tuple[int, bytes, object]]:
     for _, msg in CASES:
         can_id, data = encode_can(msg)
         out.append((can_id, data, msg))
+    return out
+
+
+def _cobs(seg: bytes) -> bytes | None:
+    """COBS decoding, written again here so the check does not trust the code under test."""
+    out, i = bytearray(), 0
+    while i < len(seg):
+        code = seg[i]
+        if code == 0 or i + code > len(seg):
+            return None
+        out += seg[i + 1:i + code]
+        i += code
+        if code < 0xFF and i < len(seg):
+            out.append(0)
+    return bytes(out)
+
+
+def _reference_frames(stream: bytes) -> list[object]:
+    """Every frame of `stream` that is valid by SPEC.md: COBS, 10-byte head, CRC-16/CCITT-FALSE (LE)."""
+    out = []
+    for seg in stream.split(b"\x00"):
+        body = _cobs(seg) if seg else None
+        if body is None or len(body) != 12:
+            continue
+        head = body[:10]
+        if binascii.crc_hqx(head, 0xFFFF) == int.from_bytes(body[10:], "little"):
+            out.append(decode_payload(head[0], head[1], head[2:]))
     return out
 
 
@@ -55,6 +85,7 @@ def main() -> int:
     seeds = _seeds()
     frames = [encode_uart(m) for _, _, m in seeds]
     findings: list[str] = []
+    collisions = 0
     counts = {"uart": 0, "can": 0, "command": 0}
     started = time.perf_counter()
     decoder = UartDecoder()
@@ -68,11 +99,19 @@ def main() -> int:
                 stream = b"".join(_mutate(rng, rng.choice(frames)) if rng.random() < 0.5 else rng.choice(frames)
                                   for _ in range(4)) + (rng.randbytes(rng.randint(0, 40)) if rng.random() < 0.2 else b"")  # fmt: skip
                 i = 0
+                decoder = UartDecoder() if decoder.buffered else decoder  # each stream on its own
+                stream += b"\x00"
                 while i < len(stream):
                     step = rng.randint(1, 64)
                     for event in decoder.feed(stream[i:i + step]):
-                        if not isinstance(event, FrameError) and encode_uart(event) not in stream:
-                            findings.append(f"uart: decoded {event!r} not re-encodable from the input")
+                        if isinstance(event, FrameError) or encode_uart(event) in stream:
+                            continue
+                        # a corrupted frame that still passes CRC-16 is a valid frame by the spec
+                        # (about 1 in 65536 random corruptions): a collision, not a decoder bug
+                        if event in _reference_frames(stream):
+                            collisions += 1
+                        else:
+                            findings.append(f"uart: decoded {event!r}, which no frame of the input encodes")
                     i += step
                 counts["uart"] += 1
             elif kind < 9:  # a CAN frame: any id, 0..8 bytes, flags
@@ -102,6 +141,7 @@ def main() -> int:
     print(f"fuzz: {n} inputs in {elapsed:.1f} s ({n / elapsed:,.0f} inputs/s): "
           f"uart streams {counts['uart']}, can frames {counts['can']}, commands {counts['command']}; "
           f"decoder counters {dict(decoder.counters)}")  # fmt: skip
+    print(f"CRC-16 collisions (corrupted frames that pass the CRC, valid by the spec): {collisions}")
     print(f"findings: {len(findings)}")
     for f in findings[:10]:
         print("  " + f.replace("\n", "\n  "))
