@@ -32,7 +32,7 @@ soak: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[dev]'
-	$(BIN)/ruff check protocol bridge device_sim tests tools
+	$(BIN)/ruff check protocol bridge device_sim tests tools benchmarks
 	$(BIN)/mypy
 
 clean:

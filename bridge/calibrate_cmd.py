@@ -103,7 +103,7 @@ class FaceCollector:
         for i, axis in enumerate("xyz"):
             up, down = self.faces["+" + axis][0][i], self.faces["-" + axis][0][i]
             zero[i], cpg[i] = (up + down) / 2, (up - down) / 2
-        for mean, v, _ in self.faces.values():
+        for _, v, _ in self.faces.values():
             var += v
         noise = var / len(self.faces) / cpg**2 * G0**2  # per sample, (m/s^2)^2
         return Calibration(tuple(zero), tuple(cpg), (0.0, 0.0, 0.0), tuple(noise), self.oversample,  # type: ignore[arg-type]

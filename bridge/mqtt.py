@@ -157,7 +157,7 @@ class MqttSink:
                     backoff.reset()
                     log.info("mqtt: connected to %s", self.config.url)
                     await self._session(client)
-            except Exception as exc:  # noqa: BLE001  (the connection failed: reconnect, never give up)
+            except Exception as exc:
                 self.counters["disconnects"] += 1
                 root = _root(exc)
                 if isinstance(root, aiomqtt.MqttError | OSError | TimeoutError):

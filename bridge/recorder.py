@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 import time
+
 import can
 
 from protocol import Message, encode_can

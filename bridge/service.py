@@ -225,7 +225,7 @@ class Service:
     async def _send_one(self, cmd: Command, source: Source, counter: str) -> None:
         try:
             await source.send(cmd)
-        except Exception as exc:  # noqa: BLE001  (a failed send is reported, the source reopens itself)
+        except Exception as exc:
             self.counters["send_failures"] += 1
             log.warning("source %s: could not send %s to node %d: %s", source.name, cmd.opcode.name, cmd.node, exc)
         else:
@@ -242,5 +242,5 @@ class Service:
             "service": dict(self.counters),
             "mqtt": self.mqtt.stats() if self.mqtt is not None else None,
             "nodes": {str(n): {"online": bool(self.node_online.get(n)), "state": p.state}
-                      for n, p in sorted(self.dispatcher.pipelines.items())},  # fmt: skip
-        }
+                      for n, p in sorted(self.dispatcher.pipelines.items())},
+        }  # fmt: skip

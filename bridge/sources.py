@@ -150,7 +150,7 @@ class CanSource(Source):
         def open_bus() -> None:  # a daemon thread: socketcand retries its connect for 10 s
             try:
                 bus = can.Bus(**self.bus_kwargs())
-            except BaseException as exc:  # noqa: BLE001  (handed to the loop, re-raised there)
+            except BaseException as exc:
                 loop.call_soon_threadsafe(_settle, opened, None, exc)
             else:
                 loop.call_soon_threadsafe(_settle, opened, bus, None)

@@ -125,7 +125,7 @@ class Velocity:
     value: int
 
 
-Message = Union[Command, Status, RawSample, Position, Velocity]
+Message = Union[Command, Status, RawSample, Position, Velocity]  # noqa: UP007  (a runtime alias, used with isinstance)
 
 TYPE_OF: Final[dict[type, MsgType]] = {
     Command: MsgType.COMMAND,

@@ -10,12 +10,11 @@ bytes, fed in random chunk sizes as a serial port delivers them. Usage:
 from __future__ import annotations
 
 import argparse
+import binascii
 import random
 import sys
 import time
 import traceback
-
-import binascii
 
 from bridge.commands import CommandRefused, parse_command
 from protocol import FrameError, UartDecoder, decode_can, encode_can, encode_uart
@@ -134,7 +133,7 @@ def main() -> int:
                 except CommandRefused:
                     pass
                 counts["command"] += 1
-        except Exception:  # noqa: BLE001  (a finding, not a crash of the fuzzer)
+        except Exception:
             findings.append(traceback.format_exc(limit=3))
         n += 1
     elapsed = time.perf_counter() - started

@@ -20,7 +20,7 @@ from collections import defaultdict
 import aiomqtt
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-from tests.support import PrivateBroker, Proc, free_port, write_config  # noqa: E402
+from tests.support import PrivateBroker, Proc, free_port, write_config
 
 
 def rss_kb(pid: int) -> int:
@@ -108,7 +108,7 @@ options = {{ host = "127.0.0.1", port = {ready['port']} }}
                  if line.startswith('{"input"'))  # fmt: skip
     period = args.period_us * 1e-6
     lost = dup = received = 0
-    for node, ts in sorted(times.items()):
+    for _node, ts in sorted(times.items()):
         ks = [round((t - ts[0]) / period) for t in ts]
         unique = set(ks)
         received += len(unique)

@@ -17,7 +17,6 @@ RTS smoothing keeps each step's prior and posterior and runs backwards over a se
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Final

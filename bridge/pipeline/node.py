@@ -28,7 +28,7 @@ from protocol.messages import ADC_MAX, PROTOCOL_VERSION
 from ..config import AnalogConfig, PipelineConfig
 from .calibration import Calibration, CalibrationStore, RestAccumulator
 from .estimate import Estimate
-from .kalman import A, P, V, AxisKalman, Step, rts
+from .kalman import A, AxisKalman, P, Step, V, rts
 from .rest import RestDetector
 from .units import counts_to_mps2, integrator_to_m, mean_counts
 

@@ -119,5 +119,5 @@ def test_fix_pulls_the_estimate() -> None:
     # a scalar Kalman update: the fix weighs against the filter's own (small, at rest) uncertainty
     assert float(pipe._kf.x[0, 0]) == pytest.approx(x0 + (0.5 - x0) * prior / (prior + 1e-6), rel=1e-9)
     assert float(pipe._kf.p[0, 0, 0]) < prior and pipe.counters.fixes == 1
-    est = [e for e in _feed(pipe, [150]) if e.kind == "filtered"][0]
+    est = next(e for e in _feed(pipe, [150]) if e.kind == "filtered")
     assert est.position[0] > 0.0

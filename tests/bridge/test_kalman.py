@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter, rts_smoother
 from scipy.linalg import block_diag
 
-from bridge.pipeline.kalman import A, P, V, AxisKalman, process_noise, rts
+from bridge.pipeline.kalman import A, AxisKalman, P, V, process_noise, rts
 
 
 def _filterpy_9(qc: float, accel_var: np.ndarray) -> KalmanFilter:
@@ -75,6 +77,8 @@ def test_filter_and_smoother_agree_with_filterpy(seed: int) -> None:
     qs = [block_diag(*(process_noise(round(s.f[0, 1], 6), qc),) * 3) for s in steps[2:]] + [np.zeros((9, 9))]
     x_ref, p_ref, _, _ = rts_smoother(np.array(xs_ref[1:]), np.array(ps_ref[1:]), Fs=fs, Qs=qs)
     np.testing.assert_allclose(xs, x_ref.reshape(-1, 3, 3), rtol=1e-7, atol=1e-10)
+    p_ref_axes = np.stack([[p[3 * a:3 * a + 3, 3 * a:3 * a + 3] for a in range(3)] for p in p_ref])
+    np.testing.assert_allclose(ps, p_ref_axes, rtol=1e-6, atol=1e-12)
     assert ps[0, 0, P, P] <= steps[1].p_post[0, P, P] + 1e-15  # smoothing never adds uncertainty
 
 
@@ -89,4 +93,4 @@ def test_position_variance_grows_without_zupt() -> None:
         if k % 1000 == 999:
             seen.append(kf.p[0, P, P])
     # no steady state: every 10 s the variance more than doubles (about T^3 growth)
-    assert all(b > 2 * a for a, b in zip(seen, seen[1:], strict=False)), seen
+    assert all(b > 2 * a for a, b in itertools.pairwise(seen)), seen

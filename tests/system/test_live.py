@@ -12,7 +12,6 @@ from typing import Any
 import aiomqtt
 import jsonschema
 import numpy as np
-import pytest
 
 from tests.support import REPO, PrivateBroker, Proc, free_port, read_truth, write_config
 
