@@ -21,6 +21,8 @@ import numpy as np
 
 MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
 REPO = pathlib.Path(__file__).resolve().parent.parent
+# run as root, Mosquitto drops to user "mosquitto", which cannot read the test's private files
+ROOT_USER = "user root\n" if os.geteuid() == 0 else ""
 
 
 def free_port() -> int:
@@ -45,7 +47,7 @@ class PrivateBroker:
         self.port = free_port()
         self.conf = workdir / "mosquitto.conf"
         keep = f"persistence true\npersistence_location {workdir}/\n" if persistent else "persistence false\n"
-        self.conf.write_text(f"listener {self.port} 127.0.0.1\nallow_anonymous true\n{keep}")
+        self.conf.write_text(f"listener {self.port} 127.0.0.1\nallow_anonymous true\n{keep}{ROOT_USER}")
         self.log = workdir / "mosquitto.log"
         self.proc: subprocess.Popen[bytes] | None = None
 

@@ -2,7 +2,11 @@
 restart every `--restart-every` seconds; reports estimates lost and duplicated (by sample time,
 per node), drops, reconnects and the bridge's RSS curve.
 
-    python tools/soak.py [--minutes 10] [--nodes 4] [--period-us 2000] [--restart-every 120]
+The bridge runs with the default MQTT settings (100 Hz published per node, a 10,000-estimate
+outage buffer) and without smoothing, so that every published estimate is a filtered one and
+loss can be compared with the bridge's own drop counter.
+
+    python tools/soak.py [--minutes 10] [--nodes 4] [--period-us 1000] [--restart-every 120]
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ async def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--nodes", type=int, default=4)
-    ap.add_argument("--period-us", type=int, default=2000)
+    ap.add_argument("--period-us", type=int, default=1000)
     ap.add_argument("--restart-every", type=float, default=120.0)
     args = ap.parse_args()
     seconds = args.minutes * 60
@@ -53,9 +57,9 @@ async def main() -> int:
 state_dir = "state"
 [mqtt]
 url = "{broker.url}"
-publish_rate_hz = {rate * 2}
-buffer_size = 100000
-state_interval_s = 10.0
+state_interval_s = 1000.0
+[pipeline]
+smoothing = false
 [[sources]]
 type = "can"
 interface = "socketcand"
@@ -106,7 +110,7 @@ options = {{ host = "127.0.0.1", port = {ready['port']} }}
     broker.stop()
     stats = next(json.loads(line) for line in reversed((tmp / "bridge.err").read_text().splitlines())
                  if line.startswith('{"input"'))  # fmt: skip
-    period = args.period_us * 1e-6
+    period = 0.01  # published at the default 100 Hz per node: one estimate per 10 ms slot
     lost = dup = received = 0
     for _node, ts in sorted(times.items()):
         ks = [round((t - ts[0]) / period) for t in ts]

@@ -163,19 +163,34 @@ async def test_corrupt_uart_stream_is_counted_and_resynced(tmp_path: pathlib.Pat
     assert frames["Status"] == 2 and frames["RawSample"] >= 600
 
 
-@pytest.mark.parametrize("transport", ["uart-tcp", "socketcand"])
+@pytest.mark.parametrize("transport", ["uart-tcp", "socketcand", "uart-pty"])
 async def test_sources_fail_and_come_back(tmp_path: pathlib.Path, broker: PrivateBroker, transport: str) -> None:
-    """A dead CAN source never stalls a live one; a server that goes away and comes back on the
-    same port is reconnected (socketcand: python-can's client does not see the TCP close, the
-    silence watchdog does) and the node's reboot re-initialises its filter."""
+    """A dead CAN source never stalls a live one; a link that goes away and comes back is
+    reopened: a server on the same port (socketcand: python-can's client does not see the TCP
+    close, the silence watchdog does), or a UART pty unplugged and plugged again (a new pty behind
+    the same device link, as udev gives a USB adapter); the node's reboot re-initialises it."""
     dead = free_port()  # nothing listens here
     live_port = free_port()
-    sim_args = ["sim", "--transport", transport, "--port", str(live_port), "--node", "12", "--realtime", "--wait-client"]
+    if transport == "uart-pty":
+        sim_args = ["sim", "--transport", transport, "--node", "12", "--realtime"]
+    else:
+        sim_args = ["sim", "--transport", transport, "--port", str(live_port), "--node", "12", "--realtime",
+                    "--wait-client"]  # fmt: skip
+    link = tmp_path / "ttyACM-accel"
+
+    def plug(ready: dict) -> None:
+        if transport == "uart-pty":
+            tmp_link = tmp_path / "link.tmp"
+            tmp_link.unlink(missing_ok=True)
+            tmp_link.symlink_to(ready["device"])
+            tmp_link.replace(link)
+
     sim = Proc(*sim_args, "--duration", "6", stderr=tmp_path / "sim1.err")
-    sim.event("ready")
-    live = (f'type = "uart"\nport = "socket://127.0.0.1:{live_port}"' if transport == "uart-tcp" else
-            f'type = "can"\ninterface = "socketcand"\nchannel = "vcan0"\n'
-            f'options = {{ host = "127.0.0.1", port = {live_port} }}')  # fmt: skip
+    plug(sim.event("ready"))
+    live = {"uart-tcp": f'type = "uart"\nport = "socket://127.0.0.1:{live_port}"',
+            "uart-pty": f'type = "uart"\nport = "{link}"',
+            "socketcand": f'type = "can"\ninterface = "socketcand"\nchannel = "vcan0"\n'
+                          f'options = {{ host = "127.0.0.1", port = {live_port} }}'}[transport]  # fmt: skip
     cfg = _cfg(tmp_path, broker.port, f"""[[sources]]
 type = "can"
 name = "dead"
@@ -192,7 +207,7 @@ name = "live"
         sim.stop()
         await asyncio.sleep(1.5)
         sim2 = Proc(*sim_args, "--duration", "6", "--seed", "1", stderr=tmp_path / "sim2.err")
-        sim2.event("ready")
+        plug(sim2.event("ready"))
         await asyncio.to_thread(sim2.event, "done", 20)
         sim2.stop()
         assert await asyncio.to_thread(bridge.wait, 30) == 0
@@ -205,7 +220,7 @@ name = "live"
     live = stats["sources"]["live"]
     assert live["connects"] >= 2 and live["failures"] >= 1
     assert stats["sources"]["dead"].get("connects", 0) == 0 and stats["sources"]["dead"]["failures"] >= 1
-    assert stats["frames"]["RawSample"] > 900  # both runs' samples went through
+    assert stats["frames"]["RawSample"] > (700 if transport == "uart-pty" else 900)  # both runs went through
     assert "source live" in err and "source dead" in err  # one line per state change
 
 
