@@ -118,13 +118,17 @@ options = {{ host = "127.0.0.1", port = {ready['port']} }}
         received += len(unique)
         dup += len(ks) - len(unique)
         lost += max(unique) + 1 - len(unique)
-    warm = [kb for t, kb in rss if t >= 60] or [kb for _, kb in rss]
+    # warm-up: until every path has run once, the first broker restart (outage buffer, reconnect) included
+    settled = args.restart_every + 20 if restarts else 60
+    warm = [kb for t, kb in rss if t >= settled] or [kb for _, kb in rss]
     growth = (warm[-1] - warm[0]) / warm[0] * 100 if warm else 0.0
+    first = [kb for t, kb in rss if t >= 60] or [kb for _, kb in rss]
     print(f"soak: {seconds:.0f} s, {args.nodes} nodes x {rate:.0f} Hz, {restarts} broker restarts")
     print(f"  estimates received {received}, lost {lost}, duplicated {dup}; bridge dropped {stats['mqtt']['dropped']}, "
           f"input dropped {stats['input']['dropped']}, mqtt connects {stats['mqtt']['connects']}, subscriber connects {connects}")  # fmt: skip
     print(f"  RSS kB (t s, kB): {rss}")
-    print(f"  RSS after warm-up: {warm[0] if warm else 0} -> {warm[-1] if warm else 0} kB ({growth:+.1f} %)")
+    print(f"  RSS from 60 s: {first[0]} -> {first[-1]} kB; after the first restart (t >= {settled:.0f} s): "
+          f"{warm[0]} -> {warm[-1]} kB ({growth:+.1f} %)")
     return 0 if lost == stats["mqtt"]["dropped"] and abs(growth) <= 5 else 1
 
 
