@@ -278,11 +278,12 @@ options = {{ host = "127.0.0.1", port = {ready['port']} }}
     bridge = Proc("run", "--config", str(cfg), stderr=tmp / "bridge.err")
     pid = bridge.proc.pid
     await asyncio.sleep(3.0)  # connect, calibrate
-    c0, w0 = _cpu_s(pid), time.monotonic()
+    c0, w0, t0 = _cpu_s(pid), time.monotonic(), time.time()
     rss0 = _rss_mb(pid)
     n0 = len(lat)
     await asyncio.sleep(seconds - 4.0)
     cpu = (_cpu_s(pid) - c0) / (time.monotonic() - w0)
+    t1 = time.time()
     rss1 = _rss_mb(pid)
     steady = np.array(lat[n0:])
     await asyncio.to_thread(sim.event, "done", 60)
@@ -292,12 +293,14 @@ options = {{ host = "127.0.0.1", port = {ready['port']} }}
     task.cancel()
     broker.stop()
     stats = json.loads((tmp / "bridge.err").read_text().strip().splitlines()[-1])
-    # published at 100 Hz per node (decimated): every 10 ms slot between the first and the last
-    missing = sum(max(s) - min(s) + 1 - len(s) for s in times.values()) if times else 0
+    # published at 100 Hz per node (decimated): one estimate per 10 ms slot of the steady window
+    window = range(round(t0 * 100), round(t1 * 100))
+    got = sum(len(s.intersection(window)) for s in times.values())
+    expected = nodes * len(window)
     rate = 1e6 / period_us
     return {"nodes x rate": f"{nodes} x {rate:,.0f} Hz", "samples/s": f"{nodes * rate:,.0f}",
             "published/s": f"{len(steady) / max(1e-9, seconds - 4.0):,.0f}",
-            "lost (100 Hz slots missing at subscriber)": missing,
+            "delivered (of the 100 Hz slots)": f"{100 * got / expected:.1f} %",
             "dropped (input/mqtt)": f"{stats['input']['dropped']}/{stats['mqtt']['dropped']}",
             "latency p50/p99 ms": f"{np.percentile(steady, 50) * 1e3:.1f}/{np.percentile(steady, 99) * 1e3:.1f}"
             if len(steady) else "-",
