@@ -103,7 +103,8 @@ def test_divergence_guard_reinitialises() -> None:
     _feed(pipe, range(0, 150))
     assert pipe._kf is not None
     pipe._kf.p[:, 0, 0] = np.inf  # what a numerical blow-up leaves behind
-    assert _feed(pipe, [150]) == []
+    with np.errstate(invalid="ignore", over="ignore"):
+        assert _feed(pipe, [150]) == []
     assert pipe.counters.diverged == 1 and pipe.state == "running"
     est = _feed(pipe, range(151, 160))
     assert est and all(np.isfinite(e.position).all() for e in est)
