@@ -332,7 +332,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smaller inputs (a minute instead of several)")
     ap.add_argument("--skip-e2e", action="store_true")
+    ap.add_argument("--only-e2e", action="store_true", help="just section 5, printed (results.md untouched)")
     args = ap.parse_args()
+    if args.only_e2e:
+        with tempfile.TemporaryDirectory(prefix="accelbridge-bench-") as tmp_s:
+            print(table(bench_e2e(pathlib.Path(tmp_s), 14.0)))
+        return 0
     scale = 0.1 if args.quick else 1.0
     sections: list[tuple[str, list[dict[str, Any]]]] = []
     with tempfile.TemporaryDirectory(prefix="accelbridge-bench-") as tmp_s:

@@ -39,7 +39,7 @@ class HostCommand:
 
 def parse_command(node_text: str, name: str, payload: bytes) -> Command | HostCommand:
     """The command a topic's node and name segments and a payload stand for, or CommandRefused."""
-    if not node_text.isdigit() or len(node_text) > 3 or not 0 <= int(node_text) <= NODE_MAX:
+    if not (node_text.isascii() and node_text.isdigit()) or len(node_text) > 3 or not 0 <= int(node_text) <= NODE_MAX:
         raise CommandRefused(f"node {node_text[:16]!r} is not 0..{NODE_MAX}", "bad_node")
     node = int(node_text)
     if len(payload) > MAX_PAYLOAD:
@@ -133,7 +133,7 @@ MAX_FIX_PAYLOAD: Final = 512
 
 def parse_fix(node_text: str, payload: bytes) -> Fix:
     """`{"position": [x, y, z], "sd": s}` (or `"sd": [sx, sy, sz]`) on `<base>/<node>/fix`."""
-    if not node_text.isdigit() or len(node_text) > 3 or not 1 <= int(node_text) <= NODE_MAX:
+    if not (node_text.isascii() and node_text.isdigit()) or len(node_text) > 3 or not 1 <= int(node_text) <= NODE_MAX:
         raise CommandRefused(f"node {node_text[:16]!r} is not 1..{NODE_MAX}", "bad_node")
     if len(payload) > MAX_FIX_PAYLOAD:
         raise CommandRefused(f"fix payload longer than {MAX_FIX_PAYLOAD} bytes", "bad_payload")

@@ -349,7 +349,7 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
     default_analog = _analog(nodes.sub("default"), AnalogConfig())
     node_analog = []
     for key in sorted(k for k in nodes.data if k != "default"):
-        if not key.isdigit() or not 1 <= int(key) <= 127:
+        if not (key.isascii() and key.isdigit()) or not 1 <= int(key) <= 127:
             raise ConfigError(f"{nodes.key(key)}: node tables are 'default' or a node id 1..127")
         node_analog.append((int(key), _analog(nodes.sub(key), default_analog)))
     nodes.done()

@@ -66,6 +66,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--calibration", choices=("rest", "truth"), default="rest",
                    help="rest: the bridge calibrates on the first second at rest, as live; truth: the "
                         "simulator's exact zero-g, sensitivity and gravity (the paper's assumption)")
+    p.add_argument("--temp-ramp", type=float, default=0.0, help="degC per minute from 25 degC (temperature drift)")
     p.add_argument("--config", type=pathlib.Path, help="bridge config (pipeline settings)")
     p.add_argument("--out", type=pathlib.Path, help="write the table: .md or .csv")
     p.add_argument("--plot", type=pathlib.Path, help="write PNG figures into this directory")
@@ -122,7 +123,8 @@ def truth_calibration(board: SimBoard, sc: scenarios.Scenario, oversample: int) 
 
 
 def run_case(scenario_name: str, sensor_name: str, rate: float, seed: int, duration: float | None,
-             oversample: int, cfg: config_mod.Config, calibration: str = "rest") -> Run:  # fmt: skip
+             oversample: int, cfg: config_mod.Config, calibration: str = "rest",
+             temp_ramp: float = 0.0) -> Run:  # fmt: skip
     sc = scenarios.get(scenario_name, seed=seed, duration_s=duration)
     dur = duration if duration is not None else sc.duration_s
     period_us = round(1e6 / rate)
@@ -130,7 +132,8 @@ def run_case(scenario_name: str, sensor_name: str, rate: float, seed: int, durat
     sensor = profile(sensor_name)
 
     def board(mode: Mode) -> SimBoard:
-        return SimBoard(node=NODE, scenario=sc, sensor=sensor, timing=Timing(period_us, n), mode=mode, seed=seed)
+        return SimBoard(node=NODE, scenario=sc, sensor=sensor, timing=Timing(period_us, n), mode=mode, seed=seed,
+                        temperature=(25.0, temp_ramp))  # fmt: skip
 
     raw_board = board(Mode.RAW)
     raw_frames = list(_wire(raw_board.advance(dur)))
@@ -290,11 +293,11 @@ def run(args: argparse.Namespace) -> int:
         task = progress.add_task("evaluate", total=len(cases))
         for rate, seed in cases:
             runs.append(run_case(args.scenario, args.profile, rate, seed, args.duration, args.oversample, cfg,
-                                 args.calibration))  # fmt: skip
+                                 args.calibration, args.temp_ramp))  # fmt: skip
             progress.advance(task)
     rows = summarise(runs)
     title = (f"{args.scenario} with the {args.profile} profile, {args.seeds} seeds, oversample {args.oversample}, "
-             f"calibration {args.calibration}")
+             f"calibration {args.calibration}" + (f", {args.temp_ramp:g} degC/min" if args.temp_ramp else ""))
     text = markdown(rows, title)
     print(text)
     if args.out is not None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from collections import Counter
 from collections.abc import Callable
 from typing import Any, Final
@@ -36,8 +37,11 @@ from .sources import CanSource, Item, Source, make_source
 
 log = logging.getLogger("accelbridge.service")
 
-INPUT_BUFFER: Final = 200_000  # decoded frames between the sources and the pipelines
+#: decoded frames between the sources and the pipelines; when the pipelines cannot keep up the
+#: oldest go (counted) so that what is published stays live: about 2 s at 16 kHz
+INPUT_BUFFER: Final = 32_768
 DISPATCH_BATCH: Final = 4096
+DISPATCH_SLICE_S: Final = 0.01  # at most this long in the pipelines before the loop runs other tasks
 HOUSEKEEPING_S: Final = 0.5
 STATUS_REQUEST_S: Final = 1.0
 
@@ -113,10 +117,15 @@ class Service:
         loop = asyncio.get_running_loop()
         feed = self.dispatcher.feed
         mqtt, listeners, recorder = self.mqtt, self.listeners, self.recorder
+        clock = time.perf_counter
         while True:
             batch = await self.input.get_batch(DISPATCH_BATCH)
             now = loop.time()
-            for name, t, event in batch:
+            deadline = clock() + DISPATCH_SLICE_S
+            for i, (name, t, event) in enumerate(batch):
+                if i % 64 == 63 and clock() > deadline:  # a time slice, then the sender's turn
+                    self.input.push_front(batch[i:])
+                    break
                 if isinstance(event, Status | RawSample | Position | Velocity):
                     node = event.node
                     self.node_seen[node] = now

@@ -24,7 +24,6 @@ from typing import Final
 import numpy as np
 
 P, V, A = 0, 1, 2
-_DIAG = [0, 1, 2]
 #: Any posterior variance above this (m^2, (m/s)^2, (m/s^2)^2) means the filter has diverged.
 DIVERGED_VAR: Final = 1e12
 
@@ -105,21 +104,28 @@ class AxisKalman:
     def diverged(self) -> bool:
         # one sum catches any NaN or inf; the diagonal's maximum catches a covariance blow-up
         total = float(self.x.sum()) + float(self.p.sum())
-        return not math.isfinite(total) or float(self.p[:, _DIAG, _DIAG].max()) > DIVERGED_VAR
+        return not math.isfinite(total) or float(self.p.reshape(3, 9)[:, ::4].max()) > DIVERGED_VAR
 
 
 def rts(steps: list[Step]) -> tuple[np.ndarray, np.ndarray]:
-    """Rauch-Tung-Striebel over `steps`: smoothed x (N, 3, 3) and P (N, 3, 3, 3)."""
+    """Rauch-Tung-Striebel over `steps`: smoothed x (N, 3, 3) and P (N, 3, 3, 3).
+
+    The gains C_k = P_k F_{k+1}^T P_prior_{k+1}^-1 do not depend on the data: all of them come
+    from one batched solve; only the backward pass itself is a loop.
+    """
     n = len(steps)
     xs = np.stack([s.x_post for s in steps])
     ps = np.stack([s.p_post for s in steps])
+    if n < 2:
+        return xs, ps
+    fs_t = np.swapaxes(np.stack([s.f for s in steps[1:]]), 1, 2)  # (n-1, 3, 3): F_{k+1}^T
+    x_prior = np.stack([s.x_prior for s in steps[1:]])
+    p_prior = np.stack([s.p_prior for s in steps[1:]])
+    pft = ps[:-1] @ fs_t[:, None]  # (n-1, axes, 3, 3)
+    c = np.swapaxes(np.linalg.solve(p_prior, np.swapaxes(pft, 2, 3)), 2, 3)
+    c_t = np.swapaxes(c, 2, 3)
     for k in range(n - 2, -1, -1):
-        nxt = steps[k + 1]
-        f = nxt.f
-        # C = P_k F^T P_prior_{k+1}^-1, per axis; solve instead of inverting
-        pft = steps[k].p_post @ f.T
-        c = np.linalg.solve(nxt.p_prior, np.swapaxes(pft, 1, 2))
-        c = np.swapaxes(c, 1, 2)
-        xs[k] = steps[k].x_post + np.einsum("aij,aj->ai", c, xs[k + 1] - nxt.x_prior)
-        ps[k] = steps[k].p_post + c @ (ps[k + 1] - nxt.p_prior) @ np.swapaxes(c, 1, 2)
+        ck = c[k]
+        xs[k] += np.einsum("aij,aj->ai", ck, xs[k + 1] - x_prior[k])
+        ps[k] += ck @ (ps[k + 1] - p_prior[k]) @ c_t[k]
     return xs, ps

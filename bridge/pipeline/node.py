@@ -377,9 +377,11 @@ class NodePipeline:
         return out
 
     def _estimate(self, seq: int, t: float, x: np.ndarray, p: np.ndarray, kind: str, stationary: bool) -> Estimate:
-        std = np.sqrt(np.clip(p[:, P, P], 0, None))
-        return Estimate(self.node, t, seq, kind, tuple(x[:, P].tolist()), tuple(x[:, V].tolist()),  # type: ignore[arg-type]
-                        tuple(x[:, A].tolist()), tuple(std.tolist()), bool(stationary))  # type: ignore[arg-type]  # fmt: skip
+        cols = x.T.tolist()  # rows: position, velocity, acceleration per axis
+        var = p.reshape(3, 9)[:, 0].tolist()
+        std = (math.sqrt(max(0.0, var[0])), math.sqrt(max(0.0, var[1])), math.sqrt(max(0.0, var[2])))
+        return Estimate(self.node, t, seq, kind, tuple(cols[P]), tuple(cols[V]), tuple(cols[A]),  # type: ignore[arg-type]
+                        std, bool(stationary))  # fmt: skip
 
     def apply_fix(self, position: np.ndarray, sd: np.ndarray) -> bool:
         """An external position measurement (the paper's "recalibration points")."""

@@ -28,6 +28,7 @@ from tests.support import REPO, cli
         ({"sources": [{"type": "can", "name": "a"}, {"type": "can", "name": "a"}]}, "sources[1].name"),
         ({"sources": [{"type": "can", "speed": 1}]}, "sources[0].speed"),
         ({"nodes": {"200": {}}}, "nodes.200"),
+        ({"nodes": {"\u00b2": {}}}, "nodes."),
         ({"nodes": {"default": {"counts_per_g": [1, 2]}}}, "nodes.default.counts_per_g"),
         ({"commands": {"allow": ["nuke"]}}, "commands.allow"),
         ({"commands": {"nodes": [300]}}, "commands.nodes"),

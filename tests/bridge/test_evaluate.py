@@ -1,0 +1,43 @@
+"""The evaluation harness: tables, CSV, figures, and that its estimators rank as the physics says."""
+
+from __future__ import annotations
+
+import csv
+import pathlib
+
+from bridge import config as config_mod
+from bridge.evaluate import run_case
+from tests.support import cli
+
+
+def test_harness_writes_table_csv_and_plots(tmp_path: pathlib.Path) -> None:
+    md, table, figs = tmp_path / "t.md", tmp_path / "t.csv", tmp_path / "figs"
+    args = ["evaluate", "--rates", "50,100", "--seeds", "2", "--duration", "6", "--no-progress"]
+    result = cli(*args, "--out", str(md), "--plot", str(figs))
+    assert result.returncode == 0, result.stderr
+    assert "| 50 |" in md.read_text() and "| 100 |" in md.read_text() and "floor" in md.read_text()
+    assert sorted(p.name for p in figs.glob("*.png")) == ["paper_sine_xyz-100hz.png", "paper_sine_xyz-50hz.png"]
+    assert cli(*args, "--out", str(table)).returncode == 0
+    rows = list(csv.DictReader(table.open()))
+    assert [float(r["rate_hz"]) for r in rows] == [50.0, 100.0] and all(r["seeds"] == "2" for r in rows)
+
+
+def test_bridge_beats_the_firmware_on_stop_and_go() -> None:
+    cfg = config_mod.parse({})
+    run = run_case("stop_and_go", "noise-only", 100, 0, 20.0, 8, cfg)
+    assert run.final("filtered") < 0.05 < run.final("firmware")
+    assert run.rms("smoothed") <= run.rms("filtered") + 1e-9
+
+
+def test_truth_calibration_reaches_the_noise_floor() -> None:
+    cfg = config_mod.parse({})
+    finals = [run_case("paper_sine_xyz", "paper", 500, seed, None, 8, cfg, "truth") for seed in range(4)]
+    mean_final = sum(r.final("filtered") for r in finals) / len(finals)
+    floor = finals[0].final("floor")
+    assert 0.3 * floor < mean_final < 2.0 * floor  # white noise, doubly integrated, is all that is left
+
+
+def test_bad_arguments_exit_2() -> None:
+    for argv in (["--rates", "x"], ["--rates", "0"], ["--seeds", "0"], ["--scenario", "nope"], ["--out", "t.txt"]):
+        result = cli("evaluate", *argv)
+        assert result.returncode == 2 and "Traceback" not in result.stderr, argv
