@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import pathlib
 import tempfile
@@ -42,6 +43,7 @@ class Calibration:
     source: str  # "rest", "six_position+rest", "stored"
     at_rest: bool
     created: float
+    tilt_deg: float = 0.0  # angle between gravity at the rest and the nearest sensor axis
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return np.array(self.zero_g_counts), np.array(self.counts_per_g), np.array(self.gravity_g)
@@ -58,6 +60,7 @@ class Calibration:
             "counts_per_g": [round(float(v), 3) for v in self.counts_per_g],
             "gravity_g": [round(float(v), 4) for v in self.gravity_g],
             "noise_sd_mps2": [float(f"{np.sqrt(v):.4g}") for v in self.noise_var_mps2],
+            "tilt_deg": round(float(self.tilt_deg), 2),
         }
 
 
@@ -92,13 +95,16 @@ class RestAccumulator:
             gravity[axis] = 1.0 if reading_g[axis] >= 0 else -1.0
             zero = mean - gravity * cpg
             source = "rest"
+        g_vec = (mean - default_zero) / counts_per_g if sensitivity is None else gravity
+        norm = float(np.linalg.norm(g_vec))
+        tilt = math.degrees(math.acos(min(1.0, float(np.max(np.abs(g_vec))) / norm))) if norm > 0 else 0.0
         sd_g = np.sqrt(var) / cpg
         at_rest = bool(np.all(sd_g < REST_SD_MAX_G) and abs(np.linalg.norm((mean - zero) / cpg) - 1) < GRAVITY_TOLERANCE_G)
         # quantisation alone leaves a floor: an ideal, noiseless device must not get R = 0
         floor = (G0 / cpg) ** 2 / (12 * oversample)
         noise = np.maximum(var / cpg**2 * G0**2, floor)
         return Calibration(tuple(zero), tuple(cpg), tuple(gravity), tuple(noise), oversample, source,  # type: ignore[arg-type]
-                           at_rest, time.time())  # fmt: skip
+                           at_rest, time.time(), tilt)  # fmt: skip
 
 
 class CalibrationStore:

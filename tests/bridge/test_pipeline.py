@@ -125,3 +125,16 @@ def test_atomic_write_leaves_old_or_new(tmp_path: pathlib.Path, monkeypatch: pyt
     monkeypatch.undo()
     write_atomic(path, "new\n")
     assert path.read_text() == "new\n"
+
+
+def test_rest_calibration_reports_the_tilt() -> None:
+    from bridge.pipeline.calibration import RestAccumulator
+
+    cpg, zero = np.full(3, 204.8), np.full(3, 512.0)
+    for reading, expect in (((0.0, 0.0, 1.0), 0.0), ((0.0, 0.1736, 0.9848), 10.0), ((0.577, 0.577, 0.577), 54.74)):
+        acc = RestAccumulator(10)
+        for _ in range(10):
+            acc.add(zero + np.array(reading) * cpg)
+        cal = acc.result(oversample=8, counts_per_g=cpg, default_zero=zero)
+        assert cal.tilt_deg == pytest.approx(expect, abs=0.05)
+        assert cal.summary()["tilt_deg"] == pytest.approx(expect, abs=0.05)
