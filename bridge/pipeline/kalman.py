@@ -80,7 +80,8 @@ class AxisKalman:
         f = transition(dt)
         self._f = f
         self.x = self.x @ f.T
-        self.p = f @ self.p @ f.T + process_noise(dt, self.qc)
+        p = f @ self.p @ f.T + process_noise(dt, self.qc)
+        self.p = (p + np.swapaxes(p, 1, 2)) * 0.5  # once per step keeps P symmetric against round-off
         self._x_prior = self.x.copy()
         self._p_prior = self.p.copy()
 
@@ -92,8 +93,6 @@ class AxisKalman:
         innovation = z - self.x[:, component]
         self.x = self.x + k * innovation[:, None]
         self.p = p - k[:, :, None] * p[:, component, None, :]
-        # keep P symmetric against round-off
-        self.p = (self.p + np.swapaxes(self.p, 1, 2)) / 2
 
     def step_record(self) -> Step:
         return Step(self._f, self._x_prior, self._p_prior, self.x.copy(), self.p.copy())
