@@ -56,4 +56,7 @@ port = "{ready['url']}"
     replayed = {e["seq"]: e for e in map(json.loads, out.read_text().splitlines()) if e["kind"] == "filtered"}
     assert len(live) > 300
     for e in live:
-        assert replayed[e["seq"]] == e  # bit for bit: same frames, same timestamps, same pipeline
+        again = dict(replayed[e["seq"]])
+        # the candump format keeps timestamps to the microsecond: the anchor may round by 1 us
+        assert abs(again.pop("t") - e["t"]) <= 2e-6
+        assert again == {k: v for k, v in e.items() if k != "t"}  # the rest bit for bit
