@@ -46,6 +46,7 @@ HOUSEKEEPING_S: Final = 0.5
 STATUS_REQUEST_S: Final = 1.0
 
 EstimateListener = Callable[[Estimate], None]
+DEVICE_MESSAGES: Final = (Status, RawSample, Position, Velocity)  # what a node sends (built once, not per frame)
 
 
 class _Stop(Exception):
@@ -126,7 +127,7 @@ class Service:
                 if i % 64 == 63 and clock() > deadline:  # a time slice, then the sender's turn
                     self.input.push_front(batch[i:])
                     break
-                if isinstance(event, Status | RawSample | Position | Velocity):
+                if isinstance(event, DEVICE_MESSAGES):
                     node = event.node
                     self.node_seen[node] = now
                     source = self.node_source.get(node)
