@@ -16,15 +16,12 @@ class Backoff:
         self.initial_s, self.max_s, self.factor = initial_s, max_s, factor
         self._rng = rng or random.Random()
         self._ceiling = initial_s
-        self.attempts = 0
 
     def next_delay(self) -> float:
         """Uniform in [ceiling/2, ceiling]; the ceiling doubles up to max_s."""
-        self.attempts += 1
         delay = self._rng.uniform(self._ceiling / 2, self._ceiling)
         self._ceiling = min(self.max_s, self._ceiling * self.factor)
         return delay
 
     def reset(self) -> None:
         self._ceiling = self.initial_s
-        self.attempts = 0

@@ -74,9 +74,6 @@ class TruthBook:
             while len(order) > TRUTH_KEEP:
                 book.pop(order.popleft(), None)
 
-    def close(self) -> None:
-        pass
-
 
 def _port_answers(host: str, port: int) -> bool:
     try:

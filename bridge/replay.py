@@ -73,7 +73,6 @@ class _Progress:
         self._task = self._progress.add_task(f"replay {path.name}", total=100)
         self._progress.start()
         self._n = 0
-        self._frames_per_byte: float | None = None
 
     def tick(self) -> None:
         self._n += 1

@@ -26,7 +26,6 @@ import threading
 import time
 import urllib.parse
 from collections import Counter
-from collections.abc import Callable
 from typing import Any, Final
 
 from protocol import Command, FrameError, Message, UartDecoder, decode_can, encode_can, encode_uart
@@ -57,15 +56,11 @@ class Source(abc.ABC):
         self.counters: Counter[str] = Counter()
         self.connected = False
         self.last_rx = 0.0  # loop time
-        self.on_state: Callable[[Source], None] | None = None
 
     def _set_connected(self, value: bool) -> None:
-        if value != self.connected:
-            self.connected = value
-            if value:
-                self.counters["connects"] += 1
-            if self.on_state is not None:
-                self.on_state(self)
+        if value and not self.connected:
+            self.counters["connects"] += 1
+        self.connected = value
 
     async def run(self) -> None:
         """Open, pump, reopen: until cancelled."""

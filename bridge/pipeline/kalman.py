@@ -97,9 +97,6 @@ class AxisKalman:
     def step_record(self) -> Step:
         return Step(self._f, self._x_prior, self._p_prior, self.x.copy(), self.p.copy())
 
-    def position_std(self) -> np.ndarray:
-        return np.sqrt(np.clip(self.p[:, P, P], 0, None))
-
     def diverged(self) -> bool:
         # one sum catches any NaN or inf; the diagonal's maximum catches a covariance blow-up
         total = float(self.x.sum()) + float(self.p.sum())

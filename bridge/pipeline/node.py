@@ -76,7 +76,6 @@ class NodePipeline:
         self.status: Status | None = None
         self.calibration: Calibration | None = None
         self.state = "waiting_status"
-        self.last_seen = 0.0
         self.changed = True  # the service republishes the node's state when set
         self.preset = preset  # a calibration given from outside (the evaluation's truth): no rest needed
         self._r = np.ones(3)  # measurement variance per axis, set by calibration
@@ -126,7 +125,6 @@ class NodePipeline:
     # --- input -----------------------------------------------------------------------------
 
     def on_message(self, msg: Status | RawSample | Position | Velocity, t: float) -> list[Estimate]:
-        self.last_seen = t
         if isinstance(msg, Status):
             self._on_status(msg)
             return []
