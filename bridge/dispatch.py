@@ -19,8 +19,18 @@ class Dispatcher:
         self.store = store if store is not None else CalibrationStore(config.state_dir)
         self.pipelines: dict[int, NodePipeline] = {}
         self.errors: Counter[str] = Counter()
-        self.frames: Counter[str] = Counter()
-        self.node_frames: Counter[tuple[str, int]] = Counter()  # (type, node), for metrics
+        self.node_frames: Counter[tuple[str, int]] = Counter()  # (type, node) of every device frame
+        self.commands = 0  # COMMAND frames from another host on the bus
+
+    @property
+    def frames(self) -> Counter[str]:
+        """Frames by type, derived at report time (the per-frame path counts once, by node)."""
+        out: Counter[str] = Counter()
+        for (kind, _), n in self.node_frames.items():
+            out[kind] += n
+        if self.commands:
+            out["command"] = self.commands
+        return out
 
     def pipeline(self, node: int) -> NodePipeline:
         pipe = self.pipelines.get(node)
@@ -35,9 +45,7 @@ class Dispatcher:
             self.errors[event.kind.value] += 1
             return []
         if isinstance(event, Command):  # another host on the bus; not ours to act on
-            self.frames["command"] += 1
+            self.commands += 1
             return []
-        kind = type(event).__name__
-        self.frames[kind] += 1
-        self.node_frames[kind, event.node] += 1
+        self.node_frames[type(event).__name__, event.node] += 1
         return self.pipeline(event.node).on_message(event, t)

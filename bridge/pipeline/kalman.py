@@ -61,6 +61,13 @@ class Step:
 
 @dataclass
 class AxisKalman:
+    """Three independent [p, v, a] filters, one per axis, stacked: x (3, 3), P (3, 3, 3).
+
+    Invariant: `x` and `p` are replaced by every operation, never written in place (after
+    `at_rest` builds them). Priors, step records and snapshots can therefore hold references
+    instead of copies, which saves five array copies per sample.
+    """
+
     qc: float
     x: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
     p: np.ndarray = field(default_factory=lambda: np.zeros((3, 3, 3)))
@@ -82,8 +89,7 @@ class AxisKalman:
         self.x = self.x @ f.T
         p = f @ self.p @ f.T + process_noise(dt, self.qc)
         self.p = (p + np.swapaxes(p, 1, 2)) * 0.5  # once per step keeps P symmetric against round-off
-        self._x_prior = self.x.copy()
-        self._p_prior = self.p.copy()
+        self._x_prior, self._p_prior = self.x, self.p
 
     def update(self, component: int, z: np.ndarray, r: np.ndarray) -> None:
         """Scalar measurement of state `component` on each axis: z (3,), variance r (3,)."""
@@ -95,7 +101,7 @@ class AxisKalman:
         self.p = p - k[:, :, None] * p[:, component, None, :]
 
     def step_record(self) -> Step:
-        return Step(self._f, self._x_prior, self._p_prior, self.x.copy(), self.p.copy())
+        return Step(self._f, self._x_prior, self._p_prior, self.x, self.p)
 
     def diverged(self) -> bool:
         # one sum catches any NaN or inf; the diagonal's maximum catches a covariance blow-up

@@ -297,7 +297,7 @@ class NodePipeline:
         stationary = rest.update(z) if board_rest is None else board_rest
         if not stationary and self._recent:
             self._rewind()  # the rest ended some samples ago: take back the ZUPTs the detector lagged into
-        before = (kf.x.copy(), kf.p.copy())
+        before = (kf.x, kf.p)  # references: AxisKalman never writes its arrays in place
         if dt > 0:
             kf.predict(dt)
             self._bias_var += self.config.bias_walk_mps2**2 * dt
@@ -343,7 +343,7 @@ class NodePipeline:
         entries = list(self._recent)
         self._recent.clear()
         self._bias_pending.clear()
-        kf.x, kf.p = entries[0][0].copy(), entries[0][1].copy()
+        kf.x, kf.p = entries[0][0], entries[0][1]
         history = self._history
         keep = history[: max(0, len(history) - len(entries))] if history else []
         history[:] = keep[-1:] if keep else []
@@ -389,7 +389,7 @@ class NodePipeline:
         kf.update(P, position, sd**2)
         if self._history:  # the smoother sees the fix as part of the latest step
             step = self._history[-1][0]
-            step.x_post, step.p_post = kf.x.copy(), kf.p.copy()
+            step.x_post, step.p_post = kf.x, kf.p
         self.counters.fixes += 1
         return True
 
