@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass
 from typing import Final
 
-from protocol import Command, Mode, Opcode, command_arg_problem
+from protocol import Command, Mode, Opcode, command_arg_problem, node_from_text
 
 from .config import HOST_COMMANDS, CommandsConfig
 
@@ -39,9 +39,9 @@ class HostCommand:
 
 def parse_command(node_text: str, name: str, payload: bytes) -> Command | HostCommand:
     """The command a topic's node and name segments and a payload stand for, or CommandRefused."""
-    if not (node_text.isascii() and node_text.isdigit()) or len(node_text) > 3 or not 0 <= int(node_text) <= NODE_MAX:
+    node = node_from_text(node_text, broadcast=True)
+    if node is None:
         raise CommandRefused(f"node {node_text[:16]!r} is not 0..{NODE_MAX}", "bad_node")
-    node = int(node_text)
     if len(payload) > MAX_PAYLOAD:
         raise CommandRefused(f"payload longer than {MAX_PAYLOAD} bytes", "bad_payload")
     try:
@@ -133,7 +133,8 @@ MAX_FIX_PAYLOAD: Final = 512
 
 def parse_fix(node_text: str, payload: bytes) -> Fix:
     """`{"position": [x, y, z], "sd": s}` (or `"sd": [sx, sy, sz]`) on `<base>/<node>/fix`."""
-    if not (node_text.isascii() and node_text.isdigit()) or len(node_text) > 3 or not 1 <= int(node_text) <= NODE_MAX:
+    node = node_from_text(node_text)
+    if node is None:
         raise CommandRefused(f"node {node_text[:16]!r} is not 1..{NODE_MAX}", "bad_node")
     if len(payload) > MAX_FIX_PAYLOAD:
         raise CommandRefused(f"fix payload longer than {MAX_FIX_PAYLOAD} bytes", "bad_payload")
@@ -155,4 +156,4 @@ def parse_fix(node_text: str, payload: bytes) -> Fix:
         raise CommandRefused("fix position must be three finite numbers (metres)", "bad_value")
     if not triple(sd) or not all(0 < x < 1e6 for x in sd):  # type: ignore[union-attr]
         raise CommandRefused("fix sd must be a positive finite number or three of them (metres)", "bad_value")
-    return Fix(int(node_text), tuple(float(x) for x in pos), tuple(float(x) for x in sd))  # type: ignore[arg-type, union-attr]
+    return Fix(node, tuple(float(x) for x in pos), tuple(float(x) for x in sd))  # type: ignore[arg-type, union-attr]

@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Final, TypeVar
 
-from protocol import Opcode
+from protocol import Opcode, node_from_text
 
 from .errors import ConfigError
 
@@ -349,9 +349,10 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
     default_analog = _analog(nodes.sub("default"), AnalogConfig())
     node_analog = []
     for key in sorted(k for k in nodes.data if k != "default"):
-        if not (key.isascii() and key.isdigit()) or not 1 <= int(key) <= 127:
+        node = node_from_text(key)
+        if node is None:
             raise ConfigError(f"{nodes.key(key)}: node tables are 'default' or a node id 1..127")
-        node_analog.append((int(key), _analog(nodes.sub(key), default_analog)))
+        node_analog.append((node, _analog(nodes.sub(key), default_analog)))
     nodes.done()
 
     record = None

@@ -11,6 +11,8 @@ from typing import Any
 
 import aiomqtt
 
+from protocol import node_from_text
+
 from . import config as config_mod
 from .errors import UsageError
 
@@ -62,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     table = Table(title=f"bridge: {result['bridge'] or 'unknown'}  ({cfg.mqtt.url}/{cfg.mqtt.base_topic})")
     for col in ("node", "online", "state", "mode", "period us", "n", "samples", "gaps", "reboots", "bad", "calibration"):
         table.add_column(col, justify="right")
-    for node, st in sorted(result["nodes"].items(), key=lambda kv: int(kv[0]) if kv[0].isascii() and kv[0].isdigit() else 0):
+    for node, st in sorted(result["nodes"].items(), key=lambda kv: node_from_text(kv[0]) or 0):
         c = st.get("counters", {})
         cal = st.get("calibration") or {}
         table.add_row(node, "yes" if st.get("online") else "no", st.get("state", "?"), st.get("mode", "-"),

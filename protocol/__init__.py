@@ -25,6 +25,7 @@ from .messages import (
     Velocity,
     message_from_dict,
     message_to_dict,
+    node_from_text,
     type_name,
 )
 from .payload import command_arg_problem
@@ -60,6 +61,7 @@ __all__ = [
     "encode_uart",
     "message_from_dict",
     "message_to_dict",
+    "node_from_text",
     "split_id",
     "type_name",
 ]

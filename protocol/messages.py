@@ -18,6 +18,17 @@ PROTOCOL_VERSION: Final = 1
 NODE_BROADCAST: Final = 0
 NODE_MIN: Final = 1
 NODE_MAX: Final = 127
+
+
+def node_from_text(text: str, *, broadcast: bool = False) -> int | None:
+    """A node id written in decimal (an MQTT topic segment, a config key), or None if it is not one.
+
+    ASCII digits only: `str.isdigit` also accepts '²' and other digits `int` rejects.
+    """
+    if not (0 < len(text) <= 3 and text.isascii() and text.isdigit()):
+        return None
+    node = int(text)
+    return node if (NODE_BROADCAST if broadcast else NODE_MIN) <= node <= NODE_MAX else None
 OVERSAMPLE_MIN: Final = 1
 OVERSAMPLE_MAX: Final = 64
 ADC_MAX: Final = 1023

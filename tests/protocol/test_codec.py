@@ -214,3 +214,12 @@ def test_encode_refuses_out_of_range(msg) -> None:
 def test_crc_is_ccitt_false_not_xmodem() -> None:
     assert crc16_ccitt_false(b"123456789") == 0x29B1
     assert crc16_ccitt_false(b"") == 0xFFFF
+
+
+def test_node_from_text() -> None:
+    from protocol import node_from_text
+
+    assert [node_from_text(t) for t in ("1", "127", "007")] == [1, 127, 7]
+    assert node_from_text("0", broadcast=True) == 0
+    for bad in ("0", "128", "", "-1", "1.0", " 5", "\u00b2", "\u0665", "1000", "x"):
+        assert node_from_text(bad) is None, bad
