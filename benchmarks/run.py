@@ -237,7 +237,7 @@ def _rss_mb(pid: int) -> float:
 async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path) -> dict[str, Any]:
     import aiomqtt
 
-    from tests.support import PrivateBroker, Proc, free_port, write_config
+    from tests.support import PrivateBroker, Proc, bridge_config, free_port, socketcand_source
 
     broker = PrivateBroker(tmp)
     broker.start()
@@ -246,19 +246,8 @@ async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path) ->
                "--period-us", str(period_us), "--duration", str(seconds + 2),
                *[a for n in range(1, nodes + 1) for a in ("--node", str(n))], stderr=tmp / "sim.err")  # fmt: skip
     ready = sim.event("ready")
-    cfg = write_config(tmp / f"bridge-{nodes}-{period_us}.toml", f"""
-[bridge]
-state_dir = "state"
-[mqtt]
-url = "{broker.url}"
-[pipeline]
-smoothing = true
-[[sources]]
-type = "can"
-interface = "socketcand"
-channel = "{ready['channel']}"
-options = {{ host = "127.0.0.1", port = {ready['port']} }}
-""")
+    cfg = bridge_config(tmp / f"bridge-{nodes}-{period_us}.toml", broker.url,
+                        socketcand_source(ready["port"], ready["channel"]))  # fmt: skip
     lat: list[float] = []
     times: dict[int, set[int]] = {}  # sample slots (t / period) received per node
 

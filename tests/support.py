@@ -131,6 +131,24 @@ def write_config(path: pathlib.Path, text: str) -> pathlib.Path:
     return path
 
 
+def socketcand_source(port: int, channel: str = "vcan0", name: str = "") -> str:
+    """A [[sources]] table for python-can's socketcand client, pointed at a simulator's server."""
+    named = f'name = "{name}"\n' if name else ""
+    return (f'[[sources]]\n{named}type = "can"\ninterface = "socketcand"\nchannel = "{channel}"\n'
+            f'options = {{ host = "127.0.0.1", port = {port} }}\n')  # fmt: skip
+
+
+def uart_source(port: str, name: str = "") -> str:
+    """A [[sources]] table for a UART: a device path or a socket:// URL."""
+    named = f'name = "{name}"\n' if name else ""
+    return f'[[sources]]\n{named}type = "uart"\nport = "{port}"\n'
+
+
+def bridge_config(path: pathlib.Path, mqtt_url: str, sources: str, *, mqtt: str = "", tables: str = "") -> pathlib.Path:
+    """A bridge TOML with its state beside it: `mqtt` adds keys to [mqtt], `tables` whole tables."""
+    return write_config(path, f'[bridge]\nstate_dir = "state"\n[mqtt]\nurl = "{mqtt_url}"\n{mqtt}\n{tables}\n{sources}')
+
+
 @contextlib.contextmanager
 def running(proc: Proc) -> Iterator[Proc]:
     try:

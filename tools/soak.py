@@ -24,7 +24,7 @@ from collections import defaultdict
 import aiomqtt
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-from tests.support import PrivateBroker, Proc, free_port, write_config
+from tests.support import PrivateBroker, Proc, bridge_config, free_port, socketcand_source
 
 
 def rss_kb(pid: int) -> int:
@@ -52,20 +52,8 @@ async def main() -> int:
                *[a for n in nodes for a in ("--node", n)], stderr=tmp / "sim.err")  # fmt: skip
     ready = sim.event("ready")
     rate = 1e6 / args.period_us
-    cfg = write_config(tmp / "bridge.toml", f"""
-[bridge]
-state_dir = "state"
-[mqtt]
-url = "{broker.url}"
-state_interval_s = 1000.0
-[pipeline]
-smoothing = false
-[[sources]]
-type = "can"
-interface = "socketcand"
-channel = "{ready['channel']}"
-options = {{ host = "127.0.0.1", port = {ready['port']} }}
-""")
+    cfg = bridge_config(tmp / "bridge.toml", broker.url, socketcand_source(ready["port"], ready["channel"]),
+                        mqtt="state_interval_s = 1000.0\n", tables="[pipeline]\nsmoothing = false\n")  # fmt: skip
     times: dict[int, list[float]] = defaultdict(list)
     connects = 0
 

@@ -15,7 +15,7 @@ import aiomqtt
 import pytest
 
 from protocol import Mode, RawSample, Status, StatusFlag, encode_uart
-from tests.support import PrivateBroker, Proc, free_port, write_config
+from tests.support import PrivateBroker, Proc, bridge_config, free_port, socketcand_source, uart_source
 
 
 class PersistentSubscriber:
@@ -44,19 +44,10 @@ class PersistentSubscriber:
         return [json.loads(p)["seq"] for t, p in self.messages if t.endswith(leaf)]
 
 
-def _cfg(tmp: pathlib.Path, broker_port: int, sources: str, extra: str = "") -> pathlib.Path:
-    return write_config(tmp / "bridge.toml", f"""
-[bridge]
-state_dir = "state"
-[mqtt]
-url = "mqtt://127.0.0.1:{broker_port}"
-buffer_size = 400
-state_interval_s = 1000.0
-{extra}
-[pipeline]
-smoothing = false
-{sources}
-""")
+def _cfg(tmp: pathlib.Path, broker_port: int, sources: str, extra: str = "", buffer_size: int = 400) -> pathlib.Path:
+    return bridge_config(tmp / "bridge.toml", f"mqtt://127.0.0.1:{broker_port}", sources,
+                         mqtt=f"buffer_size = {buffer_size}\nstate_interval_s = 1000.0\n{extra}",
+                         tables="[pipeline]\nsmoothing = false\n")  # fmt: skip
 
 
 @pytest.mark.slow
@@ -72,11 +63,7 @@ async def test_broker_outage_loses_exactly_what_it_reports(tmp_path: pathlib.Pat
     try:
         ready = sim.event("ready")
         await asyncio.wait_for(sub.subscribed.wait(), 10)
-        cfg = _cfg(tmp_path, broker.port, f"""[[sources]]
-type = "can"
-interface = "socketcand"
-channel = "{ready['channel']}"
-options = {{ host = "127.0.0.1", port = {ready['port']} }}""")
+        cfg = _cfg(tmp_path, broker.port, socketcand_source(ready["port"], ready["channel"]))
         bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
         await asyncio.sleep(7.0)
         before = len(sub.seqs("/position"))
@@ -143,7 +130,7 @@ async def test_corrupt_uart_stream_is_counted_and_resynced(tmp_path: pathlib.Pat
 
     server = await asyncio.start_server(serve, "127.0.0.1", 0)
     port = server.sockets[0].getsockname()[1]
-    cfg = _cfg(tmp_path, broker.port, f'[[sources]]\ntype = "uart"\nport = "socket://127.0.0.1:{port}"')
+    cfg = _cfg(tmp_path, broker.port, uart_source(f"socket://127.0.0.1:{port}"))
     bridge = Proc("run", "--config", str(cfg), "--duration", "6", stderr=tmp_path / "bridge.err")
     try:
         assert await asyncio.to_thread(bridge.wait, 30) == 0
@@ -187,20 +174,10 @@ async def test_sources_fail_and_come_back(tmp_path: pathlib.Path, broker: Privat
 
     sim = Proc(*sim_args, "--duration", "6", stderr=tmp_path / "sim1.err")
     plug(sim.event("ready"))
-    live = {"uart-tcp": f'type = "uart"\nport = "socket://127.0.0.1:{live_port}"',
-            "uart-pty": f'type = "uart"\nport = "{link}"',
-            "socketcand": f'type = "can"\ninterface = "socketcand"\nchannel = "vcan0"\n'
-                          f'options = {{ host = "127.0.0.1", port = {live_port} }}'}[transport]  # fmt: skip
-    cfg = _cfg(tmp_path, broker.port, f"""[[sources]]
-type = "can"
-name = "dead"
-interface = "socketcand"
-channel = "vcan0"
-options = {{ host = "127.0.0.1", port = {dead} }}
-[[sources]]
-name = "live"
-{live}
-""")
+    live = {"uart-tcp": uart_source(f"socket://127.0.0.1:{live_port}", "live"),
+            "uart-pty": uart_source(str(link), "live"),
+            "socketcand": socketcand_source(live_port, name="live")}[transport]  # fmt: skip
+    cfg = _cfg(tmp_path, broker.port, socketcand_source(dead, name="dead") + live)
     bridge = Proc("run", "--config", str(cfg), "--duration", "22", stderr=tmp_path / "bridge.err")
     try:
         await asyncio.to_thread(sim.event, "done", 20)
@@ -233,12 +210,8 @@ async def test_overload_keeps_queues_bounded(tmp_path: pathlib.Path, broker: Pri
                "--period-us", "1000", "--duration", "12", *[a for n in nodes for a in ("--node", n)],
                stderr=tmp_path / "sim.err")  # fmt: skip
     ready = sim.event("ready")
-    cfg = _cfg(tmp_path, broker.port, f"""[[sources]]
-type = "can"
-interface = "socketcand"
-channel = "{ready['channel']}"
-options = {{ host = "127.0.0.1", port = {ready['port']} }}""", extra="publish_rate_hz = 10000.0\nqos = 2\n")
-    cfg.write_text(cfg.read_text().replace("buffer_size = 400", "buffer_size = 300"))
+    cfg = _cfg(tmp_path, broker.port, socketcand_source(ready["port"], ready["channel"]),
+               extra="publish_rate_hz = 10000.0\nqos = 2\n", buffer_size=300)
     latencies: list[float] = []
 
     async def listen() -> None:

@@ -13,7 +13,16 @@ import aiomqtt
 import jsonschema
 import numpy as np
 
-from tests.support import REPO, PrivateBroker, Proc, free_port, read_truth, write_config
+from tests.support import (
+    REPO,
+    PrivateBroker,
+    Proc,
+    bridge_config,
+    free_port,
+    read_truth,
+    socketcand_source,
+    uart_source,
+)
 
 SCHEMA = json.loads((REPO / "bridge" / "estimate.schema.json").read_text())
 NODES = (3, 4)
@@ -39,16 +48,7 @@ class Collector:
 
 
 def _config(tmp: pathlib.Path, broker: PrivateBroker, source: str, extra: str = "") -> pathlib.Path:
-    return write_config(tmp / "bridge.toml", f"""
-[bridge]
-state_dir = "state"
-[mqtt]
-url = "{broker.url}"
-state_interval_s = 0.5
-{extra}
-[[sources]]
-{source}
-""")
+    return bridge_config(tmp / "bridge.toml", broker.url, source, mqtt="state_interval_s = 0.5\n" + extra)
 
 
 async def _bridge_session(tmp: pathlib.Path, broker: PrivateBroker, sim_args: list[str], source_for: Any,
@@ -116,10 +116,7 @@ def _check_states(collector: Collector) -> None:
 
 async def test_bridge_over_socketcand(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
     port = free_port()
-    source = lambda ready: f"""type = "can"
-interface = "socketcand"
-channel = "{ready['channel']}"
-options = {{ host = "127.0.0.1", port = {ready['port']} }}"""  # noqa: E731
+    source = lambda ready: socketcand_source(ready["port"], ready["channel"])  # noqa: E731
     collector, done, info = await _bridge_session(
         tmp_path, broker, ["--transport", "socketcand", "--port", str(port), "--wait-client"], source)
     _check_tracking(collector, info["truth"], done["samples"])
@@ -129,7 +126,7 @@ options = {{ host = "127.0.0.1", port = {ready['port']} }}"""  # noqa: E731
 
 
 async def test_bridge_over_uart_pty(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
-    source = lambda ready: f'type = "uart"\nport = "{ready["device"]}"'  # noqa: E731
+    source = lambda ready: uart_source(ready["device"])  # noqa: E731
     collector, done, info = await _bridge_session(tmp_path, broker, ["--transport", "uart-pty"], source)
     # the pty drops what nobody reads before the bridge opens it: compare what arrived
     _check_tracking(collector, info["truth"], {k: v - 200 for k, v in done["samples"].items()})
@@ -138,7 +135,7 @@ async def test_bridge_over_uart_pty(tmp_path: pathlib.Path, broker: PrivateBroke
 
 async def test_bridge_over_uart_tcp_with_commands(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
     """Commands reach the board: set_period changes the STATUS the board sends; bad ones never leave."""
-    source = lambda ready: f'type = "uart"\nport = "{ready["url"]}"'  # noqa: E731
+    source = lambda ready: uart_source(ready["url"])  # noqa: E731
     extra = '[commands]\nenabled = true\nallow = ["set_period", "stop", "start", "request_status"]\nrate_per_s = 50.0\n'
 
     async def during(collector: Collector, bridge: Proc) -> None:
@@ -181,7 +178,7 @@ async def test_bridge_over_uart_tcp_with_commands(tmp_path: pathlib.Path, broker
 
 
 async def test_last_will_when_the_bridge_dies(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
-    cfg = _config(tmp_path, broker, 'type = "uart"\nport = "socket://127.0.0.1:9"', "keepalive_s = 1\n")
+    cfg = _config(tmp_path, broker, uart_source("socket://127.0.0.1:9"), "keepalive_s = 1\n")
     bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
     try:
         async with aiomqtt.Client("127.0.0.1", broker.port) as client:
