@@ -19,6 +19,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	bash tools/ensure_mosquitto.sh
+	bash tools/ensure_firmware_toolchain.sh
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
 bench: $(STAMP)
@@ -32,8 +33,9 @@ soak: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[dev]'
-	$(BIN)/ruff check protocol bridge device_sim tests tools benchmarks
+	$(BIN)/ruff check protocol bridge device_sim tests tools benchmarks firmware/tools
 	$(BIN)/mypy
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info
+	$(MAKE) -C firmware clean

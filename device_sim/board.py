@@ -67,6 +67,7 @@ class SimBoard:
         listing_compatible: bool = False,
         streaming: bool = True,
         temperature: tuple[float, float] = (25.0, 0.0),  # start degC, ramp degC per minute
+        record_adc: bool = False,
     ) -> None:
         self.node = node
         self.scenario = scenario
@@ -79,6 +80,9 @@ class SimBoard:
         self.device = Device.draw(sensor, rng_device)
         self.firmware = Firmware(oversample=timing.oversample, listing_compatible=listing_compatible)
         self.truth: list[TruthRow] = []
+        # record_adc: every conversion code the firmware summed, (triples, 3) arrays in order
+        # (calibrations and sent samples only), for firmware-in-the-loop traces (adc_trace.py)
+        self.adc_codes: list[np.ndarray] | None = [] if record_adc else None
         self.frames_sent = 0
         self._seq = 0
         self._booted = True
@@ -87,7 +91,7 @@ class SimBoard:
         self._next_window = 0.0  # start of the next sample's conversions
         self._next_status = 0.0
         self._pending: list[tuple[float, Message]] = []
-        self._chunk: tuple[np.ndarray, np.ndarray, list[TruthRow]] | None = None
+        self._chunk: tuple[np.ndarray, np.ndarray, list[TruthRow], np.ndarray] | None = None
         self._chunk_pos = 0
         self._calibrate(at_s=-CALIBRATION_CONVERSIONS * self.timing.triple_s)
         self._queue_status(0.0)
@@ -112,6 +116,8 @@ class SimBoard:
         base = at_s + np.arange(n) * triple
         times = base[:, None] + np.arange(3) * triple / 3
         codes = self._codes(times)
+        if self.adc_codes is not None:
+            self.adc_codes.append(codes)
         self.firmware.calibrate([int(s) for s in codes.sum(axis=0)])
 
     def _simulate_chunk(self) -> None:
@@ -129,7 +135,7 @@ class SimBoard:
             TruthRow(self.node, 0, float(t_truth[i]), tuple(p[i]), tuple(v[i]), tuple(a[i]))  # type: ignore[arg-type]
             for i in range(CHUNK_SAMPLES)
         ]
-        self._chunk = (sums, saturated, rows)
+        self._chunk = (sums, saturated, rows, codes)
         self._chunk_pos = 0
 
     # --- the firmware's main loop ----------------------------------------------------------
@@ -165,8 +171,10 @@ class SimBoard:
         if self._chunk is None or self._chunk_pos >= CHUNK_SAMPLES:
             self._simulate_chunk()
         assert self._chunk is not None
-        sums, saturated, rows = self._chunk
+        sums, saturated, rows, codes = self._chunk
         i = self._chunk_pos
+        if self.adc_codes is not None:
+            self.adc_codes.append(codes[i])
         self._chunk_pos += 1
         self._next_window += self.timing.period_us * 1e-6
         s = [int(x) for x in sums[i]]

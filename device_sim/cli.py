@@ -19,7 +19,7 @@ from typing import Any
 from bridge.errors import UsageError
 from protocol import Mode
 
-from . import scenarios
+from . import adc_trace, scenarios
 from .board import SimBoard, Timing
 from .runner import TruthWriter, run_boards
 from .sensor import PROFILES, SensorConfig, profile
@@ -61,6 +61,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--wait-client", action="store_true", help="TCP transports: start once a client connects")
     p.add_argument("--out", type=pathlib.Path, help="file transport: .log (candump), .asc, .blf or .bin (UART)")
     p.add_argument("--truth", type=pathlib.Path, help="write ground truth here (.csv or .npz)")
+    p.add_argument("--adc-trace", type=pathlib.Path,
+                   help="one node: write every ADC conversion here, for firmware/sim/fil_harness")  # fmt: skip
     p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--start-time", type=float, help="epoch of the first frame (fast runs: 1700000000)")
@@ -131,6 +133,8 @@ def build_boards(args: argparse.Namespace) -> list[SimBoard]:
             raise UsageError(f"--node must be 1..127 (got {node})")
     if len(set(nodes)) != len(nodes):
         raise UsageError("--node values must differ")
+    if args.adc_trace is not None and len(nodes) != 1:
+        raise UsageError("--adc-trace records one node: give a single --node")
     sensor, timing = _sensor(args), _timing(args)
     boards = []
     for node in nodes:
@@ -150,6 +154,7 @@ def build_boards(args: argparse.Namespace) -> list[SimBoard]:
                 seed=args.seed,
                 listing_compatible=args.listing_compatible,
                 temperature=(args.temp_start, args.temp_ramp),
+                record_adc=args.adc_trace is not None,
             )
         )
     return boards
@@ -196,6 +201,11 @@ async def _main(args: argparse.Namespace, boards: list[SimBoard], link: Link, tr
         await link.close()
         if truth is not None:
             truth.close()
+    if args.adc_trace is not None:
+        try:
+            adc_trace.write(args.adc_trace, boards[0])
+        except OSError as exc:
+            raise UsageError(f"--adc-trace {args.adc_trace}: {exc.strerror}") from exc
     _emit({"event": "done", "seconds": round(result.sim_seconds, 6),
            "frames": {str(k): v for k, v in sorted(result.frames.items())},
            "samples": {str(k): v for k, v in sorted(result.samples.items())},

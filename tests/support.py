@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import csv
 import json
@@ -17,6 +18,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+import aiomqtt
 import numpy as np
 
 MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
@@ -73,12 +75,15 @@ def cli(*args: str, **kwargs: Any) -> subprocess.CompletedProcess[str]:
 
 
 class Proc:
-    """A CLI subprocess whose stdout is read line by line (the simulator's JSON events)."""
+    """A CLI subprocess whose stdout is read line by line (the simulator's JSON events).
 
-    def __init__(self, *args: str, stderr: pathlib.Path | None = None) -> None:
+    `args` are accelbridge's arguments, or with command=True a whole command line (the
+    firmware harness prints the same kind of events)."""
+
+    def __init__(self, *args: str, stderr: pathlib.Path | None = None, command: bool = False) -> None:
         self._err = stderr.open("wb") if stderr is not None else subprocess.DEVNULL
-        self.proc = subprocess.Popen([sys.executable, "-m", "bridge.cli", *args], stdout=subprocess.PIPE,
-                                     stderr=self._err, cwd=REPO)  # fmt: skip
+        argv = list(args) if command else [sys.executable, "-m", "bridge.cli", *args]
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self._err, cwd=REPO)
         self._sel = selectors.DefaultSelector()
         assert self.proc.stdout is not None
         os.set_blocking(self.proc.stdout.fileno(), False)
@@ -155,3 +160,24 @@ def running(proc: Proc) -> Iterator[Proc]:
         yield proc
     finally:
         proc.stop()
+
+
+class Collector:
+    """Everything a broker delivers under accelbridge/#, in arrival order."""
+
+    def __init__(self) -> None:
+        self.messages: list[tuple[str, bytes, bool]] = []
+
+    async def run(self, port: int, ready: asyncio.Event) -> None:
+        async with aiomqtt.Client("127.0.0.1", port) as client:
+            await client.subscribe("accelbridge/#", qos=1)
+            ready.set()
+            async for m in client.messages:
+                payload = m.payload if isinstance(m.payload, bytes) else str(m.payload).encode()
+                self.messages.append((m.topic.value, payload, bool(m.retain)))
+
+    def topic(self, topic: str) -> list[bytes]:
+        return [p for t, p, _ in self.messages if t == topic]
+
+    def estimates(self, leaf: str = "position") -> list[dict[str, Any]]:
+        return [json.loads(p) for t, p, _ in self.messages if t.endswith("/" + leaf)]

@@ -15,6 +15,7 @@ import numpy as np
 
 from tests.support import (
     REPO,
+    Collector,
     PrivateBroker,
     Proc,
     bridge_config,
@@ -26,25 +27,6 @@ from tests.support import (
 
 SCHEMA = json.loads((REPO / "bridge" / "estimate.schema.json").read_text())
 NODES = (3, 4)
-
-
-class Collector:
-    def __init__(self) -> None:
-        self.messages: list[tuple[str, bytes, bool]] = []
-
-    async def run(self, port: int, ready: asyncio.Event) -> None:
-        async with aiomqtt.Client("127.0.0.1", port) as client:
-            await client.subscribe("accelbridge/#", qos=1)
-            ready.set()
-            async for m in client.messages:
-                payload = m.payload if isinstance(m.payload, bytes) else str(m.payload).encode()
-                self.messages.append((m.topic.value, payload, bool(m.retain)))
-
-    def topic(self, topic: str) -> list[bytes]:
-        return [p for t, p, _ in self.messages if t == topic]
-
-    def estimates(self, leaf: str = "position") -> list[dict[str, Any]]:
-        return [json.loads(p) for t, p, _ in self.messages if t.endswith("/" + leaf)]
 
 
 def _config(tmp: pathlib.Path, broker: PrivateBroker, source: str, extra: str = "") -> pathlib.Path:

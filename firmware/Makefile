@@ -1,0 +1,59 @@
+# Reference firmware for the accelbridge protocol (firmware/README.md).
+#   make -C firmware          AT90CAN128 .elf/.hex with a size report, the simavr build, host tools
+#   make -C firmware board    only the AT90CAN128 build     make -C firmware sim    only the simavr build
+#   make -C firmware host     the host probe of the portable core and the simavr harness
+#   make -C firmware flash    avrdude (AVRDUDE_PROGRAMMER, AVRDUDE_PORT)
+F_CPU ?= 4000000
+BAUD ?= 38400
+BUILD ?= build
+AVR_CC ?= avr-gcc
+HOST_CC ?= gcc
+AVRDUDE_PROGRAMMER ?= avrispmkII
+AVRDUDE_PORT ?= usb
+
+CORE := core/ab_proto.c core/ab_device.c
+AVR_COMMON := avr/main.c avr/adc.c avr/timer.c avr/uart.c avr/config.c
+WARN := -Wall -Wextra -Werror -Wshadow -Wstrict-prototypes
+AVR_FLAGS := -std=gnu11 -Os $(WARN) -DF_CPU=$(F_CPU)UL -DBAUD=$(BAUD)UL -ffunction-sections -fdata-sections \
+	-Wl,--gc-sections -mrelax
+HOST_FLAGS := -std=c11 -O2 -g $(WARN)
+
+BOARD_ELF := $(BUILD)/at90can128/accelbridge.elf
+SIM_ELF := $(BUILD)/sim/accelbridge.elf
+PROBE := $(BUILD)/host/ab_probe
+HARNESS := $(BUILD)/host/fil_harness
+
+.PHONY: all board sim host flash clean
+all: board sim host
+board: $(BOARD_ELF:.elf=.hex)
+sim: $(SIM_ELF)
+host: $(PROBE) $(HARNESS)
+
+$(BOARD_ELF): $(CORE) $(AVR_COMMON) avr/can.c core/*.h avr/board.h
+	@mkdir -p $(@D)
+	$(AVR_CC) -mmcu=at90can128 $(AVR_FLAGS) -DAB_WITH_CAN -o $@ $(CORE) $(AVR_COMMON) avr/can.c
+	@sh tools/size_report.sh $@ at90can128 131072 4096
+
+# simavr has no AT90CAN128: the ATmega1281 shares USART0, ADC and Timer1 but not the vector
+# table, hence a compile of its own; the CAN driver stays out.
+$(SIM_ELF): $(CORE) $(AVR_COMMON) core/*.h avr/board.h
+	@mkdir -p $(@D)
+	$(AVR_CC) -mmcu=atmega1281 $(AVR_FLAGS) -o $@ $(CORE) $(AVR_COMMON)
+	@sh tools/size_report.sh $@ atmega1281 131072 8192
+
+%.hex: %.elf
+	avr-objcopy -O ihex -R .eeprom $< $@
+
+$(PROBE): host/ab_probe.c $(CORE) core/*.h
+	@mkdir -p $(@D)
+	$(HOST_CC) $(HOST_FLAGS) -o $@ host/ab_probe.c $(CORE)
+
+$(HARNESS): sim/fil_harness.c
+	@mkdir -p $(@D)
+	$(HOST_CC) $(HOST_FLAGS) -D_DEFAULT_SOURCE -o $@ sim/fil_harness.c -lsimavr -lutil
+
+flash: $(BOARD_ELF:.elf=.hex)
+	avrdude -p c128 -c $(AVRDUDE_PROGRAMMER) -P $(AVRDUDE_PORT) -U flash:w:$<:i
+
+clean:
+	rm -rf $(BUILD)

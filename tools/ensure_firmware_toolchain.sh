@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# The firmware tests build firmware/ with avr-gcc and run it in simavr: install the Debian
+# packages when they are missing (gcc-avr, avr-libc, simavr and libsimavr-dev).
+set -euo pipefail
+if command -v avr-gcc >/dev/null 2>&1 && [ -f /usr/lib/avr/include/avr/io.h ] && [ -f /usr/include/simavr/sim_avr.h ]; then
+  exit 0
+fi
+echo "installing the AVR toolchain and simavr (Debian packages)" >&2
+packages="gcc-avr binutils-avr avr-libc simavr libsimavr-dev"
+if [ "$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq $packages >/dev/null
+else sudo apt-get update -qq && sudo apt-get install -y -qq $packages >/dev/null; fi
