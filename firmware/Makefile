@@ -17,6 +17,8 @@ WARN := -Wall -Wextra -Werror -Wshadow -Wstrict-prototypes
 AVR_FLAGS := -std=gnu11 -Os $(WARN) -DF_CPU=$(F_CPU)UL -DBAUD=$(BAUD)UL -ffunction-sections -fdata-sections \
 	-Wl,--gc-sections -mrelax
 HOST_FLAGS := -std=c11 -O2 -g $(WARN)
+# the probe runs the host tests under AddressSanitizer and UBSan: any overflow or UB fails them
+HOST_SAN ?= -fsanitize=address,undefined -fno-sanitize-recover=all
 
 BOARD_ELF := $(BUILD)/at90can128/accelbridge.elf
 SIM_ELF := $(BUILD)/sim/accelbridge.elf
@@ -44,9 +46,9 @@ $(SIM_ELF): $(CORE) $(AVR_COMMON) core/*.h avr/board.h
 %.hex: %.elf
 	avr-objcopy -O ihex -R .eeprom $< $@
 
-$(PROBE): host/ab_probe.c $(CORE) core/*.h
+$(PROBE): host/ab_probe.c $(CORE) core/*.h Makefile
 	@mkdir -p $(@D)
-	$(HOST_CC) $(HOST_FLAGS) -o $@ host/ab_probe.c $(CORE)
+	$(HOST_CC) $(HOST_FLAGS) $(HOST_SAN) -o $@ host/ab_probe.c $(CORE)
 
 $(HARNESS): sim/fil_harness.c
 	@mkdir -p $(@D)
