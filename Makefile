@@ -33,7 +33,7 @@ soak: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[dev]'
-	$(BIN)/ruff check protocol bridge device_sim tests tools benchmarks firmware/tools
+	$(BIN)/ruff check protocol bridge device_sim tests tools benchmarks firmware/tools setup.py
 	$(BIN)/mypy
 
 clean:

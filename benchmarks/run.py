@@ -11,7 +11,8 @@ Sections (none of this is a timed test; the test suite checks correctness, this 
               per sample and json.dumps per estimate, same model and noise settings
 3. scaling    cost per sample from 100 Hz to 10 kHz per node
 4. replay     samples/s over a candump log, against python-can's LogReader + the naive filter
-5. e2e        simulator process (socketcand) -> `accelbridge run` -> Mosquitto -> subscriber:
+5. e2e        a simulated log played in real time (`sim --play`, socketcand) -> `accelbridge run`
+              -> Mosquitto -> subscriber:
               loss, latency p50/p99 from the sample's timestamp, the bridge's CPU share and RSS
 """
 
@@ -242,9 +243,16 @@ async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path) ->
     broker = PrivateBroker(tmp)
     broker.start()
     port = free_port()
-    sim = Proc("sim", "--transport", "socketcand", "--port", str(port), "--wait-client", "--realtime",
-               "--period-us", str(period_us), "--duration", str(seconds + 2),
-               *[a for n in range(1, nodes + 1) for a in ("--node", str(n))], stderr=tmp / "sim.err")  # fmt: skip
+    # The boards are simulated beforehand and the log played in real time: simulating 16 boards
+    # live costs the simulator most of a core, and on two cores it then lags behind its own
+    # timestamps, which the latency would count against the bridge.
+    log = tmp / "e2e.log"
+    subprocess.run([sys.executable, "-m", "bridge.cli", "sim", "--transport", "file", "--out", str(log),
+                    "--period-us", str(period_us), "--duration", str(seconds + 2),
+                    *[a for n in range(1, nodes + 1) for a in ("--node", str(n))]],
+                   check=True, capture_output=True, cwd=ROOT)  # fmt: skip
+    sim = Proc("sim", "--play", str(log), "--transport", "socketcand", "--port", str(port), "--wait-client",
+               "--realtime", stderr=tmp / "sim.err")  # fmt: skip
     ready = sim.event("ready")
     cfg = bridge_config(tmp / f"bridge-{nodes}-{period_us}.toml", broker.url,
                         socketcand_source(ready["port"], ready["channel"]))  # fmt: skip

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections import Counter
 
-from protocol import Command, FrameError, Message
+from protocol import Command, FrameError, Message, RawSample
 
 from .config import Config
 from .pipeline import Estimate, NodePipeline
@@ -13,8 +13,9 @@ from .pipeline.calibration import Calibration, CalibrationStore
 
 class Dispatcher:
     def __init__(self, config: Config, *, store: CalibrationStore | None = None,
-                 presets: dict[int, Calibration] | None = None) -> None:  # fmt: skip
+                 presets: dict[int, Calibration] | None = None, kernel: bool | None = None) -> None:  # fmt: skip
         self.config = config
+        self.kernel = kernel  # None: the compiled estimator when built (node.py)
         self.presets = presets or {}
         self.store = store if store is not None else CalibrationStore(config.state_dir)
         self.pipelines: dict[int, NodePipeline] = {}
@@ -36,16 +37,26 @@ class Dispatcher:
         pipe = self.pipelines.get(node)
         if pipe is None:
             pipe = NodePipeline(node, config=self.config.pipeline, analog=self.config.analog(node), store=self.store,
-                                preset=self.presets.get(node))  # fmt: skip
+                                preset=self.presets.get(node), kernel=self.kernel)  # fmt: skip
             self.pipelines[node] = pipe
         return pipe
 
     def feed(self, t: float, event: Message | FrameError) -> list[Estimate]:
+        if type(event) is RawSample:  # most frames: straight to the pipeline's fast path
+            node = event.node
+            self.node_frames["RawSample", node] += 1
+            pipe = self.pipelines.get(node)
+            if pipe is not None:
+                out = pipe.on_raw_fast(event, t)
+                if out is not None:
+                    return out
+                return pipe.on_message(event, t)
         if isinstance(event, FrameError):
             self.errors[event.kind.value] += 1
             return []
         if isinstance(event, Command):  # another host on the bus; not ours to act on
             self.commands += 1
             return []
-        self.node_frames[type(event).__name__, event.node] += 1
+        if type(event) is not RawSample:
+            self.node_frames[type(event).__name__, event.node] += 1
         return self.pipeline(event.node).on_message(event, t)

@@ -21,7 +21,7 @@ from protocol import Mode
 
 from . import adc_trace, scenarios
 from .board import SimBoard, Timing
-from .runner import TruthWriter, run_boards
+from .runner import TruthWriter, load_log, play, run_boards
 from .sensor import PROFILES, SensorConfig, profile
 from .transports import (
     FILE_SUFFIXES,
@@ -43,6 +43,8 @@ DEFAULT_OVERSAMPLE = 8
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("sim", help="run simulated boards over CAN, UART or into a file")
     p.add_argument("--list", action="store_true", help="list scenarios and sensor profiles")
+    p.add_argument("--play", type=pathlib.Path, metavar="LOG",
+                   help="send a recorded CAN log (.log, .asc, .blf) instead of simulating boards")  # fmt: skip
     p.add_argument("--scenario", default="stop_and_go", help="a name from --list, or a .csv file")
     p.add_argument("--node", type=int, action="append", help="node id 1..127 (repeat for several)")
     p.add_argument("--mode", choices=("raw", "position"), default="raw")
@@ -213,9 +215,56 @@ async def _main(args: argparse.Namespace, boards: list[SimBoard], link: Link, tr
     return 0
 
 
+async def _play(args: argparse.Namespace, frames: list[Any], link: Link) -> int:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    try:
+        info = await link.start()
+    except OSError as exc:
+        raise UsageError(f"cannot open {args.transport}: {exc.strerror or exc}") from exc
+    nodes = sorted({m.node for _, m in frames})
+    _emit({"event": "ready", "transport": args.transport, "nodes": nodes, "play": str(args.play), **info})
+    try:
+        if args.wait_client and isinstance(link, (SocketcandServer, UartTcpServer)):
+            waiter = asyncio.ensure_future(link.wait_for_client())
+            stopper = asyncio.ensure_future(stop.wait())
+            await asyncio.wait({waiter, stopper}, return_when=asyncio.FIRST_COMPLETED)
+            waiter.cancel()
+            stopper.cancel()
+        realtime = args.realtime if args.realtime is not None else args.transport != "file"
+        result = await play(frames, link, realtime=realtime, stop=stop)
+    finally:
+        await link.close()
+    _emit({"event": "done", "seconds": round(result.sim_seconds, 6),
+           "frames": {str(k): v for k, v in sorted(result.frames.items())},
+           "samples": {str(k): v for k, v in sorted(result.samples.items())},
+           "commands": result.commands, "counters": dict(link.counters)})  # fmt: skip
+    return 0
+
+
+def _run_play(args: argparse.Namespace) -> int:
+    if args.truth is not None or args.adc_trace is not None:
+        raise UsageError("--play sends a recording: it has no truth or ADC trace to write")
+    try:
+        frames, skipped = load_log(args.play)
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"--play {args.play}: {getattr(exc, 'strerror', None) or exc}") from exc
+    if not frames:
+        raise UsageError(f"--play {args.play}: no protocol frames in it ({dict(skipped) or 'empty'})")
+    try:
+        return asyncio.run(_play(args, frames, _link(args)))
+    except KeyboardInterrupt:
+        return 130
+
+
 def run(args: argparse.Namespace) -> int:
     if args.list:
         return _print_list()
+    if args.play is not None:
+        return _run_play(args)
     boards = build_boards(args)
     link = _link(args)
     truth = None

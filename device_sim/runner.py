@@ -1,4 +1,5 @@
-"""Runs boards over a link: paced in real time or as fast as possible, with truth written beside.
+"""Runs boards over a link: paced in real time or as fast as possible, with truth written beside;
+or plays a recorded log over a link (`play`).
 
 Truth files (one row per sample sent, in the calibration frame, see scenarios.py):
 - CSV: `node,seq,sample,t,px,py,pz,vx,vy,vz,ax,ay,az` (t in the same epoch seconds as the
@@ -17,6 +18,8 @@ from dataclasses import dataclass, field
 from typing import Any, Final
 
 import numpy as np
+
+from protocol import FrameError, RawSample, decode_can
 
 from .board import SimBoard, TruthRow
 from .transports import Link
@@ -108,4 +111,59 @@ async def run_boards(
             await link.send([(epoch + t, m) for t, m in frames])
         await asyncio.sleep(REALTIME_TICK_S if realtime else 0)
     result.sim_seconds = sim_t
+    return result
+
+
+def load_log(path: pathlib.Path) -> tuple[list[tuple[float, Any]], Counter[str]]:
+    """A recorded CAN log (candump .log, .asc, .blf: python-can's LogReader) as protocol frames,
+    with the count of frames that are not protocol messages (skipped)."""
+    import can
+
+    frames: list[tuple[float, Any]] = []
+    skipped: Counter[str] = Counter()
+    for msg in can.LogReader(str(path)):
+        event = decode_can(msg.arbitration_id, bytes(msg.data), is_extended_id=msg.is_extended_id,
+                           is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame)  # fmt: skip
+        if isinstance(event, FrameError):
+            skipped[event.kind.value] += 1
+        else:
+            frames.append((msg.timestamp, event))
+    frames.sort(key=lambda item: item[0])
+    return frames, skipped
+
+
+async def play(frames: list[tuple[float, Any]], link: Link, *, realtime: bool,
+               stop: asyncio.Event | None = None) -> RunResult:  # fmt: skip
+    """Send recorded frames over `link` with their original spacing (realtime) or at once,
+    re-stamped from now: what canplayer does for a bus, for any of the simulator's links.
+    Commands that arrive are counted and not obeyed (a recording cannot change)."""
+    loop = asyncio.get_running_loop()
+    link.lossless = not realtime
+    result = RunResult()
+    if not frames:
+        return result
+    t_first = frames[0][0]
+    epoch = time.time() if realtime else DEFAULT_EPOCH
+    base = loop.time()
+    i = 0
+    played_s = 0.0
+    while i < len(frames) and not (stop is not None and stop.is_set()):
+        played_s = loop.time() - base if realtime else played_s + FAST_STEP_S
+        until = t_first + played_s
+        j = i
+        while j < len(frames) and frames[j][0] <= until:
+            j += 1
+        batch = [(epoch + t - t_first, m) for t, m in frames[i:j]]
+        for _, m in batch:
+            result.frames[m.node] += 1
+            if isinstance(m, RawSample):
+                result.samples[m.node] += 1
+        while not link.commands.empty():
+            link.commands.get_nowait()
+            result.commands += 1
+        if batch:
+            await link.send(batch)
+        i = j
+        result.sim_seconds = played_s
+        await asyncio.sleep(REALTIME_TICK_S if realtime else 0)
     return result

@@ -20,11 +20,23 @@ from typing import Any
 
 import aiomqtt
 import numpy as np
+import pytest
+
+from bridge.pipeline.node import KERNEL_AVAILABLE
 
 MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
 REPO = pathlib.Path(__file__).resolve().parent.parent
 # run as root, Mosquitto drops to user "mosquitto", which cannot read the test's private files
 ROOT_USER = "user root\n" if os.geteuid() == 0 else ""
+
+
+#: Both implementations of the raw-mode estimator. The compiled one skips where it was not built,
+#: except under CI, where its absence must fail (NodePipeline(kernel=True) raises).
+KERNELS = [
+    pytest.param(False, id="python"),
+    pytest.param(True, id="kernel", marks=pytest.mark.skipif(not KERNEL_AVAILABLE and not os.environ.get("CI"),
+                                                             reason="bridge.pipeline._kernel not built")),
+]  # fmt: skip
 
 
 def free_port() -> int:

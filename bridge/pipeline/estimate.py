@@ -15,8 +15,11 @@ import orjson
 Vec = tuple[float, float, float]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Estimate:
+    """A value: treat it as immutable. (Not frozen=True: a frozen dataclass's __init__ costs
+    five times as much, and one is built per sample and per smoothed sample.)"""
+
     node: int
     t: float
     seq: int
@@ -41,4 +44,8 @@ class Estimate:
         }
 
     def to_json(self) -> bytes:
-        return orjson.dumps(self.to_dict())
+        # to_dict() without its list copies (orjson writes tuples as arrays): a third cheaper
+        return orjson.dumps({"node": self.node, "t": round(self.t, 6), "seq": self.seq, "kind": self.kind,
+                             "position": self.position, "velocity": self.velocity,
+                             "acceleration": self.acceleration, "std": self.std,
+                             "stationary": self.stationary})  # fmt: skip

@@ -11,6 +11,11 @@ first rest-calibrate (calibration.py); position-mode nodes integrate on board, a
 positions enter the filter as position measurements.
 
 Every refused input is counted in PipelineCounters; nothing here raises on remote input.
+
+Two implementations of the raw-mode estimator give the same estimates: `_kernel.Core` (C,
+bridge/pipeline/_kernel.c, used when it is built) and the Python path below (`_filter_step`,
+the reference, which also serves position mode and runs wherever the extension is missing).
+tests/bridge/test_kernel.py holds them to each other.
 """
 
 from __future__ import annotations
@@ -31,6 +36,13 @@ from .estimate import Estimate
 from .kalman import A, AxisKalman, P, Step, V, rts
 from .rest import RestDetector
 from .units import counts_to_mps2, integrator_to_m, mean_counts
+
+try:
+    from . import _kernel
+except ImportError:  # not built (no compiler at install time): the Python path does it all
+    _kernel = None  # type: ignore[assignment]
+
+KERNEL_AVAILABLE: Final = _kernel is not None
 
 #: Position-mode frames of one seq are held until all six arrive or this many newer seqs show up.
 ASSEMBLY_DEPTH: Final = 4
@@ -66,7 +78,11 @@ class NodePipeline:
         store: CalibrationStore | None = None,
         six_position: Calibration | None = None,
         preset: Calibration | None = None,
+        kernel: bool | None = None,
     ) -> None:
+        if kernel and not KERNEL_AVAILABLE:
+            raise RuntimeError("bridge.pipeline._kernel is not built")
+        self.use_kernel = KERNEL_AVAILABLE if kernel is None else kernel
         self.node = node
         self.config = config
         self.analog = analog
@@ -89,6 +105,8 @@ class NodePipeline:
         self._k = 0
         self._k_prev: int | None = None
         self._kf: AxisKalman | None = None
+        self._core: Any = None  # _kernel.Core for a raw node when the kernel is used
+        self._rewinds_before = self.counters.rewinds
         self._rest: RestDetector | None = None
         self._history: list[tuple[Step, float, int, bool]] = []
         self._segment_ok = True
@@ -183,6 +201,28 @@ class NodePipeline:
         assert self._anchor is not None
         return self._anchor + self._k * self.period_s
 
+    def on_raw_fast(self, msg: RawSample, t: float) -> list[Estimate] | None:
+        """The common case, or None: the compiled estimator runs and `msg` is the next sample
+        in sequence with sums in range. Anything else goes through on_message."""
+        core, tracker = self._core, self._seq
+        last = tracker.last
+        if core is None or last is None or msg.seq != (last + 1) & 0xFFFF or self.state != "running":
+            return None
+        limit = self._sum_limit
+        x, y, z = msg.x, msg.y, msg.z
+        if x > limit or y > limit or z > limit:
+            return None
+        tracker.last = msg.seq  # SeqTracker.observe's NEXT branch, inlined
+        self._k += 1
+        counters = self.counters
+        counters.samples += 1
+        out = core.step(self._k, msg.seq, self._anchor + self._k * self._period_s, x, y, z)  # type: ignore[operator]
+        counters.rewinds = self._rewinds_before + core.rewinds
+        if out is None:
+            return self._diverged()
+        counters.estimates += len(out)
+        return out  # type: ignore[no-any-return]
+
     def _on_raw(self, msg: RawSample, t: float) -> list[Estimate]:
         assert self.status is not None
         n = self.status.oversample
@@ -194,15 +234,24 @@ class NodePipeline:
         if t_sample is None:
             return []
         self.counters.samples += 1
-        counts = mean_counts((msg.x, msg.y, msg.z), n)
         if self._accumulator is not None:
-            if self._accumulator.add(counts):
+            if self._accumulator.add(mean_counts((msg.x, msg.y, msg.z), n)):
                 self._finish_calibration()
             return []
         if self.calibration is None:
             return []
+        core = self._core
+        if core is not None:
+            out = core.step(self._k, msg.seq, t_sample, msg.x, msg.y, msg.z)
+            self.counters.rewinds = self._rewinds_before + core.rewinds
+            if out is None:
+                return self._diverged()
+            if not out:
+                self.counters.bad_value += 1
+            self.counters.estimates += len(out)
+            return out  # type: ignore[no-any-return]
         zero, cpg, gravity = self.calibration.arrays()
-        accel = counts_to_mps2(counts, zero, cpg, gravity) - self._bias
+        accel = counts_to_mps2(mean_counts((msg.x, msg.y, msg.z), n), zero, cpg, gravity) - self._bias
         return self._filter_step(msg.seq, t_sample, A, accel, self._r)
 
     def _finish_calibration(self) -> None:
@@ -235,18 +284,49 @@ class NodePipeline:
         cfg = self.config
         accel_var = self._r if self.calibration is not None else np.full(3, 1.0)
         pos_var = 0.0 if self.state != "diverged" else 1.0
-        self._kf = AxisKalman.at_rest(cfg.qc, accel_var, pos_var, pos_var)
         window = max(2, round(cfg.rest_window_s / self.period_s))
-        self._rest = RestDetector(
+        rest = RestDetector(
             window=window,
             min_samples=max(1, round(cfg.rest_min_s / self.period_s)),
             # the mean of `window` noisy samples wanders by sqrt(var/window): never call that motion
             accel_mps2=cfg.rest_accel_mps2 + 3.0 * math.sqrt(float(np.sum(accel_var)) / window),
             var_bound=cfg.rest_var_factor * float(np.sum(accel_var)),
         )
+        assert self.status is not None
+        if self.use_kernel and self.calibration is not None and self.status.mode is Mode.RAW:
+            self._start_core(rest, pos_var, accel_var)
+            return
+        self._kf = AxisKalman.at_rest(cfg.qc, accel_var, pos_var, pos_var)
+        self._rest = rest
         self._recent = deque(maxlen=window)
         self._bias_pending = deque()
         self._k_prev = None
+
+    def _start_core(self, rest: RestDetector, pos_var: float, accel_var: np.ndarray) -> None:
+        if self._core is not None:  # after a divergence: same node, same calibration, bias kept
+            self._core.restart(pos_var, accel_var.tolist())
+            return
+        assert self.calibration is not None and self.status is not None and _kernel is not None
+        cfg, cal = self.config, self.calibration
+        self._rewinds_before = self.counters.rewinds
+        self._sum_limit = self.status.oversample * ADC_MAX
+        self._period_s = self.period_s
+        self._core = _kernel.Core(
+            estimate=Estimate, node=self.node, qc=cfg.qc, r=self._r.tolist(), zupt_var=cfg.zupt_sd_mps**2,
+            bias_walk2=cfg.bias_walk_mps2**2, period_s=self.period_s, window=rest.window, need=rest._need,
+            rest_accel=rest.accel, var_bound=rest.var_bound, smoothing=cfg.smoothing,
+            max_segment_samples=cfg.max_segment_s / self.period_s, zero=list(cal.zero_g_counts),
+            counts_per_g=list(cal.counts_per_g), gravity=list(cal.gravity_g), oversample=self.status.oversample,
+            bias=self._bias.tolist(), bias_var=self._bias_var.tolist(),
+        )  # fmt: skip
+
+    def _diverged(self) -> list[Estimate]:
+        self.counters.diverged += 1
+        self.state = "diverged"
+        self._start_filter()
+        self.state, self.changed = "running", True
+        self._history.clear()
+        return []
 
     def _on_integrator(self, msg: Position | Velocity, t: float) -> list[Estimate]:
         out: list[Estimate] = []
@@ -309,12 +389,7 @@ class NodePipeline:
                 if component == A:
                     self._learn_bias(z, r)
         if kf.diverged():
-            self.counters.diverged += 1
-            self.state = "diverged"
-            self._start_filter()
-            self.state, self.changed = "running", True
-            self._history.clear()
-            return []
+            return self._diverged()
         out = [self._estimate(seq, t_sample, kf.x, kf.p, "filtered", stationary)]
         if self.config.smoothing:
             out += self._smooth(kf.step_record(), t_sample, seq, stationary)
@@ -369,8 +444,8 @@ class NodePipeline:
         if was_moving and self._segment_ok:
             xs, ps = rts([h[0] for h in history])
             out = [self._estimate(s, tt, xs[i], ps[i], "smoothed", st) for i, (_, tt, s, st) in enumerate(history)]
-        # the rest sample starts the next segment
-        history[:] = [history[-1]]
+        # the rest sample starts the next segment (none when the segment cap just emptied it)
+        history[:] = history[-1:]
         self._segment_ok = True
         return out
 
@@ -383,6 +458,10 @@ class NodePipeline:
 
     def apply_fix(self, position: np.ndarray, sd: np.ndarray) -> bool:
         """An external position measurement (the paper's "recalibration points")."""
+        if self._core is not None and self.state == "running":
+            self._core.fix(np.asarray(position, float).tolist(), (np.asarray(sd, float) ** 2).tolist())
+            self.counters.fixes += 1
+            return True
         kf = self._kf
         if kf is None or self.state != "running":
             return False
@@ -392,6 +471,22 @@ class NodePipeline:
             step.x_post, step.p_post = kf.x, kf.p
         self.counters.fixes += 1
         return True
+
+    def filter_state(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The filter's x (3 axes, 3 states) and P (3, 3, 3), whichever implementation runs."""
+        if self._core is not None:
+            x, p, _, _ = self._core.state()
+            return np.frombuffer(x).reshape(3, 3).copy(), np.frombuffer(p).reshape(3, 3, 3).copy()
+        if self._kf is not None:
+            return self._kf.x, self._kf.p
+        return None
+
+    def set_filter_state(self, x: np.ndarray, p: np.ndarray) -> None:
+        """Overwrite the filter state (tests provoke a numerical blow-up with it)."""
+        if self._core is not None:
+            self._core.set_state(np.ascontiguousarray(x, float).tobytes(), np.ascontiguousarray(p, float).tobytes())
+        elif self._kf is not None:
+            self._kf.x, self._kf.p = np.array(x, float), np.array(p, float)
 
     # --- reporting -------------------------------------------------------------------------
 

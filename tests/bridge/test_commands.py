@@ -13,6 +13,7 @@ from bridge import config as config_mod
 from bridge.commands import CommandGate, CommandRefused, HostCommand, TokenBucket, parse_command, parse_fix
 from protocol import Command, Mode, Opcode
 from tests.bridge.test_pipeline import _feed, _pipe, _status
+from tests.support import KERNELS
 
 
 @pytest.mark.parametrize(
@@ -109,15 +110,18 @@ def test_fix_parsing() -> None:
         parse_fix("0", b'{"position": [1, 2, 3], "sd": 1}')
 
 
-def test_fix_pulls_the_estimate() -> None:
-    pipe = _pipe()
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_fix_pulls_the_estimate(kernel: bool) -> None:
+    pipe = _pipe(kernel=kernel)
     pipe.on_message(_status(), 0.0)
     _feed(pipe, range(0, 150))
-    assert pipe._kf is not None
-    prior, x0 = float(pipe._kf.p[0, 0, 0]), float(pipe._kf.x[0, 0])
+    before = pipe.filter_state()
+    assert before is not None
+    prior, x0 = float(before[1][0, 0, 0]), float(before[0][0, 0])
     assert pipe.apply_fix(np.array([0.5, 0.0, 0.0]), np.full(3, 1e-3))
+    x, p = pipe.filter_state()  # type: ignore[misc]
     # a scalar Kalman update: the fix weighs against the filter's own (small, at rest) uncertainty
-    assert float(pipe._kf.x[0, 0]) == pytest.approx(x0 + (0.5 - x0) * prior / (prior + 1e-6), rel=1e-9)
-    assert float(pipe._kf.p[0, 0, 0]) < prior and pipe.counters.fixes == 1
+    assert float(x[0, 0]) == pytest.approx(x0 + (0.5 - x0) * prior / (prior + 1e-6), rel=1e-9)
+    assert float(p[0, 0, 0]) < prior and pipe.counters.fixes == 1
     est = next(e for e in _feed(pipe, [150]) if e.kind == "filtered")
     assert est.position[0] > 0.0

@@ -12,15 +12,16 @@ from bridge import config as config_mod
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import CalibrationStore, write_atomic
 from protocol import Mode, RawSample, Status, StatusFlag
+from tests.support import KERNELS
 
 PERIOD_US = 10000
 REST = (8 * 512, 8 * 512, 8 * 717)  # flat, at rest: z reads 1 g (204.8 counts)
 BOOT = StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED
 
 
-def _pipe(tmp_path: pathlib.Path | None = None) -> NodePipeline:
+def _pipe(tmp_path: pathlib.Path | None = None, kernel: bool | None = None) -> NodePipeline:
     cfg = config_mod.parse({})
-    return NodePipeline(7, config=cfg.pipeline, analog=cfg.analog(7), store=CalibrationStore(tmp_path))
+    return NodePipeline(7, config=cfg.pipeline, analog=cfg.analog(7), store=CalibrationStore(tmp_path), kernel=kernel)
 
 
 def _status(flags: StatusFlag = BOOT, period: int = PERIOD_US) -> Status:
@@ -97,12 +98,17 @@ def test_samples_before_any_status_are_counted() -> None:
     assert _feed(pipe, range(0, 5)) == [] and pipe.counters.no_status == 5
 
 
-def test_divergence_guard_reinitialises() -> None:
-    pipe = _pipe()
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_divergence_guard_reinitialises(kernel: bool) -> None:
+    pipe = _pipe(kernel=kernel)
     pipe.on_message(_status(), 0.0)
     _feed(pipe, range(0, 150))
-    assert pipe._kf is not None
-    pipe._kf.p[:, 0, 0] = np.inf  # what a numerical blow-up leaves behind
+    state = pipe.filter_state()
+    assert state is not None
+    x, p = state
+    p = p.copy()
+    p[:, 0, 0] = np.inf  # what a numerical blow-up leaves behind
+    pipe.set_filter_state(x, p)
     with np.errstate(invalid="ignore", over="ignore"):
         assert _feed(pipe, [150]) == []
     assert pipe.counters.diverged == 1 and pipe.state == "running"
