@@ -27,10 +27,11 @@ import ssl
 import time
 from collections import Counter
 from collections.abc import Callable
-from typing import Final
+from typing import Any, Final
 
 import aiomqtt
 import orjson
+from paho.mqtt.client import MQTT_ERR_SUCCESS
 
 from .backoff import Backoff
 from .buffer import DropOldest
@@ -41,6 +42,7 @@ log = logging.getLogger("accelbridge.mqtt")
 
 BATCH: Final = 256
 PUBLISH_TIMEOUT_S: Final = 10.0
+MAX_INFLIGHT: Final = 256  # queued messages handed to paho and not yet acknowledged
 DRAIN_TIMEOUT_S: Final = 3.0
 ONLINE: Final = b"online"
 OFFLINE: Final = b"offline"
@@ -135,6 +137,7 @@ class MqttSink:
             hostname=cfg.host, port=cfg.port, identifier=cfg.client_id or None, keepalive=cfg.keepalive_s,
             username=cfg.username, password=cfg.password, timeout=PUBLISH_TIMEOUT_S,
             will=aiomqtt.Will(f"{self.base}/bridge/state", OFFLINE, qos=1, retain=True),
+            max_inflight_messages=MAX_INFLIGHT,  # paho's default, 20, caps QoS 1 at ~2,000 messages/s here
         )  # fmt: skip
         if cfg.tls:
             context = ssl.create_default_context(cafile=cfg.ca_file)
@@ -182,37 +185,72 @@ class MqttSink:
                 tg.create_task(self._receiver(client), name="mqtt:receive")
 
     async def _sender(self, client: aiomqtt.Client) -> None:
+        """Retained states through aiomqtt; the queue straight through its paho client, pipelined.
+
+        aiomqtt's publish() costs a task, a timeout and two scans of every pending call per
+        message, and awaiting a batch of them holds the next batch back until the slowest
+        PUBACK: at 1,500 estimates/s that was 85 ms from queue to acknowledgement. Here up to
+        MAX_INFLIGHT messages are with paho at a time and each is counted when its own PUBACK
+        arrives (paho's on_publish, which aiomqtt already routes through the event loop).
+        Unacknowledged messages go back to the front of the queue when the session ends.
+        """
         qos = self.config.qos
-        while True:
-            if not self._dirty and not len(self.queue):
-                self._idle.set()
-                self._wake.clear()
-                await self._wake.wait()
-            self._idle.clear()
-            if self._dirty:
-                states, self._dirty = self._dirty, {}
-                try:
-                    await asyncio.gather(*(client.publish(t, p, qos=1, retain=True) for t, p in states.items()))
-                except BaseException:
-                    self._dirty = {**states, **self._dirty}
-                    raise
-            batch = self.queue.take(BATCH)
-            if not batch:
-                continue
-            results = await asyncio.gather(*(client.publish(t, p, qos=qos) for t, p, _ in batch),
-                                           return_exceptions=True)  # fmt: skip
-            now = time.monotonic()
-            failed = []
-            for item, r in zip(batch, results, strict=True):
-                if isinstance(r, BaseException):
-                    failed.append(item)
-                else:
-                    self.latency.observe(now - item[2])
-            self.counters["published"] += len(batch) - len(failed)
-            if failed:
-                self.queue.push_front(failed)  # delivered after the reconnect, still bounded
-                errors = [r for r in results if isinstance(r, BaseException)]
-                raise errors[0]
+        paho = client._client
+        inflight: dict[int, Outgoing] = {}
+        wake = self._wake
+        last_ack = time.monotonic()
+        chained = paho.on_publish
+
+        def on_publish(c: Any, userdata: Any, mid: int, *rest: Any) -> None:
+            nonlocal last_ack
+            if chained is not None:
+                chained(c, userdata, mid, *rest)
+            item = inflight.pop(mid, None)
+            if item is not None:
+                last_ack = time.monotonic()
+                self.latency.observe(last_ack - item[2])
+                self.counters["published"] += 1
+                wake.set()
+
+        paho.on_publish = on_publish
+        try:
+            while True:
+                if (not self._dirty and not len(self.queue)) or len(inflight) >= MAX_INFLIGHT:
+                    if not inflight and not self._dirty and not len(self.queue):
+                        self._idle.set()
+                    wake.clear()
+                    with contextlib.suppress(TimeoutError):
+                        async with asyncio.timeout(1.0):
+                            await wake.wait()
+                    if inflight and time.monotonic() - last_ack > PUBLISH_TIMEOUT_S:
+                        raise TimeoutError(f"no PUBACK for {PUBLISH_TIMEOUT_S:.0f} s")
+                    continue
+                self._idle.clear()
+                if self._dirty:
+                    states, self._dirty = self._dirty, {}
+                    try:
+                        await asyncio.gather(*(client.publish(t, p, qos=1, retain=True) for t, p in states.items()))
+                    except BaseException:
+                        self._dirty = {**states, **self._dirty}
+                        raise
+                if not inflight:
+                    last_ack = time.monotonic()  # the timeout counts from the first unacknowledged message
+                batch = self.queue.take(min(BATCH, MAX_INFLIGHT - len(inflight)))
+                for i, item in enumerate(batch):
+                    info = paho.publish(item[0], item[1], qos=qos)
+                    if info.rc != MQTT_ERR_SUCCESS:
+                        self.queue.push_front(batch[i:])
+                        raise aiomqtt.MqttCodeError(info.rc, "Could not publish message")
+                    if info.is_published():  # QoS 0 written at once
+                        self.latency.observe(time.monotonic() - item[2])
+                        self.counters["published"] += 1
+                    else:
+                        inflight[info.mid] = item
+                await asyncio.sleep(0)  # paho writes when the loop runs its socket callbacks
+        finally:
+            paho.on_publish = chained
+            if inflight:  # delivered after the reconnect, still bounded (QoS 1 may repeat them)
+                self.queue.push_front(list(inflight.values()))
 
     async def _receiver(self, client: aiomqtt.Client) -> None:
         prefix = self.base.split("/")

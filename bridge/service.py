@@ -41,7 +41,7 @@ log = logging.getLogger("accelbridge.service")
 #: oldest go (counted) so that what is published stays live: about 2 s at 16 kHz
 INPUT_BUFFER: Final = 32_768
 DISPATCH_BATCH: Final = 4096
-DISPATCH_SLICE_S: Final = 0.01  # at most this long in the pipelines before the loop runs other tasks
+DISPATCH_SLICE_S: Final = 0.002  # at most this long in the pipelines before the loop runs other tasks (the sender)
 HOUSEKEEPING_S: Final = 0.5
 STATUS_REQUEST_S: Final = 1.0
 

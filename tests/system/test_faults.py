@@ -15,7 +15,7 @@ import aiomqtt
 import pytest
 
 from protocol import Mode, RawSample, Status, StatusFlag, encode_uart
-from tests.support import PrivateBroker, Proc, bridge_config, free_port, socketcand_source, uart_source
+from tests.support import PrivateBroker, Proc, bridge_config, cli, free_port, socketcand_source, uart_source
 
 
 class PersistentSubscriber:
@@ -205,10 +205,13 @@ async def test_overload_keeps_queues_bounded(tmp_path: pathlib.Path, broker: Pri
     """More estimates than the broker link takes: the outage buffer stays at its size, drops the
     oldest and says so, and what arrives is recent (latency bounded by the buffer, not growing)."""
     port = free_port()
-    nodes = [str(n) for n in range(41, 45)]
-    sim = Proc("sim", "--transport", "socketcand", "--port", str(port), "--wait-client", "--realtime",
-               "--period-us", "1000", "--duration", "12", *[a for n in nodes for a in ("--node", n)],
-               stderr=tmp_path / "sim.err")  # fmt: skip
+    nodes = [str(n) for n in range(41, 57)]
+    log = tmp_path / "sixteen.log"  # 16 boards simulated beforehand (live, the simulator would lag), played
+    made = cli("sim", "--transport", "file", "--out", str(log), "--period-us", "1000", "--duration", "12",
+               *[a for n in nodes for a in ("--node", n)])  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    sim = Proc("sim", "--play", str(log), "--transport", "socketcand", "--port", str(port), "--wait-client",
+               "--realtime", stderr=tmp_path / "sim.err")  # fmt: skip
     ready = sim.event("ready")
     cfg = _cfg(tmp_path, broker.port, socketcand_source(ready["port"], ready["channel"]),
                extra="publish_rate_hz = 10000.0\nqos = 2\n", buffer_size=300)
@@ -232,8 +235,8 @@ async def test_overload_keeps_queues_bounded(tmp_path: pathlib.Path, broker: Pri
         listener.cancel()
     stats = json.loads((tmp_path / "bridge.err").read_text().strip().splitlines()[-1])
     mqtt = stats["mqtt"]
-    assert mqtt["dropped"] > 0  # QoS 2 at 4 kHz is more than this link takes: something had to give
-    assert mqtt["published"] + mqtt["dropped"] + mqtt["buffered"] >= 0.9 * 4 * 11000
+    assert mqtt["dropped"] > 0, mqtt  # QoS 2 at 16 kHz is more than this link takes: something had to give
+    assert mqtt["published"] + mqtt["dropped"] + mqtt["buffered"] >= 0.9 * len(nodes) * 11000
     assert len(latencies) > 1000
     late = sorted(latencies[len(latencies) // 2:])  # the second half: steady overload
     assert late[int(len(late) * 0.99)] < 2.0, late[-5:]  # p99 bounded by the 300-message buffer
