@@ -1,14 +1,16 @@
-"""`accelbridge calibrate --node N`: six-position calibration of offset and sensitivity per axis.
+"""`accelbridge calibrate --node N`: six-position calibration, sensitivity matrix and offset.
 
 Put the board on each of its six faces in turn (any order) and hold it still; the command reads
 the node's RAW samples from the configured sources (run it instead of the bridge, or beside it
-on a shared CAN bus), waits for a rest on each face, and fits per axis
+on a shared CAN bus), waits for a rest on each face, and fits the linear model
+`counts = zero + S g` (g in the board's frame, in g) from the six mean count vectors m:
 
-    zero = (up + down) / 2,   counts_per_g = (up - down) / 2
+    S[:, i] = (m(+i up) - m(-i up)) / 2,   zero = the mean of the six m
 
-from the mean counts with that axis pointing up (+1 g) and down (-1 g). The result goes to the
-state directory as `node-N.six_position.json`; the bridge then takes zero-g and sensitivity from
-it and measures only gravity's direction at its start-up rest.
+which is exact for that model with six faces. S holds per-axis sensitivity on its diagonal and
+cross-axis coupling plus the mounting rotation off it; the bridge applies its inverse, so the
+estimates come out in the board's frame. The result goes to the state directory as
+`node-N.six_position.json`; the bridge then measures only gravity at its start-up rest.
 """
 
 from __future__ import annotations
@@ -99,15 +101,16 @@ class FaceCollector:
 
     def fit(self) -> Calibration:
         assert self.oversample is not None
-        zero, cpg, var = np.zeros(3), np.zeros(3), np.zeros(3)
+        s = np.zeros((3, 3))
         for i, axis in enumerate("xyz"):
-            up, down = self.faces["+" + axis][0][i], self.faces["-" + axis][0][i]
-            zero[i], cpg[i] = (up + down) / 2, (up - down) / 2
-        for _, v, _ in self.faces.values():
-            var += v
+            s[:, i] = (self.faces["+" + axis][0] - self.faces["-" + axis][0]) / 2
+        zero = np.mean([m for m, _, _ in self.faces.values()], axis=0)
+        cpg = np.diag(s).copy()
+        var = np.sum([v for _, v, _ in self.faces.values()], axis=0)
         noise = var / len(self.faces) / cpg**2 * G0**2  # per sample, (m/s^2)^2
         return Calibration(tuple(zero), tuple(cpg), (0.0, 0.0, 0.0), tuple(noise), self.oversample,  # type: ignore[arg-type]
-                           "six_position", True, time.time())  # fmt: skip
+                           "six_position", True, time.time(), 0.0,
+                           tuple(float(v) for v in np.linalg.inv(s).ravel()))  # fmt: skip
 
 
 async def _collect(cfg: config_mod.Config, args: argparse.Namespace) -> FaceCollector:
@@ -141,6 +144,15 @@ async def _collect(cfg: config_mod.Config, args: argparse.Namespace) -> FaceColl
     return collector
 
 
+def _cross_axis_pct(cal: Calibration) -> list[list[float]]:
+    """S[i][j] / S[j][j] in %: how much of axis j's gravity axis i reads (coupling and mounting)."""
+    matrix = cal.matrix()
+    if matrix is None:
+        return []
+    s = np.linalg.inv(matrix)
+    return [[round(float(100 * s[i, j] / s[j, j]), 2) if i != j else 0.0 for j in range(3)] for i in range(3)]
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = config_mod.load(args.config)
     if not 1 <= args.node <= 127:
@@ -156,6 +168,7 @@ def run(args: argparse.Namespace) -> int:
     out: dict[str, Any] = {"node": args.node, "zero_g_counts": [round(v, 3) for v in cal.zero_g_counts],
                            "counts_per_g": [round(v, 3) for v in cal.counts_per_g],
                            "sensitivity_vs_nominal_pct": [round(float(v), 2) for v in (np.array(cal.counts_per_g) / nominal - 1) * 100],
+                           "cross_axis_pct": _cross_axis_pct(cal),
                            "stored": str(cfg.state_dir / f"node-{args.node}.six_position.json")}  # fmt: skip
     print(json.dumps(out))
     return 0

@@ -13,8 +13,10 @@ from .pipeline.calibration import Calibration, CalibrationStore
 
 class Dispatcher:
     def __init__(self, config: Config, *, store: CalibrationStore | None = None,
-                 presets: dict[int, Calibration] | None = None, kernel: bool | None = None) -> None:  # fmt: skip
+                 presets: dict[int, Calibration] | None = None, kernel: bool | None = None,
+                 six_positions: dict[int, Calibration] | None = None) -> None:  # fmt: skip
         self.config = config
+        self.six_positions = six_positions or {}  # given from outside (the evaluation); else from the store
         self.kernel = kernel  # None: the compiled estimator when built (node.py)
         self.presets = presets or {}
         self.store = store if store is not None else CalibrationStore(config.state_dir)
@@ -37,7 +39,8 @@ class Dispatcher:
         pipe = self.pipelines.get(node)
         if pipe is None:
             pipe = NodePipeline(node, config=self.config.pipeline, analog=self.config.analog(node), store=self.store,
-                                preset=self.presets.get(node), kernel=self.kernel)  # fmt: skip
+                                preset=self.presets.get(node), kernel=self.kernel,
+                                six_position=self.six_positions.get(node))  # fmt: skip
             self.pipelines[node] = pipe
         return pipe
 

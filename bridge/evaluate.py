@@ -36,10 +36,11 @@ import numpy as np
 
 from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
-from device_sim.sensor import ADC_CODES, PROFILES, profile
+from device_sim.sensor import ADC_CODES, PROFILES, SensorConfig, profile
 from protocol import Axis, Mode, Position, RawSample, decode_can, encode_can
 
 from . import config as config_mod
+from .calibrate_cmd import FaceCollector
 from .dispatch import Dispatcher
 from .errors import UsageError
 from .pipeline.calibration import Calibration, CalibrationStore
@@ -47,6 +48,7 @@ from .pipeline.kalman import A, AxisKalman
 from .pipeline.units import G0, counts_to_mps2, integrator_to_m, mean_counts
 
 DEFAULT_RATES: Final = (1, 5, 10, 25, 50, 100, 500, 1000)
+CALIBRATIONS: Final = ("rest", "six-position", "truth")
 METHODS: Final = ("firmware", "paper-kf", "filtered", "smoothed", "floor", "floor+cal")
 PAPER_NOISE_G: Final = 0.166
 PAPER_TABLE: Final = {1: 98.3, 5: 44.9, 10: 20.6, 25: 26.5, 50: 21.9, 100: 29.4, 500: 25.4, 1000: 26.5}
@@ -63,9 +65,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
     p.add_argument("--oversample", type=int, default=8)
-    p.add_argument("--calibration", choices=("rest", "truth"), default="rest",
-                   help="rest: the bridge calibrates on the first second at rest, as live; truth: the "
-                        "simulator's exact zero-g, sensitivity and gravity (the paper's assumption)")
+    p.add_argument("--calibration", choices=CALIBRATIONS, default="rest",
+                   help="rest: the bridge calibrates on the first second at rest, as live; six-position: "
+                        "first `accelbridge calibrate`'s fit on a simulated tumble of the same device, then "
+                        "the rest; truth: the simulator's exact zero-g, sensitivity matrix and gravity (the "
+                        "paper's assumption)")  # fmt: skip
     p.add_argument("--temp-ramp", type=float, default=0.0, help="degC per minute from 25 degC (temperature drift)")
     p.add_argument("--config", type=pathlib.Path, help="bridge config (pipeline settings)")
     p.add_argument("--out", type=pathlib.Path, help="write the table: .md or .csv")
@@ -109,17 +113,33 @@ def _wire(frames: Iterable[tuple[float, Any]]) -> Iterable[tuple[float, Any]]:
 
 
 def truth_calibration(board: SimBoard, sc: scenarios.Scenario, oversample: int) -> Calibration:
-    """What a perfect calibration would find: the drawn device's own zero-g, sensitivity and the
-    gravity it reads at the start (the scenario's attitude at t = 0)."""
+    """What a perfect linear calibration would find: the drawn device's own zero-g, its whole
+    sensitivity matrix (per-axis gain, cross-axis coupling and mounting rotation, so estimates
+    are in the board's frame) and the gravity it reads at the start (the scenario's attitude at
+    t = 0). Non-linearity is the one static error no linear calibration takes out."""
     dev = board.device
     codes_per_v = ADC_CODES / dev.config.adc_input_range_v * dev.adc_gain
     zero = dev.zero_g_v * codes_per_v + dev.adc_offset_lsb
     force = sc.specific_force(np.array([0.0]))[0]
-    gravity = (force @ dev.mount.T) @ dev.coupling.T / G0
+    gravity = force / G0
+    sensitivity = np.diag(dev.counts_per_g()) @ dev.coupling @ dev.mount  # counts = zero + S g
     noise_g = dev.config.sample_noise_g**2 + (dev.config.noise_density_g_rthz**2 * math.pi / 2 * dev.config.bandwidth_hz
                                               + (1 / 12) / dev.counts_per_g()**2) / oversample  # fmt: skip
     return Calibration(tuple(zero), tuple(dev.counts_per_g()), tuple(gravity), tuple(np.broadcast_to(noise_g * G0**2, 3)),  # type: ignore[arg-type]
-                       oversample, "truth", True, 0.0)  # fmt: skip
+                       oversample, "truth", True, 0.0, 0.0,
+                       tuple(float(v) for v in np.linalg.inv(sensitivity).ravel()))  # fmt: skip
+
+
+def six_position_calibration(cfg: config_mod.Config, sensor: SensorConfig, timing: Timing, seed: int) -> Calibration:
+    """`accelbridge calibrate`'s fit, on the simulator's tumble of the same device (same seed and
+    node draw the same errors), through the protocol as live."""
+    board = SimBoard(node=NODE, scenario=scenarios.tumble(), sensor=sensor, timing=timing, seed=seed)
+    collector = FaceCollector(cfg, NODE, hold_s=1.0)
+    for _, event in _wire(board.advance(scenarios.tumble().duration_s)):
+        collector.feed(event)
+    if len(collector.faces) < 6:
+        raise UsageError(f"six-position: only {len(collector.faces)} faces found in the tumble")
+    return collector.fit()
 
 
 def run_case(scenario_name: str, sensor_name: str, rate: float, seed: int, duration: float | None,
@@ -141,7 +161,8 @@ def run_case(scenario_name: str, sensor_name: str, rate: float, seed: int, durat
     t_of = {row.seq: row.t for row in raw_board.truth}
 
     presets = {NODE: truth_calibration(raw_board, sc, n)} if calibration == "truth" else None
-    dispatcher = Dispatcher(cfg, store=CalibrationStore(None), presets=presets)
+    six = {NODE: six_position_calibration(cfg, sensor, Timing(period_us, n), seed)} if calibration == "six-position" else None
+    dispatcher = Dispatcher(cfg, store=CalibrationStore(None), presets=presets, six_positions=six)
     filtered: dict[int, np.ndarray] = {}
     smoothed: dict[int, np.ndarray] = {}
     raws: list[RawSample] = []
@@ -167,7 +188,7 @@ def run_case(scenario_name: str, sensor_name: str, rate: float, seed: int, durat
             continue
         if msg.seq > first:
             kf.predict(period)
-        accel = counts_to_mps2(mean_counts((msg.x, msg.y, msg.z), n), zero, cpg, gravity)
+        accel = counts_to_mps2(mean_counts((msg.x, msg.y, msg.z), n), zero, cpg, gravity, pipe.calibration.matrix())
         kf.update(A, accel, np.full(3, qc_paper))
         paper[msg.seq] = kf.x[:, 0].copy()
 

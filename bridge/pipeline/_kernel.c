@@ -40,8 +40,8 @@ typedef struct {
     PyObject *node, *filtered, *smoothed;
     /* configuration */
     double qc, zupt_var, bias_walk2, period_s, max_segment_samples, r[3];
-    double zero[3], cpg[3], grav[3];
-    int oversample, smoothing;
+    double zero[3], cpg[3], grav[3], m[9]; /* m: g per count, row-major (a six-position fit) */
+    int oversample, smoothing, has_m;
     /* filter */
     double x[NX], p[NP], f_dt, x_prior[NX], p_prior[NP];
     double bias[3], bias_var[3];
@@ -436,13 +436,30 @@ static int Core_init(Core *c, PyObject *args, PyObject *kw)
 {
     static char *names[] = {"estimate", "node", "qc", "r", "zupt_var", "bias_walk2", "period_s", "window",
                             "need", "rest_accel", "var_bound", "smoothing", "max_segment_samples", "zero",
-                            "counts_per_g", "gravity", "oversample", "bias", "bias_var", NULL};
-    PyObject *est, *node, *r, *zero, *cpg, *grav, *bias, *bias_var;
-    if (!PyArg_ParseTupleAndKeywords(args, kw, "$OOdOdddiiddpdOOOiOO", names, &est, &node, &c->qc, &r, &c->zupt_var,
-                                     &c->bias_walk2, &c->period_s, &c->window, &c->need, &c->rest_accel,
-                                     &c->var_bound, &c->smoothing, &c->max_segment_samples, &zero, &cpg, &grav,
-                                     &c->oversample, &bias, &bias_var))
+                            "counts_per_g", "gravity", "oversample", "bias", "bias_var", "g_per_count", NULL};
+    PyObject *est, *node, *r, *zero, *cpg, *grav, *bias, *bias_var, *m = Py_None;
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "$OOdOdddiiddpdOOOiOOO", names, &est, &node, &c->qc, &r,
+                                     &c->zupt_var, &c->bias_walk2, &c->period_s, &c->window, &c->need,
+                                     &c->rest_accel, &c->var_bound, &c->smoothing, &c->max_segment_samples, &zero,
+                                     &cpg, &grav, &c->oversample, &bias, &bias_var, &m))
         return -1;
+    c->has_m = m != Py_None;
+    if (c->has_m) {
+        PyObject *fast = PySequence_Fast(m, "g_per_count");
+        if (!fast)
+            return -1;
+        int bad = PySequence_Fast_GET_SIZE(fast) != 9;
+        for (int i = 0; i < 9 && !bad; i++) {
+            c->m[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(fast, i));
+            bad = c->m[i] == -1.0 && PyErr_Occurred();
+        }
+        Py_DECREF(fast);
+        if (bad) {
+            if (!PyErr_Occurred())
+                PyErr_SetString(PyExc_ValueError, "g_per_count needs 9 values");
+            return -1;
+        }
+    }
     if (parse3(r, c->r, "r") || parse3(zero, c->zero, "zero") || parse3(cpg, c->cpg, "counts_per_g") ||
         parse3(grav, c->grav, "gravity") || parse3(bias, c->bias, "bias") || parse3(bias_var, c->bias_var, "bias_var"))
         return -1;
@@ -490,10 +507,12 @@ static PyObject *Core_step(Core *c, PyObject *const *args, Py_ssize_t nargs)
         return NULL;
     }
     long long k = PyLong_AsLongLong(args[0]), seq = PyLong_AsLongLong(args[1]);
-    double t = PyFloat_AsDouble(args[2]), z[3];
+    double t = PyFloat_AsDouble(args[2]), z[3], d[3];
+    for (int i = 0; i < 3; i++) /* units.py: mean_counts, then counts_to_mps2 */
+        d[i] = PyFloat_AsDouble(args[3 + i]) / c->oversample - c->zero[i];
     for (int i = 0; i < 3; i++) {
-        double counts = PyFloat_AsDouble(args[3 + i]) / c->oversample; /* mean_counts: float(sum) / n */
-        z[i] = ((counts - c->zero[i]) / c->cpg[i] - c->grav[i]) * G0 - c->bias[i];
+        double g = c->has_m ? c->m[3 * i] * d[0] + c->m[3 * i + 1] * d[1] + c->m[3 * i + 2] * d[2] : d[i] / c->cpg[i];
+        z[i] = (g - c->grav[i]) * G0 - c->bias[i];
     }
     if (PyErr_Occurred())
         return NULL;

@@ -44,9 +44,15 @@ class Calibration:
     at_rest: bool
     created: float
     tilt_deg: float = 0.0  # angle between gravity at the rest and the nearest sensor axis
+    #: g per count, 3x3 row-major: the inverse of a six-position fit's sensitivity matrix (cross-axis
+    #: coupling and mounting rotation included; gravity_g is then in the board's frame). Empty: per axis.
+    g_per_count: tuple[float, ...] = ()
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return np.array(self.zero_g_counts), np.array(self.counts_per_g), np.array(self.gravity_g)
+
+    def matrix(self) -> np.ndarray | None:
+        return np.array(self.g_per_count).reshape(3, 3) if len(self.g_per_count) == 9 else None
 
     def noise_var_for(self, oversample: int) -> np.ndarray:
         """R per sample at another oversample count: white noise averages as 1/n."""
@@ -61,6 +67,7 @@ class Calibration:
             "gravity_g": [round(float(v), 4) for v in self.gravity_g],
             "noise_sd_mps2": [float(f"{np.sqrt(v):.4g}") for v in self.noise_var_mps2],
             "tilt_deg": round(float(self.tilt_deg), 2),
+            "cross_axis": len(self.g_per_count) == 9,
         }
 
 
@@ -83,9 +90,11 @@ class RestAccumulator:
                sensitivity: Calibration | None = None) -> Calibration:  # fmt: skip
         mean = self._sum / self.count
         var = np.clip(self._sq / self.count - mean * mean, 0, None) * self.count / max(1, self.count - 1)
+        matrix = None
         if sensitivity is not None and sensitivity.source.startswith("six_position"):
             zero, cpg = np.array(sensitivity.zero_g_counts), np.array(sensitivity.counts_per_g)
-            gravity = (mean - zero) / cpg
+            matrix = sensitivity.matrix()
+            gravity = (mean - zero) / cpg if matrix is None else matrix @ (mean - zero)
             source = "six_position+rest"
         else:
             cpg = counts_per_g
@@ -99,12 +108,14 @@ class RestAccumulator:
         norm = float(np.linalg.norm(g_vec))
         tilt = math.degrees(math.acos(min(1.0, float(np.max(np.abs(g_vec))) / norm))) if norm > 0 else 0.0
         sd_g = np.sqrt(var) / cpg
-        at_rest = bool(np.all(sd_g < REST_SD_MAX_G) and abs(np.linalg.norm((mean - zero) / cpg) - 1) < GRAVITY_TOLERANCE_G)
+        g_norm = float(np.linalg.norm(gravity if matrix is not None else (mean - zero) / cpg))
+        at_rest = bool(np.all(sd_g < REST_SD_MAX_G) and abs(g_norm - 1) < GRAVITY_TOLERANCE_G)
         # quantisation alone leaves a floor: an ideal, noiseless device must not get R = 0
         floor = (G0 / cpg) ** 2 / (12 * oversample)
         noise = np.maximum(var / cpg**2 * G0**2, floor)
         return Calibration(tuple(zero), tuple(cpg), tuple(gravity), tuple(noise), oversample, source,  # type: ignore[arg-type]
-                           at_rest, time.time(), tilt)  # fmt: skip
+                           at_rest, time.time(), tilt,
+                           () if matrix is None else tuple(float(v) for v in matrix.ravel()))  # fmt: skip
 
 
 class CalibrationStore:

@@ -251,7 +251,8 @@ class NodePipeline:
             self.counters.estimates += len(out)
             return out  # type: ignore[no-any-return]
         zero, cpg, gravity = self.calibration.arrays()
-        accel = counts_to_mps2(mean_counts((msg.x, msg.y, msg.z), n), zero, cpg, gravity) - self._bias
+        counts = mean_counts((msg.x, msg.y, msg.z), n)
+        accel = counts_to_mps2(counts, zero, cpg, gravity, self.calibration.matrix()) - self._bias
         return self._filter_step(msg.seq, t_sample, A, accel, self._r)
 
     def _finish_calibration(self) -> None:
@@ -318,6 +319,7 @@ class NodePipeline:
             max_segment_samples=cfg.max_segment_s / self.period_s, zero=list(cal.zero_g_counts),
             counts_per_g=list(cal.counts_per_g), gravity=list(cal.gravity_g), oversample=self.status.oversample,
             bias=self._bias.tolist(), bias_var=self._bias_var.tolist(),
+            g_per_count=list(cal.g_per_count) if len(cal.g_per_count) == 9 else None,
         )  # fmt: skip
 
     def _diverged(self) -> list[Estimate]:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import pathlib
 
+import numpy as np
+
 from bridge import config as config_mod
 from bridge.evaluate import run_case
 from tests.support import cli
@@ -41,3 +43,13 @@ def test_bad_arguments_exit_2() -> None:
     for argv in (["--rates", "x"], ["--rates", "0"], ["--seeds", "0"], ["--scenario", "nope"], ["--out", "t.txt"]):
         result = cli("evaluate", *argv)
         assert result.returncode == 2 and "Traceback" not in result.stderr, argv
+
+
+def test_six_position_calibration_beats_the_rest_alone() -> None:
+    """The datasheet device: cross-axis coupling and gain errors are what the 3x3 fit removes."""
+    cfg = config_mod.parse({})
+    rest = [run_case("stop_and_go", "datasheet", 100, seed, 30.0, 8, cfg, "rest") for seed in range(3)]
+    six = [run_case("stop_and_go", "datasheet", 100, seed, 30.0, 8, cfg, "six-position") for seed in range(3)]
+    rest_err = np.mean([r.final("smoothed") for r in rest])
+    six_err = np.mean([r.final("smoothed") for r in six])
+    assert six_err < rest_err / 3, (six_err, rest_err)

@@ -5,13 +5,14 @@ rewinds, bias learning, smoothing, the segment cap, sequence gaps, a reboot, a f
 from __future__ import annotations
 
 import dataclasses
+import pathlib
 
 import numpy as np
 import pytest
 
 from bridge import config as config_mod
 from bridge.dispatch import Dispatcher
-from bridge.pipeline.calibration import CalibrationStore
+from bridge.pipeline.calibration import Calibration, CalibrationStore
 from bridge.pipeline.node import KERNEL_AVAILABLE
 from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
@@ -45,9 +46,19 @@ def _input() -> list[tuple[float, object]]:
     return [*out[:half], (t_half, boot), *rebooted]
 
 
-def _run(kernel: bool, frames: list[tuple[float, object]]) -> tuple[list, Dispatcher]:
+def _six_position(store: CalibrationStore) -> None:
+    """Node 2 has a six-position fit on record: the full-matrix conversion (cross-axis terms)."""
+    s = np.array([[204.0, 3.1, -2.2], [-1.7, 199.5, 4.0], [2.5, -3.3, 210.2]])
+    zero = (512.3, 515.8, 508.9)
+    store.save(2, Calibration(zero, tuple(np.diag(s)), (0.0, 0.0, 0.0), (1e-4,) * 3, 8, "six_position",  # type: ignore[arg-type]
+                              True, 0.0, 0.0, tuple(np.linalg.inv(s).ravel())), "six_position")  # fmt: skip
+
+
+def _run(kernel: bool, frames: list[tuple[float, object]], tmp: pathlib.Path) -> tuple[list, Dispatcher]:
     cfg = config_mod.parse({"pipeline": {"max_segment_s": 6.0}})  # some moves outlast the smoother's cap
-    disp = Dispatcher(cfg, store=CalibrationStore(None), kernel=kernel)
+    store = CalibrationStore(tmp / ("kernel" if kernel else "python"))
+    _six_position(store)
+    disp = Dispatcher(cfg, store=store, kernel=kernel)
     out = []
     for i, (t, m) in enumerate(frames):
         out += disp.feed(t, m)  # type: ignore[arg-type]
@@ -57,10 +68,10 @@ def _run(kernel: bool, frames: list[tuple[float, object]]) -> tuple[list, Dispat
 
 
 @pytest.mark.skipif(not KERNEL_AVAILABLE, reason="bridge.pipeline._kernel not built")
-def test_kernel_equals_the_python_path() -> None:
+def test_kernel_equals_the_python_path(tmp_path: pathlib.Path) -> None:
     frames = _input()
-    fast, disp_fast = _run(True, frames)
-    slow, disp_slow = _run(False, frames)
+    fast, disp_fast = _run(True, frames, tmp_path)
+    slow, disp_slow = _run(False, frames, tmp_path)
     assert len(fast) == len(slow) > 10000
     kinds = {e.kind for e in slow}
     assert kinds == {"filtered", "smoothed"}
@@ -79,3 +90,5 @@ def test_kernel_equals_the_python_path() -> None:
     counters = disp_slow.pipelines[1].counters
     assert counters.rewinds > 0 and counters.gaps > 0 and counters.fixes == 1
     assert disp_slow.pipelines[2].counters.reboots == 1
+    cal2 = disp_slow.pipelines[2].calibration
+    assert cal2 is not None and cal2.matrix() is not None  # (after the reboot: the stored six_position+rest)

@@ -1,5 +1,6 @@
 """Six-position calibration against the simulator's tumble: sensitivity errors of up to 10 %
-come down below 0.3 %. Non-linearity is off here: the datasheet's 0.3 % of full scale bends the
+come down below 0.3 %, and the cross-axis terms of the fitted matrix come within 0.1 % of the
+device's. Non-linearity is off here: the datasheet's 0.3 % of full scale bends the
 response at +-1 g by 0.58 %, which a per-axis offset and gain cannot tell from sensitivity."""
 
 from __future__ import annotations
@@ -48,6 +49,15 @@ port = "{ready['url']}"
     assert fitted_error.max() < 0.003, (fitted_error, nominal_error)
     stored = json.loads((tmp_path / "state" / f"node-{node}.six_position.json").read_text())
     assert stored["source"] == "six_position"
+    # the whole matrix: the device's gain, cross-axis coupling and mounting rotation
+    true_s = np.diag(true_cpg) @ board.device.coupling @ board.device.mount
+    fitted_s = np.linalg.inv(np.array(stored["g_per_count"]).reshape(3, 3))
+    off = ~np.eye(3, dtype=bool)
+    true_cross = (true_s / np.diag(true_s))[off]  # column j scaled by its own gain
+    fitted_cross = (fitted_s / np.diag(fitted_s))[off]
+    assert np.abs(true_cross).max() > 0.005  # the draw couples the axes by more than 0.5 %
+    assert np.abs(fitted_cross - true_cross).max() < 0.001, (fitted_cross, true_cross)
+    assert np.allclose(np.array(out["cross_axis_pct"])[off], 100 * fitted_cross, atol=0.01)
 
 
 def test_calibrate_times_out_cleanly(tmp_path: pathlib.Path) -> None:
