@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import datetime
 import json
 import os
@@ -288,6 +289,8 @@ async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path) ->
     bridge.stop(signal.SIGINT)
     sim.stop()
     task.cancel()
+    with contextlib.suppress(BaseException):  # let the subscriber close its socket before the loop goes
+        await task
     broker.stop()
     stats = json.loads((tmp / "bridge.err").read_text().strip().splitlines()[-1])
     # published at 100 Hz per node (decimated): one estimate per 10 ms slot of the steady window

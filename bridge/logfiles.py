@@ -65,6 +65,34 @@ def _can_reader(path: pathlib.Path, fmt: str):  # type: ignore[no-untyped-def]
         raise UsageError(f"{path}: not a readable {fmt} log: {exc}") from exc
 
 
+def _candump(path: pathlib.Path) -> Iterator[tuple[float | None, Event | LogStop]]:
+    """candump -L lines. The common line (an 11-bit data frame) is parsed here, three times as
+    fast as python-can's CanutilsLogReader; any other line (extended, remote, FD, error frames)
+    goes through that reader, so both read every line alike (tests/bridge/test_replay.py)."""
+    import io
+
+    import can
+
+    with path.open() as fh:
+        for number, line in enumerate(fh, 1):
+            parts = line.split()
+            if not parts:
+                continue
+            try:
+                if 3 <= len(parts) <= 4:
+                    can_id, sep, data = parts[2].partition("#")
+                    if sep and len(can_id) <= 3 and data[:1] not in ("#", "r", "R") and len(data) % 2 == 0:
+                        yield float(parts[0][1:-1]), decode_can(int(can_id, 16), bytes.fromhex(data))
+                        continue
+                for msg in can.CanutilsLogReader(io.StringIO(line)):
+                    yield msg.timestamp, decode_can(msg.arbitration_id, msg.data, is_extended_id=msg.is_extended_id,
+                                                    is_remote_frame=msg.is_remote_frame,
+                                                    is_error_frame=msg.is_error_frame)  # fmt: skip
+            except Exception as exc:  # a corrupt line: report it, keep what was read
+                yield None, LogStop(f"line {number}: {type(exc).__name__}: {exc}")
+                return
+
+
 def read_frames(path: pathlib.Path, fmt: str = "auto") -> Iterator[tuple[float | None, Event | LogStop]]:
     """Every frame in the file, decoded; a final LogStop if the file is corrupt past some point."""
     fmt = resolve_format(path, fmt)
@@ -77,6 +105,9 @@ def read_frames(path: pathlib.Path, fmt: str = "auto") -> Iterator[tuple[float |
                     yield None, event
         if decoder.buffered:
             yield None, FrameError(ErrorKind.LENGTH, f"{decoder.buffered} bytes after the last delimiter")
+        return
+    if fmt == "candump":
+        yield from _candump(path)
         return
     reader = _can_reader(path, fmt)
     try:

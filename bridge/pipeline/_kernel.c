@@ -19,6 +19,7 @@
 #define DIVERGED_VAR 1e12
 #define NX 9  /* 3 axes x 3 states */
 #define NP 27 /* 3 axes x 3 x 3 */
+#define HIST_MIN 32 /* steps held by a resting node; a motion segment grows it, its end shrinks it back */
 
 typedef struct {
     double f_dt; /* dt of the F that led here; 0: identity (no predict yet) */
@@ -171,7 +172,7 @@ static int rest_update(Core *c, const double z[3])
 static int hist_push(Core *c, double t, long long seq, int stationary)
 {
     if (c->hist_len == c->hist_cap) {
-        Py_ssize_t cap = c->hist_cap ? 2 * c->hist_cap : 256;
+        Py_ssize_t cap = c->hist_cap ? 2 * c->hist_cap : HIST_MIN;
         step_t *h = PyMem_Realloc(c->hist, sizeof(step_t) * (size_t)cap);
         if (!h) {
             PyErr_NoMemory();
@@ -336,6 +337,13 @@ static int smooth(Core *c, PyObject *out, double t, long long seq, int stationar
     if (c->hist_len > 0) { /* the rest sample starts the next segment */
         c->hist[0] = c->hist[c->hist_len - 1];
         c->hist_len = 1;
+    }
+    if (c->hist_cap > HIST_MIN) { /* a long segment's buffer is not kept through the rest */
+        step_t *h = PyMem_Realloc(c->hist, sizeof(step_t) * HIST_MIN);
+        if (h) {
+            c->hist = h;
+            c->hist_cap = HIST_MIN;
+        }
     }
     c->segment_ok = 1;
     return 0;

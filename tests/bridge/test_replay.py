@@ -95,3 +95,38 @@ def test_corrupt_tail_is_reported_not_fatal(tmp_path: pathlib.Path) -> None:
     summary = json.loads(result.stderr.strip().splitlines()[-1])
     assert sum(summary["errors"].values()) >= 100  # most flips hit a frame and are counted
     assert len(out.read_text().splitlines()) > 3000  # the rest still goes through
+
+
+CANDUMP_LINES = """\
+(1700000000.000000) vcan0 105#01011003803E0000 R
+(1700000000.001000) can1 185#0000A41F5E20A42C
+
+(1700000000.002000) vcan0 185#0100A41F5E20A42C T
+(1700000000.003000) vcan0 00000185#0200A41F5E20A42C R
+(1700000000.004000) vcan0 185#R R
+(1700000000.005000) vcan0 185#R8 R
+(1700000000.006000) vcan0 185##10300A41F5E20A42C R
+(1700000000.007000) vcan0 20000080#0000000000000000 R
+(1700000000.008000) 3 185#0300a41f5e20a42c R
+(1700000000.009000) vcan0 185#0400A41F5E20 R
+"""
+
+
+def test_candump_fast_path_reads_like_python_can(tmp_path: pathlib.Path) -> None:
+    """Every kind of candump line, through bridge's parser and through python-can's reader."""
+    import can
+
+    from bridge.logfiles import LogStop, read_frames
+    from protocol import decode_can
+
+    log = tmp_path / "mixed.log"
+    log.write_text(CANDUMP_LINES)
+    ours = list(read_frames(log))
+    theirs = [(m.timestamp, decode_can(m.arbitration_id, m.data, is_extended_id=m.is_extended_id,
+                                       is_remote_frame=m.is_remote_frame, is_error_frame=m.is_error_frame))
+              for m in can.CanutilsLogReader(str(log))]  # fmt: skip
+    assert ours == theirs
+    assert len(ours) == 10 and sum(not hasattr(e, "kind") for _, e in ours) >= 4  # messages and refusals both
+    log.write_text(CANDUMP_LINES + "(1700000000.010000) vcan0 18G#00 R\n" + CANDUMP_LINES)
+    read = list(read_frames(log))
+    assert len(read) == 11 and isinstance(read[-1][1], LogStop) and "line 12" in read[-1][1].reason
