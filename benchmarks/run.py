@@ -229,6 +229,20 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds of the main thread (the event loop) and of the others together (python-can's
+    Notifier, which reads the bus, and the default executor; Python 3.11 names no OS thread)."""
+    out: dict[str, float] = {}
+    for task in pathlib.Path(f"/proc/{pid}/task").iterdir():
+        try:
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        key = "event loop" if task.name == str(pid) else "other threads (Notifier)"
+        out[key] = out.get(key, 0.0) + (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return out
+
+
 def _rss_mb(pid: int) -> float:
     for line in pathlib.Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -277,10 +291,14 @@ async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path) ->
     pid = bridge.proc.pid
     await asyncio.sleep(3.0)  # connect, calibrate
     c0, w0, t0 = _cpu_s(pid), time.monotonic(), time.time()
+    th0 = _thread_cpu_s(pid)
     rss0 = _rss_mb(pid)
     n0 = len(lat)
     await asyncio.sleep(seconds - 4.0)
     cpu = (_cpu_s(pid) - c0) / (time.monotonic() - w0)
+    th1 = _thread_cpu_s(pid)
+    threads = ", ".join(f"{k} {100 * (v - th0.get(k, 0.0)) / (time.monotonic() - w0):.0f} %"
+                        for k, v in sorted(th1.items()))  # fmt: skip
     t1 = time.time()
     rss1 = _rss_mb(pid)
     steady = np.array(lat[n0:])
@@ -304,7 +322,8 @@ async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path) ->
             "dropped (input/mqtt)": f"{stats['input']['dropped']}/{stats['mqtt']['dropped']}",
             "latency p50/p99 ms": f"{np.percentile(steady, 50) * 1e3:.1f}/{np.percentile(steady, 99) * 1e3:.1f}"
             if len(steady) else "-",
-            "bridge CPU": f"{cpu * 100:.0f} %", "RSS MB": f"{rss0:.0f} -> {rss1:.0f}"}  # fmt: skip
+            "bridge CPU": f"{cpu * 100:.0f} %", "by thread": threads,
+            "RSS MB": f"{rss0:.0f} -> {rss1:.0f}"}  # fmt: skip
 
 
 def bench_e2e(tmp: pathlib.Path, seconds: float) -> list[dict[str, Any]]:
@@ -314,6 +333,42 @@ def bench_e2e(tmp: pathlib.Path, seconds: float) -> list[dict[str, Any]]:
         d.mkdir()
         rows.append(asyncio.run(_e2e(nodes, period_us, seconds, d)))
     return rows
+
+
+# --- 6. where the time goes ---------------------------------------------------------------------
+
+
+def _profile(fn: Any, top: int = 12) -> list[dict[str, Any]]:
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    prof.enable()
+    fn()
+    prof.disable()
+    stats = pstats.Stats(prof)
+    total = sum(v[2] for v in stats.stats.values())  # type: ignore[attr-defined]
+    rows = []
+    for (file, line, func), (_, calls, tottime, _, _) in sorted(stats.stats.items(),  # type: ignore[attr-defined]
+                                                                 key=lambda kv: -kv[1][2])[:top]:  # fmt: skip
+        where = f"{pathlib.Path(file).name}:{line}" if line else "(C)"
+        rows.append({"function": f"`{func}` {where}", "calls": f"{calls:,}", "own time": f"{100 * tottime / total:.0f} %"})
+    return rows
+
+
+def bench_profiles(tmp: pathlib.Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """cProfile's own-time shares (profiler overhead inflates the Python side evenly)."""
+    from bridge.replay import replay
+
+    frames = frames_for(8, 3000)
+    pipeline = _profile(lambda: run_pipeline(frames))
+    log = tmp / "profile.log"
+    subprocess.run([sys.executable, "-m", "bridge.cli", "sim", "--transport", "file", "--out", str(log),
+                    "--period-us", "1000", "--duration", "5", "--node", "1", "--node", "2"],
+                   check=True, capture_output=True, cwd=ROOT)  # fmt: skip
+    with (tmp / "profile.jsonl").open("wb") as out:
+        replaying = _profile(lambda: replay(log, config_mod.parse({}), out))
+    return pipeline, replaying
 
 
 # --- report --------------------------------------------------------------------------------------
@@ -355,6 +410,10 @@ def main() -> int:
             sections.append(("5. End to end (a simulated log played over socketcand -> bridge -> Mosquitto -> subscriber, QoS 1, 100 Hz per node published)",
                              bench_e2e(tmp, 14.0 if not args.quick else 8.0)))  # fmt: skip
             print(table(sections[-1][1]), flush=True)
+        pipe_prof, replay_prof = bench_profiles(tmp)
+        sections.append(("6. Where the time goes: the pipeline section's loop under cProfile", pipe_prof))
+        sections.append(("7. Where the time goes: replay under cProfile", replay_prof))
+        print(table(pipe_prof), flush=True)
     cpu = next((line.split(":", 1)[1].strip() for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), platform.processor())  # fmt: skip
     head = (f"# Benchmark results\n\n{datetime.date.today().isoformat()}, {cpu}, {os.cpu_count()} cores, "

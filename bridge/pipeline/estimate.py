@@ -33,7 +33,7 @@ class Estimate:
     def to_dict(self) -> dict[str, Any]:
         return {
             "node": self.node,
-            "t": round(self.t, 6),
+            "t": self.t,
             "seq": self.seq,
             "kind": self.kind,
             "position": list(self.position),
@@ -44,8 +44,6 @@ class Estimate:
         }
 
     def to_json(self) -> bytes:
-        # to_dict() without its list copies (orjson writes tuples as arrays): a third cheaper
-        return orjson.dumps({"node": self.node, "t": round(self.t, 6), "seq": self.seq, "kind": self.kind,
-                             "position": self.position, "velocity": self.velocity,
-                             "acceleration": self.acceleration, "std": self.std,
-                             "stationary": self.stationary})  # fmt: skip
+        # orjson serialises a slots dataclass itself, in field order, tuples as arrays: the same
+        # document as to_dict(), at a third of the cost of building the dict first
+        return orjson.dumps(self)
