@@ -214,12 +214,17 @@ class NodePipeline:
             return None
         tracker.last = msg.seq  # SeqTracker.observe's NEXT branch, inlined
         self._k += 1
+        self.counters.samples += 1
+        return self._core_step(core, msg.seq, self._anchor + self._k * self._period_s, x, y, z)  # type: ignore[operator]
+
+    def _core_step(self, core: Any, seq: int, t_sample: float, x: int, y: int, z: int) -> list[Estimate]:
+        out = core.step(self._k, seq, t_sample, x, y, z)
         counters = self.counters
-        counters.samples += 1
-        out = core.step(self._k, msg.seq, self._anchor + self._k * self._period_s, x, y, z)  # type: ignore[operator]
         counters.rewinds = self._rewinds_before + core.rewinds
         if out is None:
             return self._diverged()
+        if not out:  # a non-finite acceleration (a calibration gone wrong): nothing to estimate
+            counters.bad_value += 1
         counters.estimates += len(out)
         return out  # type: ignore[no-any-return]
 
@@ -240,16 +245,8 @@ class NodePipeline:
             return []
         if self.calibration is None:
             return []
-        core = self._core
-        if core is not None:
-            out = core.step(self._k, msg.seq, t_sample, msg.x, msg.y, msg.z)
-            self.counters.rewinds = self._rewinds_before + core.rewinds
-            if out is None:
-                return self._diverged()
-            if not out:
-                self.counters.bad_value += 1
-            self.counters.estimates += len(out)
-            return out  # type: ignore[no-any-return]
+        if self._core is not None:
+            return self._core_step(self._core, msg.seq, t_sample, msg.x, msg.y, msg.z)
         zero, cpg, gravity = self.calibration.arrays()
         counts = mean_counts((msg.x, msg.y, msg.z), n)
         accel = counts_to_mps2(counts, zero, cpg, gravity, self.calibration.matrix()) - self._bias
