@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import pathlib
 import signal
@@ -95,6 +96,8 @@ async def main() -> int:
     sim.stop()
     await asyncio.sleep(2.0)
     sub.cancel()
+    with contextlib.suppress(BaseException):  # let the subscriber close its socket before the loop goes
+        await sub
     broker.stop()
     stats = next(json.loads(line) for line in reversed((tmp / "bridge.err").read_text().splitlines())
                  if line.startswith('{"input"'))  # fmt: skip
