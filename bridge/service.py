@@ -13,6 +13,7 @@ retained state says offline, and `<base>/bridge/state` says offline.
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 import time
 from collections import Counter
@@ -43,6 +44,11 @@ INPUT_BUFFER: Final = 32_768
 DISPATCH_BATCH: Final = 4096
 DISPATCH_SLICE_S: Final = 0.002  # at most this long in the pipelines before the loop runs other tasks (the sender)
 HOUSEKEEPING_S: Final = 0.5
+#: After this long the start-up objects (modules, buses, clients) are moved out of the garbage
+#: collector's sight (gc.freeze): its full collections then scan only what the stream creates.
+#: With 16 boards at 1 kHz (a played log, mosquitto_sub as the subscriber) the p99 latency went
+#: from 50-59 ms to 20-27 ms, three runs each; disabling the collector altogether gave 29-30 ms.
+GC_FREEZE_AFTER_S: Final = 5.0
 STATUS_REQUEST_S: Final = 1.0
 
 EstimateListener = Callable[[Estimate], None]
@@ -162,8 +168,13 @@ class Service:
     async def _housekeeping(self) -> None:
         loop = asyncio.get_running_loop()
         last_stats = loop.time()
+        freeze_at = loop.time() + GC_FREEZE_AFTER_S
         while True:
             await asyncio.sleep(HOUSEKEEPING_S)
+            if freeze_at and loop.time() >= freeze_at:
+                freeze_at = 0.0
+                gc.collect()  # what is garbage now is collected, not frozen
+                gc.freeze()
             now = loop.time()
             timeout = self.config.pipeline.node_timeout_s
             for node, pipe in self.dispatcher.pipelines.items():
