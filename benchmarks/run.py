@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import datetime
 import json
 import os
@@ -251,7 +250,6 @@ def _rss_mb(pid: int) -> float:
 
 
 async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path) -> dict[str, Any]:
-    import aiomqtt
 
     from tests.support import PrivateBroker, Proc, bridge_config, free_port, socketcand_source
 
@@ -271,29 +269,19 @@ async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path) ->
     ready = sim.event("ready")
     cfg = bridge_config(tmp / f"bridge-{nodes}-{period_us}.toml", broker.url,
                         socketcand_source(ready["port"], ready["channel"]))  # fmt: skip
-    lat: list[float] = []
-    times: dict[int, set[int]] = {}  # sample slots (t / period) received per node
-
-    async def listen(ok: asyncio.Event) -> None:
-        async with aiomqtt.Client("127.0.0.1", broker.port) as client:
-            await client.subscribe("accelbridge/+/position", qos=1)
-            ok.set()
-            async for m in client.messages:
-                now = time.time()
-                e = json.loads(bytes(m.payload))  # type: ignore[arg-type]
-                lat.append(now - e["t"])
-                times.setdefault(e["node"], set()).add(round(e["t"] * 100))  # 100 Hz publish slots
-
-    ok = asyncio.Event()
-    task = asyncio.create_task(listen(ok))
-    await ok.wait()
+    # mosquitto_sub (C) subscribes and stamps each message on arrival: the latency is then the
+    # bridge's and the broker's, not also a Python subscriber's
+    received = tmp / "received.txt"
+    with received.open("w") as sub_out:
+        sub = subprocess.Popen(["mosquitto_sub", "-h", "127.0.0.1", "-p", str(broker.port), "-q", "1",
+                                "-t", "accelbridge/+/position", "-F", "%U %p"], stdout=sub_out)  # fmt: skip
+    await asyncio.sleep(0.5)  # subscribed
     bridge = Proc("run", "--config", str(cfg), stderr=tmp / "bridge.err")
     pid = bridge.proc.pid
     await asyncio.sleep(3.0)  # connect, calibrate
     c0, w0, t0 = _cpu_s(pid), time.monotonic(), time.time()
     th0 = _thread_cpu_s(pid)
     rss0 = _rss_mb(pid)
-    n0 = len(lat)
     await asyncio.sleep(seconds - 4.0)
     cpu = (_cpu_s(pid) - c0) / (time.monotonic() - w0)
     th1 = _thread_cpu_s(pid)
@@ -301,15 +289,22 @@ async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path) ->
                         for k, v in sorted(th1.items()))  # fmt: skip
     t1 = time.time()
     rss1 = _rss_mb(pid)
-    steady = np.array(lat[n0:])
     await asyncio.to_thread(sim.event, "done", 60)
     await asyncio.sleep(1.5)
     bridge.stop(signal.SIGINT)
     sim.stop()
-    task.cancel()
-    with contextlib.suppress(BaseException):  # let the subscriber close its socket before the loop goes
-        await task
+    sub.terminate()
+    sub.wait(10)
     broker.stop()
+    lat: list[float] = []
+    times: dict[int, set[int]] = {}  # sample slots (t / period) received per node
+    for line in received.read_text().splitlines():
+        stamp, _, payload = line.partition(" ")
+        e = json.loads(payload)
+        times.setdefault(e["node"], set()).add(round(e["t"] * 100))  # 100 Hz publish slots
+        if t0 <= float(stamp) <= t1:  # latency over the steady window
+            lat.append(float(stamp) - e["t"])
+    steady = np.array(lat)
     stats = json.loads((tmp / "bridge.err").read_text().strip().splitlines()[-1])
     # published at 100 Hz per node (decimated): one estimate per 10 ms slot of the steady window
     window = range(round(t0 * 100), round(t1 * 100))
