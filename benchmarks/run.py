@@ -315,6 +315,8 @@ async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path) ->
             "published/s": f"{len(steady) / max(1e-9, seconds - 4.0):,.0f}",
             "delivered (of the 100 Hz slots)": f"{100 * got / expected:.1f} %",
             "dropped (input/mqtt)": f"{stats['input']['dropped']}/{stats['mqtt']['dropped']}",
+            "bridge p99 ms: sample -> queued / -> acked": "{} / {}".format(
+                stats["mqtt"].get("sample_to_queue_ms", {}).get("p99"), stats["mqtt"].get("queue_to_ack_ms", {}).get("p99")),
             "latency p50/p99 ms": f"{np.percentile(steady, 50) * 1e3:.1f}/{np.percentile(steady, 99) * 1e3:.1f}"
             if len(steady) else "-",
             "bridge CPU": f"{cpu * 100:.0f} %", "by thread": threads,

@@ -78,6 +78,10 @@ def _mqtt(svc: Any) -> Iterator[Metric]:
     fam = HistogramMetricFamily(PREFIX + "publish_latency_seconds", "Queued to acknowledged by the broker")
     fam.add_metric([], hist.cumulative(), sum_value=hist.sum)
     yield fam
+    hist = sink.sample_delay
+    fam = HistogramMetricFamily(PREFIX + "sample_delay_seconds", "A filtered estimate's sample time to queued for MQTT")
+    fam.add_metric([], hist.cumulative(), sum_value=hist.sum)
+    yield fam
 
 
 def serve(service: Service, port: int) -> CollectorRegistry:

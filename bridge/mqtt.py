@@ -66,6 +66,17 @@ class Histogram:
         self.sum += value
         self.count += 1
 
+    def quantile(self, q: float) -> float | None:
+        """The upper bound of the bucket that holds the q-quantile (an "at most"), or None."""
+        if not self.count:
+            return None
+        rank, total = q * self.count, 0
+        for bound, n in zip((*self.bounds, float("inf")), self.counts, strict=True):
+            total += n
+            if total >= rank:
+                return bound
+        return float("inf")
+
     def cumulative(self) -> list[tuple[str, int]]:
         out, total = [], 0
         for bound, n in zip((*map(str, self.bounds), "+Inf"), self.counts, strict=True):
@@ -98,6 +109,7 @@ class MqttSink:
         self._idle = asyncio.Event()
         self._idle.set()
         self.latency = Histogram()  # queued -> acknowledged (QoS 1/2) or written (QoS 0)
+        self.sample_delay = Histogram()  # a filtered estimate's sample time -> queued here (wall clock)
 
     # --- what the service calls ----------------------------------------------------------------
 
@@ -108,6 +120,8 @@ class MqttSink:
             self.counters["decimated"] += 1
             return
         self._last_t[key] = est.t
+        if est.kind == "filtered":  # (smoothed ones are late by design: a whole segment)
+            self.sample_delay.observe(time.time() - est.t)
         leaf = "position" if est.kind == "filtered" else "smoothed"
         self.queue.put((f"{self.base}/{est.node}/{leaf}", est.to_json(), time.monotonic()))
         self._wake.set()
@@ -125,9 +139,16 @@ class MqttSink:
     def node_state(self, node: int, state: dict[str, object]) -> None:
         self.set_retained(f"{self.base}/{node}/state", orjson.dumps(state))
 
-    def stats(self) -> dict[str, int]:
-        return {**self.counters, "buffered": len(self.queue), "dropped": self.queue.dropped,
-                "connected": int(self.connected)}  # fmt: skip
+    def stats(self) -> dict[str, Any]:
+        """Counters, and where the latency goes: p50/p99 upper bucket bounds in ms, from a
+        filtered sample's time to its queueing here (source, transport, dispatch, pipeline) and
+        from the queue to the broker's acknowledgement."""
+        out: dict[str, Any] = {**self.counters, "buffered": len(self.queue), "dropped": self.queue.dropped,
+                               "connected": int(self.connected)}  # fmt: skip
+        for name, hist in (("sample_to_queue_ms", self.sample_delay), ("queue_to_ack_ms", self.latency)):
+            if hist.count:
+                out[name] = {f"p{int(q * 100)}": _ms(hist.quantile(q)) for q in (0.5, 0.99)}
+        return out
 
     # --- connection ------------------------------------------------------------------------------
 
@@ -281,6 +302,10 @@ class MqttSink:
                     await client.publish(f"{self.base}/bridge/state", OFFLINE, qos=1, retain=True)
                     return True
         return False
+
+
+def _ms(seconds: float | None) -> float | None:
+    return None if seconds is None or seconds == float("inf") else round(seconds * 1e3, 3)
 
 
 def _root(exc: BaseException) -> BaseException:

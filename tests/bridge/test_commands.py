@@ -125,3 +125,13 @@ def test_fix_pulls_the_estimate(kernel: bool) -> None:
     assert float(p[0, 0, 0]) < prior and pipe.counters.fixes == 1
     est = next(e for e in _feed(pipe, [150]) if e.kind == "filtered")
     assert est.position[0] > 0.0
+
+
+def test_histogram_quantiles_are_bucket_bounds() -> None:
+    from bridge.mqtt import Histogram
+
+    h = Histogram((0.001, 0.01, 0.1))
+    assert h.quantile(0.5) is None
+    for v in [0.0005] * 90 + [0.05] * 9 + [5.0]:
+        h.observe(v)
+    assert (h.quantile(0.5), h.quantile(0.9), h.quantile(0.99), h.quantile(1.0)) == (0.001, 0.001, 0.1, float("inf"))

@@ -105,6 +105,10 @@ async def test_bridge_over_socketcand(tmp_path: pathlib.Path, broker: PrivateBro
     _check_states(collector)
     assert info["stats"]["errors"] == {}
     assert info["stats"]["mqtt"]["dropped"] == 0
+    latency = info["stats"]["mqtt"]
+    # where the latency goes, as bucket bounds: real time at 2 x 100 Hz stays far below a second
+    assert latency["sample_to_queue_ms"]["p50"] <= latency["sample_to_queue_ms"]["p99"] <= 1000
+    assert latency["queue_to_ack_ms"]["p99"] <= 1000
 
 
 async def test_bridge_over_uart_pty(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:

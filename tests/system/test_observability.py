@@ -53,6 +53,10 @@ port = "{ready['url']}"
     assert second['accelbridge_source_connected{source="sim"}'] == 1.0
     assert second["accelbridge_mqtt_connected"] == 1.0
     assert second["accelbridge_publish_latency_seconds_count"] > 100
+    # every published filtered estimate's delay from its sample time, in buckets up to 30 s
+    assert second["accelbridge_sample_delay_seconds_count"] > 100
+    assert second['accelbridge_sample_delay_seconds_bucket{le="+Inf"}'] == second["accelbridge_sample_delay_seconds_count"]
+    assert second['accelbridge_sample_delay_seconds_bucket{le="1.0"}'] > 0.9 * second["accelbridge_sample_delay_seconds_count"]
     assert second['accelbridge_node_online{node="21"}'] == 1.0
     assert status.returncode == 0, status.stderr
     seen = json.loads(status.stdout)
