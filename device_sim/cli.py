@@ -21,7 +21,7 @@ from protocol import Mode
 
 from . import adc_trace, scenarios
 from .board import SimBoard, Timing
-from .runner import TruthWriter, load_log, play, run_boards
+from .runner import RunResult, TruthWriter, load_log, play, run_boards
 from .sensor import PROFILES, SensorConfig, profile
 from .transports import (
     FILE_SUFFIXES,
@@ -177,7 +177,8 @@ def _emit(obj: dict[str, Any]) -> None:
     print(json.dumps(obj), flush=True)
 
 
-async def _main(args: argparse.Namespace, boards: list[SimBoard], link: Link, truth: TruthWriter | None) -> int:
+async def _open(args: argparse.Namespace, link: Link, nodes: list[int], **extra: Any) -> asyncio.Event:
+    """Signals set the returned event; the link is started and "ready" printed."""
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -187,15 +188,31 @@ async def _main(args: argparse.Namespace, boards: list[SimBoard], link: Link, tr
         info = await link.start()
     except OSError as exc:
         raise UsageError(f"cannot open {args.transport}: {exc.strerror or exc}") from exc
+    _emit({"event": "ready", "transport": args.transport, "nodes": nodes, **extra, **info})
+    return stop
+
+
+async def _wait_client(args: argparse.Namespace, link: Link, stop: asyncio.Event) -> None:
+    if args.wait_client and isinstance(link, (SocketcandServer, UartTcpServer)):
+        waiter = asyncio.ensure_future(link.wait_for_client())
+        stopper = asyncio.ensure_future(stop.wait())
+        await asyncio.wait({waiter, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        waiter.cancel()
+        stopper.cancel()
+
+
+def _emit_done(result: RunResult, link: Link) -> None:
+    _emit({"event": "done", "seconds": round(result.sim_seconds, 6),
+           "frames": {str(k): v for k, v in sorted(result.frames.items())},
+           "samples": {str(k): v for k, v in sorted(result.samples.items())},
+           "commands": result.commands, "counters": dict(link.counters)})  # fmt: skip
+
+
+async def _main(args: argparse.Namespace, boards: list[SimBoard], link: Link, truth: TruthWriter | None) -> int:
+    stop = await _open(args, link, [b.node for b in boards])
     realtime = args.realtime if args.realtime is not None else args.transport != "file"
-    _emit({"event": "ready", "transport": args.transport, "nodes": [b.node for b in boards], **info})
     try:
-        if args.wait_client and isinstance(link, (SocketcandServer, UartTcpServer)):
-            waiter = asyncio.ensure_future(link.wait_for_client())
-            stopper = asyncio.ensure_future(stop.wait())
-            await asyncio.wait({waiter, stopper}, return_when=asyncio.FIRST_COMPLETED)
-            waiter.cancel()
-            stopper.cancel()
+        await _wait_client(args, link, stop)
         duration = args.duration if args.duration is not None else max(b.scenario.duration_s for b in boards)
         result = await run_boards(boards, link, duration_s=duration, realtime=realtime,
                                   epoch=args.start_time, truth=truth, stop=stop)  # fmt: skip
@@ -208,40 +225,19 @@ async def _main(args: argparse.Namespace, boards: list[SimBoard], link: Link, tr
             adc_trace.write(args.adc_trace, boards[0])
         except OSError as exc:
             raise UsageError(f"--adc-trace {args.adc_trace}: {exc.strerror}") from exc
-    _emit({"event": "done", "seconds": round(result.sim_seconds, 6),
-           "frames": {str(k): v for k, v in sorted(result.frames.items())},
-           "samples": {str(k): v for k, v in sorted(result.samples.items())},
-           "commands": result.commands, "counters": dict(link.counters)})  # fmt: skip
+    _emit_done(result, link)
     return 0
 
 
 async def _play(args: argparse.Namespace, frames: list[Any], link: Link) -> int:
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        with contextlib.suppress(NotImplementedError, RuntimeError):
-            loop.add_signal_handler(sig, stop.set)
+    stop = await _open(args, link, sorted({m.node for _, m in frames}), play=str(args.play))
     try:
-        info = await link.start()
-    except OSError as exc:
-        raise UsageError(f"cannot open {args.transport}: {exc.strerror or exc}") from exc
-    nodes = sorted({m.node for _, m in frames})
-    _emit({"event": "ready", "transport": args.transport, "nodes": nodes, "play": str(args.play), **info})
-    try:
-        if args.wait_client and isinstance(link, (SocketcandServer, UartTcpServer)):
-            waiter = asyncio.ensure_future(link.wait_for_client())
-            stopper = asyncio.ensure_future(stop.wait())
-            await asyncio.wait({waiter, stopper}, return_when=asyncio.FIRST_COMPLETED)
-            waiter.cancel()
-            stopper.cancel()
+        await _wait_client(args, link, stop)
         realtime = args.realtime if args.realtime is not None else args.transport != "file"
         result = await play(frames, link, realtime=realtime, stop=stop)
     finally:
         await link.close()
-    _emit({"event": "done", "seconds": round(result.sim_seconds, 6),
-           "frames": {str(k): v for k, v in sorted(result.frames.items())},
-           "samples": {str(k): v for k, v in sorted(result.samples.items())},
-           "commands": result.commands, "counters": dict(link.counters)})  # fmt: skip
+    _emit_done(result, link)
     return 0
 
 

@@ -98,6 +98,8 @@ def test_cli_exits_2_with_one_line(tmp_path: pathlib.Path, toml: str, expect: st
         ["sim", "--transport", "file", "--out", "/tmp/x.txt"],
         ["sim", "--node", "1", "--node", "2", "--adc-trace", "/tmp/x.adc", "--transport", "file", "--out", "/tmp/x.log"],
         ["sim", "--duration", "1", "--adc-trace", "/nonexistent/x.adc", "--transport", "file", "--out", "/tmp/x.log"],
+        ["sim", "--play", "/nonexistent.log"],
+        ["sim", "--play", "/nonexistent.log", "--truth", "/tmp/t.csv"],
         ["demo", "--duration", "-1"],
         ["replay", "/nonexistent.log"],
         ["decode", "/nonexistent.log"],
