@@ -6,7 +6,8 @@ Sections (none of this is a timed test; the test suite checks correctness, this 
 1. protocol   CAN frames/s through decode_can; UART MB/s through the incremental decoder fed in
               64-byte chunks as a serial port delivers them
 2. pipeline   samples/s on one core through the full per-node pipeline (calibration, filter,
-              rest detection, bias, smoothing, JSON of every estimate) for 1, 8 and 64 nodes, and
+              rest detection, bias, smoothing, JSON of every estimate) for 1, 8 and 64 nodes, the
+              same with the Python reference path instead of bridge/pipeline/_kernel.c, and
               the naive baseline in the same run: a filterpy 9-state KalmanFilter predict + update
               per sample and json.dumps per estimate, same model and noise settings
 3. scaling    cost per sample from 100 Hz to 10 kHz per node
@@ -98,9 +99,9 @@ def bench_protocol(n: int) -> list[dict[str, Any]]:
 # --- 2. pipeline ---------------------------------------------------------------------------------
 
 
-def run_pipeline(frames: list[tuple[float, Any]]) -> tuple[float, int, Dispatcher]:
+def run_pipeline(frames: list[tuple[float, Any]], kernel: bool | None = None) -> tuple[float, int, Dispatcher]:
     cfg = config_mod.parse({})
-    disp = Dispatcher(cfg, store=CalibrationStore(None))
+    disp = Dispatcher(cfg, store=CalibrationStore(None), kernel=kernel)
     n_est = 0
 
     def go() -> None:
@@ -159,6 +160,7 @@ def bench_pipeline(samples: int) -> tuple[list[dict[str, Any]], list[dict[str, A
         frames = frames_for(nodes, max(300, samples // nodes))
         n = sum(isinstance(m, RawSample) for _, m in frames)
         t, n_est, disp = run_pipeline(frames)
+        t_python, _, _ = run_pipeline(frames, kernel=False)  # the reference path, where _kernel is not built
         t_naive = run_naive(naive_inputs(frames, disp), 0.01)
         tracemalloc.start()
         _, _, disp2 = run_pipeline(frames[: max(1, len(frames) // 4)])
@@ -166,7 +168,8 @@ def bench_pipeline(samples: int) -> tuple[list[dict[str, Any]], list[dict[str, A
         tracemalloc.stop()
         del disp2
         rows.append({"nodes": nodes, "samples": n, "bridge samples/s": f"{n / t:,.0f}",
-                     "us/sample": f"{t / n * 1e6:.1f}", "naive samples/s": f"{n / t_naive:,.0f}",
+                     "us/sample": f"{t / n * 1e6:.1f}", "Python path us/sample": f"{t_python / n * 1e6:.1f}",
+                     "naive samples/s": f"{n / t_naive:,.0f}",
                      "speed-up": f"{t_naive / t:.2f}x", "state kB/node (traced)": f"{size / nodes / 1024:.0f}",
                      "estimates": n_est})  # fmt: skip
     for period_us in (10000, 1000, 100):  # one node, 6 s each: calibration, then stop-and-go motion

@@ -36,6 +36,7 @@ import numpy as np
 
 from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
+from device_sim.cli import sensor_config
 from device_sim.sensor import ADC_CODES, PROFILES, SensorConfig, profile
 from protocol import Axis, Mode, Position, RawSample, decode_can, encode_can
 
@@ -70,6 +71,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                         "first `accelbridge calibrate`'s fit on a simulated tumble of the same device, then "
                         "the rest; truth: the simulator's exact zero-g, sensitivity matrix and gravity (the "
                         "paper's assumption)")  # fmt: skip
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a sensor field of the profile (as in accelbridge sim)")
     p.add_argument("--temp-ramp", type=float, default=0.0, help="degC per minute from 25 degC (temperature drift)")
     p.add_argument("--config", type=pathlib.Path, help="bridge config (pipeline settings)")
     p.add_argument("--out", type=pathlib.Path, help="write the table: .md or .csv")
@@ -142,14 +145,14 @@ def six_position_calibration(cfg: config_mod.Config, sensor: SensorConfig, timin
     return collector.fit()
 
 
-def run_case(scenario_name: str, sensor_name: str, rate: float, seed: int, duration: float | None,
+def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, seed: int, duration: float | None,
              oversample: int, cfg: config_mod.Config, calibration: str = "rest",
              temp_ramp: float = 0.0) -> Run:  # fmt: skip
     sc = scenarios.get(scenario_name, seed=seed, duration_s=duration)
     dur = duration if duration is not None else sc.duration_s
     period_us = round(1e6 / rate)
     n = max(1, min(oversample, 64))
-    sensor = profile(sensor_name)
+    sensor = profile(sensor_name) if isinstance(sensor_name, str) else sensor_name
 
     def board(mode: Mode) -> SimBoard:
         return SimBoard(node=NODE, scenario=sc, sensor=sensor, timing=Timing(period_us, n), mode=mode, seed=seed,
@@ -301,9 +304,9 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--seeds must be >= 1")
     try:
         scenarios.get(args.scenario, seed=0, duration_s=args.duration)
-        profile(args.profile)
     except KeyError as exc:
-        raise UsageError(f"unknown scenario or profile {exc.args[0]!r} (see accelbridge sim --list)") from None
+        raise UsageError(f"unknown scenario {exc.args[0]!r} (see accelbridge sim --list)") from None
+    sensor = sensor_config(args.profile, args.set)
     if args.out is not None and args.out.suffix not in (".md", ".csv"):
         raise UsageError("--out must end in .md or .csv")
     cases = [(rate, seed) for rate in rates for seed in range(args.seeds)]
@@ -313,11 +316,12 @@ def run(args: argparse.Namespace) -> int:
     with Progress(transient=True, disable=args.no_progress or not sys.stderr.isatty()) as progress:
         task = progress.add_task("evaluate", total=len(cases))
         for rate, seed in cases:
-            runs.append(run_case(args.scenario, args.profile, rate, seed, args.duration, args.oversample, cfg,
+            runs.append(run_case(args.scenario, sensor, rate, seed, args.duration, args.oversample, cfg,
                                  args.calibration, args.temp_ramp))  # fmt: skip
             progress.advance(task)
     rows = summarise(runs)
-    title = (f"{args.scenario} with the {args.profile} profile, {args.seeds} seeds, oversample {args.oversample}, "
+    profile_text = args.profile + "".join(f", {item}" for item in args.set)
+    title = (f"{args.scenario} with the {profile_text} profile, {args.seeds} seeds, oversample {args.oversample}, "
              f"calibration {args.calibration}" + (f", {args.temp_ramp:g} degC/min" if args.temp_ramp else ""))
     text = markdown(rows, title)
     print(text)

@@ -46,8 +46,8 @@ DISPATCH_SLICE_S: Final = 0.002  # at most this long in the pipelines before the
 HOUSEKEEPING_S: Final = 0.5
 #: After this long the start-up objects (modules, buses, clients) are moved out of the garbage
 #: collector's sight (gc.freeze): its full collections then scan only what the stream creates.
-#: With 16 boards at 1 kHz (a played log, mosquitto_sub as the subscriber) the p99 latency went
-#: from 50-59 ms to 20-27 ms, three runs each; disabling the collector altogether gave 29-30 ms.
+#: It shortens the pauses that set the p99 latency at 16 boards x 1 kHz (`make bench`, section 5:
+#: the bridge's own p99 split is in its stats, mqtt.sample_to_queue_ms).
 GC_FREEZE_AFTER_S: Final = 5.0
 STATUS_REQUEST_S: Final = 1.0
 

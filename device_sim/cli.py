@@ -74,13 +74,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.set_defaults(func=run)
 
 
-def _sensor(args: argparse.Namespace) -> SensorConfig:
+def sensor_config(profile_name: str, sets: list[str]) -> SensorConfig:
+    """A named profile with `FIELD=VALUE` overrides (`--set`, here and in `accelbridge evaluate`)."""
     try:
-        cfg = profile(args.profile)
+        cfg = profile(profile_name)
     except KeyError:
-        raise UsageError(f"unknown profile {args.profile!r} (choose from {', '.join(PROFILES)})") from None
+        raise UsageError(f"unknown profile {profile_name!r} (choose from {', '.join(PROFILES)})") from None
     overrides: dict[str, Any] = {}
-    for item in args.set:
+    for item in sets:
         key, sep, value = item.partition("=")
         if not sep:
             raise UsageError(f"--set wants FIELD=VALUE, got {item!r}")
@@ -137,7 +138,7 @@ def build_boards(args: argparse.Namespace) -> list[SimBoard]:
         raise UsageError("--node values must differ")
     if args.adc_trace is not None and len(nodes) != 1:
         raise UsageError("--adc-trace records one node: give a single --node")
-    sensor, timing = _sensor(args), _timing(args)
+    sensor, timing = sensor_config(args.profile, args.set), _timing(args)
     boards = []
     for node in nodes:
         try:

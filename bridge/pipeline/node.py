@@ -311,7 +311,7 @@ class NodePipeline:
         self._period_s = self.period_s
         self._core = _kernel.Core(
             estimate=Estimate, node=self.node, qc=cfg.qc, r=self._r.tolist(), zupt_var=cfg.zupt_sd_mps**2,
-            bias_walk2=cfg.bias_walk_mps2**2, period_s=self.period_s, window=rest.window, need=rest._need,
+            bias_walk2=cfg.bias_walk_mps2**2, period_s=self.period_s, window=rest.window, need=rest.need,
             rest_accel=rest.accel, var_bound=rest.var_bound, smoothing=cfg.smoothing,
             max_segment_samples=cfg.max_segment_s / self.period_s, zero=list(cal.zero_g_counts),
             counts_per_g=list(cal.counts_per_g), gravity=list(cal.gravity_g), oversample=self.status.oversample,

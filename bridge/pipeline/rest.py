@@ -31,6 +31,11 @@ class RestDetector:
         self._need = max(1, self.min_samples - self.window + 1)
         self.stationary = False
 
+    @property
+    def need(self) -> int:
+        """Quiet windows in a row that make a rest (a window already spans `window` samples)."""
+        return self._need
+
     def reset(self) -> None:
         self.__init__(window=self.window, min_samples=self.min_samples, accel_mps2=self.accel,  # type: ignore[misc]
                       var_bound=self.var_bound)  # fmt: skip

@@ -100,6 +100,7 @@ def test_cli_exits_2_with_one_line(tmp_path: pathlib.Path, toml: str, expect: st
         ["sim", "--duration", "1", "--adc-trace", "/nonexistent/x.adc", "--transport", "file", "--out", "/tmp/x.log"],
         ["sim", "--play", "/nonexistent.log"],
         ["sim", "--play", "/nonexistent.log", "--truth", "/tmp/t.csv"],
+        ["evaluate", "--set", "nosuch=1", "--rates", "10", "--seeds", "1"],
         ["demo", "--duration", "-1"],
         ["replay", "/nonexistent.log"],
         ["decode", "/nonexistent.log"],
