@@ -8,7 +8,6 @@ Schema is bridge/estimate.schema.json.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import orjson
 
@@ -30,20 +29,7 @@ class Estimate:
     std: Vec
     stationary: bool
 
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "node": self.node,
-            "t": self.t,
-            "seq": self.seq,
-            "kind": self.kind,
-            "position": list(self.position),
-            "velocity": list(self.velocity),
-            "acceleration": list(self.acceleration),
-            "std": list(self.std),
-            "stationary": self.stationary,
-        }
-
     def to_json(self) -> bytes:
-        # orjson serialises a slots dataclass itself, in field order, tuples as arrays: the same
-        # document as to_dict(), at a third of the cost of building the dict first
+        # orjson serialises a slots dataclass itself, in field order, tuples as arrays (the
+        # schema is bridge/estimate.schema.json), at a third of the cost of building a dict first
         return orjson.dumps(self)
