@@ -5,9 +5,15 @@ side for CAN tools; `vectors.json` holds the test vectors both SPEC.md and the t
 Nothing in this package imports asyncio, serial or can, or touches files or sockets.
 """
 
-from .can_codec import can_id, decode_can, encode_can, split_id
+from .can_codec import CanFrameLike, can_id, decode_can, decode_can_message, encode_can, split_id
 from .errors import EncodeError, ProtocolError
 from .messages import (
+    ADC_MAX,
+    NODE_BROADCAST,
+    NODE_MAX,
+    NODE_MIN,
+    OVERSAMPLE_MAX,
+    OVERSAMPLE_MIN,
     PROTOCOL_VERSION,
     Axis,
     Command,
@@ -33,7 +39,14 @@ from .seq import SeqEvent, SeqTracker
 from .uart import UartDecoder, crc16_ccitt_false, encode_uart
 
 __all__ = [
+    "ADC_MAX",
+    "NODE_BROADCAST",
+    "NODE_MAX",
+    "NODE_MIN",
+    "OVERSAMPLE_MAX",
+    "OVERSAMPLE_MIN",
     "PROTOCOL_VERSION",
+    "CanFrameLike",
     "Axis",
     "Command",
     "EncodeError",
@@ -57,6 +70,7 @@ __all__ = [
     "command_arg_problem",
     "crc16_ccitt_false",
     "decode_can",
+    "decode_can_message",
     "encode_can",
     "encode_uart",
     "message_from_dict",

@@ -6,7 +6,7 @@ This module does no I/O: it maps (arbitration_id, data) to messages and back. Th
 
 from __future__ import annotations
 
-from typing import Final
+from typing import Final, Protocol
 
 from .errors import EncodeError
 from .messages import ErrorKind, FrameError, Message, MsgType
@@ -52,6 +52,23 @@ def decode_can(
         return FrameError(ErrorKind.IDENTIFIER, f"identifier 0x{arbitration_id:X} is not 11-bit", payload)
     kind, node = split_id(arbitration_id)
     return decode_payload(kind, node, payload)
+
+
+class CanFrameLike(Protocol):
+    """What decode_can_message reads: the attributes of a `can.Message` (duck-typed, so that
+    this package never imports python-can)."""
+
+    arbitration_id: int
+    data: bytes | bytearray
+    is_extended_id: bool
+    is_remote_frame: bool
+    is_error_frame: bool
+
+
+def decode_can_message(msg: CanFrameLike) -> Message | FrameError:
+    """decode_can for a python-can `Message` (or anything with its attributes). Never raises."""
+    return decode_can(msg.arbitration_id, msg.data if msg.data is not None else b"", is_extended_id=msg.is_extended_id,
+                      is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame)  # fmt: skip
 
 
 def is_our_type(arbitration_id: int) -> bool:

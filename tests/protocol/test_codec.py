@@ -223,3 +223,28 @@ def test_node_from_text() -> None:
     assert node_from_text("0", broadcast=True) == 0
     for bad in ("0", "128", "", "-1", "1.0", " 5", "\u00b2", "\u0665", "1000", "x"):
         assert node_from_text(bad) is None, bad
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    arbitration_id=st.integers(0, (1 << 29) - 1),
+    data=st.binary(max_size=8),
+    extended=st.booleans(),
+    remote=st.booleans(),
+    error=st.booleans(),
+)
+def test_decode_can_message_reads_a_python_can_message_like_decode_can(
+    arbitration_id: int, data: bytes, extended: bool, remote: bool, error: bool
+) -> None:
+    """The duck-typed adapter every CAN reader uses sees exactly what decode_can sees."""
+    import can
+
+    from protocol import decode_can_message
+
+    if not extended:
+        arbitration_id &= 0x7FF
+    msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended,
+                      is_remote_frame=remote, is_error_frame=error, check=False)  # fmt: skip
+    # python-can itself empties the data of a remote frame: the adapter decodes what the message holds
+    assert decode_can_message(msg) == decode_can(arbitration_id, bytes(msg.data), is_extended_id=extended,
+                                                 is_remote_frame=remote, is_error_frame=error)  # fmt: skip
