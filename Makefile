@@ -20,7 +20,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	bash tools/ensure_mosquitto.sh
 	bash tools/ensure_firmware_toolchain.sh
-	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q --durations=20 $(PYTEST_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.run
