@@ -19,7 +19,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from protocol import FrameError, RawSample, decode_can
+from protocol import FrameError, RawSample, decode_can_message
 
 from .board import SimBoard, TruthRow
 from .transports import Link
@@ -122,8 +122,7 @@ def load_log(path: pathlib.Path) -> tuple[list[tuple[float, Any]], Counter[str]]
     frames: list[tuple[float, Any]] = []
     skipped: Counter[str] = Counter()
     for msg in can.LogReader(str(path)):
-        event = decode_can(msg.arbitration_id, bytes(msg.data), is_extended_id=msg.is_extended_id,
-                           is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame)  # fmt: skip
+        event = decode_can_message(msg)
         if isinstance(event, FrameError):
             skipped[event.kind.value] += 1
         else:
