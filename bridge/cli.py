@@ -10,6 +10,8 @@ import argparse
 import sys
 from typing import NoReturn
 
+from device_sim.errors import UsageError as SimUsageError
+
 from .errors import UsageError
 
 
@@ -41,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except UsageError as exc:
+    except (UsageError, SimUsageError) as exc:
         print(f"accelbridge {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -16,11 +16,11 @@ import signal
 import sys
 from typing import Any
 
-from bridge.errors import UsageError
 from protocol import Mode
 
 from . import adc_trace, scenarios
 from .board import SimBoard, Timing
+from .errors import UsageError
 from .runner import RunResult, TruthWriter, load_log, play, run_boards
 from .sensor import PROFILES, SensorConfig, profile
 from .transports import (
