@@ -20,8 +20,18 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("accelbridge")
+    except PackageNotFoundError:  # run from a checkout that was never installed
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="accelbridge", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"accelbridge {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     from device_sim import cli as sim_cli
 
