@@ -7,16 +7,24 @@ counters `bridge/stats` publishes into metric families when Prometheus asks. Ser
 
 from __future__ import annotations
 
+import socketserver
+import threading
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final
+from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
-from prometheus_client import CollectorRegistry, start_http_server
+from prometheus_client import CollectorRegistry, make_wsgi_app
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
 
 if TYPE_CHECKING:
     from .service import Service
 
 PREFIX = "accelbridge_"
+#: connections the kernel holds for the server before it accepts them. prometheus_client's
+#: start_http_server listens with socketserver's default of 5: with 1,000 concurrent scrapes on
+#: loopback, 148 of them were never answered within 30 s and half waited for SYN retransmissions.
+#: The kernel caps it at net.core.somaxconn (4096 on current Linux).
+LISTEN_BACKLOG: Final = 1024
 
 
 class ServiceCollector:
@@ -84,8 +92,22 @@ def _mqtt(svc: Any) -> Iterator[Metric]:
     yield fam
 
 
-def serve(service: Service, port: int) -> CollectorRegistry:
+class _Server(socketserver.ThreadingMixIn, WSGIServer):
+    """prometheus_client's ThreadingWSGIServer, with a listen backlog for many scrapers."""
+
+    daemon_threads = True  # a hung scraper never holds up the bridge's exit
+    request_queue_size = LISTEN_BACKLOG
+
+
+class _Quiet(WSGIRequestHandler):
+    def log_message(self, format: str, *args: Any) -> None:  # the base class names it `format`
+        """One line per scrape on stderr is noise; the bridge logs its own way."""
+
+
+def serve(service: Service, port: int) -> WSGIServer:
+    """Serve /metrics on 127.0.0.1:`port` from a daemon thread; the caller may `shutdown()` it."""
     registry = CollectorRegistry()
     registry.register(ServiceCollector(service))  # type: ignore[arg-type]
-    start_http_server(port, addr="127.0.0.1", registry=registry)
-    return registry
+    server = make_server("127.0.0.1", port, make_wsgi_app(registry), _Server, handler_class=_Quiet)
+    threading.Thread(target=server.serve_forever, name="metrics", daemon=True).start()
+    return server
