@@ -60,7 +60,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--channel", help="python-can channel (virtual, socketcan) or socketcand bus name")
     p.add_argument("--host", default="127.0.0.1", help="bind address of TCP transports")
     p.add_argument("--port", type=int, help="TCP port (socketcand default 29536, uart-tcp default: any free)")
-    p.add_argument("--wait-client", action="store_true", help="TCP transports: start once a client connects")
+    p.add_argument("--wait-client", action="store_true", help="TCP transports: start once a client can receive (socketcand: after its rawmode handshake)")
     p.add_argument("--out", type=pathlib.Path, help="file transport: .log (candump), .asc, .blf or .bin (UART)")
     p.add_argument("--truth", type=pathlib.Path, help="write ground truth here (.csv or .npz)")
     p.add_argument("--adc-trace", type=pathlib.Path,

@@ -352,6 +352,8 @@ class _TcpServer(Link):
             await asyncio.gather(*(c.drain() for c in list(self._clients)), return_exceptions=True)
 
     async def wait_for_client(self) -> None:
+        """Until a client can receive frames: for socketcand, once its rawmode handshake is done
+        (a bare TCP accept is not enough: the client would miss the boot STATUS and samples)."""
         while not self._clients:
             await asyncio.sleep(0.01)
 
