@@ -1,7 +1,10 @@
 """Configuration: one TOML file, parsed once at start into frozen dataclasses.
 
 Every key is checked here and nowhere else: an unknown key, a wrong type or a value out of
-range raises ConfigError naming the key path (`mqtt.qos: must be 0, 1 or 2`). Nothing deeper
+range raises ConfigError naming the key path (`mqtt.qos: must be 0, 1 or 2`). Every numeric key
+has a finite range, in RANGES below and beside the key in config/bridge.example.toml. What needs
+the machine rather than the file (sources present, record path writable, python-can's own
+config) is checked by `bridge.run_cmd.preflight`, which `run` and `run --check` share. Nothing deeper
 in the bridge reads the environment, except the two places the config points at on purpose
 (`mqtt.password_env`, python-can's own config for keys a CAN source leaves out). See
 config/bridge.example.toml for every key with its default.
@@ -26,6 +29,101 @@ from .errors import ConfigError
 T = TypeVar("T")
 HOST_COMMANDS: Final = frozenset({"recalibrate"})
 COMMAND_NAMES: Final = frozenset(o.name.lower() for o in Opcode) | HOST_COMMANDS
+
+
+@dataclass(frozen=True, slots=True)
+class Range:
+    """A closed interval `lo..hi`; with `off`, 0 is allowed too and means "no limit"."""
+
+    lo: float
+    hi: float
+    off: bool = False
+
+    def problem(self, value: float) -> str | None:
+        if (self.off and value == 0) or self.lo <= value <= self.hi:
+            return None
+        return f"must be {self} (got {_num(value)})"
+
+    def __str__(self) -> str:
+        span = f"{_num(self.lo)}..{_num(self.hi)}"
+        return f"0 (off) or {span}" if self.off else span
+
+
+def _num(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
+
+
+#: Every numeric key's range, by key path (`[]` stands for any index, `N` for a node table). The
+#: upper bounds are about memory and sense: windows and buffers are allocated up front, and
+#: `pipeline.rest_window_s = 1e7` once took 4 GB in 8 s. config/bridge.example.toml states each
+#: range beside its key, and tests/bridge/test_config.py holds the two equal.
+RANGES: Final[dict[str, Range]] = {
+    "bridge.metrics_port": Range(1, 65535),
+    "mqtt.url port": Range(1, 65535),
+    "mqtt.keepalive_s": Range(1, 65535),  # MQTT's keep-alive is a 16-bit field
+    "mqtt.publish_rate_hz": Range(0.01, 100_000),
+    "mqtt.buffer_size": Range(1, 1_000_000),
+    "mqtt.state_interval_s": Range(0.1, 86_400),
+    "commands.rate_per_s": Range(0.001, 1000),
+    "commands.burst": Range(1, 1000),
+    "pipeline.calibration_s": Range(0.05, 60),
+    "pipeline.qc": Range(1e-6, 1e6),
+    "pipeline.zupt_sd_mps": Range(1e-6, 10),
+    "pipeline.position_sd_m": Range(1e-6, 100),
+    "pipeline.rest_window_s": Range(0.01, 10),
+    "pipeline.rest_min_s": Range(0.005, 60),
+    "pipeline.rest_accel_mps2": Range(1e-4, 10),
+    "pipeline.rest_var_factor": Range(1, 10_000),
+    "pipeline.max_segment_s": Range(0.1, 3600),
+    "pipeline.bias_walk_mps2": Range(1e-9, 1),
+    "pipeline.node_timeout_s": Range(0.1, 3600),
+    "nodes.N.counts_per_g": Range(0.001, 1e6),
+    "nodes.N.zero_g_counts": Range(-1e6, 1e6),
+    "sources[].bitrate": Range(1, 8_000_000),  # CAN FD data phases reach 8 Mbit/s
+    "sources[].baudrate": Range(50, 12_000_000),
+    "sources[].port port": Range(1, 65535),  # socket://host:port
+    "record.max_bytes": Range(1_000_000, 1e12, off=True),  # smaller would rotate every few frames
+    "record.max_seconds": Range(1, 31_536_000, off=True),  # up to a year
+}
+
+
+def _in(key: str) -> Callable[[Any], str | None]:
+    return RANGES[key].problem
+
+
+#: the longest tail the bridge appends to mqtt.base_topic: "/+/cmd/" + the longest command name
+TOPIC_TAIL_MAX: Final = len("/+/cmd/") + max(len(n) for n in COMMAND_NAMES)
+MQTT_STRING_MAX: Final = 65535  # bytes of UTF-8 in an MQTT string (a 16-bit length prefix)
+
+
+def _mqtt_string(v: str) -> str | None:
+    """MQTT 3.1.1 section 1.5.3: UTF-8, no U+0000; control characters are refused here too."""
+    if "\0" in v:
+        return "must not contain NUL (MQTT strings never hold U+0000)"
+    if any(ord(c) < 0x20 or 0x7F <= ord(c) <= 0x9F for c in v):
+        bad = next(c for c in v if ord(c) < 0x20 or 0x7F <= ord(c) <= 0x9F)
+        return f"must not contain control characters (U+{ord(bad):04X})"
+    try:
+        size = len(v.encode("utf-8"))
+    except UnicodeEncodeError:
+        return "must be valid UTF-8"
+    return None if size <= MQTT_STRING_MAX else f"must be at most {MQTT_STRING_MAX} bytes of UTF-8"
+
+
+def topic_problem(v: str, *, tail: int = TOPIC_TAIL_MAX) -> str | None:
+    """Why `v` cannot start an MQTT topic name the bridge publishes and subscribes under, or None."""
+    if not v:
+        return "must not be empty"
+    if (problem := _mqtt_string(v)) is not None:
+        return problem
+    if set(v) & set("+#"):
+        return "must not contain the wildcards + or #"
+    if v.startswith("$"):
+        return "must not start with $ (broker topics; + and # never match them)"
+    if v.endswith("/"):
+        return "must not end with /"
+    limit = MQTT_STRING_MAX - tail
+    return None if len(v.encode("utf-8")) <= limit else f"must be at most {limit} bytes of UTF-8"
 
 
 @dataclass(frozen=True, slots=True)
@@ -172,14 +270,6 @@ def _positive(v: float) -> str | None:
     return None if v > 0 else "must be > 0"
 
 
-def _non_negative(v: float) -> str | None:
-    return None if v >= 0 else "must be >= 0"
-
-
-def _port(v: int) -> str | None:
-    return None if 0 < v < 65536 else "must be 1..65535"
-
-
 def _triple(table: _Table, name: str, default: tuple[float, float, float]) -> tuple[float, float, float]:
     value = table.get(name, (int, float, list), default)  # type: ignore[arg-type]
     if isinstance(value, tuple):
@@ -193,9 +283,13 @@ def _triple(table: _Table, name: str, default: tuple[float, float, float]) -> tu
 
 def _analog(table: _Table, base: AnalogConfig) -> AnalogConfig:
     cpg = _triple(table, "counts_per_g", base.counts_per_g)
-    if any(c <= 0 for c in cpg):
-        raise ConfigError(f"{table.key('counts_per_g')}: must be > 0")
     zero = _triple(table, "zero_g_counts", base.zero_g_counts)
+    for name, values in (("counts_per_g", cpg), ("zero_g_counts", zero)):
+        for v in values:
+            if not math.isfinite(v):
+                raise ConfigError(f"{table.key(name)}: must be finite")
+            if (problem := RANGES[f"nodes.N.{name}"].problem(v)) is not None:
+                raise ConfigError(f"{table.key(name)}: {problem}")
     table.done()
     return AnalogConfig(cpg, zero)
 
@@ -207,59 +301,73 @@ def _secret(t: _Table) -> str | None:
     given = [k for k, v in (("password", password), ("password_env", env), ("password_file", path)) if v]
     if len(given) > 1:
         raise ConfigError(f"{t.key(given[1])}: give only one of password, password_env, password_file")
+    key, secret = "password", password
     if env:
         if env not in os.environ:
             raise ConfigError(f"{t.key('password_env')}: environment variable {env} is not set")
-        return os.environ[env]
-    if path:
+        key, secret = "password_env", os.environ[env]
+    elif path:
+        key = "password_file"
         try:
-            return pathlib.Path(path).read_text().strip()
+            secret = pathlib.Path(path).read_bytes().decode("utf-8").strip()
         except OSError as exc:
             raise ConfigError(f"{t.key('password_file')}: cannot read {path}: {exc.strerror}") from exc
-    return password
+        except UnicodeDecodeError:
+            raise ConfigError(f"{t.key('password_file')}: {path} is not UTF-8 text") from None
+    if secret is not None and len(secret.encode("utf-8", "surrogatepass")) > MQTT_STRING_MAX:
+        raise ConfigError(f"{t.key(key)}: must be at most {MQTT_STRING_MAX} bytes")  # never the value itself
+    return secret
 
 
 def _mqtt(t: _Table) -> MqttConfig:
     d = MqttConfig()
     url = t.get("url", str, d.url)
     parsed = urllib.parse.urlsplit(url)
-    if parsed.scheme not in ("mqtt", "mqtts") or not parsed.hostname:
+    if parsed.scheme not in ("mqtt", "mqtts") or not parsed.hostname or parsed.path.strip("/") or parsed.query:
         raise ConfigError(f"{t.key('url')}: must look like mqtt://host:port or mqtts://host:port")
     tls = parsed.scheme == "mqtts"
-    try:
-        port = parsed.port or (8883 if tls else 1883)
-    except ValueError:
-        raise ConfigError(f"{t.key('url')}: bad port") from None
+    port = _url_port(t.key("url"), parsed, "mqtt.url port")
     qos = t.get("qos", int, d.qos, lambda v: None if v in (0, 1, 2) else "must be 0, 1 or 2")
-    base = t.get("base_topic", str, d.base_topic,
-                 lambda v: None if v and not set(v) & set("#+") and not v.endswith("/") else
-                 "must be non-empty, without + or # or a trailing /")  # fmt: skip
+    base = t.get("base_topic", str, d.base_topic, topic_problem)
     cfg = MqttConfig(
         enabled=t.get("enabled", bool, d.enabled),
         host=parsed.hostname,
-        port=port,
+        port=port if port is not None else (8883 if tls else 1883),
         tls=tls,
         base_topic=base,
-        client_id=t.get("client_id", str, "") or f"accelbridge-{socket.gethostname()}-{os.getpid()}",
+        client_id=t.get("client_id", str, "", _mqtt_string) or f"accelbridge-{socket.gethostname()}-{os.getpid()}",
         qos=qos,
-        username=t.get("username", str, parsed.username or None),  # type: ignore[arg-type]
+        username=t.get("username", str, parsed.username or None, _mqtt_string),  # type: ignore[arg-type]
         password=_secret(t) or parsed.password or None,
         ca_file=t.get("ca_file", str, None),  # type: ignore[arg-type]
         cert_file=t.get("cert_file", str, None),  # type: ignore[arg-type]
         key_file=t.get("key_file", str, None),  # type: ignore[arg-type]
-        keepalive_s=t.get("keepalive_s", int, d.keepalive_s, _positive),
-        publish_rate_hz=t.get("publish_rate_hz", float, d.publish_rate_hz, _positive),
-        buffer_size=t.get("buffer_size", int, d.buffer_size, _positive),
-        state_interval_s=t.get("state_interval_s", float, d.state_interval_s, _positive),
+        keepalive_s=t.get("keepalive_s", int, d.keepalive_s, _in("mqtt.keepalive_s")),
+        publish_rate_hz=t.get("publish_rate_hz", float, d.publish_rate_hz, _in("mqtt.publish_rate_hz")),
+        buffer_size=t.get("buffer_size", int, d.buffer_size, _in("mqtt.buffer_size")),
+        state_interval_s=t.get("state_interval_s", float, d.state_interval_s, _in("mqtt.state_interval_s")),
     )
     for name in ("ca_file", "cert_file", "key_file"):
         value = getattr(cfg, name)
         if value is not None and not pathlib.Path(value).is_file():
             raise ConfigError(f"{t.key(name)}: no such file {value}")
-    if (cfg.ca_file or cfg.cert_file) and not cfg.tls:
+    if (cfg.ca_file or cfg.cert_file or cfg.key_file) and not cfg.tls:
         raise ConfigError(f"{t.key('url')}: certificates are set, so the URL must be mqtts://")
+    if cfg.username is not None and (problem := _mqtt_string(cfg.username)) is not None:
+        raise ConfigError(f"{t.key('url')}: the user name {problem}")
     t.done()
     return cfg
+
+
+def _url_port(key: str, parsed: urllib.parse.SplitResult, range_key: str) -> int | None:
+    """The URL's explicit port, range-checked (urllib maps ":0" to 0 and raises above 65535)."""
+    try:
+        port = parsed.port
+    except ValueError:  # not a number, or above 65535
+        raise ConfigError(f"{key}: the port must be {RANGES[range_key]}") from None
+    if port is not None and (problem := RANGES[range_key].problem(port)) is not None:
+        raise ConfigError(f"{key}: the port {problem}")
+    return port
 
 
 def _commands(t: _Table) -> CommandsConfig:
@@ -277,8 +385,8 @@ def _commands(t: _Table) -> CommandsConfig:
         enabled=t.get("enabled", bool, d.enabled),
         allow=frozenset(t.get("allow", list, sorted(d.allow), names)),
         nodes=frozenset(t.get("nodes", list, [], nodes)),
-        rate_per_s=t.get("rate_per_s", float, d.rate_per_s, _positive),
-        burst=t.get("burst", int, d.burst, _positive),
+        rate_per_s=t.get("rate_per_s", float, d.rate_per_s, _in("commands.rate_per_s")),
+        burst=t.get("burst", int, d.burst, _in("commands.burst")),
         fixes=t.get("fixes", bool, d.fixes),
     )
     t.done()
@@ -292,8 +400,9 @@ def _pipeline(t: _Table) -> PipelineConfig:
         default = getattr(d, name)
         if isinstance(default, bool):
             values[name] = t.get(name, bool, default)
-        else:
-            values[name] = t.get(name, float, float(default), _positive)
+        else:  # a numeric key without a range fails tests/bridge/test_config.py; > 0 until it has one
+            check = RANGES[key].problem if (key := f"pipeline.{name}") in RANGES else _positive
+            values[name] = t.get(name, float, float(default), check)
     if values["rest_min_s"] < values["rest_window_s"] / 2:
         raise ConfigError(f"{t.key('rest_min_s')}: must be at least half of rest_window_s")
     t.done()
@@ -304,41 +413,61 @@ def _source(t: _Table, index: int, names: set[str]) -> SourceConfig:
     kind = t.get("type", str, "", lambda v: None if v in ("can", "uart") else "must be 'can' or 'uart'")
     if not kind:
         raise ConfigError(f"{t.key('type')}: missing (can or uart)")
-    name = t.get("name", str, f"{kind}{index}")
+    name = t.get("name", str, f"{kind}{index}", _source_name)
     if name in names:
         raise ConfigError(f"{t.key('name')}: duplicate source name {name!r}")
     names.add(name)
     if kind == "can":
         interface = t.get("interface", str, None)  # type: ignore[arg-type]
         channel = t.get("channel", (str, int), None)  # type: ignore[arg-type]
-        bitrate = t.get("bitrate", int, None, _positive)  # type: ignore[arg-type]
+        bitrate = t.get("bitrate", int, None, _in("sources[].bitrate"))  # type: ignore[arg-type]
         options = t.get("options", dict, {})
         if interface == "udp_multicast":
             raise ConfigError(f"{t.key('interface')}: udp_multicast is not supported (it leaves the host)")
+        if interface is not None and (problem := can_interface_problem(interface)) is not None:
+            raise ConfigError(f"{t.key('interface')}: {problem}")
         t.done()
         return SourceConfig("can", name, interface, None if channel is None else str(channel), bitrate,
                             tuple(sorted(options.items())))  # fmt: skip
     port = t.get("port", str, "")
     if not port:
         raise ConfigError(f"{t.key('port')}: missing (a device path or socket://host:port)")
+    if "\0" in port:
+        raise ConfigError(f"{t.key('port')}: must not contain NUL")
     if port.startswith("socket://"):
         parsed = urllib.parse.urlsplit(port)
-        if not parsed.hostname or not parsed.port:
+        if not parsed.hostname or _url_port(t.key("port"), parsed, "sources[].port port") is None:
             raise ConfigError(f"{t.key('port')}: socket:// URLs need host and port")
-    baudrate = t.get("baudrate", int, 115200, _positive)
+    baudrate = t.get("baudrate", int, 115200, _in("sources[].baudrate"))
     t.done()
     return SourceConfig("uart", name, port=port, baudrate=baudrate)
+
+
+def _source_name(v: str) -> str | None:
+    # names label metrics and log lines, and are the channel column of a candump .log record
+    ok = 0 < len(v) <= 64 and not any(c.isspace() or not c.isprintable() for c in v)
+    return None if ok else "must be 1..64 printable characters without spaces"
+
+
+def can_interface_problem(interface: str) -> str | None:
+    """python-can's interface table, entry-point plugins included (`can.interfaces.BACKENDS`)."""
+    from can.interfaces import VALID_INTERFACES
+
+    if interface in VALID_INTERFACES:
+        return None
+    known = ", ".join(sorted(VALID_INTERFACES - {"udp_multicast"}))
+    return f"unknown python-can interface {interface!r} (known: {known})"
 
 
 def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> Config:
     root = _Table(data, "")
     bridge = root.sub("bridge")
-    state_dir = pathlib.Path(bridge.get("state_dir", str, ".accelbridge-state"))
+    state_dir = pathlib.Path(bridge.get("state_dir", str, ".accelbridge-state", _path_text))
     log_level = bridge.get("log_level", str, "info",
                            lambda v: None if v in ("debug", "info", "warning", "error") else
                            "must be debug, info, warning or error")  # fmt: skip
     log_format = bridge.get("log_format", str, "text", lambda v: None if v in ("text", "json") else "must be text or json")
-    metrics_port = bridge.get("metrics_port", int, None, _port)  # type: ignore[arg-type]
+    metrics_port = bridge.get("metrics_port", int, None, _in("bridge.metrics_port"))  # type: ignore[arg-type]
     bridge.done()
 
     sources_raw = root.get("sources", list, [])
@@ -358,7 +487,7 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
     record = None
     if "record" in data:
         rt = root.sub("record")
-        path = rt.get("path", str, "")
+        path = rt.get("path", str, "", _path_text)
         if not path:
             raise ConfigError(f"{rt.key('path')}: missing")
         suffix = pathlib.Path(path).suffix.lower()
@@ -366,8 +495,8 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
             raise ConfigError(f"{rt.key('path')}: must end in .log, .asc, .blf or .csv")
         record = RecordConfig(
             path=(base_dir / path),
-            max_bytes=rt.get("max_bytes", int, 0, _non_negative),
-            max_seconds=rt.get("max_seconds", float, 0.0, _non_negative),
+            max_bytes=rt.get("max_bytes", int, 0, _in("record.max_bytes")),
+            max_seconds=rt.get("max_seconds", float, 0.0, _in("record.max_seconds")),
         )
         rt.done()
 
@@ -388,13 +517,21 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
     return cfg
 
 
+def _path_text(v: str) -> str | None:
+    return "must not contain NUL" if "\0" in v else None
+
+
 def load(path: pathlib.Path) -> Config:
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such config file") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start} is 0x{raw[exc.start]:02x})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

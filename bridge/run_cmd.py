@@ -7,17 +7,21 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import pathlib
 import signal
 import sys
+import tempfile
 import time
 
 import aiomqtt
 
 from . import config as config_mod
-from .config import Config
-from .errors import UsageError
+from .config import Config, can_interface_problem
+from .errors import ConfigError, UsageError
 from .service import Service
+
+log = logging.getLogger("accelbridge.run")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -82,16 +86,67 @@ async def serve(service: Service, duration: float | None = None) -> None:
                 loop.remove_signal_handler(sig)
 
 
+def _unwritable(directory: pathlib.Path) -> str | None:
+    """Why the bridge could not create files in `directory`, or None. Tried, not guessed (root
+    passes permission bits, a read-only mount does not), and nothing is left behind: a missing
+    directory is tested by making and removing a directory in its nearest existing ancestor."""
+    probe = directory
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"{probe} is not a directory"
+    try:
+        if probe == directory:
+            fd, tmp = tempfile.mkstemp(prefix=".accelbridge-check.", dir=probe)
+            os.close(fd)
+            os.unlink(tmp)
+        else:
+            os.rmdir(tempfile.mkdtemp(prefix=".accelbridge-check.", dir=probe))
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
+
+
+def preflight(cfg: Config, path: pathlib.Path) -> list[str]:
+    """Every check `run` makes before it opens a source or connects; `run --check` runs exactly
+    these. Raises UsageError for what would stop the service; returns warnings for what would
+    only degrade it. The metrics port is not bound here: a running bridge may hold it."""
+    if not cfg.sources:
+        raise UsageError(f"{path}: no [[sources]]: nothing to bridge")
+    for i, source in enumerate(cfg.sources):
+        if source.type == "can" and source.interface is None:
+            import can
+
+            try:  # what python-can itself will pick up (CAN_INTERFACE, ~/.canrc, ...)
+                interface = can.util.load_config(config={"channel": source.channel}).get("interface")
+            except can.CanError:
+                interface = None
+            if not interface:
+                raise ConfigError(f"sources[{i}].interface: missing here and in python-can's own config")
+            if (problem := can_interface_problem(str(interface))) is not None:
+                raise ConfigError(f"sources[{i}].interface (from python-can's config): {problem}")
+    if cfg.record is not None and (why := _unwritable(cfg.record.path.parent)) is not None:
+        raise ConfigError(f"record.path: cannot write in {cfg.record.path.parent}: {why}")
+    warnings = []
+    if (why := _unwritable(cfg.state_dir)) is not None:
+        warnings.append(f"bridge.state_dir: cannot write in {cfg.state_dir}: {why}; "
+                        "calibrations will not survive a restart")  # fmt: skip
+    return warnings
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = config_mod.load(args.config)
     if args.duration is not None and not args.duration > 0:
         raise UsageError("--duration must be > 0")
+    warnings = preflight(cfg, args.config)
     if args.check:
+        for warning in warnings:
+            print(f"accelbridge run: warning: {warning}", file=sys.stderr)
         print(f"{args.config}: ok ({len(cfg.sources)} sources, mqtt {cfg.mqtt.url if cfg.mqtt.enabled else 'off'})")
         return 0
-    if not cfg.sources:
-        raise UsageError(f"{args.config}: no [[sources]]: nothing to bridge")
     setup_logging(cfg)
+    for warning in warnings:
+        log.warning("%s", warning)
     service = Service(cfg)
     started = time.monotonic()
     asyncio.run(serve(service, args.duration))

@@ -1,8 +1,16 @@
-"""Configuration: every bad key or value is refused naming the key path; the CLI exits 2, no traceback."""
+"""Configuration: every bad key or value is refused naming the key path; the CLI exits 2, no traceback.
+
+ROWS holds one row per key and bad value with the message expected; test_rows_cover_every_key
+derives the keys from the config dataclasses, so a new key without a row fails. Every numeric
+key's range is in config.RANGES and, the same, beside the key in config/bridge.example.toml.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import pathlib
+import re
 
 import pytest
 
@@ -10,38 +18,245 @@ from bridge import config as config_mod
 from bridge.errors import ConfigError
 from tests.support import REPO, cli
 
+NAN, INF = float("nan"), float("inf")
+UNSET_ENV = "ACCELBRIDGE_SURELY_UNSET"
+A_FILE = str(REPO / "README.md")  # exists, is a file
 
-@pytest.mark.parametrize(
-    ("data", "message"),
-    [
-        ({"mqtt": {"qos": 3}}, "mqtt.qos: must be 0, 1 or 2"),
-        ({"mqtt": {"url": "http://x"}}, "mqtt.url"),
-        ({"mqtt": {"colour": "red"}}, "mqtt.colour"),
-        ({"mqtt": {"base_topic": "a/#"}}, "mqtt.base_topic"),
-        ({"mqtt": {"password_env": "ACCELBRIDGE_SURELY_UNSET"}}, "mqtt.password_env"),
-        ({"mqtt": {"ca_file": "/nonexistent.pem", "url": "mqtts://h"}}, "mqtt.ca_file"),
-        ({"pipeline": {"qc": -1.0}}, "pipeline.qc"),
-        ({"pipeline": {"qc": "big"}}, "pipeline.qc"),
-        ({"sources": [{"type": "x"}]}, "sources[0].type"),
-        ({"sources": [{"type": "uart"}]}, "sources[0].port"),
-        ({"sources": [{"type": "can", "interface": "udp_multicast"}]}, "sources[0].interface"),
-        ({"sources": [{"type": "can", "name": "a"}, {"type": "can", "name": "a"}]}, "sources[1].name"),
-        ({"sources": [{"type": "can", "speed": 1}]}, "sources[0].speed"),
-        ({"nodes": {"200": {}}}, "nodes.200"),
-        ({"nodes": {"\u00b2": {}}}, "nodes."),
-        ({"nodes": {"default": {"counts_per_g": [1, 2]}}}, "nodes.default.counts_per_g"),
-        ({"commands": {"allow": ["nuke"]}}, "commands.allow"),
-        ({"commands": {"nodes": [300]}}, "commands.nodes"),
-        ({"record": {"path": "x.txt"}}, "record.path"),
-        ({"bridge": {"log_level": "loud"}}, "bridge.log_level"),
-        ({"surprise": 1}, "surprise"),
-    ],
-)
-def test_bad_values_name_the_key(data: dict, message: str) -> None:
+
+def _can(**keys: object) -> dict:
+    return {"sources": [{"type": "can", "interface": "virtual", "channel": "x", **keys}]}
+
+
+def _uart(**keys: object) -> dict:
+    return {"sources": [{"type": "uart", "port": "/dev/null", **keys}]}
+
+
+# (key path as the table names it, config, expected message fragment)
+ROWS: list[tuple[str, dict, str]] = [
+    ("unknown", {"surprise": 1}, "surprise: unknown key"),
+    ("bridge.state_dir", {"bridge": {"state_dir": 5}}, "bridge.state_dir: must be str (got int)"),
+    ("bridge.state_dir", {"bridge": {"state_dir": "a\0b"}}, "bridge.state_dir: must not contain NUL"),
+    ("bridge.log_level", {"bridge": {"log_level": "loud"}}, "bridge.log_level: must be debug, info, warning or error"),
+    ("bridge.log_format", {"bridge": {"log_format": "xml"}}, "bridge.log_format: must be text or json"),
+    ("bridge.metrics_port", {"bridge": {"metrics_port": 0}}, "bridge.metrics_port: must be 1..65535 (got 0)"),
+    ("bridge.metrics_port", {"bridge": {"metrics_port": 65536}}, "bridge.metrics_port: must be 1..65535 (got 65536)"),
+    ("bridge.metrics_port", {"bridge": {"metrics_port": True}}, "bridge.metrics_port: must be int (got bool)"),
+    ("mqtt", {"mqtt": 5}, "mqtt: must be a table"),
+    ("mqtt.enabled", {"mqtt": {"enabled": "yes"}}, "mqtt.enabled: must be bool (got str)"),
+    ("mqtt.url", {"mqtt": {"url": "http://x"}}, "mqtt.url: must look like mqtt://host:port"),
+    ("mqtt.url", {"mqtt": {"url": "mqtt://:1883"}}, "mqtt.url: must look like mqtt://host:port"),
+    ("mqtt.url", {"mqtt": {"url": "mqtt://h:1883/topic"}}, "mqtt.url: must look like mqtt://host:port"),
+    ("mqtt.url", {"mqtt": {"url": "mqtt://127.0.0.1:0"}}, "mqtt.url: the port must be 1..65535 (got 0)"),
+    ("mqtt.url", {"mqtt": {"url": "mqtt://127.0.0.1:65536"}}, "mqtt.url: the port must be 1..65535"),
+    ("mqtt.url", {"mqtt": {"url": "mqtt://127.0.0.1:x"}}, "mqtt.url: the port must be 1..65535"),
+    ("mqtt.base_topic", {"mqtt": {"base_topic": "a/#"}}, "mqtt.base_topic: must not contain the wildcards + or #"),
+    ("mqtt.base_topic", {"mqtt": {"base_topic": "a/+/b"}}, "mqtt.base_topic: must not contain the wildcards + or #"),
+    ("mqtt.base_topic", {"mqtt": {"base_topic": "a\0b"}}, "mqtt.base_topic: must not contain NUL"),
+    ("mqtt.base_topic", {"mqtt": {"base_topic": "a\nb"}}, "mqtt.base_topic: must not contain control characters (U+000A)"),
+    ("mqtt.base_topic", {"mqtt": {"base_topic": ""}}, "mqtt.base_topic: must not be empty"),
+    ("mqtt.base_topic", {"mqtt": {"base_topic": "$SYS/x"}}, "mqtt.base_topic: must not start with $"),
+    ("mqtt.base_topic", {"mqtt": {"base_topic": "a/"}}, "mqtt.base_topic: must not end with /"),
+    ("mqtt.base_topic", {"mqtt": {"base_topic": "\u00e9" * 32757}}, "mqtt.base_topic: must be at most 65512 bytes"),
+    ("mqtt.client_id", {"mqtt": {"client_id": "a\0"}}, "mqtt.client_id: must not contain NUL"),
+    ("mqtt.client_id", {"mqtt": {"client_id": "x" * 65536}}, "mqtt.client_id: must be at most 65535 bytes"),
+    ("mqtt.qos", {"mqtt": {"qos": 3}}, "mqtt.qos: must be 0, 1 or 2"),
+    ("mqtt.username", {"mqtt": {"username": "u\0"}}, "mqtt.username: must not contain NUL"),
+    ("mqtt.password", {"mqtt": {"password": 5}}, "mqtt.password: must be str (got int)"),
+    ("mqtt.password", {"mqtt": {"password": "x" * 65536}}, "mqtt.password: must be at most 65535 bytes"),
+    ("mqtt.password", {"mqtt": {"password": "a", "password_file": A_FILE}}, "mqtt.password_file: give only one of"),
+    ("mqtt.password_env", {"mqtt": {"password_env": UNSET_ENV}},
+     f"mqtt.password_env: environment variable {UNSET_ENV} is not set"),
+    ("mqtt.password_file", {"mqtt": {"password_file": "/nonexistent/pw"}},
+     "mqtt.password_file: cannot read /nonexistent/pw: No such file or directory"),
+    ("mqtt.password_file", {"mqtt": {"password_file": "/"}}, "mqtt.password_file: cannot read /: Is a directory"),
+    ("mqtt.ca_file", {"mqtt": {"ca_file": "/nonexistent.pem", "url": "mqtts://h"}}, "mqtt.ca_file: no such file"),
+    ("mqtt.ca_file", {"mqtt": {"ca_file": A_FILE}}, "mqtt.url: certificates are set, so the URL must be mqtts://"),
+    ("mqtt.cert_file", {"mqtt": {"cert_file": "/nonexistent.pem", "url": "mqtts://h"}}, "mqtt.cert_file: no such file"),
+    ("mqtt.cert_file", {"mqtt": {"cert_file": A_FILE}}, "mqtt.url: certificates are set, so the URL must be mqtts://"),
+    ("mqtt.key_file", {"mqtt": {"key_file": "/nonexistent.pem", "url": "mqtts://h"}}, "mqtt.key_file: no such file"),
+    ("mqtt.key_file", {"mqtt": {"key_file": A_FILE}}, "mqtt.url: certificates are set, so the URL must be mqtts://"),
+    ("mqtt.keepalive_s", {"mqtt": {"keepalive_s": 0}}, "mqtt.keepalive_s: must be 1..65535 (got 0)"),
+    ("mqtt.keepalive_s", {"mqtt": {"keepalive_s": 65536}}, "mqtt.keepalive_s: must be 1..65535 (got 65536)"),
+    ("mqtt.keepalive_s", {"mqtt": {"keepalive_s": 1.5}}, "mqtt.keepalive_s: must be int (got float)"),
+    ("mqtt.publish_rate_hz", {"mqtt": {"publish_rate_hz": 0}}, "mqtt.publish_rate_hz: must be 0.01..100000 (got 0)"),
+    ("mqtt.publish_rate_hz", {"mqtt": {"publish_rate_hz": 1e6}}, "mqtt.publish_rate_hz: must be 0.01..100000"),
+    ("mqtt.publish_rate_hz", {"mqtt": {"publish_rate_hz": INF}}, "mqtt.publish_rate_hz: must be finite"),
+    ("mqtt.buffer_size", {"mqtt": {"buffer_size": 0}}, "mqtt.buffer_size: must be 1..1000000 (got 0)"),
+    ("mqtt.buffer_size", {"mqtt": {"buffer_size": 10**9}}, "mqtt.buffer_size: must be 1..1000000 (got 1000000000)"),
+    ("mqtt.state_interval_s", {"mqtt": {"state_interval_s": 0.01}}, "mqtt.state_interval_s: must be 0.1..86400"),
+    ("mqtt.state_interval_s", {"mqtt": {"state_interval_s": NAN}}, "mqtt.state_interval_s: must be finite"),
+    ("commands", {"commands": 1}, "commands: must be a table"),
+    ("commands.enabled", {"commands": {"enabled": 1}}, "commands.enabled: must be bool (got int)"),
+    ("commands.allow", {"commands": {"allow": ["nuke"]}}, "commands.allow: unknown command 'nuke'"),
+    ("commands.nodes", {"commands": {"nodes": [300]}}, "commands.nodes: must be node ids 0..127"),
+    ("commands.rate_per_s", {"commands": {"rate_per_s": 0}}, "commands.rate_per_s: must be 0.001..1000 (got 0)"),
+    ("commands.rate_per_s", {"commands": {"rate_per_s": 1e4}}, "commands.rate_per_s: must be 0.001..1000 (got 10000)"),
+    ("commands.burst", {"commands": {"burst": 0}}, "commands.burst: must be 1..1000 (got 0)"),
+    ("commands.burst", {"commands": {"burst": 10**6}}, "commands.burst: must be 1..1000 (got 1000000)"),
+    ("commands.fixes", {"commands": {"fixes": "no"}}, "commands.fixes: must be bool (got str)"),
+    ("pipeline", {"pipeline": []}, "pipeline: must be a table"),
+    ("pipeline.calibration_s", {"pipeline": {"calibration_s": 0}}, "pipeline.calibration_s: must be 0.05..60 (got 0)"),
+    ("pipeline.calibration_s", {"pipeline": {"calibration_s": 3600}}, "pipeline.calibration_s: must be 0.05..60"),
+    ("pipeline.qc", {"pipeline": {"qc": -1.0}}, "pipeline.qc: must be 1e-06..1000000 (got -1)"),
+    ("pipeline.qc", {"pipeline": {"qc": "big"}}, "pipeline.qc: must be float (got str)"),
+    ("pipeline.qc", {"pipeline": {"qc": INF}}, "pipeline.qc: must be finite"),
+    ("pipeline.zupt_sd_mps", {"pipeline": {"zupt_sd_mps": 0}}, "pipeline.zupt_sd_mps: must be 1e-06..10 (got 0)"),
+    ("pipeline.zupt_sd_mps", {"pipeline": {"zupt_sd_mps": NAN}}, "pipeline.zupt_sd_mps: must be finite"),
+    ("pipeline.position_sd_m", {"pipeline": {"position_sd_m": 1000}}, "pipeline.position_sd_m: must be 1e-06..100"),
+    ("pipeline.rest_window_s", {"pipeline": {"rest_window_s": 1e7}},
+     "pipeline.rest_window_s: must be 0.01..10 (got 10000000)"),
+    ("pipeline.rest_window_s", {"pipeline": {"rest_window_s": 0.001}}, "pipeline.rest_window_s: must be 0.01..10"),
+    ("pipeline.rest_min_s", {"pipeline": {"rest_window_s": 1.0, "rest_min_s": 0.4}},
+     "pipeline.rest_min_s: must be at least half of rest_window_s"),
+    ("pipeline.rest_min_s", {"pipeline": {"rest_min_s": 1e5}}, "pipeline.rest_min_s: must be 0.005..60"),
+    ("pipeline.rest_accel_mps2", {"pipeline": {"rest_accel_mps2": 0}}, "pipeline.rest_accel_mps2: must be 0.0001..10"),
+    ("pipeline.rest_var_factor", {"pipeline": {"rest_var_factor": 0.5}},
+     "pipeline.rest_var_factor: must be 1..10000 (got 0.5)"),
+    ("pipeline.smoothing", {"pipeline": {"smoothing": 1}}, "pipeline.smoothing: must be bool (got int)"),
+    ("pipeline.max_segment_s", {"pipeline": {"max_segment_s": 1e6}}, "pipeline.max_segment_s: must be 0.1..3600"),
+    ("pipeline.bias_walk_mps2", {"pipeline": {"bias_walk_mps2": 0}}, "pipeline.bias_walk_mps2: must be 1e-09..1 (got 0)"),
+    ("pipeline.node_timeout_s", {"pipeline": {"node_timeout_s": -INF}}, "pipeline.node_timeout_s: must be finite"),
+    ("pipeline.node_timeout_s", {"pipeline": {"node_timeout_s": 0.01}}, "pipeline.node_timeout_s: must be 0.1..3600"),
+    ("nodes.default.counts_per_g", {"nodes": {"default": {"counts_per_g": [1, 2]}}},
+     "nodes.default.counts_per_g: must be a number or a list of 3 numbers"),
+    ("nodes.default.counts_per_g", {"nodes": {"default": {"counts_per_g": 0}}},
+     "nodes.default.counts_per_g: must be 0.001..1000000 (got 0)"),
+    ("nodes.default.counts_per_g", {"nodes": {"default": {"counts_per_g": [1, 1, NAN]}}},
+     "nodes.default.counts_per_g: must be finite"),
+    ("nodes.default.zero_g_counts", {"nodes": {"default": {"zero_g_counts": INF}}},
+     "nodes.default.zero_g_counts: must be finite"),
+    ("nodes.default.zero_g_counts", {"nodes": {"default": {"zero_g_counts": "512"}}},
+     "nodes.default.zero_g_counts: must be int or float or list (got str)"),
+    ("nodes.N", {"nodes": {"200": {}}}, "nodes.200: node tables are 'default' or a node id 1..127"),
+    ("nodes.N", {"nodes": {"\u00b2": {}}}, "nodes.\u00b2: node tables are 'default' or a node id 1..127"),
+    ("nodes.N", {"nodes": {"5": {"gain": 2}}}, "nodes.5.gain: unknown key"),
+    ("nodes.N.counts_per_g", {"nodes": {"5": {"counts_per_g": [210.0, -1, 200]}}},
+     "nodes.5.counts_per_g: must be 0.001..1000000 (got -1)"),
+    ("nodes.N.zero_g_counts", {"nodes": {"7": {"zero_g_counts": [0, 0, 2e6]}}},
+     "nodes.7.zero_g_counts: must be -1000000..1000000 (got 2000000)"),
+    ("sources", {"sources": {"type": "can"}}, "sources: must be list (got dict)"),
+    ("sources", {"sources": [1]}, "sources[0]: must be a table"),
+    ("sources[].type", {"sources": [{}]}, "sources[0].type: missing (can or uart)"),
+    ("sources[].type", {"sources": [{"type": "x"}]}, "sources[0].type: must be 'can' or 'uart'"),
+    ("sources[].name", {"sources": [{"type": "can", "name": "a"}, {"type": "can", "name": "a"}]},
+     "sources[1].name: duplicate source name 'a'"),
+    ("sources[].name", _can(name="my bus"), "sources[0].name: must be 1..64 printable characters without spaces"),
+    ("sources[].name", _can(name=""), "sources[0].name: must be 1..64 printable characters without spaces"),
+    ("sources[].interface", _can(interface="udp_multicast"), "sources[0].interface: udp_multicast is not supported"),
+    ("sources[].interface", _can(interface="nosuch"), "sources[0].interface: unknown python-can interface 'nosuch'"),
+    ("sources[].channel", _can(channel=[1]), "sources[0].channel: must be str or int (got list)"),
+    ("sources[].bitrate", _can(bitrate=0), "sources[0].bitrate: must be 1..8000000 (got 0)"),
+    ("sources[].bitrate", _can(bitrate=10**9), "sources[0].bitrate: must be 1..8000000 (got 1000000000)"),
+    ("sources[].options", _can(options="fast"), "sources[0].options: must be dict (got str)"),
+    ("sources[].port", {"sources": [{"type": "uart"}]}, "sources[0].port: missing (a device path or socket://host:port)"),
+    ("sources[].port", _uart(port="socket://127.0.0.1"), "sources[0].port: socket:// URLs need host and port"),
+    ("sources[].port", _uart(port="socket://127.0.0.1:0"), "sources[0].port: the port must be 1..65535 (got 0)"),
+    ("sources[].port", _uart(port="socket://127.0.0.1:99999"), "sources[0].port: the port must be 1..65535"),
+    ("sources[].port", _uart(port="/dev/tty\0"), "sources[0].port: must not contain NUL"),
+    ("sources[].baudrate", _uart(baudrate=0), "sources[0].baudrate: must be 50..12000000 (got 0)"),
+    ("sources[].baudrate", _uart(baudrate=10**8), "sources[0].baudrate: must be 50..12000000 (got 100000000)"),
+    ("sources[0].speed", _can(speed=1), "sources[0].speed: unknown key"),
+    ("record", {"record": "x.log"}, "record: must be a table"),
+    ("record.path", {"record": {}}, "record.path: missing"),
+    ("record.path", {"record": {"path": "x.txt"}}, "record.path: must end in .log, .asc, .blf or .csv"),
+    ("record.max_bytes", {"record": {"path": "x.log", "max_bytes": 1}},
+     "record.max_bytes: must be 0 (off) or 1000000..1000000000000 (got 1)"),
+    ("record.max_bytes", {"record": {"path": "x.log", "max_bytes": -1}}, "record.max_bytes: must be 0 (off) or"),
+    ("record.max_seconds", {"record": {"path": "x.log", "max_seconds": 0.5}},
+     "record.max_seconds: must be 0 (off) or 1..31536000 (got 0.5)"),
+    ("record.max_seconds", {"record": {"path": "x.log", "max_seconds": NAN}}, "record.max_seconds: must be finite"),
+]
+
+
+@pytest.mark.parametrize(("key", "data", "message"), ROWS, ids=[f"{r[0]}:{i}" for i, r in enumerate(ROWS)])
+def test_bad_values_name_the_key(key: str, data: dict, message: str) -> None:
     with pytest.raises(ConfigError) as info:
         config_mod.parse(data)
     assert message in str(info.value)
     assert "\n" not in str(info.value)
+
+
+#: config keys that are not a dataclass field of the same name
+KEYS_OF_FIELD = {
+    "mqtt.host": ["mqtt.url"], "mqtt.port": ["mqtt.url"], "mqtt.tls": ["mqtt.url"],
+    "mqtt.password": ["mqtt.password", "mqtt.password_env", "mqtt.password_file"],
+    "bridge.sources": ["sources"], "bridge.mqtt": ["mqtt"], "bridge.commands": ["commands"],
+    "bridge.pipeline": ["pipeline"], "bridge.default_analog": [], "bridge.node_analog": ["nodes.N"],
+    "bridge.record": ["record"],
+}  # fmt: skip
+SECTIONS = {
+    config_mod.Config: ["bridge"], config_mod.MqttConfig: ["mqtt"], config_mod.CommandsConfig: ["commands"],
+    config_mod.PipelineConfig: ["pipeline"], config_mod.SourceConfig: ["sources[]"],
+    config_mod.RecordConfig: ["record"], config_mod.AnalogConfig: ["nodes.default", "nodes.N"],
+}  # fmt: skip
+
+
+def _config_keys() -> set[str]:
+    keys = set()
+    for cls, sections in SECTIONS.items():
+        for f in dataclasses.fields(cls):
+            for section in sections:
+                keys.update(KEYS_OF_FIELD.get(f"{section}.{f.name}", [f"{section}.{f.name}"]))
+    return keys
+
+
+def test_rows_cover_every_key() -> None:
+    covered = {key for key, _, _ in ROWS}
+    missing = _config_keys() - covered
+    assert not missing, f"no row in ROWS for {sorted(missing)}"
+    assert {k.split(" ")[0] for k in config_mod.RANGES} <= covered  # and every ranged key has a bad value
+
+
+def test_every_numeric_field_has_a_range() -> None:
+    enumerated = {"mqtt.qos"}  # 0, 1 or 2
+    numeric = set()
+    for cls, sections in SECTIONS.items():
+        for f in dataclasses.fields(cls):
+            kind = str(f.type)
+            if re.search(r"\b(int|float)\b", kind) and not kind.startswith(("tuple[tuple", "frozenset")):
+                numeric.update(f"{s}.{f.name}" for s in sections if s != "nodes.default")
+    numeric = {"mqtt.url port" if k == "mqtt.port" else k for k in numeric} - enumerated
+    assert numeric <= set(config_mod.RANGES), sorted(numeric - set(config_mod.RANGES))
+    assert len(numeric) >= 20  # the derivation found the keys (it reads annotations)
+
+
+def test_example_states_every_range() -> None:
+    """Each RANGES entry appears as [range] on its key's line, under its table, in the example."""
+    section, lines = "", {}
+    for line in (REPO / "config" / "bridge.example.toml").read_text().splitlines():
+        if m := re.match(r"#?\s*\[\[?([\w.]+)\]", line):
+            section = {"sources": "sources[]"}.get(m[1], re.sub(r"^nodes\.(default|\d+)$", "nodes.N", m[1]))
+        elif m := re.match(r"#?\s*(\w+)\s*=", line):
+            lines.setdefault(f"{section}.{m[1]}", line)  # the first: [nodes.5] repeats a key
+    for key, rng in config_mod.RANGES.items():
+        name, _, part = key.partition(" ")
+        assert name in lines, f"{key} is not in config/bridge.example.toml"
+        assert f"[{part + ' ' if part else ''}{rng}]" in lines[name], (key, str(rng), lines[name])
+
+
+def test_range_edges_are_accepted() -> None:
+    cfg = config_mod.parse({"mqtt": {"url": "mqtt://127.0.0.1:65535", "keepalive_s": 65535},
+                            "bridge": {"metrics_port": 1},
+                            "record": {"path": "x.log", "max_bytes": 0, "max_seconds": 0},
+                            "pipeline": {"rest_window_s": 10.0, "rest_min_s": 5.0}})  # fmt: skip
+    assert (cfg.mqtt.port, cfg.mqtt.keepalive_s, cfg.metrics_port) == (65535, 65535, 1)
+    assert cfg.record is not None and (cfg.record.max_bytes, cfg.record.max_seconds) == (0, 0.0)
+    assert config_mod.parse({"mqtt": {"url": "mqtts://127.0.0.1"}}).mqtt.port == 8883  # no port: the default
+
+
+def test_a_registered_plugin_interface_is_accepted(tmp_path: pathlib.Path) -> None:
+    """A python-can plugin (an entry point in group can.interface) passes; one not registered does not."""
+    dist = tmp_path / "site" / "abplug-1.0.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: abplug\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[can.interface]\nabplug = abplug:Bus\n")
+    cfg = tmp_path / "plugin.toml"
+    cfg.write_text('[mqtt]\nenabled = false\n[[sources]]\ntype = "can"\ninterface = "abplug"\nchannel = "x"\n')
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path / "site"), str(REPO)])}
+    with_plugin = cli("run", "--config", str(cfg), "--check", env=env)
+    assert with_plugin.returncode == 0, with_plugin.stderr
+    without = cli("run", "--config", str(cfg), "--check")
+    assert without.returncode == 2 and "sources[0].interface: unknown python-can interface 'abplug'" in without.stderr
 
 
 def test_example_configs_are_valid() -> None:
@@ -85,6 +300,74 @@ def test_cli_exits_2_with_one_line(tmp_path: pathlib.Path, toml: str, expect: st
         assert result.returncode == 2, result
         assert expect in result.stderr
         assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+VIRTUAL = '[[sources]]\ntype = "can"\ninterface = "virtual"\nchannel = "ab-test"\n'
+NO_BROKER = "[mqtt]\nenabled = false\n"
+
+
+def _env_without_can_config(home: pathlib.Path) -> dict[str, str]:
+    # python-can's own config: CAN_* variables and files under $HOME (cli() runs in the repo)
+    return {**{k: v for k, v in os.environ.items() if not k.startswith("CAN_")}, "HOME": str(home)}
+
+
+@pytest.mark.parametrize(
+    ("toml", "expect"),
+    [
+        (b"# caf\xe9\n" + VIRTUAL.encode(), "not UTF-8 text (byte 5 is 0xe9)"),
+        (f'[mqtt]\nurl = "mqtt://127.0.0.1:0"\n{VIRTUAL}', "mqtt.url: the port must be 1..65535 (got 0)"),
+        (f'[mqtt]\nbase_topic = "a\\u0000b"\n{VIRTUAL}', "mqtt.base_topic: must not contain NUL"),
+        (f"[pipeline]\nrest_window_s = 1e7\n{VIRTUAL}", "pipeline.rest_window_s: must be 0.01..10 (got 10000000)"),
+        (f"[pipeline]\nqc = nan\n{VIRTUAL}", "pipeline.qc: must be finite"),
+        (VIRTUAL.replace("virtual", "nosuch"), "sources[0].interface: unknown python-can interface 'nosuch'"),
+        ('[[sources]]\ntype = "uart"\nport = "socket://127.0.0.1"\n', "sources[0].port: socket:// URLs need host"),
+        (NO_BROKER, "no [[sources]]: nothing to bridge"),
+        (NO_BROKER + '[[sources]]\ntype = "can"\nchannel = "x"\n',
+         "sources[0].interface: missing here and in python-can's own config"),
+        (NO_BROKER + '[record]\npath = "blocker/rec/bridge.log"\n' + VIRTUAL,
+         "record.path: cannot write in"),
+    ],
+)
+def test_run_and_check_refuse_alike(tmp_path: pathlib.Path, toml: str | bytes, expect: str) -> None:
+    """`run --check` refuses what `run` refuses, with the same line, before connecting anywhere."""
+    path = tmp_path / "bad.toml"
+    path.write_bytes(toml if isinstance(toml, bytes) else toml.encode())
+    (tmp_path / "blocker").write_text("a file where the record directory would go\n")
+    env = _env_without_can_config(tmp_path)
+    lines = []
+    for argv in (["run", "--config", str(path), "--check"], ["run", "--config", str(path), "--duration", "30"]):
+        result = cli(*argv, env=env)
+        assert result.returncode == 2, result
+        assert expect in result.stderr, result.stderr
+        assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
+        lines.append(result.stderr)
+    assert lines[0] == lines[1]
+
+
+def test_unwritable_state_dir_is_a_warning(tmp_path: pathlib.Path) -> None:
+    (tmp_path / "blocker").write_text("")
+    path = tmp_path / "bridge.toml"
+    path.write_text(f'[bridge]\nstate_dir = "blocker/state"\n{NO_BROKER}{VIRTUAL}')
+    result = cli("run", "--config", str(path), "--check")
+    assert result.returncode == 0 and "ok" in result.stdout, result
+    assert result.stderr.strip().splitlines() == [
+        f"accelbridge run: warning: bridge.state_dir: cannot write in {tmp_path}/blocker/state: "
+        f"{tmp_path}/blocker is not a directory; calibrations will not survive a restart"]  # fmt: skip
+
+
+def test_check_leaves_nothing_behind(tmp_path: pathlib.Path) -> None:
+    path = tmp_path / "bridge.toml"
+    path.write_text(f'[bridge]\nstate_dir = "a/state"\n[record]\npath = "b/rec/x.log"\n{NO_BROKER}{VIRTUAL}')
+    result = cli("run", "--config", str(path), "--check")
+    assert result.returncode == 0, result
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bridge.toml"]
+
+
+def test_non_utf8_password_file(tmp_path: pathlib.Path) -> None:
+    secret = tmp_path / "pw"
+    secret.write_bytes(b"\xff\xfe")
+    with pytest.raises(ConfigError, match=f"mqtt.password_file: {secret} is not UTF-8 text"):
+        config_mod.parse({"mqtt": {"password_file": str(secret)}})
 
 
 @pytest.mark.parametrize(
