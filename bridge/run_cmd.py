@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import importlib
 import json
 import logging
 import os
@@ -107,6 +108,24 @@ def _unwritable(directory: pathlib.Path) -> str | None:
     return None
 
 
+def _backend_problem(interface: str) -> str | None:
+    """Import the interface's class as can.Bus would: a missing vendor library or Python package
+    is a setup mistake, not a bus failure to retry forever."""
+    from can.interfaces import BACKENDS
+
+    module, name = BACKENDS[interface]
+    chatter = logging.getLogger("can")  # some backends log a warning at import when a library is missing
+    level = chatter.level
+    chatter.setLevel(logging.CRITICAL)
+    try:
+        getattr(importlib.import_module(module), name)
+    except Exception as exc:  # ImportError, OSError, AttributeError (ctypes.windll off Windows), ...
+        return f"python-can cannot load the {interface} interface here: {exc}"
+    finally:
+        chatter.setLevel(level)
+    return None
+
+
 def preflight(cfg: Config, path: pathlib.Path) -> list[str]:
     """Every check `run` makes before it opens a source or connects; `run --check` runs exactly
     these. Raises UsageError for what would stop the service; returns warnings for what would
@@ -114,7 +133,10 @@ def preflight(cfg: Config, path: pathlib.Path) -> list[str]:
     if not cfg.sources:
         raise UsageError(f"{path}: no [[sources]]: nothing to bridge")
     for i, source in enumerate(cfg.sources):
-        if source.type == "can" and source.interface is None:
+        if source.type != "can":
+            continue
+        interface = source.interface
+        if interface is None:
             import can
 
             try:  # what python-can itself will pick up (CAN_INTERFACE, ~/.canrc, ...)
@@ -125,6 +147,8 @@ def preflight(cfg: Config, path: pathlib.Path) -> list[str]:
                 raise ConfigError(f"sources[{i}].interface: missing here and in python-can's own config")
             if (problem := can_interface_problem(str(interface))) is not None:
                 raise ConfigError(f"sources[{i}].interface (from python-can's config): {problem}")
+        if (problem := _backend_problem(str(interface))) is not None:
+            raise ConfigError(f"sources[{i}].interface: {problem}")
     if cfg.record is not None and (why := _unwritable(cfg.record.path.parent)) is not None:
         raise ConfigError(f"record.path: cannot write in {cfg.record.path.parent}: {why}")
     warnings = []

@@ -250,6 +250,10 @@ def test_a_registered_plugin_interface_is_accepted(tmp_path: pathlib.Path) -> No
     dist.mkdir(parents=True)
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: abplug\nVersion: 1.0\n")
     (dist / "entry_points.txt").write_text("[can.interface]\nabplug = abplug:Bus\n")
+    (tmp_path / "site" / "abplug.py").write_text(
+        "import can\n\n\nclass Bus(can.BusABC):\n    def __init__(self, channel=None, **kwargs):\n"
+        "        super().__init__(channel, **kwargs)\n\n    def send(self, msg, timeout=None):\n        pass\n"
+    )
     cfg = tmp_path / "plugin.toml"
     cfg.write_text('[mqtt]\nenabled = false\n[[sources]]\ntype = "can"\ninterface = "abplug"\nchannel = "x"\n')
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path / "site"), str(REPO)])}
@@ -361,6 +365,30 @@ def test_check_leaves_nothing_behind(tmp_path: pathlib.Path) -> None:
     result = cli("run", "--config", str(path), "--check")
     assert result.returncode == 0, result
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bridge.toml"]
+
+
+def test_an_interface_python_can_cannot_load_is_refused(tmp_path: pathlib.Path) -> None:
+    """An interface in python-can's table whose vendor package is missing here would fail every reopen."""
+    import importlib
+
+    from can.interfaces import BACKENDS
+
+    def loads(module: str, name: str) -> bool:
+        try:
+            return hasattr(importlib.import_module(module), name)
+        except Exception:  # what can.Bus would meet: ImportError, OSError, AttributeError
+            return False
+
+    missing = sorted(i for i, (module, name) in BACKENDS.items() if i != "udp_multicast" and not loads(module, name))
+    if not missing:
+        pytest.skip("every python-can interface loads on this machine")
+    path = tmp_path / "bridge.toml"
+    path.write_text(NO_BROKER + VIRTUAL.replace("virtual", missing[0]))
+    result = cli("run", "--config", str(path), "--check")
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result
+    lines = result.stderr.strip().splitlines()  # one line: the backends' import-time warnings are held back
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"accelbridge run: error: sources[0].interface: python-can cannot load the {missing[0]} ")
 
 
 def test_non_utf8_password_file(tmp_path: pathlib.Path) -> None:
