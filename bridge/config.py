@@ -54,9 +54,9 @@ def _num(x: float) -> str:
 
 
 #: Every numeric key's range, by key path (`[]` stands for any index, `N` for a node table). The
-#: upper bounds are about memory and sense: windows and buffers are allocated up front, and
-#: `pipeline.rest_window_s = 1e7` once took 4 GB in 8 s. config/bridge.example.toml states each
-#: range beside its key, and tests/bridge/test_config.py holds the two equal.
+#: upper bounds are about memory and sense: windows and buffers are allocated up front (issue 12
+#: reports `pipeline.rest_window_s = 1e7` taking 4 GB in 8 s). config/bridge.example.toml states
+#: each range beside its key, and tests/bridge/test_config.py holds the two equal.
 RANGES: Final[dict[str, Range]] = {
     "bridge.metrics_port": Range(1, 65535),
     "mqtt.url port": Range(1, 65535),
@@ -329,6 +329,9 @@ def _mqtt(t: _Table) -> MqttConfig:
     port = _url_port(t.key("url"), parsed, "mqtt.url port")
     qos = t.get("qos", int, d.qos, lambda v: None if v in (0, 1, 2) else "must be 0, 1 or 2")
     base = t.get("base_topic", str, d.base_topic, topic_problem)
+    # userinfo in a URL is percent-encoded (mqtt://user%40site:p%3Aw@host)
+    url_user = urllib.parse.unquote(parsed.username or "") or None
+    url_password = urllib.parse.unquote(parsed.password or "") or None
     cfg = MqttConfig(
         enabled=t.get("enabled", bool, d.enabled),
         host=parsed.hostname,
@@ -337,8 +340,8 @@ def _mqtt(t: _Table) -> MqttConfig:
         base_topic=base,
         client_id=t.get("client_id", str, "", _mqtt_string) or f"accelbridge-{socket.gethostname()}-{os.getpid()}",
         qos=qos,
-        username=t.get("username", str, parsed.username or None, _mqtt_string),  # type: ignore[arg-type]
-        password=_secret(t) or parsed.password or None,
+        username=t.get("username", str, url_user, _mqtt_string),  # type: ignore[arg-type]
+        password=_secret(t) or url_password,
         ca_file=t.get("ca_file", str, None),  # type: ignore[arg-type]
         cert_file=t.get("cert_file", str, None),  # type: ignore[arg-type]
         key_file=t.get("key_file", str, None),  # type: ignore[arg-type]

@@ -49,6 +49,7 @@ ROWS: list[tuple[str, dict, str]] = [
     ("mqtt.url", {"mqtt": {"url": "mqtt://127.0.0.1:0"}}, "mqtt.url: the port must be 1..65535 (got 0)"),
     ("mqtt.url", {"mqtt": {"url": "mqtt://127.0.0.1:65536"}}, "mqtt.url: the port must be 1..65535"),
     ("mqtt.url", {"mqtt": {"url": "mqtt://127.0.0.1:x"}}, "mqtt.url: the port must be 1..65535"),
+    ("mqtt.url", {"mqtt": {"url": "mqtt://u%00@127.0.0.1"}}, "mqtt.url: the user name must not contain NUL"),
     ("mqtt.base_topic", {"mqtt": {"base_topic": "a/#"}}, "mqtt.base_topic: must not contain the wildcards + or #"),
     ("mqtt.base_topic", {"mqtt": {"base_topic": "a/+/b"}}, "mqtt.base_topic: must not contain the wildcards + or #"),
     ("mqtt.base_topic", {"mqtt": {"base_topic": "a\0b"}}, "mqtt.base_topic: must not contain NUL"),
@@ -242,6 +243,8 @@ def test_range_edges_are_accepted() -> None:
     assert (cfg.mqtt.port, cfg.mqtt.keepalive_s, cfg.metrics_port) == (65535, 65535, 1)
     assert cfg.record is not None and (cfg.record.max_bytes, cfg.record.max_seconds) == (0, 0.0)
     assert config_mod.parse({"mqtt": {"url": "mqtts://127.0.0.1"}}).mqtt.port == 8883  # no port: the default
+    mqtt = config_mod.parse({"mqtt": {"url": "mqtt://a%40b:p%3Aw@127.0.0.1"}}).mqtt
+    assert (mqtt.username, mqtt.password) == ("a@b", "p:w")  # userinfo is percent-decoded
 
 
 def test_a_registered_plugin_interface_is_accepted(tmp_path: pathlib.Path) -> None:
