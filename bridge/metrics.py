@@ -21,9 +21,9 @@ if TYPE_CHECKING:
 
 PREFIX = "accelbridge_"
 #: connections the kernel holds for the server before it accepts them. prometheus_client's
-#: start_http_server listens with socketserver's default of 5: with 1,000 concurrent scrapes on
-#: loopback, 148 of them were never answered within 30 s and half waited for SYN retransmissions.
-#: The kernel caps it at net.core.somaxconn (4096 on current Linux).
+#: start_http_server listens with socketserver's default of 5: of 300 concurrent loopback scrapes
+#: 115 were still unanswered after 20 s (tests/bridge/test_metrics_server.py with 5 here).
+#: The kernel caps it at net.core.somaxconn (4096 on this machine).
 LISTEN_BACKLOG: Final = 1024
 
 
