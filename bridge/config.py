@@ -62,7 +62,7 @@ RANGES: Final[dict[str, Range]] = {
     "mqtt.url port": Range(1, 65535),
     "mqtt.keepalive_s": Range(1, 65535),  # MQTT's keep-alive is a 16-bit field
     "mqtt.publish_rate_hz": Range(0.01, 100_000),
-    "mqtt.buffer_size": Range(1, 1_000_000),
+    "mqtt.buffer_size": Range(1, 100_000),  # each held estimate costs about 4 kB (docs/decisions.md)
     "mqtt.state_interval_s": Range(0.1, 86_400),
     "commands.rate_per_s": Range(0.001, 1000),
     "commands.burst": Range(1, 1000),
