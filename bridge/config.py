@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 import pathlib
+import re
 import socket
 import tomllib
 import urllib.parse
@@ -325,6 +326,9 @@ def _mqtt(t: _Table) -> MqttConfig:
     parsed = urllib.parse.urlsplit(url)
     if parsed.scheme not in ("mqtt", "mqtts") or not parsed.hostname or parsed.path.strip("/") or parsed.query:
         raise ConfigError(f"{t.key('url')}: must look like mqtt://host:port or mqtts://host:port")
+    # a name, an IPv4 or an IPv6 address (with a zone); not resolved here: connecting does that
+    if not re.fullmatch(r"[A-Za-z0-9._-]+|[0-9A-Fa-f.]*:[0-9A-Fa-f:.]*(%[A-Za-z0-9._-]+)?", parsed.hostname):
+        raise ConfigError(f"{t.key('url')}: {parsed.hostname!r} is not a host name or address")
     tls = parsed.scheme == "mqtts"
     port = _url_port(t.key("url"), parsed, "mqtt.url port")
     qos = t.get("qos", int, d.qos, lambda v: None if v in (0, 1, 2) else "must be 0, 1 or 2")
@@ -422,7 +426,7 @@ def _source(t: _Table, index: int, names: set[str]) -> SourceConfig:
     names.add(name)
     if kind == "can":
         interface = t.get("interface", str, None)  # type: ignore[arg-type]
-        channel = t.get("channel", (str, int), None)  # type: ignore[arg-type]
+        channel = t.get("channel", (str, int), None, lambda v: _path_text(v) if isinstance(v, str) else None)  # type: ignore[arg-type]
         bitrate = t.get("bitrate", int, None, _in("sources[].bitrate"))  # type: ignore[arg-type]
         options = t.get("options", dict, {})
         if interface == "udp_multicast":
