@@ -149,8 +149,11 @@ def preflight(cfg: Config, path: pathlib.Path) -> list[str]:
                 raise ConfigError(f"sources[{i}].interface (from python-can's config): {problem}")
         if (problem := _backend_problem(str(interface))) is not None:
             raise ConfigError(f"sources[{i}].interface: {problem}")
-    if cfg.record is not None and (why := _unwritable(cfg.record.path.parent)) is not None:
-        raise ConfigError(f"record.path: cannot write in {cfg.record.path.parent}: {why}")
+    if cfg.record is not None:
+        if (why := _unwritable(cfg.record.path.parent)) is not None:
+            raise ConfigError(f"record.path: cannot write in {cfg.record.path.parent}: {why}")
+        if cfg.record.path.exists() and not cfg.record.path.is_file():
+            raise ConfigError(f"record.path: {cfg.record.path} exists and is not a file")
     warnings = []
     if (why := _unwritable(cfg.state_dir)) is not None:
         warnings.append(f"bridge.state_dir: cannot write in {cfg.state_dir}: {why}; "
@@ -171,7 +174,12 @@ def run(args: argparse.Namespace) -> int:
     setup_logging(cfg)
     for warning in warnings:
         log.warning("%s", warning)
-    service = Service(cfg)
+    try:
+        service = Service(cfg)
+    except OSError as exc:  # only the recorder opens a file here; preflight tried its directory just now
+        if cfg.record is None:
+            raise
+        raise UsageError(f"record.path: cannot open {cfg.record.path}: {exc.strerror or exc}") from exc
     started = time.monotonic()
     asyncio.run(serve(service, args.duration))
     stats = service.stats()

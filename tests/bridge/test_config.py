@@ -335,6 +335,7 @@ def _env_without_can_config(home: pathlib.Path) -> dict[str, str]:
          "sources[0].interface: missing here and in python-can's own config"),
         (NO_BROKER + '[record]\npath = "blocker/rec/bridge.log"\n' + VIRTUAL,
          "record.path: cannot write in"),
+        (NO_BROKER + '[record]\npath = "adir.log"\n' + VIRTUAL, "adir.log exists and is not a file"),
     ],
 )
 def test_run_and_check_refuse_alike(tmp_path: pathlib.Path, toml: str | bytes, expect: str) -> None:
@@ -342,6 +343,7 @@ def test_run_and_check_refuse_alike(tmp_path: pathlib.Path, toml: str | bytes, e
     path = tmp_path / "bad.toml"
     path.write_bytes(toml if isinstance(toml, bytes) else toml.encode())
     (tmp_path / "blocker").write_text("a file where the record directory would go\n")
+    (tmp_path / "adir.log").mkdir()
     env = _env_without_can_config(tmp_path)
     lines = []
     for argv in (["run", "--config", str(path), "--check"], ["run", "--config", str(path), "--duration", "30"]):
