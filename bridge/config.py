@@ -39,6 +39,8 @@ class AnalogConfig:
 @dataclass(frozen=True, slots=True)
 class PipelineConfig:
     calibration_s: float = 1.0
+    #: a node moving at start-up waits this long for a rest before its calibration is taken anyway
+    calibration_deadline_s: float = 10.0
     #: white-noise jerk spectral density, (m/s^3)^2/Hz; see docs/estimator.md for the choice
     qc: float = 10.0
     zupt_sd_mps: float = 0.002

@@ -1,14 +1,26 @@
-"""Routes decoded events to per-node pipelines; the one stage shared by live runs and replay."""
+"""Routes decoded events to per-node pipelines; the one stage shared by live runs and replay.
+
+The pipelines never raise on remote input (node.py). Should a bug make one raise all the same,
+`feed` is the last resort: the exception is counted in that node's `internal_errors`, logged
+(once per ERROR_LOG_INTERVAL_S per node, with the traceback the first time), and the node
+starts a new timeline; the other nodes, and the caller's task, go on.
+"""
 
 from __future__ import annotations
 
+import logging
+import time
 from collections import Counter
+from typing import Final
 
 from protocol import Command, FrameError, Message, RawSample
 
 from .config import Config
 from .pipeline import Estimate, NodePipeline
 from .pipeline.calibration import Calibration, CalibrationStore
+
+log = logging.getLogger("accelbridge.dispatch")
+ERROR_LOG_INTERVAL_S: Final = 60.0
 
 
 class Dispatcher:
@@ -24,6 +36,7 @@ class Dispatcher:
         self.errors: Counter[str] = Counter()
         self.node_frames: Counter[tuple[str, int]] = Counter()  # (type, node) of every device frame
         self.commands = 0  # COMMAND frames from another host on the bus
+        self._error_logged: dict[int, float] = {}  # node -> monotonic time of the last internal-error log
 
     @property
     def frames(self) -> Counter[str]:
@@ -45,21 +58,46 @@ class Dispatcher:
         return pipe
 
     def feed(self, t: float, event: Message | FrameError) -> list[Estimate]:
-        if type(event) is RawSample:  # most frames: straight to the pipeline's fast path
-            node = event.node
-            self.node_frames["RawSample", node] += 1
-            pipe = self.pipelines.get(node)
-            if pipe is not None:
-                out = pipe.on_raw_fast(event, t)
-                if out is not None:
-                    return out
-                return pipe.on_message(event, t)
-        if isinstance(event, FrameError):
-            self.errors[event.kind.value] += 1
+        try:  # (free in CPython 3.11 until something raises)
+            if type(event) is RawSample:  # most frames: straight to the pipeline's fast path
+                node = event.node
+                self.node_frames["RawSample", node] += 1
+                pipe = self.pipelines.get(node)
+                if pipe is not None:
+                    out = pipe.on_raw_fast(event, t)
+                    if out is not None:
+                        return out
+                    return pipe.on_message(event, t)
+            if isinstance(event, FrameError):
+                self.errors[event.kind.value] += 1
+                return []
+            if isinstance(event, Command):  # another host on the bus; not ours to act on
+                self.commands += 1
+                return []
+            if type(event) is not RawSample:
+                self.node_frames[type(event).__name__, event.node] += 1
+            return self.pipeline(event.node).on_message(event, t)
+        except Exception as exc:  # a bug in one node's pipeline must not stop the others: see the docstring
+            self._internal_error(event, exc)
             return []
-        if isinstance(event, Command):  # another host on the bus; not ours to act on
-            self.commands += 1
-            return []
-        if type(event) is not RawSample:
-            self.node_frames[type(event).__name__, event.node] += 1
-        return self.pipeline(event.node).on_message(event, t)
+
+    def _internal_error(self, event: Message | FrameError, exc: Exception) -> None:
+        node = getattr(event, "node", None)
+        pipe = self.pipelines.get(node) if isinstance(node, int) else None
+        if pipe is None or node is None:  # not in a pipeline: count it where the frame errors go
+            self.errors["internal"] += 1
+            log.error("internal error on %s: %s: %s", type(event).__name__, type(exc).__name__, exc)
+            return
+        pipe.counters.internal_errors += 1
+        now = time.monotonic()
+        last = self._error_logged.get(node)
+        if last is None or now - last >= ERROR_LOG_INTERVAL_S:
+            self._error_logged[node] = now
+            log.error("node %d: internal error in its pipeline (%d so far), the node starts a new timeline: %s: %s",
+                      node, pipe.counters.internal_errors, type(exc).__name__, exc,
+                      exc_info=exc if last is None else None)  # fmt: skip
+        try:
+            pipe.restart()
+        except Exception:  # the restart itself failed: a fresh pipeline, counters kept
+            self.pipelines.pop(node, None)
+            self.pipeline(node).counters = pipe.counters

@@ -229,8 +229,8 @@ class Service:
                 raise CommandRefused(f"node {fix.node} has not been seen", "unknown_node")
             if not self.gate.bucket(fix.node).take():
                 raise CommandRefused(f"rate limit for node {fix.node}", "rate_limited")
-            if not pipe.apply_fix(np.array(fix.position), np.array(fix.sd)):
-                raise CommandRefused(f"node {fix.node} is not running a filter yet", "not_running")
+            if not (result := pipe.apply_fix(np.array(fix.position), np.array(fix.sd))):
+                raise CommandRefused(f"node {fix.node}: fix refused ({result.reason})", result.reason)
             self.counters["fixes_applied"] += 1
         except CommandRefused as refused:
             self.counters[f"fixes_refused_{refused.counter}"] += 1

@@ -584,7 +584,8 @@ static PyObject *Core_restart(Core *c, PyObject *args)
     Py_RETURN_NONE;
 }
 
-/* fix(position, var): an external position measurement; the smoother sees it in the last step. */
+/* fix(position, var) -> diverged: an external position measurement (node.py gates it first); the
+ * smoother sees it in the last step. True when the filter diverged (the caller restarts it). */
 static PyObject *Core_fix(Core *c, PyObject *args)
 {
     double z[3], r[3];
@@ -596,7 +597,7 @@ static PyObject *Core_fix(Core *c, PyObject *args)
         memcpy(c->hist[c->hist_len - 1].x_post, c->x, sizeof c->x);
         memcpy(c->hist[c->hist_len - 1].p_post, c->p, sizeof c->p);
     }
-    Py_RETURN_NONE;
+    return PyBool_FromLong(diverged(c));
 }
 
 /* state() -> (x bytes, p bytes, bias bytes, bias_var bytes), float64 little-endian host order. */
@@ -642,7 +643,7 @@ static PyObject *Core_get_history(Core *c, void *unused)
 static PyMethodDef Core_methods[] = {
     {"step", (PyCFunction)(void (*)(void))Core_step, METH_FASTCALL, "one RAW_SAMPLE: list of Estimates or None"},
     {"restart", (PyCFunction)Core_restart, METH_VARARGS, "restart(pos_var, accel_var)"},
-    {"fix", (PyCFunction)Core_fix, METH_VARARGS, "fix(position, var)"},
+    {"fix", (PyCFunction)Core_fix, METH_VARARGS, "fix(position, var) -> diverged"},
     {"state", (PyCFunction)Core_state, METH_NOARGS, "(x, p, bias, bias_var) as float64 bytes"},
     {"set_state", (PyCFunction)Core_set_state, METH_VARARGS, "set_state(x, p)"},
     {NULL, NULL, 0, NULL},

@@ -5,12 +5,31 @@ pipeline knows neither oversample nor period, so samples are counted (`no_status
 (the service asks the node for a STATUS). Sample time is `anchor + k * period`, where `anchor`
 is the timestamp of the first sample frame seen and k counts samples from there (seq deltas,
 unwrapped), so transport jitter never enters the filter; a gap of m samples is predicted
-across in one step of (m + 1) periods. A reboot (STATUS with BOOTED, or seq jumping far back),
-a changed period, oversample or mode start the node again: new timeline, new filter. Raw nodes
-first rest-calibrate (calibration.py); position-mode nodes integrate on board, and their
+across in one step of (m + 1) periods. An arrival time that is not finite or beyond
+ARRIVAL_MAX_S never becomes an anchor (`bad_time`): the next good one does.
+
+States (NodeState) and what each accepts:
+
+    waiting_status  nothing but a STATUS (samples: `no_status`)
+    calibrating     raw mode, the start-up rest calibration is being taken (RAW_SAMPLE)
+    running         raw mode with a calibration (RAW_SAMPLE), or position mode (POSITION, VELOCITY)
+    diverged        as running; the filter blew up and was restarted, and has not yet run
+                    RECOVERY_S (and RECOVERY_SAMPLES) without blowing up again
+    idle            mode 0: no samples expected
+    unsupported     a STATUS this bridge cannot serve (protocol version, period outside
+                    PERIOD_MIN_US..PERIOD_MAX_US): every sample is counted (`unsupported`)
+
+A sample the node's mode does not send (RAW_SAMPLE in position or idle mode, POSITION or
+VELOCITY in raw or idle mode) is counted (`wrong_mode`) and dropped. A reboot (STATUS with
+BOOTED, or seq jumping far back) starts the node again: new timeline, new filter, a new rest
+calibration. A changed period or oversample keeps the calibration and the filter's estimate
+and goes on from the next sample (a new anchor); a changed mode starts a new origin but keeps
+the calibration. Raw nodes first rest-calibrate (calibration.py), waiting for a rest if they
+move (docs/decisions.md, "Pipeline input"); position-mode nodes integrate on board, and their
 positions enter the filter as position measurements.
 
-Every refused input is counted in PipelineCounters; nothing here raises on remote input.
+Every refused input is counted in PipelineCounters; nothing here raises on remote input (and
+bridge/dispatch.py guards against a bug that would).
 
 Two implementations of the raw-mode estimator give the same estimates: `_kernel.Core` (C,
 bridge/pipeline/_kernel.c, used when it is built) and the Python path below (`_filter_step`,
@@ -20,21 +39,23 @@ tests/bridge/test_kernel.py holds them to each other.
 
 from __future__ import annotations
 
+import enum
+import logging
 import math
 from collections import deque
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any, Final
 
 import numpy as np
 
 from protocol import Axis, IntegratorFlag, Mode, Position, RawSample, SeqEvent, SeqTracker, Status, StatusFlag, Velocity
-from protocol.messages import ADC_MAX, PROTOCOL_VERSION
+from protocol.messages import ADC_MAX, OVERSAMPLE_MAX, OVERSAMPLE_MIN, PROTOCOL_VERSION
 
 from ..config import AnalogConfig, PipelineConfig
 from .calibration import Calibration, CalibrationStore, RestAccumulator
 from .estimate import Estimate
 from .kalman import A, AxisKalman, P, Step, V, rts
-from .rest import RestDetector
+from .rest import MeanWander, RestDetector
 from .units import counts_to_mps2, integrator_to_m, mean_counts
 
 try:
@@ -43,9 +64,52 @@ except ImportError:  # not built (no compiler at install time): the Python path 
     _kernel = None  # type: ignore[assignment]
 
 KERNEL_AVAILABLE: Final = _kernel is not None
+log = logging.getLogger("accelbridge.pipeline")
 
 #: Position-mode frames of one seq are held until all six arrive or this many newer seqs show up.
 ASSEMBLY_DEPTH: Final = 4
+#: Supported sample periods. Below 100 us the rest window alone would hold thousands of steps;
+#: above 10 s one prediction step is too long for the constant-acceleration model (the firmware
+#: clamps at 1 s, the simulator takes 100 us..10 s). Other periods make the node `unsupported`.
+PERIOD_MIN_US: Final = 100
+PERIOD_MAX_US: Final = 10_000_000
+#: An arrival time beyond this (seconds, either sign; the year 2286 as epoch time) is absurd.
+ARRIVAL_MAX_S: Final = 1e10
+#: After a divergence the state says `diverged` until the filter has run this long, and at least
+#: RECOVERY_SAMPLES samples, without diverging again.
+RECOVERY_S: Final = 1.0
+RECOVERY_SAMPLES: Final = 10
+#: External fixes: coordinates beyond this (m) or an sd outside (0, FIX_SD_MAX_M] are refused ...
+FIX_POSITION_MAX_M: Final = 1e6
+FIX_SD_MAX_M: Final = 1e4
+#: ... and so is one whose innovation's Mahalanobis distance^2 against the filter's covariance plus
+#: the fix's own exceeds the chi-square quantile 0.9999 on 3 degrees of freedom (scipy.stats.chi2.ppf).
+FIX_GATE_CHI2: Final = 21.107513466160444
+
+
+class NodeState(enum.StrEnum):
+    WAITING_STATUS = "waiting_status"
+    CALIBRATING = "calibrating"
+    RUNNING = "running"
+    DIVERGED = "diverged"
+    IDLE = "idle"
+    UNSUPPORTED = "unsupported"
+
+
+NODE_STATES: Final = tuple(s.value for s in NodeState)
+#: What each mode sends; anything else is `wrong_mode`.
+ACCEPTS: Final[dict[Mode, tuple[type, ...]]] = {Mode.RAW: (RawSample,), Mode.POSITION: (Position, Velocity),
+                                               Mode.IDLE: ()}  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True)
+class FixResult:
+    """What became of an external fix: true when applied, else `reason` says why not."""
+
+    reason: str = ""  # "", "not_running", "out_of_bounds", "innovation", "diverged"
+
+    def __bool__(self) -> bool:
+        return not self.reason
 
 
 @dataclass
@@ -66,6 +130,11 @@ class PipelineCounters:
     unsupported: int = 0
     rewinds: int = 0  # rest ends whose lagging ZUPTs were taken back
     fixes: int = 0  # external position fixes applied
+    fixes_refused: int = 0  # out of bounds, failing the innovation gate, or no filter running
+    wrong_mode: int = 0  # samples of a kind the node's mode does not send
+    bad_time: int = 0  # non-finite or absurd arrival times where an anchor was needed
+    calibration_moving: int = 0  # start-up calibration windows refused because the node moved
+    internal_errors: int = 0  # bugs caught by the dispatcher's last-resort guard (node restarted)
 
 
 class NodePipeline:
@@ -91,7 +160,8 @@ class NodePipeline:
         self.counters = PipelineCounters()
         self.status: Status | None = None
         self.calibration: Calibration | None = None
-        self.state = "waiting_status"
+        self.state = NodeState.WAITING_STATUS
+        self.reason: str | None = None  # why the node is unsupported
         self.changed = True  # the service republishes the node's state when set
         self.preset = preset  # a calibration given from outside (the evaluation's truth): no rest needed
         self._r = np.ones(3)  # measurement variance per axis, set by calibration
@@ -99,11 +169,10 @@ class NodePipeline:
 
     # --- lifecycle -------------------------------------------------------------------------
 
-    def _new_timeline(self) -> None:
-        self._seq = SeqTracker()
-        self._anchor: float | None = None
-        self._k = 0
-        self._k_prev: int | None = None
+    def _new_timeline(self, *, calibrate: bool = True) -> None:
+        """A new timeline and a new filter at a new origin; a raw node without a preset takes a
+        new rest calibration unless `calibrate` is false and it has one already."""
+        self._restart_timeline()
         self._kf: AxisKalman | None = None
         self._core: Any = None  # _kernel.Core for a raw node when the kernel is used
         self._rewinds_before = self.counters.rewinds
@@ -112,33 +181,55 @@ class NodePipeline:
         self._segment_ok = True
         self._assembly: dict[int, dict[str, Any]] = {}
         self._accumulator: RestAccumulator | None = None
+        self._wander: MeanWander | None = None
+        self._moving_samples = 0  # samples of calibration windows refused for motion
+        self._moving_logged = False
         self._bias = np.zeros(3)
         self._bias_var = np.zeros(3)
         self._recent: deque[tuple[Any, ...]] = deque(maxlen=2)
         self._bias_pending: deque[np.ndarray] = deque()
-        if self.status is not None:
-            if self.status.mode is Mode.RAW and self.preset is not None:
-                self.calibration = self.preset
-                self._r = self.preset.noise_var_for(self.status.oversample)
-                self._start_filter()
-                self.state = "running"
-            elif self.status.mode is Mode.RAW:
-                needed = max(2, math.ceil(self.config.calibration_s / self.period_s))
-                self._accumulator = RestAccumulator(needed)
-                self.state = "calibrating"
+        self._recovering = 0
+        status = self.status
+        if status is not None:
+            if status.mode is Mode.RAW:
+                if self.preset is not None:  # given from outside: never a rest calibration
+                    self.calibration, calibrate = self.preset, False
+                if self.calibration is not None and not calibrate:
+                    self._r = self.calibration.noise_var_for(status.oversample)
+                    self._start_filter()
+                    self.state = NodeState.RUNNING
+                else:
+                    self._start_accumulator()
+                    self.state = NodeState.CALIBRATING
             else:
-                self.state = "running" if self.status.mode is Mode.POSITION else "idle"
+                self.state = NodeState.RUNNING if status.mode is Mode.POSITION else NodeState.IDLE
         self.changed = True
+
+    def _restart_timeline(self) -> None:
+        """The next sample anchors a new timeline (seq tracking starts afresh)."""
+        self._seq = SeqTracker()
+        self._anchor: float | None = None
+        self._k = 0
+        self._k_prev: int | None = None
+
+    def _start_accumulator(self) -> None:
+        needed = max(2, math.ceil(self.config.calibration_s / self.period_s))
+        self._accumulator = RestAccumulator(needed)
+        oversample = 1 if self.status is None else self.status.oversample
+        self._wander = MeanWander(needed, 1.0 / (12 * oversample))
 
     def recalibrate(self) -> None:
         """Run the rest calibration again from the next sample (the `recalibrate` command)."""
         self.calibration = None
         self._new_timeline()
 
+    def restart(self) -> None:
+        """A new timeline and filter, calibration kept (after an internal error: dispatch.py)."""
+        self._new_timeline(calibrate=False)
+
     @property
     def period_s(self) -> float:
-        assert self.status is not None
-        return self.status.period_us * 1e-6
+        return 0.0 if self.status is None else self.status.period_us * 1e-6
 
     # --- input -----------------------------------------------------------------------------
 
@@ -146,38 +237,84 @@ class NodePipeline:
         if isinstance(msg, Status):
             self._on_status(msg)
             return []
-        if self.status is None:
+        status = self.status
+        if status is None:
             self.counters.no_status += 1
             return []
-        if self.state == "unsupported":
+        if self.state is NodeState.UNSUPPORTED:
             self.counters.unsupported += 1
+            return []
+        if not isinstance(msg, ACCEPTS[status.mode]):
+            self.counters.wrong_mode += 1
             return []
         if isinstance(msg, RawSample):
             return self._on_raw(msg, t)
         return self._on_integrator(msg, t)
 
-    def _on_status(self, status: Status) -> None:
+    @staticmethod
+    def unsupported_reason(status: Status) -> str | None:
+        """Why this bridge cannot serve a node that sends `status`, or None."""
         if status.version != PROTOCOL_VERSION:
-            if self.state != "unsupported":
-                self.state, self.changed = "unsupported", True
+            return f"protocol version {status.version} (this bridge speaks {PROTOCOL_VERSION})"
+        if not PERIOD_MIN_US <= status.period_us <= PERIOD_MAX_US:
+            return f"period_us {status.period_us} outside the supported {PERIOD_MIN_US}..{PERIOD_MAX_US}"
+        if not OVERSAMPLE_MIN <= status.oversample <= OVERSAMPLE_MAX:
+            return f"oversample {status.oversample} outside {OVERSAMPLE_MIN}..{OVERSAMPLE_MAX}"
+        return None
+
+    def _on_status(self, status: Status) -> None:
+        reason = self.unsupported_reason(status)
+        if reason is not None:
+            if self.state is not NodeState.UNSUPPORTED or reason != self.reason:
+                self.state, self.reason, self.changed = NodeState.UNSUPPORTED, reason, True
+                log.warning("node %d: unsupported: %s", self.node, reason)
             self.status = status
             return
         old = self.status
-        self.status = status
-        if old is None or self.state == "unsupported":
+        self.status, self.reason = status, None
+        if old is None or self.state is NodeState.UNSUPPORTED:
             self._new_timeline()
             return
         if StatusFlag.BOOTED in status.flags:
             self.counters.reboots += 1
             self._new_timeline()
-        elif (old.mode, old.oversample, old.period_us) != (status.mode, status.oversample, status.period_us):
+        elif old.mode != status.mode:
             self.counters.restarts += 1
-            self._new_timeline()
+            self._new_timeline(calibrate=False)
+        elif (old.oversample, old.period_us) != (status.oversample, status.period_us):
+            self.counters.restarts += 1
+            self._retime()
         elif old.flags != status.flags:
             self.changed = True
 
+    def _retime(self) -> None:
+        """A new period or oversample, same mode: a raw node keeps its calibration (R rescaled to
+        the new oversample) and its filter's estimate, and goes on from the next sample on a new
+        timeline. The rest detector, the rewind window and the smoother's segment start afresh
+        (they count samples of the old period). Anything else starts again."""
+        status, cal, state = self.status, self.calibration, self.filter_state()
+        if status is None or status.mode is not Mode.RAW or cal is None or self._accumulator is not None or state is None:
+            self._new_timeline()
+            return
+        if self._core is not None:  # the bias the compiled estimator learnt goes on
+            _, _, bias, bias_var = self._core.state()
+            self._bias, self._bias_var = np.frombuffer(bias).copy(), np.frombuffer(bias_var).copy()
+            self._core = None
+        self._restart_timeline()
+        self._r = cal.noise_var_for(status.oversample)
+        self._history.clear()
+        self._segment_ok = True
+        self._start_filter()
+        self.set_filter_state(*state)
+        self.changed = True
+
     def _timeline(self, seq: int, t: float) -> float | None:
-        """Sample time for `seq`, or None for a duplicate/late frame (counted)."""
+        """Sample time for `seq`, or None for a duplicate/late frame or one that would need an
+        anchor but arrived at a non-finite or absurd time (counted)."""
+        good_t = -ARRIVAL_MAX_S <= t <= ARRIVAL_MAX_S  # false for NaN too
+        if self._seq.last is None and not good_t:
+            self.counters.bad_time += 1
+            return None
         event = self._seq.observe(seq)
         if event is SeqEvent.FIRST:
             self._anchor, self._k = t, 0
@@ -196,17 +333,22 @@ class NodePipeline:
         else:  # RESTART: the counter went far back without a BOOTED status: a reboot all the same
             self.counters.reboots += 1
             self._new_timeline()
+            if not good_t:
+                self.counters.bad_time += 1
+                return None
             self._seq.observe(seq)
             self._anchor, self._k = t, 0
-        assert self._anchor is not None
-        return self._anchor + self._k * self.period_s
+        anchor = self._anchor
+        if anchor is None:  # unreachable: every branch that observed a seq has an anchor
+            return None
+        return anchor + self._k * self.period_s
 
     def on_raw_fast(self, msg: RawSample, t: float) -> list[Estimate] | None:
         """The common case, or None: the compiled estimator runs and `msg` is the next sample
         in sequence with sums in range. Anything else goes through on_message."""
         core, tracker = self._core, self._seq
         last = tracker.last
-        if core is None or last is None or msg.seq != (last + 1) & 0xFFFF or self.state != "running":
+        if core is None or last is None or msg.seq != (last + 1) & 0xFFFF or self.state is not NodeState.RUNNING:
             return None
         limit = self._sum_limit
         x, y, z = msg.x, msg.y, msg.z
@@ -225,12 +367,16 @@ class NodePipeline:
             return self._diverged()
         if not out:  # a non-finite acceleration (a calibration gone wrong): nothing to estimate
             counters.bad_value += 1
+        elif self.state is NodeState.DIVERGED:
+            self._recover()
         counters.estimates += len(out)
         return out  # type: ignore[no-any-return]
 
     def _on_raw(self, msg: RawSample, t: float) -> list[Estimate]:
-        assert self.status is not None
-        n = self.status.oversample
+        status = self.status
+        if status is None:  # on_message let it through only with a status
+            return []
+        n = status.oversample
         limit = n * ADC_MAX
         if msg.x > limit or msg.y > limit or msg.z > limit:
             self.counters.bad_value += 1
@@ -240,7 +386,10 @@ class NodePipeline:
             return []
         self.counters.samples += 1
         if self._accumulator is not None:
-            if self._accumulator.add(mean_counts((msg.x, msg.y, msg.z), n)):
+            counts = mean_counts((msg.x, msg.y, msg.z), n)
+            if self._wander is not None:
+                self._wander.add(counts)
+            if self._accumulator.add(counts):
                 self._finish_calibration()
             return []
         if self.calibration is None:
@@ -253,35 +402,56 @@ class NodePipeline:
         return self._filter_step(msg.seq, t_sample, A, accel, self._r)
 
     def _finish_calibration(self) -> None:
-        assert self._accumulator is not None and self.status is not None
-        n = self.status.oversample
-        fresh = self._accumulator.result(
+        accumulator, status = self._accumulator, self.status
+        if accumulator is None or status is None:  # only called while calibrating
+            return
+        n = status.oversample
+        fresh = accumulator.result(
             oversample=n,
             counts_per_g=np.array(self.analog.counts_per_g),
             default_zero=np.array(self.analog.zero_g_counts),
             sensitivity=self.six_position,
         )
         stored = self.store.load(self.node)
-        if fresh.at_rest or stored is None:
+        if fresh.at_rest:
             self.calibration = fresh
-            if fresh.at_rest:
-                self.store.save(self.node, fresh)
-        else:
+            self.store.save(self.node, fresh)
+        elif stored is not None:
             # moving at start (a bridge restart mid-motion): the stored calibration is better
             self.calibration = Calibration(**{**asdict(stored), "source": "stored"})
+        elif self._wander is not None and not self._wander.moving():
+            self.calibration = fresh  # not a rest by calibration.py's bounds, but steady: a noisy sensor
+        else:
+            # moving, nothing stored: wait for a rest, one window after another, until the deadline
+            self.counters.calibration_moving += 1
+            self._moving_samples += accumulator.count
+            deadline = self.config.calibration_deadline_s
+            noise = float(np.sqrt(np.max(fresh.noise_var_mps2)))
+            if self._moving_samples * self.period_s < deadline:
+                if not self._moving_logged:
+                    self._moving_logged = True
+                    log.warning("node %d: moving during its start-up calibration (noise %.3g m/s^2): waiting for "
+                                "a rest, at most %g s", self.node, noise, deadline)  # fmt: skip
+                self._start_accumulator()
+                return
+            log.warning("node %d: no rest within %g s: calibration taken while moving (source moving_start, noise "
+                        "%.3g m/s^2); expect drift, recalibrate at rest", self.node, deadline, noise)  # fmt: skip
+            self.calibration = replace(fresh, source="moving_start")
         self.counters.calibrations += 1
-        rest_samples = self._accumulator.count
-        self._accumulator = None
+        rest_samples = accumulator.count
+        self._accumulator = self._wander = None
         self._r = self.calibration.noise_var_for(n)
         self._bias_var = self._r / max(1, rest_samples)  # the rest mean's own uncertainty
         self._start_filter()
-        self.state = "running"
+        self.state = NodeState.RUNNING
         self.changed = True
 
     def _start_filter(self) -> None:
-        cfg = self.config
-        accel_var = self._r if self.calibration is not None else np.full(3, 1.0)
-        pos_var = 0.0 if self.state != "diverged" else 1.0
+        cfg, status, cal = self.config, self.status, self.calibration
+        if status is None:  # only called with a status
+            return
+        accel_var = self._r if cal is not None else np.full(3, 1.0)
+        pos_var = 0.0 if self.state is not NodeState.DIVERGED else 1.0
         window = max(2, round(cfg.rest_window_s / self.period_s))
         rest = RestDetector(
             window=window,
@@ -290,9 +460,8 @@ class NodePipeline:
             accel_mps2=cfg.rest_accel_mps2 + 3.0 * math.sqrt(float(np.sum(accel_var)) / window),
             var_bound=cfg.rest_var_factor * float(np.sum(accel_var)),
         )
-        assert self.status is not None
-        if self.use_kernel and self.calibration is not None and self.status.mode is Mode.RAW:
-            self._start_core(rest, pos_var, accel_var)
+        if self.use_kernel and cal is not None and status.mode is Mode.RAW:
+            self._start_core(rest, pos_var, accel_var, cal, status)
             return
         self._kf = AxisKalman.at_rest(cfg.qc, accel_var, pos_var, pos_var)
         self._rest = rest
@@ -300,32 +469,39 @@ class NodePipeline:
         self._bias_pending = deque()
         self._k_prev = None
 
-    def _start_core(self, rest: RestDetector, pos_var: float, accel_var: np.ndarray) -> None:
+    def _start_core(self, rest: RestDetector, pos_var: float, accel_var: np.ndarray, cal: Calibration,
+                    status: Status) -> None:  # fmt: skip
         if self._core is not None:  # after a divergence: same node, same calibration, bias kept
             self._core.restart(pos_var, accel_var.tolist())
             return
-        assert self.calibration is not None and self.status is not None and _kernel is not None
-        cfg, cal = self.config, self.calibration
+        cfg = self.config
         self._rewinds_before = self.counters.rewinds
-        self._sum_limit = self.status.oversample * ADC_MAX
+        self._sum_limit = status.oversample * ADC_MAX
         self._period_s = self.period_s
         self._core = _kernel.Core(
             estimate=Estimate, node=self.node, qc=cfg.qc, r=self._r.tolist(), zupt_var=cfg.zupt_sd_mps**2,
             bias_walk2=cfg.bias_walk_mps2**2, period_s=self.period_s, window=rest.window, need=rest.need,
             rest_accel=rest.accel, var_bound=rest.var_bound, smoothing=cfg.smoothing,
             max_segment_samples=cfg.max_segment_s / self.period_s, zero=list(cal.zero_g_counts),
-            counts_per_g=list(cal.counts_per_g), gravity=list(cal.gravity_g), oversample=self.status.oversample,
+            counts_per_g=list(cal.counts_per_g), gravity=list(cal.gravity_g), oversample=status.oversample,
             bias=self._bias.tolist(), bias_var=self._bias_var.tolist(),
             g_per_count=list(cal.g_per_count) if len(cal.g_per_count) == 9 else None,
         )  # fmt: skip
 
     def _diverged(self) -> list[Estimate]:
+        """Restart the filter (same calibration, bias kept); the state says `diverged` until it
+        has run RECOVERY_S without diverging again."""
         self.counters.diverged += 1
-        self.state = "diverged"
+        self.state, self.changed = NodeState.DIVERGED, True
         self._start_filter()
-        self.state, self.changed = "running", True
+        self._recovering = max(RECOVERY_SAMPLES, round(RECOVERY_S / self.period_s))
         self._history.clear()
         return []
+
+    def _recover(self) -> None:
+        self._recovering -= 1
+        if self._recovering <= 0:
+            self.state, self.changed = NodeState.RUNNING, True
 
     def _on_integrator(self, msg: Position | Velocity, t: float) -> list[Estimate]:
         out: list[Estimate] = []
@@ -354,7 +530,7 @@ class NodePipeline:
         if self._kf is None:
             self._r = np.full(3, self.config.position_sd_m**2)
             self._start_filter()
-            self.state, self.changed = "running", True
+            self.state, self.changed = NodeState.RUNNING, True
         cpg = np.array(self.calibration.counts_per_g if self.calibration else self.analog.counts_per_g)
         if self.six_position is not None:
             cpg = np.array(self.six_position.counts_per_g)
@@ -367,7 +543,10 @@ class NodePipeline:
     def _filter_step(self, seq: int, t_sample: float, component: int, z: np.ndarray, r: np.ndarray,
                      board_rest: bool | None = None) -> list[Estimate]:  # fmt: skip
         kf, rest = self._kf, self._rest
-        assert kf is not None and rest is not None
+        if kf is None or rest is None:  # unreachable by the mode table (ACCEPTS); a bug if not
+            self.counters.internal_errors += 1
+            self.restart()
+            return []
         if not np.all(np.isfinite(z)):
             self.counters.bad_value += 1
             return []
@@ -389,6 +568,8 @@ class NodePipeline:
                     self._learn_bias(z, r)
         if kf.diverged():
             return self._diverged()
+        if self.state is NodeState.DIVERGED:
+            self._recover()
         out = [self._estimate(seq, t_sample, kf.x, kf.p, "filtered", stationary)]
         if self.config.smoothing:
             out += self._smooth(kf.step_record(), t_sample, seq, stationary)
@@ -413,7 +594,8 @@ class NodePipeline:
         causal) but the filter state, the smoother's segment and the bias learn the truth.
         """
         kf = self._kf
-        assert kf is not None
+        if kf is None:  # only called from _filter_step, which has a filter
+            return
         entries = list(self._recent)
         self._recent.clear()
         self._bias_pending.clear()
@@ -455,21 +637,47 @@ class NodePipeline:
         return Estimate(self.node, t, seq, kind, tuple(cols[P]), tuple(cols[V]), tuple(cols[A]),  # type: ignore[arg-type]
                         std, bool(stationary))  # fmt: skip
 
-    def apply_fix(self, position: np.ndarray, sd: np.ndarray) -> bool:
-        """An external position measurement (the paper's "recalibration points")."""
-        if self._core is not None and self.state == "running":
-            self._core.fix(np.asarray(position, float).tolist(), (np.asarray(sd, float) ** 2).tolist())
+    def apply_fix(self, position: np.ndarray, sd: np.ndarray) -> FixResult:
+        """An external position measurement (the paper's "recalibration points"), metres, with
+        its 1-sigma per axis. Refused (counted, the reason returned) when no filter runs, when it
+        is out of bounds (FIX_POSITION_MAX_M, FIX_SD_MAX_M), or when the innovation fails the
+        chi-square gate against the filter's covariance (FIX_GATE_CHI2)."""
+        result = self._fix(position, sd)
+        if result:
             self.counters.fixes += 1
-            return True
+        else:
+            self.counters.fixes_refused += 1
+        return result
+
+    def _fix(self, position: np.ndarray, sd: np.ndarray) -> FixResult:
+        state = self.filter_state()
+        if state is None or self.state not in (NodeState.RUNNING, NodeState.DIVERGED):
+            return FixResult("not_running")
+        z, s = np.asarray(position, dtype=float).reshape(-1), np.asarray(sd, dtype=float).reshape(-1)
+        if z.shape != (3,) or s.shape != (3,) or not (np.all(np.abs(z) <= FIX_POSITION_MAX_M)
+                                                      and np.all((s > 0) & (s <= FIX_SD_MAX_M))):  # fmt: skip
+            return FixResult("out_of_bounds")  # (NaN fails every comparison)
+        x, p = state
+        r = s * s
+        innovation = z - x[:, P]
+        if not float(np.sum(innovation * innovation / (p[:, P, P] + r))) <= FIX_GATE_CHI2:
+            return FixResult("innovation")
+        if self._core is not None:
+            if self._core.fix(z.tolist(), r.tolist()):
+                self._diverged()
+                return FixResult("diverged")
+            return FixResult()
         kf = self._kf
-        if kf is None or self.state != "running":
-            return False
-        kf.update(P, position, sd**2)
+        if kf is None:  # filter_state() had one
+            return FixResult("not_running")
+        kf.update(P, z, r)
+        if kf.diverged():
+            self._diverged()
+            return FixResult("diverged")
         if self._history:  # the smoother sees the fix as part of the latest step
             step = self._history[-1][0]
             step.x_post, step.p_post = kf.x, kf.p
-        self.counters.fixes += 1
-        return True
+        return FixResult()
 
     def filter_state(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The filter's x (3 axes, 3 states) and P (3, 3, 3), whichever implementation runs."""
@@ -492,7 +700,9 @@ class NodePipeline:
     def describe(self, online: bool = True) -> dict[str, Any]:
         """The retained `<base>/<node>/state` payload."""
         st = self.status
-        out: dict[str, Any] = {"node": self.node, "state": self.state if online else "offline", "online": online}
+        out: dict[str, Any] = {"node": self.node, "state": str(self.state) if online else "offline", "online": online}
+        if self.reason is not None:
+            out["reason"] = self.reason
         if st is not None:
             out.update(version=st.version, mode=st.mode.name.lower(), period_us=st.period_us,
                        oversample=st.oversample, flags=int(st.flags))  # fmt: skip
@@ -501,4 +711,4 @@ class NodePipeline:
         return out
 
 
-__all__ = ["Axis", "NodePipeline", "PipelineCounters"]
+__all__ = ["NODE_STATES", "Axis", "FixResult", "NodePipeline", "NodeState", "PipelineCounters"]

@@ -115,6 +115,11 @@ def test_fix_pulls_the_estimate(kernel: bool) -> None:
     pipe = _pipe(kernel=kernel)
     pipe.on_message(_status(), 0.0)
     _feed(pipe, range(0, 150))
+    state = pipe.filter_state()
+    assert state is not None
+    p0 = state[1].copy()
+    p0[:, 0, 0] = 1.0  # 1 m of position sd (a long move): 0.5 m away passes the innovation gate
+    pipe.set_filter_state(state[0], p0)
     before = pipe.filter_state()
     assert before is not None
     prior, x0 = float(before[1][0, 0, 0]), float(before[0][0, 0])

@@ -62,8 +62,10 @@ def _run(kernel: bool, frames: list[tuple[float, object]], tmp: pathlib.Path) ->
     out = []
     for i, (t, m) in enumerate(frames):
         out += disp.feed(t, m)  # type: ignore[arg-type]
-        if i == len(frames) * 3 // 4:
-            assert disp.pipelines[1].apply_fix(np.array([0.2, -0.1, 0.0]), np.full(3, 0.05))
+        if i == len(frames) * 3 // 4:  # a fix 5 cm from the believed position (further fails the gate)
+            state = disp.pipelines[1].filter_state()
+            assert state is not None
+            assert disp.pipelines[1].apply_fix(state[0][:, 0] + np.array([0.04, -0.03, 0.0]), np.full(3, 0.05))
     return out, disp
 
 

@@ -111,9 +111,12 @@ def test_divergence_guard_reinitialises(kernel: bool) -> None:
     pipe.set_filter_state(x, p)
     with np.errstate(invalid="ignore", over="ignore"):
         assert _feed(pipe, [150]) == []
-    assert pipe.counters.diverged == 1 and pipe.state == "running"
+    assert pipe.counters.diverged == 1 and pipe.state == "diverged"
     est = _feed(pipe, range(151, 160))
     assert est and all(np.isfinite(e.position).all() for e in est)
+    assert pipe.state == "diverged"  # until a second (100 samples) has gone by without another
+    _feed(pipe, range(160, 260))
+    assert pipe.state == "running" and pipe.counters.diverged == 1
 
 
 def test_atomic_write_leaves_old_or_new(tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:
