@@ -268,6 +268,10 @@ class NodePipeline:
             if self.state is not NodeState.UNSUPPORTED or reason != self.reason:
                 self.state, self.reason, self.changed = NodeState.UNSUPPORTED, reason, True
                 log.warning("node %d: unsupported: %s", self.node, reason)
+                # nothing runs until a supported STATUS starts a new timeline: free what ran
+                self._kf = self._core = self._rest = self._accumulator = None
+                self._history, self._assembly = [], {}
+                self._restart_timeline()
             self.status = status
             return
         old = self.status
