@@ -297,7 +297,13 @@ class NodePipeline:
         timeline. The rest detector, the rewind window and the smoother's segment start afresh
         (they count samples of the old period). Anything else starts again."""
         status, cal, state = self.status, self.calibration, self.filter_state()
-        if status is None or status.mode is not Mode.RAW or cal is None or self._accumulator is not None or state is None:
+        if (
+            status is None
+            or status.mode is not Mode.RAW
+            or cal is None
+            or self._accumulator is not None
+            or state is None
+        ):
             self._new_timeline()
             return
         if self._core is not None:  # the bias the compiled estimator learnt goes on

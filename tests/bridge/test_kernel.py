@@ -81,7 +81,11 @@ def test_kernel_equals_the_python_path(tmp_path: pathlib.Path) -> None:
     for a, b in zip(fast, slow, strict=True):
         assert (a.node, a.seq, a.kind, a.stationary) == (b.node, b.seq, b.kind, b.stationary)
         assert a.t == b.t
-        for va, vb in zip((a.position, a.velocity, a.acceleration, a.std), (b.position, b.velocity, b.acceleration, b.std), strict=True):
+        for va, vb in zip(
+            (a.position, a.velocity, a.acceleration, a.std),
+            (b.position, b.velocity, b.acceleration, b.std),
+            strict=True,
+        ):
             for x, y in zip(va, vb, strict=True):
                 worst = max(worst, abs(x - y) / max(1.0, abs(y)))
     assert worst < 1e-9, worst

@@ -254,6 +254,22 @@ def test_a_moving_start_waits_for_a_rest(kernel: bool, caplog: pytest.LogCapture
 
 
 @pytest.mark.parametrize("kernel", KERNELS)
+def test_a_noisy_sensor_at_rest_is_not_taken_for_a_move(kernel: bool, tmp_path: pathlib.Path) -> None:
+    """0.1 g of white noise per conversion fails calibration.py's rest bound, but its block means
+    do not wander: it calibrates in its first second, as before (and is not stored as a rest)."""
+    disp = _dispatcher(kernel, CalibrationStore(tmp_path))
+    rng = np.random.default_rng(18)
+    disp.feed(0.0, _status(oversample=1, flags=BOOT))
+    for s in range(100):
+        noisy = np.clip(np.rint(np.array(REST) / 8 + rng.normal(0, 20, 3)), 0, 1023)
+        disp.feed(s * 0.01, RawSample(NODE, s, *(int(v) for v in noisy)))
+    pipe = disp.pipelines[NODE]
+    cal = pipe.calibration
+    assert pipe.state == "running" and cal is not None and not cal.at_rest and cal.source == "rest"
+    assert pipe.counters.calibration_moving == 0 and CalibrationStore(tmp_path).load(NODE) is None
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
 def test_a_moving_start_past_the_deadline_is_accepted_loudly(kernel: bool, caplog: pytest.LogCaptureFixture) -> None:
     disp = _dispatcher(kernel, calibration_deadline_s=2.0)
     disp.feed(0.0, _status(flags=BOOT))

@@ -64,7 +64,9 @@ periods = st.one_of(
     st.integers(1, U32),
     st.integers(100, 20000),  # the common range, often
 )
-oversamples = st.one_of(st.sampled_from([OVERSAMPLE_MIN, 8, OVERSAMPLE_MAX]), st.integers(OVERSAMPLE_MIN, OVERSAMPLE_MAX))
+oversamples = st.one_of(
+    st.sampled_from([OVERSAMPLE_MIN, 8, OVERSAMPLE_MAX]), st.integers(OVERSAMPLE_MIN, OVERSAMPLE_MAX)
+)
 statuses = st.tuples(
     st.just("status"),
     st.sampled_from(NODES),
@@ -89,7 +91,9 @@ raw_runs = st.tuples(
     st.sampled_from(["rest", "rest", "move", "noise", "wild"]),
     st.integers(0, 2**16),
 )
-raw_one = st.tuples(st.just("raw"), st.sampled_from(NODES), st.integers(0, U16), st.integers(0, U16), st.integers(0, U16))
+raw_one = st.tuples(
+    st.just("raw"), st.sampled_from(NODES), st.integers(0, U16), st.integers(0, U16), st.integers(0, U16)
+)
 integrators = st.tuples(
     st.just("integrator"),
     st.sampled_from(NODES),
@@ -132,7 +136,9 @@ anything = st.one_of(statuses, raw_runs, raw_runs, raw_runs, raw_one, integrator
 @st.composite
 def ops(draw: st.DrawFn) -> list[tuple[Any, ...]]:
     out: list[tuple[Any, ...]] = []
-    for node, mode, oversample, period, rest in draw(st.lists(starts, min_size=1, max_size=3, unique_by=lambda s: s[0])):
+    for node, mode, oversample, period, rest in draw(
+        st.lists(starts, min_size=1, max_size=3, unique_by=lambda s: s[0])
+    ):
         out.append(("status", node, 1, mode, oversample, 0x0B, period))
         if mode is Mode.RAW:
             out.append(("raw_run", node, rest, "rest", rest))
@@ -292,7 +298,11 @@ def _same(fast: list[Any], slow: list[Any]) -> None:
     assert len(fast) == len(slow)
     for a, b in zip(fast, slow, strict=True):
         assert (a.node, a.seq, a.kind, a.stationary, a.t) == (b.node, b.seq, b.kind, b.stationary, b.t)
-        for va, vb in zip((a.position, a.velocity, a.acceleration, a.std), (b.position, b.velocity, b.acceleration, b.std), strict=True):
+        for va, vb in zip(
+            (a.position, a.velocity, a.acceleration, a.std),
+            (b.position, b.velocity, b.acceleration, b.std),
+            strict=True,
+        ):
             for x, y in zip(va, vb, strict=True):
                 assert abs(x - y) <= 1e-9 * max(1.0, abs(y)), (a, b)
 
