@@ -97,6 +97,10 @@ class NodeState(enum.StrEnum):
 
 
 NODE_STATES: Final = tuple(s.value for s in NodeState)
+# the per-sample paths compare against these: looking a member up on an enum class costs ~0.3 us
+_RUNNING: Final = NodeState.RUNNING
+_DIVERGED: Final = NodeState.DIVERGED
+_UNSUPPORTED: Final = NodeState.UNSUPPORTED
 #: What each mode sends; anything else is `wrong_mode`.
 ACCEPTS: Final[dict[Mode, tuple[type, ...]]] = {Mode.RAW: (RawSample,), Mode.POSITION: (Position, Velocity),
                                                Mode.IDLE: ()}  # fmt: skip
@@ -241,7 +245,7 @@ class NodePipeline:
         if status is None:
             self.counters.no_status += 1
             return []
-        if self.state is NodeState.UNSUPPORTED:
+        if self.state is _UNSUPPORTED:
             self.counters.unsupported += 1
             return []
         if not isinstance(msg, ACCEPTS[status.mode]):
@@ -358,7 +362,7 @@ class NodePipeline:
         in sequence with sums in range. Anything else goes through on_message."""
         core, tracker = self._core, self._seq
         last = tracker.last
-        if core is None or last is None or msg.seq != (last + 1) & 0xFFFF or self.state is not NodeState.RUNNING:
+        if core is None or last is None or msg.seq != (last + 1) & 0xFFFF or self.state is not _RUNNING:
             return None
         limit = self._sum_limit
         x, y, z = msg.x, msg.y, msg.z
@@ -377,7 +381,7 @@ class NodePipeline:
             return self._diverged()
         if not out:  # a non-finite acceleration (a calibration gone wrong): nothing to estimate
             counters.bad_value += 1
-        elif self.state is NodeState.DIVERGED:
+        elif self.state is _DIVERGED:
             self._recover()
         counters.estimates += len(out)
         return out  # type: ignore[no-any-return]
@@ -578,7 +582,7 @@ class NodePipeline:
                     self._learn_bias(z, r)
         if kf.diverged():
             return self._diverged()
-        if self.state is NodeState.DIVERGED:
+        if self.state is _DIVERGED:
             self._recover()
         out = [self._estimate(seq, t_sample, kf.x, kf.p, "filtered", stationary)]
         if self.config.smoothing:
