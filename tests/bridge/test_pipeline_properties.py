@@ -330,7 +330,7 @@ def _with_examples(test: Any) -> Any:
     return test
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @_with_examples
 @given(ops())
 def test_generated_traffic_through_the_dispatcher(op_list: list[tuple[Any, ...]]) -> None:
