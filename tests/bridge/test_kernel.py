@@ -62,8 +62,10 @@ def _run(kernel: bool, frames: list[tuple[float, object]], tmp: pathlib.Path) ->
     out = []
     for i, (t, m) in enumerate(frames):
         out += disp.feed(t, m)  # type: ignore[arg-type]
-        if i == len(frames) * 3 // 4:
-            assert disp.pipelines[1].apply_fix(np.array([0.2, -0.1, 0.0]), np.full(3, 0.05))
+        if i == len(frames) * 3 // 4:  # a fix 5 cm from the believed position (further fails the gate)
+            state = disp.pipelines[1].filter_state()
+            assert state is not None
+            assert disp.pipelines[1].apply_fix(state[0][:, 0] + np.array([0.04, -0.03, 0.0]), np.full(3, 0.05))
     return out, disp
 
 
@@ -79,7 +81,11 @@ def test_kernel_equals_the_python_path(tmp_path: pathlib.Path) -> None:
     for a, b in zip(fast, slow, strict=True):
         assert (a.node, a.seq, a.kind, a.stationary) == (b.node, b.seq, b.kind, b.stationary)
         assert a.t == b.t
-        for va, vb in zip((a.position, a.velocity, a.acceleration, a.std), (b.position, b.velocity, b.acceleration, b.std), strict=True):
+        for va, vb in zip(
+            (a.position, a.velocity, a.acceleration, a.std),
+            (b.position, b.velocity, b.acceleration, b.std),
+            strict=True,
+        ):
             for x, y in zip(va, vb, strict=True):
                 worst = max(worst, abs(x - y) / max(1.0, abs(y)))
     assert worst < 1e-9, worst
