@@ -68,6 +68,7 @@ RANGES: Final[dict[str, Range]] = {
     "commands.rate_per_s": Range(0.001, 1000),
     "commands.burst": Range(1, 1000),
     "pipeline.calibration_s": Range(0.05, 60),
+    "pipeline.calibration_deadline_s": Range(0, 3600),
     "pipeline.qc": Range(1e-6, 1e6),
     "pipeline.zupt_sd_mps": Range(1e-6, 10),
     "pipeline.position_sd_m": Range(1e-6, 100),

@@ -99,6 +99,8 @@ ROWS: list[tuple[str, dict, str]] = [
     ("pipeline", {"pipeline": []}, "pipeline: must be a table"),
     ("pipeline.calibration_s", {"pipeline": {"calibration_s": 0}}, "pipeline.calibration_s: must be 0.05..60 (got 0)"),
     ("pipeline.calibration_s", {"pipeline": {"calibration_s": 3600}}, "pipeline.calibration_s: must be 0.05..60"),
+    ("pipeline.calibration_deadline_s", {"pipeline": {"calibration_deadline_s": -1}},
+     "pipeline.calibration_deadline_s: must be 0..3600 (got -1)"),
     ("pipeline.qc", {"pipeline": {"qc": -1.0}}, "pipeline.qc: must be 1e-06..1000000 (got -1)"),
     ("pipeline.qc", {"pipeline": {"qc": "big"}}, "pipeline.qc: must be float (got str)"),
     ("pipeline.qc", {"pipeline": {"qc": INF}}, "pipeline.qc: must be finite"),
