@@ -48,7 +48,9 @@ class PipelineConfig:
     rest_accel_mps2: float = 0.05  # |mean acceleration| below this (gentle moves peak near 0.1)
     rest_var_factor: float = 6.0  # ...and variance below this many times the calibration noise
     smoothing: bool = True
-    max_segment_s: float = 120.0  # longer motion segments are not smoothed
+    max_segment_s: float = 120.0  # the smoother looks back at most this far: longer segments are smoothed over their newest part
+    #: the smoother's history per node, MB (1e6 bytes), 0.1 to 4096: it caps a segment's length in samples too
+    smoother_budget_mb: float = 16.0
     bias_walk_mps2: float = 0.001  # accelerometer bias random walk, m/s^2 per sqrt(s), re-estimated at rests
     node_timeout_s: float = 3.0
 
@@ -121,6 +123,7 @@ class Config:
     log_level: str = "info"
     log_format: str = "text"
     metrics_port: int | None = None
+    smoother_total_mb: float = 256.0  # all nodes' smoother histories together, MB, 1 to 65536 (docs/decisions.md)
 
     def analog(self, node: int) -> AnalogConfig:
         return dict(self.node_analog).get(node, self.default_analog)
@@ -294,6 +297,8 @@ def _pipeline(t: _Table) -> PipelineConfig:
             values[name] = t.get(name, bool, default)
         else:
             values[name] = t.get(name, float, float(default), _positive)
+    if not 0.1 <= values["smoother_budget_mb"] <= 4096:
+        raise ConfigError(f"{t.key('smoother_budget_mb')}: must be 0.1 to 4096 (MB)")
     if values["rest_min_s"] < values["rest_window_s"] / 2:
         raise ConfigError(f"{t.key('rest_min_s')}: must be at least half of rest_window_s")
     t.done()
@@ -339,6 +344,8 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
                            "must be debug, info, warning or error")  # fmt: skip
     log_format = bridge.get("log_format", str, "text", lambda v: None if v in ("text", "json") else "must be text or json")
     metrics_port = bridge.get("metrics_port", int, None, _port)  # type: ignore[arg-type]
+    smoother_total_mb = bridge.get("smoother_total_mb", float, Config().smoother_total_mb,
+                                   lambda v: None if 1 <= v <= 65536 else "must be 1 to 65536 (MB)")  # fmt: skip
     bridge.done()
 
     sources_raw = root.get("sources", list, [])
@@ -383,6 +390,7 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
         log_level=log_level,
         log_format=log_format,
         metrics_port=metrics_port,
+        smoother_total_mb=smoother_total_mb,
     )
     root.done()
     return cfg

@@ -9,6 +9,7 @@ from protocol import Command, FrameError, Message, RawSample
 from .config import Config
 from .pipeline import Estimate, NodePipeline
 from .pipeline.calibration import Calibration, CalibrationStore
+from .pipeline.node import smoother_share
 
 
 class Dispatcher:
@@ -42,6 +43,9 @@ class Dispatcher:
                                 preset=self.presets.get(node), kernel=self.kernel,
                                 six_position=self.six_positions.get(node))  # fmt: skip
             self.pipelines[node] = pipe
+            share = smoother_share(self.config, len(self.pipelines))
+            for p in self.pipelines.values():  # a new node: every node's share of smoother_total_mb
+                p.set_smoother_budget(share)
         return pipe
 
     def feed(self, t: float, event: Message | FrameError) -> list[Estimate]:

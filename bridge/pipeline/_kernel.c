@@ -12,6 +12,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -19,7 +20,7 @@
 #define DIVERGED_VAR 1e12
 #define NX 9  /* 3 axes x 3 states */
 #define NP 27 /* 3 axes x 3 x 3 */
-#define HIST_MIN 32 /* steps held by a resting node; a motion segment grows it, its end shrinks it back */
+#define HIST_MIN 32 /* steps held by a resting node; a motion segment grows it, its end hands it to a job */
 
 typedef struct {
     double f_dt; /* dt of the F that led here; 0: identity (no predict yet) */
@@ -28,6 +29,16 @@ typedef struct {
     long long seq;
     int stationary;
 } step_t;
+
+/* One ended segment's RTS pass (node.py _SmoothJob): the segment's history ring, handed over
+ * whole, smoothed in place backwards, then its estimates go out oldest first. */
+typedef struct job {
+    struct job *next;
+    step_t *steps;
+    Py_ssize_t alloc, head, len;
+    Py_ssize_t k; /* the next step of the backward pass; < 0: estimates go out */
+    Py_ssize_t e; /* the next estimate out */
+} job_t;
 
 typedef struct {
     double x[NX], p[NP]; /* the state before this sample */
@@ -40,9 +51,9 @@ typedef struct {
     PyObject *estimate; /* the Estimate class */
     PyObject *node, *filtered, *smoothed;
     /* configuration */
-    double qc, zupt_var, bias_walk2, period_s, max_segment_samples, r[3];
+    double qc, zupt_var, bias_walk2, period_s, r[3];
     double zero[3], cpg[3], grav[3], m[9]; /* m: g per count, row-major (a six-position fit) */
-    int oversample, smoothing, has_m;
+    int oversample, smoothing, has_m, smooth_steps;
     /* filter */
     double x[NX], p[NP], f_dt, x_prior[NX], p_prior[NP];
     double bias[3], bias_var[3];
@@ -57,11 +68,12 @@ typedef struct {
     Py_ssize_t rec_len, rec_head;
     double *pending;
     Py_ssize_t pend_len, pend_head;
-    /* smoothing history */
+    /* smoothing history: a ring of hist_alloc slots from hist_head, at most hist_max long */
     step_t *hist;
-    Py_ssize_t hist_len, hist_cap;
-    int segment_ok;
-    long long rewinds, bad_values;
+    Py_ssize_t hist_len, hist_alloc, hist_head, hist_max;
+    int segment_truncated;
+    job_t *jobs, *jobs_tail; /* passes under way, oldest first */
+    long long rewinds, bad_values, truncated;
 } Core;
 
 /* --- the filter (kalman.py) ------------------------------------------------------------- */
@@ -169,19 +181,46 @@ static int rest_update(Core *c, const double z[3])
 
 /* --- history, estimates, RTS ------------------------------------------------------------ */
 
+static step_t *hist_at(Core *c, Py_ssize_t i)
+{
+    return &c->hist[(c->hist_head + i) % c->hist_alloc];
+}
+
+static void mark_truncated(Core *c)
+{
+    if (!c->segment_truncated) {
+        c->segment_truncated = 1;
+        c->truncated++;
+    }
+}
+
+/* node.py _push_history: a full history drops its oldest step; a short ring grows (doubling,
+ * never past hist_max), laid out from slot 0 again. */
 static int hist_push(Core *c, double t, long long seq, int stationary)
 {
-    if (c->hist_len == c->hist_cap) {
-        Py_ssize_t cap = c->hist_cap ? 2 * c->hist_cap : HIST_MIN;
-        step_t *h = PyMem_Realloc(c->hist, sizeof(step_t) * (size_t)cap);
+    if (c->hist_len >= c->hist_max) {
+        mark_truncated(c);
+        Py_ssize_t drop = c->hist_len - c->hist_max + 1;
+        c->hist_head = (c->hist_head + drop) % c->hist_alloc;
+        c->hist_len -= drop;
+    }
+    if (c->hist_len == c->hist_alloc) {
+        Py_ssize_t cap = c->hist_alloc ? 2 * c->hist_alloc : HIST_MIN;
+        if (cap > c->hist_max)
+            cap = c->hist_max;
+        step_t *h = PyMem_Malloc(sizeof(step_t) * (size_t)cap);
         if (!h) {
             PyErr_NoMemory();
             return -1;
         }
+        for (Py_ssize_t i = 0; i < c->hist_len; i++)
+            h[i] = *hist_at(c, i);
+        PyMem_Free(c->hist);
         c->hist = h;
-        c->hist_cap = cap;
+        c->hist_alloc = cap;
+        c->hist_head = 0;
     }
-    step_t *s = &c->hist[c->hist_len++];
+    step_t *s = hist_at(c, c->hist_len++);
     s->f_dt = c->f_dt;
     memcpy(s->x_prior, c->x_prior, sizeof s->x_prior);
     memcpy(s->p_prior, c->p_prior, sizeof s->p_prior);
@@ -258,94 +297,131 @@ static void solve3(double b[3][3], double rhs[3][3])
         }
 }
 
-/* kalman.rts over the history, then one "smoothed" estimate per entry. */
-static int smooth_segment(Core *c, PyObject *out)
+/* kalman.rts_backward for one step: s (step k) smoothed in place from next (step k + 1, smoothed
+ * already). The gain comes from s's unsmoothed posterior, read before s is overwritten. */
+static void rts_step(step_t *s, const step_t *next)
 {
-    Py_ssize_t n = c->hist_len;
-    double *xs = PyMem_Malloc(sizeof(double) * NX * (size_t)n), *ps = PyMem_Malloc(sizeof(double) * NP * (size_t)n);
-    if (!xs || !ps) {
-        PyMem_Free(xs);
-        PyMem_Free(ps);
-        PyErr_NoMemory();
-        return -1;
+    double dt = next->f_dt;
+    const double f[3][3] = {{1.0, dt, dt * dt / 2}, {0.0, 1.0, dt}, {0.0, 0.0, 1.0}};
+    int ident = dt == 0.0;
+    for (int a = 0; a < 3; a++) {
+        const double *pk = s->p_post + 9 * a;
+        double pft[3][3], b[3][3], ct[3][3];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++)
+                pft[i][j] = ident ? pk[i * 3 + j]
+                                  : pk[i * 3 + 0] * f[j][0] + pk[i * 3 + 1] * f[j][1] + pk[i * 3 + 2] * f[j][2];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) {
+                b[i][j] = next->p_prior[9 * a + i * 3 + j];
+                ct[i][j] = pft[j][i]; /* solve P_prior C^T = (P F^T)^T */
+            }
+        solve3(b, ct);
+        double *xk = s->x_post + 3 * a;
+        const double *xk1 = next->x_post + 3 * a;
+        double dx[3], gain[3][3];
+        for (int i = 0; i < 3; i++)
+            dx[i] = xk1[i] - next->x_prior[3 * a + i];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++)
+                gain[i][j] = ct[j][i];
+        for (int i = 0; i < 3; i++)
+            xk[i] += gain[i][0] * dx[0] + gain[i][1] * dx[1] + gain[i][2] * dx[2];
+        double *pk_s = s->p_post + 9 * a, d[3][3], gd[3][3];
+        const double *pk1 = next->p_post + 9 * a;
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++)
+                d[i][j] = pk1[i * 3 + j] - next->p_prior[9 * a + i * 3 + j];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++)
+                gd[i][j] = gain[i][0] * d[0][j] + gain[i][1] * d[1][j] + gain[i][2] * d[2][j];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++)
+                pk_s[i * 3 + j] += gd[i][0] * gain[j][0] + gd[i][1] * gain[j][1] + gd[i][2] * gain[j][2];
     }
-    for (Py_ssize_t k = 0; k < n; k++) {
-        memcpy(xs + NX * k, c->hist[k].x_post, sizeof(double) * NX);
-        memcpy(ps + NP * k, c->hist[k].p_post, sizeof(double) * NP);
-    }
-    for (Py_ssize_t k = n - 2; k >= 0; k--) {
-        const step_t *next = &c->hist[k + 1];
-        double dt = next->f_dt;
-        const double f[3][3] = {{1.0, dt, dt * dt / 2}, {0.0, 1.0, dt}, {0.0, 0.0, 1.0}};
-        int ident = dt == 0.0;
-        for (int a = 0; a < 3; a++) {
-            const double *pk = c->hist[k].p_post + 9 * a; /* gains from the unsmoothed posterior */
-            double pft[3][3], b[3][3], ct[3][3];
-            for (int i = 0; i < 3; i++)
-                for (int j = 0; j < 3; j++)
-                    pft[i][j] = ident ? pk[i * 3 + j]
-                                      : pk[i * 3 + 0] * f[j][0] + pk[i * 3 + 1] * f[j][1] + pk[i * 3 + 2] * f[j][2];
-            for (int i = 0; i < 3; i++)
-                for (int j = 0; j < 3; j++) {
-                    b[i][j] = next->p_prior[9 * a + i * 3 + j];
-                    ct[i][j] = pft[j][i]; /* solve P_prior C^T = (P F^T)^T */
-                }
-            solve3(b, ct);
-            double *xk = xs + NX * k + 3 * a, *xk1 = xs + NX * (k + 1) + 3 * a;
-            double dx[3], gain[3][3];
-            for (int i = 0; i < 3; i++)
-                dx[i] = xk1[i] - next->x_prior[3 * a + i];
-            for (int i = 0; i < 3; i++)
-                for (int j = 0; j < 3; j++)
-                    gain[i][j] = ct[j][i];
-            for (int i = 0; i < 3; i++)
-                xk[i] += gain[i][0] * dx[0] + gain[i][1] * dx[1] + gain[i][2] * dx[2];
-            double *pk_s = ps + NP * k + 9 * a, *pk1 = ps + NP * (k + 1) + 9 * a, d[3][3], gd[3][3];
-            for (int i = 0; i < 3; i++)
-                for (int j = 0; j < 3; j++)
-                    d[i][j] = pk1[i * 3 + j] - next->p_prior[9 * a + i * 3 + j];
-            for (int i = 0; i < 3; i++)
-                for (int j = 0; j < 3; j++)
-                    gd[i][j] = gain[i][0] * d[0][j] + gain[i][1] * d[1][j] + gain[i][2] * d[2][j];
-            for (int i = 0; i < 3; i++)
-                for (int j = 0; j < 3; j++)
-                    pk_s[i * 3 + j] += gd[i][0] * gain[j][0] + gd[i][1] * gain[j][1] + gd[i][2] * gain[j][2];
-        }
-    }
-    int rc = 0;
-    for (Py_ssize_t k = 0; k < n && rc == 0; k++)
-        rc = emit(c, out, xs + NX * k, ps + NP * k, c->hist[k].t, c->hist[k].seq, c->smoothed, c->hist[k].stationary);
-    PyMem_Free(xs);
-    PyMem_Free(ps);
-    return rc;
 }
 
-/* node.py _smooth */
+static step_t *job_at(job_t *j, Py_ssize_t i)
+{
+    return &j->steps[(j->head + i) % j->alloc];
+}
+
+static void job_free(job_t *j)
+{
+    PyMem_Free(j->steps);
+    PyMem_Free(j);
+}
+
+/* node.py _advance_smoothing: smooth_steps steps of the queued passes. */
+static int smooth_advance(Core *c, PyObject *out)
+{
+    Py_ssize_t budget = c->smooth_steps;
+    while (budget > 0 && c->jobs) {
+        job_t *j = c->jobs;
+        Py_ssize_t m;
+        if (j->k >= 0) {
+            m = budget < j->k + 1 ? budget : j->k + 1;
+            for (Py_ssize_t i = 0; i < m; i++)
+                rts_step(job_at(j, j->k - i), job_at(j, j->k - i + 1));
+            j->k -= m;
+        } else {
+            m = budget < j->len - j->e ? budget : j->len - j->e;
+            for (Py_ssize_t i = 0; i < m; i++) {
+                const step_t *s = job_at(j, j->e + i);
+                if (emit(c, out, s->x_post, s->p_post, s->t, s->seq, c->smoothed, s->stationary) < 0)
+                    return -1;
+            }
+            j->e += m;
+            if (j->e == j->len) {
+                c->jobs = j->next;
+                if (!c->jobs)
+                    c->jobs_tail = NULL;
+                job_free(j);
+            }
+        }
+        budget -= m;
+    }
+    return 0;
+}
+
+/* node.py _smooth: an ended segment's ring goes to a new job whole; the history starts again
+ * from the rest sample in a small buffer of its own. */
 static int smooth(Core *c, PyObject *out, double t, long long seq, int stationary)
 {
+    if (c->jobs && smooth_advance(c, out) < 0)
+        return -1;
     int was_moving = c->hist_len > 1;
     if (hist_push(c, t, seq, stationary) < 0)
         return -1;
-    if ((double)c->hist_len > c->max_segment_samples) {
-        c->hist_len = 0;
-        c->segment_ok = 0;
-    }
     if (!stationary)
         return 0;
-    if (was_moving && c->segment_ok && smooth_segment(c, out) < 0)
-        return -1;
-    if (c->hist_len > 0) { /* the rest sample starts the next segment */
-        c->hist[0] = c->hist[c->hist_len - 1];
-        c->hist_len = 1;
-    }
-    if (c->hist_cap > HIST_MIN) { /* a long segment's buffer is not kept through the rest */
-        step_t *h = PyMem_Realloc(c->hist, sizeof(step_t) * HIST_MIN);
-        if (h) {
-            c->hist = h;
-            c->hist_cap = HIST_MIN;
+    step_t last = *hist_at(c, c->hist_len - 1);
+    if (was_moving || c->hist_alloc > HIST_MIN) {
+        step_t *h = PyMem_Malloc(sizeof(step_t) * HIST_MIN);
+        job_t *j = was_moving ? PyMem_Malloc(sizeof(job_t)) : NULL;
+        if (!h || (was_moving && !j)) {
+            PyMem_Free(h);
+            PyMem_Free(j);
+            PyErr_NoMemory();
+            return -1;
         }
+        if (j) {
+            *j = (job_t){NULL, c->hist, c->hist_alloc, c->hist_head, c->hist_len, c->hist_len - 2, 0};
+            if (c->jobs_tail)
+                c->jobs_tail->next = j;
+            else
+                c->jobs = j;
+            c->jobs_tail = j;
+        } else {
+            PyMem_Free(c->hist);
+        }
+        c->hist = h;
+        c->hist_alloc = HIST_MIN;
     }
-    c->segment_ok = 1;
+    c->hist[0] = last; /* the rest sample starts the next segment */
+    c->hist_head = 0;
+    c->hist_len = 1;
+    c->segment_truncated = 0;
     return 0;
 }
 
@@ -356,15 +432,15 @@ static int rewind_rest(Core *c)
     Py_ssize_t first = (c->rec_head - n + w) % w;
     memcpy(c->x, c->recent[first].x, sizeof c->x);
     memcpy(c->p, c->recent[first].p, sizeof c->p);
-    Py_ssize_t keep = c->hist_len - n;
-    if (keep < 0)
-        keep = 0;
+    Py_ssize_t keep = c->hist_len - n; /* the entry before the re-run ones starts the segment */
     if (keep > 0) {
-        c->hist[0] = c->hist[keep - 1];
+        step_t s = *hist_at(c, keep - 1);
+        c->hist[0] = s;
         c->hist_len = 1;
     } else {
         c->hist_len = 0;
     }
+    c->hist_head = 0;
     for (Py_ssize_t i = 0; i < n; i++) {
         const recent_t *e = &c->recent[(first + i) % w];
         if (e->dt > 0)
@@ -415,8 +491,9 @@ static void start(Core *c, double pos_var, const double accel_var[3])
     rest_reset(c);
     c->rec_len = c->rec_head = 0;
     c->pend_len = c->pend_head = 0;
-    c->hist_len = 0;
-    c->segment_ok = 1;
+    c->hist_len = 0; /* passes under way go on: their segments ended before */
+    c->hist_head = 0;
+    c->segment_truncated = 0;
 }
 
 static int parse3(PyObject *seq, double out[3], const char *what)
@@ -443,14 +520,19 @@ static int parse3(PyObject *seq, double out[3], const char *what)
 static int Core_init(Core *c, PyObject *args, PyObject *kw)
 {
     static char *names[] = {"estimate", "node", "qc", "r", "zupt_var", "bias_walk2", "period_s", "window",
-                            "need", "rest_accel", "var_bound", "smoothing", "max_segment_samples", "zero",
-                            "counts_per_g", "gravity", "oversample", "bias", "bias_var", "g_per_count", NULL};
+                            "need", "rest_accel", "var_bound", "smoothing", "history_steps", "zero",
+                            "counts_per_g", "gravity", "oversample", "bias", "bias_var", "g_per_count",
+                            "smooth_steps", NULL};
     PyObject *est, *node, *r, *zero, *cpg, *grav, *bias, *bias_var, *m = Py_None;
-    if (!PyArg_ParseTupleAndKeywords(args, kw, "$OOdOdddiiddpdOOOiOOO", names, &est, &node, &c->qc, &r,
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "$OOdOdddiiddpnOOOiOOOi", names, &est, &node, &c->qc, &r,
                                      &c->zupt_var, &c->bias_walk2, &c->period_s, &c->window, &c->need,
-                                     &c->rest_accel, &c->var_bound, &c->smoothing, &c->max_segment_samples, &zero,
-                                     &cpg, &grav, &c->oversample, &bias, &bias_var, &m))
+                                     &c->rest_accel, &c->var_bound, &c->smoothing, &c->hist_max, &zero,
+                                     &cpg, &grav, &c->oversample, &bias, &bias_var, &m, &c->smooth_steps))
         return -1;
+    if (c->hist_max < 2 || c->smooth_steps < 1) {
+        PyErr_SetString(PyExc_ValueError, "history_steps must be >= 2 and smooth_steps >= 1");
+        return -1;
+    }
     c->has_m = m != Py_None;
     if (c->has_m) {
         PyObject *fast = PySequence_Fast(m, "g_per_count");
@@ -503,6 +585,11 @@ static void Core_dealloc(Core *c)
     PyMem_Free(c->recent);
     PyMem_Free(c->pending);
     PyMem_Free(c->hist);
+    while (c->jobs) {
+        job_t *j = c->jobs;
+        c->jobs = j->next;
+        job_free(j);
+    }
     Py_TYPE(c)->tp_free((PyObject *)c);
 }
 
@@ -593,8 +680,9 @@ static PyObject *Core_fix(Core *c, PyObject *args)
         return NULL;
     update(c, 0, z, r);
     if (c->hist_len > 0) {
-        memcpy(c->hist[c->hist_len - 1].x_post, c->x, sizeof c->x);
-        memcpy(c->hist[c->hist_len - 1].p_post, c->p, sizeof c->p);
+        step_t *s = hist_at(c, c->hist_len - 1);
+        memcpy(s->x_post, c->x, sizeof c->x);
+        memcpy(s->p_post, c->p, sizeof c->p);
     }
     Py_RETURN_NONE;
 }
@@ -630,7 +718,37 @@ static PyObject *Core_set_state(Core *c, PyObject *args)
 
 static PyObject *Core_get_counter(Core *c, void *which)
 {
-    return PyLong_FromLongLong(which ? c->rewinds : c->bad_values);
+    intptr_t w = (intptr_t)which;
+    return PyLong_FromLongLong(w == 1 ? c->rewinds : w == 2 ? c->truncated : c->bad_values);
+}
+
+/* set_history_steps(n): a new length cap (node.py set_smoother_budget); a longer history under
+ * way loses its oldest steps, counted as truncated. */
+static PyObject *Core_set_history_steps(Core *c, PyObject *arg)
+{
+    Py_ssize_t n = PyLong_AsSsize_t(arg);
+    if (n == -1 && PyErr_Occurred())
+        return NULL;
+    if (n < 2) {
+        PyErr_SetString(PyExc_ValueError, "history_steps must be >= 2");
+        return NULL;
+    }
+    c->hist_max = n;
+    if (c->hist_len > n) {
+        mark_truncated(c);
+        c->hist_head = (c->hist_head + c->hist_len - n) % c->hist_alloc;
+        c->hist_len = n;
+    }
+    Py_RETURN_NONE;
+}
+
+static PyObject *Core_get_pending(Core *c, void *unused)
+{
+    (void)unused;
+    Py_ssize_t n = 0;
+    for (const job_t *j = c->jobs; j; j = j->next)
+        n += j->len;
+    return PyLong_FromSsize_t(n);
 }
 
 static PyObject *Core_get_history(Core *c, void *unused)
@@ -645,6 +763,7 @@ static PyMethodDef Core_methods[] = {
     {"fix", (PyCFunction)Core_fix, METH_VARARGS, "fix(position, var)"},
     {"state", (PyCFunction)Core_state, METH_NOARGS, "(x, p, bias, bias_var) as float64 bytes"},
     {"set_state", (PyCFunction)Core_set_state, METH_VARARGS, "set_state(x, p)"},
+    {"set_history_steps", (PyCFunction)Core_set_history_steps, METH_O, "set_history_steps(n)"},
     {NULL, NULL, 0, NULL},
 };
 
@@ -652,6 +771,8 @@ static PyGetSetDef Core_getset[] = {
     {"rewinds", (getter)Core_get_counter, NULL, "rest ends whose ZUPTs were taken back", (void *)1},
     {"bad_values", (getter)Core_get_counter, NULL, "samples with a non-finite acceleration", NULL},
     {"history", (getter)Core_get_history, NULL, "steps held for the smoother", NULL},
+    {"truncated", (getter)Core_get_counter, NULL, "segments smoothed over their newest part only", (void *)2},
+    {"pending", (getter)Core_get_pending, NULL, "steps held by smoothing passes under way", NULL},
     {NULL, NULL, NULL, NULL, NULL},
 };
 
@@ -676,7 +797,8 @@ PyMODINIT_FUNC PyInit__kernel(void)
     PyObject *m = PyModule_Create(&module);
     if (!m)
         return NULL;
-    if (PyModule_AddObjectRef(m, "Core", (PyObject *)&CoreType) < 0) {
+    if (PyModule_AddObjectRef(m, "Core", (PyObject *)&CoreType) < 0 ||
+        PyModule_AddIntConstant(m, "STEP_BYTES", (long)sizeof(step_t)) < 0) {
         Py_DECREF(m);
         return NULL;
     }

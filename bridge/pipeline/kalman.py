@@ -16,6 +16,7 @@ RTS smoothing keeps each step's prior and posterior and runs backwards over a se
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -109,25 +110,33 @@ class AxisKalman:
         return not math.isfinite(total) or float(self.p.reshape(3, 9)[:, ::4].max()) > DIVERGED_VAR
 
 
-def rts(steps: list[Step]) -> tuple[np.ndarray, np.ndarray]:
-    """Rauch-Tung-Striebel over `steps`: smoothed x (N, 3, 3) and P (N, 3, 3, 3).
+def rts_backward(steps: list[Step], lo: int, hi: int) -> None:
+    """One slice of the Rauch-Tung-Striebel backward pass: smooth steps[hi] down to steps[lo],
+    given that steps[hi + 1] is smoothed already (the last step of a segment is its own smoothed
+    value). Each smoothed step's x_post and p_post are rebound, never written in place (the
+    arrays may be shared: AxisKalman's invariant).
 
-    The gains C_k = P_k F_{k+1}^T P_prior_{k+1}^-1 do not depend on the data: all of them come
+    The gains C_k = P_k F_{k+1}^T P_prior_{k+1}^-1 do not depend on the data: the slice's come
     from one batched solve; only the backward pass itself is a loop.
     """
-    n = len(steps)
-    xs = np.stack([s.x_post for s in steps])
-    ps = np.stack([s.p_post for s in steps])
-    if n < 2:
-        return xs, ps
-    fs_t = np.swapaxes(np.stack([s.f for s in steps[1:]]), 1, 2)  # (n-1, 3, 3): F_{k+1}^T
-    x_prior = np.stack([s.x_prior for s in steps[1:]])
-    p_prior = np.stack([s.p_prior for s in steps[1:]])
-    pft = ps[:-1] @ fs_t[:, None]  # (n-1, axes, 3, 3)
+    if hi < lo:
+        return
+    nxt = steps[lo + 1 : hi + 2]
+    fs_t = np.swapaxes(np.stack([s.f for s in nxt]), 1, 2)  # F_{k+1}^T
+    x_prior = np.stack([s.x_prior for s in nxt])
+    p_prior = np.stack([s.p_prior for s in nxt])
+    pft = np.stack([s.p_post for s in steps[lo : hi + 1]]) @ fs_t[:, None]  # (m, axes, 3, 3)
     c = np.swapaxes(np.linalg.solve(p_prior, np.swapaxes(pft, 2, 3)), 2, 3)
     c_t = np.swapaxes(c, 2, 3)
-    for k in range(n - 2, -1, -1):
-        ck = c[k]
-        xs[k] += np.einsum("aij,aj->ai", ck, xs[k + 1] - x_prior[k])
-        ps[k] += ck @ (ps[k + 1] - p_prior[k]) @ c_t[k]
-    return xs, ps
+    for i in range(hi - lo, -1, -1):
+        s, n, ck = steps[lo + i], steps[lo + i + 1], c[i]
+        s.x_post = s.x_post + np.einsum("aij,aj->ai", ck, n.x_post - x_prior[i])
+        s.p_post = s.p_post + ck @ (n.p_post - p_prior[i]) @ c_t[i]
+
+
+def rts(steps: list[Step]) -> tuple[np.ndarray, np.ndarray]:
+    """Rauch-Tung-Striebel over `steps` in one go: smoothed x (N, 3, 3) and P (N, 3, 3, 3).
+    (The pipeline runs the same pass in slices, rts_backward; this is the reference.)"""
+    own = [dataclasses.replace(s) for s in steps]  # rts_backward rebinds; the caller's steps stay
+    rts_backward(own, 0, len(own) - 2)
+    return np.stack([s.x_post for s in own]), np.stack([s.p_post for s in own])

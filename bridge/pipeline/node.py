@@ -16,10 +16,19 @@ Two implementations of the raw-mode estimator give the same estimates: `_kernel.
 bridge/pipeline/_kernel.c, used when it is built) and the Python path below (`_filter_step`,
 the reference, which also serves position mode and runs wherever the extension is missing).
 tests/bridge/test_kernel.py holds them to each other.
+
+The smoother. Each filter step is kept in a history; when a motion segment ends in a rest, RTS
+runs backwards over it. The history is bounded in bytes (`pipeline.smoother_budget_mb`, or the
+node's share of `smoother_total_mb` that the Dispatcher hands it) and in time (`max_segment_s`):
+a longer segment drops its oldest steps, is smoothed over its newest part and counted
+(`truncated`). The pass itself is a queued job that advances SMOOTH_STEPS_PER_CALL steps per
+filter step of the node (the backward pass, then the estimates, oldest first), so that no
+single call blocks the event loop for a whole segment (docs/decisions.md, "Smoother memory").
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import asdict, dataclass
@@ -30,10 +39,10 @@ import numpy as np
 from protocol import Axis, IntegratorFlag, Mode, Position, RawSample, SeqEvent, SeqTracker, Status, StatusFlag, Velocity
 from protocol.messages import ADC_MAX, PROTOCOL_VERSION
 
-from ..config import AnalogConfig, PipelineConfig
+from ..config import AnalogConfig, Config, PipelineConfig
 from .calibration import Calibration, CalibrationStore, RestAccumulator
 from .estimate import Estimate
-from .kalman import A, AxisKalman, P, Step, V, rts
+from .kalman import A, AxisKalman, P, Step, V, rts_backward
 from .rest import RestDetector
 from .units import counts_to_mps2, integrator_to_m, mean_counts
 
@@ -46,6 +55,15 @@ KERNEL_AVAILABLE: Final = _kernel is not None
 
 #: Position-mode frames of one seq are held until all six arrive or this many newer seqs show up.
 ASSEMBLY_DEPTH: Final = 4
+#: Smoothing work per filter step: backward-pass steps or smoothed estimates. At 32, a node's call
+#: costs about 0.5 ms more in the Python path and 0.15 ms in the kernel, and a segment of N
+#: steps is out after 2N/32 samples (benchmarks/smoother.py measures both).
+SMOOTH_STEPS_PER_CALL: Final = 32
+#: Bytes one history step holds in the Python path (a Step, its four arrays, the entry tuple),
+#: measured with tracemalloc by `benchmarks/smoother.py --python`; the kernel's is
+#: `_kernel.STEP_BYTES` (sizeof its step record).
+PY_STEP_BYTES: Final = 1400
+MB: Final = 1_000_000
 
 
 @dataclass
@@ -66,6 +84,27 @@ class PipelineCounters:
     unsupported: int = 0
     rewinds: int = 0  # rest ends whose lagging ZUPTs were taken back
     fixes: int = 0  # external position fixes applied
+    truncated: int = 0  # motion segments longer than the smoother's history: smoothed over their newest part
+
+
+def smoother_share(config: Config, nodes: int) -> int:
+    """Bytes of smoother history per node when `nodes` nodes are known: the per-node budget,
+    or an equal share of the bridge-wide cap once that many would not fit under it."""
+    per_node = int(config.pipeline.smoother_budget_mb * MB)
+    return min(per_node, int(config.smoother_total_mb * MB) // max(1, nodes))
+
+
+class _SmoothJob:
+    """One ended segment's RTS pass, run a slice at a time (NodePipeline._advance_smoothing)."""
+
+    def __init__(self, history: deque[tuple[Step, float, int, bool]]) -> None:
+        entries = list(history)
+        last, t, seq, st = entries[-1]
+        entries[-1] = (dataclasses.replace(last), t, seq, st)  # the rest sample also starts the next segment
+        self.entries: list[tuple[Step, float, int, bool]] = entries
+        self.steps: list[Step] = [e[0] for e in entries]
+        self.k = len(entries) - 2  # the next step of the backward pass; < 0: estimates go out
+        self.e = 0  # the next estimate out
 
 
 class NodePipeline:
@@ -79,6 +118,7 @@ class NodePipeline:
         six_position: Calibration | None = None,
         preset: Calibration | None = None,
         kernel: bool | None = None,
+        smoother_budget_bytes: int | None = None,
     ) -> None:
         if kernel and not KERNEL_AVAILABLE:
             raise RuntimeError("bridge.pipeline._kernel is not built")
@@ -95,6 +135,8 @@ class NodePipeline:
         self.changed = True  # the service republishes the node's state when set
         self.preset = preset  # a calibration given from outside (the evaluation's truth): no rest needed
         self._r = np.ones(3)  # measurement variance per axis, set by calibration
+        self._smoother_budget = int(config.smoother_budget_mb * MB) if smoother_budget_bytes is None else smoother_budget_bytes
+        self._jobs: deque[_SmoothJob] = deque()
         self._new_timeline()
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -108,8 +150,10 @@ class NodePipeline:
         self._core: Any = None  # _kernel.Core for a raw node when the kernel is used
         self._rewinds_before = self.counters.rewinds
         self._rest: RestDetector | None = None
-        self._history: list[tuple[Step, float, int, bool]] = []
-        self._segment_ok = True
+        self._truncated_before = self.counters.truncated
+        self._history: deque[tuple[Step, float, int, bool]] = deque(maxlen=self._history_steps(PY_STEP_BYTES))
+        self._segment_truncated = False
+        self._jobs.clear()  # a new timeline: a pending pass of the old one is dropped (the kernel's goes with its Core)
         self._assembly: dict[int, dict[str, Any]] = {}
         self._accumulator: RestAccumulator | None = None
         self._bias = np.zeros(3)
@@ -221,6 +265,7 @@ class NodePipeline:
         out = core.step(self._k, seq, t_sample, x, y, z)
         counters = self.counters
         counters.rewinds = self._rewinds_before + core.rewinds
+        counters.truncated = self._truncated_before + core.truncated
         if out is None:
             return self._diverged()
         if not out:  # a non-finite acceleration (a calibration gone wrong): nothing to estimate
@@ -307,16 +352,18 @@ class NodePipeline:
         assert self.calibration is not None and self.status is not None and _kernel is not None
         cfg, cal = self.config, self.calibration
         self._rewinds_before = self.counters.rewinds
+        self._truncated_before = self.counters.truncated
         self._sum_limit = self.status.oversample * ADC_MAX
         self._period_s = self.period_s
         self._core = _kernel.Core(
             estimate=Estimate, node=self.node, qc=cfg.qc, r=self._r.tolist(), zupt_var=cfg.zupt_sd_mps**2,
             bias_walk2=cfg.bias_walk_mps2**2, period_s=self.period_s, window=rest.window, need=rest.need,
             rest_accel=rest.accel, var_bound=rest.var_bound, smoothing=cfg.smoothing,
-            max_segment_samples=cfg.max_segment_s / self.period_s, zero=list(cal.zero_g_counts),
+            history_steps=self._history_steps(_kernel.STEP_BYTES), zero=list(cal.zero_g_counts),
             counts_per_g=list(cal.counts_per_g), gravity=list(cal.gravity_g), oversample=self.status.oversample,
             bias=self._bias.tolist(), bias_var=self._bias_var.tolist(),
             g_per_count=list(cal.g_per_count) if len(cal.g_per_count) == 9 else None,
+            smooth_steps=SMOOTH_STEPS_PER_CALL,
         )  # fmt: skip
 
     def _diverged(self) -> list[Estimate]:
@@ -419,34 +466,96 @@ class NodePipeline:
         self._bias_pending.clear()
         kf.x, kf.p = entries[0][0], entries[0][1]
         history = self._history
-        keep = history[: max(0, len(history) - len(entries))] if history else []
-        history[:] = keep[-1:] if keep else []
+        cut = len(history) - len(entries)  # the entry before the re-run ones starts the segment
+        keep = history[cut - 1] if cut > 0 else None
+        history.clear()
+        if keep is not None:
+            history.append(keep)
         for _, _, dt, component, z, r, seq, t_sample in entries:
             if dt > 0:
                 kf.predict(dt)
             kf.update(component, z, r)
             if self.config.smoothing:
-                history.append((kf.step_record(), t_sample, seq, False))
+                self._push_history((kf.step_record(), t_sample, seq, False))
         self.counters.rewinds += 1
 
+    # --- the smoother ----------------------------------------------------------------------
+
+    def _history_steps(self, step_bytes: int) -> int:
+        """The history's length in steps: the byte budget, and max_segment_s once the period is known."""
+        steps = self._smoother_budget // step_bytes
+        if self.status is not None and self.status.period_us > 0:
+            steps = min(steps, int(self.config.max_segment_s / self.period_s))
+        return max(2, steps)
+
+    def set_smoother_budget(self, nbytes: int) -> None:
+        """A new byte budget for the history (the Dispatcher's share of smoother_total_mb). A
+        segment under way that no longer fits loses its oldest steps, counted as truncated."""
+        self._smoother_budget = nbytes
+        if self._core is not None:
+            self._core.set_history_steps(self._history_steps(_kernel.STEP_BYTES))
+            self.counters.truncated = self._truncated_before + self._core.truncated
+        steps = self._history_steps(PY_STEP_BYTES)
+        if steps != self._history.maxlen:
+            if len(self._history) > steps:
+                self._mark_truncated()
+            self._history = deque(self._history, maxlen=steps)  # keeps the newest
+
+    def _mark_truncated(self) -> None:
+        if not self._segment_truncated:
+            self._segment_truncated = True
+            self.counters.truncated += 1
+
+    def _push_history(self, entry: tuple[Step, float, int, bool]) -> None:
+        if len(self._history) == self._history.maxlen:  # full: the deque drops the oldest step
+            self._mark_truncated()
+        self._history.append(entry)
+
     def _smooth(self, step: Step, t: float, seq: int, stationary: bool) -> list[Estimate]:
+        out = self._advance_smoothing() if self._jobs else []
         history = self._history
         was_moving = len(history) > 1
-        history.append((step, t, seq, stationary))
-        limit = self.config.max_segment_s / self.period_s
-        if len(history) > limit:
-            history.clear()
-            self._segment_ok = False
+        self._push_history((step, t, seq, stationary))
         if not stationary:
-            return []
-        out: list[Estimate] = []
-        if was_moving and self._segment_ok:
-            xs, ps = rts([h[0] for h in history])
-            out = [self._estimate(s, tt, xs[i], ps[i], "smoothed", st) for i, (_, tt, s, st) in enumerate(history)]
-        # the rest sample starts the next segment (none when the segment cap just emptied it)
-        history[:] = history[-1:]
-        self._segment_ok = True
+            return out
+        if was_moving:
+            self._jobs.append(_SmoothJob(history))
+        last = history[-1]  # the rest sample starts the next segment
+        history.clear()
+        history.append(last)
+        self._segment_truncated = False
         return out
+
+    def _advance_smoothing(self) -> list[Estimate]:
+        """SMOOTH_STEPS_PER_CALL steps of the queued passes: backward steps, then estimates out."""
+        out: list[Estimate] = []
+        budget, jobs = SMOOTH_STEPS_PER_CALL, self._jobs
+        while budget > 0 and jobs:
+            job = jobs[0]
+            if job.k >= 0:
+                m = min(budget, job.k + 1)
+                rts_backward(job.steps, job.k - m + 1, job.k)
+                job.k -= m
+            else:
+                entries, steps = job.entries, job.steps
+                m = min(budget, len(entries) - job.e)
+                for i in range(job.e, job.e + m):
+                    _, tt, s, st = entries[i]
+                    step = steps[i]
+                    out.append(self._estimate(s, tt, step.x_post, step.p_post, "smoothed", st))
+                    entries[i] = steps[i] = None  # type: ignore[call-overload]  # freed as they go out
+                job.e += m
+                if job.e == len(entries):
+                    jobs.popleft()
+            budget -= m
+        return out
+
+    @property
+    def smoothing_pending(self) -> int:
+        """Steps held by passes still under way (backward steps and estimates not yet out)."""
+        if self._core is not None:
+            return int(self._core.pending)
+        return sum(len(j.entries) for j in self._jobs)
 
     def _estimate(self, seq: int, t: float, x: np.ndarray, p: np.ndarray, kind: str, stationary: bool) -> Estimate:
         cols = x.T.tolist()  # rows: position, velocity, acceleration per axis

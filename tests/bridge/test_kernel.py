@@ -90,5 +90,6 @@ def test_kernel_equals_the_python_path(tmp_path: pathlib.Path) -> None:
     counters = disp_slow.pipelines[1].counters
     assert counters.rewinds > 0 and counters.gaps > 0 and counters.fixes == 1
     assert disp_slow.pipelines[2].counters.reboots == 1
+    assert disp_slow.pipelines[2].counters.truncated > 0  # smoothed over the newest max_segment_s, both alike
     cal2 = disp_slow.pipelines[2].calibration
     assert cal2 is not None and cal2.matrix() is not None  # (after the reboot: the stored six_position+rest)

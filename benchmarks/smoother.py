@@ -1,0 +1,87 @@
+"""The smoother's memory and its longest single call (issue 12 item 3).
+
+    .venv/bin/python benchmarks/smoother.py [--samples N] [--period-us P] [--kernel|--python]
+
+Feeds one node a long continuous motion (a preset calibration, so no rest is needed first),
+then a rest that ends the segment. Prints the traced memory (tracemalloc) after the motion,
+the bytes held per stored step, and the longest single `Dispatcher.feed` call, which is how
+long the event loop is blocked by this node (the stall the issue measured).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+import tracemalloc
+from typing import Any
+
+from bridge import config as config_mod
+from bridge.dispatch import Dispatcher
+from bridge.pipeline.calibration import Calibration
+from protocol import Mode, RawSample, Status, StatusFlag
+
+OVERSAMPLE = 8
+PRESET = Calibration((512.0,) * 3, (204.8,) * 3, (0.0, 0.0, 1.0), (1e-3,) * 3, OVERSAMPLE, "rest", True, 0.0)  # type: ignore[arg-type]
+
+
+def moving(seq: int, period_s: float) -> RawSample:
+    """0.5 g sine on x at 2 Hz: never at rest."""
+    g = 0.5 * math.sin(2 * math.pi * 2.0 * seq * period_s)
+    x = round((512 + 204.8 * g) * OVERSAMPLE)
+    return RawSample(1, seq & 0xFFFF, x, 512 * OVERSAMPLE, round((512 + 204.8) * OVERSAMPLE))
+
+
+def resting(seq: int) -> RawSample:
+    return RawSample(1, seq & 0xFFFF, 512 * OVERSAMPLE, 512 * OVERSAMPLE, round((512 + 204.8) * OVERSAMPLE))
+
+
+def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], trace: bool = True) -> dict[str, Any]:
+    cfg = config_mod.parse({"pipeline": pipeline})
+    disp = Dispatcher(cfg, presets={1: PRESET}, kernel=kernel)
+    period_s = period_us * 1e-6
+    disp.feed(0.0, Status(1, 1, Mode.RAW, OVERSAMPLE, StatusFlag.STREAMING | StatusFlag.CALIBRATED, period_us))
+    if trace:
+        tracemalloc.start()
+    base = tracemalloc.get_traced_memory()[0]
+    worst_s, calls, smoothed = 0.0, 0, 0
+    seq = 0
+    for seq in range(samples):
+        disp.feed(seq * period_s, moving(seq, period_s))
+    held = tracemalloc.get_traced_memory()[0] - base
+    pipe = disp.pipelines[1]
+    history = pipe._core.history if pipe._core is not None else len(pipe._history)  # noqa: SLF001
+    tracemalloc.reset_peak()
+    for seq in range(samples, samples + 20000):  # a rest: the segment ends, the smoother runs
+        t0 = time.perf_counter()
+        out = disp.feed(seq * period_s, resting(seq))
+        dt = time.perf_counter() - t0
+        calls += 1
+        smoothed += sum(1 for e in out if e.kind == "smoothed")
+        worst_s = max(worst_s, dt)
+    peak = tracemalloc.get_traced_memory()[1] - base
+    tracemalloc.stop()
+    if not trace:
+        held = peak = 0
+    return {"kernel": kernel, "period_us": period_us, "samples": samples, "history_steps": history,
+            "held_MB": round(held / 1e6, 2), "bytes_per_step": round(held / max(1, history)),
+            "peak_during_rest_MB": round(peak / 1e6, 2), "smoothed": smoothed,
+            "longest_feed_ms": round(worst_s * 1e3, 1), "counters": pipe.counters}  # fmt: skip
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=27000)
+    ap.add_argument("--period-us", type=int, default=100)
+    ap.add_argument("--python", action="store_true", help="the Python reference path (default: the kernel)")
+    ap.add_argument("--set", action="append", default=[], help="pipeline key=value (a float)")
+    ap.add_argument("--no-trace", action="store_true", help="time without tracemalloc (its hooks slow every allocation)")
+    args = ap.parse_args()
+    pipeline = {k: float(v) for k, v in (s.split("=", 1) for s in args.set)}
+    pipeline.setdefault("max_segment_s", 1e9)  # only the budget caps it
+    print(run(args.samples, args.period_us, not args.python, pipeline, trace=not args.no_trace))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
