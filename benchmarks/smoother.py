@@ -49,6 +49,10 @@ def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], tr
     for seq in range(samples):
         disp.feed(seq * period_s, moving(seq, period_s))
     held = tracemalloc.get_traced_memory()[0] - base
+    if trace:  # the history's part: what node.py and kalman.py hold (the kernel's allocations count on node.py's line)
+        snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(True, "*/pipeline/node.py"),
+                                                          tracemalloc.Filter(True, "*/pipeline/kalman.py")])  # fmt: skip
+        smoother = sum(st.size for st in snap.statistics("filename"))
     pipe = disp.pipelines[1]
     history = pipe._core.history if pipe._core is not None else len(pipe._history)  # noqa: SLF001
     tracemalloc.reset_peak()
@@ -62,9 +66,10 @@ def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], tr
     peak = tracemalloc.get_traced_memory()[1] - base
     tracemalloc.stop()
     if not trace:
-        held = peak = 0
+        held = peak = smoother = 0
     return {"kernel": kernel, "period_us": period_us, "samples": samples, "history_steps": history,
-            "held_MB": round(held / 1e6, 2), "bytes_per_step": round(held / max(1, history)),
+            "held_MB": round(held / 1e6, 2), "smoother_MB": round(smoother / 1e6, 2),
+            "bytes_per_step": round(smoother / max(1, history)),
             "peak_during_rest_MB": round(peak / 1e6, 2), "smoothed": smoothed,
             "longest_feed_ms": round(worst_s * 1e3, 1), "counters": pipe.counters}  # fmt: skip
 

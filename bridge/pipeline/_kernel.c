@@ -208,14 +208,21 @@ static int hist_push(Core *c, double t, long long seq, int stationary)
         Py_ssize_t cap = c->hist_alloc ? 2 * c->hist_alloc : HIST_MIN;
         if (cap > c->hist_max)
             cap = c->hist_max;
-        step_t *h = PyMem_Malloc(sizeof(step_t) * (size_t)cap);
+        step_t *h;
+        if (c->hist_head == 0) { /* not wrapped: realloc, which moves no pages for a large block */
+            h = PyMem_Realloc(c->hist, sizeof(step_t) * (size_t)cap);
+        } else {
+            h = PyMem_Malloc(sizeof(step_t) * (size_t)cap);
+            if (h) {
+                for (Py_ssize_t i = 0; i < c->hist_len; i++)
+                    h[i] = *hist_at(c, i);
+                PyMem_Free(c->hist);
+            }
+        }
         if (!h) {
             PyErr_NoMemory();
             return -1;
         }
-        for (Py_ssize_t i = 0; i < c->hist_len; i++)
-            h[i] = *hist_at(c, i);
-        PyMem_Free(c->hist);
         c->hist = h;
         c->hist_alloc = cap;
         c->hist_head = 0;

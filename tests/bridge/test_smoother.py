@@ -1,0 +1,157 @@
+"""The smoother's memory and its slices (issue 12 item 3): the history is bounded in bytes per node
+and bridge-wide, a segment longer than it is smoothed over its newest part and counted, and the
+RTS pass goes out a slice per filter step instead of all at once."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tracemalloc
+from typing import Any
+
+import numpy as np
+import pytest
+
+from bridge import config as config_mod
+from bridge.dispatch import Dispatcher
+from bridge.errors import ConfigError
+from bridge.pipeline import NodePipeline
+from bridge.pipeline.calibration import Calibration
+from bridge.pipeline.kalman import P, V, rts
+from bridge.pipeline.node import KERNEL_AVAILABLE, PY_STEP_BYTES, SMOOTH_STEPS_PER_CALL
+from protocol import Mode, RawSample, Status, StatusFlag
+
+OVERSAMPLE = 8
+PRESET = Calibration((512.0,) * 3, (204.8,) * 3, (0.0, 0.0, 1.0), (1e-3,) * 3, OVERSAMPLE, "rest", True, 0.0)  # type: ignore[arg-type]
+PATHS = [False, pytest.param(True, marks=pytest.mark.skipif(not KERNEL_AVAILABLE, reason="kernel not built"))]
+
+
+def _moving(node: int, seq: int, period_s: float) -> RawSample:
+    g = 0.5 * math.sin(2 * math.pi * 2.0 * seq * period_s)  # never at rest
+    return RawSample(node, seq & 0xFFFF, round((512 + 204.8 * g) * OVERSAMPLE), 512 * OVERSAMPLE, round(716.8 * OVERSAMPLE))
+
+
+def _resting(node: int, seq: int) -> RawSample:
+    return RawSample(node, seq & 0xFFFF, 512 * OVERSAMPLE, 512 * OVERSAMPLE, round(716.8 * OVERSAMPLE))
+
+
+def _dispatcher(kernel: bool, period_us: int, nodes: tuple[int, ...] = (1,), **keys: Any) -> Dispatcher:
+    bridge = {k: keys.pop(k) for k in list(keys) if k == "smoother_total_mb"}
+    disp = Dispatcher(config_mod.parse({"bridge": bridge, "pipeline": keys}), presets=dict.fromkeys(nodes, PRESET),
+                      kernel=kernel)  # fmt: skip
+    for node in nodes:
+        disp.feed(0.0, Status(node, 1, Mode.RAW, OVERSAMPLE, StatusFlag.STREAMING | StatusFlag.CALIBRATED, period_us))
+    return disp
+
+
+def _history_len(pipe: NodePipeline) -> int:
+    return pipe._core.history if pipe._core is not None else len(pipe._history)  # noqa: SLF001
+
+
+def _step_bytes(kernel: bool) -> int:
+    if kernel:
+        from bridge.pipeline import _kernel
+
+        return int(_kernel.STEP_BYTES)
+    return PY_STEP_BYTES
+
+
+def _smoother_bytes() -> int:
+    """What node.py and kalman.py hold (the kernel's allocations count on node.py's call)."""
+    snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(True, "*/pipeline/node.py"),
+                                                      tracemalloc.Filter(True, "*/pipeline/kalman.py")])  # fmt: skip
+    return sum(st.size for st in snap.statistics("filename"))
+
+
+@pytest.mark.parametrize("kernel", PATHS)
+@pytest.mark.parametrize("period_us", [4, 100, 1000])
+def test_history_is_bounded_in_bytes(kernel: bool, period_us: int) -> None:
+    disp = _dispatcher(kernel, period_us, smoother_budget_mb=1.0)
+    pipe = disp.pipelines[1]
+    cap = 1_000_000 // _step_bytes(kernel)
+    period_s = period_us * 1e-6
+    tracemalloc.start()
+    try:
+        base = _smoother_bytes()
+        for seq in range(3 * cap):  # one continuous motion, three times longer than the history
+            disp.feed(seq * period_s, _moving(1, seq, period_s))
+        held = _smoother_bytes() - base
+    finally:
+        tracemalloc.stop()
+    assert _history_len(pipe) == cap
+    assert pipe.counters.truncated == 1 and pipe.describe()["counters"]["truncated"] == 1
+    assert held < 1_100_000, held  # the budget, and a little for the node's other state
+
+
+def test_truncated_segment_is_smoothed_over_its_newest_part() -> None:
+    disp = _dispatcher(False, 10000, smoother_budget_mb=0.1)
+    pipe = disp.pipelines[1]
+    cap = 100_000 // PY_STEP_BYTES
+    seq, snapshot, smoothed = 0, None, []
+    for seq in range(3000):
+        msg = _moving(1, seq, 0.01) if seq < 500 else _resting(1, seq)
+        out = disp.feed(seq * 0.01, msg)
+        smoothed += [e for e in out if e.kind == "smoothed"]
+        jobs = pipe._jobs  # noqa: SLF001
+        if snapshot is None and jobs:  # the segment just ended: its pass is queued, not begun
+            job = jobs[0]
+            snapshot = ([dataclasses.replace(s) for s in job.steps], [e[2] for e in job.entries])
+        if snapshot is not None and not jobs:
+            break
+    assert snapshot is not None and pipe.counters.truncated == 1
+    steps, seqs = snapshot
+    assert len(steps) == cap
+    assert seqs == list(range(seqs[0], seqs[0] + cap))  # the newest `cap` samples of the segment...
+    assert 500 < seqs[-1] < 600  # ...which ended in the rest after sample 500
+    assert [e.seq for e in smoothed] == seqs
+    xs, ps = rts(steps)  # ...smoothed as one RTS over just those steps
+    for i, est in enumerate(smoothed):
+        assert np.allclose(est.position, xs[i][:, P], rtol=0, atol=1e-12)
+        assert np.allclose(est.velocity, xs[i][:, V], rtol=0, atol=1e-12)
+        assert np.allclose(est.std, np.sqrt(ps[i][:, 0, 0]), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("kernel", PATHS)
+def test_a_long_pass_goes_out_in_slices(kernel: bool) -> None:
+    disp = _dispatcher(kernel, 1000)
+    pipe = disp.pipelines[1]
+    moving = 4000
+    calls_with_smoothed, smoothed, worst = 0, [], 0
+    handed_off = False
+    for seq in range(moving + 2000):
+        msg = _moving(1, seq, 0.001) if seq < moving else _resting(1, seq)
+        out = disp.feed(seq * 0.001, msg)
+        worst = max(worst, len(out))
+        part = [e for e in out if e.kind == "smoothed"]
+        calls_with_smoothed += bool(part)
+        smoothed += part
+        handed_off = handed_off or pipe.smoothing_pending > 0
+    assert handed_off
+    assert worst <= 1 + SMOOTH_STEPS_PER_CALL  # one filtered estimate, at most a slice of smoothed ones
+    n = len(smoothed)
+    assert n > moving and pipe.counters.truncated == 0
+    assert [e.seq for e in smoothed] == list(range(smoothed[0].seq, smoothed[0].seq + n))  # oldest first, all of it
+    assert calls_with_smoothed >= n // SMOOTH_STEPS_PER_CALL
+    assert pipe.smoothing_pending == 0
+
+
+@pytest.mark.parametrize("kernel", PATHS)
+def test_the_bridge_wide_cap_is_shared_out(kernel: bool) -> None:
+    disp = _dispatcher(kernel, 1000, nodes=(1, 2, 3, 4), smoother_budget_mb=1.0, smoother_total_mb=2.0)
+    share = 2_000_000 // 4 // _step_bytes(kernel)  # four nodes under 2 MB: half a MB each, not 1
+    for seq in range(2 * share):
+        for node in (1, 2, 3, 4):
+            disp.feed(seq * 0.001, _moving(node, seq, 0.001))
+    for node in (1, 2, 3, 4):
+        assert _history_len(disp.pipelines[node]) == share
+        assert disp.pipelines[node].counters.truncated == 1
+
+
+def test_budget_keys_are_checked() -> None:
+    cfg = config_mod.parse({})
+    assert cfg.pipeline.smoother_budget_mb == 16.0 and cfg.smoother_total_mb == 256.0
+    with pytest.raises(ConfigError, match=r"pipeline\.smoother_budget_mb: must be 0\.1 to 4096"):
+        config_mod.parse({"pipeline": {"smoother_budget_mb": 0.01}})
+    with pytest.raises(ConfigError, match=r"bridge\.smoother_total_mb: must be 1 to 65536"):
+        config_mod.parse({"bridge": {"smoother_total_mb": 0}})
+
