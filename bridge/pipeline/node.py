@@ -55,10 +55,12 @@ KERNEL_AVAILABLE: Final = _kernel is not None
 
 #: Position-mode frames of one seq are held until all six arrive or this many newer seqs show up.
 ASSEMBLY_DEPTH: Final = 4
-#: Smoothing work per filter step: backward-pass steps or smoothed estimates. At 32, a node's call
-#: costs about 0.5 ms more in the Python path and 0.15 ms in the kernel, and a segment of N
-#: steps is out after 2N/32 samples (benchmarks/smoother.py measures both).
-SMOOTH_STEPS_PER_CALL: Final = 32
+#: Smoothing work per filter step: backward-pass steps or smoothed estimates. The service's
+#: dispatch loop looks at its clock every 64 frames, and 64 of one node's calls must stay well
+#: under 50 ms in the Python path too (position-mode nodes always take it): at 32 they took 80 to
+#: 132 ms there (8 to 12 ms in the kernel), at 8 see docs/decisions.md. A segment of N steps is
+#: out 2N/8 samples after it ended (`benchmarks/smoother.py` measures both).
+SMOOTH_STEPS_PER_CALL: Final = 8
 #: Bytes one history step holds in the Python path (a Step, its four arrays, the entry tuple),
 #: measured with tracemalloc by `benchmarks/smoother.py --python`; the kernel's is
 #: `_kernel.STEP_BYTES` (sizeof its step record).
