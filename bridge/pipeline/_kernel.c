@@ -754,7 +754,7 @@ static PyObject *Core_get_pending(Core *c, void *unused)
     (void)unused;
     Py_ssize_t n = 0;
     for (const job_t *j = c->jobs; j; j = j->next)
-        n += j->len;
+        n += j->len - j->e;
     return PyLong_FromSsize_t(n);
 }
 
@@ -779,7 +779,7 @@ static PyGetSetDef Core_getset[] = {
     {"bad_values", (getter)Core_get_counter, NULL, "samples with a non-finite acceleration", NULL},
     {"history", (getter)Core_get_history, NULL, "steps held for the smoother", NULL},
     {"truncated", (getter)Core_get_counter, NULL, "segments smoothed over their newest part only", (void *)2},
-    {"pending", (getter)Core_get_pending, NULL, "steps held by smoothing passes under way", NULL},
+    {"pending", (getter)Core_get_pending, NULL, "smoothed estimates of ended segments not out yet", NULL},
     {NULL, NULL, NULL, NULL, NULL},
 };
 

@@ -554,10 +554,10 @@ class NodePipeline:
 
     @property
     def smoothing_pending(self) -> int:
-        """Steps held by passes still under way (backward steps and estimates not yet out)."""
+        """Smoothed estimates of ended segments not out yet (their passes are under way)."""
         if self._core is not None:
             return int(self._core.pending)
-        return sum(len(j.entries) for j in self._jobs)
+        return sum(len(j.entries) - j.e for j in self._jobs)
 
     def _estimate(self, seq: int, t: float, x: np.ndarray, p: np.ndarray, kind: str, stationary: bool) -> Estimate:
         cols = x.T.tolist()  # rows: position, velocity, acceleration per axis

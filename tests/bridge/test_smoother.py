@@ -45,7 +45,7 @@ def _dispatcher(kernel: bool, period_us: int, nodes: tuple[int, ...] = (1,), **k
 
 
 def _history_len(pipe: NodePipeline) -> int:
-    return pipe._core.history if pipe._core is not None else len(pipe._history)  # noqa: SLF001
+    return pipe._core.history if pipe._core is not None else len(pipe._history)
 
 
 def _step_bytes(kernel: bool) -> int:
@@ -92,7 +92,7 @@ def test_truncated_segment_is_smoothed_over_its_newest_part() -> None:
         msg = _moving(1, seq, 0.01) if seq < 500 else _resting(1, seq)
         out = disp.feed(seq * 0.01, msg)
         smoothed += [e for e in out if e.kind == "smoothed"]
-        jobs = pipe._jobs  # noqa: SLF001
+        jobs = pipe._jobs
         if snapshot is None and jobs:  # the segment just ended: its pass is queued, not begun
             job = jobs[0]
             snapshot = ([dataclasses.replace(s) for s in job.steps], [e[2] for e in job.entries])
