@@ -67,3 +67,7 @@ class Dispatcher:
         if type(event) is not RawSample:
             self.node_frames[type(event).__name__, event.node] += 1
         return self.pipeline(event.node).on_message(event, t)
+
+    def drain(self) -> list[Estimate]:
+        """At the end of an input: the smoothed estimates still being worked out, all of them."""
+        return [est for pipe in self.pipelines.values() for est in pipe.drain_smoothing()]

@@ -174,6 +174,8 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
             raws.append(event)
         for est in dispatcher.feed(t, event):
             (filtered if est.kind == "filtered" else smoothed)[est.seq] = np.array(est.position)
+    for est in dispatcher.drain():  # smoothing passes the run ended during (node.py: they run in slices)
+        smoothed[est.seq] = np.array(est.position)
     pipe = dispatcher.pipelines[NODE]
     if pipe.calibration is None or not filtered:
         raise UsageError(f"rate {rate} Hz: the run is too short for the {cfg.pipeline.calibration_s} s calibration")

@@ -47,6 +47,9 @@ def replay(path: pathlib.Path, cfg: config_mod.Config, out: IO[bytes], fmt: str 
             written += len(estimates)
         if bar is not None:
             bar.tick()
+    estimates = dispatcher.drain()  # smoothing passes the log ended during (node.py: they run in slices)
+    out.write(b"".join(e.to_json() + b"\n" for e in estimates))
+    written += len(estimates)
     if bar is not None:
         bar.close()
     summary: dict[str, object] = {

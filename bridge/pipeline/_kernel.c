@@ -359,10 +359,9 @@ static void job_free(job_t *j)
     PyMem_Free(j);
 }
 
-/* node.py _advance_smoothing: smooth_steps steps of the queued passes. */
-static int smooth_advance(Core *c, PyObject *out)
+/* node.py _advance_smoothing: `budget` steps of the queued passes. */
+static int smooth_advance(Core *c, PyObject *out, Py_ssize_t budget)
 {
-    Py_ssize_t budget = c->smooth_steps;
     while (budget > 0 && c->jobs) {
         job_t *j = c->jobs;
         Py_ssize_t m;
@@ -395,7 +394,7 @@ static int smooth_advance(Core *c, PyObject *out)
  * from the rest sample in a small buffer of its own. */
 static int smooth(Core *c, PyObject *out, double t, long long seq, int stationary)
 {
-    if (c->jobs && smooth_advance(c, out) < 0)
+    if (c->jobs && smooth_advance(c, out, c->smooth_steps) < 0)
         return -1;
     int was_moving = c->hist_len > 1;
     if (hist_push(c, t, seq, stationary) < 0)
@@ -749,6 +748,16 @@ static PyObject *Core_set_history_steps(Core *c, PyObject *arg)
     Py_RETURN_NONE;
 }
 
+/* drain() -> the smoothed estimates of every pass under way, all at once (the end of an input). */
+static PyObject *Core_drain(Core *c, PyObject *unused)
+{
+    (void)unused;
+    PyObject *out = PyList_New(0);
+    if (out && smooth_advance(c, out, PY_SSIZE_T_MAX) < 0)
+        Py_CLEAR(out);
+    return out;
+}
+
 static PyObject *Core_get_pending(Core *c, void *unused)
 {
     (void)unused;
@@ -771,6 +780,7 @@ static PyMethodDef Core_methods[] = {
     {"state", (PyCFunction)Core_state, METH_NOARGS, "(x, p, bias, bias_var) as float64 bytes"},
     {"set_state", (PyCFunction)Core_set_state, METH_VARARGS, "set_state(x, p)"},
     {"set_history_steps", (PyCFunction)Core_set_history_steps, METH_O, "set_history_steps(n)"},
+    {"drain", (PyCFunction)Core_drain, METH_NOARGS, "the smoothed estimates of every pass under way"},
     {NULL, NULL, 0, NULL},
 };
 

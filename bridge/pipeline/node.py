@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from collections import deque
 from dataclasses import asdict, dataclass
 from typing import Any, Final
@@ -528,10 +529,17 @@ class NodePipeline:
         self._segment_truncated = False
         return out
 
-    def _advance_smoothing(self) -> list[Estimate]:
-        """SMOOTH_STEPS_PER_CALL steps of the queued passes: backward steps, then estimates out."""
+    def drain_smoothing(self) -> list[Estimate]:
+        """Every pass under way run to its end, at once: for the end of an input (replay,
+        evaluation), where no later sample would carry the rest out."""
+        out: list[Estimate] = self._core.drain() if self._core is not None else self._advance_smoothing(sys.maxsize)
+        self.counters.estimates += len(out)
+        return out
+
+    def _advance_smoothing(self, budget: int = SMOOTH_STEPS_PER_CALL) -> list[Estimate]:
+        """`budget` steps of the queued passes: backward steps, then estimates out."""
         out: list[Estimate] = []
-        budget, jobs = SMOOTH_STEPS_PER_CALL, self._jobs
+        jobs = self._jobs
         while budget > 0 and jobs:
             job = jobs[0]
             if job.k >= 0:

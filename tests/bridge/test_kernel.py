@@ -64,7 +64,7 @@ def _run(kernel: bool, frames: list[tuple[float, object]], tmp: pathlib.Path) ->
         out += disp.feed(t, m)  # type: ignore[arg-type]
         if i == len(frames) * 3 // 4:
             assert disp.pipelines[1].apply_fix(np.array([0.2, -0.1, 0.0]), np.full(3, 0.05))
-    return out, disp
+    return out + disp.drain(), disp
 
 
 @pytest.mark.skipif(not KERNEL_AVAILABLE, reason="bridge.pipeline._kernel not built")

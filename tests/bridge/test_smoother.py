@@ -155,3 +155,21 @@ def test_budget_keys_are_checked() -> None:
     with pytest.raises(ConfigError, match=r"bridge\.smoother_total_mb: must be 1 to 65536"):
         config_mod.parse({"bridge": {"smoother_total_mb": 0}})
 
+
+
+@pytest.mark.parametrize("kernel", PATHS)
+def test_the_end_of_an_input_drains_the_passes_under_way(kernel: bool) -> None:
+    disp = _dispatcher(kernel, 1000)
+    pipe = disp.pipelines[1]
+    smoothed = []
+    for seq in range(3000):  # the input ends soon after the rest that ends the segment
+        out = disp.feed(seq * 0.001, _moving(1, seq, 0.001) if seq < 2000 else _resting(1, seq))
+        smoothed += [e for e in out if e.kind == "smoothed"]
+        if pipe.smoothing_pending:
+            break
+    pending = pipe.smoothing_pending
+    assert pending > 2000 and not smoothed
+    drained = disp.drain()
+    assert len(drained) == pending and pipe.smoothing_pending == 0
+    assert [e.seq for e in drained] == list(range(drained[0].seq, drained[0].seq + pending))
+    assert {e.kind for e in drained} == {"smoothed"} and disp.drain() == []
