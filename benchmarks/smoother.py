@@ -111,7 +111,9 @@ def main() -> int:
     ap.add_argument("--period-us", type=int, default=100)
     ap.add_argument("--python", action="store_true", help="the Python reference path (default: the kernel)")
     ap.add_argument("--set", action="append", default=[], help="pipeline key=value (a float)")
-    ap.add_argument("--no-trace", action="store_true", help="time without tracemalloc (its hooks slow every allocation)")
+    ap.add_argument(
+        "--no-trace", action="store_true", help="time without tracemalloc (its hooks slow every allocation)"
+    )
     ap.add_argument("--steady", action="store_true", help="one resting node's memory instead (all but the smoother)")
     args = ap.parse_args()
     if args.steady:

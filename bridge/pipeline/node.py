@@ -138,7 +138,8 @@ class NodePipeline:
         self.changed = True  # the service republishes the node's state when set
         self.preset = preset  # a calibration given from outside (the evaluation's truth): no rest needed
         self._r = np.ones(3)  # measurement variance per axis, set by calibration
-        self._smoother_budget = int(config.smoother_budget_mb * MB) if smoother_budget_bytes is None else smoother_budget_bytes
+        budget = smoother_budget_bytes  # else the per-node budget, until the Dispatcher hands out its share
+        self._smoother_budget = int(config.smoother_budget_mb * MB) if budget is None else budget
         self._jobs: deque[_SmoothJob] = deque()
         self._new_timeline()
 

@@ -28,7 +28,9 @@ PATHS = [False, pytest.param(True, marks=pytest.mark.skipif(not KERNEL_AVAILABLE
 
 def _moving(node: int, seq: int, period_s: float) -> RawSample:
     g = 0.5 * math.sin(2 * math.pi * 2.0 * seq * period_s)  # never at rest
-    return RawSample(node, seq & 0xFFFF, round((512 + 204.8 * g) * OVERSAMPLE), 512 * OVERSAMPLE, round(716.8 * OVERSAMPLE))
+    return RawSample(
+        node, seq & 0xFFFF, round((512 + 204.8 * g) * OVERSAMPLE), 512 * OVERSAMPLE, round(716.8 * OVERSAMPLE)
+    )
 
 
 def _resting(node: int, seq: int) -> RawSample:
@@ -154,7 +156,6 @@ def test_budget_keys_are_checked() -> None:
         config_mod.parse({"pipeline": {"smoother_budget_mb": 0.01}})
     with pytest.raises(ConfigError, match=r"bridge\.smoother_total_mb: must be 1 to 65536"):
         config_mod.parse({"bridge": {"smoother_total_mb": 0}})
-
 
 
 @pytest.mark.parametrize("kernel", PATHS)
