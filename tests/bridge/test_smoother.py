@@ -174,3 +174,35 @@ def test_the_end_of_an_input_drains_the_passes_under_way(kernel: bool) -> None:
     assert len(drained) == pending and pipe.smoothing_pending == 0
     assert [e.seq for e in drained] == list(range(drained[0].seq, drained[0].seq + pending))
     assert {e.kind for e in drained} == {"smoothed"} and disp.drain() == []
+
+
+@pytest.mark.skipif(not KERNEL_AVAILABLE, reason="kernel not built")
+def test_kernel_truncates_like_the_python_path() -> None:
+    """Byte budgets that give both paths the same cap (their steps differ in size), shrunk in the
+    middle of a segment: the same estimates to 1e-9, the same counters."""
+    cfg = config_mod.parse({})
+    caps = ((PY_STEP_BYTES, 400), (_step_bytes(True), 400))
+    outs, pipes = [], []
+    for kernel, (step_bytes, cap) in zip((False, True), caps, strict=True):
+        pipe = NodePipeline(1, config=cfg.pipeline, analog=cfg.analog(1), preset=PRESET, kernel=kernel,
+                            smoother_budget_bytes=step_bytes * cap)  # fmt: skip
+        pipe.on_message(Status(1, 1, Mode.RAW, OVERSAMPLE, StatusFlag.STREAMING, 1000), 0.0)
+        out = []
+        for seq in range(6000):
+            if seq == 1000:  # a share that shrinks under a segment's feet
+                pipe.set_smoother_budget(step_bytes * 250)
+            if seq == 2500:  # and grows again: the next segment (with its rest's lag) fits whole
+                pipe.set_smoother_budget(step_bytes * 1000)
+            msg = _moving(1, seq, 0.001) if seq < 1500 or 3000 <= seq < 3100 else _resting(1, seq)
+            out += pipe.on_message(msg, seq * 0.001)
+        outs.append(out + pipe.drain_smoothing())
+        pipes.append(pipe)
+    slow, fast = outs
+    assert pipes[1]._core is not None and pipes[0]._core is None
+    assert pipes[0].counters == pipes[1].counters and pipes[0].counters.truncated == 1
+    assert 250 + 300 < sum(e.kind == "smoothed" for e in slow) < 250 + 1000
+    assert len(slow) == len(fast)
+    for a, b in zip(fast, slow, strict=True):
+        assert (a.seq, a.kind, a.stationary, a.t) == (b.seq, b.kind, b.stationary, b.t)
+        va, vb = np.array(a.position + a.velocity + a.std), np.array(b.position + b.velocity + b.std)
+        assert np.all(np.abs(va - vb) <= 1e-9 * np.maximum(1.0, np.abs(vb)))
