@@ -60,6 +60,7 @@ def _num(x: float) -> str:
 #: each range beside its key, and tests/bridge/test_config.py holds the two equal.
 RANGES: Final[dict[str, Range]] = {
     "bridge.metrics_port": Range(1, 65535),
+    "bridge.smoother_total_mb": Range(1, 65536),  # all nodes' smoother histories together
     "mqtt.url port": Range(1, 65535),
     "mqtt.keepalive_s": Range(1, 65535),  # MQTT's keep-alive is a 16-bit field
     "mqtt.publish_rate_hz": Range(0.01, 100_000),
@@ -77,6 +78,7 @@ RANGES: Final[dict[str, Range]] = {
     "pipeline.rest_accel_mps2": Range(1e-4, 10),
     "pipeline.rest_var_factor": Range(1, 10_000),
     "pipeline.max_segment_s": Range(0.1, 3600),
+    "pipeline.smoother_budget_mb": Range(0.1, 4096),  # per node (docs/decisions.md "Smoother memory")
     "pipeline.bias_walk_mps2": Range(1e-9, 1),
     "pipeline.node_timeout_s": Range(0.1, 3600),
     "nodes.N.counts_per_g": Range(0.001, 1e6),
@@ -150,7 +152,9 @@ class PipelineConfig:
     rest_accel_mps2: float = 0.05  # |mean acceleration| below this (gentle moves peak near 0.1)
     rest_var_factor: float = 6.0  # ...and variance below this many times the calibration noise
     smoothing: bool = True
-    max_segment_s: float = 120.0  # longer motion segments are not smoothed
+    max_segment_s: float = 120.0  # the smoother looks back at most this far: longer segments are smoothed over their newest part
+    #: the smoother's history per node, MB (1e6 bytes), 0.1 to 4096: it caps a segment's length in samples too
+    smoother_budget_mb: float = 16.0
     bias_walk_mps2: float = 0.001  # accelerometer bias random walk, m/s^2 per sqrt(s), re-estimated at rests
     node_timeout_s: float = 3.0
 
@@ -223,6 +227,7 @@ class Config:
     log_level: str = "info"
     log_format: str = "text"
     metrics_port: int | None = None
+    smoother_total_mb: float = 256.0  # all nodes' smoother histories together, MB, 1 to 65536 (docs/decisions.md)
 
     def analog(self, node: int) -> AnalogConfig:
         return dict(self.node_analog).get(node, self.default_analog)
@@ -478,6 +483,7 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
                            "must be debug, info, warning or error")  # fmt: skip
     log_format = bridge.get("log_format", str, "text", lambda v: None if v in ("text", "json") else "must be text or json")
     metrics_port = bridge.get("metrics_port", int, None, _in("bridge.metrics_port"))  # type: ignore[arg-type]
+    smoother_total_mb = bridge.get("smoother_total_mb", float, Config().smoother_total_mb, _in("bridge.smoother_total_mb"))
     bridge.done()
 
     sources_raw = root.get("sources", list, [])
@@ -522,6 +528,7 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
         log_level=log_level,
         log_format=log_format,
         metrics_port=metrics_port,
+        smoother_total_mb=smoother_total_mb,
     )
     root.done()
     return cfg

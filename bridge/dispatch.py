@@ -18,6 +18,7 @@ from protocol import Command, FrameError, Message, RawSample
 from .config import Config
 from .pipeline import Estimate, NodePipeline
 from .pipeline.calibration import Calibration, CalibrationStore
+from .pipeline.node import smoother_share
 
 log = logging.getLogger("accelbridge.dispatch")
 ERROR_LOG_INTERVAL_S: Final = 60.0
@@ -55,6 +56,9 @@ class Dispatcher:
                                 preset=self.presets.get(node), kernel=self.kernel,
                                 six_position=self.six_positions.get(node))  # fmt: skip
             self.pipelines[node] = pipe
+            share = smoother_share(self.config, len(self.pipelines))
+            for p in self.pipelines.values():  # a new node: every node's share of smoother_total_mb
+                p.set_smoother_budget(share)
         return pipe
 
     def feed(self, t: float, event: Message | FrameError) -> list[Estimate]:
@@ -101,3 +105,7 @@ class Dispatcher:
         except Exception:  # the restart itself failed: a fresh pipeline, counters kept
             self.pipelines.pop(node, None)
             self.pipeline(node).counters = pipe.counters
+
+    def drain(self) -> list[Estimate]:
+        """At the end of an input: the smoothed estimates still being worked out, all of them."""
+        return [est for pipe in self.pipelines.values() for est in pipe.drain_smoothing()]

@@ -66,7 +66,7 @@ def _run(kernel: bool, frames: list[tuple[float, object]], tmp: pathlib.Path) ->
             state = disp.pipelines[1].filter_state()
             assert state is not None
             assert disp.pipelines[1].apply_fix(state[0][:, 0] + np.array([0.04, -0.03, 0.0]), np.full(3, 0.05))
-    return out, disp
+    return out + disp.drain(), disp
 
 
 @pytest.mark.skipif(not KERNEL_AVAILABLE, reason="bridge.pipeline._kernel not built")
@@ -96,5 +96,6 @@ def test_kernel_equals_the_python_path(tmp_path: pathlib.Path) -> None:
     counters = disp_slow.pipelines[1].counters
     assert counters.rewinds > 0 and counters.gaps > 0 and counters.fixes == 1
     assert disp_slow.pipelines[2].counters.reboots == 1
+    assert disp_slow.pipelines[2].counters.truncated > 0  # smoothed over the newest max_segment_s, both alike
     cal2 = disp_slow.pipelines[2].calibration
     assert cal2 is not None and cal2.matrix() is not None  # (after the reboot: the stored six_position+rest)
