@@ -1,7 +1,8 @@
 """The `accelbridge` command: one parser, a subcommand per job.
 
 User mistakes (bad arguments, unreadable files, invalid configuration) print one line on
-stderr and exit 2; nothing a user can do on the command line gives a traceback.
+stderr and exit 2; nothing a user can do on the command line gives a traceback. A running
+service whose task failed prints one line and exits 1.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import argparse
 import sys
 from typing import NoReturn
 
-from .errors import UsageError
+from .errors import ServiceError, UsageError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -44,6 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"accelbridge {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except ServiceError as exc:  # the service failed and shut down (its states say offline)
+        print(f"accelbridge {args.command}: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:  # `accelbridge decode x.log | head`

@@ -11,7 +11,7 @@ from collections import Counter, defaultdict
 from protocol import FrameError, Position, RawSample, SeqTracker, message_to_dict, type_name
 from protocol.messages import Axis
 
-from .logfiles import FORMATS, LogStop, read_frames
+from .logfiles import FORMATS, LogSkip, LogStop, read_frames
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -27,11 +27,15 @@ def run(args: argparse.Namespace) -> int:
     errors: Counter[str] = Counter()
     seqs: dict[int, SeqTracker] = defaultdict(SeqTracker)
     stop: LogStop | None = None
+    skipped = 0
     out = sys.stdout
     for t, event in read_frames(args.file, args.format):
         if isinstance(event, LogStop):
             stop = event
             break
+        if isinstance(event, LogSkip):
+            skipped += 1
+            continue
         if isinstance(event, FrameError):
             errors[event.kind.value] += 1
             if args.errors:
@@ -48,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
         "errors": dict(sorted(errors.items())),
         "seq_gaps": {str(n): s.missing for n, s in sorted(seqs.items())},
     }
+    if skipped:
+        summary["skipped_lines"] = skipped
     if stop is not None:
         summary["stopped_early"] = stop.reason
     print(json.dumps(summary), file=sys.stderr)

@@ -4,6 +4,7 @@ BridgeError
  +-- UsageError      bad arguments or configuration: the CLI prints one line and exits 2
  |    +-- ConfigError   a config key or value is invalid; the message names the key path
  +-- SourceError     a source (bus, port, file) failed; the service reopens it with backoff
+ +-- ServiceError    a task of the running service failed: it shut down; the CLI prints one line, exits 1
 """
 
 
@@ -21,3 +22,7 @@ class ConfigError(UsageError):
 
 class SourceError(BridgeError):
     """A frame source could not be opened or failed while running."""
+
+
+class ServiceError(BridgeError):
+    """A task of the running service failed; the service has shut down (states offline)."""

@@ -1,12 +1,17 @@
 """Frames from recorded files: python-can logs (candump, asc, blf, csv, ...) and raw UART captures.
 
 A source like any other, for `decode` and `replay`: it yields (timestamp or None, event) where
-the event is a protocol message or a FrameError. Corrupt content is yielded as FrameError and
-counted by the caller; only a file that cannot be opened at all raises UsageError.
+the event is a protocol message or a FrameError. Corrupt content is yielded and counted by the
+caller: a frame that does not decode as a FrameError, a line of a line-oriented log (candump,
+csv) that is not a frame as a LogSkip (read on), a broken block of a binary log or a line python-
+can's ASC reader refuses as a final LogStop (what was read stays). A file that cannot be opened,
+or in which nothing reads as a frame (not a log at all), raises UsageError: one line, exit 2.
+.asc files are read with absolute timestamps (python-can's ASCReader defaults to relative ones).
 """
 
 from __future__ import annotations
 
+import contextlib
 import pathlib
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -29,6 +34,19 @@ class LogStop:
     """Why reading a log ended before its end (a corrupt or truncated file)."""
 
     reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class LogSkip:
+    """A line of a line-oriented log (candump, csv) that is not a frame: skipped, counted by the caller."""
+
+    reason: str
+
+
+#: A file whose first this many lines are all unreadable, with no frame among them, is not a log.
+NOT_A_LOG_LINES: Final = 16
+
+Read = tuple[float | None, Event | LogStop | LogSkip]
 
 
 def resolve_format(path: pathlib.Path, fmt: str) -> str:
@@ -58,57 +76,86 @@ def _check_readable(path: pathlib.Path) -> None:
 def _can_reader(path: pathlib.Path, fmt: str):  # type: ignore[no-untyped-def]
     import can  # imported here: `decode` of a UART capture needs no python-can
 
-    readers = {"candump": can.CanutilsLogReader, "asc": can.ASCReader, "blf": can.BLFReader, "csv": can.CSVReader}
     try:
-        return readers[fmt](str(path))
+        if fmt == "asc":
+            # python-can's default is relative to the file's start: the live run's times are absolute
+            return can.ASCReader(str(path), relative_timestamp=False)
+        return can.BLFReader(str(path))
     except Exception as exc:  # python-can raises assorted types for unreadable headers
-        raise UsageError(f"{path}: not a readable {fmt} log: {exc}") from exc
+        raise UsageError(f"{path}: not a readable {fmt} log: {_one_line(exc)}") from None
 
 
-def _candump(path: pathlib.Path) -> Iterator[tuple[float | None, Event | LogStop]]:
+def _one_line(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    return f"{type(exc).__name__}: {text.splitlines()[0][:200]}"
+
+
+def _lines(path: pathlib.Path, header: int = 0) -> Iterator[tuple[int, str | None]]:
+    """(line number, text) of each non-empty line; text None for a line that is not ASCII."""
+    with path.open("rb") as fh:
+        for number, raw in enumerate(fh, 1):
+            if number <= header:
+                continue
+            try:
+                line = raw.decode("ascii")
+            except UnicodeDecodeError:
+                yield number, None
+                continue
+            if line.strip():
+                yield number, line
+
+
+def _candump(path: pathlib.Path) -> Iterator[Read]:
     """candump -L lines. The common line (an 11-bit data frame) is parsed here, three times as
     fast as python-can's CanutilsLogReader; any other line (extended, remote, FD, error frames)
-    goes through that reader, so both read every line alike (tests/bridge/test_replay.py)."""
+    goes through that reader, so both read every line alike (tests/bridge/test_replay.py).
+    A line neither reads is skipped (a LogSkip), like a torn last line after a crash."""
     import io
 
     import can
 
-    with path.open() as fh:
-        for number, line in enumerate(fh, 1):
-            parts = line.split()
-            if not parts:
-                continue
-            try:
-                if 3 <= len(parts) <= 4:
-                    can_id, sep, data = parts[2].partition("#")
-                    if sep and len(can_id) <= 3 and data[:1] not in ("#", "r", "R") and len(data) % 2 == 0:
-                        yield float(parts[0][1:-1]), decode_can(int(can_id, 16), bytes.fromhex(data))
-                        continue
-                for msg in can.CanutilsLogReader(io.StringIO(line)):
-                    yield msg.timestamp, decode_can(msg.arbitration_id, msg.data, is_extended_id=msg.is_extended_id,
-                                                    is_remote_frame=msg.is_remote_frame,
-                                                    is_error_frame=msg.is_error_frame)  # fmt: skip
-            except Exception as exc:  # a corrupt line: report it, keep what was read
-                yield None, LogStop(f"line {number}: {type(exc).__name__}: {exc}")
-                return
+    for number, line in _lines(path):
+        if line is None:
+            yield None, LogSkip(f"line {number}: not text")
+            continue
+        parts = line.split()
+        try:
+            if 3 <= len(parts) <= 4:
+                can_id, sep, data = parts[2].partition("#")
+                if sep and len(can_id) <= 3 and data[:1] not in ("#", "r", "R") and len(data) % 2 == 0:
+                    yield float(parts[0][1:-1]), decode_can(int(can_id, 16), bytes.fromhex(data))
+                    continue
+            msgs = list(can.CanutilsLogReader(io.StringIO(line)))
+            if not msgs:
+                raise ValueError("not a candump line")
+            for msg in msgs:
+                yield msg.timestamp, decode_can(msg.arbitration_id, msg.data, is_extended_id=msg.is_extended_id,
+                                                is_remote_frame=msg.is_remote_frame,
+                                                is_error_frame=msg.is_error_frame)  # fmt: skip
+        except Exception as exc:  # a corrupt line: report it, read on
+            yield None, LogSkip(f"line {number}: {_one_line(exc)}")
 
 
-def read_frames(path: pathlib.Path, fmt: str = "auto") -> Iterator[tuple[float | None, Event | LogStop]]:
-    """Every frame in the file, decoded; a final LogStop if the file is corrupt past some point."""
-    fmt = resolve_format(path, fmt)
-    _check_readable(path)
-    if fmt == "uart":
-        decoder = UartDecoder()
-        with path.open("rb") as fh:
-            while chunk := fh.read(UART_CHUNK):
-                for event in decoder.feed(chunk):
-                    yield None, event
-        if decoder.buffered:
-            yield None, FrameError(ErrorKind.LENGTH, f"{decoder.buffered} bytes after the last delimiter")
-        return
-    if fmt == "candump":
-        yield from _candump(path)
-        return
+def _csv(path: pathlib.Path) -> Iterator[Read]:
+    """python-can's CSV format (its CSVWriter's columns), read as its CSVReader does, line by line
+    so that a bad line is skipped rather than ending the file."""
+    from base64 import b64decode
+
+    for number, line in _lines(path, header=1):
+        if line is None:
+            yield None, LogSkip(f"line {number}: not text")
+            continue
+        try:
+            timestamp, arbitration_id, extended, remote, error, dlc, data = line.strip().split(",")
+            int(dlc)
+            yield float(timestamp), decode_can(int(arbitration_id, 16), b64decode(data, validate=True),
+                                               is_extended_id=extended == "1", is_remote_frame=remote == "1",
+                                               is_error_frame=error == "1")  # fmt: skip
+        except Exception as exc:
+            yield None, LogSkip(f"line {number}: {_one_line(exc)}")
+
+
+def _python_can(path: pathlib.Path, fmt: str) -> Iterator[Read]:
     reader = _can_reader(path, fmt)
     try:
         for msg in reader:
@@ -121,8 +168,47 @@ def read_frames(path: pathlib.Path, fmt: str = "auto") -> Iterator[tuple[float |
             )
             yield msg.timestamp, event
     except Exception as exc:  # a corrupt line or block: report it, keep what was read
-        yield None, LogStop(f"{type(exc).__name__}: {exc}")
+        yield None, LogStop(_one_line(exc))
     finally:
         stop = getattr(reader, "stop", None)
         if stop is not None:
-            stop()
+            with contextlib.suppress(Exception):
+                stop()
+
+
+def _uart(path: pathlib.Path) -> Iterator[Read]:
+    decoder = UartDecoder()
+    with path.open("rb") as fh:
+        while chunk := fh.read(UART_CHUNK):
+            for event in decoder.feed(chunk):
+                yield None, event
+    if decoder.buffered:
+        yield None, FrameError(ErrorKind.LENGTH, f"{decoder.buffered} bytes after the last delimiter")
+
+
+def read_frames(path: pathlib.Path, fmt: str = "auto") -> Iterator[Read]:
+    """Every frame in the file, decoded; LogSkip for a skipped line, a final LogStop if the file is
+    corrupt past some point. A file in which nothing reads (no frame, only junk) raises UsageError."""
+    fmt = resolve_format(path, fmt)
+    _check_readable(path)
+    readers = {"uart": _uart, "candump": _candump, "csv": _csv}
+    inner = readers[fmt](path) if fmt in readers else _python_can(path, fmt)
+    frames = junk = 0
+    for t, event in inner:
+        if isinstance(event, (LogSkip, LogStop)) or (fmt == "uart" and isinstance(event, FrameError)):
+            junk += 1
+            if not frames and (junk >= NOT_A_LOG_LINES or isinstance(event, LogStop)):
+                raise UsageError(f"{path}: not a {fmt} file: {_what(event)}")
+        else:
+            frames += 1
+        yield t, event
+    if junk and not frames:
+        raise UsageError(f"{path}: not a {fmt} file: nothing in it reads as a frame")
+
+
+def _what(event: Message | FrameError | LogSkip | LogStop) -> str:
+    if isinstance(event, (LogSkip, LogStop)):
+        return event.reason
+    if isinstance(event, FrameError):
+        return f"{event.kind.value}: {event.detail}"
+    return "?"

@@ -4,56 +4,282 @@ CAN sources hand every frame they receive to the recorder as a second Notifier l
 the log holds exactly what came off the bus (corrupt frames included). UART sources record each
 well-formed decoded frame as the CAN frame it stands for (same identifier and payload, the
 `channel` field naming the source); UART bytes that never made a frame are counted, not logged.
-Rotation by size (python-can's SizedRotatingLogger) and by age (`record.max_seconds`).
+
+Theory of operation:
+- **Never overwrite.** Every file the recorder opens gets a new name, `<stem>-<UTC start>-<n><suffix>`
+  (n counts the files of one run, and steps on past any name that already exists), so a restart or
+  a rotation (by `record.max_bytes` and `record.max_seconds`) starts a new file. Each is logged.
+- **Bounded loss on a crash.** The writer is flushed at most FLUSH_S after a frame was written
+  (at the next frame, or at the service's next housekeeping tick): text formats to the page cache,
+  .blf as a closed log container with its file header rewritten, so that a `kill -9` loses at most
+  that much, and python-can's own readers read what is there.
+- **A disk that fails does not stop the bridge.** Any OSError while writing (full or read-only
+  disk) closes the file, is logged once per kind (errno) and counted; frames are dropped (counted)
+  until a retry with capped, jittered backoff opens a new file. Nothing here raises into a Notifier
+  thread (which would tear the CAN source down) or into the dispatcher (which would stop the service).
+- **A sidecar beside each file**, `<file>.meta.jsonl`: what an estimate depended on other than the
+  frames (the calibrations the pipelines loaded, every accepted fix and host command, with where in
+  the stream it was applied), for `accelbridge replay` (bridge/replay.py) to apply in the same place.
+
+Only a path that cannot be written at start is a user error (UsageError, exit 2): check_writable().
 """
 
 from __future__ import annotations
 
+import contextlib
+import datetime as dt
+import errno
+import logging
+import math
+import os
+import pathlib
 import threading
 import time
+from collections import Counter
+from collections.abc import Callable
+from typing import Any, Final
 
 import can
+import orjson
 
 from protocol import Message, encode_can
 
+from .backoff import Backoff
 from .config import RecordConfig
+from .errors import UsageError
+
+log = logging.getLogger("accelbridge.recorder")
+
+#: a frame is on disk (page cache) at most this long after it was recorded
+FLUSH_S: Final = 0.5
+RETRY_INITIAL_S: Final = 1.0
+RETRY_MAX_S: Final = 30.0
+META_SUFFIX: Final = ".meta.jsonl"
 
 
-class _Rotating(can.SizedRotatingLogger):  # type: ignore[misc]
-    def __init__(self, path: str, max_bytes: int, max_seconds: float) -> None:
-        super().__init__(base_filename=path, max_bytes=max_bytes)
-        self.max_seconds = max_seconds
-        self._opened = time.monotonic()
+def sidecar_path(path: pathlib.Path) -> pathlib.Path:
+    """The metadata file that goes with a recording."""
+    return path.with_name(path.name + META_SUFFIX)
 
-    def should_rollover(self, msg: can.Message) -> bool:
-        if self.max_seconds > 0 and time.monotonic() - self._opened >= self.max_seconds:
-            return True
-        return bool(super().should_rollover(msg))
 
-    def do_rollover(self) -> None:
-        super().do_rollover()
-        self._opened = time.monotonic()
+def check_writable(config: RecordConfig) -> None:
+    """Raise UsageError (one line, naming the key) when record.path's directory cannot be written."""
+    directory = config.path.parent
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        probe = directory / f".accelbridge-write-test-{os.getpid()}"
+        with probe.open("wb") as fh:
+            fh.write(b"x")
+        probe.unlink()
+    except OSError as exc:
+        raise UsageError(f"record.path {config.path}: cannot write in {directory}: {exc.strerror}") from None
+
+
+class _AscWriter(can.ASCWriter):  # type: ignore[misc]
+    """python-can's ASCWriter with the time base on a whole millisecond.
+
+    The writer puts the first frame's time in the "Begin Triggerblock" line to the millisecond
+    only, and every offset relative to the exact time: read with absolute timestamps, a file was
+    up to 1 ms off. Starting the offsets at the millisecond written makes them exact (to the
+    microsecond the offsets keep)."""
+
+    def log_event(self, message: str, timestamp: float | None = None) -> None:
+        if not self.header_written and message and timestamp is not None:
+            ms = math.floor(timestamp * 1000)
+            self.started = self.last_timestamp = ms / 1000
+            start = dt.datetime.fromtimestamp(ms // 1000).replace(microsecond=(ms % 1000) * 1000)
+            self.file.write(f"Begin Triggerblock {self._format_header_datetime(start)}\n")
+            self.header_written = True
+            super().log_event("Start of measurement")
+        super().log_event(message, timestamp)
+
+
+def _open_writer(path: pathlib.Path) -> Any:
+    if path.suffix.lower() == ".asc":
+        return _AscWriter(str(path))
+    return can.Logger(str(path))
+
+
+def _flush(writer: Any) -> None:
+    if isinstance(writer, can.BLFWriter):
+        # BLFWriter buffers up to a 128 kB container and writes its header only at stop(): close
+        # the container and rewrite the header (start time, object count) as stop() would.
+        writer._flush()  # noqa: SLF001 -- python-can has no public flush for BLF
+        end = writer.file.tell()
+        writer.file.seek(0)
+        writer._write_header(end)  # noqa: SLF001 -- the same header stop() writes
+        writer.file.seek(end)
+    writer.file.flush()
 
 
 class Recorder(can.Listener):  # type: ignore[misc]
     """Thread-safe: Notifier threads of several buses and the event loop write to it."""
 
-    def __init__(self, config: RecordConfig) -> None:
-        config.path.parent.mkdir(parents=True, exist_ok=True)
-        self._logger = _Rotating(str(config.path), config.max_bytes, config.max_seconds)
+    def __init__(self, config: RecordConfig, *, clock: Any = time.monotonic) -> None:
+        check_writable(config)
+        self.config = config
+        self._clock = clock
         self._lock = threading.Lock()
-        self.frames = 0
+        self._started = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S")
+        self._index = 0
+        self._writer: Any = None
+        self._meta: Any = None
+        self.path: pathlib.Path | None = None
+        self._opened = 0.0
+        self._dirty_since: float | None = None
+        self._retry_at = 0.0
+        self._backoff = Backoff(RETRY_INITIAL_S, RETRY_MAX_S)
+        self._logged: set[str] = set()
+        self.counters: Counter[str] = Counter()  # frames, dropped, errors, files, meta_dropped
+        #: called (under the lock, in any thread) after every new file; the records each returns
+        #: go into the new sidecar (the service's: the calibrations in force)
+        self.on_open: list[Callable[[], list[dict[str, Any]]]] = []
+        try:
+            self._open()
+        except OSError as exc:
+            raise UsageError(f"record.path {config.path}: cannot write: {exc.strerror}") from None
+
+    @property
+    def frames(self) -> int:
+        return self.counters["frames"]
+
+    # --- files ---------------------------------------------------------------------------------
+
+    def _next_path(self) -> pathlib.Path:
+        base = self.config.path
+        while True:
+            path = base.with_name(f"{base.stem}-{self._started}-{self._index:03d}{base.suffix}")
+            self._index += 1
+            if not path.exists() and not sidecar_path(path).exists():
+                return path
+
+    def _open(self) -> None:
+        path = self._next_path()
+        self.config.path.parent.mkdir(parents=True, exist_ok=True)
+        writer = _open_writer(path)
+        try:
+            meta = sidecar_path(path).open("xb")
+        except BaseException:
+            with contextlib.suppress(Exception):
+                writer.stop()
+            raise
+        self._writer, self._meta, self.path = writer, meta, path
+        try:
+            meta.write(orjson.dumps({"event": "start", "file": path.name, "t": time.time()}) + b"\n")
+            meta.flush()
+        except BaseException:
+            self._close()
+            raise
+        self._opened = self._clock()
+        self._dirty_since = None
+        self.counters["files"] += 1
+        log.info("recording to %s", path)
+        for hook in self.on_open:
+            for record in hook():
+                self._write_meta(record)
+
+    def _close(self) -> None:
+        writer, meta = self._writer, self._meta
+        self._writer = self._meta = None
+        for closing in (writer.stop if writer is not None else None, meta.close if meta is not None else None):
+            if closing is not None:
+                with contextlib.suppress(Exception):
+                    closing()
+
+    def _failed(self, exc: OSError, what: str) -> None:
+        """A write failed: close, count, log once per kind, retry later with a new file."""
+        self.counters["errors"] += 1
+        kind = errno.errorcode.get(exc.errno or 0, type(exc).__name__)
+        delay = self._backoff.next_delay()
+        self._retry_at = self._clock() + delay
+        if kind not in self._logged:
+            self._logged.add(kind)
+            log.warning("record: cannot write %s %s: %s; dropping frames (counted) and retrying",
+                        what, self.path, exc.strerror or exc)  # fmt: skip
+        self._close()
+
+    def _ensure_open(self) -> bool:
+        if self._writer is not None:
+            return True
+        if self._clock() < self._retry_at:
+            return False
+        try:
+            self._open()
+        except OSError as exc:
+            self._failed(exc, "a new file beside")
+            return False
+        log.info("record: writing again (%d frames dropped so far)", self.counters["dropped"])
+        self._backoff.reset()
+        return True
+
+    def _write_meta(self, record: dict[str, Any]) -> None:
+        if self._meta is None:
+            self.counters["meta_dropped"] += 1
+            return
+        try:
+            self._meta.write(orjson.dumps(record, option=orjson.OPT_SERIALIZE_NUMPY) + b"\n")
+            self._meta.flush()  # rare lines: each goes to disk at once
+        except OSError as exc:
+            self.counters["meta_dropped"] += 1
+            self._failed(exc, "the sidecar of")
+
+    # --- what sources and the service call -------------------------------------------------------
 
     def on_message_received(self, msg: can.Message) -> None:
         with self._lock:
-            self._logger.on_message_received(msg)
-            self.frames += 1
+            if not self._ensure_open():
+                self.counters["dropped"] += 1
+                return
+            try:
+                now = self._clock()
+                if self._should_rotate(now):
+                    self._close()
+                    self._open()
+                self._writer.on_message_received(msg)
+                self.counters["frames"] += 1
+                if self._dirty_since is None:
+                    self._dirty_since = now
+                elif now - self._dirty_since >= FLUSH_S:
+                    _flush(self._writer)
+                    self._dirty_since = None
+            except OSError as exc:
+                self.counters["dropped"] += 1
+                self._failed(exc, "to")
+
+    def _should_rotate(self, now: float) -> bool:
+        cfg = self.config
+        if cfg.max_seconds > 0 and now - self._opened >= cfg.max_seconds:
+            return True
+        return cfg.max_bytes > 0 and self._writer.file_size() >= cfg.max_bytes
 
     def record_message(self, t: float, msg: Message, channel: str) -> None:
         arbitration_id, data = encode_can(msg)
         self.on_message_received(can.Message(timestamp=t, arbitration_id=arbitration_id, data=data,
                                              is_extended_id=False, channel=channel))  # fmt: skip
 
+    def meta(self, record: dict[str, Any]) -> None:
+        """One line in the current file's sidecar (a fix, a command, a calibration)."""
+        with self._lock:
+            if self._ensure_open():
+                self._write_meta(record)
+            else:
+                self.counters["meta_dropped"] += 1
+
+    def tick(self) -> None:
+        """The service's housekeeping: flush what waits longer than FLUSH_S, retry a failed disk."""
+        with self._lock:
+            if not self._ensure_open():
+                return
+            if self._dirty_since is not None and self._clock() - self._dirty_since >= FLUSH_S:
+                try:
+                    _flush(self._writer)
+                    self._dirty_since = None
+                except OSError as exc:
+                    self._failed(exc, "to")
+
+    def stats(self) -> dict[str, Any]:
+        return {**self.counters, "writing": int(self._writer is not None)}
+
     def stop(self) -> None:
         with self._lock:
-            self._logger.stop()
+            self._close()

@@ -2,8 +2,15 @@
 
 Deterministic: the same file and config give byte-identical output. Writes one JSON estimate
 per line (filtered, and smoothed ones when a motion segment ends in a rest), then a summary
-line on stderr. Calibrations are neither read from nor written to the state directory, so a
-replay never depends on, or changes, what a live bridge stored.
+line on stderr.
+
+A recording of the live bridge replays to its live estimates: the recording's sidecar
+(`<file>.meta.jsonl`, bridge/recorder.py) holds every calibration the live pipelines loaded, in
+order, and every accepted fix and host command with where in the node's stream it took effect;
+replay loads those calibrations and applies those fixes and commands at the same frames. Without
+a sidecar, `--config` supplies the six-position calibrations stored in its state directory (what
+`accelbridge calibrate` wrote; the rest calibrations there are the live run's own output, newer
+than what it started with, so they are not used). Nothing is ever written to the state directory.
 """
 
 from __future__ import annotations
@@ -12,13 +19,60 @@ import argparse
 import json
 import pathlib
 import sys
-from typing import IO
+from collections import deque
+from dataclasses import dataclass, field
+from typing import IO, Any
+
+import numpy as np
+
+from protocol import Position, RawSample, Status, Velocity
 
 from . import config as config_mod
 from .dispatch import Dispatcher
 from .errors import UsageError
-from .logfiles import FORMATS, LogStop, read_frames
-from .pipeline.calibration import CalibrationStore
+from .logfiles import FORMATS, LogSkip, LogStop, read_frames
+from .pipeline.calibration import Calibration, CalibrationStore, FixedStore, ReadOnlyStore, calibration_from_dict
+from .recorder import sidecar_path
+
+#: how far a recorded frame time may be from the time a sidecar names (candump keeps microseconds)
+MATCH_TOLERANCE_S = 5e-6
+DEVICE_MESSAGES = (Status, RawSample, Position, Velocity)
+
+
+@dataclass
+class Sidecar:
+    """What a live run's sidecar says: loads per (node, kind), in order; fixes and commands per node."""
+
+    loads: dict[tuple[int, str], list[Calibration | None]] = field(default_factory=dict)
+    actions: dict[int, deque[dict[str, Any]]] = field(default_factory=dict)
+    bad_lines: int = 0
+
+
+def read_sidecar(path: pathlib.Path) -> Sidecar | None:
+    """The sidecar beside a recording, or None when there is none. Bad lines are counted, skipped."""
+    meta = sidecar_path(path)
+    try:
+        raw = meta.read_bytes()
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise UsageError(f"{meta}: cannot read: {exc.strerror}") from None
+    out = Sidecar()
+    for line in raw.splitlines():
+        try:
+            rec = json.loads(line)
+            event, node = rec["event"], rec.get("node")
+            if event == "calibration":
+                cal = None if rec["calibration"] is None else calibration_from_dict(rec["calibration"])
+                out.loads.setdefault((int(node), str(rec["kind"])), []).append(cal)
+            elif event in ("fix", "command") and rec.get("after_t") is not None:
+                if event == "fix":
+                    np.array(rec["position"], float), np.array(rec["sd"], float)  # noqa: B018 -- checked here, not mid-replay
+                if event == "fix" or rec.get("applied"):
+                    out.actions.setdefault(int(node), deque()).append(rec)
+        except (ValueError, KeyError, TypeError):
+            out.bad_lines += 1
+    return out
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -32,19 +86,44 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 
 
 def replay(path: pathlib.Path, cfg: config_mod.Config, out: IO[bytes], fmt: str = "auto",
-           progress: bool = False) -> dict[str, object]:  # fmt: skip
-    dispatcher = Dispatcher(cfg, store=CalibrationStore(None))
+           progress: bool = False, store: CalibrationStore | None = None) -> dict[str, object]:  # fmt: skip
+    sidecar = read_sidecar(path)
+    if sidecar is not None:
+        store = FixedStore(sidecar.loads, fallback=store)
+    dispatcher = Dispatcher(cfg, store=store if store is not None else CalibrationStore(None))
+    actions = sidecar.actions if sidecar is not None else {}
+    node_t: dict[int, float] = {}
+    node_same: dict[int, int] = {}
+    applied = late = 0
     stop: LogStop | None = None
-    written = 0
+    written = skipped = 0
     bar = _Progress(path) if progress else None
     for t, event in read_frames(path, fmt):
         if isinstance(event, LogStop):
             stop = event
             break
-        estimates = dispatcher.feed(0.0 if t is None else t, event)
+        if isinstance(event, LogSkip):
+            skipped += 1
+            continue
+        t = 0.0 if t is None else t
+        pending = actions.get(event.node) if actions and isinstance(event, DEVICE_MESSAGES) else None
+        while pending and t > pending[0]["after_t"] + MATCH_TOLERANCE_S:  # its frame is not in the file
+            _apply(dispatcher, pending.popleft())
+            late += 1
+        estimates = dispatcher.feed(t, event)
         if estimates:
             out.write(b"".join(e.to_json() + b"\n" for e in estimates))
             written += len(estimates)
+        if pending is not None:
+            node = event.node  # type: ignore[union-attr]
+            if node_t.get(node) == t:
+                node_same[node] += 1
+            else:
+                node_t[node], node_same[node] = t, 1
+            while pending and abs(t - pending[0]["after_t"]) <= MATCH_TOLERANCE_S and \
+                    node_same[node] >= pending[0]["after_n"]:  # fmt: skip
+                _apply(dispatcher, pending.popleft())
+                applied += 1
         if bar is not None:
             bar.tick()
     if bar is not None:
@@ -55,9 +134,24 @@ def replay(path: pathlib.Path, cfg: config_mod.Config, out: IO[bytes], fmt: str 
         "errors": dict(dispatcher.errors),
         "nodes": {str(n): p.describe()["counters"] for n, p in sorted(dispatcher.pipelines.items())},
     }
+    if sidecar is not None:
+        summary["sidecar"] = {"applied": applied, "late": late, "not_reached": sum(map(len, actions.values())),
+                              "bad_lines": sidecar.bad_lines}  # fmt: skip
+    if skipped:
+        summary["skipped_lines"] = skipped
     if stop is not None:
         summary["stopped_early"] = stop.reason
     return summary
+
+
+def _apply(dispatcher: Dispatcher, action: dict[str, Any]) -> None:
+    pipe = dispatcher.pipelines.get(int(action["node"]))
+    if pipe is None:
+        return
+    if action["event"] == "fix":
+        pipe.apply_fix(np.array(action["position"], float), np.array(action["sd"], float))
+    elif action.get("name") == "recalibrate":
+        pipe.recalibrate()
 
 
 class _Progress:
@@ -87,15 +181,23 @@ class _Progress:
 
 def run(args: argparse.Namespace) -> int:
     cfg = config_mod.load(args.config) if args.config else config_mod.parse({})
+    # the config's six-position calibrations (only with --config: the default state_dir is relative
+    # to wherever replay runs, and a replay must not pick up some other bridge's state by accident)
+    store = _SixPositionOnly(cfg.state_dir) if args.config else None
     progress = not args.no_progress and sys.stderr.isatty()
     if args.out is None:
-        summary = replay(args.file, cfg, sys.stdout.buffer, args.format, progress)
+        summary = replay(args.file, cfg, sys.stdout.buffer, args.format, progress, store)
     else:
         try:
             fh = args.out.open("wb")
         except OSError as exc:
             raise UsageError(f"--out {args.out}: {exc.strerror}") from exc
         with fh:
-            summary = replay(args.file, cfg, fh, args.format, progress)
+            summary = replay(args.file, cfg, fh, args.format, progress, store)
     print(json.dumps(summary), file=sys.stderr)
     return 0
+
+
+class _SixPositionOnly(ReadOnlyStore):
+    def _load(self, node: int, kind: str) -> Calibration | None:
+        return super()._load(node, kind) if kind == "six_position" else None

@@ -13,11 +13,13 @@ retained state says offline, and `<base>/bridge/state` says offline.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import gc
 import logging
 import time
 from collections import Counter
-from collections.abc import Callable
+from dataclasses import asdict
+from collections.abc import Callable, Coroutine
 from typing import Any, Final
 
 import numpy as np
@@ -29,10 +31,10 @@ from .buffer import DropOldest
 from .commands import CommandGate, CommandRefused, HostCommand, parse_fix
 from .config import Config
 from .dispatch import Dispatcher
-from .errors import UsageError
+from .errors import ServiceError, UsageError
 from .mqtt import MqttSink
 from .pipeline import Estimate
-from .pipeline.calibration import CalibrationStore
+from .pipeline.calibration import Calibration, CalibrationStore
 from .recorder import Recorder
 from .sources import CanSource, Item, Source, make_source
 
@@ -50,6 +52,7 @@ HOUSEKEEPING_S: Final = 0.5
 #: the bridge's own p99 split is in its stats, mqtt.sample_to_queue_ms).
 GC_FREEZE_AFTER_S: Final = 5.0
 STATUS_REQUEST_S: Final = 1.0
+FINAL_PUBLISH_TIMEOUT_S: Final = 3.0
 
 EstimateListener = Callable[[Estimate], None]
 DEVICE_MESSAGES: Final = (Status, RawSample, Position, Velocity)  # what a node sends (built once, not per frame)
@@ -57,6 +60,52 @@ DEVICE_MESSAGES: Final = (Status, RawSample, Position, Velocity)  # what a node 
 
 class _Stop(Exception):
     pass
+
+
+async def _guard(name: str, coro: Coroutine[Any, Any, None]) -> None:
+    """Run one of the service's tasks; a failure becomes a one-line ServiceError naming the task
+    (the traceback goes to the log at debug level: a crash is reported, not dumped)."""
+    try:
+        await coro
+    except Exception as exc:
+        log.debug("task %s failed", name, exc_info=exc)
+        raise ServiceError(f"task {name} failed: {_first_line(exc)}") from exc
+    raise ServiceError(f"task {name} ended")  # every task runs until cancelled
+
+
+async def _watch(task: asyncio.Task[None]) -> None:
+    """The broker connection lives outside the group (it must outlast the sources); this makes
+    its failure fail the group like any other task's."""
+    await asyncio.shield(task)
+
+
+def _leaves(group: BaseExceptionGroup[Any]) -> list[BaseException]:
+    out: list[BaseException] = []
+    for exc in group.exceptions:
+        out.extend(_leaves(exc) if isinstance(exc, BaseExceptionGroup) else [exc])
+    return out
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    return f"{type(exc).__name__}: {text.splitlines()[0][:300]}" if not isinstance(exc, ServiceError) else text
+
+
+async def _publish_once(sink: MqttSink, final: dict[str, bytes]) -> bool:
+    """The final states over a connection of their own, for when the sink's is gone (its task failed)."""
+    import aiomqtt
+
+    try:
+        async with asyncio.timeout(FINAL_PUBLISH_TIMEOUT_S):
+            kwargs = sink._client_kwargs()  # noqa: SLF001 -- the same broker, credentials and will as the sink
+            async with aiomqtt.Client(**kwargs) as client:  # type: ignore[arg-type]
+                for topic, payload in final.items():
+                    await client.publish(topic, payload, qos=1, retain=True)
+                await client.publish(f"{sink.base}/bridge/state", b"offline", qos=1, retain=True)
+        return True
+    except Exception as exc:  # the broker is unreachable too: the will is all there is
+        log.debug("mqtt: final states over a new connection failed: %s", exc)
+        return False
 
 
 class Service:
@@ -72,11 +121,19 @@ class Service:
         if config.mqtt.enabled:
             self.mqtt = MqttSink(config.mqtt, commands_enabled=config.commands.enabled, on_command=self.on_command,
                                  fixes_enabled=config.commands.fixes, on_fix=self.on_fix)  # fmt: skip
+        self.store = self.dispatcher.store
         self.recorder = Recorder(config.record) if config.record is not None else None
+        #: per node: the timestamp of the last frame fed and how many of its frames had that
+        #: timestamp; where a fix or command was applied in the stream (the sidecar's `after`)
+        self._node_t: dict[int, float] = {}
+        self._node_same: dict[int, int] = {}
+        self._in_force: dict[int, dict[str, Any] | None] = {}  # six-position calibration per node
         if self.recorder is not None:
             for source in self.sources:
                 if isinstance(source, CanSource):
                     source.listeners.append(self.recorder)
+            self.store.load_listeners.append(self._on_load)
+            self.recorder.on_open.append(self._calibrations_in_force)
         self.node_source: dict[int, Source] = {}
         self.node_seen: dict[int, float] = {}  # loop time of the last frame
         self.node_online: dict[int, bool] = {}
@@ -87,6 +144,8 @@ class Service:
     # --- the run -------------------------------------------------------------------------------
 
     async def run(self, stop: asyncio.Event) -> None:
+        """Until `stop` is set; raises ServiceError (one line) if any task failed. Either way the
+        sources are closed and every node's retained state and `bridge/state` say offline."""
         if self.config.metrics_port is not None:
             from . import metrics
 
@@ -95,35 +154,56 @@ class Service:
             except OSError as exc:
                 raise UsageError(f"bridge.metrics_port {self.config.metrics_port}: {exc.strerror}") from None
             log.info("metrics on http://127.0.0.1:%d/metrics", self.config.metrics_port)
-        async with asyncio.TaskGroup() as outer:
-            mqtt_task = outer.create_task(self.mqtt.run(), name="mqtt") if self.mqtt is not None else None
-            try:
-                async with asyncio.TaskGroup() as tg:
-                    for source in self.sources:
-                        tg.create_task(source.run(), name=f"source:{source.name}")
-                    tg.create_task(self._dispatch(), name="dispatch")
-                    tg.create_task(self._housekeeping(), name="housekeeping")
-                    await stop.wait()
-                    raise _Stop
-            except* _Stop:
-                pass
-            for task in list(self._sends):
-                task.cancel()
-            if self.mqtt is not None and mqtt_task is not None:
-                final = {f"{self.mqtt.base}/{n}/state": orjson.dumps(p.describe(online=False))
-                         for n, p in self.dispatcher.pipelines.items()}  # fmt: skip
+        mqtt_task = asyncio.create_task(_guard("mqtt", self.mqtt.run()), name="mqtt") if self.mqtt is not None else None
+        failures: list[BaseException] = []
+        try:
+            async with asyncio.TaskGroup() as tg:
+                for source in self.sources:
+                    tg.create_task(_guard(f"source:{source.name}", source.run()), name=f"source:{source.name}")
+                tg.create_task(_guard("dispatch", self._dispatch()), name="dispatch")
+                tg.create_task(_guard("housekeeping", self._housekeeping()), name="housekeeping")
+                if mqtt_task is not None:
+                    tg.create_task(_watch(mqtt_task), name="mqtt:watch")
+                await stop.wait()
+                raise _Stop
+        except* _Stop:
+            pass
+        except* Exception as group:
+            failures.extend(_leaves(group))
+        finally:
+            await self._shutdown(mqtt_task)
+        if failures:
+            first = failures[0]
+            if isinstance(first, ServiceError):
+                raise first
+            raise ServiceError(_first_line(first)) from first
+        log.info("stopped")
+
+    async def _shutdown(self, mqtt_task: asyncio.Task[None] | None) -> None:
+        """The final path of every run, clean or not: offline states out, then the connection closed."""
+        for task in list(self._sends):
+            task.cancel()
+        if self.mqtt is not None and mqtt_task is not None:
+            final = {f"{self.mqtt.base}/{n}/state": orjson.dumps(p.describe(online=False))
+                     for n, p in self.dispatcher.pipelines.items()}  # fmt: skip
+            delivered = False
+            if not mqtt_task.done():
                 delivered = await self.mqtt.drain(final)
-                if not delivered:
-                    log.warning("mqtt: could not deliver the final states before shutdown")
-                mqtt_task.cancel()
+            if not delivered:
+                delivered = await _publish_once(self.mqtt, final)
+            if not delivered:
+                log.warning("mqtt: could not deliver the final states before shutdown")
+            mqtt_task.cancel()
+            with contextlib.suppress(BaseException):
+                await mqtt_task
         if self.recorder is not None:
             self.recorder.stop()
-        log.info("stopped")
 
     async def _dispatch(self) -> None:
         loop = asyncio.get_running_loop()
         feed = self.dispatcher.feed
         mqtt, listeners, recorder = self.mqtt, self.listeners, self.recorder
+        node_t, node_same = self._node_t, self._node_same
         clock = time.perf_counter
         while True:
             batch = await self.input.get_batch(DISPATCH_BATCH)
@@ -139,8 +219,13 @@ class Service:
                     source = self.node_source.get(node)
                     if source is None or source.name != name:
                         self.node_source[node] = self._source(name)
-                    if recorder is not None and name in self._uart_names:
-                        recorder.record_message(t, event, name)
+                    if recorder is not None:
+                        if name in self._uart_names:
+                            recorder.record_message(t, event, name)
+                        if node_t.get(node) == t:
+                            node_same[node] += 1
+                        else:
+                            node_t[node], node_same[node] = t, 1
                 elif isinstance(event, FrameError):
                     self.counters[f"frame_error_{name}"] += 1
                 for est in feed(t, event):
@@ -171,6 +256,9 @@ class Service:
         freeze_at = loop.time() + GC_FREEZE_AFTER_S
         while True:
             await asyncio.sleep(HOUSEKEEPING_S)
+            self.store.retry()
+            if self.recorder is not None:
+                self.recorder.tick()
             if freeze_at and loop.time() >= freeze_at:
                 freeze_at = 0.0
                 gc.collect()  # what is garbage now is collected, not frozen
@@ -202,6 +290,7 @@ class Service:
                 if pipe is None:
                     raise CommandRefused(f"node {cmd.node} has not been seen", "unknown_node")
                 pipe.recalibrate()
+                self._meta("command", cmd.node, name=name, applied=True)
                 self.counters["commands_host"] += 1
                 log.info("node %d: recalibrating on command", cmd.node)
                 return
@@ -214,6 +303,7 @@ class Service:
                 targets = [source]
             for source in targets:
                 self._send(cmd, source, "commands_sent")
+            self._meta("command", cmd.node, name=name, applied=False)  # acts on the device: in the frames
         except CommandRefused as refused:
             self.counters[f"commands_refused_{refused.counter}"] += 1
             log.warning("command %s/%s refused: %s", node_text[:8], name[:32], refused)
@@ -232,9 +322,33 @@ class Service:
             if not pipe.apply_fix(np.array(fix.position), np.array(fix.sd)):
                 raise CommandRefused(f"node {fix.node} is not running a filter yet", "not_running")
             self.counters["fixes_applied"] += 1
+            self._meta("fix", fix.node, position=list(fix.position), sd=list(fix.sd))
         except CommandRefused as refused:
             self.counters[f"fixes_refused_{refused.counter}"] += 1
             log.warning("fix for %s refused: %s", node_text[:8], refused)
+
+    # --- the recording's sidecar -----------------------------------------------------------------
+
+    def _meta(self, event: str, node: int, **fields: Any) -> None:
+        """A fix or command into the sidecar, with where in the node's stream it took effect:
+        after the `after_n`-th frame of that node stamped `after_t` (frames of one UART read share
+        a timestamp), which replay finds again in the recorded frames."""
+        if self.recorder is None:
+            return
+        self.recorder.meta({"event": event, "node": node, "t": time.time(), "after_t": self._node_t.get(node),
+                            "after_n": self._node_same.get(node, 0), **fields})  # fmt: skip
+
+    def _on_load(self, node: int, kind: str, cal: Calibration | None) -> None:
+        record = None if cal is None else asdict(cal)
+        if kind == "six_position":
+            self._in_force[node] = record
+        if self.recorder is not None:
+            self.recorder.meta({"event": "calibration", "node": node, "kind": kind, "calibration": record})
+
+    def _calibrations_in_force(self) -> list[dict[str, Any]]:
+        """For a new file's sidecar (a rotation): the six-position calibrations the pipelines hold."""
+        return [{"event": "calibration", "node": n, "kind": "six_position", "calibration": c, "in_force": True}
+                for n, c in dict(self._in_force).items()]  # fmt: skip
 
     def _send(self, cmd: Command, source: Source | None, counter: str) -> None:
         if source is None:
@@ -262,6 +376,8 @@ class Service:
             "errors": dict(self.dispatcher.errors),
             "service": dict(self.counters),
             "mqtt": self.mqtt.stats() if self.mqtt is not None else None,
+            "persist": self.store.stats(),  # calibration saves: errors, pending retries
+            "record": self.recorder.stats() if self.recorder is not None else None,
             "nodes": {str(n): {"online": bool(self.node_online.get(n)), "state": p.state}
                       for n, p in sorted(self.dispatcher.pipelines.items())},
         }  # fmt: skip

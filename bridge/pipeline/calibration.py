@@ -14,18 +14,27 @@ directory), so a crash leaves either the old or the new calibration, never a tor
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
+import logging
 import math
 import os
 import pathlib
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any, Final
 
 import numpy as np
 
+from ..backoff import Backoff
 from .units import G0
+
+log = logging.getLogger("accelbridge.state")
+
+SAVE_RETRY_INITIAL_S: Final = 1.0
+SAVE_RETRY_MAX_S: Final = 60.0
 
 #: A rest sample spread above this (g, per axis) means the node moved during calibration.
 REST_SD_MAX_G: Final = 0.02
@@ -119,26 +128,122 @@ class RestAccumulator:
 
 
 class CalibrationStore:
-    def __init__(self, directory: pathlib.Path | None) -> None:
+    """One JSON file per node and kind in `directory` (None: nothing is read or written).
+
+    Saving never raises: a full or read-only state directory must not stop estimation. A failed
+    save is logged once per kind of error (errno), counted (`errors`), kept as pending (the newest
+    per node and kind) and written again by `retry()` with capped, jittered backoff.
+    """
+
+    def __init__(self, directory: pathlib.Path | None, *, clock: Callable[[], float] = time.monotonic) -> None:
         self.directory = directory
+        self.errors = 0
+        self.saved = 0
+        self._pending: dict[tuple[int, str], Calibration] = {}
+        self._logged: set[str] = set()
+        self._clock = clock
+        self._backoff = Backoff(SAVE_RETRY_INITIAL_S, SAVE_RETRY_MAX_S)
+        self._retry_at = 0.0
+        #: called with (node, kind, result) on every load: the recorder's sidecar keeps them
+        self.load_listeners: list[Callable[[int, str, Calibration | None], None]] = []
 
     def _path(self, node: int, kind: str) -> pathlib.Path:
         assert self.directory is not None
         return self.directory / f"node-{node}.{kind}.json"
 
     def load(self, node: int, kind: str = "rest") -> Calibration | None:
+        cal = self._load(node, kind)
+        for listener in self.load_listeners:
+            listener(node, kind, cal)
+        return cal
+
+    def _load(self, node: int, kind: str) -> Calibration | None:
         if self.directory is None:
             return None
+        pending = self._pending.get((node, kind))
+        if pending is not None:  # newer than what the disk holds
+            return pending
         try:
-            data = json.loads(self._path(node, kind).read_text())
-            return Calibration(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+            return calibration_from_dict(json.loads(self._path(node, kind).read_text()))
         except (OSError, ValueError, TypeError):
             return None
 
     def save(self, node: int, cal: Calibration, kind: str = "rest") -> None:
         if self.directory is None:
             return
-        write_atomic(self._path(node, kind), json.dumps(asdict(cal), indent=2) + "\n")
+        self._pending[node, kind] = cal
+        if not self._write(node, kind, cal):
+            return
+        self._backoff.reset()
+
+    def _write(self, node: int, kind: str, cal: Calibration) -> bool:
+        assert self.directory is not None
+        try:
+            write_atomic(self._path(node, kind), json.dumps(asdict(cal), indent=2) + "\n")
+        except OSError as exc:
+            self.errors += 1
+            self._retry_at = self._clock() + self._backoff.next_delay()
+            reason = errno.errorcode.get(exc.errno or 0, type(exc).__name__)
+            if reason not in self._logged:
+                self._logged.add(reason)
+                log.warning("state: cannot save the %s calibration of node %d in %s: %s (counted, retrying)",
+                            kind, node, self.directory, exc.strerror or exc)  # fmt: skip
+            return False
+        del self._pending[node, kind]
+        self.saved += 1
+        return True
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    def retry(self) -> None:
+        """Write pending calibrations again once their backoff has passed (the service's housekeeping)."""
+        if not self._pending or self._clock() < self._retry_at:
+            return
+        for (node, kind), cal in list(self._pending.items()):
+            if not self._write(node, kind, cal):
+                return
+        log.info("state: pending calibrations saved in %s", self.directory)
+        self._backoff.reset()
+
+    def stats(self) -> dict[str, int]:
+        return {"saved": self.saved, "errors": self.errors, "pending": self.pending}
+
+
+class FixedStore(CalibrationStore):
+    """Calibrations given up front, per (node, kind), in the order a run loaded them; never writes.
+
+    Replay's store: the loads a live run recorded in its sidecar come back in the same order, so a
+    replay computes with the calibrations the live run used; after the last recorded one for a
+    (node, kind) the last stays in force. `fallback` answers for (node, kind)s nothing was recorded for."""
+
+    def __init__(self, loads: dict[tuple[int, str], list[Calibration | None]],
+                 fallback: CalibrationStore | None = None) -> None:  # fmt: skip
+        super().__init__(None)
+        self._loads = {key: list(values) for key, values in loads.items()}
+        self._fallback = fallback
+
+    def _load(self, node: int, kind: str) -> Calibration | None:
+        values = self._loads.get((node, kind))
+        if not values:
+            return self._fallback.load(node, kind) if self._fallback is not None else None
+        return values.pop(0) if len(values) > 1 else values[0]
+
+    def save(self, node: int, cal: Calibration, kind: str = "rest") -> None:
+        return
+
+
+class ReadOnlyStore(CalibrationStore):
+    """A state directory read but never written (replay --config: what a live bridge stored)."""
+
+    def save(self, node: int, cal: Calibration, kind: str = "rest") -> None:
+        return
+
+
+def calibration_from_dict(data: dict[str, Any]) -> Calibration:
+    """A Calibration from its JSON form (asdict, lists for tuples); TypeError when keys do not fit."""
+    return Calibration(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
 def write_atomic(path: pathlib.Path, text: str) -> None:

@@ -116,7 +116,7 @@ def test_candump_fast_path_reads_like_python_can(tmp_path: pathlib.Path) -> None
     """Every kind of candump line, through bridge's parser and through python-can's reader."""
     import can
 
-    from bridge.logfiles import LogStop, read_frames
+    from bridge.logfiles import LogSkip, read_frames
     from protocol import decode_can
 
     log = tmp_path / "mixed.log"
@@ -129,4 +129,6 @@ def test_candump_fast_path_reads_like_python_can(tmp_path: pathlib.Path) -> None
     assert len(ours) == 10 and sum(not hasattr(e, "kind") for _, e in ours) >= 4  # messages and refusals both
     log.write_text(CANDUMP_LINES + "(1700000000.010000) vcan0 18G#00 R\n" + CANDUMP_LINES)
     read = list(read_frames(log))
-    assert len(read) == 11 and isinstance(read[-1][1], LogStop) and "line 12" in read[-1][1].reason
+    # a bad line is skipped (issue 12: a torn line must not end the file), the rest still read
+    assert len(read) == 21 and isinstance(read[10][1], LogSkip) and "line 12" in read[10][1].reason
+    assert [r for i, r in enumerate(read) if i != 10] == ours + ours
