@@ -62,17 +62,26 @@ def sidecar_path(path: pathlib.Path) -> pathlib.Path:
     return path.with_name(path.name + META_SUFFIX)
 
 
+#: errors that may pass (space freed, quota raised): counted and retried, never a reason to refuse to start
+TRANSIENT_ERRNOS: Final = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EIO})
+
+
 def check_writable(config: RecordConfig) -> None:
-    """Raise UsageError (one line, naming the key) when record.path's directory cannot be written."""
+    """Raise UsageError (one line, naming the key) when files cannot be created where record.path
+    says (missing permission, read-only file system, a file where a directory should be). A full
+    disk is not a user error: the recorder counts it and retries."""
     directory = config.path.parent
     try:
         directory.mkdir(parents=True, exist_ok=True)
-        probe = directory / f".accelbridge-write-test-{os.getpid()}"
-        with probe.open("wb") as fh:
-            fh.write(b"x")
-        probe.unlink()
+        if not directory.is_dir():
+            raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR))
+        fd = os.open(directory / f".accelbridge-write-test-{os.getpid()}", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        os.close(fd)
+        os.unlink(directory / f".accelbridge-write-test-{os.getpid()}")
     except OSError as exc:
-        raise UsageError(f"record.path {config.path}: cannot write in {directory}: {exc.strerror}") from None
+        if exc.errno in TRANSIENT_ERRNOS:
+            return
+        raise UsageError(f"record.path {config.path}: cannot create files in {directory}: {exc.strerror}") from None
 
 
 class _AscWriter(can.ASCWriter):  # type: ignore[misc]
@@ -137,7 +146,9 @@ class Recorder(can.Listener):  # type: ignore[misc]
         try:
             self._open()
         except OSError as exc:
-            raise UsageError(f"record.path {config.path}: cannot write: {exc.strerror}") from None
+            if exc.errno not in TRANSIENT_ERRNOS:
+                raise UsageError(f"record.path {config.path}: cannot write: {exc.strerror}") from None
+            self._failed(exc, "the first file at")
 
     @property
     def frames(self) -> int:
