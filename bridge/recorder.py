@@ -53,7 +53,7 @@ log = logging.getLogger("accelbridge.recorder")
 #: a frame is on disk (page cache) at most this long after it was recorded
 FLUSH_S: Final = 0.5
 RETRY_INITIAL_S: Final = 1.0
-RETRY_MAX_S: Final = 30.0
+RETRY_MAX_S: Final = 10.0
 META_SUFFIX: Final = ".meta.jsonl"
 
 
@@ -136,6 +136,7 @@ class Recorder(can.Listener):  # type: ignore[misc]
         self.path: pathlib.Path | None = None
         self._opened = 0.0
         self._dirty_since: float | None = None
+        self._file_frames = 0
         self._retry_at = 0.0
         self._backoff = Backoff(RETRY_INITIAL_S, RETRY_MAX_S)
         self._logged: set[str] = set()
@@ -173,8 +174,11 @@ class Recorder(can.Listener):  # type: ignore[misc]
         except BaseException:
             with contextlib.suppress(Exception):
                 writer.stop()
+            with contextlib.suppress(OSError):
+                path.unlink()
             raise
         self._writer, self._meta, self.path = writer, meta, path
+        self._file_frames = 0
         try:
             meta.write(orjson.dumps({"event": "start", "file": path.name, "t": time.time()}) + b"\n")
             meta.flush()
@@ -190,12 +194,17 @@ class Recorder(can.Listener):  # type: ignore[misc]
                 self._write_meta(record)
 
     def _close(self) -> None:
-        writer, meta = self._writer, self._meta
+        writer, meta, path = self._writer, self._meta, self.path
         self._writer = self._meta = None
         for closing in (writer.stop if writer is not None else None, meta.close if meta is not None else None):
             if closing is not None:
                 with contextlib.suppress(Exception):
                     closing()
+        if path is not None and writer is not None and not self._file_frames:
+            # nothing recorded in it (the disk failed at once, or no frame came): not worth a file
+            for leftover in (path, sidecar_path(path)):
+                with contextlib.suppress(OSError):
+                    leftover.unlink()
 
     def _failed(self, exc: OSError, what: str) -> None:
         """A write failed: close, count, log once per kind, retry later with a new file."""
@@ -206,7 +215,7 @@ class Recorder(can.Listener):  # type: ignore[misc]
         if kind not in self._logged:
             self._logged.add(kind)
             log.warning("record: cannot write %s %s: %s; dropping frames (counted) and retrying",
-                        what, self.path, exc.strerror or exc)  # fmt: skip
+                        what, self.path or self.config.path, exc.strerror or exc)  # fmt: skip
         self._close()
 
     def _ensure_open(self) -> bool:
@@ -248,6 +257,7 @@ class Recorder(can.Listener):  # type: ignore[misc]
                     self._open()
                 self._writer.on_message_received(msg)
                 self.counters["frames"] += 1
+                self._file_frames += 1
                 if self._dirty_since is None:
                     self._dirty_since = now
                 elif now - self._dirty_since >= FLUSH_S:

@@ -34,7 +34,7 @@ from .units import G0
 log = logging.getLogger("accelbridge.state")
 
 SAVE_RETRY_INITIAL_S: Final = 1.0
-SAVE_RETRY_MAX_S: Final = 60.0
+SAVE_RETRY_MAX_S: Final = 30.0
 
 #: A rest sample spread above this (g, per axis) means the node moved during calibration.
 REST_SD_MAX_G: Final = 0.02
