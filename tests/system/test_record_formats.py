@@ -118,6 +118,9 @@ async def test_six_position_calibration_and_fixes_replay(tmp_path: pathlib.Path,
     (recording.parent / (recording.name + ".meta.jsonl")).unlink()
     # (the fix went out after 200 estimates had arrived)
     _assert_equal(live[:150], _replay(tmp_path, recording, "--config", str(tmp_path / "bridge.toml")), 150)
+    # and the calibration matters: with neither, the replay is somewhere else
+    plain = _replay(tmp_path, recording)
+    assert max(abs(plain[e["seq"]]["position"][i] - e["position"][i]) for e in live for i in range(3)) > 1e-3
 
 
 @pytest.mark.parametrize("suffix", [".log", ".asc"])
@@ -129,11 +132,11 @@ async def test_a_restart_never_overwrites(tmp_path: pathlib.Path, broker: Privat
             cfg = _config(tmp_path, broker, ready["url"], suffix)
             result = await asyncio.to_thread(cli, "run", "--config", str(cfg), "--duration", "2.5")
             assert result.returncode == 0, result.stderr
-            assert "recording to" in result.stderr
         finally:
             sim.stop()
         files = _recordings(tmp_path, suffix)
         assert len(files) == run + 1, files
+        assert f"recording to {files[-1]}" in result.stderr  # logged
         digests.append({p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in files})
     first = next(iter(digests[0]))
     assert digests[1][first] == digests[0][first]  # the first run's file, untouched
