@@ -51,7 +51,7 @@ from .errors import UsageError
 log = logging.getLogger("accelbridge.recorder")
 
 #: a frame is on disk (page cache) at most this long after it was recorded
-FLUSH_S: Final = 0.5
+FLUSH_S: Final = 0.2
 RETRY_INITIAL_S: Final = 1.0
 RETRY_MAX_S: Final = 10.0
 META_SUFFIX: Final = ".meta.jsonl"

@@ -21,7 +21,7 @@ from bridge.pipeline.calibration import Calibration, CalibrationStore
 from tests.support import Collector, PrivateBroker, Proc, bridge_config, cli, uart_source
 
 NODE = 31
-LOSS_BOUND_S = 1.0  # bridge/recorder.py FLUSH_S (0.5 s) plus a housekeeping tick
+LOSS_BOUND_S = 1.0  # bridge/recorder.py FLUSH_S (0.2 s) plus a housekeeping tick (0.5 s), with margin
 
 
 def _sim(tmp: pathlib.Path, duration: float, name: str = "sim") -> tuple[Proc, dict[str, Any]]:
@@ -177,4 +177,5 @@ async def test_kill_9_loses_at_most_the_flush_bound(tmp_path: pathlib.Path, brok
     frames = _read_back(recording)
     assert len(frames) > 300
     last = max(m.timestamp for m in frames)
+    print(f"kill -9, {suffix}: {killed_at - last:.3f} s lost")  # the figure in docs/decisions.md (-s shows it)
     assert killed_at - last <= LOSS_BOUND_S, (killed_at - last, len(frames))
