@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
             seqs[event.node].observe(event.seq)
         record = message_to_dict(event)
         out.write(json.dumps(record if t is None else {"t": t, **record}) + "\n")
-    summary = {
+    summary: dict[str, object] = {
         "messages": dict(sorted(per_type.items())),
         "errors": dict(sorted(errors.items())),
         "seq_gaps": {str(n): s.missing for n, s in sorted(seqs.items())},

@@ -84,7 +84,7 @@ def check_writable(config: RecordConfig) -> None:
         raise UsageError(f"record.path {config.path}: cannot create files in {directory}: {exc.strerror}") from None
 
 
-class _AscWriter(can.ASCWriter):  # type: ignore[misc]
+class _AscWriter(can.ASCWriter):
     """python-can's ASCWriter with the time base on a whole millisecond.
 
     The writer puts the first frame's time in the "Begin Triggerblock" line to the millisecond
@@ -113,10 +113,10 @@ def _flush(writer: Any) -> None:
     if isinstance(writer, can.BLFWriter):
         # BLFWriter buffers up to a 128 kB container and writes its header only at stop(): close
         # the container and rewrite the header (start time, object count) as stop() would.
-        writer._flush()  # noqa: SLF001 -- python-can has no public flush for BLF
+        writer._flush()  # private: python-can has no public flush for BLF
         end = writer.file.tell()
         writer.file.seek(0)
-        writer._write_header(end)  # noqa: SLF001 -- the same header stop() writes
+        writer._write_header(end)  # private: the same header stop() writes
         writer.file.seek(end)
     writer.file.flush()
 
@@ -266,6 +266,13 @@ class Recorder(can.Listener):  # type: ignore[misc]
             except OSError as exc:
                 self.counters["dropped"] += 1
                 self._failed(exc, "to")
+            except Exception as exc:  # a frame python-can's writer refuses: that frame only
+                self.counters["dropped"] += 1
+                self.counters["refused"] += 1
+                kind = type(exc).__name__
+                if kind not in self._logged:
+                    self._logged.add(kind)
+                    log.warning("record: a frame not written (%s: %s); counted", kind, exc)
 
     def _should_rotate(self, now: float) -> bool:
         cfg = self.config

@@ -66,8 +66,8 @@ def read_sidecar(path: pathlib.Path) -> Sidecar | None:
                 cal = None if rec["calibration"] is None else calibration_from_dict(rec["calibration"])
                 out.loads.setdefault((int(node), str(rec["kind"])), []).append(cal)
             elif event in ("fix", "command") and rec.get("after_t") is not None:
-                if event == "fix":
-                    np.array(rec["position"], float), np.array(rec["sd"], float)  # noqa: B018 -- checked here, not mid-replay
+                if event == "fix" and (len(rec["position"]) != 3 or len(rec["sd"]) != 3):
+                    raise ValueError("a fix needs three positions and three sds")  # checked here, not mid-replay
                 if event == "fix" or rec.get("applied"):
                     out.actions.setdefault(int(node), deque()).append(rec)
         except (ValueError, KeyError, TypeError):

@@ -18,8 +18,8 @@ import gc
 import logging
 import time
 from collections import Counter
-from dataclasses import asdict
 from collections.abc import Callable, Coroutine
+from dataclasses import asdict
 from typing import Any, Final
 
 import numpy as np
@@ -97,7 +97,7 @@ async def _publish_once(sink: MqttSink, final: dict[str, bytes]) -> bool:
 
     try:
         async with asyncio.timeout(FINAL_PUBLISH_TIMEOUT_S):
-            kwargs = sink._client_kwargs()  # noqa: SLF001 -- the same broker, credentials and will as the sink
+            kwargs = sink._client_kwargs()  # private to mqtt.py: the same broker, credentials and will
             async with aiomqtt.Client(**kwargs) as client:  # type: ignore[arg-type]
                 for topic, payload in final.items():
                     await client.publish(topic, payload, qos=1, retain=True)

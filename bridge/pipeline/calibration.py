@@ -243,7 +243,8 @@ class ReadOnlyStore(CalibrationStore):
 
 def calibration_from_dict(data: dict[str, Any]) -> Calibration:
     """A Calibration from its JSON form (asdict, lists for tuples); TypeError when keys do not fit."""
-    return Calibration(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+    fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+    return Calibration(**fields)
 
 
 def write_atomic(path: pathlib.Path, text: str) -> None:

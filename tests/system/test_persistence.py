@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
+import itertools
 import json
 import pathlib
 import signal
@@ -61,7 +62,7 @@ def stats(collector: Collector) -> list[dict[str, Any]]:
 
 def longest_run(seqs: list[int]) -> int:
     best = run = 1 if seqs else 0
-    for a, b in zip(seqs, seqs[1:], strict=False):
+    for a, b in itertools.pairwise(seqs):
         run = run + 1 if b == a + 1 else 1
         best = max(best, run)
     return best
