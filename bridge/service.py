@@ -122,6 +122,10 @@ class Service:
             self.mqtt = MqttSink(config.mqtt, commands_enabled=config.commands.enabled, on_command=self.on_command,
                                  fixes_enabled=config.commands.fixes, on_fix=self.on_fix)  # fmt: skip
         self.store = self.dispatcher.store
+        problem = self.store.check_writable()
+        if problem is not None:
+            log.warning("state: cannot write %s; calibrations will not outlive this run (failures counted, retried)",
+                        problem)  # fmt: skip
         self.recorder = Recorder(config.record) if config.record is not None else None
         #: per node: the timestamp of the last frame fed and how many of its frames had that
         #: timestamp; where a fix or command was applied in the stream (the sidecar's `after`)

@@ -193,6 +193,20 @@ class CalibrationStore:
         self.saved += 1
         return True
 
+    def check_writable(self) -> str | None:
+        """Why files cannot be written in the state directory (for `run --check` and a warning at
+        start), or None. Not an error: the bridge runs without persistence, counting each failure."""
+        if self.directory is None:
+            return None
+        probe = self.directory / f".accelbridge-write-test-{os.getpid()}"
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+            probe.unlink()
+        except OSError as exc:
+            return f"{self.directory}: {exc.strerror or exc}"
+        return None
+
     @property
     def pending(self) -> int:
         return len(self._pending)
