@@ -61,18 +61,48 @@ def read_sidecar(path: pathlib.Path) -> Sidecar | None:
     for line in raw.splitlines():
         try:
             rec = json.loads(line)
-            event, node = rec["event"], rec.get("node")
+            if not isinstance(rec, dict):
+                raise TypeError("not an object")
+            event = rec["event"]
             if event == "calibration":
-                cal = None if rec["calibration"] is None else calibration_from_dict(rec["calibration"])
-                out.loads.setdefault((int(node), str(rec["kind"])), []).append(cal)
+                cal = None if rec["calibration"] is None else _checked(calibration_from_dict(rec["calibration"]))
+                out.loads.setdefault((_node(rec), str(rec["kind"])), []).append(cal)
             elif event in ("fix", "command") and rec.get("after_t") is not None:
-                if event == "fix" and (len(rec["position"]) != 3 or len(rec["sd"]) != 3):
-                    raise ValueError("a fix needs three positions and three sds")  # checked here, not mid-replay
-                if event == "fix" or rec.get("applied"):
-                    out.actions.setdefault(int(node), deque()).append(rec)
-        except (ValueError, KeyError, TypeError):
+                # normalised here, so that nothing in a sidecar can fail mid-replay
+                action = {"event": event, "node": _node(rec), "after_t": float(rec["after_t"]),
+                          "after_n": int(rec["after_n"]), "name": str(rec.get("name", ""))}  # fmt: skip
+                if event == "fix":
+                    action["position"], action["sd"] = _triple(rec["position"]), _triple(rec["sd"])
+                if event == "fix" or rec.get("applied") is True:
+                    out.actions.setdefault(action["node"], deque()).append(action)
+        except (ValueError, KeyError, TypeError, OverflowError):
             out.bad_lines += 1
     return out
+
+
+def _node(rec: dict[str, Any]) -> int:
+    node = rec["node"]
+    if not isinstance(node, int) or isinstance(node, bool):
+        raise TypeError("node must be an integer")
+    return node
+
+
+def _triple(value: Any) -> list[float]:
+    out = [float(v) for v in value]
+    if len(out) != 3 or not all(np.isfinite(out)):
+        raise ValueError("three finite numbers")
+    return out
+
+
+def _checked(cal: Calibration) -> Calibration:
+    for name in ("zero_g_counts", "counts_per_g", "gravity_g", "noise_var_mps2"):
+        _triple(getattr(cal, name))
+    if not isinstance(cal.source, str) or len(cal.g_per_count) not in (0, 9) or \
+            not isinstance(cal.oversample, int) or isinstance(cal.oversample, bool) or cal.oversample < 1:  # fmt: skip
+        raise ValueError("not a calibration")
+    if not all(np.isfinite([float(v) for v in cal.g_per_count])):
+        raise ValueError("not a calibration")
+    return cal
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

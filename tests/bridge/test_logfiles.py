@@ -104,3 +104,32 @@ def test_truncated_logs_read_what_they_hold(tmp_path: pathlib.Path, suffix: str,
                 assert len(err.strip().splitlines()) == 1
             elif argv[0] == "decode":
                 assert full.startswith(out.rsplit("\n", 2)[0])  # a prefix of the whole (a torn last line aside)
+
+
+SIDECAR_JUNK = [
+    b"\xff\xfe\x00",
+    b"[1, 2]",
+    b'"fix"',
+    b'{"event": "fix", "node": 5, "after_t": "soon", "after_n": 1, "position": [0, 0, 0], "sd": [1, 1, 1]}',
+    b'{"event": "fix", "node": 5, "after_t": 1.0, "after_n": 1, "position": [0, 0], "sd": [1, 1, 1]}',
+    b'{"event": "fix", "node": true, "after_t": 1.0, "after_n": 1, "position": [0, 0, 0], "sd": [1, 1, 1]}',
+    b'{"event": "calibration", "node": 5, "kind": "six_position", "calibration": {"zero_g_counts": 3}}',
+    b'{"event": "calibration", "node": 5, "kind": "rest", "calibration": {"bogus": 1}}',
+]
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(extra=st.lists(st.binary(max_size=200).filter(lambda b: b"\n" not in b and b"\r" not in b), max_size=5))
+def test_a_junk_sidecar_is_counted_not_fatal(tmp_path_factory: pytest.TempPathFactory,
+                                             capsys: pytest.CaptureFixture[str], extra: list[bytes]) -> None:  # fmt: skip
+    tmp = tmp_path_factory.mktemp("sidecar")
+    log = tmp / "run.log"
+    log.write_text(CANDUMP)
+    (tmp / "run.log.meta.jsonl").write_bytes(b"\n".join(SIDECAR_JUNK + extra) + b"\n")
+    code, _, err = _run3(capsys, "replay", str(log), "--out", str(tmp / "o.jsonl"))
+    assert code == 0, err
+    summary = json.loads(err.strip().splitlines()[-1])
+    assert summary["sidecar"]["bad_lines"] >= len(SIDECAR_JUNK)
+
+
+CANDUMP = "".join(f"({1700000000 + i / 100:.6f}) vcan0 185#{i % 256:02X}00A41F5E20A42C R\n" for i in range(50))
