@@ -120,7 +120,9 @@ async def test_six_position_calibration_and_fixes_replay(tmp_path: pathlib.Path,
     _assert_equal(live[:150], _replay(tmp_path, recording, "--config", str(tmp_path / "bridge.toml")), 150)
     # and the calibration matters: with neither, the replay is somewhere else
     plain = _replay(tmp_path, recording)
-    assert max(abs(plain[e["seq"]]["position"][i] - e["position"][i]) for e in live for i in range(3)) > 1e-3
+    apart = max(abs(plain[e["seq"]]["position"][i] - e["position"][i]) for e in live for i in range(3))
+    print(f"replay without the calibration or the fix: up to {apart * 1e3:.1f} mm from the live estimates")
+    assert apart > 1e-3
 
 
 @pytest.mark.parametrize("suffix", [".log", ".asc"])
