@@ -1,7 +1,8 @@
 """The `accelbridge` command: one parser, a subcommand per job.
 
 User mistakes (bad arguments, unreadable files, invalid configuration) print one line on
-stderr and exit 2; nothing a user can do on the command line gives a traceback.
+stderr and exit 2; nothing a user can do on the command line gives a traceback. A running
+service whose task failed prints one line and exits 1.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from typing import NoReturn
 
 from device_sim.errors import UsageError as SimUsageError
 
-from .errors import UsageError
+from .errors import ServiceError, UsageError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -56,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     except (UsageError, SimUsageError) as exc:
         print(f"accelbridge {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except ServiceError as exc:  # the service failed and shut down (its states say offline)
+        print(f"accelbridge {args.command}: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:  # `accelbridge decode x.log | head`

@@ -8,11 +8,9 @@ import contextlib
 import importlib
 import json
 import logging
-import os
 import pathlib
 import signal
 import sys
-import tempfile
 import time
 
 import aiomqtt
@@ -20,6 +18,7 @@ import aiomqtt
 from . import config as config_mod
 from .config import Config, can_interface_problem
 from .errors import ConfigError, UsageError
+from .fs import TRANSIENT_ERRNOS, describe, write_problem
 from .service import Service
 
 log = logging.getLogger("accelbridge.run")
@@ -88,24 +87,8 @@ async def serve(service: Service, duration: float | None = None) -> None:
 
 
 def _unwritable(directory: pathlib.Path) -> str | None:
-    """Why the bridge could not create files in `directory`, or None. Tried, not guessed (root
-    passes permission bits, a read-only mount does not), and nothing is left behind: a missing
-    directory is tested by making and removing a directory in its nearest existing ancestor."""
-    probe = directory
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    if not probe.is_dir():
-        return f"{probe} is not a directory"
-    try:
-        if probe == directory:
-            fd, tmp = tempfile.mkstemp(prefix=".accelbridge-check.", dir=probe)
-            os.close(fd)
-            os.unlink(tmp)
-        else:
-            os.rmdir(tempfile.mkdtemp(prefix=".accelbridge-check.", dir=probe))
-    except OSError as exc:
-        return exc.strerror or str(exc)
-    return None
+    exc = write_problem(directory)
+    return None if exc is None or exc.errno in TRANSIENT_ERRNOS else describe(exc)
 
 
 def _backend_problem(interface: str) -> str | None:
@@ -171,9 +154,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"accelbridge run: warning: {warning}", file=sys.stderr)
         print(f"{args.config}: ok ({len(cfg.sources)} sources, mqtt {cfg.mqtt.url if cfg.mqtt.enabled else 'off'})")
         return 0
-    setup_logging(cfg)
-    for warning in warnings:
-        log.warning("%s", warning)
+    setup_logging(cfg)  # the service logs preflight's warnings itself (CalibrationStore.check_writable)
     try:
         service = Service(cfg)
     except OSError as exc:  # only the recorder opens a file here; preflight tried its directory just now
