@@ -20,6 +20,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	bash tools/ensure_mosquitto.sh
 	bash tools/ensure_firmware_toolchain.sh
+	bash tools/ensure_gpsd.sh
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
 bench: $(STAMP)

@@ -121,6 +121,7 @@ class Config:
     log_level: str = "info"
     log_format: str = "text"
     metrics_port: int | None = None
+    geodetic: Any = None  # bridge.gps.config.GeodeticConfig: nodes with a geodetic frame (issue 15), or None
 
     def analog(self, node: int) -> AnalogConfig:
         return dict(self.node_analog).get(node, self.default_analog)
@@ -196,6 +197,7 @@ def _analog(table: _Table, base: AnalogConfig) -> AnalogConfig:
     if any(c <= 0 for c in cpg):
         raise ConfigError(f"{table.key('counts_per_g')}: must be > 0")
     zero = _triple(table, "zero_g_counts", base.zero_g_counts)
+    table.used.add("geodetic")  # [nodes.N.geodetic]: parsed by bridge/gps/config.py
     table.done()
     return AnalogConfig(cpg, zero)
 
@@ -330,6 +332,12 @@ def _source(t: _Table, index: int, names: set[str]) -> SourceConfig:
     return SourceConfig("uart", name, port=port, baudrate=baudrate)
 
 
+def _geodetic(nodes: dict[str, Any]) -> Any:
+    from .gps.config import parse as parse_geodetic  # imported here: bridge.gps imports this module
+
+    return parse_geodetic(nodes)
+
+
 def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> Config:
     root = _Table(data, "")
     bridge = root.sub("bridge")
@@ -383,6 +391,7 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
         log_level=log_level,
         log_format=log_format,
         metrics_port=metrics_port,
+        geodetic=_geodetic(nodes.data),
     )
     root.done()
     return cfg

@@ -83,6 +83,11 @@ class Service:
         self._status_asked: dict[int, float] = {}
         self._sends: set[asyncio.Task[None]] = set()
         self._uart_names = {s.name for s in self.sources if not isinstance(s, CanSource)}
+        self.geodetic: Any = None  # bridge.gps.sink.GeodeticSink: nodes with a geodetic frame (issue 15)
+        if config.geodetic is not None:
+            from .gps.sink import attach
+
+            self.geodetic = attach(self)
 
     # --- the run -------------------------------------------------------------------------------
 
@@ -95,6 +100,11 @@ class Service:
             except OSError as exc:
                 raise UsageError(f"bridge.metrics_port {self.config.metrics_port}: {exc.strerror}") from None
             log.info("metrics on http://127.0.0.1:%d/metrics", self.config.metrics_port)
+        if self.geodetic is not None:
+            try:
+                await self.geodetic.start()  # the NMEA servers bind before anything runs
+            except OSError as exc:
+                raise UsageError(str(exc)) from None
         async with asyncio.TaskGroup() as outer:
             mqtt_task = outer.create_task(self.mqtt.run(), name="mqtt") if self.mqtt is not None else None
             try:
@@ -103,6 +113,8 @@ class Service:
                         tg.create_task(source.run(), name=f"source:{source.name}")
                     tg.create_task(self._dispatch(), name="dispatch")
                     tg.create_task(self._housekeeping(), name="housekeeping")
+                    if self.geodetic is not None:
+                        tg.create_task(self.geodetic.run(), name="geodetic")
                     await stop.wait()
                     raise _Stop
             except* _Stop:
@@ -262,6 +274,7 @@ class Service:
             "errors": dict(self.dispatcher.errors),
             "service": dict(self.counters),
             "mqtt": self.mqtt.stats() if self.mqtt is not None else None,
+            **({"geodetic": self.geodetic.stats()} if self.geodetic is not None else {}),
             "nodes": {str(n): {"online": bool(self.node_online.get(n)), "state": p.state}
                       for n, p in sorted(self.dispatcher.pipelines.items())},
         }  # fmt: skip

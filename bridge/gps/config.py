@@ -1,0 +1,146 @@
+"""`[nodes.N.geodetic]`: a node's geodetic frame, its NMEA outputs and its GPS fix source.
+
+A node has a geodetic frame when its own table `[nodes.N.geodetic]` exists (it may be empty
+and take everything from `[nodes.default.geodetic]`, the bridge-wide defaults):
+
+    lat, lon        origin, WGS84 degrees (required, here or in the default table)
+    height          origin's ellipsoidal height, metres (default 0)
+    heading_deg     the board's x axis, degrees clockwise from true north; absent: learned from GPS
+    rate_hz         geodetic JSON and NMEA epochs per second (default 1, at most 100)
+    tcp             NMEA TCP server "host:port" (default "127.0.0.1:10110"; "" for none).
+                    One port per node: a port may serve one node only (docs/decisions.md)
+    pty             a path: make a pty and link its device here (NMEA on it); default none
+    serial          a serial device path to write NMEA to; default none
+    fixes           GPS fixes in: "nmea:tcp://host:port", "nmea:/dev/ttyX" (a serial port or
+                    pty, optionally "@baud"), "gpsd:host:port"; default none. MQTT fixes on
+                    `<base>/<node>/fix` follow `commands.fixes` like the local-metres form.
+    fix_sd_m        1-sigma horizontal error assumed for an NMEA fix without GST (default 5)
+
+Parsed once by bridge/config.py (one call); ConfigError names the key like everything else.
+"""
+
+from __future__ import annotations
+
+import math
+import urllib.parse
+from dataclasses import dataclass
+from typing import Any, Final
+
+from protocol import node_from_text
+
+from ..config import _Table  # noqa: PLC2701  (the config's own checked reader: same messages, same rules)
+from ..errors import ConfigError
+
+DEFAULT_TCP: Final = "127.0.0.1:10110"  # the registered NMEA-0183 port
+MAX_RATE_HZ: Final = 100.0
+
+
+@dataclass(frozen=True, slots=True)
+class FixSource:
+    kind: str  # "nmea_tcp", "nmea_serial", "gpsd"
+    host: str = ""
+    port: int = 0
+    path: str = ""
+    baudrate: int = 9600
+
+
+@dataclass(frozen=True, slots=True)
+class NodeGeodetic:
+    node: int
+    lat_deg: float
+    lon_deg: float
+    height_m: float = 0.0
+    heading_deg: float | None = None
+    rate_hz: float = 1.0
+    tcp: tuple[str, int] | None = ("127.0.0.1", 10110)
+    pty: str | None = None
+    serial: str | None = None
+    fixes: FixSource | None = None
+    fix_sd_m: float = 5.0
+
+
+@dataclass(frozen=True, slots=True)
+class GeodeticConfig:
+    nodes: tuple[NodeGeodetic, ...] = ()
+
+    def node(self, node: int) -> NodeGeodetic | None:
+        return next((n for n in self.nodes if n.node == node), None)
+
+
+def _hostport(text: str, key: str) -> tuple[str, int]:
+    parsed = urllib.parse.urlsplit("//" + text)
+    try:
+        port = parsed.port
+    except ValueError:
+        port = None
+    if not parsed.hostname or not port:
+        raise ConfigError(f"{key}: must be host:port")
+    return parsed.hostname, port
+
+
+def _fix_source(text: str, key: str) -> FixSource:
+    kind, _, rest = text.partition(":")
+    if kind == "gpsd":
+        host, port = _hostport(rest or "127.0.0.1:2947", key)
+        return FixSource("gpsd", host=host, port=port)
+    if kind == "nmea" and rest.startswith("tcp://"):
+        host, port = _hostport(rest[len("tcp://"):], key)
+        return FixSource("nmea_tcp", host=host, port=port)
+    if kind == "nmea" and rest.startswith("/"):
+        path, _, baud = rest.partition("@")
+        if baud and not (baud.isdigit() and int(baud) > 0):
+            raise ConfigError(f"{key}: baud rate must be a positive integer")
+        return FixSource("nmea_serial", path=path, baudrate=int(baud or 9600))
+    raise ConfigError(f"{key}: must be nmea:tcp://host:port, nmea:/dev/PATH[@baud] or gpsd:host:port")
+
+
+def _node(node: int, table: _Table, default: dict[str, Any]) -> NodeGeodetic:
+    merged = _Table({**default, **table.data}, table.path)
+
+    def latlon(limit: float) -> Any:
+        return lambda v: None if -limit <= v <= limit else f"must be within +-{limit:g} degrees"
+
+    lat = merged.get("lat", float, math.nan, latlon(90.0))
+    lon = merged.get("lon", float, math.nan, latlon(180.0))
+    if math.isnan(lat) or math.isnan(lon):
+        raise ConfigError(f"{merged.key('lat' if math.isnan(lat) else 'lon')}: missing (the origin, WGS84 degrees)")
+    heading = merged.get("heading_deg", float, None)  # type: ignore[arg-type]
+    tcp_text = merged.get("tcp", str, DEFAULT_TCP)
+    fixes_text = merged.get("fixes", str, "")
+    cfg = NodeGeodetic(
+        node=node,
+        lat_deg=lat,
+        lon_deg=lon,
+        height_m=merged.get("height", float, 0.0),
+        heading_deg=None if heading is None else heading % 360.0,
+        rate_hz=merged.get("rate_hz", float, 1.0,
+                           lambda v: None if 0 < v <= MAX_RATE_HZ else f"must be > 0 and <= {MAX_RATE_HZ:g}"),  # fmt: skip
+        tcp=_hostport(tcp_text, merged.key("tcp")) if tcp_text else None,
+        pty=merged.get("pty", str, "") or None,
+        serial=merged.get("serial", str, "") or None,
+        fixes=_fix_source(fixes_text, merged.key("fixes")) if fixes_text else None,
+        fix_sd_m=merged.get("fix_sd_m", float, 5.0, lambda v: None if v > 0 else "must be > 0"),
+    )
+    merged.done()
+    return cfg
+
+
+def parse(nodes: dict[str, Any]) -> GeodeticConfig | None:
+    """The `geodetic` tables of the raw `[nodes]` table (node keys already checked by the caller)."""
+    default = nodes.get("default", {}).get("geodetic", {}) if isinstance(nodes.get("default"), dict) else {}
+    if not isinstance(default, dict):
+        raise ConfigError("nodes.default.geodetic: must be a table")
+    out = []
+    for key, raw in nodes.items():
+        node = node_from_text(key)
+        if node is not None and isinstance(raw, dict) and "geodetic" in raw:
+            out.append(_node(node, _Table(raw["geodetic"], f"nodes.{key}.geodetic"), default))
+    out.sort(key=lambda n: n.node)
+    ports: dict[tuple[str, int], int] = {}
+    for n in out:
+        if n.tcp is not None and n.tcp in ports:
+            raise ConfigError(f"nodes.{n.node}.geodetic.tcp: {n.tcp[0]}:{n.tcp[1]} already serves node {ports[n.tcp]} "
+                              "(one NMEA port per node: set tcp for each)")  # fmt: skip
+        if n.tcp is not None:
+            ports[n.tcp] = n.node
+    return GeodeticConfig(tuple(out)) if out else None

@@ -1,0 +1,271 @@
+"""GPS fixes in: NMEA 0183 (GGA/RMC/GST via pynmea2), gpsd's JSON TPV, and MQTT geodetic fixes.
+
+Each parser turns remote text into `GpsFix` (WGS84 degrees, ellipsoidal height, per-axis
+1-sigma east/north/up in metres) or None; nothing raises on what a receiver or a peer sends,
+every refusal is counted. The sink (sink.py) turns a fix into the node's board frame and the
+filter (NodePipeline.apply_fix) decides whether its innovation is plausible.
+
+Accuracies, by source:
+- NMEA: GST's latitude/longitude/altitude sigmas (the latest GST, when its time matches the
+  GGA's or is under GST_MAX_AGE_S older); without GST, `fix_sd_m` horizontally and twice that
+  vertically. GGA altitude is MSL: the geoid separation is added back (HAE = MSL + N).
+- gpsd TPV: epx/epy/epv are 95 % figures (gpsd's documentation): halved into sigmas.
+  altHAE when present, else alt (older gpsd) plus geoidSep.
+- MQTT `{"lat", "lon", "alt", "h_acc", "v_acc"}` on `<base>/<node>/fix`: h_acc is
+  sqrt(sigma_E^2 + sigma_N^2) (as the bridge's own geodetic topic), so sigma_E = sigma_N =
+  h_acc / sqrt(2); v_acc is sigma_U; `alt` may be left out (then the fix says nothing about up).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Final
+
+import pynmea2
+
+from ..backoff import Backoff
+from ..commands import CommandRefused
+from .config import FixSource, NodeGeodetic
+
+log = logging.getLogger("accelbridge.gps.fixes")
+
+GST_MAX_AGE_S: Final = 1.5
+MAX_LINE: Final = 4096  # bytes: an NMEA sentence is at most 82, a gpsd report a few hundred
+MAX_MQTT_FIX: Final = 512
+GPSD_WATCH: Final = b'?WATCH={"enable":true,"json":true};\n'
+SQRT2: Final = math.sqrt(2.0)
+
+
+@dataclass(frozen=True, slots=True)
+class GpsFix:
+    lat_deg: float
+    lon_deg: float
+    alt_m: float | None  # ellipsoidal; None: no altitude
+    sd_enu: tuple[float, float, float]
+    t: float | None = None  # seconds of the UTC day (NMEA) or epoch (gpsd); informational
+
+
+def _finite(*values: Any) -> bool:
+    return all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in values)
+
+
+class NmeaFixParser:
+    """Lines of an NMEA receiver -> fixes (one per GGA; RMC only from receivers that send no GGA)."""
+
+    def __init__(self, *, fix_sd_m: float) -> None:
+        self.fix_sd_m = fix_sd_m
+        self.counters: Counter[str] = Counter()
+        self._gst: tuple[float, tuple[float, float, float]] | None = None
+        self._seen_gga = False
+
+    def line(self, text: str) -> GpsFix | None:
+        text = text.strip()
+        if not text.startswith("$"):
+            if text:
+                self.counters["nmea_garbage"] += 1
+            return None
+        try:
+            msg = pynmea2.parse(text, check=True)
+        except (pynmea2.ParseError, pynmea2.ChecksumError, ValueError, TypeError, AttributeError):
+            self.counters["nmea_bad_sentence"] += 1
+            return None
+        kind = getattr(msg, "sentence_type", "")
+        try:
+            if kind == "GST":
+                return self._on_gst(msg)
+            if kind == "GGA":
+                self._seen_gga = True
+                return self._on_gga(msg)
+            if kind == "RMC" and not self._seen_gga:
+                return self._on_rmc(msg)
+        except (ValueError, TypeError, AttributeError):  # a field pynmea2 could not convert
+            self.counters["nmea_bad_field"] += 1
+        return None
+
+    def _seconds(self, msg: Any) -> float | None:
+        ts = getattr(msg, "timestamp", None)
+        if ts is None or isinstance(ts, str):
+            return None
+        return ts.hour * 3600 + ts.minute * 60 + ts.second + ts.microsecond * 1e-6  # type: ignore[no-any-return]
+
+    def _on_gst(self, msg: Any) -> None:
+        sds = (msg.std_dev_longitude, msg.std_dev_latitude, msg.std_dev_altitude)
+        t = self._seconds(msg)
+        if t is not None and _finite(*sds) and all(s > 0 for s in sds):
+            self._gst = (t, sds)
+        else:
+            self.counters["nmea_gst_unusable"] += 1
+
+    def _sd(self, t: float | None) -> tuple[float, float, float]:
+        if self._gst is not None and t is not None and 0 <= (t - self._gst[0]) % 86400 <= GST_MAX_AGE_S:
+            return self._gst[1]
+        return (self.fix_sd_m, self.fix_sd_m, 2 * self.fix_sd_m)
+
+    def _on_gga(self, msg: Any) -> GpsFix | None:
+        if not msg.gps_qual or not msg.lat or not msg.lon:
+            self.counters["nmea_no_fix"] += 1
+            return None
+        if msg.gps_qual == 6:  # another dead-reckoning device: no GPS measurement to learn from
+            self.counters["nmea_estimated"] += 1
+            return None
+        alt = None
+        if msg.altitude is not None and msg.altitude != "":
+            sep = float(msg.geo_sep) if msg.geo_sep not in (None, "") else 0.0
+            alt = float(msg.altitude) + sep
+        t = self._seconds(msg)
+        fix = GpsFix(float(msg.latitude), float(msg.longitude), alt, self._sd(t), t)
+        return fix if _finite(fix.lat_deg, fix.lon_deg) else None
+
+    def _on_rmc(self, msg: Any) -> GpsFix | None:
+        if msg.status != "A" or not msg.lat or getattr(msg, "mode_indicator", "") in ("E", "N"):
+            self.counters["nmea_no_fix"] += 1
+            return None
+        t = self._seconds(msg)
+        sd = self._sd(t)
+        return GpsFix(float(msg.latitude), float(msg.longitude), None, sd, t)
+
+
+class GpsdFixParser:
+    """gpsd's JSON reports -> fixes from TPV with mode >= 2."""
+
+    def __init__(self) -> None:
+        self.counters: Counter[str] = Counter()
+
+    def line(self, text: str) -> GpsFix | None:
+        try:
+            obj = json.loads(text)
+        except ValueError:
+            self.counters["gpsd_bad_json"] += 1
+            return None
+        if not isinstance(obj, dict) or obj.get("class") != "TPV":
+            return None
+        if not isinstance(obj.get("mode"), int) or obj["mode"] < 2 or obj.get("status") in (5, 6):
+            self.counters["gpsd_no_fix"] += 1  # no fix, or dead reckoning (gpsd STATUS_DR/GNSSDR)
+            return None
+        lat, lon = obj.get("lat"), obj.get("lon")
+        epx, epy = obj.get("epx"), obj.get("epy")
+        if not _finite(lat, lon, epx, epy) or not (epx > 0 and epy > 0):
+            self.counters["gpsd_unusable"] += 1
+            return None
+        alt = obj.get("altHAE")
+        if not _finite(alt) and _finite(obj.get("alt")):
+            alt = obj["alt"] + (obj["geoidSep"] if _finite(obj.get("geoidSep")) else 0.0)
+        epv = obj.get("epv")
+        v_sd = epv / 2 if _finite(epv) and epv > 0 else 2 * max(epx, epy) / 2
+        return GpsFix(float(lat), float(lon), float(alt) if _finite(alt) and obj["mode"] >= 3 else None,
+                      (epx / 2, epy / 2, v_sd))  # fmt: skip
+
+
+def parse_mqtt_fix(payload: bytes) -> GpsFix | None:
+    """`{"lat", "lon", "alt"?, "h_acc", "v_acc"?}`; None when the payload is the local-metres form.
+    CommandRefused (counted by the caller) when it is a geodetic fix that does not hold up."""
+    if b'"lat"' not in payload:
+        return None
+    if len(payload) > MAX_MQTT_FIX:
+        raise CommandRefused(f"geodetic fix longer than {MAX_MQTT_FIX} bytes", "bad_payload")
+    try:
+        data = json.loads(payload)
+    except (ValueError, UnicodeDecodeError):
+        raise CommandRefused("fix payload is not JSON", "bad_payload") from None
+    if not isinstance(data, dict) or set(data) - {"lat", "lon", "alt", "h_acc", "v_acc", "t"}:
+        raise CommandRefused('geodetic fix must be {"lat", "lon", "alt", "h_acc", "v_acc"}', "bad_payload")
+    lat, lon, alt, h, v = (data.get(k) for k in ("lat", "lon", "alt", "h_acc", "v_acc"))
+    if not _finite(lat, lon, h) or not (-90 <= lat <= 90 and -180 <= lon <= 180) or not 0 < h < 1e6:
+        raise CommandRefused("geodetic fix needs finite lat, lon (degrees) and h_acc > 0 (metres)", "bad_value")
+    if alt is not None and not _finite(alt):
+        raise CommandRefused("geodetic fix alt must be a finite number (metres, ellipsoidal)", "bad_value")
+    if v is None:
+        v = 2 * h
+    if not _finite(v) or not 0 < v < 1e6:
+        raise CommandRefused("geodetic fix v_acc must be > 0 (metres)", "bad_value")
+    return GpsFix(float(lat), float(lon), None if alt is None else float(alt), (h / SQRT2, h / SQRT2, float(v)))
+
+
+FixHandler = Callable[[str, bytes, bool], None]
+
+
+def mqtt_fix_handler(sink: Any, service: Any, fallback: FixHandler) -> FixHandler:
+    """The MQTT fix callback: geodetic fixes go to the sink, the local-metres form to `fallback`."""
+    from protocol import node_from_text
+
+    def on_fix(node_text: str, payload: bytes, retained: bool) -> None:
+        try:
+            fix = parse_mqtt_fix(payload)
+            if fix is None:
+                fallback(node_text, payload, retained)
+                return
+            if retained:
+                raise CommandRefused("retained fix ignored (a fix is only good when it is made)", "retained")
+            node = node_from_text(node_text)
+            if node is None or node not in sink.nodes:
+                raise CommandRefused(f"node {node_text[:8]!r} has no geodetic frame", "no_geodetic_frame")
+            if not service.gate.bucket(node).take():
+                raise CommandRefused(f"rate limit for node {node}", "rate_limited")
+            outcome = sink.apply_gps(node, fix.lat_deg, fix.lon_deg, fix.alt_m, fix.sd_enu)
+            service.counters[f"gps_fixes_{outcome}"] += 1
+        except CommandRefused as refused:
+            service.counters[f"gps_fixes_refused_{refused.counter}"] += 1
+            log.warning("geodetic fix for %s refused: %s", node_text[:8], refused)
+
+    return on_fix
+
+
+class FixSourceTask:
+    """One node's receiver: connect, read lines, feed the parser, hand fixes to the sink; reconnect."""
+
+    def __init__(self, cfg: NodeGeodetic, source: FixSource, apply: Callable[[GpsFix], str]) -> None:
+        self.cfg, self.source, self.apply = cfg, source, apply
+        self.parser: NmeaFixParser | GpsdFixParser = (GpsdFixParser() if source.kind == "gpsd"
+                                                      else NmeaFixParser(fix_sd_m=cfg.fix_sd_m))  # fmt: skip
+        self.counters: Counter[str] = Counter()
+        self.connected = False
+
+    async def _open(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+        s = self.source
+        if s.kind == "nmea_serial":
+            import serial_asyncio_fast
+
+            return await serial_asyncio_fast.open_serial_connection(url=s.path, baudrate=s.baudrate)  # type: ignore[no-any-return]
+        return await asyncio.open_connection(s.host, s.port, limit=MAX_LINE)
+
+    async def run(self) -> None:
+        backoff = Backoff()
+        while True:
+            try:
+                reader, writer = await self._open()
+            except (OSError, ValueError) as exc:
+                self.counters["connect_failures"] += 1
+                log.debug("node %d: GPS source: %s", self.cfg.node, exc)
+                await asyncio.sleep(backoff.next_delay())
+                continue
+            self.connected = True
+            backoff.reset()
+            try:
+                if self.source.kind == "gpsd":
+                    writer.write(GPSD_WATCH)
+                while line := await reader.readline():
+                    if len(line) > MAX_LINE or not line.endswith(b"\n"):
+                        self.counters["lines_too_long"] += 1
+                        continue
+                    fix = self.parser.line(line.decode("ascii", "replace"))
+                    if fix is not None:
+                        self.counters[f"fixes_{self.apply(fix)}"] += 1
+            except (OSError, ValueError, asyncio.LimitOverrunError) as exc:
+                self.counters["read_errors"] += 1
+                log.debug("node %d: GPS source read: %s", self.cfg.node, exc)
+            finally:
+                self.connected = False
+                writer.close()
+                with contextlib.suppress(Exception):
+                    await writer.wait_closed()
+            await asyncio.sleep(backoff.next_delay())
+
+    def stats(self) -> dict[str, Any]:
+        return {"connected": self.connected, **self.counters, **self.parser.counters}

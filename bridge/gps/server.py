@@ -1,0 +1,79 @@
+"""The NMEA 0183 TCP server: every connected client gets every epoch's sentences.
+
+One server per node (one port per node, docs/decisions.md): an NMEA stream describes one
+receiver, and gpsd, cgps or a chart plotter connected to a port sees one position. Clients
+only listen; what they send is read and discarded (capped). A client that does not read falls
+behind by at most MAX_CLIENT_BUFFER bytes, then it is dropped (counted) rather than let the
+bridge's memory grow.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections import Counter
+from typing import Final
+
+log = logging.getLogger("accelbridge.gps.server")
+
+MAX_CLIENT_BUFFER: Final = 64 * 1024
+MAX_CLIENTS: Final = 32
+READ_CHUNK: Final = 1024
+
+
+class NmeaServer:
+    def __init__(self, *, host: str, port: int, name: str) -> None:
+        self.host, self.port, self.name = host, port, name
+        self.counters: Counter[str] = Counter()
+        self._clients: set[asyncio.StreamWriter] = set()
+        self._server: asyncio.Server | None = None
+
+    async def start(self) -> None:
+        """Bind (OSError if the port is taken: the caller makes it a usage error)."""
+        self._server = await asyncio.start_server(self._client, self.host, self.port)
+        self.port = int(self._server.sockets[0].getsockname()[1])  # port 0: the one the OS chose
+        log.info("%s: NMEA on tcp://%s:%d", self.name, self.host, self.port)
+
+    async def close(self) -> None:
+        if self._server is not None:
+            self._server.close()
+        for w in list(self._clients):
+            w.close()
+        self._clients.clear()
+        if self._server is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self._server.wait_closed(), 2.0)
+            self._server = None
+
+    @property
+    def clients(self) -> int:
+        return len(self._clients)
+
+    def broadcast(self, data: bytes) -> None:
+        for w in list(self._clients):
+            if w.is_closing():
+                self._clients.discard(w)
+            elif w.transport.get_write_buffer_size() > MAX_CLIENT_BUFFER:
+                self.counters["clients_dropped_slow"] += 1
+                self._clients.discard(w)
+                w.close()
+            else:
+                w.write(data)
+                self.counters["bytes_sent"] += len(data)
+
+    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if len(self._clients) >= MAX_CLIENTS:
+            self.counters["clients_refused"] += 1
+            writer.close()
+            return
+        self._clients.add(writer)
+        self.counters["clients_connected"] += 1
+        try:
+            while await reader.read(READ_CHUNK):  # a listener's chatter (gpsd's probes) is not for us
+                pass
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            self._clients.discard(writer)
+            writer.close()
