@@ -1,0 +1,120 @@
+"""GPS fixes in: the parsers (NMEA via pynmea2, gpsd TPV, MQTT geodetic) and a fix's way into a
+real NodePipeline through the node's frame."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pynmea2
+import pytest
+
+from bridge import config as config_mod
+from bridge.commands import CommandRefused
+from bridge.gps import frames, nmea
+from bridge.gps.fixes import GpsdFixParser, NmeaFixParser, parse_mqtt_fix
+from bridge.gps.sink import GeodeticSink
+from bridge.pipeline import NodePipeline
+from bridge.pipeline.calibration import CalibrationStore
+from protocol import Mode, RawSample, Status, StatusFlag
+from tests.support import KERNELS
+
+ORIGIN = (51.5, -0.12, 40.0)
+
+
+def _gga(lat: float, lon: float, alt_msl: float, sep: float, quality: int = 1, ts: str = "120000.00") -> str:
+    la, ns = nmea._angle(lat, 2, "NS")
+    lo, ew = nmea._angle(lon, 3, "EW")
+    return str(pynmea2.GGA("GN", "GGA", (ts, la, ns, lo, ew, str(quality), "12", "0.8", f"{alt_msl:.3f}", "M",
+                                         f"{sep:.3f}", "M", "", "")))  # fmt: skip
+
+
+def test_nmea_gga_with_gst_sigmas_and_geoid_separation() -> None:
+    p = NmeaFixParser(fix_sd_m=5.0)
+    gst = str(pynmea2.GST("GN", "GST", ("120000.00", "1.2", "2.0", "1.0", "30.0", "1.5", "1.1", "3.2")))
+    assert p.line(gst) is None
+    fix = p.line(_gga(51.51, -0.13, 30.0, 47.5))
+    assert fix is not None
+    assert fix.lat_deg == pytest.approx(51.51, abs=1e-9) and fix.lon_deg == pytest.approx(-0.13, abs=1e-9)
+    assert fix.alt_m == pytest.approx(77.5)  # HAE = MSL + N
+    assert fix.sd_enu == (1.1, 1.5, 3.2)  # east from the longitude sigma, north from the latitude's
+    later = p.line(_gga(51.51, -0.13, 30.0, 47.5, ts="120005.00"))  # GST 5 s old: no longer this fix's
+    assert later is not None and later.sd_enu == (5.0, 5.0, 10.0)
+
+
+def test_nmea_refuses_and_counts() -> None:
+    p = NmeaFixParser(fix_sd_m=5.0)
+    good = _gga(51.51, -0.13, 30.0, 47.5)
+    bad_sum = good[:-2] + ("00" if good[-2:] != "00" else "11")
+    for line in (bad_sum, "garbage", "$GPGGA,broken", _gga(1, 2, 3, 0, quality=0), _gga(1, 2, 3, 0, quality=6),
+                 "\x00\xff$", "$" + "9" * 200):  # fmt: skip
+        assert p.line(line) is None
+    c = p.counters
+    assert c["nmea_bad_sentence"] >= 3 and c["nmea_garbage"] == 2 and c["nmea_no_fix"] == 1
+    assert c["nmea_estimated"] == 1  # another device's dead reckoning is no GPS measurement
+    # RMC is used only from a receiver that sends no GGA; mode E (estimated) is refused
+    rmc = nmea.sentences(nmea.GeoFix(1e9, 10.0, 20.0, 0.0, np.eye(3), 0.0, 0.0, True))[1]
+    q = NmeaFixParser(fix_sd_m=3.0)
+    fix = q.line(rmc)
+    assert fix is not None and fix.alt_m is None and fix.sd_enu == (3.0, 3.0, 6.0)
+    assert q.line(nmea.sentences(nmea.GeoFix(1e9, 10.0, 20.0, 0.0, np.eye(3), 0.0, 0.0, False))[1]) is None
+
+
+def test_gpsd_tpv_halves_the_95_percent_figures() -> None:
+    p = GpsdFixParser()
+    tpv = {"class": "TPV", "mode": 3, "lat": 51.5, "lon": -0.1, "altHAE": 80.0, "alt": 32.0, "epx": 4.0, "epy": 6.0,
+           "epv": 10.0}  # fmt: skip
+    fix = p.line(json.dumps(tpv))
+    assert fix is not None and fix.sd_enu == (2.0, 3.0, 5.0) and fix.alt_m == 80.0
+    old = {**tpv, "altHAE": None, "geoidSep": 47.0}
+    del old["altHAE"]
+    assert p.line(json.dumps(old)).alt_m == 79.0  # type: ignore[union-attr]
+    for bad in ({**tpv, "mode": 1}, {**tpv, "status": 5}, {**tpv, "epx": None}, {"class": "SKY"}):
+        assert p.line(json.dumps(bad)) is None
+    assert p.line("{not json") is None
+    assert p.counters["gpsd_no_fix"] == 2 and p.counters["gpsd_unusable"] == 1 and p.counters["gpsd_bad_json"] == 1
+
+
+def test_mqtt_geodetic_fix() -> None:
+    fix = parse_mqtt_fix(b'{"lat": 51.5, "lon": -0.1, "alt": 45.0, "h_acc": 2.0, "v_acc": 3.0}')
+    assert fix is not None and fix.sd_enu == pytest.approx((math.sqrt(2), math.sqrt(2), 3.0))
+    assert parse_mqtt_fix(b'{"position": [1, 2, 3], "sd": 0.1}') is None  # the local-metres form: not ours
+    for bad in (b'{"lat": 91, "lon": 0, "h_acc": 1}', b'{"lat": 1, "lon": 0}', b'{"lat": 1, "lon": 0, "h_acc": -1}',
+                b'{"lat": 1, "lon": 0, "h_acc": 1, "x": 2}', b'{"lat": ', b'{"lat": 1, "lon": 0, "h_acc": 1, "alt": "x"}',
+                b'{"lat": 1, "lon": 1e999, "h_acc": 1}'):  # fmt: skip
+        with pytest.raises(CommandRefused):
+            parse_mqtt_fix(bad)
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_a_fix_enters_the_filter_in_the_board_frame(kernel: bool) -> None:
+    """A tilted board, heading 30: a precise fix 3 m east and 4 m north of the origin moves the
+    filter's estimate to where that point is in the board's axes, and the geodetic output says gps."""
+    cfg = config_mod.parse({"nodes": {"7": {"geodetic": {"lat": ORIGIN[0], "lon": ORIGIN[1], "height": ORIGIN[2],
+                                                         "heading_deg": 30.0, "tcp": ""}}}})  # fmt: skip
+    pipe = NodePipeline(7, config=cfg.pipeline, analog=cfg.analog(7), store=CalibrationStore(None), kernel=kernel)
+    sink = GeodeticSink(cfg.geodetic, pipelines={7: pipe}, publish=None, base="accelbridge")
+    pipe.on_message(Status(7, 1, Mode.RAW, 8, StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED, 10000), 0.0)
+    rest = (8 * 512 + 8 * 60, 8 * 512, 8 * 700)  # gravity partly on x: a pitched board
+    rng = np.random.default_rng(1)
+    origin = frames.Origin(*ORIGIN)
+    target_enu = np.array([3.0, 4.0, 0.0])
+    lat, lon, alt = origin.to_geodetic(target_enu)
+    outcomes, last = [], None
+    for s in range(400):
+        noise = rng.integers(-2, 3, 3)
+        for est in pipe.on_message(RawSample(7, s, *(int(v + d) for v, d in zip(rest, noise, strict=True))), 1e9 + s * 0.01):
+            sink(est)
+            last = est
+        if s >= 200 and s % 20 == 0:
+            outcomes.append(sink.apply_gps(7, lat, lon, alt, (1e-4, 1e-4, 1e-4)))  # sharper than the rest's own sd
+    assert outcomes and set(outcomes) == {"applied"} and pipe.counters.fixes == len(outcomes)
+    assert last is not None and pipe.calibration is not None
+    r = frames.board_to_enu(pipe.calibration.gravity_g, 30.0)
+    assert np.allclose(r @ np.array(last.position), target_enu, atol=0.05), r @ np.array(last.position)
+    node = sink.nodes[7]
+    g, _ = sink.geodetic(node, last, node.rotation)  # type: ignore[arg-type]
+    assert g["fix"] == "gps" and abs(g["lat"] - lat) < 1e-6 and abs(g["lon"] - lon) < 1e-6
+    assert sink.apply_gps(8, lat, lon, alt, (1, 1, 1)) == "no_geodetic_frame"
+    assert sink.apply_gps(7, math.nan, lon, alt, (1, 1, 1)) == "bad_value"
