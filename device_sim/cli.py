@@ -19,7 +19,7 @@ from typing import Any
 from bridge.errors import UsageError
 from protocol import Mode
 
-from . import adc_trace, scenarios
+from . import adc_trace, gps, scenarios
 from .board import SimBoard, Timing
 from .runner import RunResult, TruthWriter, load_log, play, run_boards
 from .sensor import PROFILES, SensorConfig, profile
@@ -67,6 +67,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help="one node: write every ADC conversion here, for firmware/sim/fil_harness")  # fmt: skip
     p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
     p.add_argument("--seed", type=int, default=0)
+    gps.add_arguments(p)  # --gps...: a GPS receiver's NMEA (device_sim/gps.py, issue 15)
     p.add_argument("--start-time", type=float, help="epoch of the first frame (fast runs: 1700000000)")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--realtime", dest="realtime", action="store_true", default=None)
@@ -212,12 +213,16 @@ def _emit_done(result: RunResult, link: Link) -> None:
 async def _main(args: argparse.Namespace, boards: list[SimBoard], link: Link, truth: TruthWriter | None) -> int:
     stop = await _open(args, link, [b.node for b in boards])
     realtime = args.realtime if args.realtime is not None else args.transport != "file"
+    sim_gps = None
     try:
         await _wait_client(args, link, stop)
+        sim_gps = await gps.start_sim(args, boards[0], stop)
         duration = args.duration if args.duration is not None else max(b.scenario.duration_s for b in boards)
         result = await run_boards(boards, link, duration_s=duration, realtime=realtime,
                                   epoch=args.start_time, truth=truth, stop=stop)  # fmt: skip
     finally:
+        if sim_gps is not None:
+            await sim_gps.close()
         await link.close()
         if truth is not None:
             truth.close()

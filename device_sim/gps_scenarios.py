@@ -1,0 +1,55 @@
+"""Scenarios for GPS work (issue 15): a stop-and-go walk in the horizontal plane, and a tunnel.
+
+The walk: legs of 4-12 m at a walking pace (0.8-1.2 m/s on average, peaks 1.9 times that, minimum-jerk, so it
+starts and stops smoothly) in random horizontal directions, with pauses of 1-4 s between,
+after the leading rest. The board is carried without turning (a cart, a trolley): its
+attitude stays level and its heading fixed, as the bridge's estimator assumes (it does not
+track rotation).
+
+The tunnel is the same walk with GPS lost for 10, 30 and 60 s (`TUNNEL_OUTAGES`, board time),
+with GPS back in between: what `accelbridge sim --gps 5 --scenario tunnel` and
+`python -m bridge.gps.evaluate` use.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Final
+
+import numpy as np
+
+from . import scenarios
+from .scenarios import REST_S, PiecewiseBuilder, Scenario
+
+TUNNEL_OUTAGES: Final = ((40.0, 10.0), (80.0, 30.0), (140.0, 60.0))
+TUNNEL_S: Final = 230.0
+WALK_S: Final = 120.0
+
+
+def walk(seed: int = 0, duration_s: float = WALK_S, pause_s: tuple[float, float] = (1.0, 4.0)) -> Scenario:
+    rng = np.random.default_rng([seed, 1515])
+    b = PiecewiseBuilder().rest(REST_S)
+    while b.t < duration_s - 1.0:
+        length = rng.uniform(4.0, 12.0)
+        angle = rng.uniform(0, 2 * math.pi)
+        speed = rng.uniform(0.8, 1.2)
+        move_s = min(length / speed, max(0.5, duration_s - b.t))
+        b.move(b.p + length * np.array([math.cos(angle), math.sin(angle), 0.0]), move_s)
+        if b.t < duration_s:
+            b.rest(min(rng.uniform(*pause_s), max(0.1, duration_s - b.t)))
+    return Scenario("walk", "stop-and-go walk, level, with pauses", duration_s, b.build(), path_length_m=b.path_length)
+
+
+def tunnel(seed: int = 0, duration_s: float | None = None) -> Scenario:
+    sc = walk(seed, duration_s or TUNNEL_S)
+    return Scenario("tunnel", "the walk through a tunnel (GPS lost 10, 30, 60 s: use TUNNEL_OUTAGES)",
+                    sc.duration_s, sc.trajectory, path_length_m=sc.path_length_m)  # fmt: skip
+
+
+def register() -> None:
+    """Add the walk and the tunnel to the simulator's scenario table (`accelbridge sim --list`)."""
+    scenarios.SCENARIOS.setdefault("walk", ("stop-and-go walk for GPS work, level (default 120 s)",
+                                            lambda seed, d: walk(seed, d or WALK_S)))  # fmt: skip
+    scenarios.SCENARIOS.setdefault("tunnel", ("the walk with GPS outages of 10/30/60 s: --gps-outage 40:10 "
+                                              "--gps-outage 80:30 --gps-outage 140:60 (default 230 s)",
+                                              lambda seed, d: tunnel(seed, d)))  # fmt: skip
