@@ -11,8 +11,10 @@ and s = a + i b for the track, the heading psi rotates one into the other:
 c absorbs an origin that is off by a constant. Least squares over the centred pairs gives
 w = sum(g' conj(s')) / sum(|s'|^2), psi = 90 deg - arg(w), and from the fixes' own per-axis
 sigma the heading's sigma is sigma / sqrt(sum |s'|^2) radians (the track's error is far
-smaller than a GPS fix's over the distances involved). The heading is reported once the track
-spans `min_travel_m` and stays learned until the node is restarted.
+smaller than a GPS fix's over the distances involved). The heading is reported once the node
+has travelled `min_travel_m` along its track and the heading's sigma is at most `max_sd_deg`
+(a walk back and forth spans little: then it keeps learning), and stays learned until the
+bridge restarts.
 """
 
 from __future__ import annotations
@@ -23,12 +25,14 @@ from typing import Final
 import numpy as np
 
 MIN_TRAVEL_M: Final = 20.0
+MAX_SD_DEG: Final = 2.5
 MAX_FIXES: Final = 2000
 
 
 class HeadingEstimator:
-    def __init__(self, *, min_travel_m: float = MIN_TRAVEL_M) -> None:
+    def __init__(self, *, min_travel_m: float = MIN_TRAVEL_M, max_sd_deg: float = MAX_SD_DEG) -> None:
         self.min_travel_m = min_travel_m
+        self.max_sd_deg = max_sd_deg
         self._g: list[complex] = []
         self._s: list[complex] = []
         self._var: list[float] = []
@@ -39,14 +43,19 @@ class HeadingEstimator:
         its time, and the fix's per-axis sigma: (heading deg, sigma deg) once learned, else None."""
         s = complex(float(track_level[0]), float(track_level[1]))
         if self._s:
-            self._travel = max(self._travel, abs(s - self._s[0]))
+            self._travel += abs(s - self._s[-1])
         if len(self._g) < MAX_FIXES:
             self._g.append(complex(float(gps_en[0]), float(gps_en[1])))
             self._s.append(s)
             self._var.append(sd_m * sd_m)
-        if self._travel < self.min_travel_m:
+        if self._travel < self.min_travel_m or len(self._g) < 3:
             return None
-        return self.estimate()
+        psi, sd = self.estimate()
+        return (psi, sd) if sd <= self.max_sd_deg else None
+
+    @property
+    def travel_m(self) -> float:
+        return self._travel
 
     def estimate(self) -> tuple[float, float]:
         g, s, var = np.array(self._g), np.array(self._s), np.array(self._var)
