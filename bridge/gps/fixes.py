@@ -9,7 +9,10 @@ Accuracies, by source:
 - NMEA: GST's latitude/longitude/altitude sigmas (the latest GST, when its time matches the
   GGA's or is under GST_MAX_AGE_S older); without GST, `fix_sd_m` horizontally and twice that
   vertically. GGA altitude is MSL: the geoid separation is added back (HAE = MSL + N).
-- gpsd TPV: epx/epy/epv are 95 % figures (gpsd's documentation): halved into sigmas.
+- gpsd TPV: epx/epy/epv are 95 % figures (gpsd's documentation): halved into sigmas. gpsd
+  leaves them out when the receiver gives no satellites for its DOPs (an NMEA receiver that
+  sends only GGA/GST/RMC): then the GST report of the same time (gpsd passes GST's 1-sigma
+  figures through), else eph (95 %, horizontal) halved and split over east and north.
   altHAE when present, else alt (older gpsd) plus geoidSep.
 - MQTT `{"lat", "lon", "alt", "h_acc", "v_acc"}` on `<base>/<node>/fix`: h_acc is
   sqrt(sigma_E^2 + sigma_N^2) (as the bridge's own geodetic topic), so sigma_E = sigma_N =
@@ -133,10 +136,22 @@ class NmeaFixParser:
 
 
 class GpsdFixParser:
-    """gpsd's JSON reports -> fixes from TPV with mode >= 2."""
+    """gpsd's JSON reports -> fixes from TPV with mode >= 2 (GST reports lend their sigmas)."""
 
     def __init__(self) -> None:
         self.counters: Counter[str] = Counter()
+        self._gst: tuple[str, tuple[float, float, float]] | None = None
+
+    def _sigmas(self, obj: dict[str, Any]) -> tuple[float, float, float] | None:
+        epx, epy, epv, eph = obj.get("epx"), obj.get("epy"), obj.get("epv"), obj.get("eph")
+        if _finite(epx, epy) and epx > 0 and epy > 0:
+            return (epx / 2, epy / 2, epv / 2 if _finite(epv) and epv > 0 else max(epx, epy))
+        if self._gst is not None and self._gst[0] == obj.get("time"):
+            return self._gst[1]
+        if _finite(eph) and eph > 0:
+            h = eph / 2 / SQRT2
+            return (h, h, epv / 2 if _finite(epv) and epv > 0 else 2 * h)
+        return None
 
     def line(self, text: str) -> GpsFix | None:
         try:
@@ -144,23 +159,25 @@ class GpsdFixParser:
         except ValueError:
             self.counters["gpsd_bad_json"] += 1
             return None
+        if isinstance(obj, dict) and obj.get("class") == "GST":
+            sds = (obj.get("lon"), obj.get("lat"), obj.get("alt"))
+            if _finite(*sds) and all(v > 0 for v in sds) and isinstance(obj.get("time"), str):
+                self._gst = (obj["time"], tuple(float(v) for v in sds))  # type: ignore[assignment]
+            return None
         if not isinstance(obj, dict) or obj.get("class") != "TPV":
             return None
         if not isinstance(obj.get("mode"), int) or obj["mode"] < 2 or obj.get("status") in (5, 6):
             self.counters["gpsd_no_fix"] += 1  # no fix, or dead reckoning (gpsd STATUS_DR/GNSSDR)
             return None
         lat, lon = obj.get("lat"), obj.get("lon")
-        epx, epy = obj.get("epx"), obj.get("epy")
-        if not _finite(lat, lon, epx, epy) or not (epx > 0 and epy > 0):
+        sd = self._sigmas(obj)
+        if not _finite(lat, lon) or sd is None:
             self.counters["gpsd_unusable"] += 1
             return None
         alt = obj.get("altHAE")
         if not _finite(alt) and _finite(obj.get("alt")):
             alt = obj["alt"] + (obj["geoidSep"] if _finite(obj.get("geoidSep")) else 0.0)
-        epv = obj.get("epv")
-        v_sd = epv / 2 if _finite(epv) and epv > 0 else 2 * max(epx, epy) / 2
-        return GpsFix(float(lat), float(lon), float(alt) if _finite(alt) and obj["mode"] >= 3 else None,
-                      (epx / 2, epy / 2, v_sd))  # fmt: skip
+        return GpsFix(float(lat), float(lon), float(alt) if _finite(alt) and obj["mode"] >= 3 else None, sd)
 
 
 def parse_mqtt_fix(payload: bytes) -> GpsFix | None:

@@ -35,10 +35,10 @@ def need_gpsd() -> None:
 
 
 @contextlib.asynccontextmanager
-async def gpsd(tmp: pathlib.Path, nmea_port: int) -> AsyncIterator[int]:
-    """gpsd reading tcp://127.0.0.1:nmea_port; yields its own listen port."""
+async def gpsd(tmp: pathlib.Path, nmea_port: int, port: int = 0) -> AsyncIterator[int]:
+    """gpsd reading tcp://127.0.0.1:nmea_port; yields its own listen port (`port`, or a free one)."""
     assert GPSD is not None
-    port = free_port()
+    port = port or free_port()
     env = {**os.environ, "GPSD_SHM_KEY": str(0x47500000 + port)}
     with (tmp / "gpsd.log").open("wb") as log:
         proc = subprocess.Popen([GPSD, "-N", "-n", "-S", str(port), "-F", str(tmp / "gpsd.sock"),

@@ -70,6 +70,11 @@ def test_gpsd_tpv_halves_the_95_percent_figures() -> None:
     old = {**tpv, "altHAE": None, "geoidSep": 47.0}
     del old["altHAE"]
     assert p.line(json.dumps(old)).alt_m == 79.0  # type: ignore[union-attr]
+    # no epx/epy (no satellites for DOPs): the GST of the same time, else eph halved over two axes
+    bare = {"class": "TPV", "mode": 3, "lat": 51.5, "lon": -0.1, "altHAE": 80.0, "time": "T1", "eph": 8.0}
+    assert p.line(json.dumps(bare)).sd_enu == pytest.approx((4 / math.sqrt(2), 4 / math.sqrt(2), 8 / math.sqrt(2)))  # type: ignore[union-attr]
+    assert p.line(json.dumps({"class": "GST", "time": "T1", "lat": 1.5, "lon": 1.2, "alt": 3.0})) is None
+    assert p.line(json.dumps(bare)).sd_enu == (1.2, 1.5, 3.0)  # type: ignore[union-attr]
     for bad in ({**tpv, "mode": 1}, {**tpv, "status": 5}, {**tpv, "epx": None}, {"class": "SKY"}):
         assert p.line(json.dumps(bad)) is None
     assert p.line("{not json") is None

@@ -1,0 +1,77 @@
+"""Live: the simulator's GPS receiver (NMEA over TCP) feeds the bridge's filter directly
+(`fixes = "nmea:tcp://..."`) and through a real gpsd (`fixes = "gpsd:..."`)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import pathlib
+import signal
+
+import numpy as np
+import pytest
+
+from bridge.gps import frames
+from tests.gps.gpsd import gpsd, need_gpsd
+from tests.support import Collector, PrivateBroker, Proc, bridge_config, free_port, read_truth, uart_source
+
+ORIGIN = (60.1699, 24.9384, 30.0)
+HEADING = 35.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("via", ["nmea", "gpsd"])
+async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path, broker: PrivateBroker,
+                                                          via: str) -> None:  # fmt: skip
+    if via == "gpsd":
+        need_gpsd()
+    gps_port = free_port()
+    sim = Proc("sim", "--realtime", "--duration", "14", "--transport", "uart-tcp", "--node", "3", "--scenario", "walk",
+               "--wait-client",  # the walk starts when the bridge connects: its rest calibration is the walk's
+               "--truth", str(tmp_path / "truth.csv"), "--gps", "5", "--gps-port", str(gps_port),
+               "--gps-origin", ",".join(map(str, ORIGIN)), "--gps-heading", str(HEADING), stderr=tmp_path / "sim.err")  # fmt: skip
+    gpsd_port = free_port() if via == "gpsd" else gps_port
+    try:
+        ready = sim.event("ready")
+        source = f"gpsd:127.0.0.1:{gpsd_port}" if via == "gpsd" else f"nmea:tcp://127.0.0.1:{gps_port}"
+        tables = (f"[nodes.3.geodetic]\nlat = {ORIGIN[0]}\nlon = {ORIGIN[1]}\nheight = {ORIGIN[2]}\n"
+                  f'heading_deg = {HEADING}\nrate_hz = 5.0\ntcp = ""\nfixes = "{source}"\n')  # fmt: skip
+        cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["url"]), tables=tables)
+        collector = Collector()
+        subscribed = asyncio.Event()
+        sub = asyncio.create_task(collector.run(broker.port, subscribed))
+        await asyncio.wait_for(subscribed.wait(), 10)
+        bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
+        # the bridge retries its fix source (backoff) until the receiver, or gpsd, is there
+        assert (await asyncio.to_thread(sim.event, "gps_ready"))["gps_port"] == gps_port
+        async with gpsd(tmp_path, gps_port, port=gpsd_port) if via == "gpsd" else _nothing(gps_port):
+            try:
+                async with asyncio.timeout(40):
+                    while sum(json.loads(p)["fix"] == "gps" for p in collector.topic("accelbridge/3/geodetic")) < 15:
+                        await asyncio.sleep(0.2)
+                code = bridge.stop(signal.SIGINT)
+            finally:
+                bridge.stop()
+                sub.cancel()
+    finally:
+        sim.stop()
+    err = (tmp_path / "bridge.err").read_text()
+    assert code == 0 and "Traceback" not in err, err[-3000:]
+    stats = json.loads(err.strip().splitlines()[-1])["geodetic"]["3"]
+    assert stats["gps_fix_applied"] >= 15 and stats["fix_source"]["fixes_applied"] == stats["gps_fix_applied"]
+    truth = read_truth(tmp_path / "truth.csv")
+    r = frames.board_to_enu((0.0, 0.0, 1.0), HEADING)  # the walk is level
+    geo = [json.loads(p) for p in collector.topic("accelbridge/3/geodetic")]
+    errs = [np.hypot(*(np.array(g["enu"]) - r @ truth[3, g["seq"]])[:2]) for g in geo if g["fix"] == "gps"]
+    assert np.median(errs) < 3.0, errs  # within the receiver's noise (2.5 m CEP) of the truth: the right place
+
+
+class _nothing:  # noqa: N801 (an async context manager standing in for gpsd: the receiver's own port)
+    def __init__(self, port: int) -> None:
+        self.port = port
+
+    async def __aenter__(self) -> int:
+        return self.port
+
+    async def __aexit__(self, *exc: object) -> None:
+        return None
