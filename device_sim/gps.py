@@ -33,7 +33,8 @@ import pynmea2
 from bridge.gps import frames
 
 from . import gps_scenarios
-from .scenarios import G0, Scenario
+from .scenarios import Scenario
+from .sensor import G0
 
 gps_scenarios.register()
 
@@ -126,11 +127,11 @@ def sentences(sample: GpsSample, epoch: float) -> bytes:
     sd_e, sd_n, sd_u = sample.sd_enu
     parts = [
         pynmea2.GGA("GP", "GGA", (hms, lat, ns, lon, ew, "1", "10", "1.0", f"{sample.alt_m:.3f}", "M", "0.000", "M",
-                                  "", "")),  # fmt: skip
+                                  "", "")),
         pynmea2.GST("GP", "GST", (hms, "", f"{max(sd_e, sd_n):.3f}", f"{min(sd_e, sd_n):.3f}", "0.0",
-                                  f"{sd_n:.3f}", f"{sd_e:.3f}", f"{sd_u:.3f}")),  # fmt: skip
+                                  f"{sd_n:.3f}", f"{sd_e:.3f}", f"{sd_u:.3f}")),
         pynmea2.RMC("GP", "RMC", (hms, "A", lat, ns, lon, ew, "", "", f"{st.tm_mday:02d}{st.tm_mon:02d}{st.tm_year % 100:02d}",
-                                  "", "", "A")),  # fmt: skip
+                                  "", "", "A")),
     ]
     return "".join(f"{p}\r\n" for p in parts).encode("ascii")
 

@@ -28,7 +28,7 @@ from typing import Any, Final
 
 from protocol import node_from_text
 
-from ..config import _Table  # noqa: PLC2701  (the config's own checked reader: same messages, same rules)
+from ..config import _Table
 from ..errors import ConfigError
 
 DEFAULT_TCP: Final = "127.0.0.1:10110"  # the registered NMEA-0183 port
@@ -104,7 +104,7 @@ def _node(node: int, table: _Table, default: dict[str, Any]) -> NodeGeodetic:
     lon = merged.get("lon", float, math.nan, latlon(180.0))
     if math.isnan(lat) or math.isnan(lon):
         raise ConfigError(f"{merged.key('lat' if math.isnan(lat) else 'lon')}: missing (the origin, WGS84 degrees)")
-    heading = merged.get("heading_deg", float, None)  # type: ignore[arg-type]
+    heading = merged.get("heading_deg", float, None)
     tcp_text = merged.get("tcp", str, DEFAULT_TCP)
     fixes_text = merged.get("fixes", str, "")
     cfg = NodeGeodetic(
@@ -114,7 +114,7 @@ def _node(node: int, table: _Table, default: dict[str, Any]) -> NodeGeodetic:
         height_m=merged.get("height", float, 0.0),
         heading_deg=None if heading is None else heading % 360.0,
         rate_hz=merged.get("rate_hz", float, 1.0,
-                           lambda v: None if 0 < v <= MAX_RATE_HZ else f"must be > 0 and <= {MAX_RATE_HZ:g}"),  # fmt: skip
+                           lambda v: None if 0 < v <= MAX_RATE_HZ else f"must be > 0 and <= {MAX_RATE_HZ:g}"),
         tcp=_hostport(tcp_text, merged.key("tcp")) if tcp_text else None,
         pty=merged.get("pty", str, "") or None,
         serial=merged.get("serial", str, "") or None,

@@ -82,7 +82,8 @@ class NmeaFixParser:
         kind = getattr(msg, "sentence_type", "")
         try:
             if kind == "GST":
-                return self._on_gst(msg)
+                self._on_gst(msg)
+                return None
             if kind == "GGA":
                 self._seen_gga = True
                 return self._on_gga(msg)
@@ -142,7 +143,7 @@ class GpsdFixParser:
         self.counters: Counter[str] = Counter()
         self._gst: tuple[str, tuple[float, float, float]] | None = None
 
-    def _sigmas(self, obj: dict[str, Any]) -> tuple[float, float, float] | None:
+    def _sigmas(self, obj: Any) -> tuple[float, float, float] | None:
         epx, epy, epv, eph = obj.get("epx"), obj.get("epy"), obj.get("epv"), obj.get("eph")
         if _finite(epx, epy) and epx > 0 and epy > 0:
             return (epx / 2, epy / 2, epv / 2 if _finite(epv) and epv > 0 else max(epx, epy))
@@ -155,7 +156,7 @@ class GpsdFixParser:
 
     def line(self, text: str) -> GpsFix | None:
         try:
-            obj = json.loads(text)
+            obj: Any = json.loads(text)
         except ValueError:
             self.counters["gpsd_bad_json"] += 1
             return None
@@ -188,7 +189,7 @@ def parse_mqtt_fix(payload: bytes) -> GpsFix | None:
     if len(payload) > MAX_MQTT_FIX:
         raise CommandRefused(f"geodetic fix longer than {MAX_MQTT_FIX} bytes", "bad_payload")
     try:
-        data = json.loads(payload)
+        data: Any = json.loads(payload)
     except (ValueError, UnicodeDecodeError):
         raise CommandRefused("fix payload is not JSON", "bad_payload") from None
     if not isinstance(data, dict) or set(data) - {"lat", "lon", "alt", "h_acc", "v_acc", "t"}:
@@ -249,7 +250,7 @@ class FixSourceTask:
         if s.kind == "nmea_serial":
             import serial_asyncio_fast
 
-            return await serial_asyncio_fast.open_serial_connection(url=s.path, baudrate=s.baudrate)  # type: ignore[no-any-return]
+            return await serial_asyncio_fast.open_serial_connection(url=s.path, baudrate=s.baudrate)
         return await asyncio.open_connection(s.host, s.port, limit=MAX_LINE)
 
     async def run(self) -> None:

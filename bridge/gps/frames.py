@@ -76,7 +76,8 @@ def board_to_enu(gravity_board: np.ndarray | tuple[float, float, float], heading
     x_enu = np.array([math.sin(psi), math.cos(psi), 0.0])
     y_enu = np.array([-math.cos(psi), math.sin(psi), 0.0])
     up_enu = np.array([0.0, 0.0, 1.0])
-    return np.column_stack([x_enu, y_enu, up_enu]) @ np.vstack([x_h, y_h, up_b])
+    out: np.ndarray = np.column_stack([x_enu, y_enu, up_enu]) @ np.vstack([x_h, y_h, up_b])
+    return out
 
 
 def level_board(gravity_board: np.ndarray | tuple[float, float, float]) -> np.ndarray:
@@ -87,7 +88,8 @@ def level_board(gravity_board: np.ndarray | tuple[float, float, float]) -> np.nd
 
 def covariance_to_enu(rotation: np.ndarray, var_board: np.ndarray) -> np.ndarray:
     """Board-frame per-axis variances (3,) -> the ENU covariance (3, 3)."""
-    return rotation @ np.diag(np.asarray(var_board, float)) @ rotation.T
+    out: np.ndarray = rotation @ np.diag(np.asarray(var_board, float)) @ rotation.T
+    return out
 
 
 def accuracies(cov_enu: np.ndarray) -> tuple[float, float]:

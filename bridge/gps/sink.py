@@ -200,7 +200,7 @@ class GeodeticSink:
         if node.heading_deg is None:
             return None
         if node.rotation is None or gravity != node.gravity:
-            node.gravity = gravity  # type: ignore[assignment]
+            node.gravity = gravity
             node.rotation = frames.board_to_enu(gravity, node.heading_deg)
         return node.rotation
 

@@ -66,7 +66,7 @@ async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path
     assert np.median(errs) < 3.0, errs  # within the receiver's noise (2.5 m CEP) of the truth: the right place
 
 
-class _nothing:  # noqa: N801 (an async context manager standing in for gpsd: the receiver's own port)
+class _nothing:
     def __init__(self, port: int) -> None:
         self.port = port
 

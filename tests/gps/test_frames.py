@@ -100,7 +100,7 @@ def test_enu_is_the_seed_rotation_and_round_trips(lat0: float, lon0: float, h0: 
 
 def test_crossing_the_antimeridian_wraps_longitude() -> None:
     origin = frames.Origin(10.0, 179.99999, 0.0)
-    lat, lon, _ = origin.to_geodetic(np.array([50.0, 0.0, 0.0]))
+    _, lon, _ = origin.to_geodetic(np.array([50.0, 0.0, 0.0]))
     assert lon < -179.999 and _dlon(lon, 179.99999) > 0
 
 
