@@ -45,6 +45,7 @@ NODE: Final = 1
 ORIGIN: Final = (48.137154, 11.576124, 519.0)
 OUTAGES: Final = (10.0, 30.0, 60.0)
 RECORD_EVERY: Final = 10  # samples: 10 Hz of the 100 Hz stream is recorded
+SENSOR: dict[str, Any] = {"sensor": None, "six": False}  # --set overrides; --calibration six-position
 
 
 @dataclass
@@ -73,7 +74,8 @@ def run(seed: int, duration: float, gps_cfg: sim_gps.GpsConfig | None, *, headin
         true_heading: float = 0.0, rx_cfg: sim_gps.GpsConfig | None = None) -> tuple[Trace, sim_gps.GpsReceiver]:  # fmt: skip
     """One walk; `gps_cfg` None: no fixes enter (accelerometers alone)."""
     sc = gps_scenarios.walk(seed, duration)
-    board = SimBoard(node=NODE, scenario=sc, sensor=profile("datasheet"), timing=Timing(10000, 8), seed=seed)
+    sensor = SENSOR["sensor"] or profile("datasheet")
+    board = SimBoard(node=NODE, scenario=sc, sensor=sensor, timing=Timing(10000, 8), seed=seed)
     frames = list(_wire(board.advance(duration)))
     rx_config = gps_cfg or rx_cfg or sim_gps.GpsConfig(origin=ORIGIN, heading_deg=true_heading)
     receiver = sim_gps.GpsReceiver(sc, rx_config, seed=seed)
@@ -82,7 +84,12 @@ def run(seed: int, duration: float, gps_cfg: sim_gps.GpsConfig | None, *, headin
     if heading_known:
         table["heading_deg"] = true_heading
     cfg = config_mod.parse({"nodes": {str(NODE): {"geodetic": table}}})
-    dispatcher = Dispatcher(cfg, store=CalibrationStore(None))
+    six = None
+    if SENSOR["six"]:  # `accelbridge calibrate`'s fit on a tumble of the same device (bridge/evaluate.py)
+        from ..evaluate import six_position_calibration
+
+        six = {NODE: six_position_calibration(cfg, sensor, Timing(10000, 8), seed)}
+    dispatcher = Dispatcher(cfg, store=CalibrationStore(None), six_positions=six)
     sink = GeodeticSink(cfg.geodetic, pipelines=dispatcher.pipelines, publish=None, base="eval")
     node = sink.nodes[NODE]
     trace = Trace()
@@ -180,7 +187,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bias-walk", type=float, default=0.5, help="m per sqrt(min)")
     p.add_argument("--warm", type=float, default=60.0, help="seconds of GPS before an outage")
     p.add_argument("--only", choices=("outage", "fused", "heading"), action="append")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a field of the datasheet sensor profile (as in accelbridge sim)")
+    p.add_argument("--calibration", choices=("rest", "six-position"), default="rest",
+                   help="six-position: first `accelbridge calibrate`'s fit on a simulated tumble of the same device")
     args = p.parse_args(argv)
+    SENSOR["six"] = args.calibration == "six-position"
+    if args.set:
+        from device_sim.cli import sensor_config
+
+        from ..errors import UsageError
+
+        try:
+            SENSOR["sensor"] = sensor_config("datasheet", args.set)
+        except UsageError as exc:
+            print(f"bridge.gps.evaluate: {exc}", file=sys.stderr)
+            return 2
     if args.seeds < 1 or not 0 < args.rate <= 10 or args.cep <= 0 or args.warm < 20:
         print("bridge.gps.evaluate: --seeds >= 1, 0 < --rate <= 10, --cep > 0, --warm >= 20", file=sys.stderr)
         return 2
@@ -188,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
                             heading_deg=35.0)  # fmt: skip
     only = set(args.only or ("outage", "fused", "heading"))
     print(f"GPS {args.rate:g} Hz, CEP {args.cep:g} m, bias walk {args.bias_walk:g} m/sqrt(min), {args.seeds} seeds, "
-          "walk at 100 Hz (datasheet sensor)\n")  # fmt: skip
+          f"walk at 100 Hz (datasheet sensor{' with ' + ', '.join(args.set) if args.set else ''}), "
+          f"{args.calibration} calibration\n")  # fmt: skip
     if "outage" in only:
         print("| outage (s) | bridge (m) | hold last fix (m) | accelerometers alone (m) | hold / bridge | "
               "true error within 2 h_acc |\n|---|---|---|---|---|---|")  # fmt: skip
