@@ -148,7 +148,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="WGS84 position of the board at t = 0 (ellipsoidal height)")  # fmt: skip
     g.add_argument("--gps-heading", type=float, default=0.0, metavar="DEG", help="the board's x axis from north")
     g.add_argument("--gps-outage", action="append", default=[], metavar="START:LENGTH",
-                   help="seconds of board time without fixes (repeat)")  # fmt: skip
+                   help="seconds of board time without fixes (repeat; --scenario tunnel: 40:10, 80:30, 140:60)")  # fmt: skip
     g.add_argument("--gps-port", type=int, default=0, help="NMEA TCP port on --host (default: any free)")
     g.add_argument("--gps-pty", action="store_true", help="NMEA on a pty instead of TCP")
 
@@ -161,6 +161,8 @@ def config_from_args(args: argparse.Namespace) -> GpsConfig | None:
     try:
         lat, lon, h = (float(v) for v in args.gps_origin.split(","))
         outages = tuple((float(a), float(b)) for a, b in (o.split(":") for o in args.gps_outage))
+        if not outages and getattr(args, "scenario", None) == "tunnel":
+            outages = gps_scenarios.TUNNEL_OUTAGES  # the tunnel's own: GPS lost for 10, 30 and 60 s
     except ValueError:
         raise UsageError("--gps-origin is LAT,LON,H and --gps-outage START:LENGTH (numbers)") from None
     if not (-90 <= lat <= 90 and -180 <= lon <= 180) or any(length <= 0 for _, length in outages):

@@ -10,8 +10,8 @@ attitude stays level and its heading fixed, as the bridge's estimator assumes (i
 track rotation).
 
 The tunnel is the same walk with GPS lost for 10, 30 and 60 s (`TUNNEL_OUTAGES`, board time),
-with GPS back in between: what `accelbridge sim --gps 5 --scenario tunnel` and
-`python -m bridge.gps.evaluate` use.
+with GPS back in between: `accelbridge sim --gps 5 --scenario tunnel` applies them unless
+--gps-outage is given. (`python -m bridge.gps.evaluate` runs each outage on its own walk.)
 """
 
 from __future__ import annotations
@@ -53,6 +53,6 @@ def register() -> None:
     """Add the walk and the tunnel to the simulator's scenario table (`accelbridge sim --list`)."""
     scenarios.SCENARIOS.setdefault("walk", ("stop-and-go walk for GPS work, level (default 120 s)",
                                             lambda seed, d: walk(seed, d or WALK_S)))  # fmt: skip
-    scenarios.SCENARIOS.setdefault("tunnel", ("the walk with GPS outages of 10/30/60 s: --gps-outage 40:10 "
-                                              "--gps-outage 80:30 --gps-outage 140:60 (default 230 s)",
+    scenarios.SCENARIOS.setdefault("tunnel", ("the walk; with --gps, GPS is lost at 40 s for 10 s, at 80 s for 30 s "
+                                              "and at 140 s for 60 s (default 230 s)",
                                               lambda seed, d: tunnel(seed, d)))  # fmt: skip

@@ -20,20 +20,24 @@ HEADING = 35.0
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("via", ["nmea", "gpsd"])
+@pytest.mark.parametrize("via", ["nmea", "gpsd", "pty"])
 async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path, broker: PrivateBroker,
                                                           via: str) -> None:  # fmt: skip
     if via == "gpsd":
         need_gpsd()
     gps_port = free_port()
-    sim = Proc("sim", "--realtime", "--duration", "14", "--transport", "uart-tcp", "--node", "3", "--scenario", "walk",
-               "--wait-client",  # the walk starts when the bridge connects: its rest calibration is the walk's
+    # the walk starts when the bridge connects (its rest calibration is the walk's); a pty has to be
+    # named in the bridge's config before that, so the pty run holds still from the start instead
+    start = ["--scenario", "still", "--gps-pty"] if via == "pty" else ["--scenario", "walk", "--wait-client"]
+    sim = Proc("sim", "--realtime", "--duration", "14", "--transport", "uart-tcp", "--node", "3", *start,
                "--truth", str(tmp_path / "truth.csv"), "--gps", "5", "--gps-port", str(gps_port),
                "--gps-origin", ",".join(map(str, ORIGIN)), "--gps-heading", str(HEADING), stderr=tmp_path / "sim.err")  # fmt: skip
     gpsd_port = free_port() if via == "gpsd" else gps_port
     try:
         ready = sim.event("ready")
-        source = f"gpsd:127.0.0.1:{gpsd_port}" if via == "gpsd" else f"nmea:tcp://127.0.0.1:{gps_port}"
+        device = sim.event("gps_ready")["gps_device"] if via == "pty" else ""
+        source = {"gpsd": f"gpsd:127.0.0.1:{gpsd_port}", "nmea": f"nmea:tcp://127.0.0.1:{gps_port}",
+                  "pty": f"nmea:{device}@9600"}[via]  # fmt: skip
         tables = (f"[nodes.3.geodetic]\nlat = {ORIGIN[0]}\nlon = {ORIGIN[1]}\nheight = {ORIGIN[2]}\n"
                   f'heading_deg = {HEADING}\nrate_hz = 5.0\ntcp = ""\nfixes = "{source}"\n')  # fmt: skip
         cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["url"]), tables=tables)
@@ -43,7 +47,8 @@ async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path
         await asyncio.wait_for(subscribed.wait(), 10)
         bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
         # the bridge retries its fix source (backoff) until the receiver, or gpsd, is there
-        assert (await asyncio.to_thread(sim.event, "gps_ready"))["gps_port"] == gps_port
+        if via != "pty":
+            assert (await asyncio.to_thread(sim.event, "gps_ready"))["gps_port"] == gps_port
         async with gpsd(tmp_path, gps_port, port=gpsd_port) if via == "gpsd" else _nothing(gps_port):
             try:
                 async with asyncio.timeout(40):

@@ -50,3 +50,17 @@ def test_nmea_of_a_fix_parses() -> None:
     assert gst.std_dev_latitude == pytest.approx(f.sd_enu[1], abs=1e-3) and rmc.mode_indicator == "A"
     with pytest.raises(ValueError):
         gps.GpsConfig(rate_hz=20.0)
+
+
+def test_the_tunnel_brings_its_outages() -> None:
+    import argparse
+
+    p = argparse.ArgumentParser()
+    gps.add_arguments(p)
+    p.add_argument("--scenario")
+    args = p.parse_args(["--gps", "5", "--scenario", "tunnel"])
+    cfg = gps.config_from_args(args)
+    assert cfg is not None and cfg.outages == gps_scenarios.TUNNEL_OUTAGES
+    assert [length for _, length in cfg.outages] == [10.0, 30.0, 60.0]
+    args = p.parse_args(["--gps", "5", "--scenario", "tunnel", "--gps-outage", "5:2"])
+    assert gps.config_from_args(args).outages == ((5.0, 2.0),)  # type: ignore[union-attr]
