@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from bridge.gps import frames
-from tests.gps.gpsd import gpsd, need_gpsd
+from tests.gps.gpsd import gpsd, need_gpsd, tpv_epoch, tpv_reports
 from tests.support import Collector, PrivateBroker, Proc, bridge_config, free_port, read_truth, uart_source
 
 ORIGIN = (60.1699, 24.9384, 30.0)
@@ -23,8 +23,9 @@ HEADING = 35.0
 @pytest.mark.parametrize("via", ["nmea", "gpsd", "pty"])
 async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path, broker: PrivateBroker,
                                                           via: str) -> None:  # fmt: skip
-    if via == "gpsd":
+    if via in ("gpsd", "nmea"):  # the nmea run has a gpsd read the bridge's own NMEA out
         need_gpsd()
+    nmea_out = free_port() if via == "nmea" else 0
     gps_port = free_port()
     # the walk starts when the bridge connects (its rest calibration is the walk's); a pty has to be
     # named in the bridge's config before that, so the pty run holds still from the start instead
@@ -39,7 +40,8 @@ async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path
         source = {"gpsd": f"gpsd:127.0.0.1:{gpsd_port}", "nmea": f"nmea:tcp://127.0.0.1:{gps_port}",
                   "pty": f"nmea:{device}@9600"}[via]  # fmt: skip
         tables = (f"[nodes.3.geodetic]\nlat = {ORIGIN[0]}\nlon = {ORIGIN[1]}\nheight = {ORIGIN[2]}\n"
-                  f'heading_deg = {HEADING}\nrate_hz = 5.0\ntcp = ""\nfixes = "{source}"\n')  # fmt: skip
+                  f'heading_deg = {HEADING}\nrate_hz = 5.0\ntcp = "{f"127.0.0.1:{nmea_out}" if nmea_out else ""}"\n'
+                  f'fixes = "{source}"\n')  # fmt: skip
         cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["url"]), tables=tables)
         collector = Collector()
         subscribed = asyncio.Event()
@@ -50,10 +52,15 @@ async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path
         if via != "pty":
             assert (await asyncio.to_thread(sim.event, "gps_ready"))["gps_port"] == gps_port
         async with gpsd(tmp_path, gps_port, port=gpsd_port) if via == "gpsd" else _nothing(gps_port):
+            tpvs: list[dict] = []
             try:
                 async with asyncio.timeout(40):
                     while sum(json.loads(p)["fix"] == "gps" for p in collector.topic("accelbridge/3/geodetic")) < 15:
                         await asyncio.sleep(0.2)
+                if nmea_out:
+                    (tmp_path / "out").mkdir()
+                    async with gpsd(tmp_path / "out", nmea_out) as out_port:
+                        tpvs = await tpv_reports(out_port, 10)
                 code = bridge.stop(signal.SIGINT)
             finally:
                 bridge.stop()
@@ -69,6 +76,11 @@ async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path
     geo = [json.loads(p) for p in collector.topic("accelbridge/3/geodetic")]
     errs = [np.hypot(*(np.array(g["enu"]) - r @ truth[3, g["seq"]])[:2]) for g in geo if g["fix"] == "gps"]
     assert np.median(errs) < 3.0, errs  # within the receiver's noise (2.5 m CEP) of the truth: the right place
+    if nmea_out:  # while fixes are used, gpsd reads a GPS fix (quality 1): no dead-reckoning status
+        by_t = {round(g["t"], 2): g for g in geo}
+        matched = [(t, by_t[round(tpv_epoch(t), 2)]) for t in tpvs if round(tpv_epoch(t), 2) in by_t]
+        assert len(matched) >= 8 and all(g["fix"] == "gps" for _, g in matched), matched
+        assert all(t.get("status", 1) == 1 for t, _ in matched), matched
 
 
 class _nothing:
