@@ -104,6 +104,11 @@ class _Node:
     heading_deg: float | None = None
     heading_sd_deg: float | None = None
     next_t: float = -math.inf
+    #: ENU of the filter's origin: where the node was at its latest (re)calibration. The first
+    #: calibration is at the configured origin; a later one (a recalibrate command, a reboot, a
+    #: restarted filter) restarts the filter at zero where the node then was, so it moves here.
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    epoch_key: tuple[int, ...] = ()
     last_gps_t: float = -math.inf
     last: Estimate | None = None
     server: NmeaServer | None = None
@@ -182,6 +187,7 @@ class GeodeticSink:
         node = self.nodes.get(est.node)
         if node is None or est.kind != "filtered":
             return
+        self._follow_restarts(node)
         node.last = est
         if est.t < node.next_t:
             return
@@ -192,6 +198,19 @@ class GeodeticSink:
             node.counters["epochs_waiting_heading"] += 1
             return
         self._emit(node, est, rotation)
+
+    def _follow_restarts(self, node: _Node) -> None:
+        c = getattr(self.pipelines.get(node.cfg.node), "counters", None)
+        key = (c.calibrations, c.reboots, c.restarts, c.diverged) if c is not None else ()
+        if key == node.epoch_key:
+            return
+        if node.epoch_key and node.last is not None and node.rotation is not None:
+            node.offset = node.offset + node.rotation @ np.array(node.last.position)
+            node.counters["origin_moves"] += 1
+            log.info("node %d: filter restarted: its origin moves to ENU %s", node.cfg.node,
+                     np.round(node.offset, 3).tolist())  # fmt: skip
+        node.epoch_key = key
+        node.rotation = None  # the new calibration's gravity (tilt) may differ
 
     def _rotation(self, node: _Node) -> np.ndarray | None:
         pipe = self.pipelines.get(node.cfg.node)
@@ -212,7 +231,7 @@ class GeodeticSink:
 
     def geodetic(self, node: _Node, est: Estimate, rotation: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
         """The geodetic JSON of an estimate, and its ENU covariance."""
-        enu = rotation @ np.array(est.position)
+        enu = node.offset + rotation @ np.array(est.position)
         v_enu = rotation @ np.array(est.velocity)
         cov = frames.covariance_to_enu(rotation, np.square(est.std))
         lat, lon, alt = node.origin.to_geodetic(enu)
@@ -260,7 +279,7 @@ class GeodeticSink:
             return "bad_value"
         if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
             return "bad_value"
-        enu = node.origin.to_enu(lat, lon, node.origin.height_m if alt is None else alt)
+        enu = node.origin.to_enu(lat, lon, node.origin.height_m if alt is None else alt) - node.offset
         sd = np.array(sd_enu, float)
         if alt is None:
             sd[2] = 1e4  # no altitude: the fix says nothing about up

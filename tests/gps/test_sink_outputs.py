@@ -77,3 +77,32 @@ def test_no_output_until_the_heading_is_known() -> None:
     _run(sink, pipe, 300)
     assert published == [] and sink.stats()["7"]["epochs_waiting_heading"] >= 1
     assert sink.apply_gps(7, 0.0, 0.0, 0.0, (2.0, 2.0, 4.0)) == "heading_learning"
+
+
+def test_a_recalibration_keeps_the_node_where_it_was() -> None:
+    """After `recalibrate` the filter starts again at zero where the node then is: the geodetic
+    output stays there, and fixes keep entering relative to the new origin."""
+    from bridge.gps import frames
+
+    cfg = config_mod.parse({"nodes": {"7": {"geodetic": {"lat": 0.0, "lon": 0.0, "heading_deg": 0.0, "tcp": ""}}}})
+    pipe = NodePipeline(7, config=cfg.pipeline, analog=cfg.analog(7), store=CalibrationStore(None))
+    published: list[tuple[str, bytes]] = []
+    sink = GeodeticSink(cfg.geodetic, pipelines={7: pipe}, publish=lambda t, p: published.append((t, p)), base="ab")
+    lat, lon, alt = frames.Origin(0.0, 0.0, 0.0).to_geodetic(np.array([0.0, 5.0, 0.0]))
+    pipe.on_message(Status(7, 1, Mode.RAW, 8, StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED, 10000), 0.0)
+    rng = np.random.default_rng(0)
+    for s in range(900):
+        if s == 500:
+            pipe.recalibrate()
+        noise = rng.integers(-2, 3, 3)
+        for est in pipe.on_message(RawSample(7, s, *(int(v + d) for v, d in zip(REST, noise, strict=True))), 1e9 + s * 0.01):
+            sink(est)
+        if 200 <= s < 480 and s % 20 == 0:
+            assert sink.apply_gps(7, lat, lon, alt, (1e-4, 1e-4, 1e-4)) == "applied"
+    geo = [json.loads(p) for t, p in published if t == "ab/7/geodetic"]
+    before = [g for g in geo if g["t"] < 1e9 + 5.0]
+    after = [g for g in geo if g["t"] > 1e9 + 6.5]
+    assert before and after and sink.stats()["7"]["origin_moves"] == 1
+    assert abs(before[-1]["enu"][1] - 5.0) < 0.05
+    assert abs(after[-1]["enu"][1] - 5.0) < 0.05, after[-1]  # not back at the configured origin
+    assert sink.apply_gps(7, lat, lon, alt, (1e-4, 1e-4, 1e-4)) == "applied"
