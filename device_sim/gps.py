@@ -148,7 +148,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="WGS84 position of the board at t = 0 (ellipsoidal height)")  # fmt: skip
     g.add_argument("--gps-heading", type=float, default=0.0, metavar="DEG", help="the board's x axis from north")
     g.add_argument("--gps-outage", action="append", default=[], metavar="START:LENGTH",
-                   help="seconds of board time without fixes (repeat; --scenario tunnel: 40:10, 80:30, 140:60)")  # fmt: skip
+                   help="seconds of board time without fixes (repeat; --scenario tunnel: 25:10, 50:30, 95:60)")  # fmt: skip
     g.add_argument("--gps-port", type=int, default=0, help="NMEA TCP port on --host (default: any free)")
     g.add_argument("--gps-pty", action="store_true", help="NMEA on a pty instead of TCP")
 

@@ -24,8 +24,8 @@ import numpy as np
 from . import scenarios
 from .scenarios import REST_S, PiecewiseBuilder, Scenario
 
-TUNNEL_OUTAGES: Final = ((40.0, 10.0), (80.0, 30.0), (140.0, 60.0))
-TUNNEL_S: Final = 230.0
+TUNNEL_OUTAGES: Final = ((25.0, 10.0), (50.0, 30.0), (95.0, 60.0))
+TUNNEL_S: Final = 160.0
 WALK_S: Final = 120.0
 
 
@@ -37,6 +37,7 @@ def walk(seed: int = 0, duration_s: float = WALK_S, pause_s: tuple[float, float]
         angle = rng.uniform(0, 2 * math.pi)
         speed = rng.uniform(1.2, 1.6)
         move_s = min(length / speed, max(0.5, duration_s - b.t))
+        length = min(length, speed * move_s)  # the last leg is cut short, not hurried
         b.move(b.p + length * np.array([math.cos(angle), math.sin(angle), 0.0]), move_s)
         if b.t < duration_s:
             b.rest(min(rng.uniform(*pause_s), max(0.1, duration_s - b.t)))
@@ -53,6 +54,6 @@ def register() -> None:
     """Add the walk and the tunnel to the simulator's scenario table (`accelbridge sim --list`)."""
     scenarios.SCENARIOS.setdefault("walk", ("stop-and-go walk for GPS work, level (default 120 s)",
                                             lambda seed, d: walk(seed, d or WALK_S)))  # fmt: skip
-    scenarios.SCENARIOS.setdefault("tunnel", ("the walk; with --gps, GPS is lost at 40 s for 10 s, at 80 s for 30 s "
-                                              "and at 140 s for 60 s (default 230 s)",
+    scenarios.SCENARIOS.setdefault("tunnel", ("the walk; with --gps, GPS is lost at 25 s for 10 s, at 50 s for 30 s "
+                                              "and at 95 s for 60 s (default 160 s)",
                                               lambda seed, d: tunnel(seed, d)))  # fmt: skip
