@@ -228,6 +228,7 @@ class Config:
     log_format: str = "text"
     metrics_port: int | None = None
     smoother_total_mb: float = 256.0  # all nodes' smoother histories together, MB, 1 to 65536 (docs/decisions.md)
+    geodetic: Any = None  # bridge.gps.config.GeodeticConfig: nodes with a geodetic frame (issue 15), or None
 
     def analog(self, node: int) -> AnalogConfig:
         return dict(self.node_analog).get(node, self.default_analog)
@@ -299,6 +300,7 @@ def _analog(table: _Table, base: AnalogConfig) -> AnalogConfig:
                 raise ConfigError(f"{table.key(name)}: must be finite")
             if (problem := RANGES[f"nodes.N.{name}"].problem(v)) is not None:
                 raise ConfigError(f"{table.key(name)}: {problem}")
+    table.used.add("geodetic")  # [nodes.N.geodetic]: parsed by bridge/gps/config.py
     table.done()
     return AnalogConfig(cpg, zero)
 
@@ -474,6 +476,12 @@ def can_interface_problem(interface: str) -> str | None:
     return f"unknown python-can interface {interface!r} (known: {known})"
 
 
+def _geodetic(nodes: dict[str, Any]) -> Any:
+    from .gps.config import parse as parse_geodetic  # imported here: bridge.gps imports this module
+
+    return parse_geodetic(nodes)
+
+
 def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> Config:
     root = _Table(data, "")
     bridge = root.sub("bridge")
@@ -529,6 +537,7 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
         log_format=log_format,
         metrics_port=metrics_port,
         smoother_total_mb=smoother_total_mb,
+        geodetic=_geodetic(nodes.data),
     )
     root.done()
     return cfg

@@ -144,6 +144,11 @@ class Service:
         self._status_asked: dict[int, float] = {}
         self._sends: set[asyncio.Task[None]] = set()
         self._uart_names = {s.name for s in self.sources if not isinstance(s, CanSource)}
+        self.geodetic: Any = None  # bridge.gps.sink.GeodeticSink: nodes with a geodetic frame (issue 15)
+        if config.geodetic is not None:
+            from .gps.sink import attach
+
+            self.geodetic = attach(self)
 
     # --- the run -------------------------------------------------------------------------------
 
@@ -158,6 +163,11 @@ class Service:
             except OSError as exc:
                 raise UsageError(f"bridge.metrics_port {self.config.metrics_port}: {exc.strerror}") from None
             log.info("metrics on http://127.0.0.1:%d/metrics", self.config.metrics_port)
+        if self.geodetic is not None:
+            try:
+                await self.geodetic.start()  # the NMEA servers bind before anything runs
+            except OSError as exc:
+                raise UsageError(str(exc)) from None
         mqtt_task = asyncio.create_task(_guard("mqtt", self.mqtt.run()), name="mqtt") if self.mqtt is not None else None
         failures: list[BaseException] = []
         try:
@@ -166,6 +176,8 @@ class Service:
                     tg.create_task(_guard(f"source:{source.name}", source.run()), name=f"source:{source.name}")
                 tg.create_task(_guard("dispatch", self._dispatch()), name="dispatch")
                 tg.create_task(_guard("housekeeping", self._housekeeping()), name="housekeeping")
+                if self.geodetic is not None:
+                    tg.create_task(_guard("geodetic", self.geodetic.run()), name="geodetic")
                 if mqtt_task is not None:
                     tg.create_task(_watch(mqtt_task), name="mqtt:watch")
                 await stop.wait()
@@ -382,6 +394,7 @@ class Service:
             "mqtt": self.mqtt.stats() if self.mqtt is not None else None,
             "persist": self.store.stats(),  # calibration saves: errors, pending retries
             "record": self.recorder.stats() if self.recorder is not None else None,
+            **({"geodetic": self.geodetic.stats()} if self.geodetic is not None else {}),
             "nodes": {str(n): {"online": bool(self.node_online.get(n)), "state": p.state}
                       for n, p in sorted(self.dispatcher.pipelines.items())},
         }  # fmt: skip

@@ -95,6 +95,11 @@ FIX_SD_MAX_M: Final = 1e4
 #: ... and so is one whose innovation's Mahalanobis distance^2 against the filter's covariance plus
 #: the fix's own exceeds the chi-square quantile 0.9999 on 3 degrees of freedom (scipy.stats.chi2.ppf).
 FIX_GATE_CHI2: Final = 21.107513466160444
+#: ... unless this many fixes in a row failed it: then the filter, not the fixes, is taken to be
+#: wrong (an over-confident covariance after dead reckoning, an origin that was not where the node
+#: was), its position variance grows by the innovation squared and the fix is applied. One absurd
+#: fix is refused; a source that keeps saying the same thing is believed (docs/decisions.md).
+FIX_REANCHOR_AFTER: Final = 5
 
 
 class NodeState(enum.StrEnum):
@@ -160,6 +165,7 @@ class PipelineCounters:
     wrong_mode: int = 0  # samples of a kind the node's mode does not send
     bad_time: int = 0  # non-finite or absurd arrival times where an anchor was needed
     calibration_moving: int = 0  # start-up calibration windows refused because the node moved
+    fixes_reanchored: int = 0  # fixes applied after FIX_REANCHOR_AFTER refusals in a row (the filter was wrong)
     internal_errors: int = 0  # bugs caught by the dispatcher's last-resort guard (node restarted)
 
     truncated: int = 0  # motion segments longer than the smoother's history: smoothed over their newest part
@@ -207,6 +213,7 @@ class NodePipeline:
         self.store = store or CalibrationStore(None)
         self.six_position = six_position or self.store.load(node, "six_position")
         self.counters = PipelineCounters()
+        self._fix_refusals = 0  # innovation-gate refusals in a row (FIX_REANCHOR_AFTER)
         self.status: Status | None = None
         self.calibration: Calibration | None = None
         self.state = NodeState.WAITING_STATUS
@@ -799,7 +806,14 @@ class NodePipeline:
         r = s * s
         innovation = z - x[:, P]
         if not float(np.sum(innovation * innovation / (p[:, P, P] + r))) <= FIX_GATE_CHI2:
-            return FixResult("innovation")
+            self._fix_refusals += 1
+            if self._fix_refusals < FIX_REANCHOR_AFTER:
+                return FixResult("innovation")
+            p = p.copy()  # P_pp + e^2 keeps each axis' covariance positive semi-definite
+            p[:, P, P] += innovation * innovation
+            self.set_filter_state(x, p)
+            self.counters.fixes_reanchored += 1
+        self._fix_refusals = 0
         if self._core is not None:
             if self._core.fix(z.tolist(), r.tolist()):
                 self._diverged()

@@ -21,7 +21,7 @@ from bridge.config import RecordConfig
 from bridge.dispatch import Dispatcher
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import CalibrationStore
-from bridge.pipeline.node import NODE_STATES, PERIOD_MAX_US, PERIOD_MIN_US
+from bridge.pipeline.node import FIX_REANCHOR_AFTER, NODE_STATES, PERIOD_MAX_US, PERIOD_MIN_US
 from bridge.recorder import Recorder
 from protocol import Axis, IntegratorFlag, Mode, Position, RawSample, Status, StatusFlag, Velocity
 from tests.support import KERNELS, REPO, cli
@@ -223,6 +223,36 @@ def test_a_plausible_fix_after_long_dead_reckoning_is_taken(kernel: bool) -> Non
     after = pipe.filter_state()
     assert after is not None and abs(after[0][0, 0] - 30.0) < 0.1
     assert pipe.counters.fixes == 1
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_a_source_that_keeps_saying_the_same_thing_is_believed(kernel: bool) -> None:
+    """An over-confident filter (a wrong origin) refuses the first fixes; FIX_REANCHOR_AFTER in a
+    row re-anchor it, and an agreeing fix after that passes the gate by itself."""
+    disp, _ = _calibrated(kernel)
+    pipe = disp.pipelines[NODE]
+    target = np.array([0.0, 3.0, 0.0])
+    results = [pipe.apply_fix(target, np.full(3, 0.01)) for _ in range(FIX_REANCHOR_AFTER)]
+    assert [r.reason for r in results] == ["innovation"] * (FIX_REANCHOR_AFTER - 1) + [""]
+    assert pipe.counters.fixes_reanchored == 1 and pipe.counters.fixes == 1
+    after = pipe.filter_state()
+    assert after is not None and np.allclose(after[0][:, 0], target, atol=0.02)
+    assert pipe.apply_fix(target, np.full(3, 0.01))  # agrees now: no refusal, no re-anchoring
+    assert pipe.counters.fixes_reanchored == 1
+    rng = np.random.default_rng(7)
+    out = [e for s in range(150, 160) for e in disp.feed(3.0, _rest(s, rng))]
+    _check(out)
+    assert np.allclose(out[-1].position, target, atol=0.02)
+
+
+def test_an_accepted_fix_resets_the_refusal_count() -> None:
+    disp, _ = _calibrated(False)
+    pipe = disp.pipelines[NODE]
+    for _ in range(FIX_REANCHOR_AFTER - 1):
+        assert not pipe.apply_fix(np.array([0.0, 3.0, 0.0]), np.full(3, 0.01))
+    assert pipe.apply_fix(np.array([0.0, 0.001, 0.0]), np.full(3, 0.01))  # where it is: taken, count reset
+    assert not pipe.apply_fix(np.array([0.0, 3.0, 0.0]), np.full(3, 0.01))
+    assert pipe.counters.fixes_reanchored == 0
 
 
 # --- 10: a calibration while moving -------------------------------------------------------------
