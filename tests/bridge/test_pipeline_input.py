@@ -108,7 +108,8 @@ def _write_log(path: pathlib.Path, frames: list[tuple[float, object]]) -> pathli
     for t, msg in frames:
         rec.record_message(t, msg, "uart0")  # type: ignore[arg-type]
     rec.stop()
-    return path
+    assert rec.path is not None and rec.path.exists()  # <stem>-<start>-<n><suffix>: never overwritten
+    return rec.path
 
 
 def _calibrating_frames(t0: float = 1000.0) -> list[tuple[float, object]]:

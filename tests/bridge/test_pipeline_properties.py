@@ -365,6 +365,10 @@ def test_generated_traffic_through_replay(op_list: list[tuple[Any, ...]]) -> Non
         for t, msg in traffic.frames:
             recorder.record_message(t, msg, "uart0")
         recorder.stop()
+        if recorder.path is None or not recorder.path.exists():  # no frame: the recorder keeps no empty file
+            assert not traffic.frames
+            return
+        log = recorder.path  # <stem>-<start>-<n><suffix>: the recorder never overwrites
         err = io.StringIO()
         from contextlib import redirect_stderr
 

@@ -60,7 +60,9 @@ async def _live(tmp: pathlib.Path, broker: PrivateBroker, suffix: str, *, count:
             if fix_after is not None:
                 await _until(lambda: len(_positions(collector)) >= fix_after, bridge)
                 async with aiomqtt.Client("127.0.0.1", broker.port) as client:
-                    fix = {"position": [0.05, -0.02, 0.01], "sd": 0.01}
+                    # near where the node is, so that it passes the innovation gate
+                    here = _positions(collector)[-1]["position"]
+                    fix = {"position": [here[0] + 0.02, here[1] - 0.01, here[2] + 0.005], "sd": 0.05}
                     await client.publish(f"accelbridge/{NODE}/fix", json.dumps(fix), qos=1)
             await _until(lambda: len(_positions(collector)) >= count, bridge)
             assert bridge.stop(signal.SIGINT) == 0, (tmp / "bridge.err").read_text()[-2000:]
