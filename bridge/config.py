@@ -71,6 +71,9 @@ class MqttConfig:
     publish_rate_hz: float = 100.0
     buffer_size: int = 10000
     state_interval_s: float = 5.0
+    protocol: str = "5"  # "5" or "3.1.1"; never a silent fallback from one to the other
+    max_packet_size: int = 65536  # MQTT 5 CONNECT Maximum Packet Size: the broker sends nothing bigger
+    incoming_queue: int = 1024  # received messages waiting for the bridge; oldest dropped (counted)
 
     @property
     def url(self) -> str:
@@ -251,6 +254,10 @@ def _mqtt(t: _Table) -> MqttConfig:
         publish_rate_hz=t.get("publish_rate_hz", float, d.publish_rate_hz, _positive),
         buffer_size=t.get("buffer_size", int, d.buffer_size, _positive),
         state_interval_s=t.get("state_interval_s", float, d.state_interval_s, _positive),
+        protocol=t.get("protocol", str, d.protocol, lambda v: None if v in ("5", "3.1.1") else 'must be "5" or "3.1.1"'),
+        max_packet_size=t.get("max_packet_size", int, d.max_packet_size,
+                              lambda v: None if 1024 <= v <= 268_435_455 else "must be 1024..268435455 bytes"),
+        incoming_queue=t.get("incoming_queue", int, d.incoming_queue, _positive),
     )
     for name in ("ca_file", "cert_file", "key_file"):
         value = getattr(cfg, name)

@@ -1,4 +1,4 @@
-"""Where an estimate is published: the MQTT side of the bridge (aiomqtt 2.x).
+"""Where an estimate is published: the MQTT side of the bridge (through bridge/mqtt_client.py).
 
 Topics under the base (default `accelbridge`):
 
@@ -15,27 +15,39 @@ buffer is delivered at the configured QoS. Node states are kept apart, latest pe
 republished on every connect, so a retained state is never lost to overload. The client is
 built inside the running loop on each connection attempt, and the reconnect waits with capped,
 jittered backoff.
+
+Refusals: with MQTT 5 (mqtt.protocol = "5", the default) the broker's PUBACK and SUBACK reason
+codes are read; a refused publish or subscription is counted (`refused`, `refused_by_topic`,
+`subscriptions_refused`) and logged once per topic. MQTT 3.1.1 acknowledges a refused publish
+like a delivered one, and no QoS 0 or (in paho 2.x) QoS 2 refusal is ever seen, so there the
+sink also runs a canary: it subscribes to the first node's position topic and counts the
+acknowledged estimates that never come back within CANARY_TIMEOUT_S (`canary_missing`).
+
+Decimation: a node sampling at r Hz publishes every k-th sample, k = max(1, floor(r / target)),
+so the published rate is r / k, the nearest rate at or above publish_rate_hz (125 Hz at a
+100 Hz target stays 125 Hz; 1 kHz gives 100 Hz; 250 Hz gives 125 Hz). k is chosen from the
+sample times, and the kept samples are those with seq % k == 0, so gaps do not shift the phase.
 """
 
 from __future__ import annotations
 
 import asyncio
 import bisect
+import collections
 import contextlib
 import logging
-import ssl
+import math
 import time
 from collections import Counter
 from collections.abc import Callable
 from typing import Any, Final
 
-import aiomqtt
 import orjson
-from paho.mqtt.client import MQTT_ERR_SUCCESS
 
 from .backoff import Backoff
 from .buffer import DropOldest
 from .config import MqttConfig
+from .mqtt_client import Message, MqttClient, MqttError, Protocol, ProtocolRefused, Will, client_settings
 from .pipeline import Estimate
 
 log = logging.getLogger("accelbridge.mqtt")
@@ -43,6 +55,8 @@ log = logging.getLogger("accelbridge.mqtt")
 BATCH: Final = 256
 PUBLISH_TIMEOUT_S: Final = 10.0
 MAX_INFLIGHT: Final = 256  # queued messages handed to paho and not yet acknowledged
+CANARY_TIMEOUT_S: Final = 5.0  # an acknowledged canary estimate not back by then counts as missing
+MAX_REFUSED_TOPICS: Final = 256  # distinct refused topics remembered (then only counted)
 DRAIN_TIMEOUT_S: Final = 3.0
 ONLINE: Final = b"online"
 OFFLINE: Final = b"offline"
@@ -87,6 +101,36 @@ CommandHandler = Callable[[str, str, bytes, bool], None]
 FixHandler = Callable[[str, bytes, bool], None]
 
 
+class _Decimator:
+    """Which samples of one node and kind are published: every k-th (see the module docstring)."""
+
+    __slots__ = ("idx", "k", "last_seq", "last_t", "ref_idx", "ref_t", "target_s")
+
+    def __init__(self, target_s: float) -> None:
+        self.target_s = target_s
+        self.k = 1
+        self.last_seq = -1
+        self.last_t = self.ref_t = 0.0
+        self.idx = self.ref_idx = 0
+
+    def keep(self, seq: int, t: float) -> bool:
+        dseq = (seq - self.last_seq) & 0xFFFF  # seq is 16 bits on the wire
+        dt = t - self.last_t
+        if self.last_seq < 0 or dseq == 0 or dseq > 0x8000 or dt <= 0.0:  # first, duplicate, reboot, clock step
+            self.k, self.idx, self.ref_idx, self.ref_t = 1, 0, 0, t
+        else:
+            self.idx += dseq
+            span = self.idx - self.ref_idx
+            period = (t - self.ref_t) / span
+            step = dt / dseq
+            if abs(step - period) > 0.01 * period:  # the period changed (set_period): measure afresh
+                self.ref_idx, self.ref_t, period = self.idx - dseq, self.last_t, step
+            # (the reference spans many samples, so float noise in epoch seconds stays far below 0.1 %)
+            self.k = max(1, math.floor(self.target_s / period + 1e-3))
+        self.last_seq, self.last_t = seq, t
+        return self.idx % self.k == 0
+
+
 class MqttSink:
     def __init__(self, config: MqttConfig, *, commands_enabled: bool = False,
                  on_command: CommandHandler | None = None, fixes_enabled: bool = False,
@@ -97,31 +141,47 @@ class MqttSink:
         self.on_command = on_command
         self.fixes_enabled = fixes_enabled
         self.on_fix = on_fix
+        self.protocol = Protocol(config.protocol)
         self.queue: DropOldest[Outgoing] = DropOldest(config.buffer_size)
         self.counters: Counter[str] = Counter()
         self.connected = False
         self._states: dict[str, bytes] = {}  # retained topics: republished on every connect
         self._dirty: dict[str, bytes] = {}  # retained updates not yet sent
         self._wake = asyncio.Event()
-        self._min_dt = 1.0 / config.publish_rate_hz
-        self._last_t: dict[tuple[int, str], float] = {}
-        self._client: aiomqtt.Client | None = None
+        self._target_s = 1.0 / config.publish_rate_hz
+        self._decimators: dict[tuple[int, str], _Decimator] = {}
+        self._client: MqttClient | None = None
+        self._inflight: dict[int, Outgoing] = {}
+        self._last_ack = time.monotonic()
         self._idle = asyncio.Event()
         self._idle.set()
         self.latency = Histogram()  # queued -> acknowledged (QoS 1/2) or written (QoS 0)
         self.sample_delay = Histogram()  # a filtered estimate's sample time -> queued here (wall clock)
+        self.refused_by_topic: Counter[str] = Counter()
+        self.subscriptions_refused: dict[str, str] = {}
+        # the canary: where refusals are invisible (3.1.1, QoS 0 or 2), one estimate topic comes back to us
+        self.canary_enabled = self.protocol is Protocol.V311 or config.qos != 1
+        self.canary_topic: str | None = None
+        self._canary_node: int | None = None
+        self._canary_sent: collections.deque[float] = collections.deque()  # monotonic ack times, oldest first
+        self._canary_live = False  # subscribed in this session
 
     # --- what the service calls ----------------------------------------------------------------
 
     def publish_estimate(self, est: Estimate) -> None:
         key = (est.node, est.kind)
-        last = self._last_t.get(key)
-        if last is not None and 0.0 <= est.t - last < self._min_dt * 0.999:
+        dec = self._decimators.get(key)
+        if dec is None:
+            dec = self._decimators[key] = _Decimator(self._target_s)
+        if not dec.keep(est.seq, est.t):
             self.counters["decimated"] += 1
             return
-        self._last_t[key] = est.t
         if est.kind == "filtered":  # (smoothed ones are late by design: a whole segment)
             self.sample_delay.observe(time.time() - est.t)
+            if self._canary_node is None and self.canary_enabled:
+                self._canary_node = est.node
+                self.canary_topic = f"{self.base}/{est.node}/position"
+                self._wake.set()
         leaf = "position" if est.kind == "filtered" else "smoothed"
         self.queue.put((f"{self.base}/{est.node}/{leaf}", est.to_json(), time.monotonic()))
         self._wake.set()
@@ -144,96 +204,150 @@ class MqttSink:
         filtered sample's time to its queueing here (source, transport, dispatch, pipeline) and
         from the queue to the broker's acknowledgement."""
         out: dict[str, Any] = {**self.counters, "buffered": len(self.queue), "dropped": self.queue.dropped,
-                               "connected": int(self.connected)}  # fmt: skip
+                               "connected": int(self.connected), "protocol": self.protocol.value}  # fmt: skip
+        client = self._client
+        if client is not None and client.incoming.dropped:
+            out["incoming_dropped"] = client.incoming.dropped
+        if self.refused_by_topic:
+            out["refused_by_topic"] = dict(self.refused_by_topic)
+        if self.subscriptions_refused:
+            out["subscriptions_refused"] = dict(self.subscriptions_refused)
+        if self.canary_enabled:
+            out["canary"] = {"topic": self.canary_topic, "subscribed": self._canary_live,
+                             "sent": self.counters["canary_sent"], "back": self.counters["canary_back"],
+                             "missing": self.counters["canary_missing"]}  # fmt: skip
         for name, hist in (("sample_to_queue_ms", self.sample_delay), ("queue_to_ack_ms", self.latency)):
             if hist.count:
                 out[name] = {f"p{int(q * 100)}": _ms(hist.quantile(q)) for q in (0.5, 0.99)}
         return out
 
-    # --- connection ------------------------------------------------------------------------------
+    # --- refusals ----------------------------------------------------------------------------------
 
-    def _client_kwargs(self) -> dict[str, object]:
-        cfg = self.config
-        kwargs: dict[str, object] = dict(
-            hostname=cfg.host, port=cfg.port, identifier=cfg.client_id or None, keepalive=cfg.keepalive_s,
-            username=cfg.username, password=cfg.password, timeout=PUBLISH_TIMEOUT_S,
-            will=aiomqtt.Will(f"{self.base}/bridge/state", OFFLINE, qos=1, retain=True),
-            max_inflight_messages=MAX_INFLIGHT,  # paho's default, 20, caps QoS 1 at ~2,000 messages/s here
-        )  # fmt: skip
-        if cfg.tls:
-            context = ssl.create_default_context(cafile=cfg.ca_file)
-            if cfg.cert_file:
-                context.load_cert_chain(cfg.cert_file, cfg.key_file)
-            kwargs["tls_context"] = context
-        return kwargs
+    def _refused(self, topic: str, reason: str) -> None:
+        """A publish the broker acknowledged with a refusal: counted; logged once per topic."""
+        self.counters["refused"] += 1
+        if topic in self.refused_by_topic or len(self.refused_by_topic) < MAX_REFUSED_TOPICS:
+            first = topic not in self.refused_by_topic
+            self.refused_by_topic[topic] += 1
+            if first:
+                log.warning("mqtt: the broker refused a publish to %s: %s (counted from now on in mqtt.refused, "
+                            "not logged again)", topic, reason)  # fmt: skip
+
+    def _on_ack(self, mid: int, refusal: str | None) -> None:
+        item = self._inflight.pop(mid, None)
+        if item is None:
+            return
+        self._last_ack = time.monotonic()
+        if refusal is not None:
+            self._refused(item[0], refusal)
+        else:
+            self.latency.observe(self._last_ack - item[2])
+            self.counters["published"] += 1
+            if self._canary_live and item[0] == self.canary_topic:
+                self._canary_sent.append(self._last_ack)
+                self.counters["canary_sent"] += 1
+        self._wake.set()
+
+    def _canary_check(self) -> None:
+        """Acknowledged canary estimates that have not come back in CANARY_TIMEOUT_S: missing."""
+        sent, cutoff = self._canary_sent, time.monotonic() - CANARY_TIMEOUT_S
+        while sent and sent[0] < cutoff:
+            sent.popleft()
+            self.counters["canary_missing"] += 1
+            if self.counters["canary_missing"] == 1:
+                log.warning("mqtt: estimates published to %s do not come back to the bridge's own subscription: "
+                            "the broker may be refusing them (MQTT %s cannot say so; see mqtt.canary in "
+                            "bridge/stats)", self.canary_topic, self.protocol.value)  # fmt: skip
+
+    def _canary_back(self) -> None:
+        if self._canary_sent:  # delivered in order: the oldest outstanding one is this one
+            self._canary_sent.popleft()
+            self.counters["canary_back"] += 1
+
+    async def _subscribe(self, client: MqttClient, filters: list[tuple[str, int]]) -> bool:
+        granted = await client.subscribe(filters, retain_as_published=True)
+        ok = True
+        for g in granted:
+            if g.refused:
+                ok = False
+                self.counters["subscriptions_refused"] += 1
+                if g.topic not in self.subscriptions_refused:
+                    log.warning("mqtt: the broker refused the subscription to %s: %s", g.topic, g.reason)
+                self.subscriptions_refused[g.topic] = g.reason
+        return ok
+
+    # --- connection ------------------------------------------------------------------------------
 
     async def run(self) -> None:
         """Connect, publish, reconnect: until cancelled."""
         backoff = Backoff()
+        will = Will(f"{self.base}/bridge/state", OFFLINE, qos=1, retain=True)
+        settings = client_settings(self.config, will=will, max_inflight=MAX_INFLIGHT)
         while True:
             try:
-                client = aiomqtt.Client(**self._client_kwargs())  # type: ignore[arg-type]
-                client.pending_calls_threshold = BATCH * 2  # we batch on purpose: no warning per batch
-                async with client:
+                async with MqttClient(settings, on_ack=self._on_ack) as client:
                     self._client = client
                     self.connected = True
                     self.counters["connects"] += 1
                     backoff.reset()
-                    log.info("mqtt: connected to %s", self.config.url)
+                    log.info("mqtt: connected to %s (MQTT %s)", self.config.url, self.protocol.value)
                     await self._session(client)
             except Exception as exc:
                 self.counters["disconnects"] += 1
                 root = _root(exc)
-                if isinstance(root, aiomqtt.MqttError | OSError | TimeoutError):
+                if isinstance(root, ProtocolRefused):
+                    self.counters["protocol_refused"] += 1
+                    log.error("mqtt: %s", _first_line(root))
+                elif isinstance(root, MqttError | OSError | TimeoutError):
                     log.warning("mqtt: %s; reconnecting", _first_line(root))
                 else:
                     log.error("mqtt: unexpected error; reconnecting", exc_info=root)
             finally:
                 self._client = None
                 self.connected = False
+                self._canary_live = False
+                self._canary_sent.clear()  # what was on its way when the session ended proves nothing
             await asyncio.sleep(backoff.next_delay())
 
-    async def _session(self, client: aiomqtt.Client) -> None:
-        await client.publish(f"{self.base}/bridge/state", ONLINE, qos=1, retain=True)
+    async def _session(self, client: MqttClient) -> None:
+        topic = f"{self.base}/bridge/state"
+        refusal = await client.publish(topic, ONLINE, qos=1, retain=True)
+        if refusal is not None:
+            self._refused(topic, refusal)
         self._dirty = dict(self._states)  # republish every retained state on every connect
+        filters = []
         if self.commands_enabled:
-            await client.subscribe(f"{self.base}/+/cmd/+", qos=1)
+            filters.append((f"{self.base}/+/cmd/+", 1))
         if self.fixes_enabled:
-            await client.subscribe(f"{self.base}/+/fix", qos=1)
+            filters.append((f"{self.base}/+/fix", 1))
+        if filters:
+            await self._subscribe(client, filters)
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self._sender(client), name="mqtt:send")
-            if self.commands_enabled or self.fixes_enabled:
-                tg.create_task(self._receiver(client), name="mqtt:receive")
+            tg.create_task(self._receiver(client), name="mqtt:receive")
+            if self.canary_enabled:
+                tg.create_task(self._canary(client), name="mqtt:canary")
 
-    async def _sender(self, client: aiomqtt.Client) -> None:
-        """Retained states through aiomqtt; the queue straight through its paho client, pipelined.
+    async def _canary(self, client: MqttClient) -> None:
+        while self.canary_topic is None:
+            self._wake.clear()
+            await self._wake.wait()
+        self._canary_live = await self._subscribe(client, [(self.canary_topic, self.config.qos)])
+        while self._canary_live:
+            await asyncio.sleep(1.0)
+            self._canary_check()
 
-        aiomqtt's publish() costs a task, a timeout and two scans of every pending call per
-        message, and awaiting a batch of them holds the next batch back until the slowest
-        PUBACK: at 1,500 estimates/s that was 85 ms from queue to acknowledgement. Here up to
-        MAX_INFLIGHT messages are with paho at a time and each is counted when its own PUBACK
-        arrives (paho's on_publish, which aiomqtt already routes through the event loop).
-        Unacknowledged messages go back to the front of the queue when the session ends.
+    async def _sender(self, client: MqttClient) -> None:
+        """Retained states awaited one by one; the queue pipelined, MAX_INFLIGHT at a time.
+
+        Each queued message is counted when its own acknowledgement arrives (_on_ack, with the
+        broker's reason code), so one slow PUBACK holds nothing else back. Unacknowledged
+        messages go back to the front of the queue when the session ends.
         """
         qos = self.config.qos
-        paho = client._client
-        inflight: dict[int, Outgoing] = {}
+        inflight = self._inflight
         wake = self._wake
-        last_ack = time.monotonic()
-        chained = paho.on_publish
-
-        def on_publish(c: Any, userdata: Any, mid: int, *rest: Any) -> None:
-            nonlocal last_ack
-            if chained is not None:
-                chained(c, userdata, mid, *rest)
-            item = inflight.pop(mid, None)
-            if item is not None:
-                last_ack = time.monotonic()
-                self.latency.observe(last_ack - item[2])
-                self.counters["published"] += 1
-                wake.set()
-
-        paho.on_publish = on_publish
+        self._last_ack = time.monotonic()
         try:
             while True:
                 if (not self._dirty and not len(self.queue)) or len(inflight) >= MAX_INFLIGHT:
@@ -243,57 +357,71 @@ class MqttSink:
                     with contextlib.suppress(TimeoutError):
                         async with asyncio.timeout(1.0):
                             await wake.wait()
-                    if inflight and time.monotonic() - last_ack > PUBLISH_TIMEOUT_S:
+                    client.check()
+                    if inflight and time.monotonic() - self._last_ack > PUBLISH_TIMEOUT_S:
                         raise TimeoutError(f"no PUBACK for {PUBLISH_TIMEOUT_S:.0f} s")
                     continue
                 self._idle.clear()
                 if self._dirty:
                     states, self._dirty = self._dirty, {}
                     try:
-                        await asyncio.gather(*(client.publish(t, p, qos=1, retain=True) for t, p in states.items()))
+                        refusals = await asyncio.gather(*(client.publish(t, p, qos=1, retain=True)
+                                                          for t, p in states.items()))  # fmt: skip
                     except BaseException:
                         self._dirty = {**states, **self._dirty}
                         raise
+                    for t, refusal in zip(states, refusals, strict=True):
+                        if refusal is not None:
+                            self._refused(t, refusal)
                 if not inflight:
-                    last_ack = time.monotonic()  # the timeout counts from the first unacknowledged message
+                    self._last_ack = time.monotonic()  # the timeout counts from the first unacknowledged message
                 batch = self.queue.take(min(BATCH, MAX_INFLIGHT - len(inflight)))
                 for i, item in enumerate(batch):
-                    info = paho.publish(item[0], item[1], qos=qos)
-                    if info.rc != MQTT_ERR_SUCCESS:
+                    try:
+                        mid = client.publish_nowait(item[0], item[1], qos)
+                    except MqttError:
                         self.queue.push_front(batch[i:])
-                        raise aiomqtt.MqttCodeError(info.rc, "Could not publish message")
-                    if info.is_published():  # QoS 0 written at once
+                        raise
+                    if mid is None:  # QoS 0 written at once
                         self.latency.observe(time.monotonic() - item[2])
                         self.counters["published"] += 1
+                        if self._canary_live and item[0] == self.canary_topic:
+                            self._canary_sent.append(time.monotonic())
+                            self.counters["canary_sent"] += 1
                     else:
-                        inflight[info.mid] = item
+                        inflight[mid] = item
                 await asyncio.sleep(0)  # paho writes when the loop runs its socket callbacks
         finally:
-            paho.on_publish = chained
             if inflight:  # delivered after the reconnect, still bounded (QoS 1 may repeat them)
                 self.queue.push_front(list(inflight.values()))
+                inflight.clear()
 
-    async def _receiver(self, client: aiomqtt.Client) -> None:
+    async def _receiver(self, client: MqttClient) -> None:
         prefix = self.base.split("/")
-        async for message in client.messages:
-            parts = message.topic.value.split("/")
-            payload = message.payload if isinstance(message.payload, bytes) else str(message.payload or "").encode()
-            if len(parts) == len(prefix) + 2 and parts[-1] == "fix":
-                self.counters["fixes_received"] += 1
-                if self.on_fix is not None:
-                    self.on_fix(parts[-2], payload, bool(message.retain))
-                continue
-            if len(parts) != len(prefix) + 3 or parts[-2] != "cmd":
-                continue
-            self.counters["commands_received"] += 1
-            if self.on_command is not None:
-                self.on_command(parts[-3], parts[-1], payload, bool(message.retain))
+        async for message in client.messages():
+            self._received(message, prefix)
+
+    def _received(self, message: Message, prefix: list[str]) -> None:
+        if message.topic == self.canary_topic:
+            self._canary_back()
+            return
+        parts = message.topic.split("/")
+        if len(parts) == len(prefix) + 2 and parts[-1] == "fix":
+            self.counters["fixes_received"] += 1
+            if self.on_fix is not None and self.fixes_enabled:
+                self.on_fix(parts[-2], message.payload, message.retain)
+            return
+        if len(parts) != len(prefix) + 3 or parts[-2] != "cmd":
+            return
+        self.counters["commands_received"] += 1
+        if self.on_command is not None and self.commands_enabled:
+            self.on_command(parts[-3], parts[-1], message.payload, message.retain)
 
     async def drain(self, final: dict[str, bytes], timeout: float = DRAIN_TIMEOUT_S) -> bool:
         """Deliver what is queued plus `final` retained states, then `offline`. True if all went out."""
         for topic, payload in final.items():
             self.set_retained(topic, payload)
-        with contextlib.suppress(TimeoutError):
+        with contextlib.suppress(TimeoutError, MqttError):
             async with asyncio.timeout(timeout):
                 while self.connected and (self._dirty or len(self.queue) or not self._idle.is_set()):
                     await asyncio.sleep(0.02)

@@ -1,20 +1,24 @@
-"""`accelbridge status`: what the bridge says on MQTT, as a table (retained states and stats)."""
+"""`accelbridge status`: what the bridge says on MQTT, as a table (retained states and stats).
+
+It reaches the broker with the same client arguments as the bridge (bridge/mqtt_client.py's
+client_settings: TLS, credentials, protocol), under its own client id.
+"""
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import pathlib
 import sys
 from typing import Any
 
-import aiomqtt
-
 from protocol import node_from_text
 
 from . import config as config_mod
 from .errors import UsageError
+from .mqtt_client import MqttClient, MqttError, ProtocolRefused, client_settings
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -28,26 +32,36 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 async def collect(cfg: config_mod.MqttConfig, wait: float) -> dict[str, Any]:
     base = cfg.base_topic
     out: dict[str, Any] = {"bridge": None, "stats": None, "nodes": {}}
+    settings = client_settings(cfg, client_id=f"{cfg.client_id}-status")
     try:
-        async with aiomqtt.Client(cfg.host, cfg.port, username=cfg.username, password=cfg.password,
-                                  identifier=f"{cfg.client_id}-status") as client:  # fmt: skip
-            await client.subscribe([(f"{base}/+/state", 1), (f"{base}/bridge/stats", 0)])
-            with_timeout = asyncio.timeout(wait)
-            async with with_timeout:
-                async for m in client.messages:
-                    payload = bytes(m.payload)  # type: ignore[arg-type]
-                    leaf = m.topic.value[len(base) + 1:]
-                    if leaf == "bridge/state":
-                        out["bridge"] = payload.decode(errors="replace")
-                    elif leaf == "bridge/stats":
-                        out["stats"] = json.loads(payload)
-                    elif leaf.endswith("/state"):
-                        out["nodes"][leaf.split("/")[0]] = json.loads(payload)
-    except TimeoutError:
-        pass
-    except aiomqtt.MqttError as exc:
+        async with MqttClient(settings) as client:
+            granted = await client.subscribe([(f"{base}/+/state", 1), (f"{base}/bridge/stats", 0)])
+            refused = [g for g in granted if g.refused]
+            if refused:
+                raise UsageError(f"the broker at {cfg.url} refused the subscription to {refused[0].topic}: "
+                                 f"{refused[0].reason}")  # fmt: skip
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(wait):
+                    async for m in client.messages():
+                        _take(out, base, m.topic, m.payload)
+    except ProtocolRefused as exc:
+        raise UsageError(f"mqtt.protocol: {exc}") from None
+    except MqttError as exc:
         raise UsageError(f"cannot reach the broker at {cfg.url}: {exc}") from None
     return out
+
+
+def _take(out: dict[str, Any], base: str, topic: str, payload: bytes) -> None:
+    leaf = topic[len(base) + 1:]
+    try:
+        if leaf == "bridge/state":
+            out["bridge"] = payload.decode(errors="replace")
+        elif leaf == "bridge/stats":
+            out["stats"] = json.loads(payload)
+        elif leaf.endswith("/state"):
+            out["nodes"][leaf.split("/")[0]] = json.loads(payload)
+    except ValueError:  # not ours, or corrupt: counted, never a traceback
+        out["unreadable"] = out.get("unreadable", 0) + 1
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,0 +1,463 @@
+"""The one owner of paho-mqtt: an asyncio MQTT client that reports what the broker answered.
+
+Everything in bridge/ that talks to a broker (the service's sink, `accelbridge status`) builds
+its client here, from one function (`client_settings`: address, credentials, TLS, protocol,
+maximum packet size), and nothing else in bridge/ imports paho.
+
+Theory of operation. paho does the protocol; this module drives its socket from the event
+loop (a reader and, while paho has bytes to write, a writer on the socket; `loop_misc` once a
+second for keepalive pings). paho's blocking `connect()` (TCP connect, TLS handshake, CONNECT)
+runs in a worker thread, so the socket callbacks it fires there are passed to the loop with
+`call_soon_threadsafe`. Every other paho call and callback happens in the loop's thread.
+
+Why not aiomqtt: its public `publish()` awaits a task per message and throws away the PUBACK
+reason code, and its SUBACK result needs its private paho client to read in context. Here:
+  - `publish_nowait()` hands a message to paho and returns its message id; `on_ack(mid, refusal)`
+    is called when the broker acknowledges it, with the MQTT 5 reason name when the broker
+    refused it (`"Not authorized"`), else None. Up to `max_inflight` are pipelined.
+  - `subscribe()` returns one `Granted` per filter, refused ones with the reason.
+  - incoming messages wait in a bounded queue (`incoming_queue`; the oldest is dropped and
+    counted when it is full), read with `async for message in client.messages()`.
+  - MQTT 5 CONNECT carries Maximum Packet Size, so the broker never sends a bigger packet (it
+    drops it for this client); MQTT 3.1.1 has no such field and paho reads any packet whole,
+    so there the broker's own `max_packet_size` is the only bound.
+What a 3.1.1 broker cannot say: a refused publish is acknowledged like a delivered one (the
+sink's self-subscription canary counts them instead); QoS 2's PUBREC reason code is ignored by
+paho 2.x, and QoS 0 has no acknowledgement at all.
+
+Errors (all MqttError):
+    MqttError             the connection failed or was lost; the caller reconnects
+     +-- ConnectRefused   the broker answered CONNECT with a refusal (reason in the text)
+          +-- ProtocolRefused   ...because of the protocol version: names mqtt.protocol
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import enum
+import logging
+import socket
+import ssl
+import threading
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import paho.mqtt.client as paho
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
+from paho.mqtt.reasoncodes import ReasonCode
+from paho.mqtt.subscribeoptions import SubscribeOptions
+
+from .buffer import DropOldest
+from .config import MqttConfig
+from .errors import ConfigError
+
+log = logging.getLogger("accelbridge.mqtt")
+
+CONNECT_TIMEOUT_S: Final = 10.0
+DISCONNECT_TIMEOUT_S: Final = 2.0
+MISC_LOOP_S: Final = 1.0  # paho's loop_misc: keepalive pings and its own timeouts
+INCOMING_BATCH: Final = 64
+#: paho's CONNACK codes for "wrong protocol version": 3.1.1's return code 1, MQTT 5's 0x84
+_VERSION_REFUSED: Final = frozenset({1, 0x84})
+
+#: (mid, refusal reason or None): a publish acknowledged by the broker
+AckHandler = Callable[[int, str | None], None]
+
+
+class Protocol(enum.Enum):
+    V5 = "5"
+    V311 = "3.1.1"
+
+    @property
+    def paho(self) -> int:
+        return paho.MQTTv5 if self is Protocol.V5 else paho.MQTTv311
+
+
+class MqttError(Exception):
+    """The connection could not be made or was lost (the text says why, in one line)."""
+
+
+class ConnectRefused(MqttError):
+    """CONNACK said no: bad credentials, not authorised, server unavailable..."""
+
+
+class ProtocolRefused(ConnectRefused):
+    """The broker does not speak the configured MQTT version (a config problem, not transient)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Will:
+    topic: str
+    payload: bytes
+    qos: int = 1
+    retain: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class ClientSettings:
+    """Everything needed to reach a broker: built by client_settings(), the only place."""
+
+    host: str
+    port: int
+    client_id: str
+    protocol: Protocol
+    keepalive_s: int = 30
+    username: str | None = None
+    password: str | None = field(default=None, repr=False)
+    tls_context: ssl.SSLContext | None = None
+    max_packet_size: int = 65536
+    max_inflight: int = 256  # paho's default, 20, caps QoS 1 at ~2,000 messages/s here
+    incoming_queue: int = 1024
+    will: Will | None = None
+
+    @property
+    def url(self) -> str:
+        return f"{'mqtts' if self.tls_context else 'mqtt'}://{self.host}:{self.port}"
+
+
+def client_settings(cfg: MqttConfig, *, client_id: str | None = None, will: Will | None = None,
+                    max_inflight: int = 256) -> ClientSettings:  # fmt: skip
+    """The client's arguments for every command that talks to the broker (TLS included)."""
+    context = None
+    if cfg.tls:
+        try:
+            context = ssl.create_default_context(cafile=cfg.ca_file)
+            if cfg.cert_file:
+                context.load_cert_chain(cfg.cert_file, cfg.key_file)
+        except (OSError, ssl.SSLError) as exc:  # the files exist (config checked): not PEM, or a wrong key
+            raise ConfigError(f"mqtt.ca_file / cert_file / key_file: cannot load: {exc}") from None
+    return ClientSettings(
+        host=cfg.host, port=cfg.port, client_id=client_id if client_id is not None else cfg.client_id,
+        protocol=Protocol(cfg.protocol), keepalive_s=cfg.keepalive_s, username=cfg.username,
+        password=cfg.password, tls_context=context, max_packet_size=cfg.max_packet_size,
+        max_inflight=max_inflight, incoming_queue=cfg.incoming_queue, will=will,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    topic: str
+    payload: bytes
+    retain: bool
+    qos: int
+
+
+@dataclass(frozen=True, slots=True)
+class Granted:
+    """One SUBACK entry: the granted QoS, or the refusal."""
+
+    topic: str
+    qos: int | None  # None: refused
+    reason: str
+
+    @property
+    def refused(self) -> bool:
+        return self.qos is None
+
+
+def _reason(rc: ReasonCode | int) -> str:
+    return str(rc) if isinstance(rc, ReasonCode) else paho.error_string(rc)
+
+
+class MqttClient:
+    """One connection: `async with MqttClient(settings) as client:` connects (raising MqttError)."""
+
+    def __init__(self, settings: ClientSettings, *, on_ack: AckHandler | None = None) -> None:
+        self.settings = settings
+        self.on_ack = on_ack
+        self.incoming: DropOldest[Message] = DropOldest(settings.incoming_queue)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._connected: asyncio.Future[None] | None = None
+        self._lost: asyncio.Future[None] | None = None
+        self._subacks: dict[int, asyncio.Future[list[ReasonCode]]] = {}
+        self._acks: dict[int, asyncio.Future[str | None]] = {}
+        self._misc: asyncio.Task[None] | None = None
+        self._fd = -1
+        self._loop_thread = -1
+        self._paho = self._build()
+
+    @property
+    def protocol(self) -> Protocol:
+        return self.settings.protocol
+
+    def _build(self) -> paho.Client:
+        s = self.settings
+        c = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id=s.client_id, protocol=s.protocol.paho,
+                        reconnect_on_failure=False)  # fmt: skip
+        c.max_inflight_messages_set(s.max_inflight)
+        if s.username is not None:
+            c.username_pw_set(s.username, s.password)
+        if s.tls_context is not None:
+            c.tls_set_context(s.tls_context)
+        if s.will is not None:
+            c.will_set(s.will.topic, s.will.payload, s.will.qos, s.will.retain)
+        c.on_connect = self._on_connect
+        c.on_disconnect = self._on_disconnect
+        c.on_publish = self._on_publish
+        c.on_subscribe = self._on_subscribe
+        c.on_message = self._on_message
+        c.on_socket_open = self._on_socket_open
+        c.on_socket_close = self._on_socket_close
+        c.on_socket_register_write = self._on_register_write
+        c.on_socket_unregister_write = self._on_unregister_write
+        return c
+
+    # --- connect / disconnect --------------------------------------------------------------------
+
+    async def __aenter__(self) -> MqttClient:
+        loop = self._loop = asyncio.get_running_loop()
+        self._loop_thread = threading.get_ident()
+        self._connected, self._lost = loop.create_future(), loop.create_future()
+        s = self.settings
+        props = None
+        if s.protocol is Protocol.V5:
+            props = Properties(PacketTypes.CONNECT)
+            props.MaximumPacketSize = s.max_packet_size
+        try:
+            await loop.run_in_executor(None, self._connect_blocking, props)
+        except (OSError, ValueError) as exc:
+            raise MqttError(f"cannot connect to {s.url}: {exc}") from None
+        try:
+            async with asyncio.timeout(CONNECT_TIMEOUT_S):
+                await asyncio.wait({self._connected, self._lost}, return_when=asyncio.FIRST_COMPLETED)
+        except TimeoutError:
+            self._close()
+            raise MqttError(f"no CONNACK from {s.url} within {CONNECT_TIMEOUT_S:.0f} s") from None
+        if not self._connected.done():
+            self._close()
+            if s.protocol is Protocol.V5:
+                # paho reports no reason: the broker closed the connection on an MQTT 5 CONNECT
+                raise ProtocolRefused(f"{s.url} closed the connection before acknowledging an MQTT 5 CONNECT "
+                                      f'(mqtt.protocol = "5"; set mqtt.protocol = "3.1.1" if the broker '
+                                      f"speaks only 3.1.1)")  # fmt: skip
+            raise MqttError(f"{s.url} closed the connection before acknowledging CONNECT")
+        exc = self._connected.exception()
+        if exc is not None:
+            self._close()
+            raise exc
+        sock = self._paho.socket()
+        if isinstance(sock, socket.socket):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return self
+
+    def _connect_blocking(self, props: Properties | None) -> None:
+        s = self.settings
+        if props is None:
+            self._paho.connect(s.host, s.port, s.keepalive_s)
+        else:
+            self._paho.connect(s.host, s.port, s.keepalive_s, clean_start=True, properties=props)
+
+    async def __aexit__(self, *exc: object) -> None:
+        assert self._lost is not None
+        try:
+            if not self._lost.done() and self._paho.disconnect() == paho.MQTT_ERR_SUCCESS:
+                with contextlib.suppress(TimeoutError, MqttError):
+                    async with asyncio.timeout(DISCONNECT_TIMEOUT_S):
+                        await asyncio.shield(self._lost)
+        finally:
+            self._close()
+
+    def _close(self) -> None:
+        if self._misc is not None:
+            self._misc.cancel()
+        self._detach(self._fd)
+        with contextlib.suppress(Exception):
+            self._paho.disconnect()
+        self._fail(MqttError("connection closed"))
+
+    def _fail(self, exc: MqttError) -> None:
+        if self._lost is not None and not self._lost.done():
+            self._lost.set_exception(exc)
+            self._lost.exception()  # retrieved: a lost connection is reported by whoever waits, if anyone
+        for fut in (*self._subacks.values(), *self._acks.values()):
+            if not fut.done():
+                fut.set_exception(exc)
+        self._subacks.clear()
+        self._acks.clear()
+
+    def check(self) -> None:
+        """Raise the MqttError that ended the connection, if it has ended."""
+        if self._lost is not None and self._lost.done():
+            raise self._lost.exception() or MqttError("disconnected")
+
+    async def wait_lost(self) -> None:
+        """Return never; raise MqttError when the connection ends."""
+        assert self._lost is not None
+        await asyncio.shield(self._lost)
+        raise MqttError("disconnected")
+
+    # --- what callers do --------------------------------------------------------------------------
+
+    def publish_nowait(self, topic: str, payload: bytes, qos: int, retain: bool = False) -> int | None:
+        """Hand a message to paho: its mid (acknowledged later through on_ack), or None when
+        it is already written (QoS 0). Raises MqttError when paho refuses it (disconnected)."""
+        self.check()
+        info = self._paho.publish(topic, payload, qos, retain)
+        if info.rc != paho.MQTT_ERR_SUCCESS:
+            raise MqttError(f"could not publish: {paho.error_string(info.rc)}")
+        return None if info.is_published() else info.mid
+
+    async def publish(self, topic: str, payload: bytes, qos: int = 1, retain: bool = False,
+                      timeout: float = CONNECT_TIMEOUT_S) -> str | None:  # fmt: skip
+        """Publish and wait for the acknowledgement: None, or the broker's refusal reason."""
+        assert self._loop is not None
+        fut: asyncio.Future[str | None] = self._loop.create_future()
+        mid = self.publish_nowait(topic, payload, qos, retain)
+        if mid is None:
+            return None
+        self._acks[mid] = fut
+        try:
+            async with asyncio.timeout(timeout):
+                return await fut
+        except TimeoutError:
+            raise MqttError(f"no acknowledgement for {topic} within {timeout:.0f} s") from None
+        finally:
+            self._acks.pop(mid, None)
+
+    async def subscribe(self, filters: list[tuple[str, int]], *, retain_as_published: bool = False,
+                        timeout: float = CONNECT_TIMEOUT_S) -> list[Granted]:  # fmt: skip
+        """Subscribe (MQTT 5: with retain-as-published, so a retained message forwarded live
+        still says so) and return what the broker granted, per filter."""
+        assert self._loop is not None
+        self.check()
+        if self.protocol is Protocol.V5:
+            topics: list[tuple[str, Any]] = [(t, SubscribeOptions(qos=q, retainAsPublished=retain_as_published))
+                                             for t, q in filters]  # fmt: skip
+        else:
+            topics = list(filters)
+        rc, mid = self._paho.subscribe(topics)
+        if rc != paho.MQTT_ERR_SUCCESS or mid is None:
+            raise MqttError(f"could not subscribe: {paho.error_string(rc)}")
+        fut: asyncio.Future[list[ReasonCode]] = self._loop.create_future()
+        self._subacks[mid] = fut
+        try:
+            async with asyncio.timeout(timeout):
+                codes = await fut
+        except TimeoutError:
+            raise MqttError(f"no SUBACK within {timeout:.0f} s") from None
+        finally:
+            self._subacks.pop(mid, None)
+        return [Granted(t, None if rc.is_failure else rc.value, _reason(rc)) for (t, _), rc in zip(filters, codes, strict=False)]
+
+    async def messages(self) -> AsyncIterator[Message]:
+        """Incoming messages until the connection ends (then MqttError)."""
+        assert self._lost is not None
+        while True:
+            self.check()
+            get = asyncio.ensure_future(self.incoming.get_batch(INCOMING_BATCH))
+            done, _ = await asyncio.wait({get, self._lost}, return_when=asyncio.FIRST_COMPLETED)
+            if get not in done:
+                get.cancel()
+                self.check()
+            for message in get.result():
+                yield message
+
+    # --- paho callbacks (the loop's thread, except the socket ones during connect) -----------------
+
+    def _on_connect(self, client: paho.Client, userdata: Any, flags: Any, rc: ReasonCode, props: Any = None) -> None:
+        fut = self._connected
+        if fut is None or fut.done():
+            return
+        if not rc.is_failure:
+            fut.set_result(None)
+        elif rc.value in _VERSION_REFUSED and self.protocol is Protocol.V5:
+            fut.set_exception(ProtocolRefused(f'{self.settings.url} refused MQTT 5 ({rc}; mqtt.protocol = "5": '
+                                              f'set mqtt.protocol = "3.1.1" for a broker that speaks only 3.1.1)'))
+        elif rc.value in _VERSION_REFUSED:
+            fut.set_exception(ProtocolRefused(f'{self.settings.url} refused MQTT 3.1.1 ({rc}; mqtt.protocol = "3.1.1")'))
+        else:
+            fut.set_exception(ConnectRefused(f"{self.settings.url} refused the connection: {rc}"))
+
+    def _on_disconnect(self, client: paho.Client, userdata: Any, flags: Any, rc: ReasonCode, props: Any = None) -> None:
+        self._fail(MqttError(f"disconnected: {rc}" if rc.is_failure or rc.value else "disconnected"))
+
+    def _on_publish(self, client: paho.Client, userdata: Any, mid: int, rc: ReasonCode, props: Any) -> None:
+        refusal = str(rc) if rc.is_failure else None
+        fut = self._acks.pop(mid, None)
+        if fut is not None:
+            if not fut.done():
+                fut.set_result(refusal)
+        elif self.on_ack is not None:
+            self.on_ack(mid, refusal)
+
+    def _on_subscribe(self, client: paho.Client, userdata: Any, mid: int, codes: list[ReasonCode], props: Any) -> None:
+        fut = self._subacks.pop(mid, None)
+        if fut is not None and not fut.done():
+            fut.set_result(codes)
+
+    def _on_message(self, client: paho.Client, userdata: Any, m: paho.MQTTMessage) -> None:
+        self.incoming.put(Message(m.topic, bytes(m.payload), bool(m.retain), m.qos))
+
+    def _in_loop(self, fn: Callable[..., None], *args: Any) -> None:
+        """Run fn in the loop's thread: now if this is it, else soon (paho's connect thread)."""
+        assert self._loop is not None
+        if threading.get_ident() == self._loop_thread:
+            fn(*args)
+        else:
+            self._loop.call_soon_threadsafe(fn, *args)
+
+    def _on_socket_open(self, client: paho.Client, userdata: Any, sock: Any) -> None:
+        self._in_loop(self._attach, sock.fileno())
+
+    def _attach(self, fd: int) -> None:
+        assert self._loop is not None
+        self._fd = fd
+        self._loop.add_reader(fd, self._readable)
+        self._misc = self._loop.create_task(self._misc_loop(), name="mqtt:misc")
+        if self._paho.want_write():
+            self._loop.add_writer(fd, self._writable)
+
+    def _on_socket_close(self, client: paho.Client, userdata: Any, sock: Any) -> None:
+        self._in_loop(self._detach, sock.fileno())
+
+    def _detach(self, fd: int) -> None:
+        assert self._loop is not None
+        if self._fd == fd and fd >= 0:
+            self._loop.remove_reader(fd)
+            self._loop.remove_writer(fd)
+            self._fd = -1
+
+    def _on_register_write(self, client: paho.Client, userdata: Any, sock: Any) -> None:
+        self._in_loop(self._want_write, sock.fileno(), True)
+
+    def _on_unregister_write(self, client: paho.Client, userdata: Any, sock: Any) -> None:
+        self._in_loop(self._want_write, sock.fileno(), False)
+
+    def _want_write(self, fd: int, want: bool) -> None:
+        if self._fd != fd or self._loop is None:
+            return  # (registered before _attach: _attach looks at want_write itself; or already closed)
+        if want:
+            self._loop.add_writer(fd, self._writable)
+        else:
+            self._loop.remove_writer(fd)
+
+    def _readable(self) -> None:
+        try:
+            while True:
+                rc = self._paho.loop_read()
+                sock = self._paho.socket()
+                # an SSLSocket may hold decoded bytes the selector will not announce again
+                if rc != paho.MQTT_ERR_SUCCESS or not (isinstance(sock, ssl.SSLSocket) and sock.pending()):
+                    break
+        except Exception as exc:  # a broken socket: paho raises what the OS said
+            self._fail(MqttError(f"connection lost: {exc}"))
+            return
+        if rc not in (paho.MQTT_ERR_SUCCESS, paho.MQTT_ERR_AGAIN):
+            self._fail(MqttError(f"connection lost: {paho.error_string(rc)}"))
+
+    def _writable(self) -> None:
+        try:
+            rc = self._paho.loop_write()
+        except Exception as exc:
+            self._fail(MqttError(f"connection lost: {exc}"))
+            return
+        if rc not in (paho.MQTT_ERR_SUCCESS, paho.MQTT_ERR_AGAIN):
+            self._fail(MqttError(f"connection lost: {paho.error_string(rc)}"))
+
+    async def _misc_loop(self) -> None:
+        while self._paho.loop_misc() == paho.MQTT_ERR_SUCCESS:
+            await asyncio.sleep(MISC_LOOP_S)
+        self._fail(MqttError("connection lost (keepalive)"))
