@@ -1,15 +1,27 @@
 """MQTT command topics to COMMAND frames: parsing, the allowlist and the rate limit.
 
-A command arrives on `<base>/<node>/cmd/<name>` with a small payload: empty for commands that
-take no argument, otherwise a decimal integer (`20000`) or, for `set_mode`, a mode name
-(`raw`, `position`, `idle`). `recalibrate` is a host command: it re-runs the bridge's own rest
-calibration for that node and sends nothing to the board. Anything else is refused with a
-reason; a refused command never reaches a bus.
+A command arrives on `<base>/<node>/cmd/<name>` (node 0: every board) with a small ASCII
+payload (README.md, "Commands", has the table): `0` or blanks for commands that take no
+argument, otherwise a decimal integer (`20000`) or, for `set_mode`, a mode name (`raw`,
+`position`, `idle`). An empty (zero-length) payload is never a command: it is what clearing a
+retained message sends, and an MQTT 3.1.1 broker forwards it without the retain flag.
+`recalibrate` is a host command: it re-runs the bridge's own rest calibration for that node and
+sends nothing to the board. Anything else is refused with a reason; a refused command never
+reaches a bus.
+
+Rate limits: one token bucket per board for every command that reaches it. A broadcast reaches
+every board, so it takes a token from every board's bucket (and is refused if any is empty);
+boards first addressed later start from the broadcast history (the node-0 bucket's level), so
+no board ever gets more than `rate_per_s` sustained plus `burst`. Fixes never reach a board
+(they enter the host's filter): they have their own bucket per node, so a flood of fixes cannot
+lock out a `stop`. Refusal and forward logs are rate-limited (LogLimiter) with a count of what
+was suppressed; the counters count everything.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from dataclasses import dataclass
@@ -21,6 +33,10 @@ from .config import HOST_COMMANDS, CommandsConfig
 
 MAX_PAYLOAD: Final = 32
 NODE_MAX: Final = 127
+LOG_BURST: Final = 10  # log lines of one kind at once, then...
+LOG_PER_S: Final = 0.2  # ...one every 5 s, with the count of those suppressed in between
+
+log = logging.getLogger("accelbridge.commands")
 
 
 class CommandRefused(Exception):
@@ -42,6 +58,8 @@ def parse_command(node_text: str, name: str, payload: bytes) -> Command | HostCo
     node = node_from_text(node_text, broadcast=True)
     if node is None:
         raise CommandRefused(f"node {node_text[:16]!r} is not 0..{NODE_MAX}", "bad_node")
+    if not payload:
+        raise CommandRefused("empty payload (what clearing a retained message sends) is never a command", "empty")
     if len(payload) > MAX_PAYLOAD:
         raise CommandRefused(f"payload longer than {MAX_PAYLOAD} bytes", "bad_payload")
     try:
@@ -49,7 +67,7 @@ def parse_command(node_text: str, name: str, payload: bytes) -> Command | HostCo
     except UnicodeDecodeError:
         raise CommandRefused("payload is not ASCII", "bad_payload") from None
     if name in HOST_COMMANDS:
-        if text:
+        if text not in ("", "0"):
             raise CommandRefused(f"{name} takes no argument", "bad_payload")
         if node == 0:
             raise CommandRefused(f"{name} needs a node id, not broadcast", "bad_node")
@@ -75,34 +93,78 @@ def parse_command(node_text: str, name: str, payload: bytes) -> Command | HostCo
 class TokenBucket:
     """`rate` tokens per second, at most `burst` saved up."""
 
-    def __init__(self, rate: float, burst: int, clock=time.monotonic) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, rate: float, burst: int, clock=time.monotonic, tokens: float | None = None) -> None:  # type: ignore[no-untyped-def]
         self.rate, self.burst, self._clock = rate, burst, clock
-        self._tokens = float(burst)
+        self._tokens = float(burst) if tokens is None else tokens
         self._last = clock()
 
-    def take(self) -> bool:
+    def level(self) -> float:
         now = self._clock()
         self._tokens = min(self.burst, self._tokens + (now - self._last) * self.rate)
         self._last = now
-        if self._tokens >= 1.0:
+        return self._tokens
+
+    def take(self) -> bool:
+        if self.level() >= 1.0:
             self._tokens -= 1.0
             return True
         return False
 
 
+class LogLimiter:
+    """At most LOG_BURST lines at once, then one per 1/LOG_PER_S s; what it held back is counted
+    and said on the next line it lets through."""
+
+    def __init__(self, logger: logging.Logger, clock=time.monotonic) -> None:  # type: ignore[no-untyped-def]
+        self._log = logger
+        self._bucket = TokenBucket(LOG_PER_S, LOG_BURST, clock)
+        self.suppressed = 0
+
+    def __call__(self, level: int, msg: str, *args: object) -> None:
+        if not self._bucket.take():
+            self.suppressed += 1
+            return
+        if self.suppressed:
+            msg += f" ({self.suppressed} more like this not logged)"
+            self.suppressed = 0
+        self._log.log(level, msg, *args)
+
+
 class CommandGate:
-    """Applies the config: enabled, allowed names, allowed nodes, one rate limit per node."""
+    """Applies the config: enabled, allowed names, allowed nodes, one rate limit per board."""
 
     def __init__(self, config: CommandsConfig, clock=time.monotonic) -> None:  # type: ignore[no-untyped-def]
         self.config = config
         self._clock = clock
+        self._broadcast = TokenBucket(config.rate_per_s, config.burst, clock)  # what every board has had
         self._buckets: dict[int, TokenBucket] = {}
+        self._fix_buckets: dict[int, TokenBucket] = {}
+        self.log_refused = LogLimiter(log, clock)
+        self.log_forwarded = LogLimiter(log, clock)
 
     def bucket(self, node: int) -> TokenBucket:
+        """Board `node`'s bucket (commands); a new one starts where the broadcasts left every board."""
         bucket = self._buckets.get(node)
         if bucket is None:
-            bucket = self._buckets[node] = TokenBucket(self.config.rate_per_s, self.config.burst, self._clock)
+            bucket = self._buckets[node] = TokenBucket(self.config.rate_per_s, self.config.burst, self._clock,
+                                                       tokens=self._broadcast.level())  # fmt: skip
         return bucket
+
+    def fix_bucket(self, node: int) -> TokenBucket:
+        bucket = self._fix_buckets.get(node)
+        if bucket is None:
+            bucket = self._fix_buckets[node] = TokenBucket(self.config.rate_per_s, self.config.burst, self._clock)
+        return bucket
+
+    def _take(self, node: int) -> bool:
+        if node != 0:
+            return self.bucket(node).take()
+        buckets = [self._broadcast, *self._buckets.values()]
+        if any(b.level() < 1.0 for b in buckets):
+            return False
+        for b in buckets:
+            b.take()
+        return True
 
     def check(self, node_text: str, name: str, payload: bytes, retained: bool) -> Command | HostCommand:
         if not self.config.enabled:
@@ -114,9 +176,19 @@ class CommandGate:
         cmd = parse_command(node_text, name, payload)
         if self.config.nodes and cmd.node not in self.config.nodes:
             raise CommandRefused(f"node {cmd.node} is not in commands.nodes", "not_allowed")
-        if not self.bucket(cmd.node).take():
-            raise CommandRefused(f"rate limit for node {cmd.node} ({self.config.rate_per_s}/s)", "rate_limited")
+        if not self._take(cmd.node):
+            which = "a board's" if cmd.node == 0 else f"node {cmd.node}'s"
+            raise CommandRefused(f"rate limit: {which} bucket is empty ({self.config.rate_per_s}/s per board)",
+                                 "rate_limited")  # fmt: skip
         return cmd
+
+    def refused(self, what: str, refused: CommandRefused) -> None:
+        self.log_refused(logging.WARNING, "%s refused: %s", what, refused)
+
+    def forwarded(self, cmd: Command | HostCommand, where: str) -> None:
+        name = cmd.name if isinstance(cmd, HostCommand) else cmd.opcode.name.lower()
+        arg = "" if isinstance(cmd, HostCommand) else f" {cmd.arg}"
+        self.log_forwarded(logging.INFO, "command %s%s for node %d forwarded to %s", name, arg, cmd.node, where)
 
 
 @dataclass(frozen=True, slots=True)

@@ -197,7 +197,9 @@ class MqttSink:
         self._wake.set()
 
     def node_state(self, node: int, state: dict[str, object]) -> None:
-        self.set_retained(f"{self.base}/{node}/state", orjson.dumps(state))
+        """A node's retained state, stamped with when it was made (`accelbridge status` shows its age:
+        a state is published on a change, so its counters are as old as that)."""
+        self.set_retained(f"{self.base}/{node}/state", orjson.dumps({**state, "at": round(time.time(), 3)}))
 
     def stats(self) -> dict[str, Any]:
         """Counters, and where the latency goes: p50/p99 upper bucket bounds in ms, from a

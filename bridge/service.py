@@ -203,7 +203,7 @@ class Service:
                     raise CommandRefused(f"node {cmd.node} has not been seen", "unknown_node")
                 pipe.recalibrate()
                 self.counters["commands_host"] += 1
-                log.info("node %d: recalibrating on command", cmd.node)
+                self.gate.forwarded(cmd, "its pipeline (recalibrating)")
                 return
             if cmd.node == 0:
                 targets = [s for s in self.sources if s.connected]
@@ -214,9 +214,10 @@ class Service:
                 targets = [source]
             for source in targets:
                 self._send(cmd, source, "commands_sent")
+            self.gate.forwarded(cmd, ", ".join(s.name for s in targets) or "no connected source")
         except CommandRefused as refused:
             self.counters[f"commands_refused_{refused.counter}"] += 1
-            log.warning("command %s/%s refused: %s", node_text[:8], name[:32], refused)
+            self.gate.refused(f"command {node_text[:8]}/{name[:32]}", refused)
 
     def on_fix(self, node_text: str, payload: bytes, retained: bool) -> None:
         """An external position fix; refused ones are logged and counted, never enter a filter."""
@@ -227,14 +228,14 @@ class Service:
             pipe = self.dispatcher.pipelines.get(fix.node)
             if pipe is None:
                 raise CommandRefused(f"node {fix.node} has not been seen", "unknown_node")
-            if not self.gate.bucket(fix.node).take():
+            if not self.gate.fix_bucket(fix.node).take():
                 raise CommandRefused(f"rate limit for node {fix.node}", "rate_limited")
             if not pipe.apply_fix(np.array(fix.position), np.array(fix.sd)):
                 raise CommandRefused(f"node {fix.node} is not running a filter yet", "not_running")
             self.counters["fixes_applied"] += 1
         except CommandRefused as refused:
             self.counters[f"fixes_refused_{refused.counter}"] += 1
-            log.warning("fix for %s refused: %s", node_text[:8], refused)
+            self.gate.refused(f"fix for {node_text[:8]}", refused)
 
     def _send(self, cmd: Command, source: Source | None, counter: str) -> None:
         if source is None:
@@ -262,6 +263,7 @@ class Service:
             "errors": dict(self.dispatcher.errors),
             "service": dict(self.counters),
             "mqtt": self.mqtt.stats() if self.mqtt is not None else None,
-            "nodes": {str(n): {"online": bool(self.node_online.get(n)), "state": p.state}
+            "nodes": {str(n): {"online": bool(self.node_online.get(n)),
+                               "state": p.state if self.node_online.get(n) else "offline"}  # as its state topic says
                       for n, p in sorted(self.dispatcher.pipelines.items())},
         }  # fmt: skip

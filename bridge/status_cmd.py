@@ -12,6 +12,7 @@ import contextlib
 import json
 import pathlib
 import sys
+import time
 from typing import Any
 
 from protocol import node_from_text
@@ -64,6 +65,30 @@ def _take(out: dict[str, Any], base: str, topic: str, payload: bytes) -> None:
         out["unreadable"] = out.get("unreadable", 0) + 1
 
 
+def _age(now: float, at: object) -> str:
+    return f"{max(0.0, now - at):.0f}" if isinstance(at, int | float) else "-"
+
+
+def broker_problems(stats: object) -> list[str]:
+    """What the bridge's own stats say the broker refused, in lines for the table's footer."""
+    mqtt = stats.get("mqtt") if isinstance(stats, dict) else None
+    if not isinstance(mqtt, dict):
+        return []
+    out = []
+    if mqtt.get("refused"):
+        topics = ", ".join(sorted(mqtt.get("refused_by_topic", {}))[:5])
+        out.append(f"the broker refused {mqtt['refused']} publishes (MQTT {mqtt.get('protocol', '?')} PUBACK): {topics}")
+    for topic, reason in (mqtt.get("subscriptions_refused") or {}).items():
+        out.append(f"the broker refused the bridge's subscription to {topic}: {reason}")
+    canary = mqtt.get("canary")
+    if isinstance(canary, dict) and canary.get("missing"):
+        out.append(f"canary: {canary['missing']} of the estimates published to {canary.get('topic')} never came back "
+                   f"(the broker may be refusing them; MQTT {mqtt.get('protocol', '?')} cannot say so)")
+    if mqtt.get("incoming_dropped"):
+        out.append(f"the bridge dropped {mqtt['incoming_dropped']} incoming messages (mqtt.incoming_queue full)")
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = config_mod.load(args.config) if args.config else config_mod.parse({})
     if not args.wait > 0:
@@ -76,7 +101,9 @@ def run(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     table = Table(title=f"bridge: {result['bridge'] or 'unknown'}  ({cfg.mqtt.url}/{cfg.mqtt.base_topic})")
-    for col in ("node", "online", "state", "mode", "period us", "n", "samples", "gaps", "reboots", "bad", "calibration"):
+    now = time.time()
+    for col in ("node", "online", "state", "mode", "period us", "n", "samples", "gaps", "reboots", "bad", "calibration",
+                "age s"):  # fmt: skip
         table.add_column(col, justify="right")
     for node, st in sorted(result["nodes"].items(), key=lambda kv: node_from_text(kv[0]) or 0):
         c = st.get("counters", {})
@@ -84,8 +111,10 @@ def run(args: argparse.Namespace) -> int:
         table.add_row(node, "yes" if st.get("online") else "no", st.get("state", "?"), st.get("mode", "-"),
                       str(st.get("period_us", "-")), str(st.get("oversample", "-")), str(c.get("samples", 0)),
                       str(c.get("gaps", 0)), str(c.get("reboots", 0)), str(c.get("bad_value", 0)),
-                      cal.get("source", "-"))  # fmt: skip
+                      cal.get("source", "-"), _age(now, st.get("at")))  # fmt: skip
     Console(file=sys.stdout).print(table)
+    for line in broker_problems(result.get("stats")):
+        print(line)
     if not result["nodes"]:
         print("no node states on the broker (is a bridge running with this base topic?)")
     return 0

@@ -19,13 +19,14 @@ from tests.support import KERNELS
 @pytest.mark.parametrize(
     ("node", "name", "payload", "expect"),
     [
-        ("5", "start", b"", Command(5, Opcode.START, 0)),
-        ("0", "stop", b"", Command(0, Opcode.STOP, 0)),
+        ("5", "start", b"0", Command(5, Opcode.START, 0)),
+        ("5", "start", b" ", Command(5, Opcode.START, 0)),
+        ("0", "stop", b"0", Command(0, Opcode.STOP, 0)),
         ("5", "set_mode", b"position", Command(5, Opcode.SET_MODE, int(Mode.POSITION))),
         ("5", "set_mode", b"1", Command(5, Opcode.SET_MODE, 1)),
         ("5", "set_period", b" 20000\n", Command(5, Opcode.SET_PERIOD, 20000)),
         ("5", "set_oversample", b"64", Command(5, Opcode.SET_OVERSAMPLE, 64)),
-        ("5", "recalibrate", b"", HostCommand(5, "recalibrate")),
+        ("5", "recalibrate", b"0", HostCommand(5, "recalibrate")),
     ],
 )
 def test_valid_commands(node: str, name: str, payload: bytes, expect: object) -> None:
@@ -35,9 +36,12 @@ def test_valid_commands(node: str, name: str, payload: bytes, expect: object) ->
 @pytest.mark.parametrize(
     ("node", "name", "payload", "counter"),
     [
-        ("128", "start", b"", "bad_node"),
-        ("x", "start", b"", "bad_node"),
-        ("5", "launch", b"", "unknown_command"),
+        ("128", "start", b"0", "bad_node"),
+        ("x", "start", b"0", "bad_node"),
+        ("5", "launch", b"0", "unknown_command"),
+        # zero bytes: what `mosquitto_pub -r -n` (clearing a retained command) sends, and 3.1.1 forwards unflagged
+        ("5", "start", b"", "empty"),
+        ("5", "recalibrate", b"", "empty"),
         ("5", "start", b"1", "bad_argument"),
         ("5", "set_oversample", b"65", "bad_argument"),
         ("5", "set_period", b"0", "bad_argument"),
@@ -46,7 +50,8 @@ def test_valid_commands(node: str, name: str, payload: bytes, expect: object) ->
         ("5", "set_mode", b"fast", "bad_payload"),
         ("5", "set_period", b"\xff", "bad_payload"),
         ("5", "set_period", b"1" * 40, "bad_payload"),
-        ("0", "recalibrate", b"", "bad_node"),
+        ("0", "recalibrate", b"0", "bad_node"),
+        ("5", "recalibrate", b"1", "bad_payload"),
     ],
 )
 def test_refused_commands(node: str, name: str, payload: bytes, counter: str) -> None:
@@ -69,20 +74,77 @@ def test_gate_applies_config_and_rate() -> None:
     cfg = config_mod.parse({"commands": {"enabled": True, "allow": ["stop"], "nodes": [5], "rate_per_s": 1.0,
                                          "burst": 2}}).commands  # fmt: skip
     gate = CommandGate(cfg, clock=lambda: now[0])
-    assert gate.check("5", "stop", b"", False) == Command(5, Opcode.STOP, 0)
+    assert gate.check("5", "stop", b"0", False) == Command(5, Opcode.STOP, 0)
     for node, name, retained, counter in (("5", "start", False, "not_allowed"), ("6", "stop", False, "not_allowed"),
                                           ("5", "stop", True, "retained")):  # fmt: skip
         with pytest.raises(CommandRefused) as info:
-            gate.check(node, name, b"", retained)
+            gate.check(node, name, b"0", retained)
         assert info.value.counter == counter
-    gate.check("5", "stop", b"", False)
+    gate.check("5", "stop", b"0", False)
     with pytest.raises(CommandRefused, match="rate limit"):
-        gate.check("5", "stop", b"", False)
+        gate.check("5", "stop", b"0", False)
     now[0] += 1.0
-    gate.check("5", "stop", b"", False)  # one token back after a second
+    gate.check("5", "stop", b"0", False)  # one token back after a second
     off = CommandGate(config_mod.parse({}).commands)
     with pytest.raises(CommandRefused, match="disabled"):
-        off.check("5", "stop", b"", False)
+        off.check("5", "stop", b"0", False)
+
+
+def _accepted(gate: CommandGate, node: str, n: int) -> int:
+    ok = 0
+    for _ in range(n):
+        try:
+            gate.check(node, "stop", b"0", False)
+            ok += 1
+        except CommandRefused as refused:
+            assert refused.counter == "rate_limited"
+    return ok
+
+
+def test_broadcast_and_unicast_share_each_boards_bucket() -> None:
+    """A board gets at most `burst` plus rate_per_s per second, whether addressed or broadcast to."""
+    now = [0.0]
+    cfg = config_mod.parse({"commands": {"enabled": True, "rate_per_s": 2.0, "burst": 4}}).commands
+    gate = CommandGate(cfg, clock=lambda: now[0])
+    assert _accepted(gate, "5", 2) == 2  # board 5: 2 of its 4
+    assert _accepted(gate, "0", 10) == 2  # a broadcast needs a token from every board: board 5 has 2 left
+    assert _accepted(gate, "5", 10) == 0
+    assert _accepted(gate, "9", 10) == 2  # board 9, first addressed now, has had the 2 broadcasts too
+    now[0] += 10.0  # refilled to the burst, not beyond
+    assert _accepted(gate, "0", 10) == 4 and _accepted(gate, "5", 10) == 0 and _accepted(gate, "9", 10) == 0
+    # over a minute of a flood on both topics, board 5 gets burst + rate * 60, no more
+    now[0] += 10.0
+    total = 0
+    for _ in range(600):
+        now[0] += 0.1
+        total += _accepted(gate, "5", 1) + _accepted(gate, "0", 1)
+    assert 2 * 60 <= total <= 4 + 2 * 60  # (not twice that, as with a bucket of its own for broadcasts)
+
+
+def test_fixes_have_their_own_bucket() -> None:
+    cfg = config_mod.parse({"commands": {"enabled": True, "rate_per_s": 1.0, "burst": 2}}).commands
+    gate = CommandGate(cfg, clock=lambda: 0.0)
+    assert [gate.fix_bucket(5).take() for _ in range(3)] == [True, True, False]
+    assert _accepted(gate, "5", 3) == 2  # a flood of fixes leaves a board's commands alone
+
+
+def test_refusal_log_is_bounded(caplog: pytest.LogCaptureFixture) -> None:
+    from bridge.commands import LOG_BURST, LOG_PER_S
+
+    now = [0.0]
+    cfg = config_mod.parse({"commands": {"enabled": True, "allow": ["stop"]}}).commands
+    gate = CommandGate(cfg, clock=lambda: now[0])
+    caplog.set_level("INFO", logger="accelbridge.commands")
+    for i in range(10_000):  # a flood: 10 s at 1 kHz
+        now[0] = i * 1e-3
+        try:
+            gate.check("5", "launch", b"0", False)
+        except CommandRefused as refused:
+            gate.refused("command 5/launch", refused)
+    lines = [r.getMessage() for r in caplog.records]
+    assert LOG_BURST < len(lines) <= LOG_BURST + 10 * LOG_PER_S  # not 10,000
+    assert "not logged" in lines[-1]
+    assert int(lines[-1].rsplit("(", 1)[1].split()[0]) > 0
 
 
 def test_token_bucket() -> None:
