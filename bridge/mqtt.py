@@ -18,7 +18,7 @@ jittered backoff.
 
 Refusals: with MQTT 5 (mqtt.protocol = "5", the default) the broker's PUBACK and SUBACK reason
 codes are read; a refused publish or subscription is counted (`refused`, `refused_by_topic`,
-`subscriptions_refused`) and logged once per topic. MQTT 3.1.1 acknowledges a refused publish
+`subscriptions_refused`, `refused_subscriptions`) and logged once per topic. MQTT 3.1.1 acknowledges a refused publish
 like a delivered one, and no QoS 0 or (in paho 2.x) QoS 2 refusal is ever seen, so there the
 sink also runs a canary: it subscribes to the first node's position topic and counts the
 acknowledged estimates that never come back within CANARY_TIMEOUT_S (`canary_missing`).
@@ -213,7 +213,7 @@ class MqttSink:
         if self.refused_by_topic:
             out["refused_by_topic"] = dict(self.refused_by_topic)
         if self.subscriptions_refused:
-            out["subscriptions_refused"] = dict(self.subscriptions_refused)
+            out["refused_subscriptions"] = dict(self.subscriptions_refused)
         if self.canary_enabled:
             out["canary"] = {"topic": self.canary_topic, "subscribed": self._canary_live,
                              "sent": self.counters["canary_sent"], "back": self.counters["canary_back"],

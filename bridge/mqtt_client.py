@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from typing import Any, Final
 
 import paho.mqtt.client as paho
+from paho.mqtt.enums import CallbackAPIVersion, MQTTProtocolVersion
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 from paho.mqtt.reasoncodes import ReasonCode
@@ -72,8 +73,8 @@ class Protocol(enum.Enum):
     V311 = "3.1.1"
 
     @property
-    def paho(self) -> int:
-        return paho.MQTTv5 if self is Protocol.V5 else paho.MQTTv311
+    def paho(self) -> MQTTProtocolVersion:
+        return MQTTProtocolVersion.MQTTv5 if self is Protocol.V5 else MQTTProtocolVersion.MQTTv311
 
 
 class MqttError(Exception):
@@ -185,7 +186,7 @@ class MqttClient:
 
     def _build(self) -> paho.Client:
         s = self.settings
-        c = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id=s.client_id, protocol=s.protocol.paho,
+        c = paho.Client(CallbackAPIVersion.VERSION2, client_id=s.client_id, protocol=s.protocol.paho,
                         reconnect_on_failure=False)  # fmt: skip
         c.max_inflight_messages_set(s.max_inflight)
         if s.username is not None:
@@ -214,7 +215,7 @@ class MqttClient:
         s = self.settings
         props = None
         if s.protocol is Protocol.V5:
-            props = Properties(PacketTypes.CONNECT)
+            props = Properties(PacketTypes.CONNECT)  # type: ignore[no-untyped-call]
             props.MaximumPacketSize = s.max_packet_size
         try:
             await loop.run_in_executor(None, self._connect_blocking, props)
@@ -234,10 +235,10 @@ class MqttClient:
                                       f'(mqtt.protocol = "5"; set mqtt.protocol = "3.1.1" if the broker '
                                       f"speaks only 3.1.1)")  # fmt: skip
             raise MqttError(f"{s.url} closed the connection before acknowledging CONNECT")
-        exc = self._connected.exception()
-        if exc is not None:
+        refused = self._connected.exception()
+        if refused is not None:
             self._close()
-            raise exc
+            raise refused
         sock = self._paho.socket()
         if isinstance(sock, socket.socket):
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -272,7 +273,8 @@ class MqttClient:
         if self._lost is not None and not self._lost.done():
             self._lost.set_exception(exc)
             self._lost.exception()  # retrieved: a lost connection is reported by whoever waits, if anyone
-        for fut in (*self._subacks.values(), *self._acks.values()):
+        pending: list[asyncio.Future[Any]] = [*self._subacks.values(), *self._acks.values()]
+        for fut in pending:
             if not fut.done():
                 fut.set_exception(exc)
         self._subacks.clear()
@@ -348,7 +350,8 @@ class MqttClient:
         while True:
             self.check()
             get = asyncio.ensure_future(self.incoming.get_batch(INCOMING_BATCH))
-            done, _ = await asyncio.wait({get, self._lost}, return_when=asyncio.FIRST_COMPLETED)
+            waits: set[asyncio.Future[Any]] = {get, self._lost}
+            done, _ = await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
             if get not in done:
                 get.cancel()
                 self.check()

@@ -78,7 +78,7 @@ def broker_problems(stats: object) -> list[str]:
     if mqtt.get("refused"):
         topics = ", ".join(sorted(mqtt.get("refused_by_topic", {}))[:5])
         out.append(f"the broker refused {mqtt['refused']} publishes (MQTT {mqtt.get('protocol', '?')} PUBACK): {topics}")
-    for topic, reason in (mqtt.get("subscriptions_refused") or {}).items():
+    for topic, reason in (mqtt.get("refused_subscriptions") or {}).items():
         out.append(f"the broker refused the bridge's subscription to {topic}: {reason}")
     canary = mqtt.get("canary")
     if isinstance(canary, dict) and canary.get("missing"):

@@ -1,0 +1,215 @@
+"""What a broker refuses, seen by the bridge: the paho adapter against real brokers (a private
+Mosquitto with an ACL, a private nats-server whose MQTT listener speaks only 3.1.1), then the
+bridge itself counting, logging and reporting (bridge/stats, `accelbridge status`)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import pathlib
+import shutil
+import signal
+import subprocess
+from collections.abc import Iterator
+from typing import Any
+
+import aiomqtt
+import pytest
+
+from bridge import config as config_mod
+from bridge.mqtt_client import MqttClient, ProtocolRefused, client_settings
+from tests.support import (
+    MOSQUITTO,
+    ROOT_USER,
+    PrivateBroker,
+    Proc,
+    cli,
+    free_port,
+    uart_source,
+    wait_port,
+    write_config,
+)
+
+NATS = shutil.which("nats-server") or "/usr/sbin/nats-server"
+needs_nats = pytest.mark.skipif(not pathlib.Path(NATS).exists(), reason="nats-server is not installed")
+#: anonymous clients may read everything of accelbridge's but publish only under accelbridge/bridge/
+ACL = "topic read accelbridge/#\ntopic readwrite accelbridge/bridge/#\n"
+
+
+@contextlib.contextmanager
+def _acl_broker(tmp: pathlib.Path) -> Iterator[int]:
+    port = free_port()
+    (tmp / "acl").write_text(ACL)
+    conf = tmp / "acl.conf"
+    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\nacl_file {tmp / 'acl'}\npersistence false\n{ROOT_USER}")
+    with (tmp / "mosquitto.log").open("wb") as log:
+        proc = subprocess.Popen([MOSQUITTO, "-c", str(conf)], stdout=log, stderr=log)
+    try:
+        wait_port(port)
+        yield port
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+@contextlib.contextmanager
+def _nats(tmp: pathlib.Path) -> Iterator[int]:
+    """nats-server's MQTT listener (3.1.1 only), user `bridge` may not subscribe to commands."""
+    port, mqtt_port = free_port(), free_port()
+    conf = tmp / "nats.conf"
+    conf.write_text(f"""server_name: accelbridge_test
+listen: 127.0.0.1:{port}
+jetstream {{ store_dir: "{tmp / 'js'}" }}
+mqtt {{ listen: 127.0.0.1:{mqtt_port} }}
+authorization {{ users: [ {{ user: bridge, password: pw, permissions: {{ subscribe: {{ deny: ["accelbridge.*.cmd.*"] }} }} }} ] }}
+""")
+    with (tmp / "nats.log").open("wb") as log:
+        proc = subprocess.Popen([NATS, "-c", str(conf)], stdout=log, stderr=log)
+    try:
+        wait_port(mqtt_port)
+        yield mqtt_port
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def _mqtt_cfg(port: int, **keys: Any) -> config_mod.MqttConfig:
+    return config_mod.parse({"mqtt": {"url": f"mqtt://127.0.0.1:{port}", **keys}}).mqtt
+
+
+# --- the adapter -----------------------------------------------------------------------------------
+
+
+async def test_adapter_reads_puback_reason_codes(tmp_path: pathlib.Path) -> None:
+    with _acl_broker(tmp_path) as port:
+        async with MqttClient(client_settings(_mqtt_cfg(port))) as v5:
+            assert await v5.publish("accelbridge/5/position", b"{}", qos=1) == "Not authorized"
+            assert await v5.publish("accelbridge/bridge/stats", b"{}", qos=1) is None
+        async with MqttClient(client_settings(_mqtt_cfg(port, protocol="3.1.1"))) as v311:
+            # what MQTT 3.1.1 cannot say: the same refusal is acknowledged like a delivery
+            assert await v311.publish("accelbridge/5/position", b"{}", qos=1) is None
+
+
+async def test_adapter_max_packet_size_and_bounded_queue(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    async with MqttClient(client_settings(_mqtt_cfg(broker.port, max_packet_size=65536, incoming_queue=10))) as c:
+        granted = await c.subscribe([("t/#", 1)])
+        assert [g.refused for g in granted] == [False]
+        async with aiomqtt.Client("127.0.0.1", broker.port) as other:
+            await other.publish("t/big", b"x" * 1_000_000, qos=1)
+            for i in range(50):
+                await other.publish("t/small", str(i).encode(), qos=1)
+        async with asyncio.timeout(10):
+            while c.incoming.dropped < 40:
+                await asyncio.sleep(0.02)
+        got = []
+        async with asyncio.timeout(5):
+            async for m in c.messages():
+                got.append((m.topic, m.payload))
+                if len(got) == 10:
+                    break
+    # the broker never sent the 1 MB message (Maximum Packet Size); the queue kept the newest 10
+    assert got == [("t/small", str(i).encode()) for i in range(40, 50)]
+    assert c.incoming.dropped == 40
+
+
+@needs_nats
+async def test_adapter_against_a_3_1_1_only_broker(tmp_path: pathlib.Path) -> None:
+    with _nats(tmp_path) as port:
+        with pytest.raises(ProtocolRefused, match=r'mqtt\.protocol = "5"'):
+            async with MqttClient(client_settings(_mqtt_cfg(port, username="bridge", password="pw"))):
+                pass
+        cfg = _mqtt_cfg(port, username="bridge", password="pw", protocol="3.1.1")
+        async with MqttClient(client_settings(cfg)) as c:
+            granted = await c.subscribe([("accelbridge/+/cmd/+", 1), ("accelbridge/+/fix", 1)])
+        assert [g.refused for g in granted] == [True, False]
+
+
+# --- the bridge --------------------------------------------------------------------------------------
+
+
+def _bridge_cfg(tmp: pathlib.Path, port: int, source: str, mqtt: str = "", tables: str = "") -> pathlib.Path:
+    return write_config(tmp / "bridge.toml", f'[bridge]\nstate_dir = "state"\n[mqtt]\nurl = "mqtt://127.0.0.1:{port}"\n'
+                                             f"state_interval_s = 0.5\n{mqtt}\n{tables}\n{source}")  # fmt: skip
+
+
+async def _stats_until(port: int, ok: Any, timeout: float = 30.0) -> dict[str, Any]:
+    """bridge/stats as published, until ok(stats) holds."""
+    async with aiomqtt.Client("127.0.0.1", port) as client:
+        await client.subscribe("accelbridge/bridge/stats", qos=0)
+        async with asyncio.timeout(timeout):
+            async for m in client.messages:
+                stats = json.loads(bytes(m.payload))  # type: ignore[arg-type]
+                if ok(stats):
+                    return stats
+    raise AssertionError("unreachable")
+
+
+@pytest.mark.parametrize("protocol", ["5", "3.1.1"])
+async def test_bridge_reports_what_the_broker_refuses(tmp_path: pathlib.Path, protocol: str) -> None:
+    """ACL: only accelbridge/bridge/# may be published. MQTT 5: every refused estimate and state is
+    counted and each topic logged once; 3.1.1: the canary counts the estimates that never return."""
+    sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", "31", "--realtime", "--duration", "30",
+               stderr=tmp_path / "sim.err")  # fmt: skip
+    with _acl_broker(tmp_path) as port:
+        ready = sim.event("ready")
+        cfg = _bridge_cfg(tmp_path, port, uart_source(ready["url"]), f'protocol = "{protocol}"')
+        bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
+        try:
+            if protocol == "5":
+                stats = await _stats_until(port, lambda s: s["mqtt"].get("refused", 0) > 200)
+                refused = stats["mqtt"]["refused_by_topic"]
+                assert refused["accelbridge/31/position"] > 200 and refused["accelbridge/31/state"] >= 1
+            else:
+                stats = await _stats_until(port, lambda s: s["mqtt"].get("canary", {}).get("missing", 0) > 50)
+                canary = stats["mqtt"]["canary"]
+                assert canary["topic"] == "accelbridge/31/position" and canary["subscribed"] and canary["back"] == 0
+            table = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--wait", "1.5")
+        finally:
+            assert bridge.stop(signal.SIGINT) == 0
+            sim.stop()
+    assert table.returncode == 0, table.stderr
+    if protocol == "5":
+        assert "the broker refused" in table.stdout and "accelbridge/31/position" in table.stdout, table.stdout
+    else:
+        assert "canary:" in table.stdout and "never came back" in table.stdout, table.stdout
+    err = (tmp_path / "bridge.err").read_text()
+    final = json.loads(err.strip().splitlines()[-1])["mqtt"]
+    if protocol == "5":
+        # once per topic, then counters
+        assert err.count("refused a publish to accelbridge/31/position") == 1, err[-3000:]
+        assert err.count("refused a publish to accelbridge/31/state") == 1
+        assert final["refused"] >= final["refused_by_topic"]["accelbridge/31/position"] > 200
+        assert final.get("published", 0) < 50  # (only what accelbridge/bridge/ may take: stats, bridge/state)
+    else:
+        assert err.count("do not come back") == 1
+    assert "Traceback" not in err
+
+
+@needs_nats
+async def test_bridge_against_a_3_1_1_only_broker(tmp_path: pathlib.Path) -> None:
+    """MQTT 5 refused: one line naming mqtt.protocol (run and status), no silent fallback;
+    on 3.1.1 the refused command subscription is logged and counted."""
+    with _nats(tmp_path) as port:
+        source = uart_source("socket://127.0.0.1:9")
+        cfg = _bridge_cfg(tmp_path, port, source, 'username = "bridge"\npassword = "pw"\n',
+                          "[commands]\nenabled = true\n")  # fmt: skip
+        status = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--wait", "1")
+        assert status.returncode == 2
+        assert status.stderr.count("\n") == 1 and 'mqtt.protocol = "5"' in status.stderr, status.stderr
+        run = await asyncio.to_thread(cli, "run", "--config", str(cfg), "--duration", "3")
+        assert run.returncode == 0
+        lines = [x for x in run.stderr.splitlines() if "mqtt.protocol" in x]
+        assert lines and all("ERROR" in x and "refused MQTT 5" in x for x in lines), run.stderr[-2000:]
+        stats = json.loads(run.stderr.strip().splitlines()[-1])["mqtt"]
+        assert stats.get("connects", 0) == 0 and stats["protocol_refused"] >= 1
+
+        cfg = _bridge_cfg(tmp_path, port, source, 'username = "bridge"\npassword = "pw"\nprotocol = "3.1.1"\n',
+                          "[commands]\nenabled = true\nfixes = true\n")  # fmt: skip
+        run = await asyncio.to_thread(cli, "run", "--config", str(cfg), "--duration", "3")
+        assert run.returncode == 0, run.stderr[-2000:]
+        stats = json.loads(run.stderr.strip().splitlines()[-1])["mqtt"]
+        assert stats["connects"] >= 1 and stats["subscriptions_refused"] >= 1
+        assert list(stats["refused_subscriptions"]) == ["accelbridge/+/cmd/+"]  # (the fix subscription was granted)
+        assert "refused the subscription to accelbridge/+/cmd/+" in run.stderr
+        assert "Traceback" not in run.stderr
