@@ -13,7 +13,7 @@ import subprocess
 import aiomqtt
 import pytest
 
-from tests.support import MOSQUITTO, ROOT_USER, Proc, free_port, wait_port, write_config
+from tests.support import MOSQUITTO, ROOT_USER, Proc, cli, free_port, wait_port, write_config
 
 PASSWORD = "s3cret-Bridge-pw"
 
@@ -98,6 +98,12 @@ async def test_tls_password_acl(tmp_path: pathlib.Path, tls_broker: tuple[int, p
     assert len(positions) > 100
     err = (tmp_path / "bridge.err").read_text()
     assert PASSWORD not in err and all(PASSWORD.encode() not in p for _, p in seen)
+    # `accelbridge status` reaches the same mqtts:// broker with the bridge's own client arguments
+    status = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--json", "--wait", "1")
+    assert status.returncode == 0, status.stderr
+    result = json.loads(status.stdout)
+    assert result["bridge"] == "offline" and result["nodes"]["51"]["state"] == "offline"
+    assert PASSWORD not in status.stdout + status.stderr
 
 
 @pytest.mark.parametrize("fault", ["wrong password", "wrong CA"])
@@ -116,3 +122,6 @@ async def test_tls_faults_fail_clearly_and_retry(tmp_path: pathlib.Path, tls_bro
     reason = "not authori" if fault == "wrong password" else "certificate verify failed"
     assert reason in err.lower(), err[-1500:]
     assert "Traceback" not in err and "not-the-password" not in err
+    status = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--wait", "1")
+    assert status.returncode == 2 and status.stderr.count("\n") == 1, status.stderr
+    assert reason in status.stderr.lower() and "not-the-password" not in status.stderr

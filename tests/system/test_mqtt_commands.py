@@ -1,0 +1,81 @@
+"""Commands over a real broker: what is never a command (retained, even forwarded live; empty;
+larger than mqtt.max_packet_size), one rate limit per board for unicast and broadcast, and
+a bounded log under a flood."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import pathlib
+import signal
+
+import aiomqtt
+
+from bridge.commands import LOG_BURST
+from tests.support import PrivateBroker, Proc, uart_source, write_config
+
+NODE = 41
+FLOOD = 2000
+
+
+async def _stats_until(port: int, ok, timeout: float = 30.0) -> dict:  # type: ignore[no-untyped-def]
+    async with aiomqtt.Client("127.0.0.1", port) as client:
+        await client.subscribe("accelbridge/bridge/stats", qos=0)
+        async with asyncio.timeout(timeout):
+            async for m in client.messages:
+                stats = json.loads(bytes(m.payload))  # type: ignore[arg-type]
+                if ok(stats):
+                    return stats
+    raise AssertionError("unreachable")
+
+
+async def test_commands_refused_limited_and_logged_in_bounds(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", str(NODE), "--realtime", "--duration", "40",
+               stderr=tmp_path / "sim.err")  # fmt: skip
+    ready = sim.event("ready")
+    cfg = write_config(tmp_path / "bridge.toml", f"""
+[bridge]
+state_dir = "state"
+[mqtt]
+url = "{broker.url}"
+state_interval_s = 0.5
+incoming_queue = 8192
+[commands]
+enabled = true
+allow = ["request_status", "stop", "start", "set_period"]
+rate_per_s = 0.01
+burst = 2
+{uart_source(ready["url"])}""")
+    bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
+    topic = f"accelbridge/{NODE}/cmd"
+    try:
+        await _stats_until(broker.port, lambda s: s["nodes"].get(str(NODE), {}).get("state") == "running")
+        async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+            await client.publish(f"{topic}/stop", b"0", qos=1, retain=True)  # forwarded live (3.1.1: retain=0)
+            await client.publish(f"{topic}/stop", b"", qos=1, retain=True)  # clearing it (mosquitto_pub -r -n)
+            await client.publish(f"{topic}/stop", b"", qos=1)  # empty: never a command
+            await client.publish(f"{topic}/set_period", b"1" * 1_000_000, qos=1)  # over max_packet_size
+            for _ in range(5):
+                await client.publish(f"{topic}/request_status", b"0", qos=1)
+                await client.publish("accelbridge/0/cmd/request_status", b"0", qos=1)  # broadcast
+            for _ in range(FLOOD):
+                await client.publish(f"{topic}/launch", b"0", qos=1)
+        running = await _stats_until(broker.port, lambda s: s["service"].get("commands_refused_not_allowed") == FLOOD)
+    finally:
+        assert bridge.stop(signal.SIGINT) == 0
+        sim.stop()
+    assert running["nodes"][str(NODE)]["state"] == "running"  # the retained stop never reached the board
+    err = (tmp_path / "bridge.err").read_text()
+    stats = json.loads(err.strip().splitlines()[-1])
+    service, mqtt = stats["service"], stats["mqtt"]
+    assert service["commands_refused_retained"] == 2
+    assert service["commands_refused_empty"] == 1
+    # one bucket per board: 2 tokens for 5 unicasts and 5 broadcasts together (not 2 each)
+    assert service["commands_sent"] == 2
+    assert service["commands_refused_rate_limited"] == 8
+    assert mqtt["commands_received"] == 2 + 1 + 10 + FLOOD  # the 1 MB message never reached the bridge
+    refusal_lines = [x for x in err.splitlines() if "refused:" in x]
+    assert LOG_BURST <= len(refusal_lines) <= LOG_BURST + 5, len(refusal_lines)
+    assert any("not logged" in x for x in refusal_lines) or len(refusal_lines) == LOG_BURST
+    assert sum("forwarded to" in x for x in err.splitlines()) == 2
+    assert "Traceback" not in err
