@@ -57,3 +57,12 @@ def test_node_state_carries_its_time() -> None:
     sink.node_state(5, {"node": 5, "state": "running"})
     state = orjson.loads(sink._states["accelbridge/5/state"])  # (the sink's own retained table)
     assert state["state"] == "running" and abs(state["at"] - time.time()) < 60
+
+
+@pytest.mark.parametrize(("keys", "named"), [
+    ({"protocol": "4"}, "mqtt.protocol"), ({"protocol": 5}, "mqtt.protocol"),
+    ({"max_packet_size": 10}, "mqtt.max_packet_size"), ({"incoming_queue": 0}, "mqtt.incoming_queue"),
+])  # fmt: skip
+def test_mqtt_keys_are_checked(keys: dict[str, object], named: str) -> None:
+    with pytest.raises(config_mod.ConfigError, match=rf"^{named}: "):
+        config_mod.parse({"mqtt": keys})
