@@ -20,8 +20,9 @@ Refusals: with MQTT 5 (mqtt.protocol = "5", the default) the broker's PUBACK and
 codes are read; a refused publish or subscription is counted (`refused`, `refused_by_topic`,
 `subscriptions_refused`, `refused_subscriptions`) and logged once per topic. MQTT 3.1.1 acknowledges a refused publish
 like a delivered one, and no QoS 0 or (in paho 2.x) QoS 2 refusal is ever seen, so there the
-sink also runs a canary: it subscribes to the first node's position topic and counts the
-acknowledged estimates that never come back within CANARY_TIMEOUT_S (`canary_missing`).
+sink also runs a canary: it subscribes to the first node's position topic (CANARY_ON_S in every
+CANARY_PERIOD_S) and counts the acknowledged estimates that never come back within
+CANARY_TIMEOUT_S (`canary_missing`).
 
 Decimation: a node sampling at r Hz publishes every k-th sample, k = max(1, floor(r / target)),
 so the published rate is r / k, the nearest rate at or above publish_rate_hz (125 Hz at a
@@ -56,6 +57,8 @@ BATCH: Final = 256
 PUBLISH_TIMEOUT_S: Final = 10.0
 MAX_INFLIGHT: Final = 256  # queued messages handed to paho and not yet acknowledged
 CANARY_TIMEOUT_S: Final = 5.0  # an acknowledged canary estimate not back by then counts as missing
+CANARY_ON_S: Final = 2.0  # the canary listens this long...
+CANARY_PERIOD_S: Final = 20.0  # ...in every this long
 MAX_REFUSED_TOPICS: Final = 256  # distinct refused topics remembered (then only counted)
 DRAIN_TIMEOUT_S: Final = 3.0
 ONLINE: Final = b"online"
@@ -331,13 +334,24 @@ class MqttSink:
                 tg.create_task(self._canary(client), name="mqtt:canary")
 
     async def _canary(self, client: MqttClient) -> None:
+        """Subscribed CANARY_ON_S out of every CANARY_PERIOD_S (the traffic back costs one node's
+        worth while on). A message acknowledged while subscribed was published before the
+        UNSUBSCRIBE, so the broker routes it to us before it drops the subscription."""
         while self.canary_topic is None:
             self._wake.clear()
             await self._wake.wait()
-        self._canary_live = await self._subscribe(client, [(self.canary_topic, self.config.qos)])
-        while self._canary_live:
-            await asyncio.sleep(1.0)
-            self._canary_check()
+        topic = self.canary_topic
+        while True:
+            # QoS 1 back at most: what the canary needs is the broker's verdict, not a second QoS 2 handshake
+            self._canary_live = await self._subscribe(client, [(topic, min(self.config.qos, 1))])
+            if not self._canary_live:
+                return  # refused: logged and counted by _subscribe
+            await asyncio.sleep(CANARY_ON_S)
+            self._canary_live = False
+            await client.unsubscribe([topic])
+            for _ in range(int(CANARY_PERIOD_S - CANARY_ON_S)):
+                await asyncio.sleep(1.0)
+                self._canary_check()
 
     async def _sender(self, client: MqttClient) -> None:
         """Retained states awaited one by one; the queue pipelined, MAX_INFLIGHT at a time.

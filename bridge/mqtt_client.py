@@ -199,6 +199,7 @@ class MqttClient:
         c.on_disconnect = self._on_disconnect
         c.on_publish = self._on_publish
         c.on_subscribe = self._on_subscribe
+        c.on_unsubscribe = self._on_subscribe
         c.on_message = self._on_message
         c.on_socket_open = self._on_socket_open
         c.on_socket_close = self._on_socket_close
@@ -343,6 +344,22 @@ class MqttClient:
         finally:
             self._subacks.pop(mid, None)
         return [Granted(t, None if rc.is_failure else rc.value, _reason(rc)) for (t, _), rc in zip(filters, codes, strict=False)]
+
+    async def unsubscribe(self, topics: list[str], timeout: float = CONNECT_TIMEOUT_S) -> None:
+        assert self._loop is not None
+        self.check()
+        rc, mid = self._paho.unsubscribe(topics)
+        if rc != paho.MQTT_ERR_SUCCESS or mid is None:
+            raise MqttError(f"could not unsubscribe: {paho.error_string(rc)}")
+        fut: asyncio.Future[list[ReasonCode]] = self._loop.create_future()
+        self._subacks[mid] = fut  # (UNSUBACK shares the mid space and the handling)
+        try:
+            async with asyncio.timeout(timeout):
+                await fut
+        except TimeoutError:
+            raise MqttError(f"no UNSUBACK within {timeout:.0f} s") from None
+        finally:
+            self._subacks.pop(mid, None)
 
     async def messages(self) -> AsyncIterator[Message]:
         """Incoming messages until the connection ends (then MqttError)."""

@@ -18,6 +18,7 @@ import aiomqtt
 import pytest
 
 from bridge import config as config_mod
+from bridge.mqtt import CANARY_TIMEOUT_S
 from bridge.mqtt_client import MqttClient, ProtocolRefused, client_settings
 from tests.support import (
     MOSQUITTO,
@@ -157,13 +158,15 @@ async def test_bridge_reports_what_the_broker_refuses(tmp_path: pathlib.Path, pr
         bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
         try:
             if protocol == "5":
-                stats = await _stats_until(port, lambda s: s["mqtt"].get("refused", 0) > 200)
+                stats = await _stats_until(port, lambda s: s["mqtt"].get("refused_by_topic", {}).get(
+                    "accelbridge/31/position", 0) > 200)
                 refused = stats["mqtt"]["refused_by_topic"]
                 assert refused["accelbridge/31/position"] > 200 and refused["accelbridge/31/state"] >= 1
             else:
                 stats = await _stats_until(port, lambda s: s["mqtt"].get("canary", {}).get("missing", 0) > 50)
                 canary = stats["mqtt"]["canary"]
-                assert canary["topic"] == "accelbridge/31/position" and canary["subscribed"] and canary["back"] == 0
+                assert canary["topic"] == "accelbridge/31/position" and canary["sent"] >= canary["missing"]
+                assert canary["back"] == 0
             table = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--wait", "1.5")
         finally:
             assert bridge.stop(signal.SIGINT) == 0
@@ -213,3 +216,20 @@ async def test_bridge_against_a_3_1_1_only_broker(tmp_path: pathlib.Path) -> Non
         assert list(stats["refused_subscriptions"]) == ["accelbridge/+/cmd/+"]  # (the fix subscription was granted)
         assert "refused the subscription to accelbridge/+/cmd/+" in run.stderr
         assert "Traceback" not in run.stderr
+
+
+async def test_canary_is_quiet_when_nothing_is_refused(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", "32", "--realtime", "--duration", "30",
+               stderr=tmp_path / "sim.err")  # fmt: skip
+    ready = sim.event("ready")
+    cfg = _bridge_cfg(tmp_path, broker.port, uart_source(ready["url"]), 'protocol = "3.1.1"')
+    bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
+    try:
+        stats = await _stats_until(broker.port, lambda s: s["mqtt"].get("canary", {}).get("back", 0) > 100)
+        await asyncio.sleep(CANARY_TIMEOUT_S + 1.0)  # a negative needs its window: past the timeout of the first ones
+        later = await _stats_until(broker.port, lambda s: True)
+    finally:
+        assert bridge.stop(signal.SIGINT) == 0
+        sim.stop()
+    assert stats["mqtt"]["canary"]["missing"] == 0 and later["mqtt"]["canary"]["missing"] == 0, later["mqtt"]
+    assert "do not come back" not in (tmp_path / "bridge.err").read_text()
