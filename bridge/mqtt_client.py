@@ -37,7 +37,6 @@ import asyncio
 import contextlib
 import enum
 import logging
-import socket
 import ssl
 import threading
 from collections.abc import AsyncIterator, Callable
@@ -240,10 +239,8 @@ class MqttClient:
         if refused is not None:
             self._close()
             raise refused
-        sock = self._paho.socket()
-        if isinstance(sock, socket.socket):
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        return self
+        return self  # (no TCP_NODELAY: with it every PUBREL/PUBACK is a segment of its own, and the
+        # QoS 2 overload test lost input to the extra CPU; aiomqtt, used before, did not set it either)
 
     def _connect_blocking(self, props: Properties | None) -> None:
         s = self.settings

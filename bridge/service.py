@@ -263,7 +263,6 @@ class Service:
             "errors": dict(self.dispatcher.errors),
             "service": dict(self.counters),
             "mqtt": self.mqtt.stats() if self.mqtt is not None else None,
-            "nodes": {str(n): {"online": bool(self.node_online.get(n)),
-                               "state": p.state if self.node_online.get(n) else "offline"}  # as its state topic says
+            "nodes": {str(n): {"online": bool(self.node_online.get(n)), "state": p.state}
                       for n, p in sorted(self.dispatcher.pipelines.items())},
         }  # fmt: skip
