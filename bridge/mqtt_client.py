@@ -365,9 +365,12 @@ class MqttClient:
             self.check()
             get = asyncio.ensure_future(self.incoming.get_batch(INCOMING_BATCH))
             waits: set[asyncio.Future[Any]] = {get, self._lost}
-            done, _ = await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+            try:
+                done, _ = await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                if not get.done():
+                    get.cancel()  # (also when the caller's timeout cancels us)
             if get not in done:
-                get.cancel()
                 self.check()
             for message in get.result():
                 yield message
