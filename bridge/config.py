@@ -66,6 +66,8 @@ RANGES: Final[dict[str, Range]] = {
     "mqtt.publish_rate_hz": Range(0.01, 100_000),
     "mqtt.buffer_size": Range(1, 100_000),  # each held estimate costs about 4 kB (docs/decisions.md)
     "mqtt.state_interval_s": Range(0.1, 86_400),
+    "mqtt.max_packet_size": Range(1024, 268_435_455),  # MQTT's largest remaining length
+    "mqtt.incoming_queue": Range(1, 1_000_000),
     "commands.rate_per_s": Range(0.001, 1000),
     "commands.burst": Range(1, 1000),
     "pipeline.calibration_s": Range(0.05, 60),
@@ -177,6 +179,9 @@ class MqttConfig:
     publish_rate_hz: float = 100.0
     buffer_size: int = 10000
     state_interval_s: float = 5.0
+    protocol: str = "5"  # "5" or "3.1.1"; never a silent fallback from one to the other
+    max_packet_size: int = 65536  # MQTT 5 CONNECT Maximum Packet Size: the broker sends nothing bigger
+    incoming_queue: int = 1024  # received messages waiting for the bridge; oldest dropped (counted)
 
     @property
     def url(self) -> str:
@@ -363,6 +368,9 @@ def _mqtt(t: _Table) -> MqttConfig:
         publish_rate_hz=t.get("publish_rate_hz", float, d.publish_rate_hz, _in("mqtt.publish_rate_hz")),
         buffer_size=t.get("buffer_size", int, d.buffer_size, _in("mqtt.buffer_size")),
         state_interval_s=t.get("state_interval_s", float, d.state_interval_s, _in("mqtt.state_interval_s")),
+        protocol=t.get("protocol", str, d.protocol, lambda v: None if v in ("5", "3.1.1") else 'must be "5" or "3.1.1"'),
+        max_packet_size=t.get("max_packet_size", int, d.max_packet_size, _in("mqtt.max_packet_size")),
+        incoming_queue=t.get("incoming_queue", int, d.incoming_queue, _in("mqtt.incoming_queue")),
     )
     for name in ("ca_file", "cert_file", "key_file"):
         value = getattr(cfg, name)

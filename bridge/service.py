@@ -308,7 +308,7 @@ class Service:
                 pipe.recalibrate()
                 self._meta("command", cmd.node, name=name, applied=True)
                 self.counters["commands_host"] += 1
-                log.info("node %d: recalibrating on command", cmd.node)
+                self.gate.forwarded(cmd, "its pipeline (recalibrating)")
                 return
             if cmd.node == 0:
                 targets = [s for s in self.sources if s.connected]
@@ -320,9 +320,10 @@ class Service:
             for source in targets:
                 self._send(cmd, source, "commands_sent")
             self._meta("command", cmd.node, name=name, applied=False)  # acts on the device: in the frames
+            self.gate.forwarded(cmd, ", ".join(s.name for s in targets) or "no connected source")
         except CommandRefused as refused:
             self.counters[f"commands_refused_{refused.counter}"] += 1
-            log.warning("command %s/%s refused: %s", node_text[:8], name[:32], refused)
+            self.gate.refused(f"command {node_text[:8]}/{name[:32]}", refused)
 
     def on_fix(self, node_text: str, payload: bytes, retained: bool) -> None:
         """An external position fix; refused ones are logged and counted, never enter a filter."""
@@ -333,7 +334,7 @@ class Service:
             pipe = self.dispatcher.pipelines.get(fix.node)
             if pipe is None:
                 raise CommandRefused(f"node {fix.node} has not been seen", "unknown_node")
-            if not self.gate.bucket(fix.node).take():
+            if not self.gate.fix_bucket(fix.node).take():
                 raise CommandRefused(f"rate limit for node {fix.node}", "rate_limited")
             if not (result := pipe.apply_fix(np.array(fix.position), np.array(fix.sd))):
                 raise CommandRefused(f"node {fix.node}: fix refused ({result.reason})", result.reason)
@@ -341,7 +342,7 @@ class Service:
             self._meta("fix", fix.node, position=list(fix.position), sd=list(fix.sd))
         except CommandRefused as refused:
             self.counters[f"fixes_refused_{refused.counter}"] += 1
-            log.warning("fix for %s refused: %s", node_text[:8], refused)
+            self.gate.refused(f"fix for {node_text[:8]}", refused)
 
     # --- the recording's sidecar -----------------------------------------------------------------
 

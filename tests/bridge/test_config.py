@@ -86,6 +86,11 @@ ROWS: list[tuple[str, dict, str]] = [
     ("mqtt.publish_rate_hz", {"mqtt": {"publish_rate_hz": INF}}, "mqtt.publish_rate_hz: must be finite"),
     ("mqtt.buffer_size", {"mqtt": {"buffer_size": 0}}, "mqtt.buffer_size: must be 1..100000 (got 0)"),
     ("mqtt.buffer_size", {"mqtt": {"buffer_size": 10**6}}, "mqtt.buffer_size: must be 1..100000 (got 1000000)"),
+    ("mqtt.protocol", {"mqtt": {"protocol": "3"}}, 'mqtt.protocol: must be "5" or "3.1.1"'),
+    ("nodes.N.geodetic", {"nodes": {"5": {"geodetic": {"lon": 11.5}}}}, "nodes.5.geodetic.lat: missing"),
+    ("mqtt.protocol", {"mqtt": {"protocol": 5}}, "mqtt.protocol: must be str"),
+    ("mqtt.max_packet_size", {"mqtt": {"max_packet_size": 100}}, "mqtt.max_packet_size: must be 1024..268435455 (got 100)"),
+    ("mqtt.incoming_queue", {"mqtt": {"incoming_queue": 0}}, "mqtt.incoming_queue: must be 1..1000000 (got 0)"),
     ("mqtt.state_interval_s", {"mqtt": {"state_interval_s": 0.01}}, "mqtt.state_interval_s: must be 0.1..86400"),
     ("mqtt.state_interval_s", {"mqtt": {"state_interval_s": NAN}}, "mqtt.state_interval_s: must be finite"),
     ("commands", {"commands": 1}, "commands: must be a table"),
@@ -192,6 +197,7 @@ KEYS_OF_FIELD = {
     "bridge.sources": ["sources"], "bridge.mqtt": ["mqtt"], "bridge.commands": ["commands"],
     "bridge.pipeline": ["pipeline"], "bridge.default_analog": [], "bridge.node_analog": ["nodes.N"],
     "bridge.record": ["record"],
+    "bridge.geodetic": ["nodes.N.geodetic"],  # its own keys: tests/gps/test_config.py
 }  # fmt: skip
 SECTIONS = {
     config_mod.Config: ["bridge"], config_mod.MqttConfig: ["mqtt"], config_mod.CommandsConfig: ["commands"],
