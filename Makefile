@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench fuzz soak lint clean venv
+.PHONY: demo test bench fuzz soak lint clean venv mutants
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -30,6 +30,11 @@ fuzz: $(STAMP)
 
 soak: $(STAMP)
 	$(BIN)/python tools/soak.py --minutes $${SOAK_MINUTES:-10}
+
+# each tools/mutants/*.patch breaks one thing a strengthened test must catch (issue 16)
+mutants: $(STAMP)
+	bash tools/ensure_mosquitto.sh
+	PYTHON=$(BIN)/python bash tools/mutants/run.sh
 
 lint: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[dev]'

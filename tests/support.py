@@ -16,7 +16,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, Final
 
 import aiomqtt
 import numpy as np
@@ -30,13 +30,19 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 ROOT_USER = "user root\n" if os.geteuid() == 0 else ""
 
 
+#: Under CI the compiled kernel must have been built: a test that needs it fails, never skips
+#: (setup.py makes the extension required there, so a compile error fails the install too).
+CI: Final = bool(os.environ.get("CI"))
+
+#: For tests that need the compiled kernel: skipped where it was not built, except under CI.
+needs_kernel = pytest.mark.skipif(not KERNEL_AVAILABLE and not CI, reason="bridge.pipeline._kernel not built")
+
 #: Both implementations of the raw-mode estimator. The compiled one skips where it was not built,
 #: except under CI, where its absence must fail (NodePipeline(kernel=True) raises).
 KERNELS = [
     pytest.param(False, id="python"),
-    pytest.param(True, id="kernel", marks=pytest.mark.skipif(not KERNEL_AVAILABLE and not os.environ.get("CI"),
-                                                             reason="bridge.pipeline._kernel not built")),
-]  # fmt: skip
+    pytest.param(True, id="kernel", marks=needs_kernel),
+]
 
 
 def free_port() -> int:

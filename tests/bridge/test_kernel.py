@@ -8,8 +8,6 @@ import dataclasses
 import pathlib
 
 import numpy as np
-import pytest
-
 from bridge import config as config_mod
 from bridge.dispatch import Dispatcher
 from bridge.pipeline.calibration import Calibration, CalibrationStore
@@ -18,6 +16,7 @@ from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
 from device_sim.sensor import profile
 from protocol import Mode, RawSample, Status, StatusFlag
+from tests.support import needs_kernel
 
 
 def _frames(scenario: str, node: int, duration_s: float, period_us: int) -> list[tuple[float, object]]:
@@ -67,8 +66,9 @@ def _run(kernel: bool, frames: list[tuple[float, object]], tmp: pathlib.Path) ->
     return out, disp
 
 
-@pytest.mark.skipif(not KERNEL_AVAILABLE, reason="bridge.pipeline._kernel not built")
+@needs_kernel
 def test_kernel_equals_the_python_path(tmp_path: pathlib.Path) -> None:
+    assert KERNEL_AVAILABLE, "CI: bridge.pipeline._kernel is not importable (did the extension build?)"
     frames = _input()
     fast, disp_fast = _run(True, frames, tmp_path)
     slow, disp_slow = _run(False, frames, tmp_path)

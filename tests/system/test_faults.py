@@ -110,16 +110,28 @@ async def test_corrupt_uart_stream_is_counted_and_resynced(tmp_path: pathlib.Pat
     def raw(seq: int) -> bytes:
         return _frame(RawSample(11, seq & 0xFFFF, *rest))
 
+    def flipped(seq: int, byte: int) -> bytes:
+        frame = bytearray(raw(seq))
+        frame[byte] ^= 0x10
+        return bytes(frame)
+
+    # Each fault injected a known number of times, each count distinct, so that no counter can
+    # stand in for another (what each one costs is worked out beside it).
     stream = [_frame(status)] + [raw(s) for s in range(200)]  # 1 s calibration, then running
-    stream.append(bytes(range(256)) * 2)  # garbage
-    good = bytearray(raw(200))
-    good[3] ^= 0x10  # a bit flip: CRC catches it
-    stream += [bytes(good), raw(201), raw(201), raw(203), raw(202)]  # duplicate, reorder
-    stream += [raw(s) for s in range(204, 300)] + [raw(300)[:5]]  # truncated frame
-    stream += [raw(s) for s in range(310, 400)]  # a gap of 9
-    stream += [_frame(RawSample(11, 401, 8 * 1023 + 1, 0, 0))]  # a sum no 8 conversions can give
+    stream.append(bytes(range(1, 256)) * 2 + b"\x00")  # 510 bytes of garbage: overlong, once
+    stream.append(flipped(200, 3))  # a bit flip in the body: crc 1; seq 200 missing (gap 1, missing 1)
+    stream += [raw(201)] * 3  # duplicates 2
+    stream += [raw(204), raw(203), raw(202)]  # gap 2 (missing 2), then both arrive late: late 2
+    stream += [raw(s) for s in range(205, 300)]
+    stream += [raw(300)[:5] + raw(301)]  # truncated: glued to the next frame, crc 2
+    stream += [flipped(302, 0), raw(303)]  # a flip in the COBS code byte: cobs 1;
+    # 300-302 missing: gap 3 (missing 6)
+    stream += [raw(s) for s in range(304, 400)] + [raw(s) for s in range(410, 450)]  # gap 4 (missing 16)
+    stream += [_frame(RawSample(11, 450, 8 * 1023 + 1, 0, 0))]  # a sum no 8 conversions give: bad_value 1,
+    # and its seq is missing when 451 comes: gap 5 (missing 17)
+    stream += [raw(s) for s in range(451, 470)]
     reboot = Status(11, 1, Mode.RAW, 8, StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED, period)
-    stream += [_frame(reboot)] + [raw(s) for s in range(0, 250)]  # reboot: seq from 0, a new calibration
+    stream += [_frame(reboot)] + [raw(s) for s in range(0, 250)]  # reboot 1: seq from 0, a new calibration
 
     async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         for chunk in stream:
@@ -140,14 +152,22 @@ async def test_corrupt_uart_stream_is_counted_and_resynced(tmp_path: pathlib.Pat
     err = (tmp_path / "bridge.err").read_text()
     assert "Traceback" not in err
     stats = json.loads(err.strip().splitlines()[-1])
-    errors = stats["errors"]
-    assert errors.get("crc", 0) >= 1 and sum(errors.values()) >= 3, errors
+    async with aiomqtt.Client("127.0.0.1", broker.port) as client:  # the retained state left at exit
+        await client.subscribe("accelbridge/11/state", qos=1)
+        async with asyncio.timeout(10):
+            final = json.loads(bytes((await anext(aiter(client.messages))).payload))  # type: ignore[arg-type]
+    assert final["online"] is False  # (the one published on the way out: final counters)
+    assert stats["errors"] == {"overlong": 1, "crc": 2, "cobs": 1}, stats["errors"]
+    frames = stats["frames"]
+    assert frames == {"Status": 2, "RawSample": 200 + 3 + 3 + 95 + 1 + 96 + 40 + 1 + 19 + 250}, frames
+    counters = final["counters"]
+    injected = {"gaps": 5, "missing": 17, "duplicates": 2, "late": 2, "bad_value": 1, "reboots": 1}
+    assert {k: counters[k] for k in injected} == injected, counters
+    assert counters["samples"] == frames["RawSample"] - 2 - 2 - 1  # all but the duplicates, late and bad
+    assert counters["restarts"] == counters["diverged"] == counters["no_status"] == 0
     node = json.loads((tmp_path / "state" / "node-11.rest.json").read_text())
     assert node["at_rest"] is True
-    counters = stats["nodes"]["11"]
-    assert counters["state"] == "running"
-    frames = stats["frames"]
-    assert frames["Status"] == 2 and frames["RawSample"] >= 600
+    assert stats["nodes"]["11"]["state"] == "running"
 
 
 @pytest.mark.parametrize("transport", ["uart-tcp", "socketcand", "uart-pty"])

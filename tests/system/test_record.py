@@ -33,16 +33,15 @@ port = "{ready['url']}"
         await client.subscribe("accelbridge/31/position", qos=1)
         bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
         try:
-            await asyncio.to_thread(sim.event, "done", 30)
-            async with asyncio.timeout(3):
+            done = await asyncio.to_thread(sim.event, "done", 30)
+            expected = done["samples"]["31"] - 100  # one estimate per sample after the 1 s calibration
+            # a missing estimate fails here (TimeoutError), and never skips the clean-exit check below
+            async with asyncio.timeout(10):
                 async for m in client.messages:
                     live.append(json.loads(bytes(m.payload)))  # type: ignore[arg-type]
-                    if len(live) >= 500:
+                    if len(live) >= expected:
                         break
-            await asyncio.sleep(1.0)
             assert bridge.stop(signal.SIGINT) == 0
-        except TimeoutError:
-            pass
         finally:
             bridge.stop()
             sim.stop()
@@ -54,7 +53,7 @@ port = "{ready['url']}"
     result = cli("replay", str(merged), "--config", str(cfg), "--out", str(out))
     assert result.returncode == 0, result.stderr
     replayed = {e["seq"]: e for e in map(json.loads, out.read_text().splitlines()) if e["kind"] == "filtered"}
-    assert len(live) > 300
+    assert len(live) == expected == 500  # 6 s at 100 Hz
     for e in live:
         again = dict(replayed[e["seq"]])
         # the candump format keeps timestamps to the microsecond: the anchor may round by 1 us
