@@ -27,7 +27,10 @@ def test_harness_writes_table_csv_and_plots(tmp_path: pathlib.Path) -> None:
 def test_bridge_beats_the_firmware_on_stop_and_go() -> None:
     cfg = config_mod.parse({})
     run = run_case("stop_and_go", "noise-only", 100, 0, 20.0, 8, cfg)
-    assert run.final("filtered") < 0.05 < run.final("firmware")
+    # measured: filtered 0.0054 m, firmware 0.48 m; the zero estimator (never moved) 0.83 m
+    zero = float(np.linalg.norm(run.truth[-1]))
+    assert run.final("filtered") < 0.015 and run.final("filtered") < zero / 20
+    assert run.final("firmware") > 0.05  # ten times the bridge's
     assert run.rms("smoothed") <= run.rms("filtered") + 1e-9
 
 
@@ -36,7 +39,10 @@ def test_truth_calibration_reaches_the_noise_floor() -> None:
     finals = [run_case("paper_sine_xyz", "paper", 500, seed, None, 8, cfg, "truth") for seed in range(4)]
     mean_final = sum(r.final("filtered") for r in finals) / len(finals)
     floor = finals[0].final("floor")
-    assert 0.3 * floor < mean_final < 2.0 * floor  # white noise, doubly integrated, is all that is left
+    # white noise, doubly integrated, is all that is left: measured 1.03 x the floor over these four
+    # seeds (docs/accuracy.md: <= 1.19 x over the rates it tabulates); the zero estimator ends 27 m off
+    assert 0.8 * floor < mean_final < 1.25 * floor, mean_final / floor
+    assert mean_final < float(np.linalg.norm(finals[0].truth[-1])) / 10
 
 
 def test_bad_arguments_exit_2() -> None:

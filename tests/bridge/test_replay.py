@@ -26,6 +26,22 @@ def _lines(path: pathlib.Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
+def _rms(estimates: list[dict], truth: dict) -> float:
+    err = [np.linalg.norm(np.subtract(e["position"], truth[e["node"], e["seq"]])) for e in estimates]
+    return float(np.sqrt(np.mean(np.square(err))))
+
+
+def _rms_of_zero(estimates: list[dict], truth: dict) -> float:
+    """The trivial estimator's score on the same samples: always at the origin (never moved)."""
+    return float(np.sqrt(np.mean([np.sum(np.square(truth[e["node"], e["seq"]])) for e in estimates])))
+
+
+#: RMS position error (m) of the replayed raw-mode estimates, seed 3, 20 s, as measured (issue 16):
+#: the bound is twice this. The estimator that always answers zero scores 0.44-0.86 m on these.
+#: Measured with the test's own commands (sim --transport file ... --seed 3; replay), printing _rms.
+RAW_RMS_M = {("filtered", 5): 0.058, ("filtered", 6): 0.028, ("smoothed", 5): 0.048, ("smoothed", 6): 0.020}
+
+
 @pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".bin"])
 def test_replay_tracks_truth_and_is_deterministic(tmp_path: pathlib.Path, suffix: str) -> None:
     log, truth_path = _simulate(tmp_path, suffix)
@@ -40,12 +56,12 @@ def test_replay_tracks_truth_and_is_deterministic(tmp_path: pathlib.Path, suffix
     for e in lines[::97]:
         jsonschema.validate(e, SCHEMA)
     truth = read_truth(truth_path)
-    for kind in ("filtered", "smoothed"):
-        for node in (5, 6):
-            mine = [e for e in lines if e["kind"] == kind and e["node"] == node]
-            assert len(mine) > 500, (kind, node, len(mine))
-            err = np.array([np.linalg.norm(np.subtract(e["position"], truth[node, e["seq"]])) for e in mine])
-            assert np.sqrt(np.mean(err**2)) < 0.3, (kind, node)
+    for (kind, node), measured in RAW_RMS_M.items():
+        mine = [e for e in lines if e["kind"] == kind and e["node"] == node]
+        assert len(mine) > 500, (kind, node, len(mine))
+        rms, zero = _rms(mine, truth), _rms_of_zero(mine, truth)
+        assert rms < 2 * measured, (kind, node, rms)
+        assert rms < zero / 8, (kind, node, rms, zero)  # far better than answering "at the origin"
     # every sample after the 1 s calibration has a filtered estimate, in order
     filtered = [e["seq"] for e in lines if e["kind"] == "filtered" and e["node"] == 5]
     assert filtered == list(range(filtered[0], filtered[0] + len(filtered)))
@@ -76,8 +92,12 @@ def test_position_mode_replay(tmp_path: pathlib.Path) -> None:
     assert result.returncode == 0, result.stderr
     truth, lines = read_truth(truth_path), [e for e in _lines(out) if e["kind"] == "filtered"]
     assert len(lines) > 3000
-    err = [np.linalg.norm(np.subtract(e["position"], truth[e["node"], e["seq"]])) for e in lines]
-    assert np.sqrt(np.mean(np.square(err))) < 0.5
+    # measured with an ideal sensor: node 5 0.295 m, node 6 0.185 m; the zero estimator 0.84 and 0.55 m
+    for node, measured in ((5, 0.295), (6, 0.185)):
+        mine = [e for e in lines if e["node"] == node]
+        rms, zero = _rms(mine, truth), _rms_of_zero(mine, truth)
+        assert rms < 1.25 * measured, (node, rms)
+        assert rms < zero / 2, (node, rms, zero)
 
 
 def test_corrupt_tail_is_reported_not_fatal(tmp_path: pathlib.Path) -> None:
