@@ -15,7 +15,8 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+import urllib.request
+from collections.abc import Callable, Iterator
 from typing import Any, Final
 
 import aiomqtt
@@ -167,9 +168,46 @@ def uart_source(port: str, name: str = "") -> str:
     return f'[[sources]]\n{named}type = "uart"\nport = "{port}"\n'
 
 
-def bridge_config(path: pathlib.Path, mqtt_url: str, sources: str, *, mqtt: str = "", tables: str = "") -> pathlib.Path:
-    """A bridge TOML with its state beside it: `mqtt` adds keys to [mqtt], `tables` whole tables."""
-    return write_config(path, f'[bridge]\nstate_dir = "state"\n[mqtt]\nurl = "{mqtt_url}"\n{mqtt}\n{tables}\n{sources}')
+def bridge_config(path: pathlib.Path, mqtt_url: str, sources: str, *, mqtt: str = "", tables: str = "",
+                  bridge: str = "") -> pathlib.Path:  # fmt: skip
+    """A bridge TOML with its state beside it: `mqtt` and `bridge` add keys to [mqtt] and [bridge],
+    `tables` whole tables."""
+    return write_config(path, f'[bridge]\nstate_dir = "state"\n{bridge}\n[mqtt]\nurl = "{mqtt_url}"\n{mqtt}\n'
+                              f"{tables}\n{sources}")  # fmt: skip
+
+
+def scrape(port: int) -> dict[str, float]:
+    """A running bridge's Prometheus metrics (`[bridge] metrics_port`), by sample name."""
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    out = {}
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            name, _, value = line.rpartition(" ")
+            out[name] = float(value)
+    return out
+
+
+async def until(condition: Callable[[], bool], timeout: float, what: str) -> None:
+    """Wait for a condition with a deadline (never a fixed sleep followed by a count)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"not within {timeout:.0f} s: {what}")
+        await asyncio.sleep(0.05)
+
+
+async def until_metrics(port: int, condition: Callable[[dict[str, float]], bool], timeout: float,
+                        what: str) -> dict[str, float]:  # fmt: skip
+    """Scrape a bridge's metrics until `condition` holds for them; the metrics it held for."""
+    deadline = time.monotonic() + timeout
+    while True:
+        with contextlib.suppress(OSError):
+            seen = await asyncio.to_thread(scrape, port)
+            if condition(seen):
+                return seen
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"not within {timeout:.0f} s: {what}")
+        await asyncio.sleep(0.1)
 
 
 @contextlib.contextmanager

@@ -8,6 +8,7 @@ import dataclasses
 import pathlib
 
 import numpy as np
+
 from bridge import config as config_mod
 from bridge.dispatch import Dispatcher
 from bridge.pipeline.calibration import Calibration, CalibrationStore

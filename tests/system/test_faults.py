@@ -9,13 +9,22 @@ import asyncio
 import json
 import pathlib
 import signal
-import time
 
 import aiomqtt
 import pytest
 
 from protocol import Mode, RawSample, Status, StatusFlag, encode_uart
-from tests.support import PrivateBroker, Proc, bridge_config, cli, free_port, socketcand_source, uart_source
+from tests.support import (
+    PrivateBroker,
+    Proc,
+    bridge_config,
+    cli,
+    free_port,
+    socketcand_source,
+    uart_source,
+    until,
+    until_metrics,
+)
 
 
 class PersistentSubscriber:
@@ -44,10 +53,11 @@ class PersistentSubscriber:
         return [json.loads(p)["seq"] for t, p in self.messages if t.endswith(leaf)]
 
 
-def _cfg(tmp: pathlib.Path, broker_port: int, sources: str, extra: str = "", buffer_size: int = 400) -> pathlib.Path:
+def _cfg(tmp: pathlib.Path, broker_port: int, sources: str, extra: str = "", buffer_size: int = 400,
+         bridge: str = "") -> pathlib.Path:  # fmt: skip
     return bridge_config(tmp / "bridge.toml", f"mqtt://127.0.0.1:{broker_port}", sources,
                          mqtt=f"buffer_size = {buffer_size}\nstate_interval_s = 1000.0\n{extra}",
-                         tables="[pipeline]\nsmoothing = false\n")  # fmt: skip
+                         tables="[pipeline]\nsmoothing = false\n", bridge=bridge)  # fmt: skip
 
 
 @pytest.mark.slow
@@ -59,22 +69,27 @@ async def test_broker_outage_loses_exactly_what_it_reports(tmp_path: pathlib.Pat
                "--realtime", "--duration", "26", "--scenario", "stop_and_go", stderr=tmp_path / "sim.err")  # fmt: skip
     sub = PersistentSubscriber(broker.port, "accelbridge/#")
     sub_task = asyncio.create_task(sub.run())
+    metrics_port = free_port()
     bridge = None
     try:
         ready = sim.event("ready")
         await asyncio.wait_for(sub.subscribed.wait(), 10)
-        cfg = _cfg(tmp_path, broker.port, socketcand_source(ready["port"], ready["channel"]))
+        cfg = _cfg(tmp_path, broker.port, socketcand_source(ready["port"], ready["channel"]),
+                   bridge=f"metrics_port = {metrics_port}\n")  # fmt: skip
         bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
-        await asyncio.sleep(7.0)
+        await until(lambda: len(sub.seqs("/position")) > 300, 30, "streaming before the outage")
         before = len(sub.seqs("/position"))
-        assert before > 300  # streaming before the outage
         await asyncio.to_thread(broker.stop)
-        await asyncio.sleep(10.0)  # 1000 estimates at 100 Hz against a buffer of 400
+        # the outage lasts until the 400-estimate buffer has overflowed (4 s at 100 Hz), however long
+        # this machine takes to get there
+        await until_metrics(metrics_port, lambda m: m["accelbridge_mqtt_dropped_total"] > 0, 30, "an overflow")
         await asyncio.to_thread(broker.start)
-        await asyncio.to_thread(sim.event, "done", 40)
-        await asyncio.sleep(3.0)
+        done = await asyncio.to_thread(sim.event, "done", 40)
+        await until_metrics(metrics_port, lambda m: m["accelbridge_mqtt_connected"] == 1
+                            and m["accelbridge_mqtt_queue_depth"] == 0, 30, "the buffer flushed")  # fmt: skip
         assert bridge.stop(signal.SIGINT) == 0
-        await asyncio.sleep(1.0)
+        last = done["samples"]["7"] - 1
+        await until(lambda: last in sub.seqs("/position"), 10, "the last estimate delivered")
     finally:
         if bridge is not None:
             bridge.stop()
@@ -89,12 +104,12 @@ async def test_broker_outage_loses_exactly_what_it_reports(tmp_path: pathlib.Pat
     expected = set(range(min(unique), max(unique) + 1))
     lost = len(expected - unique)
     dropped = stats["mqtt"]["dropped"]
-    assert dropped > 0, "the outage should have overflowed the 400-estimate buffer"
+    assert dropped > 0  # (waited for above)
     assert lost == dropped, (lost, dropped)
     assert stats["mqtt"]["connects"] >= 2  # reconnected by itself
     states = [p for t, p in sub.messages if t == "accelbridge/bridge/state"]
     assert states.count(b"online") >= 2  # online again after the reconnect
-    assert max(unique) > max(seqs[:before]) + 1500  # it went on streaming to the end of the run
+    assert max(unique) == last > max(seqs[:before])  # it went on streaming to the end of the run
 
 
 def _frame(msg: object) -> bytes:
@@ -197,14 +212,18 @@ async def test_sources_fail_and_come_back(tmp_path: pathlib.Path, broker: Privat
     live = {"uart-tcp": uart_source(f"socket://127.0.0.1:{live_port}", "live"),
             "uart-pty": uart_source(str(link), "live"),
             "socketcand": socketcand_source(live_port, name="live")}[transport]  # fmt: skip
-    cfg = _cfg(tmp_path, broker.port, socketcand_source(dead, name="dead") + live)
+    metrics_port = free_port()
+    cfg = _cfg(tmp_path, broker.port, socketcand_source(dead, name="dead") + live,
+               bridge=f"metrics_port = {metrics_port}\n")  # fmt: skip
     bridge = Proc("run", "--config", str(cfg), "--duration", "22", stderr=tmp_path / "bridge.err")
+    connected = 'accelbridge_source_connected{source="live"}'
     try:
-        await asyncio.to_thread(sim.event, "done", 20)
+        done1 = await asyncio.to_thread(sim.event, "done", 20)
         sim.stop()
-        await asyncio.sleep(1.5)
+        await until_metrics(metrics_port, lambda m: m.get(connected) == 0.0, 15, "the bridge saw the link go")
         sim2 = Proc(*sim_args, "--duration", "6", "--seed", "1", stderr=tmp_path / "sim2.err")
         plug(sim2.event("ready"))
+        await until_metrics(metrics_port, lambda m: m.get(connected) == 1.0, 15, "the link reopened")
         await asyncio.to_thread(sim2.event, "done", 20)
         sim2.stop()
         assert await asyncio.to_thread(bridge.wait, 30) == 0
@@ -217,13 +236,14 @@ async def test_sources_fail_and_come_back(tmp_path: pathlib.Path, broker: Privat
     live = stats["sources"]["live"]
     assert live["connects"] >= 2 and live["failures"] >= 1
     assert stats["sources"]["dead"].get("connects", 0) == 0 and stats["sources"]["dead"]["failures"] >= 1
-    assert stats["frames"]["RawSample"] > (700 if transport == "uart-pty" else 900)  # both runs went through
+    assert stats["frames"]["RawSample"] > done1["samples"]["12"]  # more than the first run made: both went through
     assert "source live" in err and "source dead" in err  # one line per state change
 
 
 async def test_overload_keeps_queues_bounded(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
-    """More estimates than the broker link takes: the outage buffer stays at its size, drops the
-    oldest and says so, and what arrives is recent (latency bounded by the buffer, not growing)."""
+    """More estimates than the broker link may take: the outage buffer stays at its size, drops
+    the oldest and counts them; whatever this machine's speed, published + dropped + still
+    buffered is every estimate made (the latency this costs is measured by `make bench`)."""
     port = free_port()
     nodes = [str(n) for n in range(41, 57)]
     log = tmp_path / "sixteen.log"  # 16 boards simulated beforehand (live, the simulator would lag), played
@@ -235,19 +255,19 @@ async def test_overload_keeps_queues_bounded(tmp_path: pathlib.Path, broker: Pri
     ready = sim.event("ready")
     cfg = _cfg(tmp_path, broker.port, socketcand_source(ready["port"], ready["channel"]),
                extra="publish_rate_hz = 10000.0\nqos = 2\n", buffer_size=300)
-    latencies: list[float] = []
+    received: list[tuple[int, int]] = []
 
     async def listen() -> None:
         async with aiomqtt.Client("127.0.0.1", broker.port) as client:
             await client.subscribe("accelbridge/+/position", qos=0)
             async for m in client.messages:
-                latencies.append(time.time() - json.loads(bytes(m.payload))["t"])  # type: ignore[arg-type]
+                e = json.loads(bytes(m.payload))  # type: ignore[arg-type]
+                received.append((e["node"], e["seq"]))
 
     listener = asyncio.create_task(listen())
     bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
     try:
         await asyncio.to_thread(sim.event, "done", 40)
-        await asyncio.sleep(1.0)
         assert bridge.stop(signal.SIGINT) == 0
     finally:
         bridge.stop()
@@ -255,8 +275,29 @@ async def test_overload_keeps_queues_bounded(tmp_path: pathlib.Path, broker: Pri
         listener.cancel()
     stats = json.loads((tmp_path / "bridge.err").read_text().strip().splitlines()[-1])
     mqtt = stats["mqtt"]
-    assert mqtt["dropped"] > 0, mqtt  # QoS 2 at 16 kHz is more than this link takes: something had to give
-    assert mqtt["published"] + mqtt["dropped"] + mqtt["buffered"] >= 0.9 * len(nodes) * 11000
-    assert len(latencies) > 1000
-    late = sorted(latencies[len(latencies) // 2:])  # the second half: steady overload
-    assert late[int(len(late) * 0.99)] < 2.0, late[-5:]  # p99 bounded by the 300-message buffer
+    finals = await _retained_states(broker.port, len(nodes))
+    produced = sum(s["counters"]["estimates"] for s in finals.values())
+    assert produced > 0.9 * len(nodes) * 11000, produced  # (12 s at 1 kHz, less the 1 s calibration)
+    # every estimate queued is published, dropped (counted) or still buffered at exit: nothing
+    # else may go missing, however fast this machine's link to the broker happens to be
+    print("OVERLOAD", produced, mqtt, stats["input"], len(received))
+    assert mqtt["published"] + mqtt["dropped"] + mqtt["buffered"] == produced, (mqtt, produced)
+    assert mqtt["buffered"] <= 300  # the buffer's size
+    for node in nodes:  # dropping the oldest never reorders what is delivered
+        seqs = [seq for n, seq in received if n == int(node)]
+        assert seqs == sorted(seqs)
+
+
+async def _retained_states(port: int, count: int) -> dict[int, dict]:
+    """The retained `<node>/state` payloads the bridge left on the broker (its final counters)."""
+    out: dict[int, dict] = {}
+    async with aiomqtt.Client("127.0.0.1", port) as client:
+        await client.subscribe("accelbridge/+/state", qos=1)
+        async with asyncio.timeout(10):
+            async for m in client.messages:
+                if m.topic.value != "accelbridge/bridge/state":  # (that one is online/offline)
+                    state = json.loads(bytes(m.payload))  # type: ignore[arg-type]
+                    out[state["node"]] = state
+                if len(out) == count:
+                    return out
+    return out
