@@ -122,3 +122,18 @@ def test_mode_change_mid_stream_restarts_the_node() -> None:
     assert pipe.counters.restarts == 1 and pipe.counters.reboots == 0 and pipe.status is not None and pipe.status.mode is Mode.POSITION
     after = [e for e in out if e.kind == "filtered" and e.t > raw[-1][0]]
     assert len(after) > 400 and all(np.isfinite(e.position).all() for e in after)
+
+
+@pytest.mark.xfail(strict=True, reason="found by issue 16 (node.py fix path, H1; issue 12's fix item?): a fix "
+                   "applied in the first rest window after calibration is lost (live it blows the estimate up, "
+                   "and the bridge then hangs on SIGINT)")  # fmt: skip
+def test_fix_right_after_calibration_holds() -> None:
+    disp = Dispatcher(config_mod.parse({}), store=CalibrationStore(None))
+    fix = np.array([0.5, -0.2, 0.1])
+    out: list = []
+    for t, m in _board("still", duration_s=6.0):
+        out += disp.feed(t, m)  # type: ignore[arg-type]
+        if len(out) == 1:  # the first estimate: the filter has just started
+            assert disp.pipelines[9].apply_fix(fix, np.full(3, 1e-5))
+    last = [e for e in out if e.kind == "filtered"][-1]
+    assert np.allclose(last.position, fix, atol=0.02), last.position  # (after 50 estimates: within 2 %)
