@@ -1,4 +1,5 @@
-"""`make bench`: the bridge side by side with the obvious implementation; figures to results.md.
+"""`make bench`: the bridge side by side with the obvious implementation; figures to results.md,
+and every number of the run to benchmarks/runs/<UTC time>.csv (README's ranges: benchmarks/summary.py).
 
     python -m benchmarks.run [--quick] [--skip-e2e]
 
@@ -47,6 +48,8 @@ from device_sim import scenarios  # noqa: E402
 from device_sim.board import SimBoard, Timing  # noqa: E402
 from device_sim.sensor import profile  # noqa: E402
 from protocol import RawSample, UartDecoder, decode_can, encode_can, encode_uart  # noqa: E402
+
+from .summary import write_run  # noqa: E402
 
 EPOCH = 1_700_000_000.0
 
@@ -421,6 +424,11 @@ def main() -> int:
     body = "\n\n".join(f"## {title}\n\n{table(rows)}" for title, rows in sections)
     (ROOT / "benchmarks" / "results.md").write_text(head + "\n" + body + "\n")
     print(f"wrote {ROOT / 'benchmarks' / 'results.md'}")
+    # every run's raw figures, kept: README's ranges come from these (python -m benchmarks.summary)
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H%M%SZ")
+    run = ROOT / "benchmarks" / "runs" / f"{stamp}{'-quick' if args.quick else ''}.csv"
+    write_run(run, sections)
+    print(f"wrote {run} (commit it; python -m benchmarks.summary gives the ranges over all runs)")
     return 0
 
 
