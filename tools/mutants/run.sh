@@ -2,7 +2,9 @@
 # Mutation check for the strengthened tests (issue 16): each tools/mutants/*.patch breaks the
 # product (or the build) in one way that a named test must catch. For each patch: apply it with
 # `git apply`, run the test named on its `# test:` line, expect that test to FAIL, revert.
-# A mutant the test does not kill is reported as SURVIVED and the script exits 1.
+# A mutant the test does not kill is reported as SURVIVED and the script exits 1. Each test is
+# first run on the tree as it is and must pass there (else BASELINE FAILS: a kill would mean
+# nothing); NO_BASELINE=1 skips that half.
 #
 #   bash tools/mutants/run.sh                 # every patch
 #   bash tools/mutants/run.sh 03-*.patch      # some of them (names inside tools/mutants/)
@@ -24,6 +26,11 @@ for patch in "${patches[@]}"; do
     cmd=$(sed -n 's/^# test: //p' "$patch" | head -1)
     if [ -z "$cmd" ]; then echo "$name: no '# test:' line"; status=1; continue; fi
     if ! git apply --check "$patch" 2>/dev/null; then echo "$name: NOT APPLIED (context changed)"; status=1; continue; fi
+    if [ -z "${NO_BASELINE:-}" ] && ! bash -c "$cmd" >"/tmp/mutant-$name.baseline.log" 2>&1; then
+        echo "$name: BASELINE FAILS: $cmd fails without the mutation (log /tmp/mutant-$name.baseline.log)"
+        status=1
+        continue
+    fi
     git apply "$patch" && applied=$patch
     start=$(date +%s)
     bash -c "$cmd" >"/tmp/mutant-$name.log" 2>&1
