@@ -277,10 +277,13 @@ async def test_overload_keeps_queues_bounded(tmp_path: pathlib.Path, broker: Pri
     mqtt = stats["mqtt"]
     finals = await _retained_states(broker.port, len(nodes))
     produced = sum(s["counters"]["estimates"] for s in finals.values())
-    assert produced > 0.9 * len(nodes) * 11000, produced  # (12 s at 1 kHz, less the 1 s calibration)
+    samples = sum(s["counters"]["samples"] for s in finals.values())
+    # one estimate per sample after each node's 1 s (1000-sample) calibration; how many samples got
+    # through the input queue on this machine is its own business (input.dropped counts the rest)
+    assert produced == samples - len(nodes) * 1000 > 0, (produced, samples)
+    assert samples + stats["input"]["dropped"] >= stats["frames"]["RawSample"] > 0
     # every estimate queued is published, dropped (counted) or still buffered at exit: nothing
     # else may go missing, however fast this machine's link to the broker happens to be
-    print("OVERLOAD", produced, mqtt, stats["input"], len(received))
     assert mqtt["published"] + mqtt["dropped"] + mqtt["buffered"] == produced, (mqtt, produced)
     assert mqtt["buffered"] <= 300  # the buffer's size
     for node in nodes:  # dropping the oldest never reorders what is delivered
