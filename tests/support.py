@@ -15,8 +15,9 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
-from typing import Any
+import urllib.request
+from collections.abc import Callable, Iterator
+from typing import Any, Final
 
 import aiomqtt
 import numpy as np
@@ -30,13 +31,19 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 ROOT_USER = "user root\n" if os.geteuid() == 0 else ""
 
 
+#: Under CI the compiled kernel must have been built: a test that needs it fails, never skips
+#: (setup.py makes the extension required there, so a compile error fails the install too).
+CI: Final = bool(os.environ.get("CI"))
+
+#: For tests that need the compiled kernel: skipped where it was not built, except under CI.
+needs_kernel = pytest.mark.skipif(not KERNEL_AVAILABLE and not CI, reason="bridge.pipeline._kernel not built")
+
 #: Both implementations of the raw-mode estimator. The compiled one skips where it was not built,
 #: except under CI, where its absence must fail (NodePipeline(kernel=True) raises).
 KERNELS = [
     pytest.param(False, id="python"),
-    pytest.param(True, id="kernel", marks=pytest.mark.skipif(not KERNEL_AVAILABLE and not os.environ.get("CI"),
-                                                             reason="bridge.pipeline._kernel not built")),
-]  # fmt: skip
+    pytest.param(True, id="kernel", marks=needs_kernel),
+]
 
 
 def free_port() -> int:
@@ -161,9 +168,46 @@ def uart_source(port: str, name: str = "") -> str:
     return f'[[sources]]\n{named}type = "uart"\nport = "{port}"\n'
 
 
-def bridge_config(path: pathlib.Path, mqtt_url: str, sources: str, *, mqtt: str = "", tables: str = "") -> pathlib.Path:
-    """A bridge TOML with its state beside it: `mqtt` adds keys to [mqtt], `tables` whole tables."""
-    return write_config(path, f'[bridge]\nstate_dir = "state"\n[mqtt]\nurl = "{mqtt_url}"\n{mqtt}\n{tables}\n{sources}')
+def bridge_config(path: pathlib.Path, mqtt_url: str, sources: str, *, mqtt: str = "", tables: str = "",
+                  bridge: str = "") -> pathlib.Path:  # fmt: skip
+    """A bridge TOML with its state beside it: `mqtt` and `bridge` add keys to [mqtt] and [bridge],
+    `tables` whole tables."""
+    return write_config(path, f'[bridge]\nstate_dir = "state"\n{bridge}\n[mqtt]\nurl = "{mqtt_url}"\n{mqtt}\n'
+                              f"{tables}\n{sources}")  # fmt: skip
+
+
+def scrape(port: int) -> dict[str, float]:
+    """A running bridge's Prometheus metrics (`[bridge] metrics_port`), by sample name."""
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    out = {}
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            name, _, value = line.rpartition(" ")
+            out[name] = float(value)
+    return out
+
+
+async def until(condition: Callable[[], bool], timeout: float, what: str) -> None:
+    """Wait for a condition with a deadline (never a fixed sleep followed by a count)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"not within {timeout:.0f} s: {what}")
+        await asyncio.sleep(0.05)
+
+
+async def until_metrics(port: int, condition: Callable[[dict[str, float]], bool], timeout: float,
+                        what: str) -> dict[str, float]:  # fmt: skip
+    """Scrape a bridge's metrics until `condition` holds for them; the metrics it held for."""
+    deadline = time.monotonic() + timeout
+    while True:
+        with contextlib.suppress(OSError):
+            seen = await asyncio.to_thread(scrape, port)
+            if condition(seen):
+                return seen
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"not within {timeout:.0f} s: {what}")
+        await asyncio.sleep(0.1)
 
 
 @contextlib.contextmanager
