@@ -148,9 +148,16 @@ def parse_fix(node_text: str, payload: bytes) -> Fix:
     if isinstance(sd, int | float) and not isinstance(sd, bool):
         sd = [sd, sd, sd]
 
+    def finite(x: object) -> bool:
+        if isinstance(x, bool) or not isinstance(x, int | float):
+            return False
+        try:
+            return math.isfinite(x)
+        except OverflowError:  # an int too large for a float (JSON integers have no bound)
+            return False
+
     def triple(v: object) -> bool:
-        return (isinstance(v, list) and len(v) == 3
-                and all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v))  # fmt: skip
+        return isinstance(v, list) and len(v) == 3 and all(finite(x) for x in v)
 
     if not triple(pos):
         raise CommandRefused("fix position must be three finite numbers (metres)", "bad_value")

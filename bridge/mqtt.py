@@ -278,16 +278,21 @@ class MqttSink:
         async for message in client.messages:
             parts = message.topic.value.split("/")
             payload = message.payload if isinstance(message.payload, bytes) else str(message.payload or "").encode()
-            if len(parts) == len(prefix) + 2 and parts[-1] == "fix":
-                self.counters["fixes_received"] += 1
-                if self.on_fix is not None:
-                    self.on_fix(parts[-2], payload, bool(message.retain))
-                continue
-            if len(parts) != len(prefix) + 3 or parts[-2] != "cmd":
-                continue
-            self.counters["commands_received"] += 1
-            if self.on_command is not None:
-                self.on_command(parts[-3], parts[-1], payload, bool(message.retain))
+            try:  # a handler's bug on one remote message must not cost the session (issue 12)
+                if len(parts) == len(prefix) + 2 and parts[-1] == "fix":
+                    self.counters["fixes_received"] += 1
+                    if self.on_fix is not None:
+                        self.on_fix(parts[-2], payload, bool(message.retain))
+                    continue
+                if len(parts) != len(prefix) + 3 or parts[-2] != "cmd":
+                    continue
+                self.counters["commands_received"] += 1
+                if self.on_command is not None:
+                    self.on_command(parts[-3], parts[-1], payload, bool(message.retain))
+            except Exception:
+                self.counters["handler_errors"] += 1
+                if self.counters["handler_errors"] == 1:  # the first with its traceback, then counted only
+                    log.exception("mqtt: error handling %s (counted as handler_errors)", message.topic.value[:128])
 
     async def drain(self, final: dict[str, bytes], timeout: float = DRAIN_TIMEOUT_S) -> bool:
         """Deliver what is queued plus `final` retained states, then `offline`. True if all went out."""

@@ -102,7 +102,9 @@ def test_fix_parsing() -> None:
                              (b'{"position": [1, 2, 3], "sd": 0}', "bad_value"),
                              (b'{"position": [1, 2, 3], "sd": [1, 1, "a"]}', "bad_value"),
                              (b'{"position": [1, 2, 3], "sd": 1, "x": 0}', "bad_payload"),
-                             (b'[1, 2, 3]', "bad_payload")):  # fmt: skip
+                             (b'[1, 2, 3]', "bad_payload"),
+                             (b'{"position": [1, 2, ' + b"9" * 400 + b'], "sd": 1}', "bad_value"),  # no float holds it
+                             (b'{"position": [1, 2, 3], "sd": ' + b"9" * 400 + b'}', "bad_value")):  # fmt: skip
         with pytest.raises(CommandRefused) as info:
             parse_fix("7", payload)
         assert info.value.counter == counter, payload

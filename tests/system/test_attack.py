@@ -1,0 +1,169 @@
+"""The bridge attacked from outside (issue 12): a board stand-in written from protocol/SPEC.md alone.
+
+Frames are built here by hand from the spec's byte layouts (COBS, CRC-16/CCITT-FALSE, the payload
+tables), not with protocol/'s encoder, and written into a real pty that a real `accelbridge run`
+reads as its UART; a real Mosquitto and a real subscriber watch what comes out. Each test sends
+hostile but valid input of one class and checks the bridge stays up, connected and truthful."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import pty
+import struct
+import threading
+import time
+import tty
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import paho.mqtt.client as mqtt
+import pytest
+
+from tests.support import PrivateBroker, Proc, bridge_config, uart_source
+
+
+# --- the board stand-in: SPEC.md, "UART" and "Payloads" ----------------------------------------
+
+
+def crc16(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE: polynomial 0x1021, init 0xFFFF, not reflected, no final xor."""
+    crc = 0xFFFF
+    for b in data:
+        crc ^= b << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+def cobs(data: bytes) -> bytes:
+    out, block = bytearray(), bytearray()
+    for b in data:
+        if b:
+            block.append(b)
+            if len(block) == 254:
+                out += bytes([255]) + block
+                block.clear()
+        else:
+            out += bytes([len(block) + 1]) + block
+            block.clear()
+    return bytes(out + bytes([len(block) + 1]) + block)
+
+
+def frame(kind: int, node: int, payload: bytes) -> bytes:
+    body = bytes([kind, node]) + payload
+    return cobs(body + struct.pack("<H", crc16(body))) + b"\0"
+
+
+def status(node: int, *, mode: int, oversample: int = 16, flags: int = 0b1011, period_us: int = 1000) -> bytes:
+    return frame(2, node, struct.pack("<BBBBI", 1, mode, oversample, flags, period_us))
+
+
+def raw(node: int, seq: int, x: int, y: int, z: int) -> bytes:
+    return frame(3, node, struct.pack("<HHHH", seq & 0xFFFF, x, y, z))
+
+
+def integrator(kind: int, node: int, seq: int, axis: int, value: int, flags: int = 0) -> bytes:
+    """kind 4 POSITION, 5 VELOCITY; `value` is wrapped to i32 as a board's integrator wraps."""
+    wrapped = (value + 2**31) % 2**32 - 2**31
+    return frame(kind, node, struct.pack("<HBBi", seq & 0xFFFF, axis, flags, wrapped))
+
+
+def test_the_stand_in_matches_the_spec_vectors() -> None:
+    assert crc16(b"123456789") == 0x29B1
+    assert raw(5, 0, 8100, 8286, 11428).hex() == "0303050109a41f5e20a42ce3c400"
+    assert integrator(4, 5, 42, 2, -1, 3).hex() == "0404052a090203ffffffff892d00"
+
+
+# --- the rig: pty -> accelbridge run -> Mosquitto -> subscriber --------------------------------
+
+
+class Rig:
+    def __init__(self, tmp: pathlib.Path, tables: str = "") -> None:
+        self.broker = PrivateBroker(tmp)
+        self.broker.start()
+        self.master, slave = pty.openpty()
+        tty.setraw(slave)
+        self._slave = slave
+        cfg = bridge_config(tmp / "bridge.toml", self.broker.url, uart_source(os.ttyname(slave)),
+                            mqtt="state_interval_s = 0.2\n", tables=tables)  # fmt: skip
+        self.messages: list[tuple[str, bytes]] = []
+        self.sub = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2)
+        self.sub.on_message = lambda _c, _u, m: self.messages.append((m.topic, bytes(m.payload)))
+        self.sub.connect("127.0.0.1", self.broker.port)
+        self.sub.subscribe("accelbridge/#", 1)
+        self.sub.loop_start()
+        self.bridge = Proc("run", "--config", str(cfg), stderr=tmp / "bridge.err")
+        self.err = tmp / "bridge.err"
+        threading.Thread(target=self._drain, daemon=True).start()  # the bridge's commands to the board
+        self.wait_for(lambda: self.stats() is not None, "bridge/stats")
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                os.read(self.master, 4096)
+            except OSError:
+                return
+
+    def send(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self.master, view[:4096]) :]
+
+    def wait_for(self, cond: Callable[[], Any], what: str, timeout: float = 30.0) -> Any:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            assert self.bridge.proc.poll() is None, self.err.read_text()[-2000:]
+            if value := cond():
+                return value
+            time.sleep(0.05)
+        raise TimeoutError(f"{what}; bridge log: {self.err.read_text()[-2000:]}")
+
+    def stats(self) -> dict[str, Any] | None:
+        got = [p for t, p in self.messages if t == "accelbridge/bridge/stats"]
+        return json.loads(got[-1]) if got else None
+
+    def estimates(self, node: int, leaf: str = "position") -> list[dict[str, Any]]:
+        return [json.loads(p) for t, p in self.messages if t == f"accelbridge/{node}/{leaf}"]
+
+    def close(self) -> None:
+        self.bridge.stop()
+        self.sub.loop_stop()
+        self.broker.stop()
+        os.close(self.master)
+        os.close(self._slave)
+
+
+@pytest.fixture
+def rig_factory(tmp_path: pathlib.Path) -> Iterator[Callable[[str], Rig]]:
+    rigs: list[Rig] = []
+
+    def make(tables: str = "") -> Rig:
+        rigs.append(Rig(tmp_path, tables))
+        return rigs[-1]
+
+    yield make
+    for r in rigs:
+        r.close()
+
+
+REST_Z = 717  # counts of 1 g on z (512 + 204.8), the example config's analog chain
+
+
+def test_hostile_fix_payloads_never_cost_the_mqtt_session(rig_factory: Callable[[str], Rig]) -> None:
+    """A fix with an integer too large for a float raised out of the MQTT receiver: the bridge
+    dropped its session (and what was in flight) and reconnected, once per such message."""
+    rig = rig_factory("[commands]\nenabled = true\nfixes = true\nrate_per_s = 1000\nburst = 1000\n")
+    rig.send(status(5, mode=1, period_us=1000) + b"".join(raw(5, k, 512 * 16, 512 * 16, REST_Z * 16)
+                                                           for k in range(1500)))  # fmt: skip
+    rig.wait_for(lambda: rig.estimates(5), "estimates of node 5")
+    hostile = [b'{"position": [0, 0, ' + b"9" * 400 + b'], "sd": 1}', b'{"position": [0, 0, 0], "sd": ' + b"9" * 400 + b"}",
+               b'{"position": [0, 0, 0], "sd": [1, -' + b"9" * 400 + b', 1]}']  # fmt: skip
+    for payload in hostile:
+        rig.sub.publish("accelbridge/5/fix", payload, qos=1)
+    stats = rig.wait_for(lambda: (s := rig.stats()) and s["mqtt"].get("fixes_received", 0) >= len(hostile) and
+                         s["service"].get("fixes_refused_bad_value", 0) >= len(hostile) and s, "fixes counted")  # fmt: skip
+    assert stats["mqtt"]["connects"] == 1 and not stats["mqtt"].get("disconnects")
+    assert "Traceback" not in rig.err.read_text()
