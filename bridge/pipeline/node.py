@@ -54,7 +54,7 @@ from protocol.messages import ADC_MAX, OVERSAMPLE_MAX, OVERSAMPLE_MIN, PROTOCOL_
 from ..config import AnalogConfig, PipelineConfig
 from .calibration import Calibration, CalibrationStore, RestAccumulator
 from .estimate import Estimate
-from .kalman import A, AxisKalman, P, Step, V, rts
+from .kalman import A, AxisKalman, P, Step, V, process_noise, rts, transition
 from .rest import MeanWander, RestDetector
 from .units import counts_to_mps2, integrator_to_m, mean_counts
 
@@ -85,6 +85,11 @@ FIX_SD_MAX_M: Final = 1e4
 #: ... and so is one whose innovation's Mahalanobis distance^2 against the filter's covariance plus
 #: the fix's own exceeds the chi-square quantile 0.9999 on 3 degrees of freedom (scipy.stats.chi2.ppf).
 FIX_GATE_CHI2: Final = 21.107513466160444
+#: Position-mode boards: a position beyond this (m, after unwrapping) is refused (`bad_value`); the
+#: board's own positions must also pass FIX_GATE_CHI2 against the filter's prediction, or the filter
+#: starts again at the board's position and velocity (`jumps`: the board's origin moved, or the
+#: bridge met it mid-travel).
+BOARD_POSITION_MAX_M: Final = FIX_POSITION_MAX_M
 
 
 class NodeState(enum.StrEnum):
@@ -139,6 +144,7 @@ class PipelineCounters:
     bad_time: int = 0  # non-finite or absurd arrival times where an anchor was needed
     calibration_moving: int = 0  # start-up calibration windows refused because the node moved
     internal_errors: int = 0  # bugs caught by the dispatcher's last-resort guard (node restarted)
+    jumps: int = 0  # position-mode positions the filter could not have predicted: restarted at the board's
 
 
 class NodePipeline:
@@ -212,6 +218,8 @@ class NodePipeline:
     def _restart_timeline(self) -> None:
         """The next sample anchors a new timeline (seq tracking starts afresh)."""
         self._seq = SeqTracker()
+        self._board_last: list[int] | None = None  # position mode: the last integrator values, and
+        self._board_unwrapped: list[int] = [0, 0, 0]  # the same with their 32-bit wraps taken out
         self._anchor: float | None = None
         self._k = 0
         self._k_prev: int | None = None
@@ -541,16 +549,59 @@ class NodePipeline:
         if t_sample is None:
             return []
         self.counters.samples += 1
-        if self._kf is None:
-            self._r = np.full(3, self.config.position_sd_m**2)
-            self._start_filter()
-            self.state, self.changed = NodeState.RUNNING, True
+        # the board's integrator is 32 bits and wraps (after 1.03 m at 100 us): consecutive samples
+        # differ by far less than 2^31, so the shortest way round is the true step
+        values, last = entry["p"], self._board_last
+        if last is not None:
+            for i in range(3):
+                self._board_unwrapped[i] += (values[i] - last[i] + 2**31) % 2**32 - 2**31
+        else:
+            self._board_unwrapped = list(values)
+        self._board_last = list(values)
         cpg = np.array(self.calibration.counts_per_g if self.calibration else self.analog.counts_per_g)
         if self.six_position is not None:
             cpg = np.array(self.six_position.counts_per_g)
-        pos = integrator_to_m(np.array(entry["p"], dtype=float), cpg, self.period_s, 2)
+        pos = integrator_to_m(np.array(self._board_unwrapped, dtype=float), cpg, self.period_s, 2)
+        if not np.all(np.abs(pos) <= BOARD_POSITION_MAX_M):  # (false for NaN too)
+            self.counters.bad_value += 1
+            return []
         r = np.full(3, self.config.position_sd_m**2)
+        if self._kf is None or self._board_jumped(pos, r):
+            if self._kf is not None:
+                self.counters.jumps += 1
+            self._start_at_board(pos, integrator_to_m(np.array(entry["v"], dtype=float), cpg, self.period_s, 1), r)
         return self._filter_step(seq, t_sample, P, pos, r, board_rest=all(entry["end"]))
+
+    def _board_jumped(self, pos: np.ndarray, r: np.ndarray) -> bool:
+        """The board's position fails the chi-square gate (FIX_GATE_CHI2) against the prediction."""
+        kf = self._kf
+        if kf is None:
+            return True
+        dt = 0.0 if self._k_prev is None else (self._k - self._k_prev) * self.period_s
+        f = transition(dt)
+        x = kf.x @ f.T
+        p_pp = (f @ kf.p @ f.T)[:, P, P] + process_noise(dt, self.config.qc)[P, P]
+        d = pos - x[:, P]
+        return not float(np.sum(d * d / (p_pp + r))) <= FIX_GATE_CHI2
+
+    def _start_at_board(self, pos: np.ndarray, vel: np.ndarray, r: np.ndarray) -> None:
+        """A position-mode filter that starts where the board says it is: position within the
+        board's sd, velocity the board's with one sample's worth of position sd per period."""
+        self._r = r
+        self._start_filter()
+        kf = self._kf
+        if kf is None:  # _start_filter made one (position mode never runs the kernel)
+            return
+        vel_var = float(r[0]) / self.period_s**2
+        x = np.zeros((3, 3))
+        x[:, P], x[:, V] = pos, np.where(np.isfinite(vel), vel, 0.0)
+        p = np.zeros((3, 3, 3))
+        for axis in range(3):
+            p[axis] = np.diag([float(r[axis]), vel_var, float(kf.p[axis, A, A])])
+        kf.x, kf.p = x, p
+        self._history.clear()
+        if self.state is not _DIVERGED:
+            self.state, self.changed = NodeState.RUNNING, True
 
     # --- the filter ------------------------------------------------------------------------
 

@@ -88,7 +88,7 @@ class Rig:
         tty.setraw(slave)
         self._slave = slave
         cfg = bridge_config(tmp / "bridge.toml", self.broker.url, uart_source(os.ttyname(slave)),
-                            mqtt="state_interval_s = 0.2\n", tables=tables)  # fmt: skip
+                            mqtt="state_interval_s = 0.2\npublish_rate_hz = 100000\n", tables=tables)  # fmt: skip
         self.messages: list[tuple[str, bytes]] = []
         self.sub = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2)
         self.sub.on_message = lambda _c, _u, m: self.messages.append((m.topic, bytes(m.payload)))
@@ -167,3 +167,28 @@ def test_hostile_fix_payloads_never_cost_the_mqtt_session(rig_factory: Callable[
                          s["service"].get("fixes_refused_bad_value", 0) >= len(hostile) and s, "fixes counted")  # fmt: skip
     assert stats["mqtt"]["connects"] == 1 and not stats["mqtt"].get("disconnects")
     assert "Traceback" not in rig.err.read_text()
+
+
+def _position_sample(node: int, seq: int, p: tuple[int, int, int], flags: int = 0) -> bytes:
+    """One position-mode sample as SPEC.md orders it: POSITION x, y, z then VELOCITY x, y, z."""
+    out = b"".join(integrator(4, node, seq, axis, p[axis], flags) for axis in range(3))
+    return out + b"".join(integrator(5, node, seq, axis, 0, 0) for axis in range(3))
+
+
+def test_position_mode_estimates_follow_the_board_and_their_std_covers_it(rig_factory: Callable[[str], Rig]) -> None:
+    """The bridge meets a position-mode board mid-travel (a bridge restart, a mode change without
+    RESET_INTEGRATOR): its filter started at 0 with a std of 0 and lagged the board by half a
+    metre with a std under a millimetre. And at 100 us one count*sample^2 is 4.8e-10 m, so the
+    32-bit position wraps after 1.03 m (SPEC.md: WRAPPED): a steady 1 m/s across the wrap was
+    published as a 2 m jump backwards. Every estimate must be the board's position within its std."""
+    rig = rig_factory("[pipeline]\nsmoothing = false\n")
+    step = 209_000  # counts*sample per sample: 1.0 m/s at 100 us with 204.8 counts per g
+    start = 2**31 - 2000 * step
+    frames = [_position_sample(9, k, (start + k * step, 0, 0), 2 if start + k * step >= 2**31 else 0)
+              for k in range(4000)]  # fmt: skip
+    rig.send(status(9, mode=2, oversample=1, period_us=100) + b"".join(frames))
+    rig.wait_for(lambda: (e := rig.estimates(9)) and e[-1]["seq"] >= 3990, "the last estimates of node 9")
+    m_per_count = 9.80665 / 204.8 * 1e-4**2
+    for e in rig.estimates(9):
+        board = (start + e["seq"] * step) * m_per_count
+        assert abs(e["position"][0] - board) <= 4 * e["std"][0] + 1e-3, (e, board)
