@@ -73,6 +73,10 @@ ASSEMBLY_DEPTH: Final = 4
 #: clamps at 1 s, the simulator takes 100 us..10 s). Other periods make the node `unsupported`.
 PERIOD_MIN_US: Final = 100
 PERIOD_MAX_US: Final = 10_000_000
+#: The rest window in samples is rest_window_s / period, at most this: 0.5 s at 100 us (the
+#: default window, 0.25 s, fits). Each sample of it is held up to three times (the detector's
+#: ring, the rewind window, the bias queue): 10 s at 100 us held 38 MB per node (issue 12).
+REST_WINDOW_MAX_SAMPLES: Final = 5000
 #: An arrival time beyond this (seconds, either sign; the year 2286 as epoch time) is absurd.
 ARRIVAL_MAX_S: Final = 1e10
 #: After a divergence the state says `diverged` until the filter has run this long, and at least
@@ -174,6 +178,7 @@ class NodePipeline:
         self.reason: str | None = None  # why the node is unsupported
         self.changed = True  # the service republishes the node's state when set
         self.preset = preset  # a calibration given from outside (the evaluation's truth): no rest needed
+        self._window_logged = False  # the rest window was capped (REST_WINDOW_MAX_SAMPLES): said once
         self._r = np.ones(3)  # measurement variance per axis, set by calibration
         self._new_timeline()
 
@@ -475,6 +480,13 @@ class NodePipeline:
         accel_var = self._r if cal is not None else np.full(3, 1.0)
         pos_var = 0.0 if self.state is not NodeState.DIVERGED else 1.0
         window = max(2, round(cfg.rest_window_s / self.period_s))
+        if window > REST_WINDOW_MAX_SAMPLES:
+            if not self._window_logged:
+                self._window_logged = True
+                log.warning("node %d: rest window %g s is %d samples at %d us: held at %d samples (%g s)", self.node,
+                            cfg.rest_window_s, window, status.period_us, REST_WINDOW_MAX_SAMPLES,
+                            REST_WINDOW_MAX_SAMPLES * self.period_s)  # fmt: skip
+            window = REST_WINDOW_MAX_SAMPLES
         rest = RestDetector(
             window=window,
             min_samples=max(1, round(cfg.rest_min_s / self.period_s)),

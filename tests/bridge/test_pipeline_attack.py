@@ -3,6 +3,8 @@ field trial found. The cross-process counterparts, over a real pty, are tests/sy
 
 from __future__ import annotations
 
+import tracemalloc
+
 import numpy as np
 import pytest
 
@@ -11,7 +13,8 @@ from bridge.dispatch import Dispatcher
 from bridge.pipeline import Estimate
 from bridge.pipeline.calibration import CalibrationStore
 from bridge.pipeline.units import G0
-from protocol import Axis, IntegratorFlag, Mode, Position, Status, StatusFlag, Velocity
+from protocol import Axis, IntegratorFlag, Mode, Position, RawSample, Status, StatusFlag, Velocity
+from tests.support import KERNELS
 
 NODE = 9
 FLAGS = StatusFlag.CALIBRATED | StatusFlag.STREAMING
@@ -55,3 +58,24 @@ def test_board_positions_beyond_the_bound_are_refused_not_published(period_us: i
     out = [e for k, v in enumerate([0, 2**31 - 1, 2**31 - 1, -(2**31), 1, 0]) for e in _position(d, k, (v, -v, 0))]
     assert out and all(np.all(np.abs(e.position) <= 1e6) for e in out)
     assert d.pipelines[NODE].counters.bad_value == 3
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_the_rest_window_is_bounded_in_samples(kernel: bool) -> None:
+    """rest_window_s at its maximum (10 s) with a board at the shortest supported period (100 us)
+    held 100,000 samples per node: the compiled estimator allocated 38 MB per node up front, 127
+    nodes 4.9 GB. The window is at most REST_WINDOW_MAX_SAMPLES samples."""
+    d = Dispatcher(config_mod.parse({"pipeline": {"rest_window_s": 10, "rest_min_s": 5, "calibration_s": 0.05,
+                                                  "smoothing": False}}), store=CalibrationStore(None), kernel=kernel)  # fmt: skip
+    rng = np.random.default_rng(1)
+    noise = rng.integers(-20, 21, size=(30_000, 3))
+    tracemalloc.start()
+    try:
+        d.feed(0.0, Status(NODE, 1, Mode.RAW, 64, FLAGS | StatusFlag.BOOTED, 100))
+        for k, (dx, dy, dz) in enumerate(noise.tolist()):
+            d.feed(1.0, RawSample(NODE, k & 0xFFFF, 512 * 64 + dx, 512 * 64 + dy, 717 * 64 + dz))
+        held, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert d.pipelines[NODE].state == "running"
+    assert held < 3e6, held  # bytes; one node's whole pipeline (1.9 MB compiled, 1.0 MB Python, measured)
