@@ -78,7 +78,7 @@ RANGES: Final[dict[str, Range]] = {
     "pipeline.rest_var_factor": Range(1, 10_000),
     "pipeline.max_segment_s": Range(0.1, 3600),
     "pipeline.bias_walk_mps2": Range(1e-9, 1),
-    "pipeline.node_timeout_s": Range(0.1, 3600),
+    "pipeline.node_timeout_s": Range(2, 3600),  # at least two of the heartbeats SPEC.md sends each second
     "nodes.N.counts_per_g": Range(0.001, 1e6),
     "nodes.N.zero_g_counts": Range(-1e6, 1e6),
     "sources[].bitrate": Range(1, 8_000_000),  # CAN FD data phases reach 8 Mbit/s

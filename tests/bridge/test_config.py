@@ -120,7 +120,7 @@ ROWS: list[tuple[str, dict, str]] = [
     ("pipeline.max_segment_s", {"pipeline": {"max_segment_s": 1e6}}, "pipeline.max_segment_s: must be 0.1..3600"),
     ("pipeline.bias_walk_mps2", {"pipeline": {"bias_walk_mps2": 0}}, "pipeline.bias_walk_mps2: must be 1e-09..1 (got 0)"),
     ("pipeline.node_timeout_s", {"pipeline": {"node_timeout_s": -INF}}, "pipeline.node_timeout_s: must be finite"),
-    ("pipeline.node_timeout_s", {"pipeline": {"node_timeout_s": 0.01}}, "pipeline.node_timeout_s: must be 0.1..3600"),
+    ("pipeline.node_timeout_s", {"pipeline": {"node_timeout_s": 0.01}}, "pipeline.node_timeout_s: must be 2..3600"),
     ("nodes.default.counts_per_g", {"nodes": {"default": {"counts_per_g": [1, 2]}}},
      "nodes.default.counts_per_g: must be a number or a list of 3 numbers"),
     ("nodes.default.counts_per_g", {"nodes": {"default": {"counts_per_g": 0}}},

@@ -192,3 +192,17 @@ def test_position_mode_estimates_follow_the_board_and_their_std_covers_it(rig_fa
     for e in rig.estimates(9):
         board = (start + e["seq"] * step) * m_per_count
         assert abs(e["position"][0] - board) <= 4 * e["std"][0] + 1e-3, (e, board)
+
+
+def test_a_node_timeout_shorter_than_the_heartbeat_is_refused(tmp_path: pathlib.Path) -> None:
+    """SPEC.md: an idle board sends STATUS at least once a second, the heartbeat that tells it from
+    a dead link. pipeline.node_timeout_s = 0.1 was accepted, and every idle board then flapped
+    offline and online each second (a warning and two retained states per node per second)."""
+    from tests.support import cli
+
+    for value in (0.1, 1.0, 1.9):
+        cfg = bridge_config(tmp_path / "bridge.toml", "mqtt://127.0.0.1:1883", uart_source("/dev/null"),
+                            tables=f"[pipeline]\nnode_timeout_s = {value}\n")  # fmt: skip
+        result = cli("run", "--config", str(cfg), "--check")
+        assert result.returncode == 2, (value, result.stderr)
+        assert result.stderr.count("\n") == 1 and "pipeline.node_timeout_s" in result.stderr, result.stderr
