@@ -18,6 +18,7 @@ from typing import Final
 from protocol import Command, Mode, Opcode, command_arg_problem, node_from_text
 
 from .config import HOST_COMMANDS, CommandsConfig
+from .pipeline.node import PERIOD_MAX_US, PERIOD_MIN_US
 
 MAX_PAYLOAD: Final = 32
 NODE_MAX: Final = 127
@@ -67,6 +68,9 @@ def parse_command(node_text: str, name: str, payload: bytes) -> Command | HostCo
     else:
         raise CommandRefused(f"argument {text[:16]!r} is not a non-negative integer", "bad_payload")
     problem = command_arg_problem(opcode, arg)
+    if problem is None and opcode is Opcode.SET_PERIOD and not PERIOD_MIN_US <= arg <= PERIOD_MAX_US:
+        # the protocol takes any period; this bridge would make the node `unsupported` (node.py)
+        problem = f"period_us must be {PERIOD_MIN_US}..{PERIOD_MAX_US}, what this bridge serves (got {arg})"
     if problem is not None:
         raise CommandRefused(problem, "bad_argument")
     return Command(node, opcode, arg)

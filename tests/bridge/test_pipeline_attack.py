@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 
 import bridge.config as config_mod
+from bridge.commands import CommandRefused, parse_command
 from bridge.dispatch import Dispatcher
 from bridge.pipeline import Estimate
 from bridge.pipeline.calibration import CalibrationStore
 from bridge.pipeline.units import G0
-from protocol import Axis, IntegratorFlag, Mode, Position, RawSample, Status, StatusFlag, Velocity
+from protocol import Axis, Command, IntegratorFlag, Mode, Opcode, Position, RawSample, Status, StatusFlag, Velocity
 from tests.support import KERNELS
 
 NODE = 9
@@ -79,3 +80,16 @@ def test_the_rest_window_is_bounded_in_samples(kernel: bool) -> None:
         tracemalloc.stop()
     assert d.pipelines[NODE].state == "running"
     assert held < 3e6, held  # bytes; one node's whole pipeline (1.9 MB compiled, 1.0 MB Python, measured)
+
+
+@pytest.mark.parametrize(("arg", "ok"), [("1", False), ("99", False), ("100", True), ("10000000", True),
+                                         ("10000001", False), ("4294967295", False)])  # fmt: skip
+def test_a_period_command_the_bridge_cannot_serve_is_refused(arg: str, ok: bool) -> None:
+    """`cmd/set_period` with 1 was forwarded: the board obeyed and the bridge then refused the
+    node as `unsupported`, so one MQTT message knocked a node out."""
+    if ok:
+        assert parse_command("5", "set_period", arg.encode()) == Command(5, Opcode.SET_PERIOD, int(arg))
+        return
+    with pytest.raises(CommandRefused) as info:
+        parse_command("5", "set_period", arg.encode())
+    assert info.value.counter == "bad_argument"
