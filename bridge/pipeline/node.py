@@ -83,8 +83,10 @@ ARRIVAL_MAX_S: Final = 1e10
 #: RECOVERY_SAMPLES samples, without diverging again.
 RECOVERY_S: Final = 1.0
 RECOVERY_SAMPLES: Final = 10
-#: External fixes: coordinates beyond this (m) or an sd outside (0, FIX_SD_MAX_M] are refused ...
+#: External fixes: coordinates beyond this (m) or an sd outside [FIX_SD_MIN_M, FIX_SD_MAX_M] are refused
+#: (below a micrometre, config's own floor for position_sd_m, sd^2 underflows towards 0: 0/0 in the gate) ...
 FIX_POSITION_MAX_M: Final = 1e6
+FIX_SD_MIN_M: Final = 1e-6
 FIX_SD_MAX_M: Final = 1e4
 #: ... and so is one whose innovation's Mahalanobis distance^2 against the filter's covariance plus
 #: the fix's own exceeds the chi-square quantile 0.9999 on 3 degrees of freedom (scipy.stats.chi2.ppf).
@@ -717,7 +719,7 @@ class NodePipeline:
     def apply_fix(self, position: np.ndarray, sd: np.ndarray) -> FixResult:
         """An external position measurement (the paper's "recalibration points"), metres, with
         its 1-sigma per axis. Refused (counted, the reason returned) when no filter runs, when it
-        is out of bounds (FIX_POSITION_MAX_M, FIX_SD_MAX_M), or when the innovation fails the
+        is out of bounds (FIX_POSITION_MAX_M, FIX_SD_MIN_M..FIX_SD_MAX_M), or when the innovation fails the
         chi-square gate against the filter's covariance (FIX_GATE_CHI2)."""
         result = self._fix(position, sd)
         if result:
@@ -732,7 +734,7 @@ class NodePipeline:
             return FixResult("not_running")
         z, s = np.asarray(position, dtype=float).reshape(-1), np.asarray(sd, dtype=float).reshape(-1)
         if z.shape != (3,) or s.shape != (3,) or not (np.all(np.abs(z) <= FIX_POSITION_MAX_M)
-                                                      and np.all((s > 0) & (s <= FIX_SD_MAX_M))):  # fmt: skip
+                                                      and np.all((s >= FIX_SD_MIN_M) & (s <= FIX_SD_MAX_M))):  # fmt: skip
             return FixResult("out_of_bounds")  # (NaN fails every comparison)
         x, p = state
         r = s * s

@@ -93,3 +93,18 @@ def test_a_period_command_the_bridge_cannot_serve_is_refused(arg: str, ok: bool)
     with pytest.raises(CommandRefused) as info:
         parse_command("5", "set_period", arg.encode())
     assert info.value.counter == "bad_argument"
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_a_fix_with_a_vanishing_sd_is_refused(kernel: bool) -> None:
+    """sd = 1e-200 m passed the bounds (it is > 0); its square is 0, so the fix was applied as exact
+    (position std 0) or, against a P of 0, reached the gate as 0/0."""
+    d = Dispatcher(config_mod.parse({"pipeline": {"calibration_s": 0.05}}), store=CalibrationStore(None), kernel=kernel)
+    d.feed(0.0, Status(NODE, 1, Mode.RAW, 16, FLAGS | StatusFlag.BOOTED, 1000))
+    for k in range(300):
+        d.feed(1.0, RawSample(NODE, k, 512 * 16 + k % 3, 512 * 16, 717 * 16))
+    pipe = d.pipelines[NODE]
+    assert pipe.state == "running"
+    for sd in (1e-200, 1e-160, 1e-7):
+        assert pipe.apply_fix(np.zeros(3), np.full(3, sd)).reason == "out_of_bounds", sd
+    assert pipe.apply_fix(np.zeros(3), np.full(3, 1e-6))
