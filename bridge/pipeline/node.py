@@ -83,6 +83,12 @@ ARRIVAL_MAX_S: Final = 1e10
 #: RECOVERY_SAMPLES samples, without diverging again.
 RECOVERY_S: Final = 1.0
 RECOVERY_SAMPLES: Final = 10
+#: A filter restarted after a divergence does not know where the node is (a long gap, a blow-up):
+#: position and velocity variance start at this (m^2, (m/s)^2; a std of 10 km), so a fix passes the
+#: gate and nothing published claims what it cannot know. (1 m^2 was claimed before: issue 12.)
+#: Without a rest, velocity variance this large re-diverges the position (DIVERGED_VAR) after
+#: sqrt(1e12 / 1e8) = 100 s of motion, and the state keeps saying so.
+LOST_VAR: Final = 1e8
 #: External fixes: coordinates beyond this (m) or an sd outside [FIX_SD_MIN_M, FIX_SD_MAX_M] are refused
 #: (below a micrometre, config's own floor for position_sd_m, sd^2 underflows towards 0: 0/0 in the gate) ...
 FIX_POSITION_MAX_M: Final = 1e6
@@ -480,7 +486,7 @@ class NodePipeline:
         if status is None:  # only called with a status
             return
         accel_var = self._r if cal is not None else np.full(3, 1.0)
-        pos_var = 0.0 if self.state is not NodeState.DIVERGED else 1.0
+        pos_var = 0.0 if self.state is not NodeState.DIVERGED else LOST_VAR
         window = max(2, round(cfg.rest_window_s / self.period_s))
         if window > REST_WINDOW_MAX_SAMPLES:
             if not self._window_logged:

@@ -108,3 +108,24 @@ def test_a_fix_with_a_vanishing_sd_is_refused(kernel: bool) -> None:
     for sd in (1e-200, 1e-160, 1e-7):
         assert pipe.apply_fix(np.zeros(3), np.full(3, sd)).reason == "out_of_bounds", sd
     assert pipe.apply_fix(np.zeros(3), np.full(3, 1e-6))
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_after_a_divergence_the_std_says_the_position_is_lost(kernel: bool) -> None:
+    """A seq gap of 30000 samples at the seed's 53.92 ms (27 minutes unseen) diverges the
+    prediction; the filter restarted at the origin with a std of 1 m, which no one can know: the
+    node may have been carried anywhere. The std stays wide until a fix, and a fix is taken."""
+    d = Dispatcher(config_mod.parse({"pipeline": {"calibration_s": 0.5}}), store=CalibrationStore(None), kernel=kernel)
+    d.feed(0.0, Status(NODE, 1, Mode.RAW, 16, FLAGS | StatusFlag.BOOTED, 53920))
+    for k in range(30):
+        d.feed(1.0, RawSample(NODE, k, 512 * 16 + k % 3, 512 * 16, 717 * 16))
+    pipe = d.pipelines[NODE]
+    assert pipe.state == "running"
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = [e for k in range(30_030, 30_100) for e in d.feed(1.0, RawSample(NODE, k, 512 * 16 + k % 3, 512 * 16,
+                                                                                717 * 16))]  # fmt: skip
+    assert pipe.counters.diverged == 1 and out
+    assert all(min(e.std) > 1e3 for e in out), [e.std for e in out[:3]]
+    assert pipe.apply_fix(np.array([2.0, 3.0, 0.0]), np.full(3, 0.05))
+    after = d.feed(1.0, RawSample(NODE, 30_100, 512 * 16, 512 * 16, 717 * 16))
+    assert after and max(after[0].std) < 0.1 and abs(after[0].position[0] - 2.0) < 0.1
