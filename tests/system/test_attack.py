@@ -206,3 +206,57 @@ def test_a_node_timeout_shorter_than_the_heartbeat_is_refused(tmp_path: pathlib.
         result = cli("run", "--config", str(cfg), "--check")
         assert result.returncode == 2, (value, result.stderr)
         assert result.stderr.count("\n") == 1 and "pipeline.node_timeout_s" in result.stderr, result.stderr
+
+
+def _finite_and_valid(e: dict[str, Any]) -> bool:
+    vecs = [e[k] for k in ("position", "velocity", "acceleration", "std")]
+    return (set(e) == {"node", "t", "seq", "kind", "position", "velocity", "acceleration", "std", "stationary"}
+            and 1 <= e["node"] <= 127 and 0 <= e["seq"] <= 65535 and e["kind"] in ("filtered", "smoothed")
+            and all(len(v) == 3 and all(isinstance(x, float | int) and math.isfinite(x) for x in v) for v in vecs)
+            and math.isfinite(e["t"]) and isinstance(e["stationary"], bool))  # fmt: skip
+
+
+def test_every_node_at_once_with_hostile_sequences(rig_factory: Callable[[str], Rig]) -> None:
+    """Nodes 1..127 at once: STATUS floods that switch mode, oversample, period (at and just past
+    the supported edges) and flags; reboots every few samples; seq wraps with gaps; sums at their
+    extremes; position-mode integrators at the ends of i32. The bridge stays up and connected,
+    publishes only finite, schema-valid estimates, and its memory stays bounded."""
+    import random
+
+    rng = random.Random(12)
+    rig = rig_factory("[pipeline]\ncalibration_s = 0.05\n")
+    rss = lambda: int(next(l for l in open(f"/proc/{rig.bridge.proc.pid}/status") if l.startswith("VmRSS")).split()[1])  # noqa: E731, SIM115
+    before = rss()
+    nodes = range(1, 128)
+    rig.send(b"".join(status(n, mode=1, oversample=64, period_us=100) for n in nodes))
+    for k in range(600):  # every node calibrates (0.05 s at 100 us is 500 samples)
+        rig.send(b"".join(raw(n, k, 512 * 64 + rng.randint(-9, 9), 512 * 64, REST_Z * 64) for n in nodes))
+    for _ in range(3000):
+        n, c = rng.choice(nodes), rng.random()
+        if c < 0.2:
+            rig.send(status(n, mode=rng.choice([0, 1, 2]), oversample=rng.choice([1, 2, 63, 64]),
+                            flags=rng.choice([0, 3, 11, 0x3F]),
+                            period_us=rng.choice([99, 100, 101, 1000, 9_999_999, 10_000_000, 10_000_001])))  # fmt: skip
+        elif c < 0.6:
+            s = rng.choice([65535, 65534, 0, 32767, 32768, rng.randint(0, 65535)])
+            rig.send(b"".join(raw(n, s + j, *(rng.choice([0, 1023, 64 * 1023, 512 * 64]) for _ in range(3)))
+                              for j in range(rng.randint(1, 40))))  # fmt: skip
+        else:
+            s = rng.randint(0, 65535)
+            values = [rng.choice([2**31 - 1, -(2**31), 0, 1, -1]) for _ in range(3)]
+            rig.send(b"".join(integrator(4, n, s, a, values[a], rng.choice([0, 1, 2, 3])) for a in range(3))
+                     + b"".join(integrator(5, n, s, a, -values[a], rng.choice([0, 1, 2, 3])) for a in range(3)))
+    marker = 77
+    rig.send(status(marker, mode=1, oversample=16, period_us=1000) + b"".join(raw(marker, k, 512 * 16, 512 * 16, REST_Z * 16)
+                                                                             for k in range(2000)))  # fmt: skip
+    rig.wait_for(lambda: any(e["seq"] >= 1900 for e in rig.estimates(marker)), "node 77 estimates after the storm")
+    published = [json.loads(p) for t, p in rig.messages if t.endswith(("/position", "/smoothed"))]
+    assert published and all(_finite_and_valid(e) for e in published)
+    assert all(abs(x) <= 1e6 for e in published for x in e["position"])  # node.py BOARD_POSITION_MAX_M
+    stats = rig.wait_for(rig.stats, "stats")
+    assert stats["mqtt"]["connects"] == 1 and not stats["mqtt"].get("handler_errors")
+    assert rig.bridge.proc.poll() is None
+    states = [json.loads(p) for t, p in rig.messages if t.endswith("/state") and t != "accelbridge/bridge/state" and p]
+    assert len({s["node"] for s in states}) == 127 and not any(s["counters"]["internal_errors"] for s in states)
+    assert rss() - before < 60_000, (before, rss())  # kB
+    assert "Traceback" not in rig.err.read_text()
