@@ -252,7 +252,11 @@ def test_every_node_at_once_with_hostile_sequences(rig_factory: Callable[[str], 
     rig.wait_for(lambda: any(e["seq"] >= 1900 for e in rig.estimates(marker)), "node 77 estimates after the storm")
     published = [json.loads(p) for t, p in rig.messages if t.endswith(("/position", "/smoothed"))]
     assert published and all(_finite_and_valid(e) for e in published)
-    assert all(abs(x) <= 1e6 for e in published for x in e["position"])  # node.py BOARD_POSITION_MAX_M
+    # beyond 1e6 m only dead reckoning of extreme sums goes, and then its std says so (a board's
+    # position beyond it is refused: node.py BOARD_POSITION_MAX_M)
+    sure_and_far = [(e["node"], e["seq"], e["position"], e["std"]) for e in published
+                    if any(abs(x) > 1e6 and sd < 1e3 for x, sd in zip(e["position"], e["std"], strict=True))]  # fmt: skip
+    assert not sure_and_far, sure_and_far[:4]
     stats = rig.wait_for(rig.stats, "stats")
     assert stats["mqtt"]["connects"] == 1 and not stats["mqtt"].get("handler_errors")
     assert rig.bridge.proc.poll() is None
