@@ -42,6 +42,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import time
 from collections import deque
 from dataclasses import asdict, dataclass, replace
 from typing import Any, Final
@@ -77,6 +78,8 @@ PERIOD_MAX_US: Final = 10_000_000
 #: default window, 0.25 s, fits). Each sample of it is held up to three times (the detector's
 #: ring, the rewind window, the bias queue): 10 s at 100 us held 38 MB per node (issue 12).
 REST_WINDOW_MAX_SAMPLES: Final = 5000
+#: A node's `unsupported` warning is logged at most once per this (s); its state carries the reason.
+UNSUPPORTED_LOG_INTERVAL_S: Final = 60.0
 #: An arrival time beyond this (seconds, either sign; the year 2286 as epoch time) is absurd.
 ARRIVAL_MAX_S: Final = 1e10
 #: After a divergence the state says `diverged` until the filter has run this long, and at least
@@ -186,6 +189,7 @@ class NodePipeline:
         self.reason: str | None = None  # why the node is unsupported
         self.changed = True  # the service republishes the node's state when set
         self.preset = preset  # a calibration given from outside (the evaluation's truth): no rest needed
+        self._unsupported_logged = -math.inf  # monotonic time of the last `unsupported` warning
         self._window_logged = False  # the rest window was capped (REST_WINDOW_MAX_SAMPLES): said once
         self._r = np.ones(3)  # measurement variance per axis, set by calibration
         self._new_timeline()
@@ -292,7 +296,11 @@ class NodePipeline:
         if reason is not None:
             if self.state is not NodeState.UNSUPPORTED or reason != self.reason:
                 self.state, self.reason, self.changed = NodeState.UNSUPPORTED, reason, True
-                log.warning("node %d: unsupported: %s", self.node, reason)
+                now = time.monotonic()  # a board flipping its STATUS would log a line per frame
+                if now - self._unsupported_logged >= UNSUPPORTED_LOG_INTERVAL_S:
+                    self._unsupported_logged = now
+                    log.warning("node %d: unsupported: %s (said at most once a minute; the state carries the reason)",
+                                self.node, reason)  # fmt: skip
                 # nothing runs until a supported STATUS starts a new timeline: free what ran
                 self._kf = self._core = self._rest = self._accumulator = None
                 self._history, self._assembly = [], {}

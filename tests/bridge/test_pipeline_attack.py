@@ -129,3 +129,14 @@ def test_after_a_divergence_the_std_says_the_position_is_lost(kernel: bool) -> N
     assert pipe.apply_fix(np.array([2.0, 3.0, 0.0]), np.full(3, 0.05))
     after = d.feed(1.0, RawSample(NODE, 30_100, 512 * 16, 512 * 16, 717 * 16))
     assert after and max(after[0].std) < 0.1 and abs(after[0].position[0] - 2.0) < 0.1
+
+
+def test_a_status_flood_does_not_flood_the_log(caplog: pytest.LogCaptureFixture) -> None:
+    """A board alternating between a supported and an unsupported period logged a warning per
+    STATUS (one line per frame: 10,000 a second from one board). Each reason is said once per node."""
+    d = _dispatcher()
+    with caplog.at_level("WARNING", logger="accelbridge.pipeline"):
+        for i in range(1000):
+            d.feed(0.0, Status(NODE, 1, Mode.RAW, 16, FLAGS, 99 if i % 2 else 100))
+    assert d.pipelines[NODE].state == "unsupported"  # the last STATUS said 99 us
+    assert len([r for r in caplog.records if "unsupported" in r.getMessage()]) == 1
