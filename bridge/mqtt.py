@@ -83,6 +83,8 @@ class Histogram:
             total += n
             out.append((bound, total))
         return out
+
+
 CommandHandler = Callable[[str, str, bytes, bool], None]
 FixHandler = Callable[[str, bytes, bool], None]
 

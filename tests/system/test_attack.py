@@ -24,7 +24,6 @@ import pytest
 
 from tests.support import PrivateBroker, Proc, bridge_config, uart_source
 
-
 # --- the board stand-in: SPEC.md, "UART" and "Payloads" ----------------------------------------
 
 
@@ -128,6 +127,10 @@ class Rig:
     def estimates(self, node: int, leaf: str = "position") -> list[dict[str, Any]]:
         return [json.loads(p) for t, p in self.messages if t == f"accelbridge/{node}/{leaf}"]
 
+    def rss_kb(self) -> int:
+        text = pathlib.Path(f"/proc/{self.bridge.proc.pid}/status").read_text()
+        return int(next(line for line in text.splitlines() if line.startswith("VmRSS")).split()[1])
+
     def close(self) -> None:
         self.bridge.stop()
         self.sub.loop_stop()
@@ -225,8 +228,7 @@ def test_every_node_at_once_with_hostile_sequences(rig_factory: Callable[[str], 
 
     rng = random.Random(12)
     rig = rig_factory("[pipeline]\ncalibration_s = 0.05\n")
-    rss = lambda: int(next(l for l in open(f"/proc/{rig.bridge.proc.pid}/status") if l.startswith("VmRSS")).split()[1])  # noqa: E731, SIM115
-    before = rss()
+    before = rig.rss_kb()
     nodes = range(1, 128)
     rig.send(b"".join(status(n, mode=1, oversample=64, period_us=100) for n in nodes))
     for k in range(600):  # every node calibrates (0.05 s at 100 us is 500 samples)
@@ -244,8 +246,10 @@ def test_every_node_at_once_with_hostile_sequences(rig_factory: Callable[[str], 
         else:
             s = rng.randint(0, 65535)
             values = [rng.choice([2**31 - 1, -(2**31), 0, 1, -1]) for _ in range(3)]
-            rig.send(b"".join(integrator(4, n, s, a, values[a], rng.choice([0, 1, 2, 3])) for a in range(3))
-                     + b"".join(integrator(5, n, s, a, -values[a], rng.choice([0, 1, 2, 3])) for a in range(3)))
+            rig.send(
+                b"".join(integrator(4, n, s, a, values[a], rng.choice([0, 1, 2, 3])) for a in range(3))
+                + b"".join(integrator(5, n, s, a, -values[a], rng.choice([0, 1, 2, 3])) for a in range(3))
+            )
     marker = 77
     rig.send(status(marker, mode=1, oversample=16, period_us=1000) + b"".join(raw(marker, k, 512 * 16, 512 * 16, REST_Z * 16)
                                                                              for k in range(2000)))  # fmt: skip
@@ -262,5 +266,5 @@ def test_every_node_at_once_with_hostile_sequences(rig_factory: Callable[[str], 
     assert rig.bridge.proc.poll() is None
     states = [json.loads(p) for t, p in rig.messages if t.endswith("/state") and t != "accelbridge/bridge/state" and p]
     assert len({s["node"] for s in states}) == 127 and not any(s["counters"]["internal_errors"] for s in states)
-    assert rss() - before < 60_000, (before, rss())  # kB
+    assert rig.rss_kb() - before < 60_000, (before, rig.rss_kb())  # kB; 5.5 MB measured
     assert "Traceback" not in rig.err.read_text()
