@@ -30,6 +30,7 @@ from typing import Final
 from protocol import Command, Mode, Opcode, command_arg_problem, node_from_text
 
 from .config import HOST_COMMANDS, CommandsConfig
+from .pipeline.node import PERIOD_MAX_US, PERIOD_MIN_US
 
 MAX_PAYLOAD: Final = 32
 NODE_MAX: Final = 127
@@ -85,6 +86,9 @@ def parse_command(node_text: str, name: str, payload: bytes) -> Command | HostCo
     else:
         raise CommandRefused(f"argument {text[:16]!r} is not a non-negative integer", "bad_payload")
     problem = command_arg_problem(opcode, arg)
+    if problem is None and opcode is Opcode.SET_PERIOD and not PERIOD_MIN_US <= arg <= PERIOD_MAX_US:
+        # the protocol takes any period; this bridge would make the node `unsupported` (node.py)
+        problem = f"period_us must be {PERIOD_MIN_US}..{PERIOD_MAX_US}, what this bridge serves (got {arg})"
     if problem is not None:
         raise CommandRefused(problem, "bad_argument")
     return Command(node, opcode, arg)
@@ -220,9 +224,16 @@ def parse_fix(node_text: str, payload: bytes) -> Fix:
     if isinstance(sd, int | float) and not isinstance(sd, bool):
         sd = [sd, sd, sd]
 
+    def finite(x: object) -> bool:
+        if isinstance(x, bool) or not isinstance(x, int | float):
+            return False
+        try:
+            return math.isfinite(x)
+        except OverflowError:  # an int too large for a float (JSON integers have no bound)
+            return False
+
     def triple(v: object) -> bool:
-        return (isinstance(v, list) and len(v) == 3
-                and all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v))  # fmt: skip
+        return isinstance(v, list) and len(v) == 3 and all(finite(x) for x in v)
 
     if not triple(pos):
         raise CommandRefused("fix position must be three finite numbers (metres)", "bad_value")

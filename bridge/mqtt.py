@@ -100,6 +100,8 @@ class Histogram:
             total += n
             out.append((bound, total))
         return out
+
+
 CommandHandler = Callable[[str, str, bytes, bool], None]
 FixHandler = Callable[[str, bytes, bool], None]
 
@@ -415,7 +417,12 @@ class MqttSink:
     async def _receiver(self, client: MqttClient) -> None:
         prefix = self.base.split("/")
         async for message in client.messages():
-            self._received(message, prefix)
+            try:  # a handler's bug on one remote message must not cost the session (issue 12)
+                self._received(message, prefix)
+            except Exception:
+                self.counters["handler_errors"] += 1
+                if self.counters["handler_errors"] == 1:  # the first with its traceback, then counted only
+                    log.exception("mqtt: error handling %s (counted as handler_errors)", message.topic[:128])
 
     def _received(self, message: Message, prefix: list[str]) -> None:
         if message.topic == self.canary_topic:

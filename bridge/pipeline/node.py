@@ -52,6 +52,7 @@ import enum
 import logging
 import math
 import sys
+import time
 from collections import deque
 from dataclasses import asdict, dataclass, replace
 from typing import Any, Final
@@ -64,7 +65,7 @@ from protocol.messages import ADC_MAX, OVERSAMPLE_MAX, OVERSAMPLE_MIN, PROTOCOL_
 from ..config import AnalogConfig, Config, PipelineConfig
 from .calibration import Calibration, CalibrationStore, RestAccumulator
 from .estimate import Estimate
-from .kalman import A, AxisKalman, P, Step, V, rts_backward
+from .kalman import A, AxisKalman, P, Step, V, process_noise, rts_backward, transition
 from .rest import MeanWander, RestDetector
 from .units import counts_to_mps2, integrator_to_m, mean_counts
 
@@ -83,14 +84,28 @@ ASSEMBLY_DEPTH: Final = 4
 #: clamps at 1 s, the simulator takes 100 us..10 s). Other periods make the node `unsupported`.
 PERIOD_MIN_US: Final = 100
 PERIOD_MAX_US: Final = 10_000_000
+#: The rest window in samples is rest_window_s / period, at most this: 0.5 s at 100 us (the
+#: default window, 0.25 s, fits). Each sample of it is held up to three times (the detector's
+#: ring, the rewind window, the bias queue): 10 s at 100 us held 38 MB per node (issue 12).
+REST_WINDOW_MAX_SAMPLES: Final = 5000
+#: A node's `unsupported` warning is logged at most once per this (s); its state carries the reason.
+UNSUPPORTED_LOG_INTERVAL_S: Final = 60.0
 #: An arrival time beyond this (seconds, either sign; the year 2286 as epoch time) is absurd.
 ARRIVAL_MAX_S: Final = 1e10
 #: After a divergence the state says `diverged` until the filter has run this long, and at least
 #: RECOVERY_SAMPLES samples, without diverging again.
 RECOVERY_S: Final = 1.0
 RECOVERY_SAMPLES: Final = 10
-#: External fixes: coordinates beyond this (m) or an sd outside (0, FIX_SD_MAX_M] are refused ...
+#: A filter restarted after a divergence does not know where the node is (a long gap, a blow-up):
+#: position and velocity variance start at this (m^2, (m/s)^2; a std of 10 km), so a fix passes the
+#: gate and nothing published claims what it cannot know. (1 m^2 was claimed before: issue 12.)
+#: Without a rest, velocity variance this large re-diverges the position (DIVERGED_VAR) after
+#: sqrt(1e12 / 1e8) = 100 s of motion, and the state keeps saying so.
+LOST_VAR: Final = 1e8
+#: External fixes: coordinates beyond this (m) or an sd outside [FIX_SD_MIN_M, FIX_SD_MAX_M] are refused
+#: (below a micrometre, config's own floor for position_sd_m, sd^2 underflows towards 0: 0/0 in the gate) ...
 FIX_POSITION_MAX_M: Final = 1e6
+FIX_SD_MIN_M: Final = 1e-6
 FIX_SD_MAX_M: Final = 1e4
 #: ... and so is one whose innovation's Mahalanobis distance^2 against the filter's covariance plus
 #: the fix's own exceeds the chi-square quantile 0.9999 on 3 degrees of freedom (scipy.stats.chi2.ppf).
@@ -100,6 +115,11 @@ FIX_GATE_CHI2: Final = 21.107513466160444
 #: was), its position variance grows by the innovation squared and the fix is applied. One absurd
 #: fix is refused; a source that keeps saying the same thing is believed (docs/decisions.md).
 FIX_REANCHOR_AFTER: Final = 5
+#: Position-mode boards: a position beyond this (m, after unwrapping) is refused (`bad_value`); the
+#: board's own positions must also pass FIX_GATE_CHI2 against the filter's prediction, or the filter
+#: starts again at the board's position and velocity (`jumps`: the board's origin moved, or the
+#: bridge met it mid-travel).
+BOARD_POSITION_MAX_M: Final = FIX_POSITION_MAX_M
 
 
 class NodeState(enum.StrEnum):
@@ -167,6 +187,7 @@ class PipelineCounters:
     calibration_moving: int = 0  # start-up calibration windows refused because the node moved
     fixes_reanchored: int = 0  # fixes applied after FIX_REANCHOR_AFTER refusals in a row (the filter was wrong)
     internal_errors: int = 0  # bugs caught by the dispatcher's last-resort guard (node restarted)
+    jumps: int = 0  # position-mode positions the filter could not have predicted: restarted at the board's
 
     truncated: int = 0  # motion segments longer than the smoother's history: smoothed over their newest part
 
@@ -220,6 +241,8 @@ class NodePipeline:
         self.reason: str | None = None  # why the node is unsupported
         self.changed = True  # the service republishes the node's state when set
         self.preset = preset  # a calibration given from outside (the evaluation's truth): no rest needed
+        self._unsupported_logged = -math.inf  # monotonic time of the last `unsupported` warning
+        self._window_logged = False  # the rest window was capped (REST_WINDOW_MAX_SAMPLES): said once
         self._r = np.ones(3)  # measurement variance per axis, set by calibration
         budget = smoother_budget_bytes  # else the per-node budget, until the Dispatcher hands out its share
         self._smoother_budget = int(config.smoother_budget_mb * MB) if budget is None else budget
@@ -269,6 +292,8 @@ class NodePipeline:
     def _restart_timeline(self) -> None:
         """The next sample anchors a new timeline (seq tracking starts afresh)."""
         self._seq = SeqTracker()
+        self._board_last: list[int] | None = None  # position mode: the last integrator values, and
+        self._board_unwrapped: list[int] = [0, 0, 0]  # the same with their 32-bit wraps taken out
         self._anchor: float | None = None
         self._k = 0
         self._k_prev: int | None = None
@@ -328,7 +353,11 @@ class NodePipeline:
         if reason is not None:
             if self.state is not NodeState.UNSUPPORTED or reason != self.reason:
                 self.state, self.reason, self.changed = NodeState.UNSUPPORTED, reason, True
-                log.warning("node %d: unsupported: %s", self.node, reason)
+                now = time.monotonic()  # a board flipping its STATUS would log a line per frame
+                if now - self._unsupported_logged >= UNSUPPORTED_LOG_INTERVAL_S:
+                    self._unsupported_logged = now
+                    log.warning("node %d: unsupported: %s (said at most once a minute; the state carries the reason)",
+                                self.node, reason)  # fmt: skip
                 # nothing runs until a supported STATUS starts a new timeline: free what ran
                 self._kf = self._core = self._rest = self._accumulator = None
                 self._history.clear()
@@ -525,8 +554,15 @@ class NodePipeline:
         if status is None:  # only called with a status
             return
         accel_var = self._r if cal is not None else np.full(3, 1.0)
-        pos_var = 0.0 if self.state is not NodeState.DIVERGED else 1.0
+        pos_var = 0.0 if self.state is not NodeState.DIVERGED else LOST_VAR
         window = max(2, round(cfg.rest_window_s / self.period_s))
+        if window > REST_WINDOW_MAX_SAMPLES:
+            if not self._window_logged:
+                self._window_logged = True
+                log.warning("node %d: rest window %g s is %d samples at %d us: held at %d samples (%g s)", self.node,
+                            cfg.rest_window_s, window, status.period_us, REST_WINDOW_MAX_SAMPLES,
+                            REST_WINDOW_MAX_SAMPLES * self.period_s)  # fmt: skip
+            window = REST_WINDOW_MAX_SAMPLES
         rest = RestDetector(
             window=window,
             min_samples=max(1, round(cfg.rest_min_s / self.period_s)),
@@ -603,16 +639,59 @@ class NodePipeline:
         if t_sample is None:
             return []
         self.counters.samples += 1
-        if self._kf is None:
-            self._r = np.full(3, self.config.position_sd_m**2)
-            self._start_filter()
-            self.state, self.changed = NodeState.RUNNING, True
+        # the board's integrator is 32 bits and wraps (after 1.03 m at 100 us): consecutive samples
+        # differ by far less than 2^31, so the shortest way round is the true step
+        values, last = entry["p"], self._board_last
+        if last is not None:
+            for i in range(3):
+                self._board_unwrapped[i] += (values[i] - last[i] + 2**31) % 2**32 - 2**31
+        else:
+            self._board_unwrapped = list(values)
+        self._board_last = list(values)
         cpg = np.array(self.calibration.counts_per_g if self.calibration else self.analog.counts_per_g)
         if self.six_position is not None:
             cpg = np.array(self.six_position.counts_per_g)
-        pos = integrator_to_m(np.array(entry["p"], dtype=float), cpg, self.period_s, 2)
+        pos = integrator_to_m(np.array(self._board_unwrapped, dtype=float), cpg, self.period_s, 2)
+        if not np.all(np.abs(pos) <= BOARD_POSITION_MAX_M):  # (false for NaN too)
+            self.counters.bad_value += 1
+            return []
         r = np.full(3, self.config.position_sd_m**2)
+        if self._kf is None or self._board_jumped(pos, r):
+            if self._kf is not None:
+                self.counters.jumps += 1
+            self._start_at_board(pos, integrator_to_m(np.array(entry["v"], dtype=float), cpg, self.period_s, 1), r)
         return self._filter_step(seq, t_sample, P, pos, r, board_rest=all(entry["end"]))
+
+    def _board_jumped(self, pos: np.ndarray, r: np.ndarray) -> bool:
+        """The board's position fails the chi-square gate (FIX_GATE_CHI2) against the prediction."""
+        kf = self._kf
+        if kf is None:
+            return True
+        dt = 0.0 if self._k_prev is None else (self._k - self._k_prev) * self.period_s
+        f = transition(dt)
+        x = kf.x @ f.T
+        p_pp = (f @ kf.p @ f.T)[:, P, P] + process_noise(dt, self.config.qc)[P, P]
+        d = pos - x[:, P]
+        return not float(np.sum(d * d / (p_pp + r))) <= FIX_GATE_CHI2
+
+    def _start_at_board(self, pos: np.ndarray, vel: np.ndarray, r: np.ndarray) -> None:
+        """A position-mode filter that starts where the board says it is: position within the
+        board's sd, velocity the board's with one sample's worth of position sd per period."""
+        self._r = r
+        self._start_filter()
+        kf = self._kf
+        if kf is None:  # _start_filter made one (position mode never runs the kernel)
+            return
+        vel_var = float(r[0]) / self.period_s**2
+        x = np.zeros((3, 3))
+        x[:, P], x[:, V] = pos, np.where(np.isfinite(vel), vel, 0.0)
+        p = np.zeros((3, 3, 3))
+        for axis in range(3):
+            p[axis] = np.diag([float(r[axis]), vel_var, float(kf.p[axis, A, A])])
+        kf.x, kf.p = x, p
+        self._history.clear()
+        if self.state is not _DIVERGED:
+            self.state, self.changed = NodeState.RUNNING, True
 
     # --- the filter ------------------------------------------------------------------------
 
@@ -785,7 +864,7 @@ class NodePipeline:
     def apply_fix(self, position: np.ndarray, sd: np.ndarray) -> FixResult:
         """An external position measurement (the paper's "recalibration points"), metres, with
         its 1-sigma per axis. Refused (counted, the reason returned) when no filter runs, when it
-        is out of bounds (FIX_POSITION_MAX_M, FIX_SD_MAX_M), or when the innovation fails the
+        is out of bounds (FIX_POSITION_MAX_M, FIX_SD_MIN_M..FIX_SD_MAX_M), or when the innovation fails the
         chi-square gate against the filter's covariance (FIX_GATE_CHI2)."""
         result = self._fix(position, sd)
         if result:
@@ -800,7 +879,7 @@ class NodePipeline:
             return FixResult("not_running")
         z, s = np.asarray(position, dtype=float).reshape(-1), np.asarray(sd, dtype=float).reshape(-1)
         if z.shape != (3,) or s.shape != (3,) or not (np.all(np.abs(z) <= FIX_POSITION_MAX_M)
-                                                      and np.all((s > 0) & (s <= FIX_SD_MAX_M))):  # fmt: skip
+                                                      and np.all((s >= FIX_SD_MIN_M) & (s <= FIX_SD_MAX_M))):  # fmt: skip
             return FixResult("out_of_bounds")  # (NaN fails every comparison)
         x, p = state
         r = s * s

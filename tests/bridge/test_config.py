@@ -129,7 +129,7 @@ ROWS: list[tuple[str, dict, str]] = [
     ("pipeline.smoother_budget_mb", {"pipeline": {"smoother_budget_mb": 1e9}}, "pipeline.smoother_budget_mb: must be 0.1..4096"),
     ("pipeline.bias_walk_mps2", {"pipeline": {"bias_walk_mps2": 0}}, "pipeline.bias_walk_mps2: must be 1e-09..1 (got 0)"),
     ("pipeline.node_timeout_s", {"pipeline": {"node_timeout_s": -INF}}, "pipeline.node_timeout_s: must be finite"),
-    ("pipeline.node_timeout_s", {"pipeline": {"node_timeout_s": 0.01}}, "pipeline.node_timeout_s: must be 0.1..3600"),
+    ("pipeline.node_timeout_s", {"pipeline": {"node_timeout_s": 0.01}}, "pipeline.node_timeout_s: must be 2..3600"),
     ("nodes.default.counts_per_g", {"nodes": {"default": {"counts_per_g": [1, 2]}}},
      "nodes.default.counts_per_g: must be a number or a list of 3 numbers"),
     ("nodes.default.counts_per_g", {"nodes": {"default": {"counts_per_g": 0}}},
