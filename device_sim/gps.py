@@ -30,9 +30,8 @@ from typing import Any, Final
 import numpy as np
 import pynmea2
 
-from bridge.gps import frames
-
-from . import gps_scenarios
+from . import geodesy, gps_scenarios
+from .errors import UsageError
 from .scenarios import Scenario
 from .sensor import G0
 
@@ -75,9 +74,9 @@ class GpsSample:
 class GpsReceiver:
     def __init__(self, scenario: Scenario, config: GpsConfig, seed: int = 0) -> None:
         self.scenario, self.config = scenario, config
-        self.origin = frames.Origin(*config.origin)
+        self.origin = geodesy.Origin(*config.origin)
         gravity = scenario.specific_force(np.zeros(1))[0] / G0
-        self.rotation = frames.board_to_enu(gravity, config.heading_deg)
+        self.rotation = geodesy.board_to_enu(gravity, config.heading_deg)
         self._rng = np.random.default_rng([seed, 15])
         self._bias = np.zeros(3)
         self._t_bias = 0.0
@@ -154,7 +153,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> GpsConfig | None:
-    from bridge.errors import UsageError
 
     if args.gps is None:
         return None
@@ -265,7 +263,6 @@ async def start_sim(args: argparse.Namespace, board: Any, stop: asyncio.Event) -
     try:
         info = await out.start()
     except OSError as exc:
-        from bridge.errors import UsageError
 
         raise UsageError(f"--gps-port {args.gps_port}: {exc.strerror or exc}") from None
     sim = SimGps(GpsReceiver(board.scenario, cfg, seed=args.seed), out)

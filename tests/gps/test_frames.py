@@ -135,3 +135,18 @@ def test_covariance_rotation_gives_h_and_v_acc() -> None:
 def test_speed_and_track() -> None:
     assert np.allclose(frames.velocity_to_speed_track(np.array([1.0, 0.0, 5.0])), (1.0, 90.0))
     assert np.allclose(frames.velocity_to_speed_track(np.array([-1.0, -1.0, 0.0])), (math.sqrt(2), 225.0))
+
+
+def test_the_simulators_own_geodesy_follows_the_same_convention() -> None:
+    """device_sim keeps its own copy (it imports protocol only): both must put a board alike."""
+    from device_sim import geodesy
+
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        gravity = rng.normal(size=3)
+        gravity[2] = abs(gravity[2]) + 1.0  # tilted, never with x vertical
+        heading = float(rng.uniform(-360.0, 360.0))
+        np.testing.assert_allclose(geodesy.board_to_enu(gravity, heading), frames.board_to_enu(gravity, heading), atol=1e-12)
+        origin = (float(rng.uniform(-89, 89)), float(rng.uniform(-180, 180)), float(rng.uniform(-100, 3000)))
+        enu = rng.normal(scale=1000.0, size=3)
+        np.testing.assert_allclose(geodesy.Origin(*origin).to_geodetic(enu), frames.Origin(*origin).to_geodetic(enu), atol=1e-9)
