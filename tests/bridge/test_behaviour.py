@@ -34,8 +34,9 @@ def _moving_start(frames: list[tuple[float, object]], after_s: float = 3.0) -> l
     return [frames[0]] + [(t, m) for t, m in frames if isinstance(m, RawSample) and t - t0 >= after_s]
 
 
-def _run(frames: list[tuple[float, object]], store: CalibrationStore | None = None) -> tuple[list, Dispatcher]:
-    disp = Dispatcher(config_mod.parse({}), store=store or CalibrationStore(None))
+def _run(frames: list[tuple[float, object]], store: CalibrationStore | None = None,
+         pipeline: dict[str, float] | None = None) -> tuple[list, Dispatcher]:
+    disp = Dispatcher(config_mod.parse({"pipeline": pipeline or {}}), store=store or CalibrationStore(None))
     out = []
     for t, m in frames:
         out += disp.feed(t, m)  # type: ignore[arg-type]
@@ -92,15 +93,21 @@ def test_start_in_motion_reloads_the_stored_calibration(tmp_path: pathlib.Path) 
     assert any(e.kind == "filtered" for e in out)
 
 
-def test_moving_start_without_a_stored_calibration_uses_the_fresh_one(tmp_path: pathlib.Path) -> None:
+def test_moving_start_without_a_stored_calibration_waits_then_says_so(tmp_path: pathlib.Path) -> None:
+    """No rest and nothing stored: the node waits for a rest until calibration_deadline_s, then
+    takes the moving calibration marked `moving_start` (docs/decisions.md, "Pipeline input")."""
     store = CalibrationStore(tmp_path)
-    _, disp = _run(_moving_start(_board("paper_sine_y", duration_s=8.0)), store)
+    frames = _moving_start(_board("paper_sine_y", duration_s=8.0))
+    _, waiting = _run(frames, store)  # 5 s of motion, under the default 10 s deadline
+    assert waiting.pipelines[9].calibration is None and waiting.pipelines[9].state == "calibrating"
+    assert waiting.pipelines[9].counters.calibration_moving > 0
+    out, disp = _run(frames, store, {"calibration_deadline_s": 2.0})
     cal = disp.pipelines[9].calibration
-    assert cal is not None and cal.source == "rest" and not cal.at_rest
+    assert cal is not None and cal.source == "moving_start" and not cal.at_rest
+    assert disp.pipelines[9].state == "running" and any(e.kind == "filtered" for e in out)
     assert store.load(9) is None  # not at rest: never saved
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 item 1: a mode change mid-stream crashes the dispatcher")
 def test_mode_change_mid_stream_restarts_the_node() -> None:
     raw = _board("stop_and_go", Mode.RAW, duration_s=5.0)
     pos = _board("stop_and_go", Mode.POSITION, duration_s=5.0)

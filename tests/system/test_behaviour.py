@@ -133,7 +133,6 @@ async def test_fix_over_mqtt_moves_the_estimate_and_bad_ones_are_refused(tmp_pat
     assert all(np.allclose(e["position"], fix, atol=0.01) for e in later), later[-1]["position"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 item 6: an absurd fix is applied")
 async def test_absurd_fix_is_refused(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
     async def during(collector: Collector, client: aiomqtt.Client) -> None:
         await _running(collector)
