@@ -15,8 +15,8 @@ from typing import Any
 import aiomqtt
 import jsonschema
 import numpy as np
-import pytest
 
+from bridge.pipeline.node import FIX_REANCHOR_AFTER
 from protocol import Mode, RawSample, Status, StatusFlag, encode_uart
 from protocol.messages import PROTOCOL_VERSION
 from tests.support import REPO, Collector, PrivateBroker, Proc, bridge_config, read_truth, uart_source, until
@@ -112,8 +112,10 @@ async def test_fix_over_mqtt_moves_the_estimate_and_bad_ones_are_refused(tmp_pat
         await client.publish(topic, b"[1, 2, 3]", qos=1)  # not the fix object
         await client.publish(topic, b'{"position": [1, 2], "sd": 0.01}', qos=1)  # two coordinates
         await client.publish("accelbridge/99/fix", b'{"position": [1, 2, 3], "sd": 0.01}', qos=1)  # no such node
-        # 10 um: far surer than the filter (its own sd at rest is ~0.5 mm), so the estimate goes there
-        await client.publish(topic, json.dumps({"position": fix, "sd": 1e-5}).encode(), qos=1)
+        # 10 um: far surer than the filter (its own sd at rest is ~0.5 mm), and 0.55 m from where it
+        # knows it is: the innovation gate refuses it until FIX_REANCHOR_AFTER in a row re-anchor it
+        for _ in range(FIX_REANCHOR_AFTER):
+            await client.publish(topic, json.dumps({"position": fix, "sd": 1e-5}).encode(), qos=1)
         await until(lambda: any(np.allclose(e["position"], fix, atol=0.01) for e in collector.estimates()
                                 if e["node"] == NODE), 10, "an estimate at the fix")  # fmt: skip
 
@@ -122,7 +124,8 @@ async def test_fix_over_mqtt_moves_the_estimate_and_bad_ones_are_refused(tmp_pat
 
     s = await _session(tmp_path, broker, "--scenario", "still", tables=COMMANDS, during=during, before=before)
     service = s.stats["service"]
-    assert service["fixes_applied"] == 1
+    assert service["fixes_applied"] == 1 and service["fixes_refused_innovation"] == FIX_REANCHOR_AFTER - 1
+    assert s.states()[-1]["counters"]["fixes_reanchored"] == 1
     assert service["fixes_refused_retained"] == 1
     assert service["fixes_refused_bad_payload"] == 1 and service["fixes_refused_bad_value"] == 1
     assert service["fixes_refused_unknown_node"] == 1
@@ -152,7 +155,7 @@ async def test_absurd_fix_is_refused(tmp_path: pathlib.Path, broker: PrivateBrok
 async def test_recalibrate_command_reruns_the_rest_calibration(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
     async def during(collector: Collector, client: aiomqtt.Client) -> None:
         await _running(collector)
-        await client.publish(f"accelbridge/{NODE}/cmd/recalibrate", b"", qos=1)
+        await client.publish(f"accelbridge/{NODE}/cmd/recalibrate", b"0", qos=1)  # never empty (README, Commands)
 
         def calibrated_twice() -> bool:
             return any(json.loads(p)["counters"]["calibrations"] == 2 and json.loads(p)["state"] == "running"
