@@ -340,6 +340,165 @@ class _Tabulated:
         return interp(self.pos), interp(self.vel), interp(self.acc)
 
 
+# --- hand-held motion: tremor, tilt, pauses, slow moves ------------------------------------
+
+
+@dataclass(frozen=True)
+class Tremor:
+    """Band-limited acceleration noise with exact p, v, a: per axis a sum of sinusoids at
+    random frequencies inside `band_hz` and random phases, scaled to `rms_mps2` per axis. Its
+    position and velocity oscillate around zero (a few micrometres and well under 1 mm/s at
+    8-12 Hz), so the truth keeps its rests."""
+
+    freqs_hz: np.ndarray  # (K, 3)
+    phases: np.ndarray  # (K, 3)
+    amp_mps2: np.ndarray  # (K, 3)
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, rms_mps2: float, band_hz: tuple[float, float],
+             components: int = 12) -> Tremor:  # fmt: skip
+        freqs = rng.uniform(band_hz[0], band_hz[1], (components, 3))
+        phases = rng.uniform(0, 2 * math.pi, (components, 3))
+        weights = rng.uniform(0.5, 1.0, (components, 3))
+        # a sum of sinusoids of amplitudes A_k has mean square sum(A_k^2) / 2
+        amp = weights * rms_mps2 * math.sqrt(2) / np.sqrt(np.sum(weights**2, axis=0))
+        return cls(freqs, phases, amp)
+
+    def __call__(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        w = 2 * math.pi * self.freqs_hz  # (K, 3)
+        arg = w[None] * np.asarray(t, float)[:, None, None] + self.phases[None]  # (N, K, 3)
+        a = np.sum(self.amp_mps2 * np.sin(arg), axis=1)
+        v = np.sum(-self.amp_mps2 / w * np.cos(arg), axis=1)
+        p = np.sum(-self.amp_mps2 / w**2 * np.sin(arg), axis=1)
+        return p, v, a
+
+
+@dataclass(frozen=True)
+class TiltSchedule:
+    """Holds `poses[i]` between turns; turn i runs from `starts[i]` for `durations[i]`
+    (min-jerk in angle, about a fixed axis). Like AttitudeSchedule, with a duration per turn."""
+
+    starts: np.ndarray  # (P-1,)
+    durations: np.ndarray  # (P-1,)
+    poses: np.ndarray  # (P, 3, 3) world -> board
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, float)
+        out = np.empty((len(t), 3, 3))
+        out[:] = self.poses[0]
+        for i, (start, dur) in enumerate(zip(self.starts, self.durations)):
+            a, b = self.poses[i], self.poses[i + 1]
+            axis, angle = _axis_angle(b @ a.T)
+            mask = t >= start
+            if not mask.any():
+                break
+            tau = np.clip((t[mask] - start) / dur, 0, 1)
+            s = tau**3 * (10 - 15 * tau + 6 * tau**2)
+            out[mask] = _rodrigues(axis, angle * s) @ a
+        return out
+
+
+def _tilt_step(rng: np.random.Generator, pose: np.ndarray, tilt_deg: tuple[float, float]) -> np.ndarray:
+    """The pose after a hand tilt of `tilt_deg` about a random horizontal axis; when the board
+    is already tilted by more than the range's top, the step turns it back towards level."""
+    up = pose @ np.array([0.0, 0.0, 1.0])  # world z in board axes
+    current = math.degrees(math.acos(max(-1.0, min(1.0, float(up[2])))))
+    angle = math.radians(rng.uniform(*tilt_deg))
+    heading = rng.uniform(0, 2 * math.pi)
+    axis = np.array([math.cos(heading), math.sin(heading), 0.0])
+    if current > tilt_deg[1]:
+        # the axis that rotates world z in board axes back towards the board's z
+        back = np.cross(up, np.array([0.0, 0.0, 1.0]))
+        axis = back / np.linalg.norm(back)
+        return _rodrigues(axis, np.array([angle]))[0] @ pose
+    return pose @ _rodrigues(axis, np.array([angle]))[0]
+
+
+def handheld(seed: int = 0, duration_s: float = 60.0, tremor_mg: float = 4.0,
+             tremor_band_hz: tuple[float, float] = (8.0, 12.0), tilt_deg: tuple[float, float] = (1.0, 2.0),
+             slow_share: float = 0.15) -> Scenario:  # fmt: skip
+    """A hand moving a board about: moves of 0.2-1 m in 0.5-2 s, pauses of 0.15-1 s, tremor
+    (`tremor_mg` rms per axis in `tremor_band_hz`, from t = 0, the lead rest included: a hand
+    holds it), a tilt of `tilt_deg` during every move that stays through the pause after it
+    (so the gravity direction seen at each pause changes), and a share `slow_share` of slow moves
+    whose acceleration peaks under 0.1 m/s^2."""
+    rng = np.random.default_rng([seed, 0x4A4D])
+    b = PiecewiseBuilder().rest(REST_S)
+    poses = [np.eye(3)]
+    starts: list[float] = []
+    durations: list[float] = []
+    while b.t < duration_s - 3.0:
+        direction = rng.normal(0, 1, 3) * np.array([1.0, 1.0, 0.6])
+        direction /= np.linalg.norm(direction)
+        if rng.uniform() < slow_share:
+            # minimum jerk peaks at 5.77 D / T^2: D = 0.2-0.6 m, peak 0.05-0.095 m/s^2
+            dist = rng.uniform(0.2, 0.6)
+            move_s = math.sqrt(5.7735 * dist / rng.uniform(0.05, 0.095))
+        else:
+            dist, move_s = rng.uniform(0.2, 1.0), rng.uniform(0.5, 2.0)
+        if b.t + move_s > duration_s - 1.0:
+            break
+        starts.append(b.t)
+        durations.append(move_s)
+        poses.append(_tilt_step(rng, poses[-1], tilt_deg))
+        b.move(b.p + dist * direction, move_s).rest(rng.uniform(0.15, 1.0))
+    b.rest(max(0.5, duration_s - b.t))
+    parts: tuple[Trajectory, ...] = (b.build(),)
+    if tremor_mg > 0:
+        parts += (Tremor.draw(rng, tremor_mg * 1e-3 * G0, tremor_band_hz),)
+    attitude = TiltSchedule(np.array(starts), np.array(durations), np.stack(poses)) if starts else None
+    text = (f"hand-held: 0.2-1 m moves in 0.5-2 s, 0.15-1 s pauses, {tremor_mg:g} mg tremor at "
+            f"{tremor_band_hz[0]:g}-{tremor_band_hz[1]:g} Hz, {tilt_deg[0]:g}-{tilt_deg[1]:g} deg tilt per move")
+    return Scenario("handheld", text, b.t, Sum(parts) if len(parts) > 1 else parts[0], attitude,
+                    path_length_m=b.path_length)  # fmt: skip
+
+
+def slow_moves(seed: int = 0, duration_s: float = 60.0) -> Scenario:
+    """Slow moves (0.2-0.6 m, acceleration peaks of 0.04-0.095 m/s^2, so 3.5-9 s each) with
+    pauses of 0.5-2 s and an ordinary move now and then; board level, no tremor. The trap: in
+    the middle of a slow move the acceleration is below any rest threshold for seconds while
+    the board moves at 0.1-0.2 m/s."""
+    rng = np.random.default_rng([seed, 0x510E])
+    b = PiecewiseBuilder().rest(REST_S)
+    while b.t < duration_s - 4.0:
+        direction = rng.normal(0, 1, 3) * np.array([1.0, 1.0, 0.5])
+        direction /= np.linalg.norm(direction)
+        if rng.uniform() < 0.25:
+            dist, move_s = rng.uniform(0.2, 0.5), rng.uniform(0.8, 2.0)
+        else:
+            dist = rng.uniform(0.2, 0.6)
+            move_s = math.sqrt(5.7735 * dist / rng.uniform(0.04, 0.095))
+        if b.t + move_s > duration_s - 1.0:
+            break
+        b.move(b.p + dist * direction, move_s).rest(rng.uniform(0.5, 2.0))
+    b.rest(max(0.5, duration_s - b.t))
+    return Scenario("slow_moves", "slow moves (acceleration peaks under 0.1 m/s^2) with 0.5-2 s pauses",
+                    b.t, b.build(), path_length_m=b.path_length)  # fmt: skip
+
+
+def _handheld_from_params(seed: int, duration: float | None, params: dict[str, str]) -> Scenario:
+    """`handheld:tremor_mg=10,band=6-14,tilt=1-2,slow=0.15`: the scenario's knobs by name."""
+    kwargs: dict[str, object] = {}
+    for key, value in params.items():
+        try:
+            if key == "tremor_mg":
+                kwargs["tremor_mg"] = float(value)
+            elif key in ("band", "tilt"):
+                lo, hi = (float(x) for x in value.split("-"))
+                if not 0 <= lo <= hi:
+                    raise ValueError
+                kwargs["tremor_band_hz" if key == "band" else "tilt_deg"] = (lo, hi)
+            elif key == "slow":
+                kwargs["slow_share"] = float(value)
+            else:
+                raise ValueError(f"unknown parameter {key!r} (tremor_mg, band, tilt, slow)")
+        except ValueError as exc:
+            raise ValueError(str(exc) or f"{key}={value}: give a number, or LOW-HIGH for band and tilt") from None
+    if float(kwargs.get("tremor_mg", 0.0)) < 0:  # type: ignore[arg-type]
+        raise ValueError("tremor_mg must be >= 0")
+    return handheld(seed, duration or 60.0, **kwargs)  # type: ignore[arg-type]
+
+
 SCENARIOS: Final[dict[str, tuple[str, Callable[[int, float | None], Scenario]]]] = {
     "stop_and_go": ("moves with rests between (default 60 s)",
                     lambda seed, d: stop_and_go(seed, d or 60.0)),
@@ -362,6 +521,11 @@ SCENARIOS: Final[dict[str, tuple[str, Callable[[int, float | None], Scenario]]]]
                            lambda seed, d: _paper_const_vel_xy(d or REST_S + 10.0)),
     "paper_sine_xyz": ("1 Hz 1 g sinusoids on all axes, board tilted (the Kalman table; default 12 s)",
                        lambda seed, d: paper_sine_xyz(d or REST_S + 10.0)),
+    "handheld": ("hand-held moves, short pauses, 4 mg tremor, 1-2 deg tilt per move (default 60 s; "
+                 "handheld:tremor_mg=10,band=6-14,tilt=1-2,slow=0.15)",
+                 lambda seed, d: handheld(seed, d or 60.0)),
+    "slow_moves": ("slow moves peaking under 0.1 m/s^2 with pauses (default 60 s)",
+                   lambda seed, d: slow_moves(seed, d or 60.0)),
 }  # fmt: skip
 
 
@@ -375,4 +539,10 @@ def get(name: str, seed: int = 0, duration_s: float | None = None) -> Scenario:
     """A scenario by name, or from a CSV file when `name` is a path ending in .csv."""
     if name.endswith(".csv"):
         return from_csv(pathlib.Path(name))
+    base, _, spec = name.partition(":")
+    if spec:
+        if base != "handheld":
+            raise ValueError(f"{base}: only handheld takes parameters")
+        params = dict(item.partition("=")[::2] for item in spec.split(",") if item)
+        return _handheld_from_params(seed, duration_s, params)
     return SCENARIOS[name][1](seed, duration_s)
