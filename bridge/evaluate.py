@@ -45,12 +45,16 @@ from .calibrate_cmd import FaceCollector
 from .dispatch import Dispatcher
 from .errors import UsageError
 from .pipeline.calibration import Calibration, CalibrationStore
+from .pipeline import zupt
 from .pipeline.kalman import A, AxisKalman
 from .pipeline.units import G0, counts_to_mps2, integrator_to_m, mean_counts
 
 DEFAULT_RATES: Final = (1, 5, 10, 25, 50, 100, 500, 1000)
 CALIBRATIONS: Final = ("rest", "six-position", "truth")
 METHODS: Final = ("firmware", "paper-kf", "filtered", "smoothed", "floor", "floor+cal")
+#: with `--detector new`: the same filter with bridge/pipeline/zupt.py's detector, gate and re-levelling
+NEW_METHODS: Final = ("zupt-filtered", "zupt-smoothed")
+DETECTORS: Final = ("today", "new")
 PAPER_NOISE_G: Final = 0.166
 PAPER_TABLE: Final = {1: 98.3, 5: 44.9, 10: 20.6, 25: 26.5, 50: 21.9, 100: 29.4, 500: 25.4, 1000: 26.5}
 EPOCH: Final = 1_700_000_000.0
@@ -75,6 +79,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help="override a sensor field of the profile (as in accelbridge sim)")
     p.add_argument("--temp-ramp", type=float, default=0.0, help="degC per minute from 25 degC (temperature drift)")
     p.add_argument("--config", type=pathlib.Path, help="bridge config (pipeline settings)")
+    p.add_argument("--detector", choices=DETECTORS, default="today",
+                   help="new: also run bridge/pipeline/zupt.py's detector, gated ZUPTs and re-levelling with the "
+                        "Python filter over the same samples (methods zupt-filtered, zupt-smoothed)")
+    p.add_argument("--realdata", type=pathlib.Path, nargs="?", const=pathlib.Path("../shared/data/xio-gait-tracking"),
+                   metavar="DIR", help="score the rest detectors on the gait recordings in DIR (default "
+                                       "../shared/data/xio-gait-tracking) instead of a scenario")
     p.add_argument("--out", type=pathlib.Path, help="write the table: .md or .csv")
     p.add_argument("--plot", type=pathlib.Path, help="write PNG figures into this directory")
     p.add_argument("--no-progress", action="store_true")
@@ -93,6 +103,13 @@ class Run:
     floor_axis: float  # per-axis sd of the white-noise floor at the end
     bias_axis: float  # per-axis sd of the position error a rest calibration's bias leaves at the end
     path_m: float | None
+    stds: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # method -> (N, 3) published std
+
+    def coverage(self, method: str) -> tuple[float, float]:
+        """(share of samples and axes with |error| <= 2 std, median of |error| / std)."""
+        err = np.abs(self.estimates[method] - self.truth)
+        std = np.maximum(self.stds[method], 1e-12)
+        return float(np.mean(err <= 2 * std)), float(np.median(err / std))
 
     def final(self, method: str) -> float:
         if method == "floor":
@@ -147,7 +164,7 @@ def six_position_calibration(cfg: config_mod.Config, sensor: SensorConfig, timin
 
 def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, seed: int, duration: float | None,
              oversample: int, cfg: config_mod.Config, calibration: str = "rest",
-             temp_ramp: float = 0.0) -> Run:  # fmt: skip
+             temp_ramp: float = 0.0, detector: str = "today") -> Run:  # fmt: skip
     sc = scenarios.get(scenario_name, seed=seed, duration_s=duration)
     dur = duration if duration is not None else sc.duration_s
     period_us = round(1e6 / rate)
@@ -168,12 +185,14 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
     dispatcher = Dispatcher(cfg, store=CalibrationStore(None), presets=presets, six_positions=six)
     filtered: dict[int, np.ndarray] = {}
     smoothed: dict[int, np.ndarray] = {}
+    std: dict[str, dict[int, np.ndarray]] = {"filtered": {}, "smoothed": {}}
     raws: list[RawSample] = []
     for t, event in raw_frames:
         if isinstance(event, RawSample):
             raws.append(event)
         for est in dispatcher.feed(t, event):
             (filtered if est.kind == "filtered" else smoothed)[est.seq] = np.array(est.position)
+            std[est.kind][est.seq] = np.array(est.std)
     pipe = dispatcher.pipelines[NODE]
     if pipe.calibration is None or not filtered:
         raise UsageError(f"rate {rate} Hz: the run is too short for the {cfg.pipeline.calibration_s} s calibration")
@@ -210,6 +229,12 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
         "filtered": np.array([filtered[s] for s in keep]),
         "smoothed": np.array([smoothed.get(s, filtered[s]) for s in keep]),
     }
+    stds = {"filtered": np.array([std["filtered"][s] for s in keep]),
+            "smoothed": np.array([std["smoothed"].get(s, std["filtered"][s]) for s in keep])}
+    if detector == "new":
+        est_new, std_new = _new_detector(pipe.calibration, raws, keep, n, period, cfg)
+        est.update(est_new)
+        stds.update(std_new)
     t = np.array([t_of[s] for s in keep])
     s_a = float(np.sqrt(np.mean(pipe.calibration.noise_var_for(n))))
     moving = max(0.0, t[-1] - scenarios.REST_S)
@@ -218,20 +243,47 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
     # grows as b T^2 / 2 (zero when the calibration is given)
     rest_samples = scenarios.REST_S / period
     bias = 0.0 if calibration == "truth" else s_a / math.sqrt(rest_samples) * moving**2 / 2
-    return Run(rate, seed, t, np.array([truth[s] for s in keep]), est, floor, bias, getattr(sc, "path_length_m", None))
+    return Run(rate, seed, t, np.array([truth[s] for s in keep]), est, floor, bias, getattr(sc, "path_length_m", None),
+               stds)
+
+
+def _new_detector(cal: Calibration, raws: list[RawSample], keep: list[int], n: int, period: float,
+                  cfg: config_mod.Config) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:  # fmt: skip
+    """zupt.track over the same calibrated samples the pipeline filtered (from its first one)."""
+    zero, cpg, gravity = cal.arrays()
+    first = keep[0]
+    samples = [m for m in raws if m.seq >= first]
+    f = np.array([counts_to_mps2(mean_counts((m.x, m.y, m.z), n), zero, cpg, np.zeros(3), cal.matrix())
+                  for m in samples])  # fmt: skip
+    tr = zupt.track(f, period, noise_var=cal.noise_var_for(n), gravity=gravity * G0, qc=cfg.pipeline.qc,
+                    config=zupt.ZuptConfig(zupt_sd_mps=cfg.pipeline.zupt_sd_mps))  # fmt: skip
+    index = {m.seq: i for i, m in enumerate(samples)}
+    rows = [index[s] for s in keep]
+    return ({"zupt-filtered": tr.filtered[rows], "zupt-smoothed": tr.smoothed[rows]},
+            {"zupt-filtered": tr.std_filtered[rows], "zupt-smoothed": tr.std_smoothed[rows]})
+
+
+def _methods(runs: list[Run]) -> tuple[str, ...]:
+    return METHODS + tuple(m for m in NEW_METHODS if m in runs[0].estimates)
 
 
 def summarise(runs: list[Run]) -> list[dict[str, Any]]:
     rows = []
+    methods = _methods(runs)
     for rate in sorted({r.rate for r in runs}):
         mine = [r for r in runs if r.rate == rate]
         row: dict[str, Any] = {"rate_hz": rate, "seeds": len(mine)}
-        for m in METHODS:
+        for m in methods:
             finals = np.array([r.final(m) for r in mine])
             row[f"{m}_final"] = float(finals.mean())
             row[f"{m}_final_sd"] = float(finals.std())
             if not m.startswith("floor"):
                 row[f"{m}_rms"] = float(np.mean([r.rms(m) for r in mine]))
+            if m in mine[0].stds:  # uncertainty: pooled over seeds, samples and axes
+                err = np.concatenate([np.abs(r.estimates[m] - r.truth).ravel() for r in mine])
+                std = np.concatenate([np.maximum(r.stds[m], 1e-12).ravel() for r in mine])
+                row[f"{m}_cover2sd"] = float(np.mean(err <= 2 * std))
+                row[f"{m}_median_err_over_std"] = float(np.median(err / std))
         if mine[0].path_m:
             row["path_m"] = float(np.mean([r.path_m for r in mine]))  # type: ignore[misc]
         row["paper_table"] = PAPER_TABLE.get(int(rate))
@@ -240,15 +292,16 @@ def summarise(runs: list[Run]) -> list[dict[str, Any]]:
 
 
 def markdown(rows: list[dict[str, Any]], title: str) -> str:
-    head = ["rate (Hz)"] + [f"{m} final (m)" for m in METHODS] + ["paper's table (m)"]
+    methods = tuple(m for m in METHODS + NEW_METHODS if f"{m}_final" in rows[0])
+    head = ["rate (Hz)"] + [f"{m} final (m)" for m in methods] + ["paper's table (m)"]
     lines = [f"{title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [f"{r['rate_hz']:g}"]
-        for m in METHODS:
+        for m in methods:
             cells.append(f"{r[f'{m}_final']:.3g} +- {r[f'{m}_final_sd']:.2g}")
         cells.append("-" if r["paper_table"] is None else f"{r['paper_table']}")
         lines.append("| " + " | ".join(cells) + " |")
-    est = [m for m in METHODS if not m.startswith("floor")]
+    est = [m for m in methods if not m.startswith("floor")]
     lines += ["", "RMS 3-D error over the run (m), mean over seeds:", "",
               "| rate (Hz) | " + " | ".join(est) + " |", "|---|" + "---|" * len(est)]  # fmt: skip
     for r in rows:
@@ -259,6 +312,12 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
         for r in rows:
             lines.append(f"| {r['rate_hz']:g} | {r['path_m']:.1f} | "
                          + " | ".join(f"{100 * r[f'{m}_final'] / r['path_m']:.2f} %" for m in est) + " |")  # fmt: skip
+    cov = [m for m in est if f"{m}_cover2sd" in rows[0]]
+    lines += ["", "Uncertainty (every sample and axis): share with |error| <= 2 std / median |error| / std "
+              "(a Gaussian: 95 % / 0.67):", "", "| rate (Hz) | " + " | ".join(cov) + " |", "|---|" + "---|" * len(cov)]
+    for r in rows:
+        lines.append(f"| {r['rate_hz']:g} | " + " | ".join(
+            f"{100 * r[f'{m}_cover2sd']:.1f} % / {r[f'{m}_median_err_over_std']:.2f}" for m in cov) + " |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -317,7 +376,7 @@ def run(args: argparse.Namespace) -> int:
         task = progress.add_task("evaluate", total=len(cases))
         for rate, seed in cases:
             runs.append(run_case(args.scenario, sensor, rate, seed, args.duration, args.oversample, cfg,
-                                 args.calibration, args.temp_ramp))  # fmt: skip
+                                 args.calibration, args.temp_ramp, args.detector))  # fmt: skip
             progress.advance(task)
     rows = summarise(runs)
     profile_text = args.profile + "".join(f", {item}" for item in args.set)

@@ -1,0 +1,382 @@
+"""Rest detection for real pauses, and zero-velocity updates gated by the filter (issue 14).
+
+Theory of operation. Without a gyroscope a tilt cannot be told from an acceleration while the
+board moves, so the gravity direction left by the last rest is stale after every hand-held
+move (1-2 degrees of tilt leave 20-30 mg in the "gravity-free" acceleration). Two regimes:
+
+* **Moving -> rest** uses only rotation-invariant evidence: Skog's SHOE statistic restricted to
+  the accelerometer (Skog et al., "Zero-velocity detection: an algorithm evaluation", IEEE TBME
+  2010, eq. 8 without the gyro term) on a short window (`window_s`, 30 ms by default, a fifth
+  of the shortest rest):
+
+      T = 1/W * sum_j |f_j - g * mean(f)/|mean(f)||^2 / sigma^2
+
+  It fuses the moving variance (spread about the window mean) and the magnitude test (|mean f|
+  against g) and does not care where gravity points. sigma^2 is the calibration's noise; the
+  statistic's level at rest (tremor included) is learned at every rest, and a window is quiet
+  below `gamma` times that level. A run of quiet windows of `min_rest_s` is a *candidate*.
+* A candidate becomes a rest only if the filter agrees: the velocity the filter holds,
+  corrected for the tilt that the candidate's gravity reveals (gravity interpolated linearly in
+  time between the last rest's and this one's over the motion segment), must be plausible as
+  zero under the filter's own velocity covariance plus a model term (Mahalanobis, chi-square 3
+  dof, `gate_chi2`). That refuses the quiet middle of a slow move, where the acceleration is
+  below any threshold for seconds but the filter knows the board moves at 0.1-0.2 m/s. A
+  refused candidate is offered again at the next sample (deferred, not dropped).
+* **At rest** the gravity direction is known (the rest's own mean), so the exit also watches
+  the mean acceleration as a vector: on a short window (fast moves) and a long one
+  (`long_window_s`: slow onsets, where |a| is second order). Their allowances are learned at
+  rests (tremor), with floors from the noise. Hysteresis: the SHOE exit is `exit_factor` times
+  the entry threshold.
+* **Re-levelling**: the rest's mean specific force is its gravity; the filter subtracts it from
+  the next move on, and its magnitude updates the g of the statistic.
+
+`ZuptDetector` is per sample and pure Python on floats (the state machine a live pipeline
+needs); `track()` runs it with the bridge's Python filter (kalman.AxisKalman) over a whole
+trace, offline, with the rewinds and the segment smoother: what `accelbridge evaluate
+--detector new` measures. Nothing here does I/O.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+
+from .kalman import A, AxisKalman, P, Step, V, rts
+
+#: chi-square, 3 degrees of freedom, 99.9 %
+CHI2_3DOF_999: Final = 16.27
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ZuptConfig:
+    window_s: float = 0.03  # SHOE window (OpenShoe / PyShoe use 15-30 ms)
+    min_rest_s: float = 0.06  # quiet windows in a row that make a candidate (with the window: ~0.09 s)
+    gamma: float = 3.0  # quiet: T below gamma x the learned rest level
+    exit_factor: float = 2.5  # at rest, T above exit_factor x the entry threshold ends it
+    long_window_s: float = 0.3  # mean-vector exit test for slow onsets
+    long_floor_mps2: float = 0.015  # ...never tighter than this (1.5 mg)
+    vector_sd: float = 4.0  # vector exits: this many learned sd of the window mean at rest
+    max_level: float = 40.0  # the learned rest level never grows past this x the noise-only level
+    learn_weight: float = 0.3  # weight of a new rest in the learned levels
+    # gate
+    gate: bool = True
+    gate_chi2: float = CHI2_3DOF_999
+    gate_floor_mps: float = 0.003  # velocity a hand "at rest" has (tremor, drift), 1 sd
+    max_tilt_deg: float = 4.0  # a candidate whose gravity moved more than this since the last rest is motion
+    # a hand tilts while it moves briskly; after a gentle segment (|f - g| never above this)
+    # gravity must be back where the last rest left it, within the exit test's bound
+    brisk_mps2: float = 0.2
+    recover_s: float = 10.0  # no rest for this long: a long candidate is accepted whatever the gate says
+    recover_run_s: float = 0.3  # ...when it has lasted this long
+    relevel_model: float = 0.25  # sd of the tilt interpolation's error, as a share of |dg| T
+    zupt_sd_mps: float = 0.002
+
+
+class Event(enum.Enum):
+    NONE = 0
+    CANDIDATE = 1  # moving, and the last `run` samples look like a rest: accept() or refuse()
+    END = 2  # at rest, and motion is seen: the last `back` samples already moved
+
+
+class ZuptDetector:
+    """Per-sample rest detector on specific force (m/s^2, sensor axes, gravity included).
+
+    `noise_var` is the calibration's per-sample variance per axis, `gravity` the calibration
+    rest's mean specific force (m/s^2): the detector starts at rest, as the pipeline does after
+    calibrating.
+    """
+
+    def __init__(self, *, period_s: float, noise_var: np.ndarray, gravity: np.ndarray,
+                 config: ZuptConfig | None = None) -> None:  # fmt: skip
+        cfg = config or ZuptConfig()
+        self.cfg = cfg
+        self.w = max(3, round(cfg.window_s / period_s))
+        self.w_long = max(self.w + 1, round(cfg.long_window_s / period_s))
+        self.min_run = max(1, round(cfg.min_rest_s / period_s))
+        self.sigma2 = max(float(np.mean(noise_var)), 1e-12)
+        self.g = float(np.linalg.norm(gravity))
+        self.gravity = np.asarray(gravity, float).copy()  # the current rest's (or last rest's) gravity
+        self._buf: deque[np.ndarray] = deque(maxlen=self.w_long)
+        # learned: the statistic's level at rest, and the window means' spread at rest (m/s^2)
+        self.level0 = 3.0 * (self.w - 1) / self.w  # white noise only
+        self.level = self.level0
+        self.sd_short = math.sqrt(self.sigma2 / self.w)
+        self.sd_long = math.sqrt(self.sigma2 / self.w_long)
+        self.at_rest = True
+        self.run = 0  # quiet samples in a row (moving)
+        self.rest_len = 0
+        self._rest_sum = np.zeros(3)
+        self._rest_t: list[float] = []
+        self._dev_s: list[float] = []
+        self._dev_l: list[float] = []
+        self.last_stat = 0.0
+
+    @property
+    def gamma_in(self) -> float:
+        return self.cfg.gamma * self.level
+
+    def long_threshold(self) -> float:
+        """Bound on |mean acceleration - rest gravity| over the long window (m/s^2)."""
+        return max(self.cfg.long_floor_mps2, self.cfg.vector_sd * self.sd_long)
+
+    def statistic(self) -> float:
+        """SHOE (accelerometer part) over the last `w` samples, in units of sigma^2."""
+        win = list(self._buf)[-self.w :]
+        m = np.mean(win, axis=0)
+        norm = float(np.linalg.norm(m))
+        ref = m * (self.g / norm) if norm > 0 else m
+        dev = np.asarray(win) - ref
+        return float(np.sum(dev * dev)) / (self.w * self.sigma2)
+
+    def update(self, f: np.ndarray) -> tuple[Event, int]:
+        """One sample. Returns (event, n): CANDIDATE with the run length, END with the number
+        of samples (this one included) that belong to the motion already."""
+        self._buf.append(np.asarray(f, float))
+        if len(self._buf) < self.w:
+            return Event.NONE, 0
+        stat = self.statistic()
+        self.last_stat = stat
+        if not self.at_rest:
+            self.run = self.run + 1 if stat < self.gamma_in else 0
+            return (Event.CANDIDATE, self.run) if self.run >= self.min_run else (Event.NONE, 0)
+        return self._at_rest(np.asarray(f, float), stat)
+
+    def _at_rest(self, f: np.ndarray, stat: float) -> tuple[Event, int]:
+        cfg = self.cfg
+        buf = list(self._buf)
+        dev_s = float(np.linalg.norm(np.mean(buf[-self.w :], axis=0) - self.gravity))
+        long_ok = len(buf) >= self.w_long and self.rest_len >= self.w_long
+        dev_l = float(np.linalg.norm(np.mean(buf, axis=0) - self.gravity)) if long_ok else 0.0
+        thr_s = cfg.vector_sd * self.sd_short
+        thr_l = self.long_threshold()
+        if stat > cfg.exit_factor * self.gamma_in or dev_s > thr_s:
+            return Event.END, min(self.w, self.rest_len + 1)
+        if long_ok and dev_l > thr_l:
+            return Event.END, min(self.w_long, self.rest_len + 1)
+        self.rest_len += 1
+        self._rest_sum += f
+        self.gravity = self._rest_sum / self.rest_len
+        self._rest_t.append(stat)
+        if self.rest_len > self.w_long:  # the rest's mean has settled: its spreads describe the rest
+            self._dev_s.append(dev_s)
+            if long_ok:
+                self._dev_l.append(dev_l)
+        return Event.NONE, 0
+
+    def accept(self, run: int) -> None:
+        """The candidate's last `run` samples are a rest: start it there (backdated)."""
+        buf = list(self._buf)[-run:]
+        self.at_rest = True
+        self.rest_len = len(buf)
+        self._rest_sum = np.sum(buf, axis=0)
+        self.gravity = self._rest_sum / self.rest_len
+        self._rest_t, self._dev_s, self._dev_l = [], [], []
+        self.run = 0
+
+    def refuse(self) -> None:
+        """The filter does not believe the candidate: stay moving (it is offered again)."""
+
+    def end(self, back: int, rest_f: np.ndarray | None = None) -> None:
+        """The rest is over; its last `back` samples are handed back to the motion. `rest_f`
+        (the rest's samples without those) re-levels exactly; else the running mean stays."""
+        cfg = self.cfg
+        if rest_f is not None and len(rest_f):
+            self.gravity = np.mean(rest_f, axis=0)
+        w = cfg.learn_weight
+        if len(self._rest_t) >= self.w:
+            level = float(np.median(self._rest_t))
+            self.level = min(self.level0 * cfg.max_level, max(self.level0, (1 - w) * self.level + w * level))
+            self.g = (1 - w) * self.g + w * float(np.linalg.norm(self.gravity))
+        if len(self._dev_s) >= self.w:
+            rms = math.sqrt(float(np.mean(np.square(self._dev_s))) / 3)
+            self.sd_short = max(math.sqrt(self.sigma2 / self.w), (1 - w) * self.sd_short + w * rms)
+        if len(self._dev_l) >= self.w:
+            rms = math.sqrt(float(np.mean(np.square(self._dev_l))) / 3)
+            self.sd_long = max(math.sqrt(self.sigma2 / self.w_long), (1 - w) * self.sd_long + w * rms)
+        self.at_rest = False
+        self.run = 0
+        self.rest_len = 0
+
+
+def gate_distance(v: np.ndarray, p_vv: np.ndarray, dg: np.ndarray, seg_s: float, tilt_share_s: float,
+                  cfg: ZuptConfig) -> tuple[float, np.ndarray]:  # fmt: skip
+    """Mahalanobis distance^2 of a zero velocity from the filter's velocity once re-levelled.
+
+    The filter integrated f - g_old over the segment; with gravity moving linearly from g_old to
+    g_new = g_old + dg, it should have integrated dg * `tilt_share_s` (the time integral of
+    the interpolation weight) less. Returns (d^2, the re-levelled velocity)."""
+    v_relevel = v - dg * tilt_share_s
+    var = p_vv + cfg.gate_floor_mps**2 + cfg.zupt_sd_mps**2 + (cfg.relevel_model * np.abs(dg) * seg_s) ** 2
+    return float(np.sum(v_relevel**2 / var)), v_relevel
+
+
+# --- the offline estimator -----------------------------------------------------------------
+
+
+@dataclass
+class Track:
+    """What track() gives per sample (N rows), and per rest."""
+
+    filtered: np.ndarray  # (N, 3) causal position
+    smoothed: np.ndarray  # (N, 3) after re-levelling and RTS of each segment ending in a rest
+    std_filtered: np.ndarray  # (N, 3)
+    std_smoothed: np.ndarray  # (N, 3)
+    rest: np.ndarray  # (N,) bool: in a rest, as finally decided (backdated starts, rewound ends)
+    rests: list[tuple[int, int]] = field(default_factory=list)  # [start, end) sample ranges
+    tilts_deg: list[float] = field(default_factory=list)  # gravity change at each rest
+    refused: int = 0  # candidate samples the gate refused
+
+
+def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.ndarray, qc: float,
+          config: ZuptConfig | None = None) -> Track:  # fmt: skip
+    """Run the detector with the Python filter over specific forces `f` (N, 3, m/s^2).
+
+    The trace starts right after the calibration rest (at rest, gravity known). Live output is
+    causal (`filtered`); `smoothed` re-runs each motion segment with gravity interpolated
+    between its two rests and smooths it (RTS), as a pipeline does once the segment ends.
+    """
+    cfg = config or ZuptConfig()
+    n = len(f)
+    det = ZuptDetector(period_s=period_s, noise_var=noise_var, gravity=gravity, config=cfg)
+    r = np.asarray(noise_var, float)
+    zupt_r = np.full(3, cfg.zupt_sd_mps**2)
+    kf = AxisKalman.at_rest(qc, r)
+    out_f = np.zeros((n, 3))
+    out_s = np.zeros((n, 3))
+    sd_f = np.zeros((n, 3))
+    sd_s = np.zeros((n, 3))
+    smoothed_done = np.zeros(n, bool)
+    rest = np.zeros(n, bool)
+    res = Track(out_f, out_s, sd_f, sd_s, rest)
+
+    g_seg = np.asarray(gravity, float).copy()  # gravity the moving filter subtracts
+    rest_start = 0
+    saved: list[tuple[np.ndarray, np.ndarray]] = []  # filter state before each rest sample
+    seg_start = 0
+    seg_state = (kf.x, kf.p)
+    seg_anchor: Step | None = None
+    brisk = False  # the segment had brisk motion (where a hand tilts)
+
+    def emit(k: int) -> None:
+        out_f[k] = kf.x[:, P]
+        sd_f[k] = np.sqrt(np.maximum(kf.p[:, P, P], 0.0))
+
+    def step(a: np.ndarray, zupt: bool) -> Step:
+        kf.predict(period_s)
+        kf.update(A, a, r)
+        if zupt:
+            kf.update(V, np.zeros(3), zupt_r)
+        return kf.step_record()
+
+    for k in range(n):
+        event, count = det.update(f[k])
+        if det.at_rest:
+            if event is Event.END:
+                # the last `count` samples (k included) moved: take their ZUPTs back
+                back = count - 1
+                first_moving = k - back
+                saved_k = saved[len(saved) - back] if back > 0 else (kf.x, kf.p)
+                kf.x, kf.p = saved_k
+                det.end(count, f[rest_start:first_moving])
+                g_seg = det.gravity.copy()
+                rest[first_moving:k] = False
+                if first_moving > rest_start:
+                    res.rests.append((rest_start, first_moving))
+                anchor = kf.step_record()
+                seg_anchor = Step(anchor.f, kf.x, kf.p, kf.x, kf.p)
+                seg_start, seg_state = first_moving, (kf.x, kf.p)
+                for j in range(first_moving, k + 1):
+                    step(f[j] - g_seg, False)
+                    emit(j)
+                saved = []
+                brisk = False
+                continue
+            saved.append((kf.x, kf.p))
+            step(f[k] - det.gravity, True)
+            rest[k] = True
+            emit(k)
+            continue
+        step(f[k] - g_seg, False)
+        emit(k)
+        brisk = brisk or float(np.linalg.norm(f[k] - g_seg)) > cfg.brisk_mps2
+        if event is not Event.CANDIDATE:
+            continue
+        j0 = k - count + 1
+        dg = np.mean(f[j0 : k + 1], axis=0) - g_seg
+        seg_len = max(1, j0 - seg_start)
+        weights = np.minimum(1.0, (np.arange(seg_start, k + 1) - seg_start + 1) / seg_len)
+        share_s = float(np.sum(weights)) * period_s
+        d2, _ = gate_distance(kf.x[:, V], kf.p[:, V, V], dg, seg_len * period_s, share_s, cfg)
+        tilt_max = math.sin(math.radians(cfg.max_tilt_deg)) * det.g if brisk else det.long_threshold()
+        tilt_ok = float(np.linalg.norm(dg)) <= tilt_max
+        lost = (k - seg_start) * period_s > cfg.recover_s and count * period_s >= cfg.recover_run_s
+        if cfg.gate and not lost and (d2 > cfg.gate_chi2 or not tilt_ok):
+            res.refused += 1
+            det.refuse()
+            continue
+        # accepted: re-run the segment with interpolated gravity, the rest from j0 with ZUPTs
+        det.accept(count)
+        g_new = det.gravity.copy()
+        res.tilts_deg.append(math.degrees(math.acos(min(1.0, float(g_new @ g_seg) /
+                                                         (np.linalg.norm(g_new) * np.linalg.norm(g_seg))))))
+        kf.x, kf.p = seg_state
+        steps: list[Step] = [] if seg_anchor is None else [seg_anchor]
+        for j in range(seg_start, j0):
+            s = (j - seg_start + 1) / seg_len
+            steps.append(step(f[j] - (g_seg + s * (g_new - g_seg)), False))
+        # the interpolation's own error, into the position covariance (honest std after a tilt)
+        p = kf.p.copy()
+        p[:, P, P] += (cfg.relevel_model * np.abs(g_new - g_seg) * (seg_len * period_s) ** 2 / 6) ** 2
+        kf.p = p
+        saved = []
+        for j in range(j0, k + 1):
+            saved.append((kf.x, kf.p))
+            st = step(f[j] - g_new, True)
+            if j == j0:
+                steps.append(st)
+            rest[j] = True
+        if len(steps) > 1:
+            xs, ps = rts(steps)
+            first = seg_start - (1 if seg_anchor is not None else 0)
+            for i, (x, pp) in enumerate(zip(xs, ps)):
+                j = first + i
+                if 0 <= j < n:
+                    out_s[j] = x[:, P]
+                    sd_s[j] = np.sqrt(np.maximum(pp[:, P, P], 0.0))
+                    smoothed_done[j] = True
+        rest_start = j0
+        g_seg = g_new
+    if det.at_rest and rest_start < n:
+        res.rests.append((rest_start, n))
+    out_s[~smoothed_done] = out_f[~smoothed_done]
+    sd_s[~smoothed_done] = sd_f[~smoothed_done]
+    return res
+
+
+def detect(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.ndarray,
+           config: ZuptConfig | None = None) -> np.ndarray:  # fmt: skip
+    """The detector alone (every candidate accepted, no filter): rest flag per sample, with
+    backdated starts and rewound ends. For recordings whose velocity means nothing (a foot
+    that rotates, no gyroscope)."""
+    det = ZuptDetector(period_s=period_s, noise_var=noise_var, gravity=gravity, config=config)
+    rest = np.zeros(len(f), bool)
+    start = 0
+    for k in range(len(f)):
+        event, count = det.update(f[k])
+        if det.at_rest:
+            if event is Event.END:
+                first_moving = k - count + 1
+                det.end(count, f[start:first_moving])
+                rest[first_moving:k] = False
+            else:
+                rest[k] = True
+        elif event is Event.CANDIDATE:
+            det.accept(count)
+            start = k - count + 1
+            rest[start : k + 1] = True
+    return rest
