@@ -351,7 +351,26 @@ def plot(runs: list[Run], directory: pathlib.Path, title: str) -> list[pathlib.P
     return out
 
 
+def run_realdata(args: argparse.Namespace) -> int:
+    from . import stance
+
+    directory: pathlib.Path = args.realdata
+    if not directory.is_dir() or not any(directory.glob("*.csv")):
+        raise UsageError(f"--realdata {directory}: no .csv recordings there (see ../shared/data/README.md)")
+    if args.out is not None and args.out.suffix != ".md":
+        raise UsageError("--out with --realdata must end in .md")
+    text = (f"Rest detectors on {directory} (oversample {args.oversample}; labels: |gyro| < "
+            f"{stance.GYRO_REST_DPS:g} deg/s for >= {stance.MIN_REST_S:g} s; margin {1e3 * stance.MARGIN_S:g} ms)\n\n"
+            + stance.markdown(stance.evaluate_dir(directory, args.oversample)))  # fmt: skip
+    print(text)
+    if args.out is not None:
+        args.out.write_text(text)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.realdata is not None:
+        return run_realdata(args)
     cfg = config_mod.load(args.config) if args.config else config_mod.parse({})
     try:
         rates = [float(x) for x in args.rates.split(",") if x.strip()]
@@ -365,6 +384,8 @@ def run(args: argparse.Namespace) -> int:
         scenarios.get(args.scenario, seed=0, duration_s=args.duration)
     except KeyError as exc:
         raise UsageError(f"unknown scenario {exc.args[0]!r} (see accelbridge sim --list)") from None
+    except ValueError as exc:
+        raise UsageError(f"scenario {args.scenario}: {exc}") from None
     sensor = sensor_config(args.profile, args.set)
     if args.out is not None and args.out.suffix not in (".md", ".csv"):
         raise UsageError("--out must end in .md or .csv")

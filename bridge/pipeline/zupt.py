@@ -55,6 +55,7 @@ CHI2_3DOF_999: Final = 16.27
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ZuptConfig:
     window_s: float = 0.03  # SHOE window (OpenShoe / PyShoe use 15-30 ms)
+    tremor_mg: float = 0.0  # rms per axis a rest may carry beyond the sensor's noise (hand tremor, a foot's sway)
     min_rest_s: float = 0.06  # quiet windows in a row that make a candidate (with the window: ~0.09 s)
     gamma: float = 3.0  # quiet: T below gamma x the learned rest level
     exit_factor: float = 2.5  # at rest, T above exit_factor x the entry threshold ends it
@@ -98,7 +99,7 @@ class ZuptDetector:
         self.w = max(3, round(cfg.window_s / period_s))
         self.w_long = max(self.w + 1, round(cfg.long_window_s / period_s))
         self.min_run = max(1, round(cfg.min_rest_s / period_s))
-        self.sigma2 = max(float(np.mean(noise_var)), 1e-12)
+        self.sigma2 = max(float(np.mean(noise_var)), 1e-12) + (cfg.tremor_mg * 1e-3 * 9.80665) ** 2
         self.g = float(np.linalg.norm(gravity))
         self.gravity = np.asarray(gravity, float).copy()  # the current rest's (or last rest's) gravity
         self._buf: deque[np.ndarray] = deque(maxlen=self.w_long)
