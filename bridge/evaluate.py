@@ -85,6 +85,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--realdata", type=pathlib.Path, nargs="?", const=pathlib.Path("../shared/data/xio-gait-tracking"),
                    metavar="DIR", help="score the rest detectors on the gait recordings in DIR (default "
                                        "../shared/data/xio-gait-tracking) instead of a scenario")
+    p.add_argument("--paper-float", action="store_true",
+                   help="the paper's Simulink experiment in floating point (no sensor, no ADC) under each "
+                        "reading of its 0.166 g noise, beside its table (bridge/paper_float.py)")
     p.add_argument("--out", type=pathlib.Path, help="write the table: .md or .csv")
     p.add_argument("--plot", type=pathlib.Path, help="write PNG figures into this directory")
     p.add_argument("--no-progress", action="store_true")
@@ -368,9 +371,28 @@ def run_realdata(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_paper_float(args: argparse.Namespace) -> int:
+    from . import paper_float
+
+    try:
+        rates = [float(x) for x in args.rates.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"--rates {args.rates!r}: give numbers separated by commas") from None
+    if not rates or any(not 0 < r <= 10000 for r in rates) or args.seeds < 1:
+        raise UsageError("--rates must be within 0..10000 Hz and --seeds >= 1")
+    text = (f"The paper's Kalman experiment in floating point, {args.seeds} seeds, mean final error\n\n"
+            + paper_float.table(rates, args.seeds))
+    print(text)
+    if args.out is not None:
+        args.out.write_text(text)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     if args.realdata is not None:
         return run_realdata(args)
+    if args.paper_float:
+        return run_paper_float(args)
     cfg = config_mod.load(args.config) if args.config else config_mod.parse({})
     try:
         rates = [float(x) for x in args.rates.split(",") if x.strip()]

@@ -61,20 +61,35 @@ class ZuptConfig:
     exit_factor: float = 2.5  # at rest, T above exit_factor x the entry threshold ends it
     long_window_s: float = 0.3  # mean-vector exit test for slow onsets
     long_floor_mps2: float = 0.015  # ...never tighter than this (1.5 mg)
-    vector_sd: float = 4.0  # vector exits: this many learned sd of the window mean at rest
+    vector_sd: float = 6.0  # vector exits: this many learned sd (per axis) of the window mean at rest
     max_level: float = 40.0  # the learned rest level never grows past this x the noise-only level
     learn_weight: float = 0.3  # weight of a new rest in the learned levels
+    max_spread: float = 3.0  # learned window-mean spreads stay within this x their white-noise value
     # gate
     gate: bool = True
     gate_chi2: float = CHI2_3DOF_999
     gate_floor_mps: float = 0.003  # velocity a hand "at rest" has (tremor, drift), 1 sd
     max_tilt_deg: float = 4.0  # a candidate whose gravity moved more than this since the last rest is motion
+    tilt_rate_dps: float = 5.0  # ...or more than this rate over the segment (a hand turns 1-2 deg per move)
     # a hand tilts while it moves briskly; after a gentle segment (|f - g| never above this)
     # gravity must be back where the last rest left it, within the exit test's bound
     brisk_mps2: float = 0.2
     recover_s: float = 10.0  # no rest for this long: a long candidate is accepted whatever the gate says
     recover_run_s: float = 0.3  # ...when it has lasted this long
-    relevel_model: float = 0.25  # sd of the tilt interpolation's error, as a share of |dg| T
+    # A candidate this long whose acceleration has not changed (the slope of a line fitted to
+    # it, per axis, within `still_sd` of its noise) is still, whatever the filter's velocity says:
+    # a slow move's acceleration keeps changing (minimum jerk), a pause's does not. This is what
+    # lets the filter recover after it refused a real rest.
+    still_s: float = 0.5
+    still_sd: float = 3.0
+    # the tilt is taken to grow with the distance travelled (a hand turns as it moves), so the
+    # re-levelling weight of each sample is the share of the segment's path behind it; the
+    # model's error, 1 sd: |dg| x (relevel_model x segment length + relevel_lag_s)
+    relevel_model: float = 0.05
+    relevel_lag_s: float = 0.02
+    # the gravity a rest leaves is itself uncertain (a short rest's mean, a tilt while still):
+    # a velocity error of this x the segment's length is plausible at the next rest
+    gravity_sd_mps2: float = 0.005
     zupt_sd_mps: float = 0.002
 
 
@@ -99,6 +114,7 @@ class ZuptDetector:
         self.w = max(3, round(cfg.window_s / period_s))
         self.w_long = max(self.w + 1, round(cfg.long_window_s / period_s))
         self.min_run = max(1, round(cfg.min_rest_s / period_s))
+        self.retract_n = 2 * self.w  # a rest that ends this soon after its acceptance was not one
         self.sigma2 = max(float(np.mean(noise_var)), 1e-12) + (cfg.tremor_mg * 1e-3 * 9.80665) ** 2
         self.g = float(np.linalg.norm(gravity))
         self.gravity = np.asarray(gravity, float).copy()  # the current rest's (or last rest's) gravity
@@ -115,6 +131,8 @@ class ZuptDetector:
         self._rest_t: list[float] = []
         self._dev_s: list[float] = []
         self._dev_l: list[float] = []
+        self._hist_s: list[float] = []  # every rest sample's window-mean deviations
+        self._hist_l: list[float] = []
         self.last_stat = 0.0
 
     @property
@@ -156,18 +174,31 @@ class ZuptDetector:
         thr_s = cfg.vector_sd * self.sd_short
         thr_l = self.long_threshold()
         if stat > cfg.exit_factor * self.gamma_in or dev_s > thr_s:
-            return Event.END, min(self.w, self.rest_len + 1)
+            return Event.END, min(self.rest_len + 1, self.w + self._trailing(self._hist_s, thr_s / 3))
         if long_ok and dev_l > thr_l:
-            return Event.END, min(self.w_long, self.rest_len + 1)
+            return Event.END, min(self.rest_len + 1, self.w_long // 2 + self._trailing(self._hist_l, thr_l / 3))
         self.rest_len += 1
         self._rest_sum += f
         self.gravity = self._rest_sum / self.rest_len
         self._rest_t.append(stat)
+        self._hist_s.append(dev_s)
+        self._hist_l.append(dev_l)
         if self.rest_len > self.w_long:  # the rest's mean has settled: its spreads describe the rest
             self._dev_s.append(dev_s)
             if long_ok:
                 self._dev_l.append(dev_l)
         return Event.NONE, 0
+
+    @staticmethod
+    def _trailing(history: list[float], bound: float) -> int:
+        """Samples at the end of `history` above `bound`: where the motion already showed.
+        (A move's first samples lift the window means before they cross the exit bound.)"""
+        count = 0
+        for value in reversed(history):
+            if value <= bound:
+                break
+            count += 1
+        return count
 
     def accept(self, run: int) -> None:
         """The candidate's last `run` samples are a rest: start it there (backdated)."""
@@ -177,6 +208,7 @@ class ZuptDetector:
         self._rest_sum = np.sum(buf, axis=0)
         self.gravity = self._rest_sum / self.rest_len
         self._rest_t, self._dev_s, self._dev_l = [], [], []
+        self._hist_s, self._hist_l = [], []
         self.run = 0
 
     def refuse(self) -> None:
@@ -195,10 +227,12 @@ class ZuptDetector:
             self.g = (1 - w) * self.g + w * float(np.linalg.norm(self.gravity))
         if len(self._dev_s) >= self.w:
             rms = math.sqrt(float(np.mean(np.square(self._dev_s))) / 3)
-            self.sd_short = max(math.sqrt(self.sigma2 / self.w), (1 - w) * self.sd_short + w * rms)
+            floor = math.sqrt(self.sigma2 / self.w)
+            self.sd_short = min(cfg.max_spread * floor, max(floor, (1 - w) * self.sd_short + w * rms))
         if len(self._dev_l) >= self.w:
             rms = math.sqrt(float(np.mean(np.square(self._dev_l))) / 3)
-            self.sd_long = max(math.sqrt(self.sigma2 / self.w_long), (1 - w) * self.sd_long + w * rms)
+            floor = math.sqrt(self.sigma2 / self.w_long)
+            self.sd_long = min(cfg.max_spread * floor, max(floor, (1 - w) * self.sd_long + w * rms))
         self.at_rest = False
         self.run = 0
         self.rest_len = 0
@@ -212,7 +246,8 @@ def gate_distance(v: np.ndarray, p_vv: np.ndarray, dg: np.ndarray, seg_s: float,
     g_new = g_old + dg, it should have integrated dg * `tilt_share_s` (the time integral of
     the interpolation weight) less. Returns (d^2, the re-levelled velocity)."""
     v_relevel = v - dg * tilt_share_s
-    var = p_vv + cfg.gate_floor_mps**2 + cfg.zupt_sd_mps**2 + (cfg.relevel_model * np.abs(dg) * seg_s) ** 2
+    model = np.abs(dg) * (cfg.relevel_model * seg_s + cfg.relevel_lag_s)
+    var = p_vv + cfg.gate_floor_mps**2 + cfg.zupt_sd_mps**2 + model**2 + (cfg.gravity_sd_mps2 * seg_s) ** 2
     return float(np.sum(v_relevel**2 / var)), v_relevel
 
 
@@ -231,6 +266,7 @@ class Track:
     rests: list[tuple[int, int]] = field(default_factory=list)  # [start, end) sample ranges
     tilts_deg: list[float] = field(default_factory=list)  # gravity change at each rest
     refused: int = 0  # candidate samples the gate refused
+    retracted: int = 0  # accepted rests that ended within a long window: taken back as motion
 
 
 def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.ndarray, qc: float,
@@ -262,6 +298,10 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
     seg_state = (kf.x, kf.p)
     seg_anchor: Step | None = None
     brisk = False  # the segment had brisk motion (where a hand tilts)
+    speeds: list[float] = []  # the moving filter's speed at each sample of the segment
+    # what a rest's acceptance replaced, until the rest has lasted a long window
+    undo: tuple[int, tuple[np.ndarray, np.ndarray], Step | None, np.ndarray, list[float], bool] | None = None
+    accepted_at = 0
 
     def emit(k: int) -> None:
         out_f[k] = kf.x[:, P]
@@ -277,8 +317,26 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
     for k in range(n):
         event, count = det.update(f[k])
         if det.at_rest:
+            if event is Event.END and undo is not None and k - accepted_at < det.retract_n:
+                # a "rest" that ended at once (two SHOE windows after its acceptance) was motion: retract it whole
+                # (filter, gravity, segment) and re-run the samples since the segment began
+                seg_start, seg_state, seg_anchor, g_seg, speeds, brisk = undo
+                undo = None
+                det.end(count)
+                det.gravity = g_seg.copy()
+                rest[rest_start:k] = False
+                res.tilts_deg.pop()
+                res.retracted += 1
+                kf.x, kf.p = seg_state
+                speeds = list(speeds)
+                for j in range(seg_start + len(speeds), k + 1):
+                    step(f[j] - g_seg, False)
+                    speeds.append(float(np.linalg.norm(kf.x[:, V])))
+                saved = []
+                continue
             if event is Event.END:
                 # the last `count` samples (k included) moved: take their ZUPTs back
+                undo = None
                 back = count - 1
                 first_moving = k - back
                 saved_k = saved[len(saved) - back] if back > 0 else (kf.x, kf.p)
@@ -291,8 +349,10 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
                 anchor = kf.step_record()
                 seg_anchor = Step(anchor.f, kf.x, kf.p, kf.x, kf.p)
                 seg_start, seg_state = first_moving, (kf.x, kf.p)
+                speeds = []
                 for j in range(first_moving, k + 1):
                     step(f[j] - g_seg, False)
+                    speeds.append(float(np.linalg.norm(kf.x[:, V])))
                     emit(j)
                 saved = []
                 brisk = False
@@ -303,36 +363,58 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
             emit(k)
             continue
         step(f[k] - g_seg, False)
+        speeds.append(float(np.linalg.norm(kf.x[:, V])))
         emit(k)
         brisk = brisk or float(np.linalg.norm(f[k] - g_seg)) > cfg.brisk_mps2
         if event is not Event.CANDIDATE:
             continue
+        # The candidate is its latest `min_run` samples: what came before them was refused (or is
+        # the slow end of a deceleration, which a rotation-invariant test cannot see), so it
+        # counts as motion, and the gravity the rest reveals is measured where it is quietest.
+        lost = (k - seg_start) * period_s > cfg.recover_s and count * period_s >= cfg.recover_run_s
+        full_count = count
+        count = count if lost else min(count, det.min_run)
         j0 = k - count + 1
         dg = np.mean(f[j0 : k + 1], axis=0) - g_seg
         seg_len = max(1, j0 - seg_start)
-        weights = np.minimum(1.0, (np.arange(seg_start, k + 1) - seg_start + 1) / seg_len)
+        weights = _tilt_weights(speeds, j0 - seg_start, k + 1 - seg_start)
         share_s = float(np.sum(weights)) * period_s
-        d2, _ = gate_distance(kf.x[:, V], kf.p[:, V, V], dg, seg_len * period_s, share_s, cfg)
-        tilt_max = math.sin(math.radians(cfg.max_tilt_deg)) * det.g if brisk else det.long_threshold()
-        tilt_ok = float(np.linalg.norm(dg)) <= tilt_max
-        lost = (k - seg_start) * period_s > cfg.recover_s and count * period_s >= cfg.recover_run_s
-        if cfg.gate and not lost and (d2 > cfg.gate_chi2 or not tilt_ok):
+        # two hypotheses: the board tilted during the segment (re-level, with the tilt bounded by
+        # what a hand does), or it did not (gravity as the last rest left it)
+        d2_tilt, _ = gate_distance(kf.x[:, V], kf.p[:, V, V], dg, seg_len * period_s, share_s, cfg)
+        d2_level, _ = gate_distance(kf.x[:, V], kf.p[:, V, V], np.zeros(3), seg_len * period_s, 0.0, cfg)
+        tilt_deg = min(cfg.max_tilt_deg, cfg.tilt_rate_dps * seg_len * period_s)
+        tilt_max = max(det.long_threshold(), math.sin(math.radians(tilt_deg)) * det.g) if brisk else det.long_threshold()
+        tilt_ok = float(np.linalg.norm(dg)) <= tilt_max and d2_tilt <= cfg.gate_chi2
+        level_ok = d2_level <= cfg.gate_chi2 and float(np.linalg.norm(dg)) <= tilt_max
+        d2 = min(d2_tilt, d2_level)
+        still = full_count * period_s >= cfg.still_s and _still(f[k - full_count + 1 : k + 1], period_s,
+                                                                  det.sigma2, cfg.still_sd)  # fmt: skip
+        # ...but only with a gravity change a hand could have made (a slow move's acceleration
+        # is near constant around its peak)
+        lost = lost or (still and float(np.linalg.norm(dg)) <= tilt_max)
+        if cfg.gate and not lost and not (tilt_ok or level_ok):
             res.refused += 1
             det.refuse()
             continue
         # accepted: re-run the segment with interpolated gravity, the rest from j0 with ZUPTs
+        undo = (seg_start, seg_state, seg_anchor, g_seg.copy(), speeds[: j0 - seg_start], brisk)
+        accepted_at = k
         det.accept(count)
         g_new = det.gravity.copy()
+        relevel = tilt_ok and not (level_ok and d2_level <= d2_tilt)
+        g_interp_to = g_new if relevel or lost or not cfg.gate else g_seg
         res.tilts_deg.append(math.degrees(math.acos(min(1.0, float(g_new @ g_seg) /
                                                          (np.linalg.norm(g_new) * np.linalg.norm(g_seg))))))
         kf.x, kf.p = seg_state
         steps: list[Step] = [] if seg_anchor is None else [seg_anchor]
         for j in range(seg_start, j0):
-            s = (j - seg_start + 1) / seg_len
-            steps.append(step(f[j] - (g_seg + s * (g_new - g_seg)), False))
+            s = weights[j - seg_start]
+            steps.append(step(f[j] - (g_seg + s * (g_interp_to - g_seg)), False))
         # the interpolation's own error, into the position covariance (honest std after a tilt)
         p = kf.p.copy()
-        p[:, P, P] += (cfg.relevel_model * np.abs(g_new - g_seg) * (seg_len * period_s) ** 2 / 6) ** 2
+        seg_s = seg_len * period_s
+        p[:, P, P] += (np.abs(g_interp_to - g_seg) * (cfg.relevel_model * seg_s + cfg.relevel_lag_s) * seg_s / 2) ** 2
         kf.p = p
         saved = []
         for j in range(j0, k + 1):
@@ -357,6 +439,24 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
     out_s[~smoothed_done] = out_f[~smoothed_done]
     sd_s[~smoothed_done] = sd_f[~smoothed_done]
     return res
+
+
+def _still(f: np.ndarray, period_s: float, sigma2: float, bound_sd: float) -> bool:
+    """No axis of `f` has a fitted slope beyond `bound_sd` of the slope's own noise."""
+    n = len(f)
+    tau = (np.arange(n) - (n - 1) / 2) * period_s
+    slope = tau @ (f - f.mean(axis=0)) / float(tau @ tau)
+    return bool(np.all(np.abs(slope) < bound_sd * math.sqrt(sigma2 / float(tau @ tau))))
+
+
+def _tilt_weights(speeds: list[float], moving: int, total: int) -> np.ndarray:
+    """Re-levelling weight per segment sample: the share of the path (integrated speed) covered
+    by the first `moving` samples; 1 from there to `total` (the candidate rest)."""
+    w = np.ones(total)
+    if moving > 0:
+        path = np.cumsum(speeds[:moving])
+        w[:moving] = path / path[-1] if path[-1] > 0 else (np.arange(moving) + 1) / moving
+    return w
 
 
 def detect(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.ndarray,
