@@ -49,8 +49,8 @@ NODE: Final = 1
 #: The new detector's settings for a foot: a stance carries 15-45 mg of sway and impact ringing
 #: (measured on these recordings), far above a hand's tremor. Chosen on these two recordings
 #: (docs/accuracy.md, "Real motion"), so the figures they give are not an independent test.
-FOOT_CONFIG: Final = zupt.ZuptConfig(tremor_mg=15.0, vector_sd=10.0, long_floor_mps2=0.2, exit_factor=4.0,
-                                     min_rest_s=0.1, gate=False)  # fmt: skip
+FOOT_CONFIG: Final = zupt.ZuptConfig(tremor_mg=18.0, vector_sd=10.0, long_floor_mps2=0.25, exit_factor=4.0,
+                                     min_rest_s=0.1, max_spread=30.0, gate=False)  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
