@@ -80,7 +80,7 @@ class ZuptConfig:
     # it, per axis, within `still_sd` of its noise) is still, whatever the filter's velocity says:
     # a slow move's acceleration keeps changing (minimum jerk), a pause's does not. This is what
     # lets the filter recover after it refused a real rest.
-    still_s: float = 0.5
+    still_s: float = 0.8
     still_sd: float = 3.0
     # the tilt is taken to grow with the distance travelled (a hand turns as it moves), so the
     # re-levelling weight of each sample is the share of the segment's path behind it; the
@@ -385,7 +385,8 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
         d2_level, _ = gate_distance(kf.x[:, V], kf.p[:, V, V], np.zeros(3), seg_len * period_s, 0.0, cfg)
         tilt_deg = min(cfg.max_tilt_deg, cfg.tilt_rate_dps * seg_len * period_s)
         tilt_max = max(det.long_threshold(), math.sin(math.radians(tilt_deg)) * det.g) if brisk else det.long_threshold()
-        tilt_ok = float(np.linalg.norm(dg)) <= tilt_max and d2_tilt <= cfg.gate_chi2
+        # a gentle segment did not tilt the board: only the level hypothesis applies there
+        tilt_ok = brisk and float(np.linalg.norm(dg)) <= tilt_max and d2_tilt <= cfg.gate_chi2
         level_ok = d2_level <= cfg.gate_chi2 and float(np.linalg.norm(dg)) <= tilt_max
         d2 = min(d2_tilt, d2_level)
         still = full_count * period_s >= cfg.still_s and _still(f[k - full_count + 1 : k + 1], period_s,
