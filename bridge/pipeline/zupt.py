@@ -381,8 +381,13 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
         share_s = float(np.sum(weights)) * period_s
         # two hypotheses: the board tilted during the segment (re-level, with the tilt bounded by
         # what a hand does), or it did not (gravity as the last rest left it)
-        d2_tilt, _ = gate_distance(kf.x[:, V], kf.p[:, V, V], dg, seg_len * period_s, share_s, cfg)
-        d2_level, _ = gate_distance(kf.x[:, V], kf.p[:, V, V], np.zeros(3), seg_len * period_s, 0.0, cfg)
+        # The velocity variance the gate uses: white measurement noise integrated over the
+        # segment (R dt T per axis). The filter's own P_vv, with qc = 10, is ~10x larger than
+        # its real error on these scenarios (the published std problem of issue 14) and would
+        # let a slow move's 0.1 m/s pass as zero; the smaller of the two is used.
+        v_var = np.minimum(kf.p[:, V, V], r * period_s * (k - seg_start + 1) * period_s)
+        d2_tilt, _ = gate_distance(kf.x[:, V], v_var, dg, seg_len * period_s, share_s, cfg)
+        d2_level, _ = gate_distance(kf.x[:, V], v_var, np.zeros(3), seg_len * period_s, 0.0, cfg)
         tilt_deg = min(cfg.max_tilt_deg, cfg.tilt_rate_dps * seg_len * period_s)
         tilt_max = max(det.long_threshold(), math.sin(math.radians(tilt_deg)) * det.g) if brisk else det.long_threshold()
         # a gentle segment did not tilt the board: only the level hypothesis applies there
