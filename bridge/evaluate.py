@@ -107,6 +107,7 @@ class Run:
     bias_axis: float  # per-axis sd of the position error a rest calibration's bias leaves at the end
     path_m: float | None
     stds: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # method -> (N, 3) published std
+    onset_delays_s: list[float] = dataclasses.field(default_factory=list)  # new detector: rest ends after onsets
 
     def coverage(self, method: str) -> tuple[float, float]:
         """(share of samples and axes with |error| <= 2 std, median of |error| / std)."""
@@ -235,9 +236,10 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
     stds = {"filtered": np.array([std["filtered"][s] for s in keep]),
             "smoothed": np.array([std["smoothed"].get(s, std["filtered"][s]) for s in keep])}
     if detector == "new":
-        est_new, std_new = _new_detector(pipe.calibration, raws, keep, n, period, cfg)
+        est_new, std_new, rest_flags = _new_detector(pipe.calibration, raws, keep, n, period, cfg)
         est.update(est_new)
         stds.update(std_new)
+        onsets = _onset_delays(sc, np.array([t_of[s] for s in keep]), rest_flags)
     t = np.array([t_of[s] for s in keep])
     s_a = float(np.sqrt(np.mean(pipe.calibration.noise_var_for(n))))
     moving = max(0.0, t[-1] - scenarios.REST_S)
@@ -247,11 +249,36 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
     rest_samples = scenarios.REST_S / period
     bias = 0.0 if calibration == "truth" else s_a / math.sqrt(rest_samples) * moving**2 / 2
     return Run(rate, seed, t, np.array([truth[s] for s in keep]), est, floor, bias, getattr(sc, "path_length_m", None),
-               stds)
+               stds, onsets if detector == "new" else [])
+
+
+def _onset_delays(sc: scenarios.Scenario, t: np.ndarray, rest: np.ndarray) -> list[float]:
+    """Per motion onset of the scenario (a move's start after a rest, tremor aside): seconds
+    from the onset to the first sample the new detector no longer calls rest (negative: early)."""
+    traj = sc.trajectory.parts[0] if isinstance(sc.trajectory, scenarios.Sum) else sc.trajectory
+    if not isinstance(traj, scenarios.Piecewise):
+        return []
+    still = [bool(np.all(c[1:] == 0)) for c in traj.coeffs]
+    out = []
+    for seg in range(1, len(still)):
+        if not (still[seg - 1] and not still[seg]):
+            continue
+        onset, rest_from = float(traj.starts[seg]), float(traj.starts[seg - 1])
+        i, i0 = int(np.searchsorted(t, onset)), int(np.searchsorted(t, rest_from))
+        if i >= len(t) or not rest[i0:i].any():
+            continue  # the rest before it was missed: no onset to detect (scored as a missed rest)
+        if rest[i - 1]:
+            moving = np.flatnonzero(~rest[i:])
+            if len(moving):
+                out.append(float(t[i + moving[0]] - onset))
+        else:  # the rest ended before the move began
+            last = i0 + int(np.flatnonzero(rest[i0:i])[-1])
+            out.append(float(t[last + 1] - onset))
+    return out
 
 
 def _new_detector(cal: Calibration, raws: list[RawSample], keep: list[int], n: int, period: float,
-                  cfg: config_mod.Config) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:  # fmt: skip
+                  cfg: config_mod.Config) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], np.ndarray]:  # fmt: skip
     """zupt.track over the same calibrated samples the pipeline filtered (from its first one)."""
     zero, cpg, gravity = cal.arrays()
     first = keep[0]
@@ -263,7 +290,7 @@ def _new_detector(cal: Calibration, raws: list[RawSample], keep: list[int], n: i
     index = {m.seq: i for i, m in enumerate(samples)}
     rows = [index[s] for s in keep]
     return ({"zupt-filtered": tr.filtered[rows], "zupt-smoothed": tr.smoothed[rows]},
-            {"zupt-filtered": tr.std_filtered[rows], "zupt-smoothed": tr.std_smoothed[rows]})
+            {"zupt-filtered": tr.std_filtered[rows], "zupt-smoothed": tr.std_smoothed[rows]}, tr.rest[rows])
 
 
 def _methods(runs: list[Run]) -> tuple[str, ...]:
@@ -289,6 +316,12 @@ def summarise(runs: list[Run]) -> list[dict[str, Any]]:
                 row[f"{m}_median_err_over_std"] = float(np.median(err / std))
         if mine[0].path_m:
             row["path_m"] = float(np.mean([r.path_m for r in mine]))  # type: ignore[misc]
+        delays = np.concatenate([r.onset_delays_s for r in mine]) if any(r.onset_delays_s for r in mine) else None
+        if delays is not None:
+            row["onsets"] = len(delays)
+            row["onset_delay_median_s"] = float(np.median(delays))
+            row["onset_delay_p90_s"] = float(np.percentile(delays, 90))
+            row["onset_within_20ms"] = float(np.mean(np.abs(delays) <= 0.02))
         row["paper_table"] = PAPER_TABLE.get(int(rate))
         rows.append(row)
     return rows
@@ -321,6 +354,12 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
     for r in rows:
         lines.append(f"| {r['rate_hz']:g} | " + " | ".join(
             f"{100 * r[f'{m}_cover2sd']:.1f} % / {r[f'{m}_median_err_over_std']:.2f}" for m in cov) + " |")  # fmt: skip
+    if "onsets" in rows[0]:
+        lines += ["", "Motion onsets (new detector): delay from a move's start to the end of the rest", "",
+                  "| rate (Hz) | onsets | median (ms) | 90th percentile (ms) | within 20 ms |", "|---|---|---|---|---|"]
+        for r in rows:
+            lines.append(f"| {r['rate_hz']:g} | {r['onsets']} | {1e3 * r['onset_delay_median_s']:.0f} | "
+                         f"{1e3 * r['onset_delay_p90_s']:.0f} | {100 * r['onset_within_20ms']:.0f} % |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
