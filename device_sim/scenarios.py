@@ -25,6 +25,7 @@ import numpy as np
 from .sensor import G0
 
 REST_S: Final = 2.0  # leading rest: 1024 conversions on the board, 1 s on the host, margin
+HAND_PEAK_MPS2: Final = 5.0  # the handheld scenario's moves peak at most here (half a g)
 
 
 class Trajectory(Protocol):
@@ -348,7 +349,7 @@ class Tremor:
     """Band-limited acceleration noise with exact p, v, a: per axis a sum of sinusoids at
     random frequencies inside `band_hz` and random phases, scaled to `rms_mps2` per axis. Its
     position and velocity oscillate around zero (a few micrometres and well under 1 mm/s at
-    8-12 Hz), so the truth keeps its rests."""
+    8-12 Hz) and are zero at t = 0, so the truth keeps its rests."""
 
     freqs_hz: np.ndarray  # (K, 3)
     phases: np.ndarray  # (K, 3)
@@ -358,7 +359,9 @@ class Tremor:
     def draw(cls, rng: np.random.Generator, rms_mps2: float, band_hz: tuple[float, float],
              components: int = 12) -> Tremor:  # fmt: skip
         freqs = rng.uniform(band_hz[0], band_hz[1], (components, 3))
-        phases = rng.uniform(0, 2 * math.pi, (components, 3))
+        # +-90 degrees: every component starts with zero velocity, so the board starts at rest
+        # (random signs keep the components from adding up at t = 0)
+        phases = rng.choice([-math.pi / 2, math.pi / 2], (components, 3))
         weights = rng.uniform(0.5, 1.0, (components, 3))
         # a sum of sinusoids of amplitudes A_k has mean square sum(A_k^2) / 2
         amp = weights * rms_mps2 * math.sqrt(2) / np.sqrt(np.sum(weights**2, axis=0))
@@ -369,7 +372,7 @@ class Tremor:
         arg = w[None] * np.asarray(t, float)[:, None, None] + self.phases[None]  # (N, K, 3)
         a = np.sum(self.amp_mps2 * np.sin(arg), axis=1)
         v = np.sum(-self.amp_mps2 / w * np.cos(arg), axis=1)
-        p = np.sum(-self.amp_mps2 / w**2 * np.sin(arg), axis=1)
+        p = np.sum(-self.amp_mps2 / w**2 * (np.sin(arg) - np.sin(self.phases[None])), axis=1)
         return p, v, a
 
 
@@ -417,7 +420,8 @@ def _tilt_step(rng: np.random.Generator, pose: np.ndarray, tilt_deg: tuple[float
 def handheld(seed: int = 0, duration_s: float = 60.0, tremor_mg: float = 4.0,
              tremor_band_hz: tuple[float, float] = (8.0, 12.0), tilt_deg: tuple[float, float] = (1.0, 2.0),
              slow_share: float = 0.15) -> Scenario:  # fmt: skip
-    """A hand moving a board about: moves of 0.2-1 m in 0.5-2 s, pauses of 0.15-1 s, tremor
+    """A hand moving a board about: moves of 0.2-1 m in 0.5-2 s (peaking at most at half a g),
+    pauses of 0.15-1 s, tremor
     (`tremor_mg` rms per axis in `tremor_band_hz`, from t = 0, the lead rest included: a hand
     holds it), a tilt of `tilt_deg` during every move that stays through the pause after it
     (so the gravity direction seen at each pause changes), and a share `slow_share` of slow moves
@@ -435,7 +439,9 @@ def handheld(seed: int = 0, duration_s: float = 60.0, tremor_mg: float = 4.0,
             dist = rng.uniform(0.2, 0.6)
             move_s = math.sqrt(5.7735 * dist / rng.uniform(0.05, 0.095))
         else:
-            dist, move_s = rng.uniform(0.2, 1.0), rng.uniform(0.5, 2.0)
+            # a hand's move peaks at half a g or less: a 1 m move takes at least 1.07 s
+            dist = rng.uniform(0.2, 1.0)
+            move_s = rng.uniform(max(0.5, math.sqrt(5.7735 * dist / HAND_PEAK_MPS2)), 2.0)
         if b.t + move_s > duration_s - 1.0:
             break
         starts.append(b.t)
