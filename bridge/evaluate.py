@@ -44,8 +44,8 @@ from . import config as config_mod
 from .calibrate_cmd import FaceCollector
 from .dispatch import Dispatcher
 from .errors import UsageError
-from .pipeline.calibration import Calibration, CalibrationStore
 from .pipeline import zupt
+from .pipeline.calibration import Calibration, CalibrationStore
 from .pipeline.kalman import A, AxisKalman
 from .pipeline.units import G0, counts_to_mps2, integrator_to_m, mean_counts
 
@@ -277,8 +277,11 @@ def _onset_delays(sc: scenarios.Scenario, t: np.ndarray, rest: np.ndarray) -> li
     return out
 
 
+Arrays = dict[str, np.ndarray]
+
+
 def _new_detector(cal: Calibration, raws: list[RawSample], keep: list[int], n: int, period: float,
-                  cfg: config_mod.Config) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], np.ndarray]:  # fmt: skip
+                  cfg: config_mod.Config) -> tuple[Arrays, Arrays, np.ndarray]:  # fmt: skip
     """zupt.track over the same calibrated samples the pipeline filtered (from its first one)."""
     zero, cpg, gravity = cal.arrays()
     first = keep[0]

@@ -47,7 +47,7 @@ def run(rate_hz: float, reading: str, seed: int) -> tuple[float, float, float]:
     """Final errors (m): the paper's KF in 3-D, double integration in 3-D, the KF's mean
     |error| per axis."""
     dt = 1 / rate_hz
-    n = int(round(DURATION_S * rate_hz))
+    n = round(DURATION_S * rate_hz)
     t = np.arange(n + 1) * dt
     w = 2 * math.pi * FREQ_HZ
     acc = G0 * np.sin(w * t)

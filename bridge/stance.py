@@ -75,7 +75,8 @@ def load(path: pathlib.Path) -> Recording:
     return Recording(path.stem, t, np.stack(cols[:3], axis=1), np.stack(cols[3:], axis=1))
 
 
-def label_rests(rec: Recording, threshold_dps: float = GYRO_REST_DPS, min_s: float = MIN_REST_S) -> list[tuple[int, int]]:
+def label_rests(rec: Recording, threshold_dps: float = GYRO_REST_DPS,
+                min_s: float = MIN_REST_S) -> list[tuple[int, int]]:  # fmt: skip
     """[start, end) sample ranges where |gyro| < threshold for at least min_s."""
     quiet = np.linalg.norm(rec.gyro_dps, axis=1) < threshold_dps
     return [(a, b) for a, b in _runs(quiet) if (b - a) / RATE_HZ >= min_s]
@@ -83,7 +84,7 @@ def label_rests(rec: Recording, threshold_dps: float = GYRO_REST_DPS, min_s: flo
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist(), strict=True))
 
 
 def to_counts(accel_g: np.ndarray, oversample: int = 8, seed: int = 0) -> np.ndarray:
@@ -127,7 +128,7 @@ def score(rest: np.ndarray, labels: list[tuple[int, int]], margin_s: float = MAR
         widened[max(0, a - m) : b + m] = True
     scored = np.arange(n) >= skip
     moving = ~labelled & scored
-    false_share = float(np.sum(rest & ~widened & scored) / max(1, np.sum(moving)))
+    false_share = float(np.sum(rest & ~widened & scored)) / max(1, int(np.sum(moving)))
     runs = _runs(rest)
     found, onsets, ends = 0, [], []
     for a, b in labels:

@@ -389,7 +389,7 @@ class TiltSchedule:
         t = np.asarray(t, float)
         out = np.empty((len(t), 3, 3))
         out[:] = self.poses[0]
-        for i, (start, dur) in enumerate(zip(self.starts, self.durations)):
+        for i, (start, dur) in enumerate(zip(self.starts, self.durations, strict=True)):
             a, b = self.poses[i], self.poses[i + 1]
             axis, angle = _axis_angle(b @ a.T)
             mask = t >= start
@@ -413,8 +413,10 @@ def _tilt_step(rng: np.random.Generator, pose: np.ndarray, tilt_deg: tuple[float
         # the axis that rotates world z in board axes back towards the board's z
         back = np.cross(up, np.array([0.0, 0.0, 1.0]))
         axis = back / np.linalg.norm(back)
-        return _rodrigues(axis, np.array([angle]))[0] @ pose
-    return pose @ _rodrigues(axis, np.array([angle]))[0]
+        turned: np.ndarray = _rodrigues(axis, np.array([angle]))[0] @ pose
+        return turned
+    tilted: np.ndarray = pose @ _rodrigues(axis, np.array([angle]))[0]
+    return tilted
 
 
 def handheld(seed: int = 0, duration_s: float = 60.0, tremor_mg: float = 4.0,

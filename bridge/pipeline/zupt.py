@@ -389,11 +389,12 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
         d2_tilt, _ = gate_distance(kf.x[:, V], v_var, dg, seg_len * period_s, share_s, cfg)
         d2_level, _ = gate_distance(kf.x[:, V], v_var, np.zeros(3), seg_len * period_s, 0.0, cfg)
         tilt_deg = min(cfg.max_tilt_deg, cfg.tilt_rate_dps * seg_len * period_s)
-        tilt_max = max(det.long_threshold(), math.sin(math.radians(tilt_deg)) * det.g) if brisk else det.long_threshold()
+        tilt_max = det.long_threshold()
+        if brisk:
+            tilt_max = max(tilt_max, math.sin(math.radians(tilt_deg)) * det.g)
         # a gentle segment did not tilt the board: only the level hypothesis applies there
         tilt_ok = brisk and float(np.linalg.norm(dg)) <= tilt_max and d2_tilt <= cfg.gate_chi2
         level_ok = d2_level <= cfg.gate_chi2 and float(np.linalg.norm(dg)) <= tilt_max
-        d2 = min(d2_tilt, d2_level)
         still = full_count * period_s >= cfg.still_s and _still(f[k - full_count + 1 : k + 1], period_s,
                                                                   det.sigma2, cfg.still_sd)  # fmt: skip
         # ...but only with a gravity change a hand could have made (a slow move's acceleration
@@ -410,8 +411,8 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
         g_new = det.gravity.copy()
         relevel = tilt_ok and not (level_ok and d2_level <= d2_tilt)
         g_interp_to = g_new if relevel or lost or not cfg.gate else g_seg
-        res.tilts_deg.append(math.degrees(math.acos(min(1.0, float(g_new @ g_seg) /
-                                                         (np.linalg.norm(g_new) * np.linalg.norm(g_seg))))))
+        cos_tilt = float(g_new @ g_seg) / float(np.linalg.norm(g_new) * np.linalg.norm(g_seg))
+        res.tilts_deg.append(math.degrees(math.acos(min(1.0, cos_tilt))))
         kf.x, kf.p = seg_state
         steps: list[Step] = [] if seg_anchor is None else [seg_anchor]
         for j in range(seg_start, j0):
@@ -432,7 +433,7 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
         if len(steps) > 1:
             xs, ps = rts(steps)
             first = seg_start - (1 if seg_anchor is not None else 0)
-            for i, (x, pp) in enumerate(zip(xs, ps)):
+            for i, (x, pp) in enumerate(zip(xs, ps, strict=True)):
                 j = first + i
                 if 0 <= j < n:
                     out_s[j] = x[:, P]

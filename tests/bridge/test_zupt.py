@@ -72,7 +72,7 @@ def _slow_glide() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def test_the_gate_refuses_the_quiet_middle_of_a_slow_move() -> None:
-    t, f, v = _slow_glide()
+    _, f, v = _slow_glide()
     kwargs = dict(noise_var=np.full(3, NOISE_MPS2**2), gravity=np.array([0.0, 0.0, G0]), qc=10.0)
     gated = zupt.track(f, PERIOD_S, **kwargs)  # type: ignore[arg-type]
     ungated = zupt.track(f, PERIOD_S, config=zupt.ZuptConfig(gate=False), **kwargs)  # type: ignore[arg-type]
