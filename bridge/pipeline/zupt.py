@@ -68,7 +68,7 @@ class ZuptConfig:
     # gate
     gate: bool = True
     gate_chi2: float = CHI2_3DOF_999
-    gate_floor_mps: float = 0.003  # velocity a hand "at rest" has (tremor, drift), 1 sd
+    gate_floor_mps: float = 0.002  # velocity a hand "at rest" has (tremor, drift), 1 sd
     max_tilt_deg: float = 4.0  # a candidate whose gravity moved more than this since the last rest is motion
     tilt_rate_dps: float = 5.0  # ...or more than this rate over the segment (a hand turns 1-2 deg per move)
     # a hand tilts while it moves briskly; after a gentle segment (|f - g| never above this)
@@ -89,7 +89,7 @@ class ZuptConfig:
     relevel_lag_s: float = 0.02
     # the gravity a rest leaves is itself uncertain (a short rest's mean, a tilt while still):
     # a velocity error of this x the segment's length is plausible at the next rest
-    gravity_sd_mps2: float = 0.005
+    gravity_sd_mps2: float = 0.002
     zupt_sd_mps: float = 0.002
 
 
