@@ -44,6 +44,7 @@ from . import config as config_mod
 from .calibrate_cmd import FaceCollector
 from .dispatch import Dispatcher
 from .errors import UsageError
+from .pipeline import zupt
 from .pipeline.calibration import Calibration, CalibrationStore
 from .pipeline.kalman import A, AxisKalman
 from .pipeline.units import G0, counts_to_mps2, integrator_to_m, mean_counts
@@ -51,6 +52,9 @@ from .pipeline.units import G0, counts_to_mps2, integrator_to_m, mean_counts
 DEFAULT_RATES: Final = (1, 5, 10, 25, 50, 100, 500, 1000)
 CALIBRATIONS: Final = ("rest", "six-position", "truth")
 METHODS: Final = ("firmware", "paper-kf", "filtered", "smoothed", "floor", "floor+cal")
+#: with `--detector new`: the same filter with bridge/pipeline/zupt.py's detector, gate and re-levelling
+NEW_METHODS: Final = ("zupt-filtered", "zupt-smoothed")
+DETECTORS: Final = ("today", "new")
 PAPER_NOISE_G: Final = 0.166
 PAPER_TABLE: Final = {1: 98.3, 5: 44.9, 10: 20.6, 25: 26.5, 50: 21.9, 100: 29.4, 500: 25.4, 1000: 26.5}
 EPOCH: Final = 1_700_000_000.0
@@ -75,6 +79,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help="override a sensor field of the profile (as in accelbridge sim)")
     p.add_argument("--temp-ramp", type=float, default=0.0, help="degC per minute from 25 degC (temperature drift)")
     p.add_argument("--config", type=pathlib.Path, help="bridge config (pipeline settings)")
+    p.add_argument("--detector", choices=DETECTORS, default="today",
+                   help="new: also run bridge/pipeline/zupt.py's detector, gated ZUPTs and re-levelling with the "
+                        "Python filter over the same samples (methods zupt-filtered, zupt-smoothed)")
+    p.add_argument("--realdata", type=pathlib.Path, nargs="?", const=pathlib.Path("../shared/data/xio-gait-tracking"),
+                   metavar="DIR", help="score the rest detectors on the gait recordings in DIR (default "
+                                       "../shared/data/xio-gait-tracking) instead of a scenario")
+    p.add_argument("--paper-float", action="store_true",
+                   help="the paper's Simulink experiment in floating point (no sensor, no ADC) under each "
+                        "reading of its 0.166 g noise, beside its table (bridge/paper_float.py)")
     p.add_argument("--out", type=pathlib.Path, help="write the table: .md or .csv")
     p.add_argument("--plot", type=pathlib.Path, help="write PNG figures into this directory")
     p.add_argument("--no-progress", action="store_true")
@@ -93,6 +106,14 @@ class Run:
     floor_axis: float  # per-axis sd of the white-noise floor at the end
     bias_axis: float  # per-axis sd of the position error a rest calibration's bias leaves at the end
     path_m: float | None
+    stds: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # method -> (N, 3) published std
+    onset_delays_s: list[float] = dataclasses.field(default_factory=list)  # new detector: rest ends after onsets
+
+    def coverage(self, method: str) -> tuple[float, float]:
+        """(share of samples and axes with |error| <= 2 std, median of |error| / std)."""
+        err = np.abs(self.estimates[method] - self.truth)
+        std = np.maximum(self.stds[method], 1e-12)
+        return float(np.mean(err <= 2 * std)), float(np.median(err / std))
 
     def final(self, method: str) -> float:
         if method == "floor":
@@ -147,7 +168,7 @@ def six_position_calibration(cfg: config_mod.Config, sensor: SensorConfig, timin
 
 def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, seed: int, duration: float | None,
              oversample: int, cfg: config_mod.Config, calibration: str = "rest",
-             temp_ramp: float = 0.0) -> Run:  # fmt: skip
+             temp_ramp: float = 0.0, detector: str = "today") -> Run:  # fmt: skip
     sc = scenarios.get(scenario_name, seed=seed, duration_s=duration)
     dur = duration if duration is not None else sc.duration_s
     period_us = round(1e6 / rate)
@@ -168,14 +189,17 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
     dispatcher = Dispatcher(cfg, store=CalibrationStore(None), presets=presets, six_positions=six)
     filtered: dict[int, np.ndarray] = {}
     smoothed: dict[int, np.ndarray] = {}
+    std: dict[str, dict[int, np.ndarray]] = {"filtered": {}, "smoothed": {}}
     raws: list[RawSample] = []
     for t, event in raw_frames:
         if isinstance(event, RawSample):
             raws.append(event)
         for est in dispatcher.feed(t, event):
             (filtered if est.kind == "filtered" else smoothed)[est.seq] = np.array(est.position)
+            std[est.kind][est.seq] = np.array(est.std)
     for est in dispatcher.drain():  # smoothing passes the run ended during (node.py: they run in slices)
         smoothed[est.seq] = np.array(est.position)
+        std[est.kind][est.seq] = np.array(est.std)
     pipe = dispatcher.pipelines[NODE]
     if pipe.calibration is None or not filtered:
         raise UsageError(f"rate {rate} Hz: the run is too short for the {cfg.pipeline.calibration_s} s calibration")
@@ -212,6 +236,13 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
         "filtered": np.array([filtered[s] for s in keep]),
         "smoothed": np.array([smoothed.get(s, filtered[s]) for s in keep]),
     }
+    stds = {"filtered": np.array([std["filtered"][s] for s in keep]),
+            "smoothed": np.array([std["smoothed"].get(s, std["filtered"][s]) for s in keep])}
+    if detector == "new":
+        est_new, std_new, rest_flags = _new_detector(pipe.calibration, raws, keep, n, period, cfg)
+        est.update(est_new)
+        stds.update(std_new)
+        onsets = _onset_delays(sc, np.array([t_of[s] for s in keep]), rest_flags)
     t = np.array([t_of[s] for s in keep])
     s_a = float(np.sqrt(np.mean(pipe.calibration.noise_var_for(n))))
     moving = max(0.0, t[-1] - scenarios.REST_S)
@@ -220,37 +251,99 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
     # grows as b T^2 / 2 (zero when the calibration is given)
     rest_samples = scenarios.REST_S / period
     bias = 0.0 if calibration == "truth" else s_a / math.sqrt(rest_samples) * moving**2 / 2
-    return Run(rate, seed, t, np.array([truth[s] for s in keep]), est, floor, bias, getattr(sc, "path_length_m", None))
+    return Run(rate, seed, t, np.array([truth[s] for s in keep]), est, floor, bias, getattr(sc, "path_length_m", None),
+               stds, onsets if detector == "new" else [])
+
+
+def _onset_delays(sc: scenarios.Scenario, t: np.ndarray, rest: np.ndarray) -> list[float]:
+    """Per motion onset of the scenario (a move's start after a rest, tremor aside): seconds
+    from the onset to the first sample the new detector no longer calls rest (negative: early)."""
+    traj = sc.trajectory.parts[0] if isinstance(sc.trajectory, scenarios.Sum) else sc.trajectory
+    if not isinstance(traj, scenarios.Piecewise):
+        return []
+    still = [bool(np.all(c[1:] == 0)) for c in traj.coeffs]
+    out = []
+    for seg in range(1, len(still)):
+        if not (still[seg - 1] and not still[seg]):
+            continue
+        onset, rest_from = float(traj.starts[seg]), float(traj.starts[seg - 1])
+        i, i0 = int(np.searchsorted(t, onset)), int(np.searchsorted(t, rest_from))
+        if i >= len(t) or not rest[i0:i].any():
+            continue  # the rest before it was missed: no onset to detect (scored as a missed rest)
+        if rest[i - 1]:
+            moving = np.flatnonzero(~rest[i:])
+            if len(moving):
+                out.append(float(t[i + moving[0]] - onset))
+        else:  # the rest ended before the move began
+            last = i0 + int(np.flatnonzero(rest[i0:i])[-1])
+            out.append(float(t[last + 1] - onset))
+    return out
+
+
+Arrays = dict[str, np.ndarray]
+
+
+def _new_detector(cal: Calibration, raws: list[RawSample], keep: list[int], n: int, period: float,
+                  cfg: config_mod.Config) -> tuple[Arrays, Arrays, np.ndarray]:  # fmt: skip
+    """zupt.track over the same calibrated samples the pipeline filtered (from its first one)."""
+    zero, cpg, gravity = cal.arrays()
+    first = keep[0]
+    samples = [m for m in raws if m.seq >= first]
+    f = np.array([counts_to_mps2(mean_counts((m.x, m.y, m.z), n), zero, cpg, np.zeros(3), cal.matrix())
+                  for m in samples])  # fmt: skip
+    tr = zupt.track(f, period, noise_var=cal.noise_var_for(n), gravity=gravity * G0, qc=cfg.pipeline.qc,
+                    config=zupt.ZuptConfig(zupt_sd_mps=cfg.pipeline.zupt_sd_mps))  # fmt: skip
+    index = {m.seq: i for i, m in enumerate(samples)}
+    rows = [index[s] for s in keep]
+    return ({"zupt-filtered": tr.filtered[rows], "zupt-smoothed": tr.smoothed[rows]},
+            {"zupt-filtered": tr.std_filtered[rows], "zupt-smoothed": tr.std_smoothed[rows]}, tr.rest[rows])
+
+
+def _methods(runs: list[Run]) -> tuple[str, ...]:
+    return METHODS + tuple(m for m in NEW_METHODS if m in runs[0].estimates)
 
 
 def summarise(runs: list[Run]) -> list[dict[str, Any]]:
     rows = []
+    methods = _methods(runs)
     for rate in sorted({r.rate for r in runs}):
         mine = [r for r in runs if r.rate == rate]
         row: dict[str, Any] = {"rate_hz": rate, "seeds": len(mine)}
-        for m in METHODS:
+        for m in methods:
             finals = np.array([r.final(m) for r in mine])
             row[f"{m}_final"] = float(finals.mean())
             row[f"{m}_final_sd"] = float(finals.std())
             if not m.startswith("floor"):
                 row[f"{m}_rms"] = float(np.mean([r.rms(m) for r in mine]))
+            if m in mine[0].stds:  # uncertainty: pooled over seeds, samples and axes
+                err = np.concatenate([np.abs(r.estimates[m] - r.truth).ravel() for r in mine])
+                std = np.concatenate([np.maximum(r.stds[m], 1e-12).ravel() for r in mine])
+                row[f"{m}_cover2sd"] = float(np.mean(err <= 2 * std))
+                row[f"{m}_median_err_over_std"] = float(np.median(err / std))
         if mine[0].path_m:
             row["path_m"] = float(np.mean([r.path_m for r in mine]))  # type: ignore[misc]
+        delays = np.concatenate([r.onset_delays_s for r in mine]) if any(r.onset_delays_s for r in mine) else None
+        if delays is not None:
+            row["onsets"] = len(delays)
+            row["onset_delay_median_s"] = float(np.median(delays))
+            row["onset_delay_p90_s"] = float(np.percentile(delays, 90))
+            row["onset_within_20ms"] = float(np.mean(np.abs(delays) <= 0.02))
         row["paper_table"] = PAPER_TABLE.get(int(rate))
         rows.append(row)
     return rows
 
 
 def markdown(rows: list[dict[str, Any]], title: str) -> str:
-    head = ["rate (Hz)"] + [f"{m} final (m)" for m in METHODS] + ["paper's table (m)"]
+    methods = tuple(m for m in METHODS + NEW_METHODS if f"{m}_final" in rows[0])
+    head = ["rate (Hz)"] + [f"{m} final (m)" for m in methods] + ["paper's table (m)"]
     lines = [f"{title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [f"{r['rate_hz']:g}"]
-        for m in METHODS:
+        for m in methods:
             cells.append(f"{r[f'{m}_final']:.3g} +- {r[f'{m}_final_sd']:.2g}")
         cells.append("-" if r["paper_table"] is None else f"{r['paper_table']}")
         lines.append("| " + " | ".join(cells) + " |")
-    est = [m for m in METHODS if not m.startswith("floor")]
+    est = [m for m in methods if not m.startswith("floor")]
     lines += ["", "RMS 3-D error over the run (m), mean over seeds:", "",
               "| rate (Hz) | " + " | ".join(est) + " |", "|---|" + "---|" * len(est)]  # fmt: skip
     for r in rows:
@@ -261,6 +354,18 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
         for r in rows:
             lines.append(f"| {r['rate_hz']:g} | {r['path_m']:.1f} | "
                          + " | ".join(f"{100 * r[f'{m}_final'] / r['path_m']:.2f} %" for m in est) + " |")  # fmt: skip
+    cov = [m for m in est if f"{m}_cover2sd" in rows[0]]
+    lines += ["", "Uncertainty (every sample and axis): share with |error| <= 2 std / median |error| / std "
+              "(a Gaussian: 95 % / 0.67):", "", "| rate (Hz) | " + " | ".join(cov) + " |", "|---|" + "---|" * len(cov)]
+    for r in rows:
+        lines.append(f"| {r['rate_hz']:g} | " + " | ".join(
+            f"{100 * r[f'{m}_cover2sd']:.1f} % / {r[f'{m}_median_err_over_std']:.2f}" for m in cov) + " |")  # fmt: skip
+    if "onsets" in rows[0]:
+        lines += ["", "Motion onsets (new detector): delay from a move's start to the end of the rest", "",
+                  "| rate (Hz) | onsets | median (ms) | 90th percentile (ms) | within 20 ms |", "|---|---|---|---|---|"]
+        for r in rows:
+            lines.append(f"| {r['rate_hz']:g} | {r['onsets']} | {1e3 * r['onset_delay_median_s']:.0f} | "
+                         f"{1e3 * r['onset_delay_p90_s']:.0f} | {100 * r['onset_within_20ms']:.0f} % |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -294,7 +399,45 @@ def plot(runs: list[Run], directory: pathlib.Path, title: str) -> list[pathlib.P
     return out
 
 
+def run_realdata(args: argparse.Namespace) -> int:
+    from . import stance
+
+    directory: pathlib.Path = args.realdata
+    if not directory.is_dir() or not any(directory.glob("*.csv")):
+        raise UsageError(f"--realdata {directory}: no .csv recordings there (see ../shared/data/README.md)")
+    if args.out is not None and args.out.suffix != ".md":
+        raise UsageError("--out with --realdata must end in .md")
+    text = (f"Rest detectors on {directory} (oversample {args.oversample}; labels: |gyro| < "
+            f"{stance.GYRO_REST_DPS:g} deg/s for >= {stance.MIN_REST_S:g} s; margin {1e3 * stance.MARGIN_S:g} ms)\n\n"
+            + stance.markdown(stance.evaluate_dir(directory, args.oversample)))  # fmt: skip
+    print(text)
+    if args.out is not None:
+        args.out.write_text(text)
+    return 0
+
+
+def run_paper_float(args: argparse.Namespace) -> int:
+    from . import paper_float
+
+    try:
+        rates = [float(x) for x in args.rates.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"--rates {args.rates!r}: give numbers separated by commas") from None
+    if not rates or any(not 0 < r <= 10000 for r in rates) or args.seeds < 1:
+        raise UsageError("--rates must be within 0..10000 Hz and --seeds >= 1")
+    text = (f"The paper's Kalman experiment in floating point, {args.seeds} seeds, mean final error\n\n"
+            + paper_float.table(rates, args.seeds))
+    print(text)
+    if args.out is not None:
+        args.out.write_text(text)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.realdata is not None:
+        return run_realdata(args)
+    if args.paper_float:
+        return run_paper_float(args)
     cfg = config_mod.load(args.config) if args.config else config_mod.parse({})
     try:
         rates = [float(x) for x in args.rates.split(",") if x.strip()]
@@ -308,6 +451,8 @@ def run(args: argparse.Namespace) -> int:
         scenarios.get(args.scenario, seed=0, duration_s=args.duration)
     except KeyError as exc:
         raise UsageError(f"unknown scenario {exc.args[0]!r} (see accelbridge sim --list)") from None
+    except ValueError as exc:
+        raise UsageError(f"scenario {args.scenario}: {exc}") from None
     sensor = sensor_config(args.profile, args.set)
     if args.out is not None and args.out.suffix not in (".md", ".csv"):
         raise UsageError("--out must end in .md or .csv")
@@ -319,7 +464,7 @@ def run(args: argparse.Namespace) -> int:
         task = progress.add_task("evaluate", total=len(cases))
         for rate, seed in cases:
             runs.append(run_case(args.scenario, sensor, rate, seed, args.duration, args.oversample, cfg,
-                                 args.calibration, args.temp_ramp))  # fmt: skip
+                                 args.calibration, args.temp_ramp, args.detector))  # fmt: skip
             progress.advance(task)
     rows = summarise(runs)
     profile_text = args.profile + "".join(f", {item}" for item in args.set)

@@ -1,0 +1,490 @@
+"""Rest detection for real pauses, and zero-velocity updates gated by the filter (issue 14).
+
+Theory of operation. Without a gyroscope a tilt cannot be told from an acceleration while the
+board moves, so the gravity direction left by the last rest is stale after every hand-held
+move (1-2 degrees of tilt leave 20-30 mg in the "gravity-free" acceleration). Two regimes:
+
+* **Moving -> rest** uses only rotation-invariant evidence: Skog's SHOE statistic restricted to
+  the accelerometer (Skog et al., "Zero-velocity detection: an algorithm evaluation", IEEE TBME
+  2010, eq. 8 without the gyro term) on a short window (`window_s`, 30 ms by default, a fifth
+  of the shortest rest):
+
+      T = 1/W * sum_j |f_j - g * mean(f)/|mean(f)||^2 / sigma^2
+
+  It fuses the moving variance (spread about the window mean) and the magnitude test (|mean f|
+  against g) and does not care where gravity points. sigma^2 is the calibration's noise; the
+  statistic's level at rest (tremor included) is learned at every rest, and a window is quiet
+  below `gamma` times that level. A run of quiet windows of `min_rest_s` is a *candidate*.
+* A candidate becomes a rest only if the filter agrees: the velocity the filter holds,
+  corrected for the tilt that the candidate's gravity reveals (gravity interpolated linearly in
+  time between the last rest's and this one's over the motion segment), must be plausible as
+  zero under the filter's own velocity covariance plus a model term (Mahalanobis, chi-square 3
+  dof, `gate_chi2`). That refuses the quiet middle of a slow move, where the acceleration is
+  below any threshold for seconds but the filter knows the board moves at 0.1-0.2 m/s. A
+  refused candidate is offered again at the next sample (deferred, not dropped).
+* **At rest** the gravity direction is known (the rest's own mean), so the exit also watches
+  the mean acceleration as a vector: on a short window (fast moves) and a long one
+  (`long_window_s`: slow onsets, where |a| is second order). Their allowances are learned at
+  rests (tremor), with floors from the noise. Hysteresis: the SHOE exit is `exit_factor` times
+  the entry threshold.
+* **Re-levelling**: the rest's mean specific force is its gravity; the filter subtracts it from
+  the next move on, and its magnitude updates the g of the statistic.
+
+`ZuptDetector` is per sample and pure Python on floats (the state machine a live pipeline
+needs); `track()` runs it with the bridge's Python filter (kalman.AxisKalman) over a whole
+trace, offline, with the rewinds and the segment smoother: what `accelbridge evaluate
+--detector new` measures. Nothing here does I/O.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+
+from .kalman import A, AxisKalman, P, Step, V, rts
+
+#: chi-square, 3 degrees of freedom, 99.9 %
+CHI2_3DOF_999: Final = 16.27
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ZuptConfig:
+    window_s: float = 0.03  # SHOE window (OpenShoe / PyShoe use 15-30 ms)
+    tremor_mg: float = 0.0  # rms per axis a rest may carry beyond the sensor's noise (hand tremor, a foot's sway)
+    min_rest_s: float = 0.06  # quiet windows in a row that make a candidate (with the window: ~0.09 s)
+    gamma: float = 3.0  # quiet: T below gamma x the learned rest level
+    exit_factor: float = 2.5  # at rest, T above exit_factor x the entry threshold ends it
+    long_window_s: float = 0.3  # mean-vector exit test for slow onsets
+    long_floor_mps2: float = 0.015  # ...never tighter than this (1.5 mg)
+    vector_sd: float = 6.0  # vector exits: this many learned sd (per axis) of the window mean at rest
+    max_level: float = 40.0  # the learned rest level never grows past this x the noise-only level
+    learn_weight: float = 0.3  # weight of a new rest in the learned levels
+    max_spread: float = 3.0  # learned window-mean spreads stay within this x their white-noise value
+    # gate
+    gate: bool = True
+    gate_chi2: float = CHI2_3DOF_999
+    gate_floor_mps: float = 0.002  # velocity a hand "at rest" has (tremor, drift), 1 sd
+    max_tilt_deg: float = 4.0  # a candidate whose gravity moved more than this since the last rest is motion
+    tilt_rate_dps: float = 5.0  # ...or more than this rate over the segment (a hand turns 1-2 deg per move)
+    # a hand tilts while it moves briskly; after a gentle segment (|f - g| never above this)
+    # gravity must be back where the last rest left it, within the exit test's bound
+    brisk_mps2: float = 0.2
+    recover_s: float = 10.0  # no rest for this long: a long candidate is accepted whatever the gate says
+    recover_run_s: float = 0.3  # ...when it has lasted this long
+    # A candidate this long whose acceleration has not changed (the slope of a line fitted to
+    # it, per axis, within `still_sd` of its noise) is still, whatever the filter's velocity says:
+    # a slow move's acceleration keeps changing (minimum jerk), a pause's does not. This is what
+    # lets the filter recover after it refused a real rest.
+    still_s: float = 0.8
+    still_sd: float = 3.0
+    # the tilt is taken to grow with the distance travelled (a hand turns as it moves), so the
+    # re-levelling weight of each sample is the share of the segment's path behind it; the
+    # model's error, 1 sd: |dg| x (relevel_model x segment length + relevel_lag_s)
+    relevel_model: float = 0.05
+    relevel_lag_s: float = 0.02
+    # the gravity a rest leaves is itself uncertain (a short rest's mean, a tilt while still):
+    # a velocity error of this x the segment's length is plausible at the next rest
+    gravity_sd_mps2: float = 0.002
+    zupt_sd_mps: float = 0.002
+
+
+class Event(enum.Enum):
+    NONE = 0
+    CANDIDATE = 1  # moving, and the last `run` samples look like a rest: accept() or refuse()
+    END = 2  # at rest, and motion is seen: the last `back` samples already moved
+
+
+class ZuptDetector:
+    """Per-sample rest detector on specific force (m/s^2, sensor axes, gravity included).
+
+    `noise_var` is the calibration's per-sample variance per axis, `gravity` the calibration
+    rest's mean specific force (m/s^2): the detector starts at rest, as the pipeline does after
+    calibrating.
+    """
+
+    def __init__(self, *, period_s: float, noise_var: np.ndarray, gravity: np.ndarray,
+                 config: ZuptConfig | None = None) -> None:  # fmt: skip
+        cfg = config or ZuptConfig()
+        self.cfg = cfg
+        self.w = max(3, round(cfg.window_s / period_s))
+        self.w_long = max(self.w + 1, round(cfg.long_window_s / period_s))
+        self.min_run = max(1, round(cfg.min_rest_s / period_s))
+        self.retract_n = 2 * self.w  # a rest that ends this soon after its acceptance was not one
+        self.sigma2 = max(float(np.mean(noise_var)), 1e-12) + (cfg.tremor_mg * 1e-3 * 9.80665) ** 2
+        self.g = float(np.linalg.norm(gravity))
+        self.gravity = np.asarray(gravity, float).copy()  # the current rest's (or last rest's) gravity
+        self._buf: deque[np.ndarray] = deque(maxlen=self.w_long)
+        # learned: the statistic's level at rest, and the window means' spread at rest (m/s^2)
+        self.level0 = 3.0 * (self.w - 1) / self.w  # white noise only
+        self.level = self.level0
+        self.sd_short = math.sqrt(self.sigma2 / self.w)
+        self.sd_long = math.sqrt(self.sigma2 / self.w_long)
+        self.at_rest = True
+        self.run = 0  # quiet samples in a row (moving)
+        self.rest_len = 0
+        self._rest_sum = np.zeros(3)
+        self._rest_t: list[float] = []
+        self._dev_s: list[float] = []
+        self._dev_l: list[float] = []
+        self._hist_s: list[float] = []  # every rest sample's window-mean deviations
+        self._hist_l: list[float] = []
+        self.last_stat = 0.0
+
+    @property
+    def gamma_in(self) -> float:
+        return self.cfg.gamma * self.level
+
+    def long_threshold(self) -> float:
+        """Bound on |mean acceleration - rest gravity| over the long window (m/s^2)."""
+        return max(self.cfg.long_floor_mps2, self.cfg.vector_sd * self.sd_long)
+
+    def statistic(self) -> float:
+        """SHOE (accelerometer part) over the last `w` samples, in units of sigma^2."""
+        win = list(self._buf)[-self.w :]
+        m = np.mean(win, axis=0)
+        norm = float(np.linalg.norm(m))
+        ref = m * (self.g / norm) if norm > 0 else m
+        dev = np.asarray(win) - ref
+        return float(np.sum(dev * dev)) / (self.w * self.sigma2)
+
+    def update(self, f: np.ndarray) -> tuple[Event, int]:
+        """One sample. Returns (event, n): CANDIDATE with the run length, END with the number
+        of samples (this one included) that belong to the motion already."""
+        self._buf.append(np.asarray(f, float))
+        if len(self._buf) < self.w:
+            return Event.NONE, 0
+        stat = self.statistic()
+        self.last_stat = stat
+        if not self.at_rest:
+            self.run = self.run + 1 if stat < self.gamma_in else 0
+            return (Event.CANDIDATE, self.run) if self.run >= self.min_run else (Event.NONE, 0)
+        return self._at_rest(np.asarray(f, float), stat)
+
+    def _at_rest(self, f: np.ndarray, stat: float) -> tuple[Event, int]:
+        cfg = self.cfg
+        buf = list(self._buf)
+        dev_s = float(np.linalg.norm(np.mean(buf[-self.w :], axis=0) - self.gravity))
+        long_ok = len(buf) >= self.w_long and self.rest_len >= self.w_long
+        dev_l = float(np.linalg.norm(np.mean(buf, axis=0) - self.gravity)) if long_ok else 0.0
+        thr_s = cfg.vector_sd * self.sd_short
+        thr_l = self.long_threshold()
+        if stat > cfg.exit_factor * self.gamma_in or dev_s > thr_s:
+            return Event.END, min(self.rest_len + 1, self.w + self._trailing(self._hist_s, thr_s / 3))
+        if long_ok and dev_l > thr_l:
+            return Event.END, min(self.rest_len + 1, self.w_long // 2 + self._trailing(self._hist_l, thr_l / 3))
+        self.rest_len += 1
+        self._rest_sum += f
+        self.gravity = self._rest_sum / self.rest_len
+        self._rest_t.append(stat)
+        self._hist_s.append(dev_s)
+        self._hist_l.append(dev_l)
+        if self.rest_len > self.w_long:  # the rest's mean has settled: its spreads describe the rest
+            self._dev_s.append(dev_s)
+            if long_ok:
+                self._dev_l.append(dev_l)
+        return Event.NONE, 0
+
+    @staticmethod
+    def _trailing(history: list[float], bound: float) -> int:
+        """Samples at the end of `history` above `bound`: where the motion already showed.
+        (A move's first samples lift the window means before they cross the exit bound.)"""
+        count = 0
+        for value in reversed(history):
+            if value <= bound:
+                break
+            count += 1
+        return count
+
+    def accept(self, run: int) -> None:
+        """The candidate's last `run` samples are a rest: start it there (backdated)."""
+        buf = list(self._buf)[-run:]
+        self.at_rest = True
+        self.rest_len = len(buf)
+        self._rest_sum = np.sum(buf, axis=0)
+        self.gravity = self._rest_sum / self.rest_len
+        self._rest_t, self._dev_s, self._dev_l = [], [], []
+        self._hist_s, self._hist_l = [], []
+        self.run = 0
+
+    def refuse(self) -> None:
+        """The filter does not believe the candidate: stay moving (it is offered again)."""
+
+    def end(self, back: int, rest_f: np.ndarray | None = None) -> None:
+        """The rest is over; its last `back` samples are handed back to the motion. `rest_f`
+        (the rest's samples without those) re-levels exactly; else the running mean stays."""
+        cfg = self.cfg
+        if rest_f is not None and len(rest_f):
+            self.gravity = np.mean(rest_f, axis=0)
+        w = cfg.learn_weight
+        if len(self._rest_t) >= self.w:
+            level = float(np.median(self._rest_t))
+            self.level = min(self.level0 * cfg.max_level, max(self.level0, (1 - w) * self.level + w * level))
+            self.g = (1 - w) * self.g + w * float(np.linalg.norm(self.gravity))
+        if len(self._dev_s) >= self.w:
+            rms = math.sqrt(float(np.mean(np.square(self._dev_s))) / 3)
+            floor = math.sqrt(self.sigma2 / self.w)
+            self.sd_short = min(cfg.max_spread * floor, max(floor, (1 - w) * self.sd_short + w * rms))
+        if len(self._dev_l) >= self.w:
+            rms = math.sqrt(float(np.mean(np.square(self._dev_l))) / 3)
+            floor = math.sqrt(self.sigma2 / self.w_long)
+            self.sd_long = min(cfg.max_spread * floor, max(floor, (1 - w) * self.sd_long + w * rms))
+        self.at_rest = False
+        self.run = 0
+        self.rest_len = 0
+
+
+def gate_distance(v: np.ndarray, p_vv: np.ndarray, dg: np.ndarray, seg_s: float, tilt_share_s: float,
+                  cfg: ZuptConfig) -> tuple[float, np.ndarray]:  # fmt: skip
+    """Mahalanobis distance^2 of a zero velocity from the filter's velocity once re-levelled.
+
+    The filter integrated f - g_old over the segment; with gravity moving linearly from g_old to
+    g_new = g_old + dg, it should have integrated dg * `tilt_share_s` (the time integral of
+    the interpolation weight) less. Returns (d^2, the re-levelled velocity)."""
+    v_relevel = v - dg * tilt_share_s
+    model = np.abs(dg) * (cfg.relevel_model * seg_s + cfg.relevel_lag_s)
+    var = p_vv + cfg.gate_floor_mps**2 + cfg.zupt_sd_mps**2 + model**2 + (cfg.gravity_sd_mps2 * seg_s) ** 2
+    return float(np.sum(v_relevel**2 / var)), v_relevel
+
+
+# --- the offline estimator -----------------------------------------------------------------
+
+
+@dataclass
+class Track:
+    """What track() gives per sample (N rows), and per rest."""
+
+    filtered: np.ndarray  # (N, 3) causal position
+    smoothed: np.ndarray  # (N, 3) after re-levelling and RTS of each segment ending in a rest
+    std_filtered: np.ndarray  # (N, 3)
+    std_smoothed: np.ndarray  # (N, 3)
+    rest: np.ndarray  # (N,) bool: in a rest, as finally decided (backdated starts, rewound ends)
+    rests: list[tuple[int, int]] = field(default_factory=list)  # [start, end) sample ranges
+    tilts_deg: list[float] = field(default_factory=list)  # gravity change at each rest
+    refused: int = 0  # candidate samples the gate refused
+    retracted: int = 0  # accepted rests that ended within a long window: taken back as motion
+
+
+def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.ndarray, qc: float,
+          config: ZuptConfig | None = None) -> Track:  # fmt: skip
+    """Run the detector with the Python filter over specific forces `f` (N, 3, m/s^2).
+
+    The trace starts right after the calibration rest (at rest, gravity known). Live output is
+    causal (`filtered`); `smoothed` re-runs each motion segment with gravity interpolated
+    between its two rests and smooths it (RTS), as a pipeline does once the segment ends.
+    """
+    cfg = config or ZuptConfig()
+    n = len(f)
+    det = ZuptDetector(period_s=period_s, noise_var=noise_var, gravity=gravity, config=cfg)
+    r = np.asarray(noise_var, float)
+    zupt_r = np.full(3, cfg.zupt_sd_mps**2)
+    kf = AxisKalman.at_rest(qc, r)
+    out_f = np.zeros((n, 3))
+    out_s = np.zeros((n, 3))
+    sd_f = np.zeros((n, 3))
+    sd_s = np.zeros((n, 3))
+    smoothed_done = np.zeros(n, bool)
+    rest = np.zeros(n, bool)
+    res = Track(out_f, out_s, sd_f, sd_s, rest)
+
+    g_seg = np.asarray(gravity, float).copy()  # gravity the moving filter subtracts
+    rest_start = 0
+    saved: list[tuple[np.ndarray, np.ndarray]] = []  # filter state before each rest sample
+    seg_start = 0
+    seg_state = (kf.x, kf.p)
+    seg_anchor: Step | None = None
+    brisk = False  # the segment had brisk motion (where a hand tilts)
+    speeds: list[float] = []  # the moving filter's speed at each sample of the segment
+    # what a rest's acceptance replaced, until the rest has lasted a long window
+    undo: tuple[int, tuple[np.ndarray, np.ndarray], Step | None, np.ndarray, list[float], bool] | None = None
+    accepted_at = 0
+
+    def emit(k: int) -> None:
+        out_f[k] = kf.x[:, P]
+        sd_f[k] = np.sqrt(np.maximum(kf.p[:, P, P], 0.0))
+
+    def step(a: np.ndarray, zupt: bool) -> Step:
+        kf.predict(period_s)
+        kf.update(A, a, r)
+        if zupt:
+            kf.update(V, np.zeros(3), zupt_r)
+        return kf.step_record()
+
+    for k in range(n):
+        event, count = det.update(f[k])
+        if det.at_rest:
+            if event is Event.END and undo is not None and k - accepted_at < det.retract_n:
+                # a "rest" that ended at once (two SHOE windows after its acceptance) was motion: retract it whole
+                # (filter, gravity, segment) and re-run the samples since the segment began
+                seg_start, seg_state, seg_anchor, g_seg, speeds, brisk = undo
+                undo = None
+                det.end(count)
+                det.gravity = g_seg.copy()
+                rest[rest_start:k] = False
+                res.tilts_deg.pop()
+                res.retracted += 1
+                kf.x, kf.p = seg_state
+                speeds = list(speeds)
+                for j in range(seg_start + len(speeds), k + 1):
+                    step(f[j] - g_seg, False)
+                    speeds.append(float(np.linalg.norm(kf.x[:, V])))
+                saved = []
+                continue
+            if event is Event.END:
+                # the last `count` samples (k included) moved: take their ZUPTs back
+                undo = None
+                back = count - 1
+                first_moving = k - back
+                saved_k = saved[len(saved) - back] if back > 0 else (kf.x, kf.p)
+                kf.x, kf.p = saved_k
+                det.end(count, f[rest_start:first_moving])
+                g_seg = det.gravity.copy()
+                rest[first_moving:k] = False
+                if first_moving > rest_start:
+                    res.rests.append((rest_start, first_moving))
+                anchor = kf.step_record()
+                seg_anchor = Step(anchor.f, kf.x, kf.p, kf.x, kf.p)
+                seg_start, seg_state = first_moving, (kf.x, kf.p)
+                speeds = []
+                for j in range(first_moving, k + 1):
+                    step(f[j] - g_seg, False)
+                    speeds.append(float(np.linalg.norm(kf.x[:, V])))
+                    emit(j)
+                saved = []
+                brisk = False
+                continue
+            saved.append((kf.x, kf.p))
+            step(f[k] - det.gravity, True)
+            rest[k] = True
+            emit(k)
+            continue
+        step(f[k] - g_seg, False)
+        speeds.append(float(np.linalg.norm(kf.x[:, V])))
+        emit(k)
+        brisk = brisk or float(np.linalg.norm(f[k] - g_seg)) > cfg.brisk_mps2
+        if event is not Event.CANDIDATE:
+            continue
+        # The candidate is its latest `min_run` samples: what came before them was refused (or is
+        # the slow end of a deceleration, which a rotation-invariant test cannot see), so it
+        # counts as motion, and the gravity the rest reveals is measured where it is quietest.
+        lost = (k - seg_start) * period_s > cfg.recover_s and count * period_s >= cfg.recover_run_s
+        full_count = count
+        count = count if lost else min(count, det.min_run)
+        j0 = k - count + 1
+        dg = np.mean(f[j0 : k + 1], axis=0) - g_seg
+        seg_len = max(1, j0 - seg_start)
+        weights = _tilt_weights(speeds, j0 - seg_start, k + 1 - seg_start)
+        share_s = float(np.sum(weights)) * period_s
+        # two hypotheses: the board tilted during the segment (re-level, with the tilt bounded by
+        # what a hand does), or it did not (gravity as the last rest left it)
+        # The velocity variance the gate uses: white measurement noise integrated over the
+        # segment (R dt T per axis). The filter's own P_vv, with qc = 10, is ~10x larger than
+        # its real error on these scenarios (the published std problem of issue 14) and would
+        # let a slow move's 0.1 m/s pass as zero; the smaller of the two is used.
+        v_var = np.minimum(kf.p[:, V, V], r * period_s * (k - seg_start + 1) * period_s)
+        d2_tilt, _ = gate_distance(kf.x[:, V], v_var, dg, seg_len * period_s, share_s, cfg)
+        d2_level, _ = gate_distance(kf.x[:, V], v_var, np.zeros(3), seg_len * period_s, 0.0, cfg)
+        tilt_deg = min(cfg.max_tilt_deg, cfg.tilt_rate_dps * seg_len * period_s)
+        tilt_max = det.long_threshold()
+        if brisk:
+            tilt_max = max(tilt_max, math.sin(math.radians(tilt_deg)) * det.g)
+        # a gentle segment did not tilt the board: only the level hypothesis applies there
+        tilt_ok = brisk and float(np.linalg.norm(dg)) <= tilt_max and d2_tilt <= cfg.gate_chi2
+        level_ok = d2_level <= cfg.gate_chi2 and float(np.linalg.norm(dg)) <= tilt_max
+        still = full_count * period_s >= cfg.still_s and _still(f[k - full_count + 1 : k + 1], period_s,
+                                                                  det.sigma2, cfg.still_sd)  # fmt: skip
+        # ...but only with a gravity change a hand could have made (a slow move's acceleration
+        # is near constant around its peak)
+        lost = lost or (still and float(np.linalg.norm(dg)) <= tilt_max)
+        if cfg.gate and not lost and not (tilt_ok or level_ok):
+            res.refused += 1
+            det.refuse()
+            continue
+        # accepted: re-run the segment with interpolated gravity, the rest from j0 with ZUPTs
+        undo = (seg_start, seg_state, seg_anchor, g_seg.copy(), speeds[: j0 - seg_start], brisk)
+        accepted_at = k
+        det.accept(count)
+        g_new = det.gravity.copy()
+        relevel = tilt_ok and not (level_ok and d2_level <= d2_tilt)
+        g_interp_to = g_new if relevel or lost or not cfg.gate else g_seg
+        cos_tilt = float(g_new @ g_seg) / float(np.linalg.norm(g_new) * np.linalg.norm(g_seg))
+        res.tilts_deg.append(math.degrees(math.acos(min(1.0, cos_tilt))))
+        kf.x, kf.p = seg_state
+        steps: list[Step] = [] if seg_anchor is None else [seg_anchor]
+        for j in range(seg_start, j0):
+            s = weights[j - seg_start]
+            steps.append(step(f[j] - (g_seg + s * (g_interp_to - g_seg)), False))
+        # the interpolation's own error, into the position covariance (honest std after a tilt)
+        p = kf.p.copy()
+        seg_s = seg_len * period_s
+        p[:, P, P] += (np.abs(g_interp_to - g_seg) * (cfg.relevel_model * seg_s + cfg.relevel_lag_s) * seg_s / 2) ** 2
+        kf.p = p
+        saved = []
+        for j in range(j0, k + 1):
+            saved.append((kf.x, kf.p))
+            st = step(f[j] - g_new, True)
+            if j == j0:
+                steps.append(st)
+            rest[j] = True
+        if len(steps) > 1:
+            xs, ps = rts(steps)
+            first = seg_start - (1 if seg_anchor is not None else 0)
+            for i, (x, pp) in enumerate(zip(xs, ps, strict=True)):
+                j = first + i
+                if 0 <= j < n:
+                    out_s[j] = x[:, P]
+                    sd_s[j] = np.sqrt(np.maximum(pp[:, P, P], 0.0))
+                    smoothed_done[j] = True
+        rest_start = j0
+        g_seg = g_new
+    if det.at_rest and rest_start < n:
+        res.rests.append((rest_start, n))
+    out_s[~smoothed_done] = out_f[~smoothed_done]
+    sd_s[~smoothed_done] = sd_f[~smoothed_done]
+    return res
+
+
+def _still(f: np.ndarray, period_s: float, sigma2: float, bound_sd: float) -> bool:
+    """No axis of `f` has a fitted slope beyond `bound_sd` of the slope's own noise."""
+    n = len(f)
+    tau = (np.arange(n) - (n - 1) / 2) * period_s
+    slope = tau @ (f - f.mean(axis=0)) / float(tau @ tau)
+    return bool(np.all(np.abs(slope) < bound_sd * math.sqrt(sigma2 / float(tau @ tau))))
+
+
+def _tilt_weights(speeds: list[float], moving: int, total: int) -> np.ndarray:
+    """Re-levelling weight per segment sample: the share of the path (integrated speed) covered
+    by the first `moving` samples; 1 from there to `total` (the candidate rest)."""
+    w = np.ones(total)
+    if moving > 0:
+        path = np.cumsum(speeds[:moving])
+        w[:moving] = path / path[-1] if path[-1] > 0 else (np.arange(moving) + 1) / moving
+    return w
+
+
+def detect(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.ndarray,
+           config: ZuptConfig | None = None) -> np.ndarray:  # fmt: skip
+    """The detector alone (every candidate accepted, no filter): rest flag per sample, with
+    backdated starts and rewound ends. For recordings whose velocity means nothing (a foot
+    that rotates, no gyroscope)."""
+    det = ZuptDetector(period_s=period_s, noise_var=noise_var, gravity=gravity, config=config)
+    rest = np.zeros(len(f), bool)
+    start = 0
+    for k in range(len(f)):
+        event, count = det.update(f[k])
+        if det.at_rest:
+            if event is Event.END:
+                first_moving = k - count + 1
+                det.end(count, f[start:first_moving])
+                rest[first_moving:k] = False
+            else:
+                rest[k] = True
+        elif event is Event.CANDIDATE:
+            det.accept(count)
+            start = k - count + 1
+            rest[start : k + 1] = True
+    return rest
