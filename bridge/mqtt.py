@@ -170,6 +170,7 @@ class MqttSink:
         self._canary_node: int | None = None
         self._canary_sent: collections.deque[float] = collections.deque()  # monotonic ack times, oldest first
         self._canary_live = False  # subscribed in this session
+        self._canary_early = 0  # canary copies back before their PUBACK was read
 
     # --- what the service calls ----------------------------------------------------------------
 
@@ -251,8 +252,11 @@ class MqttSink:
             self.latency.observe(self._last_ack - item[2])
             self.counters["published"] += 1
             if self._canary_live and item[0] == self.canary_topic:
-                self._canary_sent.append(self._last_ack)
                 self.counters["canary_sent"] += 1
+                if self._canary_early:  # its copy came back before its PUBACK (the broker routes first)
+                    self._canary_early -= 1
+                else:
+                    self._canary_sent.append(self._last_ack)
         self._wake.set()
 
     def _canary_check(self) -> None:
@@ -269,7 +273,11 @@ class MqttSink:
     def _canary_back(self) -> None:
         if self._canary_sent:  # delivered in order: the oldest outstanding one is this one
             self._canary_sent.popleft()
-            self.counters["canary_back"] += 1
+        elif self._canary_live:  # back before its own PUBACK: _on_ack settles it
+            self._canary_early += 1
+        else:
+            return
+        self.counters["canary_back"] += 1
 
     async def _subscribe(self, client: MqttClient, filters: list[tuple[str, int]]) -> bool:
         granted = await client.subscribe(filters, retain_as_published=True)
@@ -314,6 +322,7 @@ class MqttSink:
                 self.connected = False
                 self._canary_live = False
                 self._canary_sent.clear()  # what was on its way when the session ended proves nothing
+                self._canary_early = 0
             await asyncio.sleep(backoff.next_delay())
 
     async def _session(self, client: MqttClient) -> None:

@@ -66,3 +66,31 @@ def test_node_state_carries_its_time() -> None:
 def test_mqtt_keys_are_checked(keys: dict[str, object], named: str) -> None:
     with pytest.raises(config_mod.ConfigError, match=rf"^{named}: "):
         config_mod.parse({"mqtt": keys})
+
+
+@pytest.mark.parametrize("copy_first", [False, True])
+def test_canary_counts_a_copy_that_beats_its_own_puback(monkeypatch: pytest.MonkeyPatch, copy_first: bool) -> None:
+    """The broker may route a publish to its subscribers before it acknowledges it: the canary's
+    copy then arrives before the PUBACK. Either order is a message that came back, never missing."""
+    sink = MqttSink(config_mod.parse({"mqtt": {"protocol": "3.1.1"}}).mqtt)
+    sink.canary_topic = "accelbridge/5/position"
+    sink._canary_live = True  # noqa: SLF001  the subscribed window, without a broker
+    now = [100.0]
+    monkeypatch.setattr("bridge.mqtt.time.monotonic", lambda: now[0])
+    for mid in range(3):
+        sink._inflight[mid] = (sink.canary_topic, b"{}", now[0])  # noqa: SLF001  a publish on its way
+        if copy_first:
+            sink._canary_back()  # noqa: SLF001
+            sink._on_ack(mid, None)  # noqa: SLF001
+        else:
+            sink._on_ack(mid, None)  # noqa: SLF001
+            sink._canary_back()  # noqa: SLF001
+    now[0] += 60.0
+    sink._canary_check()  # noqa: SLF001
+    assert sink.counters["canary_sent"] == 3 and sink.counters["canary_back"] == 3
+    assert sink.counters["canary_missing"] == 0
+    sink._inflight[9] = (sink.canary_topic, b"{}", now[0])  # noqa: SLF001  one that never comes back
+    sink._on_ack(9, None)  # noqa: SLF001
+    now[0] += 60.0
+    sink._canary_check()  # noqa: SLF001
+    assert sink.counters["canary_missing"] == 1
