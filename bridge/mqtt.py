@@ -293,6 +293,16 @@ class MqttSink:
 
     # --- connection ------------------------------------------------------------------------------
 
+    async def publish_final(self, final: dict[str, bytes]) -> None:
+        """`final` retained states and `offline` over a connection of their own (the sink's task
+        failed, so its connection is gone). Raises MqttError when the broker cannot be reached."""
+        will = Will(f"{self.base}/bridge/state", OFFLINE, qos=1, retain=True)
+        settings = client_settings(self.config, client_id=f"{self.config.client_id}-final", will=will)
+        async with MqttClient(settings) as client:
+            for topic, payload in final.items():
+                await client.publish(topic, payload, qos=1, retain=True)
+            await client.publish(f"{self.base}/bridge/state", OFFLINE, qos=1, retain=True)
+
     async def run(self) -> None:
         """Connect, publish, reconnect: until cancelled."""
         backoff = Backoff()

@@ -93,18 +93,12 @@ def _first_line(exc: BaseException) -> str:
 
 async def _publish_once(sink: MqttSink, final: dict[str, bytes]) -> bool:
     """The final states over a connection of their own, for when the sink's is gone (its task failed)."""
-    import aiomqtt
-
     try:
         async with asyncio.timeout(FINAL_PUBLISH_TIMEOUT_S):
-            kwargs = sink._client_kwargs()  # private to mqtt.py: the same broker, credentials and will
-            async with aiomqtt.Client(**kwargs) as client:  # type: ignore[arg-type]
-                for topic, payload in final.items():
-                    await client.publish(topic, payload, qos=1, retain=True)
-                await client.publish(f"{sink.base}/bridge/state", b"offline", qos=1, retain=True)
+            await sink.publish_final(final)
         return True
     except Exception as exc:  # the broker is unreachable too: the will is all there is
-        log.debug("mqtt: final states over a new connection failed: %s", exc)
+        log.warning("mqtt: final states over a new connection failed: %s", exc)
         return False
 
 
