@@ -197,8 +197,11 @@ def test_commands_eeprom_and_period_limits_in_the_firmware(firmware: pathlib.Pat
         link.send(Command(0, Opcode.REQUEST_STATUS, 0))  # broadcast: answered
         last = link.status()
         assert last.oversample == 16 and last.flags & StatusFlag.STREAMING
-        sums = [m for m in link.seen if isinstance(m, RawSample)]
-        assert sums and max(max(m.x, m.y, m.z) for m in sums[-3:]) <= 16 * 1023
+        # the sums after the first STATUS that says 16 are sums of 16 conversions (a loaded machine
+        # may show only a few samples, the older ones sums of 64: only the order of frames counts)
+        since = next(i for i, m in enumerate(link.seen) if isinstance(m, Status) and m.oversample == 16)
+        sums = [m for m in link.seen[since:] if isinstance(m, RawSample)]
+        assert sums and max(max(m.x, m.y, m.z) for m in sums) <= 16 * 1023
     finally:
         harness.stop()
     config = saved.read_bytes()[:12]
