@@ -286,14 +286,14 @@ def _positive(v: float) -> str | None:
 
 
 def _triple(table: _Table, name: str, default: tuple[float, float, float]) -> tuple[float, float, float]:
-    value = table.get(name, (int, float, list), default)  # type: ignore[arg-type]
+    value = table.get(name, (int, float, list), default)
     if isinstance(value, tuple):
         return value
     if isinstance(value, (int, float)):
-        return (float(value),) * 3  # type: ignore[return-value]
+        return (float(value),) * 3
     if len(value) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
         raise ConfigError(f"{table.key(name)}: must be a number or a list of 3 numbers")
-    return tuple(float(v) for v in value)  # type: ignore[return-value]
+    return tuple(float(v) for v in value)
 
 
 def _analog(table: _Table, base: AnalogConfig) -> AnalogConfig:
@@ -311,9 +311,9 @@ def _analog(table: _Table, base: AnalogConfig) -> AnalogConfig:
 
 
 def _secret(t: _Table) -> str | None:
-    password = t.get("password", str, None)  # type: ignore[arg-type]
-    env = t.get("password_env", str, None)  # type: ignore[arg-type]
-    path = t.get("password_file", str, None)  # type: ignore[arg-type]
+    password = t.get("password", str, None)
+    env = t.get("password_env", str, None)
+    path = t.get("password_file", str, None)
     given = [k for k, v in (("password", password), ("password_env", env), ("password_file", path)) if v]
     if len(given) > 1:
         raise ConfigError(f"{t.key(given[1])}: give only one of password, password_env, password_file")
@@ -359,11 +359,11 @@ def _mqtt(t: _Table) -> MqttConfig:
         base_topic=base,
         client_id=t.get("client_id", str, "", _mqtt_string) or f"accelbridge-{socket.gethostname()}-{os.getpid()}",
         qos=qos,
-        username=t.get("username", str, url_user, _mqtt_string),  # type: ignore[arg-type]
+        username=t.get("username", str, url_user, _mqtt_string),
         password=_secret(t) or url_password,
-        ca_file=t.get("ca_file", str, None),  # type: ignore[arg-type]
-        cert_file=t.get("cert_file", str, None),  # type: ignore[arg-type]
-        key_file=t.get("key_file", str, None),  # type: ignore[arg-type]
+        ca_file=t.get("ca_file", str, None),
+        cert_file=t.get("cert_file", str, None),
+        key_file=t.get("key_file", str, None),
         keepalive_s=t.get("keepalive_s", int, d.keepalive_s, _in("mqtt.keepalive_s")),
         publish_rate_hz=t.get("publish_rate_hz", float, d.publish_rate_hz, _in("mqtt.publish_rate_hz")),
         buffer_size=t.get("buffer_size", int, d.buffer_size, _in("mqtt.buffer_size")),
@@ -420,7 +420,7 @@ def _commands(t: _Table) -> CommandsConfig:
 
 def _pipeline(t: _Table) -> PipelineConfig:
     d = PipelineConfig()
-    values = {}
+    values: dict[str, Any] = {}  # bool or float, by the field's default
     for name in PipelineConfig.__dataclass_fields__:
         default = getattr(d, name)
         if isinstance(default, bool):
@@ -431,7 +431,7 @@ def _pipeline(t: _Table) -> PipelineConfig:
     if values["rest_min_s"] < values["rest_window_s"] / 2:
         raise ConfigError(f"{t.key('rest_min_s')}: must be at least half of rest_window_s")
     t.done()
-    return PipelineConfig(**values)  # type: ignore[arg-type]
+    return PipelineConfig(**values)
 
 
 def _source(t: _Table, index: int, names: set[str]) -> SourceConfig:
@@ -443,9 +443,9 @@ def _source(t: _Table, index: int, names: set[str]) -> SourceConfig:
         raise ConfigError(f"{t.key('name')}: duplicate source name {name!r}")
     names.add(name)
     if kind == "can":
-        interface = t.get("interface", str, None)  # type: ignore[arg-type]
-        channel = t.get("channel", (str, int), None, lambda v: _path_text(v) if isinstance(v, str) else None)  # type: ignore[arg-type]
-        bitrate = t.get("bitrate", int, None, _in("sources[].bitrate"))  # type: ignore[arg-type]
+        interface = t.get("interface", str, None)
+        channel = t.get("channel", (str, int), None, lambda v: _path_text(v) if isinstance(v, str) else None)
+        bitrate = t.get("bitrate", int, None, _in("sources[].bitrate"))
         options = t.get("options", dict, {})
         if interface == "udp_multicast":
             raise ConfigError(f"{t.key('interface')}: udp_multicast is not supported (it leaves the host)")
@@ -498,7 +498,7 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
                            lambda v: None if v in ("debug", "info", "warning", "error") else
                            "must be debug, info, warning or error")  # fmt: skip
     log_format = bridge.get("log_format", str, "text", lambda v: None if v in ("text", "json") else "must be text or json")
-    metrics_port = bridge.get("metrics_port", int, None, _in("bridge.metrics_port"))  # type: ignore[arg-type]
+    metrics_port = bridge.get("metrics_port", int, None, _in("bridge.metrics_port"))
     smoother_total_mb = bridge.get("smoother_total_mb", float, Config().smoother_total_mb, _in("bridge.smoother_total_mb"))
     bridge.done()
 

@@ -149,7 +149,7 @@ def truth_calibration(board: SimBoard, sc: scenarios.Scenario, oversample: int) 
     sensitivity = np.diag(dev.counts_per_g()) @ dev.coupling @ dev.mount  # counts = zero + S g
     noise_g = dev.config.sample_noise_g**2 + (dev.config.noise_density_g_rthz**2 * math.pi / 2 * dev.config.bandwidth_hz
                                               + (1 / 12) / dev.counts_per_g()**2) / oversample  # fmt: skip
-    return Calibration(tuple(zero), tuple(dev.counts_per_g()), tuple(gravity), tuple(np.broadcast_to(noise_g * G0**2, 3)),  # type: ignore[arg-type]
+    return Calibration(tuple(zero), tuple(dev.counts_per_g()), tuple(gravity), tuple(np.broadcast_to(noise_g * G0**2, 3)),
                        oversample, "truth", True, 0.0, 0.0,
                        tuple(float(v) for v in np.linalg.inv(sensitivity).ravel()))  # fmt: skip
 
@@ -230,7 +230,7 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
     fw_cpg = np.array(cfg.analog(NODE).counts_per_g)
 
     keep = [s for s in seqs if s in firmware and s in paper]
-    est = {
+    by_method = {
         "firmware": np.array([integrator_to_m(np.array(firmware[s]), fw_cpg, period, 2) for s in keep]),
         "paper-kf": np.array([paper[s] for s in keep]),
         "filtered": np.array([filtered[s] for s in keep]),
@@ -240,18 +240,18 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
             "smoothed": np.array([std["smoothed"].get(s, std["filtered"][s]) for s in keep])}
     if detector == "new":
         est_new, std_new, rest_flags = _new_detector(pipe.calibration, raws, keep, n, period, cfg)
-        est.update(est_new)
+        by_method.update(est_new)
         stds.update(std_new)
         onsets = _onset_delays(sc, np.array([t_of[s] for s in keep]), rest_flags)
-    t = np.array([t_of[s] for s in keep])
+    times = np.array([t_of[s] for s in keep])
     s_a = float(np.sqrt(np.mean(pipe.calibration.noise_var_for(n))))
-    moving = max(0.0, t[-1] - scenarios.REST_S)
+    moving = max(0.0, times[-1] - scenarios.REST_S)
     floor = s_a * moving**1.5 * math.sqrt(period / 3)
     # a rest calibration averages the lead rest: its mean keeps s_a / sqrt(N) of bias, which
     # grows as b T^2 / 2 (zero when the calibration is given)
     rest_samples = scenarios.REST_S / period
     bias = 0.0 if calibration == "truth" else s_a / math.sqrt(rest_samples) * moving**2 / 2
-    return Run(rate, seed, t, np.array([truth[s] for s in keep]), est, floor, bias, getattr(sc, "path_length_m", None),
+    return Run(rate, seed, times, np.array([truth[s] for s in keep]), by_method, floor, bias, getattr(sc, "path_length_m", None),
                stds, onsets if detector == "new" else [])
 
 
@@ -321,7 +321,7 @@ def summarise(runs: list[Run]) -> list[dict[str, Any]]:
                 row[f"{m}_cover2sd"] = float(np.mean(err <= 2 * std))
                 row[f"{m}_median_err_over_std"] = float(np.median(err / std))
         if mine[0].path_m:
-            row["path_m"] = float(np.mean([r.path_m for r in mine]))  # type: ignore[misc]
+            row["path_m"] = float(np.mean([r.path_m for r in mine]))
         delays = np.concatenate([r.onset_delays_s for r in mine]) if any(r.onset_delays_s for r in mine) else None
         if delays is not None:
             row["onsets"] = len(delays)

@@ -107,7 +107,7 @@ class _Quiet(WSGIRequestHandler):
 def serve(service: Service, port: int) -> WSGIServer:
     """Serve /metrics on 127.0.0.1:`port` from a daemon thread; the caller may `shutdown()` it."""
     registry = CollectorRegistry()
-    registry.register(ServiceCollector(service))  # type: ignore[arg-type]
+    registry.register(ServiceCollector(service))
     server = make_server("127.0.0.1", port, make_wsgi_app(registry), _Server, handler_class=_Quiet)
     threading.Thread(target=server.serve_forever, name="metrics", daemon=True).start()
     return server

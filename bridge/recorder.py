@@ -108,7 +108,7 @@ def _flush(writer: Any) -> None:
     writer.file.flush()
 
 
-class Recorder(can.Listener):  # type: ignore[misc]
+class Recorder(can.Listener):
     """Thread-safe: Notifier threads of several buses and the event loop write to it."""
 
     def __init__(self, config: RecordConfig, *, clock: Any = time.monotonic) -> None:

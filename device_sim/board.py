@@ -100,7 +100,8 @@ class SimBoard:
 
     def _temperature(self, t: np.ndarray) -> np.ndarray:
         start, ramp_per_min = self._temp
-        return start + ramp_per_min * np.clip(t, 0, None) / 60.0
+        temperature: np.ndarray = start + ramp_per_min * np.clip(t, 0, None) / 60.0
+        return temperature
 
     def _codes(self, times: np.ndarray) -> np.ndarray:
         """ADC codes for conversion instants `times` (..., 3): axis j is converted at [..., j]."""
@@ -132,7 +133,7 @@ class SimBoard:
         t_truth = times.reshape(CHUNK_SAMPLES, -1).mean(axis=1)
         p, v, a = self.scenario.truth(t_truth)
         rows = [
-            TruthRow(self.node, 0, float(t_truth[i]), tuple(p[i]), tuple(v[i]), tuple(a[i]))  # type: ignore[arg-type]
+            TruthRow(self.node, 0, float(t_truth[i]), tuple(p[i]), tuple(v[i]), tuple(a[i]))
             for i in range(CHUNK_SAMPLES)
         ]
         self._chunk = (sums, saturated, rows, codes)

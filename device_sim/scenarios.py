@@ -52,7 +52,8 @@ class Scenario:
         """What an ideal accelerometer on the board reads, board frame, m/s^2, (N, 3)."""
         _, _, acc = self.trajectory(t)
         f_world = acc + np.array([0.0, 0.0, G0])
-        return np.einsum("nij,nj->ni", self.rotations(t), f_world)
+        f_board: np.ndarray = np.einsum("nij,nj->ni", self.rotations(t), f_world)
+        return f_board
 
     def truth(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(p, v, a) in the calibration frame (board axes and position at t = 0)."""
@@ -189,7 +190,8 @@ def _axis_angle(r: np.ndarray) -> tuple[np.ndarray, float]:
 def _rodrigues(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
     k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     s, c = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
-    return np.eye(3) + s * k + (1 - c) * (k @ k)
+    rotations: np.ndarray = np.eye(3) + s * k + (1 - c) * (k @ k)
+    return rotations
 
 
 @dataclass(frozen=True)
@@ -224,7 +226,8 @@ def _face(up_axis: int, sign: float) -> np.ndarray:
     if np.linalg.norm(axis) < 1e-9:
         return np.eye(3) if sign > 0 else np.diag([1.0, -1, -1])
     angle = math.acos(float(np.dot(ez, target)))
-    return _rodrigues(axis / np.linalg.norm(axis), np.array([angle]))[0]
+    rotation: np.ndarray = _rodrigues(axis / np.linalg.norm(axis), np.array([angle]))[0]
+    return rotation
 
 
 TUMBLE_FACES: Final = [(2, 1.0), (2, -1.0), (0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0)]

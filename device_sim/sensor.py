@@ -103,7 +103,8 @@ def profile(name: str) -> SensorConfig:
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     axis = axis / np.linalg.norm(axis)
     k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
+    rotation: np.ndarray = np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
+    return rotation
 
 
 @dataclass(frozen=True)
@@ -124,7 +125,10 @@ class Device:
     @classmethod
     def draw(cls, config: SensorConfig, rng: np.random.Generator) -> Device:
         half, sens = config.vdd_v / 2, config.vdd_v / 5
-        u = lambda bound, n=3: rng.uniform(-bound, bound, n)  # noqa: E731  (local shorthand)
+
+        def u(bound: float, n: int = 3) -> np.ndarray:  # local shorthand: n uniform draws in +-bound
+            return rng.uniform(-bound, bound, n)
+
         zero = half * (1 + u(config.zero_g_error_max)) + rng.normal(0, 1, 3) * config.zero_g_error_sd
         gain = sens * (1 + u(config.sensitivity_error_max)) + rng.normal(0, 1, 3) * config.sensitivity_error_sd
         coupling = np.eye(3) + (u(config.cross_axis_max, 9).reshape(3, 3) * (1 - np.eye(3)))
@@ -171,7 +175,7 @@ class Device:
             f_g = f_g + rng.normal(0.0, sd, f_g.shape)
         sens = self.sensitivity_v_per_g * (1 + cfg.sensitivity_tempco_per_c * dt)
         zero = self.zero_g_v + self.zero_g_tempco_g_per_c * dt * self.sensitivity_v_per_g
-        volts = zero + sens * f_g
+        volts: np.ndarray = zero + sens * f_g
         if cfg.adc_noise_sd_v:
             volts = volts + rng.normal(0.0, cfg.adc_noise_sd_v, volts.shape)
         return volts

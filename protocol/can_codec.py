@@ -56,13 +56,19 @@ def decode_can(
 
 class CanFrameLike(Protocol):
     """What decode_can_message reads: the attributes of a `can.Message` (duck-typed, so that
-    this package never imports python-can)."""
+    this package never imports python-can). Read-only properties, so that a `Message` whose
+    `data` is a bytearray matches."""
 
-    arbitration_id: int
-    data: bytes | bytearray
-    is_extended_id: bool
-    is_remote_frame: bool
-    is_error_frame: bool
+    @property
+    def arbitration_id(self) -> int: ...
+    @property
+    def data(self) -> bytes | bytearray: ...
+    @property
+    def is_extended_id(self) -> bool: ...
+    @property
+    def is_remote_frame(self) -> bool: ...
+    @property
+    def is_error_frame(self) -> bool: ...
 
 
 def decode_can_message(msg: CanFrameLike) -> Message | FrameError:

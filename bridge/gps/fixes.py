@@ -161,21 +161,22 @@ class GpsdFixParser:
             self.counters["gpsd_bad_json"] += 1
             return None
         if isinstance(obj, dict) and obj.get("class") == "GST":
-            sds = (obj.get("lon"), obj.get("lat"), obj.get("alt"))
+            sds: tuple[Any, Any, Any] = (obj.get("lon"), obj.get("lat"), obj.get("alt"))  # _finite checks them
             if _finite(*sds) and all(v > 0 for v in sds) and isinstance(obj.get("time"), str):
-                self._gst = (obj["time"], tuple(float(v) for v in sds))  # type: ignore[assignment]
+                self._gst = (obj["time"], (float(sds[0]), float(sds[1]), float(sds[2])))
             return None
         if not isinstance(obj, dict) or obj.get("class") != "TPV":
             return None
         if not isinstance(obj.get("mode"), int) or obj["mode"] < 2 or obj.get("status") in (5, 6):
             self.counters["gpsd_no_fix"] += 1  # no fix, or dead reckoning (gpsd STATUS_DR/GNSSDR)
             return None
-        lat, lon = obj.get("lat"), obj.get("lon")
+        lat: Any = obj.get("lat")  # Any: _finite checks it
+        lon: Any = obj.get("lon")
         sd = self._sigmas(obj)
         if not _finite(lat, lon) or sd is None:
             self.counters["gpsd_unusable"] += 1
             return None
-        alt = obj.get("altHAE")
+        alt: Any = obj.get("altHAE")
         if not _finite(alt) and _finite(obj.get("alt")):
             alt = obj["alt"] + (obj["geoidSep"] if _finite(obj.get("geoidSep")) else 0.0)
         return GpsFix(float(lat), float(lon), float(alt) if _finite(alt) and obj["mode"] >= 3 else None, sd)
@@ -194,7 +195,8 @@ def parse_mqtt_fix(payload: bytes) -> GpsFix | None:
         raise CommandRefused("fix payload is not JSON", "bad_payload") from None
     if not isinstance(data, dict) or set(data) - {"lat", "lon", "alt", "h_acc", "v_acc", "t"}:
         raise CommandRefused('geodetic fix must be {"lat", "lon", "alt", "h_acc", "v_acc"}', "bad_payload")
-    lat, lon, alt, h, v = (data.get(k) for k in ("lat", "lon", "alt", "h_acc", "v_acc"))
+    values: list[Any] = [data.get(k) for k in ("lat", "lon", "alt", "h_acc", "v_acc")]  # Any: _finite checks them
+    lat, lon, alt, h, v = values
     if not _finite(lat, lon, h) or not (-90 <= lat <= 90 and -180 <= lon <= 180) or not 0 < h < 1e6:
         raise CommandRefused("geodetic fix needs finite lat, lon (degrees) and h_acc > 0 (metres)", "bad_value")
     if alt is not None and not _finite(alt):

@@ -123,7 +123,7 @@ class RestAccumulator:
         # quantisation alone leaves a floor: an ideal, noiseless device must not get R = 0
         floor = (G0 / cpg) ** 2 / (12 * oversample)
         noise = np.maximum(var / cpg**2 * G0**2, floor)
-        return Calibration(tuple(zero), tuple(cpg), tuple(gravity), tuple(noise), oversample, source,  # type: ignore[arg-type]
+        return Calibration(tuple(zero), tuple(cpg), tuple(gravity), tuple(noise), oversample, source,
                            at_rest, time.time(), tilt,
                            () if matrix is None else tuple(float(v) for v in matrix.ravel()))  # fmt: skip
 

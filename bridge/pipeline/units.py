@@ -29,7 +29,8 @@ def counts_to_mps2(counts: np.ndarray, zero_g_counts: np.ndarray, counts_per_g: 
     else:
         m = g_per_count
         g = np.array([m[i, 0] * d[0] + m[i, 1] * d[1] + m[i, 2] * d[2] for i in range(3)])
-    return (g - gravity_g) * G0
+    mps2: np.ndarray = (g - gravity_g) * G0
+    return mps2
 
 
 def integrator_to_m(value: np.ndarray, counts_per_g: np.ndarray, period_s: float, power: int) -> np.ndarray:
