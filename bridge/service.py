@@ -98,7 +98,7 @@ async def _publish_once(sink: MqttSink, final: dict[str, bytes]) -> bool:
     try:
         async with asyncio.timeout(FINAL_PUBLISH_TIMEOUT_S):
             kwargs = sink._client_kwargs()  # private to mqtt.py: the same broker, credentials and will
-            async with aiomqtt.Client(**kwargs) as client:  # type: ignore[arg-type]
+            async with aiomqtt.Client(**kwargs) as client:
                 for topic, payload in final.items():
                     await client.publish(topic, payload, qos=1, retain=True)
                 await client.publish(f"{sink.base}/bridge/state", b"offline", qos=1, retain=True)

@@ -189,7 +189,8 @@ class CanSource(Source):
         assert self._failed is not None
         watchdog = asyncio.ensure_future(self._watch_silence())
         try:
-            done, _ = await asyncio.wait({self._failed, watchdog}, return_when=asyncio.FIRST_COMPLETED)
+            waiting: set[asyncio.Future[Any]] = {self._failed, watchdog}
+            done, _ = await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
             if self._failed in done:
                 raise SourceError(f"bus failed: {_reason(self._failed.result())}")
             watchdog.result()

@@ -858,7 +858,7 @@ class NodePipeline:
         cols = x.T.tolist()  # rows: position, velocity, acceleration per axis
         var = p.reshape(3, 9)[:, 0].tolist()
         std = (math.sqrt(max(0.0, var[0])), math.sqrt(max(0.0, var[1])), math.sqrt(max(0.0, var[2])))
-        return Estimate(self.node, t, seq, kind, tuple(cols[P]), tuple(cols[V]), tuple(cols[A]),  # type: ignore[arg-type]
+        return Estimate(self.node, t, seq, kind, tuple(cols[P]), tuple(cols[V]), tuple(cols[A]),
                         std, bool(stationary))  # fmt: skip
 
     def apply_fix(self, position: np.ndarray, sd: np.ndarray) -> FixResult:
