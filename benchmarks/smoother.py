@@ -61,7 +61,7 @@ def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], tr
                                                           tracemalloc.Filter(True, "*/pipeline/kalman.py")])  # fmt: skip
         smoother = sum(st.size for st in snap.statistics("filename"))
     pipe = disp.pipelines[1]
-    history = pipe._core.history if pipe._core is not None else len(pipe._history)
+    history = pipe._core.history if pipe._core is not None else len(pipe._history)  # noqa: SLF001  the smoother's held steps are what this benchmark measures
     tracemalloc.reset_peak()
     for seq in range(samples, samples + 20000):  # a rest: the segment ends, the smoother runs
         t0, c0 = time.perf_counter(), time.thread_time()
@@ -101,7 +101,7 @@ def _steady(period_us: int, kernel: bool, samples: int, cfg: config_mod.Config) 
     held = tracemalloc.get_traced_memory()[0] - base
     tracemalloc.stop()
     pipe = disp.pipelines[1]
-    return {"kernel": pipe._core is not None, "period_us": period_us, "samples": samples,
+    return {"kernel": pipe._core is not None, "period_us": period_us, "samples": samples,  # noqa: SLF001  which estimator actually ran (the kernel starts only in raw mode)
             "state": pipe.state, "node_kB": round(held / 1e3, 1)}  # fmt: skip
 
 

@@ -100,10 +100,10 @@ def _flush(writer: Any) -> None:
     if isinstance(writer, can.BLFWriter):
         # BLFWriter buffers up to a 128 kB container and writes its header only at stop(): close
         # the container and rewrite the header (start time, object count) as stop() would.
-        writer._flush()  # private: python-can has no public flush for BLF
+        writer._flush()  # noqa: SLF001  python-can has no public flush for BLF
         end = writer.file.tell()
         writer.file.seek(0)
-        writer._write_header(end)  # private: the same header stop() writes
+        writer._write_header(end)  # noqa: SLF001  the same header stop() writes; no public way
         writer.file.seek(end)
     writer.file.flush()
 

@@ -106,7 +106,9 @@ class PiecewiseBuilder:
         self._coeffs: list[np.ndarray] = []
         self.path_length = 0.0
 
-    def _add(self, coeffs: np.ndarray, duration: float) -> None:
+    def add_segment(self, coeffs: np.ndarray, duration: float) -> None:
+        """One segment of `duration` s: (6, 3) polynomial coefficients in powers of the segment's
+        own time. rest/move keep the curve C2; a caller adding its own keeps what it needs."""
         self._starts.append(self.t)
         self._coeffs.append(coeffs)
         seg = Piecewise(np.array([0.0]), coeffs[None])
@@ -120,7 +122,7 @@ class PiecewiseBuilder:
         if not (np.allclose(self.v, 0, atol=1e-9) and np.allclose(self.a, 0, atol=1e-9)):
             raise ValueError("a rest must follow a stop")
         self.v, self.a = np.zeros(3), np.zeros(3)
-        self._add(np.vstack([self.p, np.zeros((5, 3))]), duration)
+        self.add_segment(np.vstack([self.p, np.zeros((5, 3))]), duration)
         return self
 
     def move(self, to: np.ndarray, duration: float, v1: np.ndarray | None = None,
@@ -128,13 +130,13 @@ class PiecewiseBuilder:
         zero = np.zeros(3)
         coeffs = quintic(self.p, self.v, self.a, np.asarray(to, float), zero if v1 is None else v1,
                          zero if a1 is None else a1, duration)  # fmt: skip
-        self._add(coeffs, duration)
+        self.add_segment(coeffs, duration)
         return self
 
     def cruise(self, duration: float) -> PiecewiseBuilder:
         """Constant velocity (acceleration must be zero)."""
         coeffs = np.vstack([self.p, self.v, np.zeros((4, 3))])
-        self._add(coeffs, duration)
+        self.add_segment(coeffs, duration)
         return self
 
     def build(self) -> Piecewise:
@@ -275,7 +277,7 @@ def tumble(hold_s: float = 3.0, turn_s: float = 1.5) -> Scenario:
 def _paper_const_accel_x(duration: float) -> Scenario:
     b = PiecewiseBuilder().rest(REST_S)
     c = np.vstack([b.p, np.zeros(3), np.array([G0 / 2, 0, 0]), np.zeros((3, 3))])
-    b._add(c, duration - REST_S)
+    b.add_segment(c, duration - REST_S)
     return Scenario("paper_const_accel_x", "the paper's case 1: constant 1 g on x", duration, b.build())
 
 

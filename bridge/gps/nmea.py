@@ -47,7 +47,7 @@ class GeoFix:
     gps: bool  # GPS fixes are being used (quality 1, mode A) rather than dead reckoning (6, E)
 
 
-def _angle(value: float, degree_digits: int, hemispheres: str) -> tuple[str, str]:
+def nmea_angle(value: float, degree_digits: int, hemispheres: str) -> tuple[str, str]:
     """ddmm.mmmmmmm (or dddmm.mmmmmmm) and its hemisphere, rounded once, carrying into degrees."""
     scale = 10**MINUTE_DECIMALS
     units = round(abs(value) * 60.0 * scale)  # whole 1e-7 minutes
@@ -75,8 +75,8 @@ def _ellipse(cov_en: np.ndarray) -> tuple[float, float, float]:
 def sentences(fix: GeoFix) -> list[str]:
     """GGA, RMC, VTG, GST, ZDA for one epoch, each "$...*hh" without the line ending."""
     hms, st = _utc(fix.t)
-    lat, ns = _angle(fix.lat_deg, 2, "NS")
-    lon, ew = _angle(fix.lon_deg, 3, "EW")
+    lat, ns = nmea_angle(fix.lat_deg, 2, "NS")
+    lon, ew = nmea_angle(fix.lon_deg, 3, "EW")
     quality, mode = ("1", "A") if fix.gps else ("6", "E")
     alt = f"{fix.alt_m:.3f}"
     kn = f"{fix.speed_mps * KNOTS_PER_MPS:.3f}"

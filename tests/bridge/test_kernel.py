@@ -90,7 +90,7 @@ def test_kernel_equals_the_python_path(tmp_path: pathlib.Path) -> None:
             for x, y in zip(va, vb, strict=True):
                 worst = max(worst, abs(x - y) / max(1.0, abs(y)))
     assert worst < 1e-9, worst
-    assert disp_fast.pipelines[1]._core is not None and disp_slow.pipelines[1]._core is None
+    assert disp_fast.pipelines[1]._core is not None and disp_slow.pipelines[1]._core is None  # noqa: SLF001  both paths must really have run: one compiled, one Python
     for node in (1, 2):
         c_fast, c_slow = disp_fast.pipelines[node].counters, disp_slow.pipelines[node].counters
         assert c_fast == c_slow

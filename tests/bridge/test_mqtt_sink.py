@@ -55,7 +55,7 @@ def test_decimation_follows_a_period_change() -> None:
 def test_node_state_carries_its_time() -> None:
     sink = MqttSink(config_mod.parse({}).mqtt)
     sink.node_state(5, {"node": 5, "state": "running"})
-    state = orjson.loads(sink._states["accelbridge/5/state"])  # (the sink's own retained table)
+    state = orjson.loads(sink._states["accelbridge/5/state"])  # noqa: SLF001  the sink's own retained table
     assert state["state"] == "running" and abs(state["at"] - time.time()) < 60
 
 

@@ -148,15 +148,15 @@ def test_an_internal_error_restarts_only_that_node() -> None:
     def boom(*args: object) -> list:
         raise ZeroDivisionError("a bug")
 
-    broken._on_raw = boom  # type: ignore[method-assign]  # a bug in this node's path, not a stub of what is tested
+    broken._on_raw = boom  # type: ignore[method-assign]  # noqa: SLF001  a bug in this node's path, not a stub of what is tested
     for s in range(120, 125):
         assert disp.feed(s * 0.01, _rest(s, rng)) == []
     assert broken.counters.internal_errors == 5
     assert disp.pipelines[other].counters.internal_errors == 0
     assert disp.feed(1.3, RawSample(other, 130, *REST))  # the other node still estimates
-    del broken._on_raw  # the bug goes away: the node works again, on a new timeline
+    del broken._on_raw  # noqa: SLF001  the bug goes away: the node works again, on a new timeline
     assert broken.state in NODE_STATES
-    assert broken._seq.last is None
+    assert broken._seq.last is None  # noqa: SLF001  the timeline restarts: no seq kept
 
 
 def test_the_guard_logs_rate_limited(caplog: pytest.LogCaptureFixture) -> None:
@@ -167,7 +167,7 @@ def test_the_guard_logs_rate_limited(caplog: pytest.LogCaptureFixture) -> None:
     def boom(*args: object) -> list:
         raise KeyError("a bug")
 
-    pipe._on_raw = boom  # type: ignore[method-assign]
+    pipe._on_raw = boom  # type: ignore[method-assign]  # noqa: SLF001  a bug in this node's path
     with caplog.at_level(logging.ERROR, logger="accelbridge.dispatch"):
         for s in range(50):
             disp.feed(0.0, RawSample(NODE, s, *REST))
@@ -352,7 +352,7 @@ def test_a_non_finite_or_absurd_arrival_time_never_becomes_a_sample_time(kernel:
     out = disp.feed(bad, _rest(3, rng)) + disp.feed(bad, _rest(4, rng))
     assert out == [] and pipe.counters.bad_time == 7
     disp.feed(2000.0, _rest(5, rng))
-    assert pipe._anchor == 2000.0
+    assert pipe._anchor == 2000.0  # noqa: SLF001  the timeline's anchor, which no output shows until a sample
 
 
 def test_a_nan_timestamp_through_replay_is_not_published(tmp_path: pathlib.Path) -> None:
@@ -455,7 +455,7 @@ def test_an_oversample_change_keeps_the_calibration_and_rescales_its_noise(kerne
     assert cal is not None
     disp.feed(3.0, _status(oversample=32))
     assert pipe.calibration is cal and pipe.state == "running" and pipe.counters.calibrations == 1
-    np.testing.assert_allclose(pipe._r, cal.noise_var_for(32))
+    np.testing.assert_allclose(pipe._r, cal.noise_var_for(32))  # noqa: SLF001  the R the filter uses after the oversample change
     rng = np.random.default_rng(15)
     out = [e for s in range(150, 180) for e in disp.feed(3.0, _rest(s, rng, oversample=32))]
     assert len([e for e in out if e.kind == "filtered"]) == 30

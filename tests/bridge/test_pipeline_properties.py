@@ -252,17 +252,17 @@ def _check_estimate(e: Any) -> None:
 def _check_bounded(pipe: NodePipeline) -> None:
     assert pipe.state in NODE_STATES, pipe.state
     assert pipe.counters.internal_errors == 0
-    assert len(pipe._assembly) <= ASSEMBLY_DEPTH
-    window = pipe._recent.maxlen or 2
-    assert len(pipe._recent) <= window and len(pipe._bias_pending) <= window + 1
+    assert len(pipe._assembly) <= ASSEMBLY_DEPTH  # noqa: SLF001  bounded internals are the property tested
+    window = pipe._recent.maxlen or 2  # noqa: SLF001  bounded internals are the property tested
+    assert len(pipe._recent) <= window and len(pipe._bias_pending) <= window + 1  # noqa: SLF001  bounded internals are the property tested
     if pipe.status is not None and pipe.period_s > 0:
         # the smoother's segment: capped at max_segment_s (plus the rewind window it re-runs)
         cap = pipe.config.max_segment_s / pipe.period_s + window + 2
-        assert len(pipe._history) <= cap
-        if pipe._core is not None:
-            assert pipe._core.history <= cap
-    if pipe._rest is not None:
-        assert len(pipe._rest._buf) == pipe._rest.window
+        assert len(pipe._history) <= cap  # noqa: SLF001  bounded internals are the property tested
+        if pipe._core is not None:  # noqa: SLF001  bounded internals are the property tested
+            assert pipe._core.history <= cap  # noqa: SLF001  bounded internals are the property tested
+    if pipe._rest is not None:  # noqa: SLF001  bounded internals are the property tested
+        assert len(pipe._rest._buf) == pipe._rest.window  # noqa: SLF001  bounded internals are the property tested
 
 
 def _run(traffic: Traffic, kernel: bool) -> tuple[list[Any], Dispatcher]:

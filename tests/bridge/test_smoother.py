@@ -46,7 +46,7 @@ def _dispatcher(kernel: bool, period_us: int, nodes: tuple[int, ...] = (1,), **k
 
 
 def _history_len(pipe: NodePipeline) -> int:
-    return pipe._core.history if pipe._core is not None else len(pipe._history)
+    return pipe._core.history if pipe._core is not None else len(pipe._history)  # noqa: SLF001  the smoother's held steps (Python or compiled) are what is tested
 
 
 def _step_bytes(kernel: bool) -> int:
@@ -94,7 +94,7 @@ def test_truncated_segment_is_smoothed_over_its_newest_part() -> None:
         msg = _moving(1, seq, 0.01) if seq < 500 else _resting(1, seq)
         out = disp.feed(seq * 0.01, msg)
         smoothed += [e for e in out if e.kind == "smoothed"]
-        jobs = pipe._jobs
+        jobs = pipe._jobs  # noqa: SLF001  the queued pass, which no output shows yet
         if snapshot is None and jobs:  # the segment just ended: its pass is queued, not begun
             job = jobs[0]
             snapshot = ([dataclasses.replace(s) for s in job.steps], [e[2] for e in job.entries])
@@ -195,7 +195,7 @@ def test_kernel_truncates_like_the_python_path() -> None:
         outs.append(out + pipe.drain_smoothing())
         pipes.append(pipe)
     slow, fast = outs
-    assert pipes[1]._core is not None and pipes[0]._core is None
+    assert pipes[1]._core is not None and pipes[0]._core is None  # noqa: SLF001  both paths must really have run: one compiled, one Python
     assert pipes[0].counters == pipes[1].counters and pipes[0].counters.truncated == 1
     assert 250 + 300 < sum(e.kind == "smoothed" for e in slow) < 250 + 1000
     assert len(slow) == len(fast)

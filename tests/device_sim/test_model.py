@@ -81,7 +81,7 @@ def test_listing_compatible_reproduces_the_bugs() -> None:
     assert a1[0] == 8 and a2[0] == 1040 - 512  # the accumulator is never reset
     fw2 = Firmware(oversample=1, listing_compatible=True)
     fw2.calibrate([0, 0, 0])
-    fw2._accumulator = [0, 0, 0]
+    fw2._accumulator = [0, 0, 0]  # noqa: SLF001  sets the listing's accumulator to isolate the velocity step
     assert fw2.step([10, 0, 0]).velocity[0] == 5  # v = v + ((a - a_prev) >> 1): no rectangle term
 
 

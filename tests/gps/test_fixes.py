@@ -25,8 +25,8 @@ ORIGIN = (51.5, -0.12, 40.0)
 
 
 def _gga(lat: float, lon: float, alt_msl: float, sep: float, quality: int = 1, ts: str = "120000.00") -> str:
-    la, ns = nmea._angle(lat, 2, "NS")
-    lo, ew = nmea._angle(lon, 3, "EW")
+    la, ns = nmea.nmea_angle(lat, 2, "NS")
+    lo, ew = nmea.nmea_angle(lon, 3, "EW")
     return str(pynmea2.GGA("GN", "GGA", (ts, la, ns, lo, ew, str(quality), "12", "0.8", f"{alt_msl:.3f}", "M",
                                          f"{sep:.3f}", "M", "", "")))  # fmt: skip
 
