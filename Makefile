@@ -37,6 +37,8 @@ mutants: $(STAMP)
 	bash tools/ensure_mosquitto.sh
 	PYTHON=$(BIN)/python bash tools/mutants/run.sh
 
+# mypy: pyproject.toml [tool.mypy] (strict over protocol, bridge, device_sim). `ruff format --check` is
+# not run yet: formatting the tree would rewrite every open branch's lines (issue 13, left for later).
 lint: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[dev]'
 	$(BIN)/ruff check protocol bridge device_sim tests tools benchmarks firmware/tools setup.py
