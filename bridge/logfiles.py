@@ -17,7 +17,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Final
 
-from protocol import FrameError, Message, UartDecoder, decode_can
+from protocol import FrameError, Message, UartDecoder, decode_can, decode_can_message
 from protocol.messages import ErrorKind
 
 from .errors import UsageError
@@ -129,9 +129,7 @@ def _candump(path: pathlib.Path) -> Iterator[Read]:
             if not msgs:
                 raise ValueError("not a candump line")
             for msg in msgs:
-                yield msg.timestamp, decode_can(msg.arbitration_id, msg.data, is_extended_id=msg.is_extended_id,
-                                                is_remote_frame=msg.is_remote_frame,
-                                                is_error_frame=msg.is_error_frame)  # fmt: skip
+                yield msg.timestamp, decode_can_message(msg)
         except Exception as exc:  # a corrupt line: report it, read on
             yield None, LogSkip(f"line {number}: {_one_line(exc)}")
 
@@ -159,14 +157,7 @@ def _python_can(path: pathlib.Path, fmt: str) -> Iterator[Read]:
     reader = _can_reader(path, fmt)
     try:
         for msg in reader:
-            event = decode_can(
-                msg.arbitration_id,
-                msg.data,
-                is_extended_id=msg.is_extended_id,
-                is_remote_frame=msg.is_remote_frame,
-                is_error_frame=msg.is_error_frame,
-            )
-            yield msg.timestamp, event
+            yield msg.timestamp, decode_can_message(msg)
     except Exception as exc:  # a corrupt line or block: report it, keep what was read
         yield None, LogStop(_one_line(exc))
     finally:

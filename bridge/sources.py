@@ -28,7 +28,7 @@ import urllib.parse
 from collections import Counter
 from typing import Any, Final
 
-from protocol import Command, FrameError, Message, UartDecoder, decode_can, encode_can, encode_uart
+from protocol import Command, FrameError, Message, UartDecoder, decode_can_message, encode_can, encode_uart
 
 from .backoff import Backoff
 from .buffer import DropOldest, ThreadFeeder
@@ -178,8 +178,7 @@ class CanSource(Source):
             (
                 name,
                 m.timestamp,
-                decode_can(m.arbitration_id, m.data, is_extended_id=m.is_extended_id,
-                           is_remote_frame=m.is_remote_frame, is_error_frame=m.is_error_frame),
+                decode_can_message(m),
             )
             for m in msgs
         ]  # fmt: skip

@@ -30,7 +30,7 @@ from collections import Counter
 from collections.abc import Iterable
 from typing import Any, Final
 
-from protocol import Command, FrameError, Message, UartDecoder, decode_can, encode_can, encode_uart
+from protocol import Command, FrameError, Message, UartDecoder, decode_can, decode_can_message, encode_can, encode_uart
 
 COMMAND_QUEUE: Final = 256
 OUT_BUFFER_MAX: Final = 1 << 16  # bytes held for a slow pty/TCP reader before frames are dropped
@@ -92,9 +92,7 @@ class CanBusLink(Link):
         self._bus = can.Bus(**self._kwargs)
 
         def on_message(msg: can.Message) -> None:  # runs in the Notifier's thread
-            event = decode_can(msg.arbitration_id, msg.data, is_extended_id=msg.is_extended_id,
-                               is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame)  # fmt: skip
-            loop.call_soon_threadsafe(self._deliver, event)
+            loop.call_soon_threadsafe(self._deliver, decode_can_message(msg))
 
         self._notifier = can.Notifier(self._bus, [on_message], timeout=0.1)
         return {"interface": self._kwargs.get("interface"), "channel": self._kwargs.get("channel")}
