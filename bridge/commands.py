@@ -30,6 +30,7 @@ from typing import Final
 from protocol import Command, Mode, Opcode, command_arg_problem, node_from_text
 
 from .config import HOST_COMMANDS, CommandsConfig
+from .errors import BridgeError
 from .pipeline.node import PERIOD_MAX_US, PERIOD_MIN_US
 
 MAX_PAYLOAD: Final = 32
@@ -40,8 +41,8 @@ LOG_PER_S: Final = 0.2  # ...one every 5 s, with the count of those suppressed i
 log = logging.getLogger("accelbridge.commands")
 
 
-class CommandRefused(Exception):
-    """Why a command message was not forwarded; the text is logged and counted."""
+class CommandRefused(BridgeError):
+    """Why a command or fix message was not taken; the text is logged and counted (`counter`)."""
 
     def __init__(self, reason: str, counter: str) -> None:
         super().__init__(reason)

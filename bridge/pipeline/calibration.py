@@ -140,6 +140,7 @@ class CalibrationStore:
         self.directory = directory
         self.errors = 0
         self.saved = 0
+        self.corrupt = 0  # calibration files that exist but cannot be read back (logged each time)
         self._pending: dict[tuple[int, str], Calibration] = {}
         self._logged: set[str] = set()
         self._clock = clock
@@ -164,9 +165,15 @@ class CalibrationStore:
         pending = self._pending.get((node, kind))
         if pending is not None:  # newer than what the disk holds
             return pending
+        path = self._path(node, kind)
         try:
-            return calibration_from_dict(json.loads(self._path(node, kind).read_text()))
-        except (OSError, ValueError, TypeError):
+            return calibration_from_dict(json.loads(path.read_text()))
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError, TypeError, KeyError) as exc:  # there, but unreadable: not the same as none
+            self.corrupt += 1
+            log.warning("state: %s cannot be used (%s: %s); node %d calibrates afresh and the file is "
+                        "overwritten at its next save", path, type(exc).__name__, exc, node)  # fmt: skip
             return None
 
     def save(self, node: int, cal: Calibration, kind: str = "rest") -> None:
@@ -217,7 +224,7 @@ class CalibrationStore:
         self._backoff.reset()
 
     def stats(self) -> dict[str, int]:
-        return {"saved": self.saved, "errors": self.errors, "pending": self.pending}
+        return {"saved": self.saved, "errors": self.errors, "pending": self.pending, "corrupt": self.corrupt}
 
 
 class FixedStore(CalibrationStore):
@@ -252,6 +259,8 @@ class ReadOnlyStore(CalibrationStore):
 
 def calibration_from_dict(data: dict[str, Any]) -> Calibration:
     """A Calibration from its JSON form (asdict, lists for tuples); TypeError when keys do not fit."""
+    if not isinstance(data, dict):
+        raise TypeError(f"a calibration is a JSON object, not {type(data).__name__}")
     fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
     return Calibration(**fields)
 

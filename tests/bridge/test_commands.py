@@ -204,3 +204,10 @@ def test_histogram_quantiles_are_bucket_bounds() -> None:
     for v in [0.0005] * 90 + [0.05] * 9 + [5.0]:
         h.observe(v)
     assert (h.quantile(0.5), h.quantile(0.9), h.quantile(0.99), h.quantile(1.0)) == (0.001, 0.001, 0.1, float("inf"))
+
+
+def test_command_refused_is_in_the_bridges_error_tree() -> None:
+    from bridge.commands import CommandRefused
+    from bridge.errors import BridgeError
+
+    assert issubclass(CommandRefused, BridgeError)
