@@ -626,8 +626,13 @@ class NodePipeline:
         if all(v is not None for v in entry["p"] + entry["v"]):
             del self._assembly[msg.seq]
             out += self._on_position_sample(msg.seq, entry)
-        while len(self._assembly) > ASSEMBLY_DEPTH:
+        # a seq still incomplete once ASSEMBLY_DEPTH newer seqs have arrived lost a frame: give it up
+        # (u16 seq, so the age is taken mod 2^16; the length bound still caps what is held)
+        while self._assembly:
             seq = next(iter(self._assembly))
+            age = (msg.seq - seq + 2**15) % 2**16 - 2**15  # < 0: a late frame of an older seq
+            if age < ASSEMBLY_DEPTH and len(self._assembly) <= ASSEMBLY_DEPTH:
+                break
             stale = self._assembly.pop(seq)
             self.counters.incomplete += 1
             if all(v is not None for v in stale["p"]):

@@ -43,9 +43,6 @@ def _run(frames: list[tuple[float, object]], store: CalibrationStore | None = No
     return out, disp
 
 
-@pytest.mark.xfail(strict=True, reason="found by issue 16 (node.py, not in issue 12 as far as this helper knows): "
-                   "a stale assembly is given up only once ASSEMBLY_DEPTH+1 incomplete seqs are pending, "
-                   "not when ASSEMBLY_DEPTH newer seqs have arrived, so a lost frame is never counted")  # fmt: skip
 def test_position_mode_frame_lost_is_counted_incomplete() -> None:
     frames = _board("stop_and_go", Mode.POSITION)
     lost_p = next(i for i, (_, m) in enumerate(frames) if isinstance(m, Position) and m.seq == 300 and m.axis == 1)
