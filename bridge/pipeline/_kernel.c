@@ -686,6 +686,7 @@ static PyObject *Core_fix(Core *c, PyObject *args)
     if (!PyArg_ParseTuple(args, "OO", &zo, &ro) || parse3(zo, z, "position") || parse3(ro, r, "var"))
         return NULL;
     update(c, 0, z, r);
+    c->rec_len = 0; /* node.py _fix: a rewind never goes back before the fix */
     if (c->hist_len > 0) {
         step_t *s = hist_at(c, c->hist_len - 1);
         memcpy(s->x_post, c->x, sizeof c->x);
@@ -703,7 +704,7 @@ static PyObject *Core_state(Core *c, PyObject *unused)
                          (const char *)c->bias_var, (Py_ssize_t)sizeof c->bias_var);
 }
 
-/* set_state(x bytes, p bytes): for tests that provoke a blow-up. */
+/* set_state(x bytes, p bytes): the fix gate's re-anchor, and tests that provoke a blow-up. */
 static PyObject *Core_set_state(Core *c, PyObject *args)
 {
     Py_buffer x, p;
@@ -713,6 +714,7 @@ static PyObject *Core_set_state(Core *c, PyObject *args)
     if (ok) {
         memcpy(c->x, x.buf, sizeof c->x);
         memcpy(c->p, p.buf, sizeof c->p);
+        c->rec_len = 0; /* a rewind never restores a state from before this one */
     }
     PyBuffer_Release(&x);
     PyBuffer_Release(&p);

@@ -907,6 +907,9 @@ class NodePipeline:
         if kf is None:  # filter_state() had one
             return FixResult("not_running")
         kf.update(P, z, r)
+        # the rest window's snapshots predate the fix: a rewind at the rest's end would restore
+        # one and drop the fix (and a re-anchor), so the rewind starts after it (the ZUPTs before stay)
+        self._recent.clear()
         if kf.diverged():
             self._diverged()
             return FixResult("diverged")
@@ -925,11 +928,12 @@ class NodePipeline:
         return None
 
     def set_filter_state(self, x: np.ndarray, p: np.ndarray) -> None:
-        """Overwrite the filter state (tests provoke a numerical blow-up with it)."""
+        """Overwrite the filter state (the fix gate's re-anchor; tests provoke a numerical blow-up with it)."""
         if self._core is not None:
             self._core.set_state(np.ascontiguousarray(x, float).tobytes(), np.ascontiguousarray(p, float).tobytes())
         elif self._kf is not None:
             self._kf.x, self._kf.p = np.array(x, float), np.array(p, float)
+            self._recent.clear()  # a rewind never restores a state from before this one
 
     # --- reporting -------------------------------------------------------------------------
 

@@ -13,6 +13,7 @@ import pytest
 from bridge import config as config_mod
 from bridge.dispatch import Dispatcher
 from bridge.pipeline.calibration import CalibrationStore
+from bridge.pipeline.node import FIX_REANCHOR_AFTER, KERNEL_AVAILABLE
 from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
 from device_sim.sensor import profile
@@ -128,16 +129,29 @@ def test_mode_change_mid_stream_restarts_the_node() -> None:
     assert len(after) > 400 and all(np.isfinite(e.position).all() for e in after)
 
 
-@pytest.mark.xfail(strict=True, reason="found by issue 16 (node.py fix path, H1; issue 12's fix item?): a fix "
-                   "applied in the first rest window after calibration is lost (live it blows the estimate up, "
-                   "and the bridge then hangs on SIGINT)")  # fmt: skip
-def test_fix_right_after_calibration_holds() -> None:
-    disp = Dispatcher(config_mod.parse({}), store=CalibrationStore(None))
+@pytest.mark.parametrize("kernel", [False, pytest.param(True, marks=pytest.mark.skipif(not KERNEL_AVAILABLE, reason="no kernel"))])
+def test_fix_right_after_calibration_holds(kernel: bool) -> None:
+    # a fix in the first rest window after calibration, a few samples before that rest ends: the
+    # rewind at the rest's end re-ran the window from a snapshot taken before the fix and dropped it
+    frames = _board("stop_and_go", duration_s=6.0)
     fix = np.array([0.5, -0.2, 0.1])
-    out: list = []
-    for t, m in _board("still", duration_s=6.0):
-        out += disp.feed(t, m)  # type: ignore[arg-type]
-        if len(out) == 1:  # the first estimate: the filter has just started
-            assert disp.pipelines[9].apply_fix(fix, np.full(3, 1e-5))
-    last = [e for e in out if e.kind == "filtered"][-1]
-    assert np.allclose(last.position, fix, atol=0.02), last.position  # (after 50 estimates: within 2 %)
+
+    def run(with_fix: bool, rest_end: int) -> list:
+        disp = Dispatcher(config_mod.parse({}), store=CalibrationStore(None), kernel=kernel)
+        filtered: list = []
+        applied = tries = 0
+        for t, m in frames:
+            filtered += [e for e in disp.feed(t, m) if e.kind == "filtered"]  # type: ignore[arg-type]
+            # far from the believed position: the gate re-anchors on the FIX_REANCHOR_AFTER-th try
+            if with_fix and not applied and len(filtered) >= rest_end - 12 and tries < FIX_REANCHOR_AFTER:
+                tries += 1
+                applied = bool(disp.pipelines[9].apply_fix(fix, np.full(3, 1e-5)))
+        assert not with_fix or applied
+        return filtered
+
+    plain = run(False, 0)
+    rest_end = next(i for i in range(1, len(plain)) if plain[i - 1].stationary and not plain[i].stationary)
+    fixed = run(True, rest_end)
+    assert len(fixed) == len(plain) and fixed[rest_end - 1].stationary
+    shift = np.array(fixed[-1].position) - np.array(plain[-1].position)
+    assert np.allclose(shift, fix, atol=0.01), shift
