@@ -195,8 +195,7 @@ class CanSource(Source):
             watchdog.result()
         finally:
             watchdog.cancel()
-            with contextlib.suppress(BaseException):
-                await watchdog
+            await asyncio.wait({watchdog})  # its end, not its error; a cancel of ours still raises
 
     async def _close(self) -> None:
         notifier, bus = self._notifier, self._bus
@@ -226,7 +225,8 @@ class CanSource(Source):
             raise SourceError(f"source {self.name} is not connected")
         arbitration_id, data = encode_can(cmd)
         msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
-        await asyncio.wait_for(asyncio.to_thread(bus.send, msg, SEND_TIMEOUT_S), SEND_TIMEOUT_S * 2)
+        async with asyncio.timeout(SEND_TIMEOUT_S * 2):  # (not wait_for: see UartSource._close)
+            await asyncio.to_thread(bus.send, msg, SEND_TIMEOUT_S)
 
 
 def _settle(fut: asyncio.Future[Any], value: Any, exc: BaseException | None) -> None:
@@ -288,22 +288,25 @@ class UartSource(Source):
                     self.out.put_many([(name, t, e) for e in events])
         finally:
             watchdog.cancel()
-            with contextlib.suppress(BaseException):
-                await watchdog
+            await asyncio.wait({watchdog})  # its end, not its error; a cancel of ours still raises
 
     async def _close(self) -> None:
         writer = self._writer
         self._reader = self._writer = None
         if writer is not None:
             writer.close()
+            # asyncio.timeout, not wait_for: 3.11's wait_for returns the result when a cancel
+            # lands as the inner future completes, and the task (SIGINT's shutdown) never ends
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(writer.wait_closed(), 1.0)
+                async with asyncio.timeout(1.0):
+                    await writer.wait_closed()
 
     async def send(self, cmd: Command) -> None:
         if self._writer is None:
             raise SourceError(f"source {self.name} is not connected")
         self._writer.write(encode_uart(cmd))
-        await asyncio.wait_for(self._writer.drain(), SEND_TIMEOUT_S)
+        async with asyncio.timeout(SEND_TIMEOUT_S):  # (not wait_for: see _close)
+            await self._writer.drain()
 
 
 SOURCE_TYPES: Final[dict[str, type[Source]]] = {"can": CanSource, "uart": UartSource}

@@ -9,6 +9,8 @@ import asyncio
 import json
 import pathlib
 import signal
+import socket
+import time
 
 import aiomqtt
 import pytest
@@ -304,3 +306,27 @@ async def _retained_states(port: int, count: int) -> dict[int, dict]:
                 if len(out) == count:
                     return out
     return out
+
+
+def test_sigint_while_closing_a_dropped_uart_link_exits_cleanly(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    """The board drops the link and SIGINT comes with it: the source is cancelled while it
+    closes. Python 3.11's wait_for swallowed that cancel (the bridge then reconnected for ever
+    and never exited); each round must end with exit 0."""
+    for i in range(8):
+        with socket.create_server(("127.0.0.1", 0)) as server:
+            server.settimeout(20)
+            cfg = _cfg(tmp_path, broker.port, uart_source(f"socket://127.0.0.1:{server.getsockname()[1]}"))
+            err = tmp_path / f"bridge{i}.err"
+            bridge = Proc("run", "--config", str(cfg), stderr=err)
+            try:
+                conn, _ = server.accept()
+                deadline = time.monotonic() + 20
+                while "source uart0: connected" not in err.read_text():  # the pump reads the link
+                    assert time.monotonic() < deadline and bridge.proc.poll() is None, err.read_text()
+                    time.sleep(0.01)
+                conn.close()
+                bridge.proc.send_signal(signal.SIGINT)
+                assert bridge.wait(15) == 0, f"round {i}: " + err.read_text()[-2000:]
+            finally:
+                bridge.stop(signal.SIGKILL)
+        assert "Traceback" not in err.read_text()
