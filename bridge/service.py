@@ -199,6 +199,8 @@ class Service:
         """The final path of every run, clean or not: offline states out, then the connection closed."""
         for task in list(self._sends):
             task.cancel()
+        for node in self.dispatcher.pipelines:  # every node's final state says offline: so do the stats
+            self.node_online[node] = False
         if self.mqtt is not None and mqtt_task is not None:
             final = {f"{self.mqtt.base}/{n}/state": orjson.dumps(p.describe(online=False))
                      for n, p in self.dispatcher.pipelines.items()}  # fmt: skip
@@ -396,6 +398,10 @@ class Service:
             "persist": self.store.stats(),  # calibration saves: errors, pending retries
             "record": self.recorder.stats() if self.recorder is not None else None,
             **({"geodetic": self.geodetic.stats()} if self.geodetic is not None else {}),
-            "nodes": {str(n): {"online": bool(self.node_online.get(n)), "state": p.state}
-                      for n, p in sorted(self.dispatcher.pipelines.items())},
+            "nodes": {str(n): self._node_stats(n, p.state) for n, p in sorted(self.dispatcher.pipelines.items())},
         }  # fmt: skip
+
+    def _node_stats(self, node: int, pipeline_state: str) -> dict[str, Any]:
+        """What the node's state topic says (`offline` when it is not online), and the pipeline's own state."""
+        online = bool(self.node_online.get(node))
+        return {"online": online, "state": str(pipeline_state) if online else "offline", "pipeline_state": str(pipeline_state)}

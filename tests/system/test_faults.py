@@ -184,7 +184,9 @@ async def test_corrupt_uart_stream_is_counted_and_resynced(tmp_path: pathlib.Pat
     assert counters["restarts"] == counters["diverged"] == counters["no_status"] == 0
     node = json.loads((tmp_path / "state" / "node-11.rest.json").read_text())
     assert node["at_rest"] is True
-    assert stats["nodes"]["11"]["state"] == "running"
+    # the node ended running; the stats at exit say what its final state topic says (offline)
+    assert stats["nodes"]["11"] == {"online": False, "state": final["state"], "pipeline_state": "running"}, stats["nodes"]
+    assert final["state"] == "offline"
 
 
 @pytest.mark.parametrize("transport", ["uart-tcp", "socketcand", "uart-pty"])
