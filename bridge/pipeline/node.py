@@ -189,6 +189,7 @@ class PipelineCounters:
     internal_errors: int = 0  # bugs caught by the dispatcher's last-resort guard (node restarted)
     jumps: int = 0  # position-mode positions the filter could not have predicted: restarted at the board's
 
+    saturated: int = 0  # raw samples with an axis at the ADC's clip (sum 0 or oversample*ADC_MAX)
     truncated: int = 0  # motion segments longer than the smoother's history: smoothed over their newest part
 
 
@@ -459,6 +460,8 @@ class NodePipeline:
         tracker.last = msg.seq  # SeqTracker.observe's NEXT branch, inlined
         self._k += 1
         self.counters.samples += 1
+        if x == 0 or y == 0 or z == 0 or x == limit or y == limit or z == limit:
+            self.counters.saturated += 1  # (as _on_raw)
         return self._core_step(core, msg.seq, self._anchor + self._k * self._period_s, x, y, z)  # type: ignore[operator]
 
     def _core_step(self, core: Any, seq: int, t_sample: float, x: int, y: int, z: int) -> list[Estimate]:
@@ -497,10 +500,13 @@ class NodePipeline:
             return []
         if self.calibration is None:
             return []
+        sums = (msg.x, msg.y, msg.z)
+        if 0 in sums or limit in sums:  # every conversion of an axis clipped: counted (docs/decisions.md)
+            self.counters.saturated += 1
         if self._core is not None:
             return self._core_step(self._core, msg.seq, t_sample, msg.x, msg.y, msg.z)
         zero, cpg, gravity = self.calibration.arrays()
-        counts = mean_counts((msg.x, msg.y, msg.z), n)
+        counts = mean_counts(sums, n)
         accel = counts_to_mps2(counts, zero, cpg, gravity, self.calibration.matrix()) - self._bias
         return self._filter_step(msg.seq, t_sample, A, accel, self._r)
 

@@ -18,7 +18,7 @@ from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
 from device_sim.sensor import profile
 from protocol import Mode, Position, RawSample, Status, StatusFlag
-from protocol.messages import PROTOCOL_VERSION
+from protocol.messages import ADC_MAX, PROTOCOL_VERSION
 
 
 def _board(scenario: str, mode: Mode = Mode.RAW, duration_s: float = 10.0, node: int = 9) -> list[tuple[float, object]]:
@@ -155,3 +155,20 @@ def test_fix_right_after_calibration_holds(kernel: bool) -> None:
     assert len(fixed) == len(plain) and fixed[rest_end - 1].stationary
     shift = np.array(fixed[-1].position) - np.array(plain[-1].position)
     assert np.allclose(shift, fix, atol=0.01), shift
+
+
+@pytest.mark.parametrize("kernel", [False, pytest.param(True, marks=pytest.mark.skipif(not KERNEL_AVAILABLE, reason="no kernel"))])
+def test_clipped_samples_are_counted_saturated(kernel: bool) -> None:
+    # a sum at the ADC's clip (every conversion read 0 or ADC_MAX) is counted, whichever estimator
+    # runs; sums one count inside the range are not
+    limit = 8 * ADC_MAX
+    clip = {300 + i: {"x": limit} for i in range(10)} | {400 + i: {"z": 0} for i in range(3)}
+    inside = {500 + i: {"y": limit - 1, "z": 1} for i in range(5)}
+    frames = [(t, dataclasses.replace(m, **(clip | inside).get(m.seq, {}))) if isinstance(m, RawSample) else (t, m)
+              for t, m in _board("still", duration_s=7.0)]  # fmt: skip
+    disp = Dispatcher(config_mod.parse({}), store=CalibrationStore(None), kernel=kernel)
+    for t, m in frames:
+        disp.feed(t, m)  # type: ignore[arg-type]
+    pipe = disp.pipelines[9]
+    assert pipe.state == "running" and pipe.counters.saturated == 13
+    assert pipe.describe()["counters"]["saturated"] == 13
