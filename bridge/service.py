@@ -404,4 +404,5 @@ class Service:
     def _node_stats(self, node: int, pipeline_state: str) -> dict[str, Any]:
         """What the node's state topic says (`offline` when it is not online), and the pipeline's own state."""
         online = bool(self.node_online.get(node))
-        return {"online": online, "state": str(pipeline_state) if online else "offline", "pipeline_state": str(pipeline_state)}
+        state = str(pipeline_state)
+        return {"online": online, "state": state if online else "offline", "pipeline_state": state}

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
+from typing import Final
 
 import numpy as np
 import pytest
@@ -33,6 +34,10 @@ def _moving_start(frames: list[tuple[float, object]], after_s: float = 3.0) -> l
     on (every scenario opens with a rest, device_sim/scenarios.py REST_S)."""
     t0 = frames[0][0]
     return [frames[0]] + [(t, m) for t, m in frames if isinstance(m, RawSample) and t - t0 >= after_s]
+
+
+#: the Python path, and the compiled estimator where it is built
+BOTH_PATHS: Final = [False, pytest.param(True, marks=pytest.mark.skipif(not KERNEL_AVAILABLE, reason="no kernel"))]
 
 
 def _run(frames: list[tuple[float, object]], store: CalibrationStore | None = None,
@@ -129,7 +134,7 @@ def test_mode_change_mid_stream_restarts_the_node() -> None:
     assert len(after) > 400 and all(np.isfinite(e.position).all() for e in after)
 
 
-@pytest.mark.parametrize("kernel", [False, pytest.param(True, marks=pytest.mark.skipif(not KERNEL_AVAILABLE, reason="no kernel"))])
+@pytest.mark.parametrize("kernel", BOTH_PATHS)
 def test_fix_right_after_calibration_holds(kernel: bool) -> None:
     # a fix in the first rest window after calibration, a few samples before that rest ends: the
     # rewind at the rest's end re-ran the window from a snapshot taken before the fix and dropped it
@@ -157,7 +162,7 @@ def test_fix_right_after_calibration_holds(kernel: bool) -> None:
     assert np.allclose(shift, fix, atol=0.01), shift
 
 
-@pytest.mark.parametrize("kernel", [False, pytest.param(True, marks=pytest.mark.skipif(not KERNEL_AVAILABLE, reason="no kernel"))])
+@pytest.mark.parametrize("kernel", BOTH_PATHS)
 def test_clipped_samples_are_counted_saturated(kernel: bool) -> None:
     # a sum at the ADC's clip (every conversion read 0 or ADC_MAX) is counted, whichever estimator
     # runs; sums one count inside the range are not

@@ -185,7 +185,8 @@ async def test_corrupt_uart_stream_is_counted_and_resynced(tmp_path: pathlib.Pat
     node = json.loads((tmp_path / "state" / "node-11.rest.json").read_text())
     assert node["at_rest"] is True
     # the node ended running; the stats at exit say what its final state topic says (offline)
-    assert stats["nodes"]["11"] == {"online": False, "state": final["state"], "pipeline_state": "running"}, stats["nodes"]
+    node_stats = stats["nodes"]["11"]
+    assert node_stats == {"online": False, "state": final["state"], "pipeline_state": "running"}, node_stats
     assert final["state"] == "offline"
 
 
