@@ -189,6 +189,7 @@ class PipelineCounters:
     internal_errors: int = 0  # bugs caught by the dispatcher's last-resort guard (node restarted)
     jumps: int = 0  # position-mode positions the filter could not have predicted: restarted at the board's
 
+    saturated: int = 0  # raw samples with an axis at the ADC's clip (sum 0 or oversample*ADC_MAX)
     truncated: int = 0  # motion segments longer than the smoother's history: smoothed over their newest part
 
 
@@ -459,6 +460,8 @@ class NodePipeline:
         tracker.last = msg.seq  # SeqTracker.observe's NEXT branch, inlined
         self._k += 1
         self.counters.samples += 1
+        if x == 0 or y == 0 or z == 0 or x == limit or y == limit or z == limit:
+            self.counters.saturated += 1  # (as _on_raw)
         return self._core_step(core, msg.seq, self._anchor + self._k * self._period_s, x, y, z)  # type: ignore[operator]
 
     def _core_step(self, core: Any, seq: int, t_sample: float, x: int, y: int, z: int) -> list[Estimate]:
@@ -497,10 +500,13 @@ class NodePipeline:
             return []
         if self.calibration is None:
             return []
+        sums = (msg.x, msg.y, msg.z)
+        if 0 in sums or limit in sums:  # every conversion of an axis clipped: counted (docs/decisions.md)
+            self.counters.saturated += 1
         if self._core is not None:
             return self._core_step(self._core, msg.seq, t_sample, msg.x, msg.y, msg.z)
         zero, cpg, gravity = self.calibration.arrays()
-        counts = mean_counts((msg.x, msg.y, msg.z), n)
+        counts = mean_counts(sums, n)
         accel = counts_to_mps2(counts, zero, cpg, gravity, self.calibration.matrix()) - self._bias
         return self._filter_step(msg.seq, t_sample, A, accel, self._r)
 
@@ -626,8 +632,13 @@ class NodePipeline:
         if all(v is not None for v in entry["p"] + entry["v"]):
             del self._assembly[msg.seq]
             out += self._on_position_sample(msg.seq, entry)
-        while len(self._assembly) > ASSEMBLY_DEPTH:
+        # a seq still incomplete once ASSEMBLY_DEPTH newer seqs have arrived lost a frame: give it up
+        # (u16 seq, so the age is taken mod 2^16; the length bound still caps what is held)
+        while self._assembly:
             seq = next(iter(self._assembly))
+            age = (msg.seq - seq + 2**15) % 2**16 - 2**15  # < 0: a late frame of an older seq
+            if age < ASSEMBLY_DEPTH and len(self._assembly) <= ASSEMBLY_DEPTH:
+                break
             stale = self._assembly.pop(seq)
             self.counters.incomplete += 1
             if all(v is not None for v in stale["p"]):
@@ -902,6 +913,9 @@ class NodePipeline:
         if kf is None:  # filter_state() had one
             return FixResult("not_running")
         kf.update(P, z, r)
+        # the rest window's snapshots predate the fix: a rewind at the rest's end would restore
+        # one and drop the fix (and a re-anchor), so the rewind starts after it (the ZUPTs before stay)
+        self._recent.clear()
         if kf.diverged():
             self._diverged()
             return FixResult("diverged")
@@ -920,11 +934,12 @@ class NodePipeline:
         return None
 
     def set_filter_state(self, x: np.ndarray, p: np.ndarray) -> None:
-        """Overwrite the filter state (tests provoke a numerical blow-up with it)."""
+        """Overwrite the filter state (the fix gate's re-anchor; tests provoke a numerical blow-up with it)."""
         if self._core is not None:
             self._core.set_state(np.ascontiguousarray(x, float).tobytes(), np.ascontiguousarray(p, float).tobytes())
         elif self._kf is not None:
             self._kf.x, self._kf.p = np.array(x, float), np.array(p, float)
+            self._recent.clear()  # a rewind never restores a state from before this one
 
     # --- reporting -------------------------------------------------------------------------
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
+from typing import Final
 
 import numpy as np
 import pytest
@@ -13,11 +14,12 @@ import pytest
 from bridge import config as config_mod
 from bridge.dispatch import Dispatcher
 from bridge.pipeline.calibration import CalibrationStore
+from bridge.pipeline.node import FIX_REANCHOR_AFTER, KERNEL_AVAILABLE
 from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
 from device_sim.sensor import profile
 from protocol import Mode, Position, RawSample, Status, StatusFlag
-from protocol.messages import PROTOCOL_VERSION
+from protocol.messages import ADC_MAX, PROTOCOL_VERSION
 
 
 def _board(scenario: str, mode: Mode = Mode.RAW, duration_s: float = 10.0, node: int = 9) -> list[tuple[float, object]]:
@@ -34,6 +36,10 @@ def _moving_start(frames: list[tuple[float, object]], after_s: float = 3.0) -> l
     return [frames[0]] + [(t, m) for t, m in frames if isinstance(m, RawSample) and t - t0 >= after_s]
 
 
+#: the Python path, and the compiled estimator where it is built
+BOTH_PATHS: Final = [False, pytest.param(True, marks=pytest.mark.skipif(not KERNEL_AVAILABLE, reason="no kernel"))]
+
+
 def _run(frames: list[tuple[float, object]], store: CalibrationStore | None = None,
          pipeline: dict[str, float] | None = None) -> tuple[list, Dispatcher]:
     disp = Dispatcher(config_mod.parse({"pipeline": pipeline or {}}), store=store or CalibrationStore(None))
@@ -43,9 +49,6 @@ def _run(frames: list[tuple[float, object]], store: CalibrationStore | None = No
     return out, disp
 
 
-@pytest.mark.xfail(strict=True, reason="found by issue 16 (node.py, not in issue 12 as far as this helper knows): "
-                   "a stale assembly is given up only once ASSEMBLY_DEPTH+1 incomplete seqs are pending, "
-                   "not when ASSEMBLY_DEPTH newer seqs have arrived, so a lost frame is never counted")  # fmt: skip
 def test_position_mode_frame_lost_is_counted_incomplete() -> None:
     frames = _board("stop_and_go", Mode.POSITION)
     lost_p = next(i for i, (_, m) in enumerate(frames) if isinstance(m, Position) and m.seq == 300 and m.axis == 1)
@@ -131,16 +134,46 @@ def test_mode_change_mid_stream_restarts_the_node() -> None:
     assert len(after) > 400 and all(np.isfinite(e.position).all() for e in after)
 
 
-@pytest.mark.xfail(strict=True, reason="found by issue 16 (node.py fix path, H1; issue 12's fix item?): a fix "
-                   "applied in the first rest window after calibration is lost (live it blows the estimate up, "
-                   "and the bridge then hangs on SIGINT)")  # fmt: skip
-def test_fix_right_after_calibration_holds() -> None:
-    disp = Dispatcher(config_mod.parse({}), store=CalibrationStore(None))
+@pytest.mark.parametrize("kernel", BOTH_PATHS)
+def test_fix_right_after_calibration_holds(kernel: bool) -> None:
+    # a fix in the first rest window after calibration, a few samples before that rest ends: the
+    # rewind at the rest's end re-ran the window from a snapshot taken before the fix and dropped it
+    frames = _board("stop_and_go", duration_s=6.0)
     fix = np.array([0.5, -0.2, 0.1])
-    out: list = []
-    for t, m in _board("still", duration_s=6.0):
-        out += disp.feed(t, m)  # type: ignore[arg-type]
-        if len(out) == 1:  # the first estimate: the filter has just started
-            assert disp.pipelines[9].apply_fix(fix, np.full(3, 1e-5))
-    last = [e for e in out if e.kind == "filtered"][-1]
-    assert np.allclose(last.position, fix, atol=0.02), last.position  # (after 50 estimates: within 2 %)
+
+    def run(with_fix: bool, rest_end: int) -> list:
+        disp = Dispatcher(config_mod.parse({}), store=CalibrationStore(None), kernel=kernel)
+        filtered: list = []
+        applied = tries = 0
+        for t, m in frames:
+            filtered += [e for e in disp.feed(t, m) if e.kind == "filtered"]  # type: ignore[arg-type]
+            # far from the believed position: the gate re-anchors on the FIX_REANCHOR_AFTER-th try
+            if with_fix and not applied and len(filtered) >= rest_end - 12 and tries < FIX_REANCHOR_AFTER:
+                tries += 1
+                applied = bool(disp.pipelines[9].apply_fix(fix, np.full(3, 1e-5)))
+        assert not with_fix or applied
+        return filtered
+
+    plain = run(False, 0)
+    rest_end = next(i for i in range(1, len(plain)) if plain[i - 1].stationary and not plain[i].stationary)
+    fixed = run(True, rest_end)
+    assert len(fixed) == len(plain) and fixed[rest_end - 1].stationary
+    shift = np.array(fixed[-1].position) - np.array(plain[-1].position)
+    assert np.allclose(shift, fix, atol=0.01), shift
+
+
+@pytest.mark.parametrize("kernel", BOTH_PATHS)
+def test_clipped_samples_are_counted_saturated(kernel: bool) -> None:
+    # a sum at the ADC's clip (every conversion read 0 or ADC_MAX) is counted, whichever estimator
+    # runs; sums one count inside the range are not
+    limit = 8 * ADC_MAX
+    clip = {300 + i: {"x": limit} for i in range(10)} | {400 + i: {"z": 0} for i in range(3)}
+    inside = {500 + i: {"y": limit - 1, "z": 1} for i in range(5)}
+    frames = [(t, dataclasses.replace(m, **(clip | inside).get(m.seq, {}))) if isinstance(m, RawSample) else (t, m)
+              for t, m in _board("still", duration_s=7.0)]  # fmt: skip
+    disp = Dispatcher(config_mod.parse({}), store=CalibrationStore(None), kernel=kernel)
+    for t, m in frames:
+        disp.feed(t, m)  # type: ignore[arg-type]
+    pipe = disp.pipelines[9]
+    assert pipe.state == "running" and pipe.counters.saturated == 13
+    assert pipe.describe()["counters"]["saturated"] == 13

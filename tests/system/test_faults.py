@@ -9,6 +9,8 @@ import asyncio
 import json
 import pathlib
 import signal
+import socket
+import time
 
 import aiomqtt
 import pytest
@@ -182,7 +184,10 @@ async def test_corrupt_uart_stream_is_counted_and_resynced(tmp_path: pathlib.Pat
     assert counters["restarts"] == counters["diverged"] == counters["no_status"] == 0
     node = json.loads((tmp_path / "state" / "node-11.rest.json").read_text())
     assert node["at_rest"] is True
-    assert stats["nodes"]["11"]["state"] == "running"
+    # the node ended running; the stats at exit say what its final state topic says (offline)
+    node_stats = stats["nodes"]["11"]
+    assert node_stats == {"online": False, "state": final["state"], "pipeline_state": "running"}, node_stats
+    assert final["state"] == "offline"
 
 
 @pytest.mark.parametrize("transport", ["uart-tcp", "socketcand", "uart-pty"])
@@ -304,3 +309,27 @@ async def _retained_states(port: int, count: int) -> dict[int, dict]:
                 if len(out) == count:
                     return out
     return out
+
+
+def test_sigint_while_closing_a_dropped_uart_link_exits_cleanly(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    """The board drops the link and SIGINT comes with it: the source is cancelled while it
+    closes. Python 3.11's wait_for swallowed that cancel (the bridge then reconnected for ever
+    and never exited); each round must end with exit 0."""
+    for i in range(8):
+        with socket.create_server(("127.0.0.1", 0)) as server:
+            server.settimeout(20)
+            cfg = _cfg(tmp_path, broker.port, uart_source(f"socket://127.0.0.1:{server.getsockname()[1]}"))
+            err = tmp_path / f"bridge{i}.err"
+            bridge = Proc("run", "--config", str(cfg), stderr=err)
+            try:
+                conn, _ = server.accept()
+                deadline = time.monotonic() + 20
+                while "source uart0: connected" not in err.read_text():  # the pump reads the link
+                    assert time.monotonic() < deadline and bridge.proc.poll() is None, err.read_text()
+                    time.sleep(0.01)
+                conn.close()
+                bridge.proc.send_signal(signal.SIGINT)
+                assert bridge.wait(15) == 0, f"round {i}: " + err.read_text()[-2000:]
+            finally:
+                bridge.stop(signal.SIGKILL)
+        assert "Traceback" not in err.read_text()
