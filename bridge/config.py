@@ -72,7 +72,7 @@ RANGES: Final[dict[str, Range]] = {
     "commands.burst": Range(1, 1000),
     "pipeline.calibration_s": Range(0.05, 60),
     "pipeline.calibration_deadline_s": Range(0, 3600),
-    "pipeline.qc": Range(1e-6, 1e6),
+    "pipeline.qc": Range(1e-6, 1e9),  # tools/qc_sweep.py runs 10..1e7 (docs/accuracy.md)
     "pipeline.zupt_sd_mps": Range(1e-6, 10),
     "pipeline.position_sd_m": Range(1e-6, 100),
     "pipeline.rest_window_s": Range(0.01, 10),

@@ -232,8 +232,24 @@ class Collector:
                 payload = m.payload if isinstance(m.payload, bytes) else str(m.payload).encode()
                 self.messages.append((m.topic.value, payload, bool(m.retain)))
 
+    @classmethod
+    async def started(cls, port: int) -> tuple[Collector, asyncio.Task[None]]:
+        """A collector subscribed on the broker at `port`, and its task (cancel it when done)."""
+        collector, subscribed = cls(), asyncio.Event()
+        task = asyncio.create_task(collector.run(port, subscribed))
+        await asyncio.wait_for(subscribed.wait(), 10)
+        return collector, task
+
     def topic(self, topic: str) -> list[bytes]:
         return [p for t, p, _ in self.messages if t == topic]
+
+
+def clean_exit(code: int, err_file: pathlib.Path) -> dict[str, Any]:
+    """Assert a bridge run ended with exit 0 and no traceback; its final stats line."""
+    err = err_file.read_text()
+    assert code == 0 and "Traceback" not in err, err[-3000:]
+    stats: dict[str, Any] = json.loads(err.strip().splitlines()[-1])
+    return stats
 
     def estimates(self, leaf: str = "position") -> list[dict[str, Any]]:
         return [json.loads(p) for t, p, _ in self.messages if t.endswith("/" + leaf)]

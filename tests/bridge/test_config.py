@@ -107,7 +107,7 @@ ROWS: list[tuple[str, dict, str]] = [
     ("pipeline.calibration_s", {"pipeline": {"calibration_s": 3600}}, "pipeline.calibration_s: must be 0.05..60"),
     ("pipeline.calibration_deadline_s", {"pipeline": {"calibration_deadline_s": -1}},
      "pipeline.calibration_deadline_s: must be 0..3600 (got -1)"),
-    ("pipeline.qc", {"pipeline": {"qc": -1.0}}, "pipeline.qc: must be 1e-06..1000000 (got -1)"),
+    ("pipeline.qc", {"pipeline": {"qc": -1.0}}, "pipeline.qc: must be 1e-06..1000000000 (got -1)"),
     ("pipeline.qc", {"pipeline": {"qc": "big"}}, "pipeline.qc: must be float (got str)"),
     ("pipeline.qc", {"pipeline": {"qc": INF}}, "pipeline.qc: must be finite"),
     ("pipeline.zupt_sd_mps", {"pipeline": {"zupt_sd_mps": 0}}, "pipeline.zupt_sd_mps: must be 1e-06..10 (got 0)"),

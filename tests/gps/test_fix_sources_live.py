@@ -13,7 +13,7 @@ import pytest
 
 from bridge.gps import frames
 from tests.gps.gpsd import gpsd, need_gpsd, tpv_epoch, tpv_reports
-from tests.support import Collector, PrivateBroker, Proc, bridge_config, free_port, read_truth, uart_source
+from tests.support import Collector, PrivateBroker, Proc, bridge_config, clean_exit, free_port, read_truth, uart_source
 
 ORIGIN = (60.1699, 24.9384, 30.0)
 HEADING = 35.0
@@ -43,10 +43,7 @@ async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path
                   f'heading_deg = {HEADING}\nrate_hz = 5.0\ntcp = "{f"127.0.0.1:{nmea_out}" if nmea_out else ""}"\n'
                   f'fixes = "{source}"\n')  # fmt: skip
         cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["url"]), tables=tables)
-        collector = Collector()
-        subscribed = asyncio.Event()
-        sub = asyncio.create_task(collector.run(broker.port, subscribed))
-        await asyncio.wait_for(subscribed.wait(), 10)
+        collector, sub = await Collector.started(broker.port)
         bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
         # the bridge retries its fix source (backoff) until the receiver, or gpsd, is there
         if via != "pty":
@@ -67,9 +64,7 @@ async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path
                 sub.cancel()
     finally:
         sim.stop()
-    err = (tmp_path / "bridge.err").read_text()
-    assert code == 0 and "Traceback" not in err, err[-3000:]
-    stats = json.loads(err.strip().splitlines()[-1])["geodetic"]["3"]
+    stats = clean_exit(code, tmp_path / "bridge.err")["geodetic"]["3"]
     assert stats["gps_fix_applied"] >= 15 and stats["fix_source"]["fixes_applied"] == stats["gps_fix_applied"]
     truth = read_truth(tmp_path / "truth.csv")
     r = frames.board_to_enu((0.0, 0.0, 1.0), HEADING)  # the walk is level

@@ -14,7 +14,17 @@ import pytest
 
 from bridge.gps import nmea
 from tests.gps.gpsd import STATUS_DR, gpsd, need_gpsd, tpv_epoch, tpv_reports
-from tests.support import REPO, Collector, PrivateBroker, Proc, bridge_config, free_port, uart_source, wait_port
+from tests.support import (
+    REPO,
+    Collector,
+    PrivateBroker,
+    Proc,
+    bridge_config,
+    clean_exit,
+    free_port,
+    uart_source,
+    wait_port,
+)
 
 SCHEMA = json.loads((REPO / "bridge" / "geodetic.schema.json").read_text())
 LAT, LON, HEIGHT = -33.856784, 151.215297, 25.5  # southern and eastern hemispheres: signs are checked
@@ -31,10 +41,7 @@ async def test_gpsd_reads_the_bridge_nmea(tmp_path: pathlib.Path, broker: Privat
         geodetic = (f"[nodes.3.geodetic]\nlat = {LAT}\nlon = {LON}\nheight = {HEIGHT}\nheading_deg = 70.0\n"
                     f'rate_hz = 5.0\ntcp = "127.0.0.1:{nmea_port}"\n')  # fmt: skip
         cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["url"]), tables=geodetic)
-        collector = Collector()
-        subscribed = asyncio.Event()
-        sub = asyncio.create_task(collector.run(broker.port, subscribed))
-        await asyncio.wait_for(subscribed.wait(), 10)
+        collector, sub = await Collector.started(broker.port)
         bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
         try:
             await asyncio.to_thread(wait_port, nmea_port)
@@ -46,8 +53,7 @@ async def test_gpsd_reads_the_bridge_nmea(tmp_path: pathlib.Path, broker: Privat
             sub.cancel()
     finally:
         sim.stop()
-    err = (tmp_path / "bridge.err").read_text()
-    assert code == 0 and "Traceback" not in err, err[-3000:]
+    clean_exit(code, tmp_path / "bridge.err")
     assert len(tpvs) == 25, (tmp_path / "gpsd.log").read_text()[-2000:]
     geo = {round(g["t"], 2): g for g in map(json.loads, collector.topic("accelbridge/3/geodetic"))}
     for g in list(geo.values())[::5]:

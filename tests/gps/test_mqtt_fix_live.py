@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bridge.gps import frames
-from tests.support import Collector, PrivateBroker, Proc, bridge_config, uart_source
+from tests.support import Collector, PrivateBroker, Proc, bridge_config, clean_exit, uart_source
 
 ORIGIN = (46.0, 7.0, 1500.0)
 
@@ -28,10 +28,7 @@ async def test_mqtt_geodetic_fixes_enter_the_filter(tmp_path: pathlib.Path, brok
                   f"[nodes.3.geodetic]\nlat = {ORIGIN[0]}\nlon = {ORIGIN[1]}\nheight = {ORIGIN[2]}\n"
                   f'heading_deg = 0.0\nrate_hz = 5.0\ntcp = ""\n')  # fmt: skip
         cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["url"]), tables=tables)
-        collector = Collector()
-        subscribed = asyncio.Event()
-        sub = asyncio.create_task(collector.run(broker.port, subscribed))
-        await asyncio.wait_for(subscribed.wait(), 10)
+        collector, sub = await Collector.started(broker.port)
         bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
         target = np.array([0.0, 2.0, 0.0])  # 2 m north of the origin
         lat, lon, alt = frames.Origin(*ORIGIN).to_geodetic(target)
@@ -56,9 +53,7 @@ async def test_mqtt_geodetic_fixes_enter_the_filter(tmp_path: pathlib.Path, brok
             sub.cancel()
     finally:
         sim.stop()
-    err = (tmp_path / "bridge.err").read_text()
-    assert code == 0 and "Traceback" not in err, err[-3000:]
-    stats = json.loads(err.strip().splitlines()[-1])
+    stats = clean_exit(code, tmp_path / "bridge.err")
     service = stats["service"]
     assert service["gps_fixes_applied"] >= 1
     assert service["gps_fixes_refused_bad_value"] == 1 and service["gps_fixes_refused_no_geodetic_frame"] == 1
