@@ -98,7 +98,7 @@ async def _publish_once(sink: MqttSink, final: dict[str, bytes]) -> bool:
             await sink.publish_final(final)
         return True
     except Exception as exc:  # the broker is unreachable too: the will is all there is
-        log.warning("mqtt: final states over a new connection failed: %s", exc)
+        log.debug("mqtt: final states over a new connection failed: %s", exc)  # the caller warns
         return False
 
 
