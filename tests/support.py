@@ -244,12 +244,13 @@ class Collector:
         return [p for t, p, _ in self.messages if t == topic]
 
 
+    def estimates(self, leaf: str = "position") -> list[dict[str, Any]]:
+        return [json.loads(p) for t, p, _ in self.messages if t.endswith("/" + leaf)]
+
+
 def clean_exit(code: int, err_file: pathlib.Path) -> dict[str, Any]:
     """Assert a bridge run ended with exit 0 and no traceback; its final stats line."""
     err = err_file.read_text()
     assert code == 0 and "Traceback" not in err, err[-3000:]
     stats: dict[str, Any] = json.loads(err.strip().splitlines()[-1])
     return stats
-
-    def estimates(self, leaf: str = "position") -> list[dict[str, Any]]:
-        return [json.loads(p) for t, p, _ in self.messages if t.endswith("/" + leaf)]
