@@ -27,14 +27,14 @@ import json
 import logging
 import math
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from typing import Any, Final
 
 import pynmea2
 
 from ..backoff import Backoff
-from ..commands import CommandRefused
+from ..commands import CommandRefused, TokenBucket
 from .config import FixSource, NodeGeodetic
 
 log = logging.getLogger("accelbridge.gps.fixes")
@@ -43,6 +43,14 @@ GST_MAX_AGE_S: Final = 1.5
 MAX_LINE: Final = 4096  # bytes: an NMEA sentence is at most 82, a gpsd report a few hundred
 MAX_MQTT_FIX: Final = 512
 GPSD_WATCH: Final = b'?WATCH={"enable":true,"json":true};\n'
+READ_CHUNK: Final = 1024
+#: fixes per second one source may hand the filter (receivers give 1-20 Hz); more are counted, not applied
+MAX_FIX_RATE_HZ: Final = 25.0
+#: a source that sends nothing for this long is reconnected (a receiver sends every epoch)
+IDLE_TIMEOUT_S: Final = 30.0
+#: GGA fix qualities that are measurements: GPS, DGPS, PPS, RTK, float RTK (6 is estimated,
+#: 7 manual input, 8 simulation)
+GGA_MEASURED: Final = frozenset({1, 2, 3, 4, 5})
 SQRT2: Final = math.sqrt(2.0)
 
 
@@ -76,7 +84,7 @@ class NmeaFixParser:
             return None
         try:
             msg = pynmea2.parse(text, check=True)
-        except (pynmea2.ParseError, pynmea2.ChecksumError, ValueError, TypeError, AttributeError):
+        except (pynmea2.ParseError, pynmea2.ChecksumError, ValueError, TypeError, AttributeError, IndexError):
             self.counters["nmea_bad_sentence"] += 1
             return None
         kind = getattr(msg, "sentence_type", "")
@@ -89,7 +97,7 @@ class NmeaFixParser:
                 return self._on_gga(msg)
             if kind == "RMC" and not self._seen_gga:
                 return self._on_rmc(msg)
-        except (ValueError, TypeError, AttributeError):  # a field pynmea2 could not convert
+        except (ValueError, TypeError, AttributeError, IndexError):  # a field pynmea2 could not convert
             self.counters["nmea_bad_field"] += 1
         return None
 
@@ -119,17 +127,34 @@ class NmeaFixParser:
         if msg.gps_qual == 6:  # another dead-reckoning device: no GPS measurement to learn from
             self.counters["nmea_estimated"] += 1
             return None
+        if msg.gps_qual not in GGA_MEASURED:  # manual input, simulation, or not a quality at all
+            self.counters["nmea_not_measured"] += 1
+            return None
+        if not self._hemispheres(msg):
+            return None
         alt = None
         if msg.altitude is not None and msg.altitude != "":
             sep = float(msg.geo_sep) if msg.geo_sep not in (None, "") else 0.0
             alt = float(msg.altitude) + sep
+            if not _finite(alt):
+                self.counters["nmea_bad_field"] += 1
+                return None
         t = self._seconds(msg)
         fix = GpsFix(float(msg.latitude), float(msg.longitude), alt, self._sd(t), t)
         return fix if _finite(fix.lat_deg, fix.lon_deg) else None
 
+    def _hemispheres(self, msg: Any) -> bool:
+        """pynmea2 reads a latitude with a hemisphere other than N/S (E/W) as 0 degrees: refused."""
+        if msg.lat_dir in ("N", "S") and msg.lon_dir in ("E", "W"):
+            return True
+        self.counters["nmea_bad_field"] += 1
+        return False
+
     def _on_rmc(self, msg: Any) -> GpsFix | None:
         if msg.status != "A" or not msg.lat or getattr(msg, "mode_indicator", "") in ("E", "N"):
             self.counters["nmea_no_fix"] += 1
+            return None
+        if not self._hemispheres(msg):
             return None
         t = self._seconds(msg)
         sd = self._sd(t)
@@ -157,7 +182,7 @@ class GpsdFixParser:
     def line(self, text: str) -> GpsFix | None:
         try:
             obj: Any = json.loads(text)
-        except ValueError:
+        except (ValueError, RecursionError):  # RecursionError: a few thousand nested brackets
             self.counters["gpsd_bad_json"] += 1
             return None
         if isinstance(obj, dict) and obj.get("class") == "GST":
@@ -191,7 +216,7 @@ def parse_mqtt_fix(payload: bytes) -> GpsFix | None:
         raise CommandRefused(f"geodetic fix longer than {MAX_MQTT_FIX} bytes", "bad_payload")
     try:
         data: Any = json.loads(payload)
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, RecursionError):
         raise CommandRefused("fix payload is not JSON", "bad_payload") from None
     if not isinstance(data, dict) or set(data) - {"lat", "lon", "alt", "h_acc", "v_acc", "t"}:
         raise CommandRefused('geodetic fix must be {"lat", "lon", "alt", "h_acc", "v_acc"}', "bad_payload")
@@ -238,14 +263,21 @@ def mqtt_fix_handler(sink: Any, service: Any, fallback: FixHandler) -> FixHandle
 
 
 class FixSourceTask:
-    """One node's receiver: connect, read lines, feed the parser, hand fixes to the sink; reconnect."""
+    """One node's receiver: connect, read lines, feed the parser, hand fixes to the sink; reconnect.
 
-    def __init__(self, cfg: NodeGeodetic, source: FixSource, apply: Callable[[GpsFix], str]) -> None:
+    What a source sends is bounded: a line over MAX_LINE is dropped to its end (counted) without
+    losing the connection, at most MAX_FIX_RATE_HZ fixes a second reach the filter (the rest are
+    counted as `fixes_rate_limited`), and a source silent for `idle_s` is reconnected."""
+
+    def __init__(self, cfg: NodeGeodetic, source: FixSource, apply: Callable[[GpsFix], str], *,
+                 idle_s: float = IDLE_TIMEOUT_S, max_rate_hz: float = MAX_FIX_RATE_HZ) -> None:  # fmt: skip
         self.cfg, self.source, self.apply = cfg, source, apply
         self.parser: NmeaFixParser | GpsdFixParser = (GpsdFixParser() if source.kind == "gpsd"
                                                       else NmeaFixParser(fix_sd_m=cfg.fix_sd_m))  # fmt: skip
         self.counters: Counter[str] = Counter()
         self.connected = False
+        self.idle_s = idle_s
+        self._bucket = TokenBucket(max_rate_hz, max(1, int(max_rate_hz)))
 
     async def _open(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
         s = self.source
@@ -254,6 +286,31 @@ class FixSourceTask:
 
             return await serial_asyncio_fast.open_serial_connection(url=s.path, baudrate=s.baudrate)
         return await asyncio.open_connection(s.host, s.port, limit=MAX_LINE)
+
+    async def _lines(self, reader: asyncio.StreamReader) -> AsyncIterator[bytes]:
+        """Complete lines of at most MAX_LINE bytes; longer ones are counted and skipped to their end."""
+        buf = bytearray()
+        overlong = False  # inside a line already counted as too long
+        while True:
+            async with asyncio.timeout(self.idle_s):
+                chunk = await reader.read(READ_CHUNK)
+            if not chunk:
+                return
+            buf += chunk
+            while (end := buf.find(b"\n")) >= 0:
+                line = bytes(buf[: end + 1])
+                del buf[: end + 1]
+                if overlong:
+                    overlong = False
+                elif len(line) > MAX_LINE:
+                    self.counters["lines_too_long"] += 1
+                else:
+                    yield line
+            if len(buf) > MAX_LINE:
+                if not overlong:
+                    self.counters["lines_too_long"] += 1
+                overlong = True
+                buf.clear()
 
     async def run(self) -> None:
         backoff = Backoff()
@@ -266,18 +323,23 @@ class FixSourceTask:
                 await asyncio.sleep(backoff.next_delay())
                 continue
             self.connected = True
+            self.counters["connects"] += 1
             backoff.reset()
             try:
                 if self.source.kind == "gpsd":
                     writer.write(GPSD_WATCH)
-                while line := await reader.readline():
-                    if len(line) > MAX_LINE or not line.endswith(b"\n"):
-                        self.counters["lines_too_long"] += 1
-                        continue
+                async for line in self._lines(reader):
                     fix = self.parser.line(line.decode("ascii", "replace"))
-                    if fix is not None:
-                        self.counters[f"fixes_{self.apply(fix)}"] += 1
-            except (OSError, ValueError, asyncio.LimitOverrunError) as exc:
+                    if fix is None:
+                        continue
+                    if not self._bucket.take():
+                        self.counters["fixes_rate_limited"] += 1
+                        continue
+                    self.counters[f"fixes_{self.apply(fix)}"] += 1
+            except TimeoutError:
+                self.counters["idle_timeouts"] += 1
+                log.debug("node %d: GPS source silent for %.0f s: reconnecting", self.cfg.node, self.idle_s)
+            except (OSError, ValueError) as exc:
                 self.counters["read_errors"] += 1
                 log.debug("node %d: GPS source read: %s", self.cfg.node, exc)
             finally:

@@ -40,6 +40,7 @@ import numpy as np
 import orjson
 
 from ..pipeline import Estimate
+from ..pipeline.node import FIX_POSITION_MAX_M, FIX_SD_MAX_M, FIX_SD_MIN_M
 from . import frames, nmea
 from .config import GeodeticConfig, NodeGeodetic
 from .heading import HeadingEstimator
@@ -279,7 +280,15 @@ class GeodeticSink:
             return "bad_value"
         if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
             return "bad_value"
+        # the filter bounds its own input, but the heading is learned before it: one NaN or zero
+        # sigma there would poison every later estimate of the heading
+        if alt is not None and not (math.isfinite(alt) and abs(alt) <= FIX_POSITION_MAX_M):
+            return "bad_value"
+        if not all(FIX_SD_MIN_M <= s <= FIX_SD_MAX_M for s in sd_enu):
+            return "bad_value"
         enu = node.origin.to_enu(lat, lon, node.origin.height_m if alt is None else alt) - node.offset
+        if not np.all(np.isfinite(enu)):
+            return "bad_value"
         sd = np.array(sd_enu, float)
         if alt is None:
             sd[2] = 1e4  # no altitude: the fix says nothing about up
