@@ -251,13 +251,13 @@ def mqtt_fix_handler(sink: Any, service: Any, fallback: FixHandler) -> FixHandle
             node = node_from_text(node_text)
             if node is None or node not in sink.nodes:
                 raise CommandRefused(f"node {node_text[:8]!r} has no geodetic frame", "no_geodetic_frame")
-            if not service.gate.bucket(node).take():
+            if not service.gate.fix_bucket(node).take():  # the fixes' own bucket: a flood leaves commands alone
                 raise CommandRefused(f"rate limit for node {node}", "rate_limited")
             outcome = sink.apply_gps(node, fix.lat_deg, fix.lon_deg, fix.alt_m, fix.sd_enu)
             service.counters[f"gps_fixes_{outcome}"] += 1
         except CommandRefused as refused:
             service.counters[f"gps_fixes_refused_{refused.counter}"] += 1
-            log.warning("geodetic fix for %s refused: %s", node_text[:8], refused)
+            service.gate.refused(f"geodetic fix for {node_text[:8]}", refused)  # rate-limited log lines
 
     return on_fix
 

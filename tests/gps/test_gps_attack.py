@@ -7,17 +7,21 @@ is an asyncio server in the test), the crash case also through a real `accelbrid
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import pathlib
 import signal
 import time
+import types
+from collections import Counter
 from collections.abc import Awaitable, Callable
 
 import pytest
 
 from bridge import config as config_mod
-from bridge.commands import CommandRefused
-from bridge.gps.fixes import MAX_FIX_RATE_HZ, FixSourceTask, GpsdFixParser, GpsFix, NmeaFixParser, parse_mqtt_fix
+from bridge.commands import CommandGate, CommandRefused
+from bridge.gps.fixes import (MAX_FIX_RATE_HZ, FixSourceTask, GpsdFixParser, GpsFix, NmeaFixParser,
+                              mqtt_fix_handler, parse_mqtt_fix)
 from bridge.gps.server import MAX_CLIENT_BUFFER, MAX_CLIENTS, NmeaServer
 from bridge.gps.sink import GeodeticSink
 from bridge.pipeline import NodePipeline
@@ -83,6 +87,22 @@ def test_a_bad_fix_does_not_poison_heading_learning(alt: float, sd: float) -> No
     assert sink.apply_gps(7, 1e-5, 1e-5, alt, (sd, sd, 2 * sd)) == "bad_value"
     learner = sink.nodes[7].heading
     assert all(math.isfinite(abs(g)) for g in learner._g) and all(0 < v < math.inf for v in learner._var)
+
+
+def test_a_flood_of_mqtt_geodetic_fixes_leaves_commands_alone(caplog: pytest.LogCaptureFixture) -> None:
+    cfg = config_mod.parse({"nodes": {"7": {"geodetic": {"lat": 0.0, "lon": 0.0}}}, "commands": {"fixes": True}})
+    sink = _learning_sink()
+    service = types.SimpleNamespace(gate=CommandGate(cfg.commands), counters=Counter())
+    local: list[bytes] = []
+    on_fix = mqtt_fix_handler(sink, service, lambda node, payload, retained: local.append(payload))
+    with caplog.at_level(logging.WARNING, "accelbridge"):
+        for i in range(1000):
+            on_fix("7", b'{"lat": %f, "lon": 0.0, "h_acc": 0}' % (i * 1e-6), False)  # refused: h_acc 0
+            on_fix("7", b'{"lat": 0.0, "lon": 0.0, "h_acc": 2.0}', False)
+    assert service.counters["gps_fixes_refused_bad_value"] == 1000 and local == []
+    assert service.counters["gps_fixes_refused_rate_limited"] > 900
+    assert service.gate.bucket(7).take()  # the node's commands still have their bucket
+    assert len(caplog.records) < 50, len(caplog.records)  # refusals are logged rate-limited
 
 
 # --- fix sources over real sockets -------------------------------------------------------------
@@ -265,7 +285,8 @@ async def test_a_hostile_gpsd_does_not_kill_a_running_bridge(tmp_path: pathlib.P
 
     gpsd = await asyncio.start_server(gpsd_peer, "127.0.0.1", 0)
     port = gpsd.sockets[0].getsockname()[1]
-    tables = f'[nodes.3.geodetic]\nlat = 60.0\nlon = 24.0\ntcp = "127.0.0.1:{free_port()}"\nfixes = "gpsd:127.0.0.1:{port}"\n'
+    tables = (f'[nodes.3.geodetic]\nlat = 60.0\nlon = 24.0\ntcp = "127.0.0.1:{free_port()}"\n'
+              f'fixes = "gpsd:127.0.0.1:{port}"\n')  # fmt: skip
     cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(f"socket://127.0.0.1:{free_port()}"),
                         tables=tables)  # fmt: skip
     bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
