@@ -42,10 +42,13 @@ class HeadingEstimator:
         """One fix (east, north metres from the origin) with the track's level-frame position at
         its time, and the fix's per-axis sigma: (heading deg, sigma deg) once learned, else None."""
         s = complex(float(track_level[0]), float(track_level[1]))
+        g = complex(float(gps_en[0]), float(gps_en[1]))
+        if not (math.isfinite(abs(s)) and math.isfinite(abs(g)) and 0 < sd_m * sd_m < math.inf):
+            return None  # one NaN or zero weight would make every later estimate NaN: not kept
         if self._s:
             self._travel += abs(s - self._s[-1])
         if len(self._g) < MAX_FIXES:
-            self._g.append(complex(float(gps_en[0]), float(gps_en[1])))
+            self._g.append(g)
             self._s.append(s)
             self._var.append(sd_m * sd_m)
         if self._travel < self.min_travel_m or len(self._g) < 3:

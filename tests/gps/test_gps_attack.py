@@ -16,12 +16,14 @@ import types
 from collections import Counter
 from collections.abc import Awaitable, Callable
 
+import numpy as np
 import pytest
 
 from bridge import config as config_mod
 from bridge.commands import CommandGate, CommandRefused
 from bridge.gps.fixes import (MAX_FIX_RATE_HZ, FixSourceTask, GpsdFixParser, GpsFix, NmeaFixParser,
                               mqtt_fix_handler, parse_mqtt_fix)
+from bridge.gps.heading import HeadingEstimator
 from bridge.gps.server import MAX_CLIENT_BUFFER, MAX_CLIENTS, NmeaServer
 from bridge.gps.sink import GeodeticSink
 from bridge.pipeline import NodePipeline
@@ -103,6 +105,16 @@ def test_a_flood_of_mqtt_geodetic_fixes_leaves_commands_alone(caplog: pytest.Log
     assert service.counters["gps_fixes_refused_rate_limited"] > 900
     assert service.gate.bucket(7).take()  # the node's commands still have their bucket
     assert len(caplog.records) < 50, len(caplog.records)  # refusals are logged rate-limited
+
+
+@pytest.mark.parametrize("gps, sd", [((math.nan, 0.0), 2.0), ((0.0, 0.0), 1e-300), ((0.0, 0.0), math.inf)])
+def test_the_heading_learner_keeps_no_poison(gps: tuple[float, float], sd: float) -> None:
+    learner = HeadingEstimator()
+    assert learner.add(np.array(gps), np.zeros(2), sd) is None
+    learned = None
+    for i in range(1, 60):  # along the level frame's x, due east: heading 90 deg
+        learned = learner.add(np.array([float(i), 0.0]), np.array([float(i), 0.0]), 2.0) or learned
+    assert learned is not None and abs(learned[0] - 90.0) < 1.0, learned
 
 
 # --- fix sources over real sockets -------------------------------------------------------------
