@@ -9,9 +9,11 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import os
 import pathlib
 import signal
 import time
+import tty
 import types
 from collections import Counter
 from collections.abc import Awaitable, Callable
@@ -233,6 +235,33 @@ async def test_gpsd_junk_then_a_fix() -> None:
         assert task.parser.counters["gpsd_bad_json"] == 2 and task.parser.counters["gpsd_no_fix"] == 1
 
     await _with_source(peer, body, "gpsd")
+
+
+async def test_an_endless_line_on_a_serial_port(tmp_path: pathlib.Path) -> None:
+    master, slave = os.openpty()
+    tty.setraw(slave)  # a serial line: no line discipline between the peer and the bridge
+    url = f"nmea:{os.ttyname(slave)}@9600"
+    cfg = config_mod.parse({"nodes": {"7": {"geodetic": {"lat": 0.0, "lon": 0.0, "fixes": url}}}}).geodetic.nodes[0]
+    assert cfg.fixes is not None
+    fixes: list[GpsFix] = []
+    task = FixSourceTask(cfg, cfg.fixes, lambda f: fixes.append(f) or "applied")
+
+    def receiver() -> None:  # blocking writes: the pty holds a few KiB until the bridge reads
+        for _ in range(16):
+            os.write(master, b"\x00\xff$GPGGA," * 16384)  # 1.5 MiB with no newline
+        os.write(master, b"\n" + GGA * 5)
+
+    runner = asyncio.create_task(task.run())
+    try:
+        await asyncio.to_thread(receiver)
+        await until(lambda: len(fixes) == 5, 20, "the five sentences after the long line")
+        assert task.counters["lines_too_long"] == 1 and task.counters["read_errors"] == 0, task.stats()
+    finally:
+        runner.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await runner
+        os.close(master)
+        os.close(slave)
 
 
 # --- the NMEA server: clients that do not behave -----------------------------------------------
