@@ -267,7 +267,8 @@ class FixSourceTask:
 
     What a source sends is bounded: a line over MAX_LINE is dropped to its end (counted) without
     losing the connection, at most MAX_FIX_RATE_HZ fixes a second reach the filter (the rest are
-    counted as `fixes_rate_limited`), and a source silent for `idle_s` is reconnected."""
+    counted as `fixes_rate_limited`), a source silent for `idle_s` is reconnected, and one that
+    accepts and closes without sending a line is retried with a growing backoff."""
 
     def __init__(self, cfg: NodeGeodetic, source: FixSource, apply: Callable[[GpsFix], str], *,
                  idle_s: float = IDLE_TIMEOUT_S, max_rate_hz: float = MAX_FIX_RATE_HZ) -> None:  # fmt: skip
@@ -278,6 +279,7 @@ class FixSourceTask:
         self.connected = False
         self.idle_s = idle_s
         self._bucket = TokenBucket(max_rate_hz, max(1, int(max_rate_hz)))
+        self.backoff = Backoff()
 
     async def _open(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
         s = self.source
@@ -313,7 +315,7 @@ class FixSourceTask:
                 buf.clear()
 
     async def run(self) -> None:
-        backoff = Backoff()
+        backoff = self.backoff
         while True:
             try:
                 reader, writer = await self._open()
@@ -324,11 +326,11 @@ class FixSourceTask:
                 continue
             self.connected = True
             self.counters["connects"] += 1
-            backoff.reset()
             try:
                 if self.source.kind == "gpsd":
                     writer.write(GPSD_WATCH)
                 async for line in self._lines(reader):
+                    backoff.reset()  # only a source that sends resets it: accept-and-close backs off
                     fix = self.parser.line(line.decode("ascii", "replace"))
                     if fix is None:
                         continue

@@ -219,6 +219,17 @@ async def test_a_silent_peer_is_reconnected(kind: str) -> None:
     await _with_source(peer, body, kind, idle_s=0.3)
 
 
+async def test_a_peer_that_accepts_and_closes_is_backed_off() -> None:
+    async def peer(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+        return  # closed at once, every time
+
+    async def body(task: FixSourceTask, fixes: list[GpsFix], connections: list[int]) -> None:
+        await until(lambda: len(connections) >= 4, 20, "four connections")
+        assert task.backoff.next_delay() >= 1.0  # 0.25 s doubled three times, not reset by an empty connection
+
+    await _with_source(peer, body)
+
+
 async def test_gpsd_junk_then_a_fix() -> None:
     reports = [NESTED, '{"class":"TPV","mode":1}', '{"class":"TPV","mode":3,"lat":"x","lon":2,"epx":1,"epy":1}',
                '{"class":"TPV","mode":3,"lat":1,"lon":2,"epx":0,"epy":-1}', '{"class":' + '"x' * 1500 + '"}',
