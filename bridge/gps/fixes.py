@@ -64,7 +64,10 @@ class GpsFix:
 
 
 def _finite(*values: Any) -> bool:
-    return all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in values)
+    try:
+        return all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in values)
+    except OverflowError:  # a JSON integer too large for a float (JSON integers have no bound)
+        return False
 
 
 class NmeaFixParser:

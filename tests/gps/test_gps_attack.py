@@ -11,6 +11,7 @@ import logging
 import math
 import os
 import pathlib
+import json
 import signal
 import time
 import tty
@@ -19,6 +20,7 @@ from collections import Counter
 from collections.abc import Awaitable, Callable
 
 import numpy as np
+import aiomqtt
 import pytest
 
 from bridge import config as config_mod
@@ -31,9 +33,10 @@ from bridge.gps.sink import GeodeticSink
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import CalibrationStore
 from tests.gps.test_sink_outputs import _run
-from tests.support import PrivateBroker, Proc, bridge_config, clean_exit, free_port, uart_source, until
+from tests.support import Collector, PrivateBroker, Proc, bridge_config, clean_exit, free_port, uart_source, until
 
 NESTED = "[" * 4000
+HUGE = "1" + "0" * 400  # a JSON integer: math.isfinite raises OverflowError on it
 
 
 def nmea(body: str) -> bytes:
@@ -52,6 +55,17 @@ def test_deeply_nested_json_is_counted_not_raised() -> None:
     assert parser.counters["gpsd_bad_json"] == 1
     with pytest.raises(CommandRefused):
         parse_mqtt_fix(b'{"lat": ' + b"[" * 480 + b"}")
+
+
+def test_huge_integers_are_counted_not_raised() -> None:
+    parser = GpsdFixParser()
+    assert parser.line(f'{{"class":"TPV","mode":3,"lat":{HUGE},"lon":2,"epx":4,"epy":4}}') is None
+    assert parser.line(f'{{"class":"TPV","mode":3,"lat":1,"lon":2,"epx":{HUGE},"epy":4,"eph":{HUGE}}}') is None
+    assert parser.counters["gpsd_unusable"] == 2
+    for key in ("lat", "h_acc", "alt", "v_acc"):
+        fix = {"lat": 1, "lon": 2, "h_acc": 3, key: HUGE}
+        with pytest.raises(CommandRefused):
+            parse_mqtt_fix(("{" + ", ".join(f'"{k}": {v}' for k, v in fix.items()) + "}").encode())
 
 
 @pytest.mark.parametrize("body", [
@@ -331,7 +345,8 @@ async def test_a_hostile_gpsd_does_not_kill_a_running_bridge(tmp_path: pathlib.P
     async def gpsd_peer(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
         served.append(1)
         await r.readline()  # the bridge's ?WATCH
-        w.write(f"{NESTED}\n".encode() + b'{"class":"TPV","mode":3,"lat":1,"lon":2,"epx":4,"epy":4}\n')
+        w.write(f"{NESTED}\n".encode() + f'{{"class":"TPV","mode":3,"lat":{HUGE},"lon":2,"epx":4,"epy":4}}\n'.encode()
+                + b'{"class":"TPV","mode":3,"lat":1,"lon":2,"epx":4,"epy":4}\n')  # fmt: skip
         await w.drain()
         w.close()  # a bridge that read all this and lives reconnects
 
@@ -350,4 +365,36 @@ async def test_a_hostile_gpsd_does_not_kill_a_running_bridge(tmp_path: pathlib.P
         bridge.stop()
         gpsd.close()
     stats = clean_exit(code, tmp_path / "bridge.err")
-    assert stats["geodetic"]["3"]["fix_source"]["gpsd_bad_json"] >= 1, stats["geodetic"]
+    source = stats["geodetic"]["3"]["fix_source"]
+    assert source["gpsd_bad_json"] >= 1 and source["gpsd_unusable"] >= 1 and source["fixes_not_running"] >= 1, source
+
+
+@pytest.mark.slow
+async def test_hostile_mqtt_geodetic_fixes_do_not_kill_a_running_bridge(tmp_path: pathlib.Path,
+                                                                        broker: PrivateBroker) -> None:  # fmt: skip
+    tables = '[commands]\nfixes = true\n[nodes.3.geodetic]\nlat = 60.0\nlon = 24.0\ntcp = ""\n'
+    cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(f"socket://127.0.0.1:{free_port()}"),
+                        mqtt="state_interval_s = 0.2", tables=tables)  # fmt: skip
+    collector, sub = await Collector.started(broker.port)
+    bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
+
+    def service() -> dict[str, int]:
+        stats = collector.topic("accelbridge/bridge/stats")
+        return json.loads(stats[-1])["service"] if stats else {}
+
+    try:
+        await until(lambda: bool(collector.topic("accelbridge/bridge/stats")), 30, "the bridge's stats")
+        async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+            for payload in (f'{{"lat": {HUGE}, "lon": 1, "h_acc": 1}}', '{"lat": ' + "[" * 480 + "}",
+                            '{"lat": 1, "lon": 2, "h_acc": 0}', '{"lat": 1, "lon": 2, "h_acc": 1, "alt": 1e999}',
+                            '{"lat": 1, "lon": 2, "h_acc": 1}'):  # fmt: skip
+                await client.publish("accelbridge/3/fix", payload.encode(), qos=1)
+        await until(lambda: service().get("gps_fixes_not_running", 0) == 1 or bridge.proc.poll() is not None, 30,
+                    "the last fix counted")  # fmt: skip
+        assert bridge.proc.poll() is None, (tmp_path / "bridge.err").read_text()[-2000:]
+        code = await asyncio.to_thread(bridge.stop, signal.SIGINT)
+    finally:
+        bridge.stop()
+        sub.cancel()
+    counters = clean_exit(code, tmp_path / "bridge.err")["service"]
+    assert counters["gps_fixes_refused_bad_value"] == 3 and counters["gps_fixes_refused_bad_payload"] == 1, counters
