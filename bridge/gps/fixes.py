@@ -46,6 +46,9 @@ GPSD_WATCH: Final = b'?WATCH={"enable":true,"json":true};\n'
 READ_CHUNK: Final = 1024
 #: fixes per second one source may hand the filter (receivers give 1-20 Hz); more are counted, not applied
 MAX_FIX_RATE_HZ: Final = 25.0
+#: lines per second one source may have parsed (a 20 Hz receiver with every sentence sends ~500);
+#: more are counted as `lines_rate_limited` and dropped unparsed, so a flood costs little CPU
+MAX_LINE_RATE_HZ: Final = 1000.0
 #: a source that sends nothing for this long is reconnected (a receiver sends every epoch)
 IDLE_TIMEOUT_S: Final = 30.0
 #: GGA fix qualities that are measurements: GPS, DGPS, PPS, RTK, float RTK (6 is estimated,
@@ -269,8 +272,9 @@ class FixSourceTask:
     """One node's receiver: connect, read lines, feed the parser, hand fixes to the sink; reconnect.
 
     What a source sends is bounded: a line over MAX_LINE is dropped to its end (counted) without
-    losing the connection, at most MAX_FIX_RATE_HZ fixes a second reach the filter (the rest are
-    counted as `fixes_rate_limited`), a source silent for `idle_s` is reconnected, and one that
+    losing the connection, at most MAX_LINE_RATE_HZ lines a second are parsed and MAX_FIX_RATE_HZ
+    fixes a second reach the filter (the rest are counted as `lines_rate_limited`,
+    `fixes_rate_limited`), a source silent for `idle_s` is reconnected, and one that
     accepts and closes without sending a line is retried with a growing backoff."""
 
     def __init__(self, cfg: NodeGeodetic, source: FixSource, apply: Callable[[GpsFix], str], *,
@@ -282,6 +286,7 @@ class FixSourceTask:
         self.connected = False
         self.idle_s = idle_s
         self._bucket = TokenBucket(max_rate_hz, max(1, int(max_rate_hz)))
+        self._lines_bucket = TokenBucket(MAX_LINE_RATE_HZ, int(MAX_LINE_RATE_HZ))
         self.backoff = Backoff()
 
     async def _open(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
@@ -301,6 +306,12 @@ class FixSourceTask:
                 chunk = await reader.read(READ_CHUNK)
             if not chunk:
                 return
+            if self._lines_bucket.level() < 1.0:  # flooded: drop what came unsplit, to the next newline,
+                self.counters["bytes_rate_limited"] += len(buf) + len(chunk)
+                buf.clear()
+                overlong = True
+                await asyncio.sleep(1.0 / MAX_LINE_RATE_HZ)  # and read slower: the peer's kernel holds the rest
+                continue
             buf += chunk
             while (end := buf.find(b"\n")) >= 0:
                 line = bytes(buf[: end + 1])
@@ -309,6 +320,8 @@ class FixSourceTask:
                     overlong = False
                 elif len(line) > MAX_LINE:
                     self.counters["lines_too_long"] += 1
+                elif not self._lines_bucket.take():
+                    self.counters["lines_rate_limited"] += 1
                 else:
                     yield line
             if len(buf) > MAX_LINE:
@@ -316,6 +329,7 @@ class FixSourceTask:
                     self.counters["lines_too_long"] += 1
                 overlong = True
                 buf.clear()
+            await asyncio.sleep(0)  # a source with data always buffered must not hold the event loop
 
     async def run(self) -> None:
         backoff = self.backoff

@@ -25,7 +25,7 @@ import pytest
 
 from bridge import config as config_mod
 from bridge.commands import CommandGate, CommandRefused
-from bridge.gps.fixes import (MAX_FIX_RATE_HZ, FixSourceTask, GpsdFixParser, GpsFix, NmeaFixParser,
+from bridge.gps.fixes import (MAX_FIX_RATE_HZ, MAX_LINE_RATE_HZ, FixSourceTask, GpsdFixParser, GpsFix, NmeaFixParser,
                               mqtt_fix_handler, parse_mqtt_fix)
 from bridge.gps.heading import HeadingEstimator
 from bridge.gps.server import MAX_CLIENT_BUFFER, MAX_CLIENTS, NmeaServer
@@ -207,16 +207,23 @@ async def test_binary_junk_and_nuls_between_sentences_are_counted() -> None:
 async def test_a_flood_of_sentences_is_rate_bounded() -> None:
     start = time.monotonic()
 
+    flooded: list[int] = []
+
     async def peer(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
-        for _ in range(100):  # 10,000 sentences as fast as loopback takes them
+        if flooded:
+            return await _hold(r)
+        flooded.append(1)
+        for _ in range(100):  # 10,000 sentences as fast as loopback takes them, then EOF
             w.write(GGA * 100)
             await w.drain()
-        await _hold(r)
 
     async def body(task: FixSourceTask, fixes: list[GpsFix], connections: list[int]) -> None:
-        await until(lambda: len(fixes) + task.counters["fixes_rate_limited"] == 10_000, 30, "every sentence read")
+        await until(lambda: task.counters["connects"] >= 2, 30, "the flood read to its end")
         elapsed = time.monotonic() - start
+        parsed = len(fixes) + task.counters["fixes_rate_limited"]
         assert len(fixes) <= MAX_FIX_RATE_HZ * (elapsed + 1) + 1, (len(fixes), elapsed)
+        assert parsed <= MAX_LINE_RATE_HZ * (elapsed + 1) + 1, (parsed, elapsed)  # the rest dropped unparsed
+        assert task.counters["lines_rate_limited"] + task.counters["bytes_rate_limited"] > 0
 
     await _with_source(peer, body)
 
