@@ -2,9 +2,9 @@
 
 One server per node (one port per node, docs/decisions.md): an NMEA stream describes one
 receiver, and gpsd, cgps or a chart plotter connected to a port sees one position. Clients
-only listen; what they send is read and discarded (capped). A client that does not read falls
-behind by at most MAX_CLIENT_BUFFER bytes, then it is dropped (counted) rather than let the
-bridge's memory grow.
+only listen; what they send is read and discarded, at most READ_CHUNK per READ_INTERVAL_S. A
+client that does not read falls behind by at most MAX_CLIENT_BUFFER bytes, then it is dropped
+(counted) rather than let the bridge's memory grow.
 """
 
 from __future__ import annotations
@@ -20,6 +20,9 @@ log = logging.getLogger("accelbridge.gps.server")
 MAX_CLIENT_BUFFER: Final = 64 * 1024
 MAX_CLIENTS: Final = 32
 READ_CHUNK: Final = 1024
+#: a client's chatter is read at most one chunk per interval (100 KiB/s): a client that floods
+#: the port is slowed by TCP instead of burning the bridge's CPU on bytes it discards
+READ_INTERVAL_S: Final = 0.01
 
 
 class NmeaServer:
@@ -27,20 +30,26 @@ class NmeaServer:
         self.host, self.port, self.name = host, port, name
         self.counters: Counter[str] = Counter()
         self._clients: set[asyncio.StreamWriter] = set()
+        self._handlers: set[asyncio.Task[None]] = set()  # the client coroutines: close() waits for them
+        self._closing = False
         self._server: asyncio.Server | None = None
 
     async def start(self) -> None:
         """Bind (OSError if the port is taken: the caller makes it a usage error)."""
+        self._closing = False
         self._server = await asyncio.start_server(self._client, self.host, self.port)
         self.port = int(self._server.sockets[0].getsockname()[1])  # port 0: the one the OS chose
         log.info("%s: NMEA on tcp://%s:%d", self.name, self.host, self.port)
 
     async def close(self) -> None:
+        self._closing = True
         if self._server is not None:
             self._server.close()
         for w in list(self._clients):
             w.close()
         self._clients.clear()
+        if self._handlers:  # each wakes from its read pause and ends: none is left to be cancelled
+            await asyncio.wait(list(self._handlers), timeout=2.0)
         if self._server is not None:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self._server.wait_closed(), 2.0)
@@ -69,11 +78,18 @@ class NmeaServer:
             return
         self._clients.add(writer)
         self.counters["clients_connected"] += 1
+        task = asyncio.current_task()
+        if task is not None:
+            self._handlers.add(task)
         try:
-            while await reader.read(READ_CHUNK):  # a listener's chatter (gpsd's probes) is not for us
-                pass
+            while chatter := await reader.read(READ_CHUNK):  # a listener's chatter (gpsd's probes) is not for us
+                self.counters["bytes_discarded"] += len(chatter)
+                await asyncio.sleep(READ_INTERVAL_S)
+                if self._closing:
+                    break
         except (ConnectionError, OSError):
             pass
         finally:
             self._clients.discard(writer)
+            self._handlers.discard(task)  # type: ignore[arg-type]
             writer.close()

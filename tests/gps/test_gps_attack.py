@@ -7,6 +7,7 @@ is an asyncio server in the test), the crash case also through a real `accelbrid
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
 import os
@@ -28,7 +29,7 @@ from bridge.commands import CommandGate, CommandRefused
 from bridge.gps.fixes import (MAX_FIX_RATE_HZ, MAX_LINE_RATE_HZ, FixSourceTask, GpsdFixParser, GpsFix, NmeaFixParser,
                               mqtt_fix_handler, parse_mqtt_fix)
 from bridge.gps.heading import HeadingEstimator
-from bridge.gps.server import MAX_CLIENT_BUFFER, MAX_CLIENTS, NmeaServer
+from bridge.gps.server import MAX_CLIENT_BUFFER, MAX_CLIENTS, READ_CHUNK, READ_INTERVAL_S, NmeaServer
 from bridge.gps.sink import GeodeticSink
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import CalibrationStore
@@ -321,6 +322,30 @@ async def test_a_client_that_never_reads_is_dropped_and_the_others_keep_up() -> 
         server.broadcast(GGA)
         assert await good_r.readexactly(len(GGA)) == GGA and await chatty_r.readexactly(len(GGA)) == GGA
         for w in (stuck_w, good_w, chatty_w):
+            w.close()
+    finally:
+        await server.close()
+
+
+async def test_a_client_flooding_the_server_is_read_slowly() -> None:
+    server = NmeaServer(host="127.0.0.1", port=0, name="attack")
+    await server.start()
+    try:
+        flood_r, flood_w = await asyncio.open_connection("127.0.0.1", server.port)
+        good_r, good_w = await asyncio.open_connection("127.0.0.1", server.port)
+        await until(lambda: server.clients == 2, 10, "two clients")
+        start = time.monotonic()
+        for _ in range(64):  # up to 16 MiB, as fast as the server takes it
+            flood_w.write(b"junk" * 65536)
+            with contextlib.suppress(TimeoutError):  # TCP holds the flooder back: that is the point
+                async with asyncio.timeout(0.05):
+                    await flood_w.drain()
+            server.broadcast(GGA)
+            assert await good_r.readexactly(len(GGA)) == GGA  # the others keep getting sentences
+        elapsed = time.monotonic() - start
+        read = server.counters["bytes_discarded"]
+        assert 0 < read <= READ_CHUNK * (elapsed / READ_INTERVAL_S + 2) + 1, (read, elapsed)
+        for w in (flood_w, good_w):
             w.close()
     finally:
         await server.close()
