@@ -287,7 +287,7 @@ class GeodeticSink:
         if not all(FIX_SD_MIN_M <= s <= FIX_SD_MAX_M for s in sd_enu):
             return "bad_value"
         enu = node.origin.to_enu(lat, lon, node.origin.height_m if alt is None else alt) - node.offset
-        if not np.all(np.isfinite(enu)):
+        if not np.all(np.abs(enu) <= FIX_POSITION_MAX_M):  # the filter's bound (NaN fails it too)
             return "bad_value"
         sd = np.array(sd_enu, float)
         if alt is None:

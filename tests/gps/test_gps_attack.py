@@ -99,13 +99,14 @@ def _learning_sink() -> GeodeticSink:
     return sink
 
 
-@pytest.mark.parametrize("alt, sd", [(math.nan, 2.0), (1e308, 2.0), (0.0, 1e-300)])
-def test_a_bad_fix_does_not_poison_heading_learning(alt: float, sd: float) -> None:
+@pytest.mark.parametrize("lat, alt, sd", [(1e-5, math.nan, 2.0), (1e-5, 1e308, 2.0), (1e-5, 0.0, 1e-300),
+                                          (89.9, 0.0, 2.0)])  # fmt: skip
+def test_a_bad_fix_does_not_poison_heading_learning(lat: float, alt: float, sd: float) -> None:
     sink = _learning_sink()
     assert sink.apply_gps(7, 0.0, 0.0, 0.0, (2.0, 2.0, 4.0)) == "heading_learning"
-    assert sink.apply_gps(7, 1e-5, 1e-5, alt, (sd, sd, 2 * sd)) == "bad_value"
+    assert sink.apply_gps(7, lat, 1e-5, alt, (sd, sd, 2 * sd)) == "bad_value"  # 89.9: 10,000 km off
     learner = sink.nodes[7].heading
-    assert all(math.isfinite(abs(g)) for g in learner._g) and all(0 < v < math.inf for v in learner._var)
+    assert len(learner._g) == 1 and all(0 < v < math.inf for v in learner._var)
 
 
 def test_a_flood_of_mqtt_geodetic_fixes_leaves_commands_alone(caplog: pytest.LogCaptureFixture) -> None:
