@@ -243,7 +243,6 @@ class Collector:
     def topic(self, topic: str) -> list[bytes]:
         return [p for t, p, _ in self.messages if t == topic]
 
-
     def estimates(self, leaf: str = "position") -> list[dict[str, Any]]:
         return [json.loads(p) for t, p, _ in self.messages if t.endswith("/" + leaf)]
 

@@ -91,5 +91,5 @@ class NmeaServer:
             pass
         finally:
             self._clients.discard(writer)
-            self._handlers.discard(task)  # type: ignore[arg-type]
+            self._handlers.discard(task)
             writer.close()

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import math
 import os
 import pathlib
-import json
 import signal
 import time
 import tty
@@ -20,14 +20,22 @@ import types
 from collections import Counter
 from collections.abc import Awaitable, Callable
 
-import numpy as np
 import aiomqtt
+import numpy as np
 import pytest
 
 from bridge import config as config_mod
 from bridge.commands import CommandGate, CommandRefused
-from bridge.gps.fixes import (MAX_FIX_RATE_HZ, MAX_LINE_RATE_HZ, FixSourceTask, GpsdFixParser, GpsFix, NmeaFixParser,
-                              mqtt_fix_handler, parse_mqtt_fix)
+from bridge.gps.fixes import (
+    MAX_FIX_RATE_HZ,
+    MAX_LINE_RATE_HZ,
+    FixSourceTask,
+    GpsdFixParser,
+    GpsFix,
+    NmeaFixParser,
+    mqtt_fix_handler,
+    parse_mqtt_fix,
+)
 from bridge.gps.heading import HeadingEstimator
 from bridge.gps.server import MAX_CLIENT_BUFFER, MAX_CLIENTS, READ_CHUNK, READ_INTERVAL_S, NmeaServer
 from bridge.gps.sink import GeodeticSink
@@ -106,7 +114,7 @@ def test_a_bad_fix_does_not_poison_heading_learning(lat: float, alt: float, sd: 
     assert sink.apply_gps(7, 0.0, 0.0, 0.0, (2.0, 2.0, 4.0)) == "heading_learning"
     assert sink.apply_gps(7, lat, 1e-5, alt, (sd, sd, 2 * sd)) == "bad_value"  # 89.9: 10,000 km off
     learner = sink.nodes[7].heading
-    assert len(learner._g) == 1 and all(0 < v < math.inf for v in learner._var)
+    assert len(learner._g) == 1 and all(0 < v < math.inf for v in learner._var)  # noqa: SLF001  what it kept
 
 
 def test_a_flood_of_mqtt_geodetic_fixes_leaves_commands_alone(caplog: pytest.LogCaptureFixture) -> None:
@@ -305,7 +313,7 @@ async def test_a_client_that_never_reads_is_dropped_and_the_others_keep_up() -> 
     server = NmeaServer(host="127.0.0.1", port=0, name="attack")
     await server.start()
     try:
-        stuck_r, stuck_w = await asyncio.open_connection("127.0.0.1", server.port)  # never reads
+        _stuck_r, stuck_w = await asyncio.open_connection("127.0.0.1", server.port)  # never reads
         good_r, good_w = await asyncio.open_connection("127.0.0.1", server.port)
         chatty_r, chatty_w = await asyncio.open_connection("127.0.0.1", server.port)
         chatty_w.write(b"\x00junk?WATCH\n" * 10_000)  # the server reads and discards it
@@ -314,7 +322,7 @@ async def test_a_client_that_never_reads_is_dropped_and_the_others_keep_up() -> 
         received = 0
         while not server.counters["clients_dropped_slow"]:
             server.broadcast(block)
-            for w in server._clients:
+            for w in server._clients:  # noqa: SLF001  every client's buffer, as the server holds it
                 assert w.transport.get_write_buffer_size() <= MAX_CLIENT_BUFFER + len(block)
             for r in (good_r, chatty_r):
                 received += len(await r.readexactly(len(block)))
@@ -332,7 +340,7 @@ async def test_a_client_flooding_the_server_is_read_slowly() -> None:
     server = NmeaServer(host="127.0.0.1", port=0, name="attack")
     await server.start()
     try:
-        flood_r, flood_w = await asyncio.open_connection("127.0.0.1", server.port)
+        _flood_r, flood_w = await asyncio.open_connection("127.0.0.1", server.port)
         good_r, good_w = await asyncio.open_connection("127.0.0.1", server.port)
         await until(lambda: server.clients == 2, 10, "two clients")
         start = time.monotonic()
