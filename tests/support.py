@@ -253,3 +253,29 @@ def clean_exit(code: int, err_file: pathlib.Path) -> dict[str, Any]:
     assert code == 0 and "Traceback" not in err, err[-3000:]
     stats: dict[str, Any] = json.loads(err.strip().splitlines()[-1])
     return stats
+
+
+async def stats_until(port: int, ok: Callable[[dict[str, Any]], bool], timeout: float = 30.0) -> dict[str, Any]:
+    """bridge/stats as the bridge publishes them on the broker at `port`, until ok(stats) holds."""
+    async with aiomqtt.Client("127.0.0.1", port) as client:
+        await client.subscribe("accelbridge/bridge/stats", qos=0)
+        async with asyncio.timeout(timeout):
+            async for m in client.messages:
+                stats: dict[str, Any] = json.loads(bytes(m.payload))  # type: ignore[arg-type]
+                if ok(stats):
+                    return stats
+    raise AssertionError("unreachable")
+
+
+async def stream_server(chunks: list[bytes], gap_s: float = 0.002) -> asyncio.Server:
+    """A `socket://` UART device on a free loopback port: it writes `chunks` to each client, one
+    every `gap_s`, then stays connected (`server.sockets[0].getsockname()[1]` is the port)."""
+
+    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        for chunk in chunks:
+            writer.write(chunk)
+            await writer.drain()
+            await asyncio.sleep(gap_s)
+        await asyncio.sleep(30)
+
+    return await asyncio.start_server(serve, "127.0.0.1", 0)

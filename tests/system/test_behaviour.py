@@ -19,7 +19,17 @@ import numpy as np
 from bridge.pipeline.node import FIX_REANCHOR_AFTER
 from protocol import Mode, RawSample, Status, StatusFlag, encode_uart
 from protocol.messages import PROTOCOL_VERSION
-from tests.support import REPO, Collector, PrivateBroker, Proc, bridge_config, read_truth, uart_source, until
+from tests.support import (
+    REPO,
+    Collector,
+    PrivateBroker,
+    Proc,
+    bridge_config,
+    read_truth,
+    stream_server,
+    uart_source,
+    until,
+)
 
 SCHEMA = json.loads((REPO / "bridge" / "estimate.schema.json").read_text())
 NODE = 5
@@ -227,14 +237,7 @@ async def test_unsupported_protocol_version_publishes_no_estimate(tmp_path: path
     stream = [encode_uart(Status(NODE, PROTOCOL_VERSION + 1, Mode.RAW, 8, flags, 10000))]
     stream += [encode_uart(RawSample(NODE, s, 8 * 512, 8 * 512, 8 * 717)) for s in range(300)]
 
-    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        for chunk in stream:
-            writer.write(chunk)
-            await writer.drain()
-            await asyncio.sleep(0.002)
-        await asyncio.sleep(30)
-
-    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    server = await stream_server(stream)
     port = server.sockets[0].getsockname()[1]
     cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(f"socket://127.0.0.1:{port}"))
     collector, subscribed = Collector(), asyncio.Event()

@@ -23,6 +23,7 @@ from tests.support import (
     cli,
     free_port,
     socketcand_source,
+    stream_server,
     uart_source,
     until,
     until_metrics,
@@ -150,14 +151,7 @@ async def test_corrupt_uart_stream_is_counted_and_resynced(tmp_path: pathlib.Pat
     reboot = Status(11, 1, Mode.RAW, 8, StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED, period)
     stream += [_frame(reboot)] + [raw(s) for s in range(0, 250)]  # reboot 1: seq from 0, a new calibration
 
-    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        for chunk in stream:
-            writer.write(chunk)
-            await writer.drain()
-            await asyncio.sleep(0.002)
-        await asyncio.sleep(30)
-
-    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    server = await stream_server(stream)
     port = server.sockets[0].getsockname()[1]
     cfg = _cfg(tmp_path, broker.port, uart_source(f"socket://127.0.0.1:{port}"))
     bridge = Proc("run", "--config", str(cfg), "--duration", "6", stderr=tmp_path / "bridge.err")

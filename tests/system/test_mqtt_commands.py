@@ -4,7 +4,6 @@ a bounded log under a flood."""
 
 from __future__ import annotations
 
-import asyncio
 import json
 import pathlib
 import signal
@@ -12,21 +11,11 @@ import signal
 import aiomqtt
 
 from bridge.commands import LOG_BURST
-from tests.support import PrivateBroker, Proc, uart_source, write_config
+from tests.support import PrivateBroker, Proc, stats_until, uart_source, write_config
 
 NODE = 41
 FLOOD = 2000
 
-
-async def _stats_until(port: int, ok, timeout: float = 30.0) -> dict:  # type: ignore[no-untyped-def]
-    async with aiomqtt.Client("127.0.0.1", port) as client:
-        await client.subscribe("accelbridge/bridge/stats", qos=0)
-        async with asyncio.timeout(timeout):
-            async for m in client.messages:
-                stats = json.loads(bytes(m.payload))  # type: ignore[arg-type]
-                if ok(stats):
-                    return stats
-    raise AssertionError("unreachable")
 
 
 async def test_commands_refused_limited_and_logged_in_bounds(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
@@ -49,7 +38,7 @@ burst = 2
     bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
     topic = f"accelbridge/{NODE}/cmd"
     try:
-        await _stats_until(broker.port, lambda s: s["nodes"].get(str(NODE), {}).get("state") == "running")
+        await stats_until(broker.port, lambda s: s["nodes"].get(str(NODE), {}).get("state") == "running")
         async with aiomqtt.Client("127.0.0.1", broker.port) as client:
             await client.publish(f"{topic}/stop", b"0", qos=1, retain=True)  # forwarded live (3.1.1: retain=0)
             await client.publish(f"{topic}/stop", b"", qos=1, retain=True)  # clearing it (mosquitto_pub -r -n)
@@ -60,7 +49,7 @@ burst = 2
                 await client.publish("accelbridge/0/cmd/request_status", b"0", qos=1)  # broadcast
             for _ in range(FLOOD):
                 await client.publish(f"{topic}/launch", b"0", qos=1)
-        running = await _stats_until(broker.port, lambda s: s["service"].get("commands_refused_not_allowed") == FLOOD)
+        running = await stats_until(broker.port, lambda s: s["service"].get("commands_refused_not_allowed") == FLOOD)
     finally:
         assert bridge.stop(signal.SIGINT) == 0
         sim.stop()

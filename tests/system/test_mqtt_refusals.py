@@ -27,6 +27,7 @@ from tests.support import (
     Proc,
     cli,
     free_port,
+    stats_until,
     uart_source,
     wait_port,
     write_config,
@@ -134,17 +135,6 @@ def _bridge_cfg(tmp: pathlib.Path, port: int, source: str, mqtt: str = "", table
                                              f"state_interval_s = 0.5\n{mqtt}\n{tables}\n{source}")  # fmt: skip
 
 
-async def _stats_until(port: int, ok: Any, timeout: float = 30.0) -> dict[str, Any]:
-    """bridge/stats as published, until ok(stats) holds."""
-    async with aiomqtt.Client("127.0.0.1", port) as client:
-        await client.subscribe("accelbridge/bridge/stats", qos=0)
-        async with asyncio.timeout(timeout):
-            async for m in client.messages:
-                stats = json.loads(bytes(m.payload))  # type: ignore[arg-type]
-                if ok(stats):
-                    return stats
-    raise AssertionError("unreachable")
-
 
 @pytest.mark.parametrize("protocol", ["5", "3.1.1"])
 async def test_bridge_reports_what_the_broker_refuses(tmp_path: pathlib.Path, protocol: str) -> None:
@@ -158,12 +148,12 @@ async def test_bridge_reports_what_the_broker_refuses(tmp_path: pathlib.Path, pr
         bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
         try:
             if protocol == "5":
-                stats = await _stats_until(port, lambda s: s["mqtt"].get("refused_by_topic", {}).get(
+                stats = await stats_until(port, lambda s: s["mqtt"].get("refused_by_topic", {}).get(
                     "accelbridge/31/position", 0) > 200)
                 refused = stats["mqtt"]["refused_by_topic"]
                 assert refused["accelbridge/31/position"] > 200 and refused["accelbridge/31/state"] >= 1
             else:
-                stats = await _stats_until(port, lambda s: s["mqtt"].get("canary", {}).get("missing", 0) > 50)
+                stats = await stats_until(port, lambda s: s["mqtt"].get("canary", {}).get("missing", 0) > 50)
                 canary = stats["mqtt"]["canary"]
                 assert canary["topic"] == "accelbridge/31/position" and canary["sent"] >= canary["missing"]
                 assert canary["back"] == 0
@@ -225,9 +215,9 @@ async def test_canary_is_quiet_when_nothing_is_refused(tmp_path: pathlib.Path, b
     cfg = _bridge_cfg(tmp_path, broker.port, uart_source(ready["url"]), 'protocol = "3.1.1"')
     bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
     try:
-        stats = await _stats_until(broker.port, lambda s: s["mqtt"].get("canary", {}).get("back", 0) > 100)
+        stats = await stats_until(broker.port, lambda s: s["mqtt"].get("canary", {}).get("back", 0) > 100)
         await asyncio.sleep(CANARY_TIMEOUT_S + 1.0)  # a negative needs its window: past the timeout of the first ones
-        later = await _stats_until(broker.port, lambda s: True)
+        later = await stats_until(broker.port, lambda s: True)
     finally:
         assert bridge.stop(signal.SIGINT) == 0
         sim.stop()
