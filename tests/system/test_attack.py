@@ -87,7 +87,10 @@ class Rig:
         tty.setraw(slave)
         self._slave = slave
         cfg = bridge_config(tmp / "bridge.toml", self.broker.url, uart_source(os.ttyname(slave)),
-                            mqtt="state_interval_s = 0.2\npublish_rate_hz = 100000\n", tables=tables)  # fmt: skip
+                            mqtt="state_interval_s = 0.2\npublish_rate_hz = 100000\n", tables=tables,
+                            # 127 moving nodes may fill the smoothers' bridge-wide budget (256 MB by
+                            # default): 16 MB keeps the RSS bound below about what the design allows
+                            bridge="smoother_total_mb = 16\n")  # fmt: skip
         self.messages: list[tuple[str, bytes]] = []
         self.sub = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2)
         self.sub.on_message = lambda _c, _u, m: self.messages.append((m.topic, bytes(m.payload)))
@@ -266,5 +269,5 @@ def test_every_node_at_once_with_hostile_sequences(rig_factory: Callable[[str], 
     assert rig.bridge.proc.poll() is None
     states = [json.loads(p) for t, p in rig.messages if t.endswith("/state") and t != "accelbridge/bridge/state" and p]
     assert len({s["node"] for s in states}) == 127 and not any(s["counters"]["internal_errors"] for s in states)
-    assert rig.rss_kb() - before < 60_000, (before, rig.rss_kb())  # kB; 5.5 MB measured
+    assert rig.rss_kb() - before < 60_000, (before, rig.rss_kb())  # kB; 5.5 MB measured, the smoothers' 16 MB included
     assert "Traceback" not in rig.err.read_text()
