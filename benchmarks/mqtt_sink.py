@@ -10,7 +10,7 @@ import tempfile
 import time
 
 from bridge import config as config_mod
-from bridge.mqtt import MqttSink
+from bridge.sinks.mqtt import MqttSink
 from tests.support import PrivateBroker
 
 PAYLOAD = b'{"node": 5, "t": 1700000000.016, "seq": 1, "kind": "filtered", "position": [0.1, 0.2, 0.3], ' \

@@ -41,7 +41,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bridge import config as config_mod  # noqa: E402
-from bridge.dispatch import Dispatcher  # noqa: E402
+from bridge.core.dispatch import Dispatcher  # noqa: E402
 from bridge.pipeline.calibration import CalibrationStore  # noqa: E402
 from bridge.pipeline.units import counts_to_mps2, mean_counts  # noqa: E402
 from device_sim import scenarios  # noqa: E402
@@ -361,7 +361,7 @@ def _profile(fn: Any, top: int = 12) -> list[dict[str, Any]]:
 
 def bench_profiles(tmp: pathlib.Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """cProfile's own-time shares (profiler overhead inflates the Python side evenly)."""
-    from bridge.replay import replay
+    from bridge.core.replay import replay
 
     frames = frames_for(8, 3000)
     pipeline = _profile(lambda: run_pipeline(frames))

@@ -22,7 +22,7 @@ from collections import deque
 from typing import Any
 
 from bridge import config as config_mod
-from bridge.dispatch import Dispatcher
+from bridge.core.dispatch import Dispatcher
 from bridge.pipeline.calibration import Calibration
 from protocol import Mode, RawSample, Status, StatusFlag
 

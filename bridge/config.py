@@ -4,7 +4,7 @@ Every key is checked here and nowhere else: an unknown key, a wrong type or a va
 range raises ConfigError naming the key path (`mqtt.qos: must be 0, 1 or 2`). Every numeric key
 has a finite range, in RANGES below and beside the key in config/bridge.example.toml. What needs
 the machine rather than the file (sources present, record path writable, python-can's own
-config) is checked by `bridge.run_cmd.preflight`, which `run` and `run --check` share. Nothing deeper
+config) is checked by `bridge.cli.run.preflight`, which `run` and `run --check` share. Nothing deeper
 in the bridge reads the environment, except the two places the config points at on purpose
 (`mqtt.password_env`, python-can's own config for keys a CAN source leaves out). See
 config/bridge.example.toml for every key with its default.
@@ -26,6 +26,7 @@ from typing import Any, Final, TypeVar
 from protocol import Opcode, node_from_text
 
 from .errors import ConfigError
+from .tables import Table
 
 T = TypeVar("T")
 HOST_COMMANDS: Final = frozenset({"recalibrate"})
@@ -242,50 +243,11 @@ class Config:
 # --- a small checked reader for nested tables ----------------------------------------------
 
 
-class _Table:
-    def __init__(self, data: Any, path: str) -> None:
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path or 'config'}: must be a table")
-        self.data = data
-        self.path = path
-        self.used: set[str] = set()
-
-    def key(self, name: str) -> str:
-        return f"{self.path}.{name}" if self.path else name
-
-    def get(self, name: str, kind: type[T] | tuple[type, ...], default: T,
-            check: Callable[[Any], str | None] | None = None) -> T:  # fmt: skip
-        self.used.add(name)
-        if name not in self.data:
-            return default
-        value = self.data[name]
-        kinds = kind if isinstance(kind, tuple) else (kind,)
-        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
-            names = " or ".join(k.__name__ for k in kinds)
-            raise ConfigError(f"{self.key(name)}: must be {names} (got {type(value).__name__})")
-        if isinstance(value, float) and not math.isfinite(value):
-            raise ConfigError(f"{self.key(name)}: must be finite")
-        if check is not None and (problem := check(value)) is not None:
-            raise ConfigError(f"{self.key(name)}: {problem}")
-        return value  # type: ignore[return-value]
-
-    def sub(self, name: str) -> _Table:
-        self.used.add(name)
-        return _Table(self.data.get(name, {}), self.key(name))
-
-    def done(self) -> None:
-        extra = sorted(set(self.data) - self.used)
-        if extra:
-            raise ConfigError(f"{self.key(extra[0])}: unknown key")
-
-
 def _positive(v: float) -> str | None:
     return None if v > 0 else "must be > 0"
 
 
-def _triple(table: _Table, name: str, default: tuple[float, float, float]) -> tuple[float, float, float]:
+def _triple(table: Table, name: str, default: tuple[float, float, float]) -> tuple[float, float, float]:
     value = table.get(name, (int, float, list), default)
     if isinstance(value, tuple):
         return value
@@ -296,7 +258,7 @@ def _triple(table: _Table, name: str, default: tuple[float, float, float]) -> tu
     return tuple(float(v) for v in value)
 
 
-def _analog(table: _Table, base: AnalogConfig) -> AnalogConfig:
+def _analog(table: Table, base: AnalogConfig) -> AnalogConfig:
     cpg = _triple(table, "counts_per_g", base.counts_per_g)
     zero = _triple(table, "zero_g_counts", base.zero_g_counts)
     for name, values in (("counts_per_g", cpg), ("zero_g_counts", zero)):
@@ -310,7 +272,7 @@ def _analog(table: _Table, base: AnalogConfig) -> AnalogConfig:
     return AnalogConfig(cpg, zero)
 
 
-def _secret(t: _Table) -> str | None:
+def _secret(t: Table) -> str | None:
     password = t.get("password", str, None)
     env = t.get("password_env", str, None)
     path = t.get("password_file", str, None)
@@ -335,7 +297,7 @@ def _secret(t: _Table) -> str | None:
     return secret
 
 
-def _mqtt(t: _Table) -> MqttConfig:
+def _mqtt(t: Table) -> MqttConfig:
     d = MqttConfig()
     url = t.get("url", str, d.url)
     parsed = urllib.parse.urlsplit(url)
@@ -395,7 +357,7 @@ def _url_port(key: str, parsed: urllib.parse.SplitResult, range_key: str) -> int
     return port
 
 
-def _commands(t: _Table) -> CommandsConfig:
+def _commands(t: Table) -> CommandsConfig:
     d = CommandsConfig()
 
     def names(v: list[Any]) -> str | None:
@@ -418,7 +380,7 @@ def _commands(t: _Table) -> CommandsConfig:
     return cfg
 
 
-def _pipeline(t: _Table) -> PipelineConfig:
+def _pipeline(t: Table) -> PipelineConfig:
     d = PipelineConfig()
     values: dict[str, Any] = {}  # bool or float, by the field's default
     for name in PipelineConfig.__dataclass_fields__:
@@ -434,7 +396,7 @@ def _pipeline(t: _Table) -> PipelineConfig:
     return PipelineConfig(**values)
 
 
-def _source(t: _Table, index: int, names: set[str]) -> SourceConfig:
+def _source(t: Table, index: int, names: set[str]) -> SourceConfig:
     kind = t.get("type", str, "", lambda v: None if v in ("can", "uart") else "must be 'can' or 'uart'")
     if not kind:
         raise ConfigError(f"{t.key('type')}: missing (can or uart)")
@@ -491,7 +453,7 @@ def _geodetic(nodes: dict[str, Any]) -> Any:
 
 
 def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> Config:
-    root = _Table(data, "")
+    root = Table(data, "")
     bridge = root.sub("bridge")
     state_dir = pathlib.Path(bridge.get("state_dir", str, ".accelbridge-state", _path_text))
     log_level = bridge.get("log_level", str, "info",
@@ -504,7 +466,7 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
 
     sources_raw = root.get("sources", list, [])
     names: set[str] = set()
-    sources = tuple(_source(_Table(s, f"sources[{i}]"), i, names) for i, s in enumerate(sources_raw))
+    sources = tuple(_source(Table(s, f"sources[{i}]"), i, names) for i, s in enumerate(sources_raw))
 
     nodes = root.sub("nodes")
     default_analog = _analog(nodes.sub("default"), AnalogConfig())

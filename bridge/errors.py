@@ -4,7 +4,7 @@ BridgeError
  +-- UsageError      bad arguments or configuration: the CLI prints one line and exits 2
  |    +-- ConfigError   a config key or value is invalid; the message names the key path
  +-- SourceError     a source (bus, port, file) failed; the service reopens it with backoff
- +-- CommandRefused  (bridge/commands.py) a remote command or fix was not taken: counted, logged
+ +-- CommandRefused  (bridge/core/commands.py) a remote command or fix was not taken: counted, logged
  +-- ServiceError    a task of the running service failed: it shut down; the CLI prints one line, exits 1
 """
 

@@ -11,7 +11,7 @@ track rotation).
 
 The tunnel is the same walk with GPS lost for 10, 30 and 60 s (`TUNNEL_OUTAGES`, board time),
 with GPS back in between: `accelbridge sim --gps 5 --scenario tunnel` applies them unless
---gps-outage is given. (`python -m bridge.gps.evaluate` runs each outage on its own walk.)
+--gps-outage is given. (`python -m bridge.evaluation.gps` runs each outage on its own walk.)
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ import sys
 import time
 import traceback
 
-from bridge.commands import CommandRefused, parse_command
+from bridge.core.commands import CommandRefused, parse_command
 from protocol import FrameError, UartDecoder, decode_can, encode_can, encode_uart
 from protocol.payload import decode_payload
 from protocol.vectors import CASES

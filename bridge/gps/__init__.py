@@ -7,7 +7,7 @@
     fixes     GPS fixes in (NMEA, gpsd JSON, MQTT geodetic) -> local metres + sd in the node's frame
     heading   the board's heading from a sequence of fixes against the integrated track
     config    the `[nodes.N.geodetic]` tables, parsed once into frozen dataclasses
-    evaluate  `python -m bridge.gps.evaluate`: issue 15's targets on the simulator
+    evaluate  `python -m bridge.evaluation.gps`: issue 15's targets on the simulator
 
 Nothing here is imported by the bridge unless a node has a geodetic frame.
 """

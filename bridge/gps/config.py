@@ -28,8 +28,8 @@ from typing import Any, Final
 
 from protocol import node_from_text
 
-from ..config import _Table
 from ..errors import ConfigError
+from ..tables import Table
 
 DEFAULT_TCP: Final = "127.0.0.1:10110"  # the registered NMEA-0183 port
 MAX_RATE_HZ: Final = 100.0
@@ -94,8 +94,8 @@ def _fix_source(text: str, key: str) -> FixSource:
     raise ConfigError(f"{key}: must be nmea:tcp://host:port, nmea:/dev/PATH[@baud] or gpsd:host:port")
 
 
-def _node(node: int, table: _Table, default: dict[str, Any]) -> NodeGeodetic:
-    merged = _Table({**default, **table.data}, table.path)
+def _node(node: int, table: Table, default: dict[str, Any]) -> NodeGeodetic:
+    merged = Table({**default, **table.data}, table.path)
 
     def latlon(limit: float) -> Any:
         return lambda v: None if -limit <= v <= limit else f"must be within +-{limit:g} degrees"
@@ -134,7 +134,7 @@ def parse(nodes: dict[str, Any]) -> GeodeticConfig | None:
     for key, raw in nodes.items():
         node = node_from_text(key)
         if node is not None and isinstance(raw, dict) and "geodetic" in raw:
-            out.append(_node(node, _Table(raw["geodetic"], f"nodes.{key}.geodetic"), default))
+            out.append(_node(node, Table(raw["geodetic"], f"nodes.{key}.geodetic"), default))
     out.sort(key=lambda n: n.node)
     ports: dict[tuple[str, int], int] = {}
     for n in out:

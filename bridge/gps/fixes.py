@@ -34,7 +34,7 @@ from typing import Any, Final
 import pynmea2
 
 from ..backoff import Backoff
-from ..commands import CommandRefused, TokenBucket
+from ..core.commands import CommandRefused, TokenBucket
 from .config import FixSource, NodeGeodetic
 
 log = logging.getLogger("accelbridge.gps.fixes")

@@ -29,7 +29,7 @@ move (docs/decisions.md, "Pipeline input"); position-mode nodes integrate on boa
 positions enter the filter as position measurements.
 
 Every refused input is counted in PipelineCounters; nothing here raises on remote input (and
-bridge/dispatch.py guards against a bug that would).
+bridge/core/dispatch.py guards against a bug that would).
 
 Two implementations of the raw-mode estimator give the same estimates: `_kernel.Core` (C,
 bridge/pipeline/_kernel.c, used when it is built) and the Python path below (`_filter_step`,

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from bridge import config as config_mod
-from bridge.dispatch import Dispatcher
+from bridge.core.dispatch import Dispatcher
 from bridge.pipeline.calibration import CalibrationStore
 from bridge.pipeline.node import FIX_REANCHOR_AFTER, KERNEL_AVAILABLE
 from device_sim import scenarios

@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from bridge import config as config_mod
-from bridge.commands import CommandGate, CommandRefused, HostCommand, TokenBucket, parse_command, parse_fix
+from bridge.core.commands import CommandGate, CommandRefused, HostCommand, TokenBucket, parse_command, parse_fix
 from protocol import Command, Mode, Opcode
 from tests.bridge.test_pipeline import _feed, _pipe, _status
 from tests.support import KERNELS
@@ -129,7 +129,7 @@ def test_fixes_have_their_own_bucket() -> None:
 
 
 def test_refusal_log_is_bounded(caplog: pytest.LogCaptureFixture) -> None:
-    from bridge.commands import LOG_BURST, LOG_PER_S
+    from bridge.core.commands import LOG_BURST, LOG_PER_S
 
     now = [0.0]
     cfg = config_mod.parse({"commands": {"enabled": True, "allow": ["stop"]}}).commands
@@ -197,7 +197,7 @@ def test_fix_pulls_the_estimate(kernel: bool) -> None:
 
 
 def test_histogram_quantiles_are_bucket_bounds() -> None:
-    from bridge.mqtt import Histogram
+    from bridge.sinks.mqtt import Histogram
 
     h = Histogram((0.001, 0.01, 0.1))
     assert h.quantile(0.5) is None
@@ -207,7 +207,7 @@ def test_histogram_quantiles_are_bucket_bounds() -> None:
 
 
 def test_command_refused_is_in_the_bridges_error_tree() -> None:
-    from bridge.commands import CommandRefused
+    from bridge.core.commands import CommandRefused
     from bridge.errors import BridgeError
 
     assert issubclass(CommandRefused, BridgeError)

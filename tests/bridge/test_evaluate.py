@@ -8,7 +8,7 @@ import pathlib
 import numpy as np
 
 from bridge import config as config_mod
-from bridge.evaluate import run_case
+from bridge.evaluation.harness import run_case
 from tests.support import cli
 
 

@@ -10,7 +10,7 @@ import pathlib
 import numpy as np
 
 from bridge import config as config_mod
-from bridge.dispatch import Dispatcher
+from bridge.core.dispatch import Dispatcher
 from bridge.pipeline.calibration import Calibration, CalibrationStore
 from bridge.pipeline.node import KERNEL_AVAILABLE
 from device_sim import scenarios

@@ -5,8 +5,8 @@ from __future__ import annotations
 import asyncio
 
 from bridge import config as config_mod
-from bridge import metrics
-from bridge.service import Service
+from bridge.core.service import Service
+from bridge.sinks import metrics
 from tests.support import free_port
 
 SCRAPERS = 300
@@ -33,7 +33,7 @@ async def _scrape_all(port: int) -> list[bytes | BaseException]:
 
 def test_many_concurrent_scrapes_are_all_answered() -> None:
     port = free_port()
-    server = metrics.serve(Service(config_mod.parse({"mqtt": {"enabled": False}})), port)
+    server = metrics.serve(Service(config_mod.parse({"mqtt": {"enabled": False}})).snapshot, port)
     try:
         answers = asyncio.run(_scrape_all(port))
     finally:

@@ -9,8 +9,8 @@ import orjson
 import pytest
 
 from bridge import config as config_mod
-from bridge.mqtt import MqttSink
 from bridge.pipeline import Estimate
+from bridge.sinks.mqtt import MqttSink
 
 T0 = 1_765_000_000.0  # epoch seconds: the float resolution the bridge's sample times have
 ZERO = (0.0, 0.0, 0.0)
@@ -76,7 +76,7 @@ def test_canary_counts_a_copy_that_beats_its_own_puback(monkeypatch: pytest.Monk
     sink.canary_topic = "accelbridge/5/position"
     sink._canary_live = True  # noqa: SLF001  the subscribed window, without a broker
     now = [100.0]
-    monkeypatch.setattr("bridge.mqtt.time.monotonic", lambda: now[0])
+    monkeypatch.setattr("bridge.sinks.mqtt.time.monotonic", lambda: now[0])
     for mid in range(3):
         sink._inflight[mid] = (sink.canary_topic, b"{}", now[0])  # noqa: SLF001  a publish on its way
         if copy_first:

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import bridge.config as config_mod
-from bridge.commands import CommandRefused, parse_command
-from bridge.dispatch import Dispatcher
+from bridge.core.commands import CommandRefused, parse_command
+from bridge.core.dispatch import Dispatcher
 from bridge.pipeline import Estimate
 from bridge.pipeline.calibration import CalibrationStore
 from bridge.pipeline.units import G0

@@ -18,11 +18,11 @@ import pytest
 
 from bridge import config as config_mod
 from bridge.config import RecordConfig
-from bridge.dispatch import Dispatcher
+from bridge.core.dispatch import Dispatcher
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import CalibrationStore
 from bridge.pipeline.node import FIX_REANCHOR_AFTER, NODE_STATES, PERIOD_MAX_US, PERIOD_MIN_US
-from bridge.recorder import Recorder
+from bridge.sinks.recorder import Recorder
 from protocol import Axis, IntegratorFlag, Mode, Position, RawSample, Status, StatusFlag, Velocity
 from tests.support import KERNELS, REPO, cli
 

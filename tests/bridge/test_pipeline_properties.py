@@ -6,7 +6,7 @@ them) and the odd foreign protocol version; RAW_SAMPLEs with sums anywhere in u1
 rest or moving; POSITION/VELOCITY frames per axis in any order, some seqs incomplete; seq gaps,
 duplicates, late frames, wraps and jumps back (a reboot); arrival times that are NaN, infinite,
 absurd or going back; external fixes, absurd ones included; recalibrations. All of it goes
-through bridge.dispatch.Dispatcher, with the Python and the compiled estimator alike, and must:
+through bridge.core.dispatch.Dispatcher, with the Python and the compiled estimator alike, and must:
 
 - never raise, nor trip the dispatcher's last-resort guard (`internal_errors` stays 0);
 - publish only estimates whose numbers are all finite and that validate against
@@ -39,10 +39,10 @@ from hypothesis import strategies as st
 from bridge import config as config_mod
 from bridge.cli import main as cli_main
 from bridge.config import RecordConfig
-from bridge.dispatch import Dispatcher
+from bridge.core.dispatch import Dispatcher
 from bridge.pipeline.calibration import CalibrationStore
 from bridge.pipeline.node import ASSEMBLY_DEPTH, KERNEL_AVAILABLE, NODE_STATES, NodePipeline
-from bridge.recorder import Recorder
+from bridge.sinks.recorder import Recorder
 from protocol import Axis, IntegratorFlag, Message, Mode, Position, RawSample, Status, StatusFlag, Velocity
 from protocol.messages import OVERSAMPLE_MAX, OVERSAMPLE_MIN
 from tests.support import REPO

@@ -8,7 +8,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from bridge import stance
+from bridge.evaluation import stance
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 

@@ -136,7 +136,7 @@ def test_candump_fast_path_reads_like_python_can(tmp_path: pathlib.Path) -> None
     """Every kind of candump line, through bridge's parser and through python-can's reader."""
     import can
 
-    from bridge.logfiles import LogSkip, read_frames
+    from bridge.sources.logfiles import LogSkip, read_frames
     from protocol import decode_can
 
     log = tmp_path / "mixed.log"

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bridge import config as config_mod
-from bridge.dispatch import Dispatcher
+from bridge.core.dispatch import Dispatcher
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import Calibration
 from bridge.pipeline.kalman import P, V, rts

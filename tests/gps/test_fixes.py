@@ -11,7 +11,7 @@ import pynmea2
 import pytest
 
 from bridge import config as config_mod
-from bridge.commands import CommandRefused
+from bridge.core.commands import CommandRefused
 from bridge.gps import frames, nmea
 from bridge.gps.fixes import GpsdFixParser, NmeaFixParser, parse_mqtt_fix
 from bridge.gps.sink import GeodeticSink

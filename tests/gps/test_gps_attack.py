@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from bridge import config as config_mod
-from bridge.commands import CommandGate, CommandRefused
+from bridge.core.commands import CommandGate, CommandRefused
 from bridge.gps.fixes import (
     MAX_FIX_RATE_HZ,
     MAX_LINE_RATE_HZ,

@@ -56,6 +56,6 @@ def test_user_mistakes_exit_2_in_one_line(tmp_path: pathlib.Path) -> None:
                                                 + uart_source("socket://127.0.0.1:9"))  # fmt: skip
         r = cli("run", "--config", str(cfg), "--duration", "5", timeout=30)
     assert r.returncode == 2 and "nodes.3.geodetic.tcp" in r.stderr and "Traceback" not in r.stderr, r.stderr
-    r = subprocess.run([sys.executable, "-m", "bridge.gps.evaluate", "--seeds", "0"], capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-m", "bridge.evaluation.gps", "--seeds", "0"], capture_output=True, text=True,
                        cwd=REPO, timeout=60)  # fmt: skip
     assert r.returncode == 2 and r.stderr.count("\n") == 1

@@ -13,11 +13,11 @@ import aiomqtt
 import pytest
 
 from bridge import config as config_mod
+from bridge.core.service import Service
 from bridge.errors import ServiceError
-from bridge.mqtt import MqttSink
 from bridge.pipeline import Estimate
-from bridge.service import Service
-from bridge.sources import UartSource
+from bridge.sinks.mqtt import MqttSink
+from bridge.sources.uart import UartSource
 from tests.support import PrivateBroker, Proc, bridge_config, uart_source
 
 NODE = 23
@@ -114,8 +114,9 @@ async def test_a_failed_task_leaves_offline_states(tmp_path: pathlib.Path, broke
 
 SCRIPT = """
 import sys
-from bridge import cli, run_cmd
-from bridge.service import Service
+from bridge import cli
+from bridge.cli import run as run_cmd
+from bridge.core.service import Service
 
 class StatsFail(Service):  # a fault in the housekeeping task, once a node is running
     def stats(self):

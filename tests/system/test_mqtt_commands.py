@@ -10,7 +10,7 @@ import signal
 
 import aiomqtt
 
-from bridge.commands import LOG_BURST
+from bridge.core.commands import LOG_BURST
 from tests.support import PrivateBroker, Proc, stats_until, uart_source, write_config
 
 NODE = 41

@@ -18,8 +18,8 @@ import aiomqtt
 import pytest
 
 from bridge import config as config_mod
-from bridge.mqtt import CANARY_TIMEOUT_S
-from bridge.mqtt_client import MqttClient, ProtocolRefused, client_settings
+from bridge.sinks.mqtt import CANARY_TIMEOUT_S
+from bridge.sinks.mqtt_client import MqttClient, ProtocolRefused, client_settings
 from tests.support import (
     MOSQUITTO,
     ROOT_USER,

@@ -21,7 +21,7 @@ from bridge.pipeline.calibration import Calibration, CalibrationStore
 from tests.support import Collector, PrivateBroker, Proc, bridge_config, cli, uart_source
 
 NODE = 31
-LOSS_BOUND_S = 1.0  # bridge/recorder.py FLUSH_S (0.2 s) plus a housekeeping tick (0.5 s), with margin
+LOSS_BOUND_S = 1.0  # bridge/sinks/recorder.py FLUSH_S (0.2 s) plus a housekeeping tick (0.5 s), with margin
 
 
 def _sim(tmp: pathlib.Path, duration: float, name: str = "sim") -> tuple[Proc, dict[str, Any]]:

@@ -1,6 +1,6 @@
 """`accelbridge status`: what the bridge says on MQTT, as a table (retained states and stats).
 
-It reaches the broker with the same client arguments as the bridge (bridge/mqtt_client.py's
+It reaches the broker with the same client arguments as the bridge (bridge/sinks/mqtt_client.py's
 client_settings: TLS, credentials, protocol), under its own client id.
 """
 
@@ -17,9 +17,9 @@ from typing import Any
 
 from protocol import node_from_text
 
-from . import config as config_mod
-from .errors import UsageError
-from .mqtt_client import MqttClient, MqttError, ProtocolRefused, client_settings
+from .. import config as config_mod
+from ..errors import UsageError
+from ..sinks.mqtt_client import MqttClient, MqttError, ProtocolRefused, client_settings
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

@@ -15,10 +15,10 @@ from typing import Final
 
 from protocol import Command, FrameError, Message, RawSample
 
-from .config import Config
-from .pipeline import Estimate, NodePipeline
-from .pipeline.calibration import Calibration, CalibrationStore
-from .pipeline.node import smoother_share
+from ..config import Config
+from ..pipeline import Estimate, NodePipeline
+from ..pipeline.calibration import Calibration, CalibrationStore
+from ..pipeline.node import smoother_share
 
 log = logging.getLogger("accelbridge.dispatch")
 ERROR_LOG_INTERVAL_S: Final = 60.0

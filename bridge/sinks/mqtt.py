@@ -1,4 +1,4 @@
-"""Where an estimate is published: the MQTT side of the bridge (through bridge/mqtt_client.py).
+"""Where an estimate is published: the MQTT side of the bridge (through bridge/sinks/mqtt_client.py).
 
 Topics under the base (default `accelbridge`):
 
@@ -45,11 +45,11 @@ from typing import Any, Final
 
 import orjson
 
-from .backoff import Backoff
-from .buffer import DropOldest
-from .config import MqttConfig
+from ..backoff import Backoff
+from ..buffer import DropOldest
+from ..config import MqttConfig
+from ..pipeline import Estimate
 from .mqtt_client import Message, MqttClient, MqttError, Protocol, ProtocolRefused, Will, client_settings
-from .pipeline import Estimate
 
 log = logging.getLogger("accelbridge.mqtt")
 

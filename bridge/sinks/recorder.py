@@ -19,7 +19,7 @@ Theory of operation:
   thread (which would tear the CAN source down) or into the dispatcher (which would stop the service).
 - **A sidecar beside each file**, `<file>.meta.jsonl`: what an estimate depended on other than the
   frames (the calibrations the pipelines loaded, every accepted fix and host command, with where in
-  the stream it was applied), for `accelbridge replay` (bridge/replay.py) to apply in the same place.
+  the stream it was applied), for `accelbridge replay` (bridge/core/replay.py) to apply in the same place.
 
 Only a path that cannot be written at start is a user error (UsageError, exit 2): check_writable().
 """
@@ -43,10 +43,10 @@ import orjson
 
 from protocol import Message, encode_can
 
-from .backoff import Backoff
-from .config import RecordConfig
-from .errors import UsageError
-from .fs import TRANSIENT_ERRNOS, describe, write_problem
+from ..backoff import Backoff
+from ..config import RecordConfig
+from ..errors import UsageError
+from ..fs import TRANSIENT_ERRNOS, describe, write_problem
 
 log = logging.getLogger("accelbridge.recorder")
 

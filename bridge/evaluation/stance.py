@@ -34,10 +34,10 @@ from device_sim.sensor import Device, profile
 from protocol import Mode, RawSample, Status, StatusFlag, decode_can, encode_can
 from protocol.messages import PROTOCOL_VERSION
 
-from . import config as config_mod
-from .pipeline import zupt
-from .pipeline.node import NodePipeline
-from .pipeline.units import G0
+from .. import config as config_mod
+from ..pipeline import zupt
+from ..pipeline.node import NodePipeline
+from ..pipeline.units import G0
 
 RATE_HZ: Final = 400.0
 GYRO_REST_DPS: Final = 30.0

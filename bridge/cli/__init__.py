@@ -8,12 +8,13 @@ service whose task failed prints one line and exits 1.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
-from typing import NoReturn
+from typing import Final, NoReturn
 
 from device_sim.errors import UsageError as SimUsageError
 
-from .errors import ServiceError, UsageError
+from ..errors import ServiceError, UsageError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -30,27 +31,37 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
-def build_parser() -> argparse.ArgumentParser:
+#: Every subcommand and the module that implements it (an `add_parser(sub)` and a `run(args)`), in
+#: the order --help lists them. A module is imported only when its command runs (or for --help):
+#: `accelbridge status` does not load numpy, the pipeline or the simulator.
+COMMANDS: Final = {
+    "run": "bridge.cli.run",
+    "demo": "bridge.cli.demo",
+    "sim": "device_sim.cli",
+    "replay": "bridge.cli.replay",
+    "status": "bridge.cli.status",
+    "evaluate": "bridge.cli.evaluate",
+    "calibrate": "bridge.cli.calibrate",
+    "decode": "bridge.cli.decode",
+}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser, or with `command` one that knows only that subcommand (what main runs)."""
     parser = _Parser(prog="accelbridge", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"accelbridge {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    from device_sim import cli as sim_cli
-
-    from . import calibrate_cmd, decode_cmd, demo, evaluate, replay, run_cmd, status_cmd
-
-    run_cmd.add_parser(sub)
-    demo.add_parser(sub)
-    sim_cli.add_parser(sub)
-    replay.add_parser(sub)
-    status_cmd.add_parser(sub)
-    evaluate.add_parser(sub)
-    calibrate_cmd.add_parser(sub)
-    decode_cmd.add_parser(sub)
+    for name, module in COMMANDS.items():
+        if command is None or name == command:
+            importlib.import_module(module).add_parser(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    # the first word that is not an option names the command (the top level has options only)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command if command in COMMANDS else None)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
@@ -66,6 +77,3 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.close()
         return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

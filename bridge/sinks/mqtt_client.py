@@ -50,9 +50,9 @@ from paho.mqtt.properties import Properties
 from paho.mqtt.reasoncodes import ReasonCode
 from paho.mqtt.subscribeoptions import SubscribeOptions
 
-from .buffer import DropOldest
-from .config import MqttConfig
-from .errors import ConfigError
+from ..buffer import DropOldest
+from ..config import MqttConfig
+from ..errors import ConfigError
 
 log = logging.getLogger("accelbridge.mqtt")
 

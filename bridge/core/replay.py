@@ -1,11 +1,12 @@
-"""`accelbridge replay FILE`: the live pipeline over a recorded log, as fast as it goes.
+"""Replay: the live pipeline over a recorded log, as fast as it goes (`accelbridge replay FILE`,
+bridge/cli/replay.py, is the command).
 
 Deterministic: the same file and config give byte-identical output. Writes one JSON estimate
 per line (filtered, and smoothed ones when a motion segment ends in a rest), then a summary
 line on stderr.
 
 A recording of the live bridge replays to its live estimates: the recording's sidecar
-(`<file>.meta.jsonl`, bridge/recorder.py) holds every calibration the live pipelines loaded, in
+(`<file>.meta.jsonl`, bridge/sinks/recorder.py) holds every calibration the live pipelines loaded, in
 order, and every accepted fix and host command with where in the node's stream it took effect;
 replay loads those calibrations and applies those fixes and commands at the same frames. Without
 a sidecar, `--config` supplies the six-position calibrations stored in its state directory (what
@@ -15,28 +16,34 @@ than what it started with, so they are not used). Nothing is ever written to the
 
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
-import sys
 from collections import deque
 from dataclasses import dataclass, field
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 import numpy as np
 
 from protocol import Position, RawSample, Status, Velocity
 
-from . import config as config_mod
+from .. import config as config_mod
+from ..errors import UsageError
+from ..pipeline.calibration import Calibration, CalibrationStore, FixedStore, ReadOnlyStore, calibration_from_dict
+from ..sinks.recorder import sidecar_path
+from ..sources.logfiles import LogSkip, LogStop, read_frames
 from .dispatch import Dispatcher
-from .errors import UsageError
-from .logfiles import FORMATS, LogSkip, LogStop, read_frames
-from .pipeline.calibration import Calibration, CalibrationStore, FixedStore, ReadOnlyStore, calibration_from_dict
-from .recorder import sidecar_path
 
 #: how far a recorded frame time may be from the time a sidecar names (candump keeps microseconds)
 MATCH_TOLERANCE_S = 5e-6
 DEVICE_MESSAGES = (Status, RawSample, Position, Velocity)
+
+
+class Progress(Protocol):
+    """Told of every frame read, and of the end (the command's progress bar)."""
+
+    def tick(self) -> None: ...
+
+    def close(self) -> None: ...
 
 
 @dataclass
@@ -105,18 +112,9 @@ def _checked(cal: Calibration) -> Calibration:
     return cal
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("replay", help="run the pipeline over a CAN log or UART capture, write estimates as JSONL")
-    p.add_argument("file", type=pathlib.Path)
-    p.add_argument("--config", type=pathlib.Path, help="bridge config (pipeline and node settings)")
-    p.add_argument("--format", default="auto", choices=FORMATS)
-    p.add_argument("--out", type=pathlib.Path, help="JSONL output (default stdout)")
-    p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=run)
-
-
 def replay(path: pathlib.Path, cfg: config_mod.Config, out: IO[bytes], fmt: str = "auto",
-           progress: bool = False, store: CalibrationStore | None = None) -> dict[str, object]:  # fmt: skip
+           progress: Progress | None = None, store: CalibrationStore | None = None) -> dict[str, object]:  # fmt: skip
+    """Feed every frame of `path` to a Dispatcher, estimates to `out` as JSON lines; the summary."""
     sidecar = read_sidecar(path)
     if sidecar is not None:
         store = FixedStore(sidecar.loads, fallback=store)
@@ -127,7 +125,7 @@ def replay(path: pathlib.Path, cfg: config_mod.Config, out: IO[bytes], fmt: str 
     applied = late = 0
     stop: LogStop | None = None
     written = skipped = 0
-    bar = _Progress(path) if progress else None
+    bar = progress
     for t, event in read_frames(path, fmt):
         if isinstance(event, LogStop):
             stop = event
@@ -187,50 +185,10 @@ def _apply(dispatcher: Dispatcher, action: dict[str, Any]) -> None:
         pipe.recalibrate()
 
 
-class _Progress:
-    """A rich progress bar by file position, refreshed every few thousand frames."""
-
-    EVERY = 4096
-
-    def __init__(self, path: pathlib.Path) -> None:
-        from rich.progress import Progress
-
-        self._size = max(1, path.stat().st_size)
-        self._progress = Progress(transient=True)
-        self._task = self._progress.add_task(f"replay {path.name}", total=100)
-        self._progress.start()
-        self._n = 0
-
-    def tick(self) -> None:
-        self._n += 1
-        if self._n % self.EVERY == 0:
-            # frames are small and even in size: count them against a size estimate
-            self._progress.update(self._task, completed=min(99.0, self._n * 24 * 100 / self._size))
-
-    def close(self) -> None:
-        self._progress.update(self._task, completed=100)
-        self._progress.stop()
+class SixPositionOnly(ReadOnlyStore):
+    """A state directory's six-position calibrations only (the rest calibrations there are a live
+    run's own output, newer than what it started with)."""
 
 
-def run(args: argparse.Namespace) -> int:
-    cfg = config_mod.load(args.config) if args.config else config_mod.parse({})
-    # the config's six-position calibrations (only with --config: the default state_dir is relative
-    # to wherever replay runs, and a replay must not pick up some other bridge's state by accident)
-    store = _SixPositionOnly(cfg.state_dir) if args.config else None
-    progress = not args.no_progress and sys.stderr.isatty()
-    if args.out is None:
-        summary = replay(args.file, cfg, sys.stdout.buffer, args.format, progress, store)
-    else:
-        try:
-            fh = args.out.open("wb")
-        except OSError as exc:
-            raise UsageError(f"--out {args.out}: {exc.strerror}") from exc
-        with fh:
-            summary = replay(args.file, cfg, fh, args.format, progress, store)
-    print(json.dumps(summary), file=sys.stderr)
-    return 0
-
-
-class _SixPositionOnly(ReadOnlyStore):
     def _load(self, node: int, kind: str) -> Calibration | None:
         return super()._load(node, kind) if kind == "six_position" else None

@@ -1,4 +1,4 @@
-"""`python -m bridge.gps.evaluate`: issue 15's targets, measured on the simulator.
+"""`python -m bridge.evaluation.gps`: issue 15's targets, measured on the simulator.
 
 Every run simulates a board on the stop-and-go walk (device_sim/gps_scenarios.py) at 100 Hz,
 sends every frame through the CAN encoder and decoder, and feeds a real Dispatcher (the
@@ -36,9 +36,9 @@ from device_sim.sensor import profile
 from protocol import decode_can, encode_can
 
 from .. import config as config_mod
-from ..dispatch import Dispatcher
+from ..core.dispatch import Dispatcher
+from ..gps.sink import GeodeticSink
 from ..pipeline.calibration import CalibrationStore
-from .sink import GeodeticSink
 
 EPOCH: Final = 1_700_000_000.0
 NODE: Final = 1
@@ -85,8 +85,8 @@ def run(seed: int, duration: float, gps_cfg: sim_gps.GpsConfig | None, *, headin
         table["heading_deg"] = true_heading
     cfg = config_mod.parse({"nodes": {str(NODE): {"geodetic": table}}})
     six = None
-    if SENSOR["six"]:  # `accelbridge calibrate`'s fit on a tumble of the same device (bridge/evaluate.py)
-        from ..evaluate import six_position_calibration
+    if SENSOR["six"]:  # `accelbridge calibrate`'s fit on a tumble of the same device (bridge/evaluation/harness.py)
+        from .harness import six_position_calibration
 
         six = {NODE: six_position_calibration(cfg, sensor, Timing(10000, 8), seed)}
     dispatcher = Dispatcher(cfg, store=CalibrationStore(None), six_positions=six)
@@ -180,7 +180,7 @@ def heading_table(seeds: int, gps_cfg: sim_gps.GpsConfig) -> list[dict[str, Any]
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bridge.gps.evaluate", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m bridge.evaluation.gps", description=__doc__.split("\n")[0])
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--rate", type=float, default=5.0, help="GPS fixes per second")
     p.add_argument("--cep", type=float, default=2.5)
@@ -201,10 +201,10 @@ def main(argv: list[str] | None = None) -> int:
         try:
             SENSOR["sensor"] = sensor_config("datasheet", args.set)
         except UsageError as exc:
-            print(f"bridge.gps.evaluate: {exc}", file=sys.stderr)
+            print(f"bridge.evaluation.gps: {exc}", file=sys.stderr)
             return 2
     if args.seeds < 1 or not 0 < args.rate <= 10 or args.cep <= 0 or args.warm < 20:
-        print("bridge.gps.evaluate: --seeds >= 1, 0 < --rate <= 10, --cep > 0, --warm >= 20", file=sys.stderr)
+        print("bridge.evaluation.gps: --seeds >= 1, 0 < --rate <= 10, --cep > 0, --warm >= 20", file=sys.stderr)
         return 2
     cfg = sim_gps.GpsConfig(rate_hz=args.rate, cep_m=args.cep, bias_walk_m_per_min=args.bias_walk, origin=ORIGIN,
                             heading_deg=35.0)  # fmt: skip

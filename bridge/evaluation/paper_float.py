@@ -24,8 +24,8 @@ from typing import Final
 
 import numpy as np
 
-from .pipeline.kalman import A, AxisKalman, P
-from .pipeline.units import G0
+from ..pipeline.kalman import A, AxisKalman, P
+from ..pipeline.units import G0
 
 DURATION_S: Final = 10.0
 FREQ_HZ: Final = 1.0
@@ -69,7 +69,7 @@ def run(rate_hz: float, reading: str, seed: int) -> tuple[float, float, float]:
 
 
 def table(rates: list[float], seeds: int) -> str:
-    from .evaluate import PAPER_TABLE  # the published figures live beside the other replication
+    from .harness import PAPER_TABLE  # the published figures live beside the other replication
 
     head = "| rate (Hz) | paper's table (m) | " + " | ".join(
         f"{r}: KF 3-D / double int. 3-D / KF per axis (m)" for r in READINGS) + " |"  # fmt: skip

@@ -32,14 +32,15 @@ from device_sim.runner import run_boards
 from device_sim.sensor import profile
 from device_sim.transports import CanBusLink
 
-from . import config as config_mod
-from .config import Config, SourceConfig
-from .errors import UsageError
-from .pipeline import Estimate
-from .run_cmd import quiet
-from .service import Service
+from .. import config as config_mod
+from ..config import Config, SourceConfig
+from ..core.logs import quiet
+from ..core.service import Service
+from ..errors import UsageError
+from ..pipeline import Estimate
 
-EXAMPLE_CONFIG: Final = pathlib.Path(__file__).resolve().parent.parent / "config" / "bridge.example.toml"
+#: The example config ships inside the package (config/bridge.example.toml in a checkout links to it).
+EXAMPLE_CONFIG: Final = pathlib.Path(__file__).resolve().parent.parent / "bridge.example.toml"
 NODES: Final = (1, 2)
 TRUTH_KEEP: Final = 4096
 VIEW_HZ: Final = 4.0
@@ -160,7 +161,7 @@ class View:
             table.add_row(str(r["node"]), r["state"], vec(r["position"]), num(r["speed"], ".3f"),
                           "-" if r["rest"] is None else ("yes" if r["rest"] else "no"), vec(r["truth"]),
                           num(r["error"], ".3f"), num(r["rms"], ".3f"))  # fmt: skip
-        mqtt = service.mqtt.stats() if service.mqtt is not None else {}
+        mqtt = service.snapshot().mqtt or {}
         table.caption = (f"published {mqtt.get('published', 0)}  buffered {mqtt.get('buffered', 0)}  "
                          f"dropped {mqtt.get('dropped', 0)}  frames {sum(service.dispatcher.frames.values())}  "
                          f"errors {sum(service.dispatcher.errors.values())}")  # fmt: skip
@@ -244,7 +245,7 @@ async def _main(args: argparse.Namespace, cfg: Config) -> int:
         if broker is not None:
             with contextlib.suppress(Exception):
                 await broker.shutdown()
-    published = service.mqtt.stats().get("published", 0) if service.mqtt is not None else 0
+    published = (service.snapshot().mqtt or {}).get("published", 0)
     print(f"demo done: {published} messages published; {view.line(service)}", file=sys.stderr)
     return 0
 

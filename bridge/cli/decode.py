@@ -11,7 +11,7 @@ from collections import Counter, defaultdict
 from protocol import FrameError, Position, RawSample, SeqTracker, message_to_dict, type_name
 from protocol.messages import Axis
 
-from .logfiles import FORMATS, LogSkip, LogStop, read_frames
+from ..sources.logfiles import FORMATS, LogSkip, LogStop, read_frames
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

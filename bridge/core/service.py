@@ -27,16 +27,18 @@ import orjson
 
 from protocol import Command, FrameError, Opcode, Position, RawSample, Status, Velocity
 
-from .buffer import DropOldest
+from ..buffer import DropOldest
+from ..config import Config
+from ..errors import ServiceError, UsageError
+from ..pipeline import Estimate
+from ..pipeline.calibration import Calibration, CalibrationStore
+from ..sinks.mqtt import MqttSink
+from ..sinks.recorder import Recorder
+from ..sources import Item, Source, make_source
+from ..sources.can import CanSource
+from ..stats import HistogramView, NodeView, Snapshot, SourceView
 from .commands import CommandGate, CommandRefused, HostCommand, parse_fix
-from .config import Config
 from .dispatch import Dispatcher
-from .errors import ServiceError, UsageError
-from .mqtt import MqttSink
-from .pipeline import Estimate
-from .pipeline.calibration import Calibration, CalibrationStore
-from .recorder import Recorder
-from .sources import CanSource, Item, Source, make_source
 
 log = logging.getLogger("accelbridge.service")
 
@@ -140,7 +142,7 @@ class Service:
         self._uart_names = {s.name for s in self.sources if not isinstance(s, CanSource)}
         self.geodetic: Any = None  # bridge.gps.sink.GeodeticSink: nodes with a geodetic frame (issue 15)
         if config.geodetic is not None:
-            from .gps.sink import attach
+            from ..gps.sink import attach
 
             self.geodetic = attach(self)
 
@@ -150,10 +152,10 @@ class Service:
         """Until `stop` is set; raises ServiceError (one line) if any task failed. Either way the
         sources are closed and every node's retained state and `bridge/state` say offline."""
         if self.config.metrics_port is not None:
-            from . import metrics
+            from ..sinks import metrics
 
             try:
-                metrics.serve(self, self.config.metrics_port)
+                metrics.serve(self.snapshot, self.config.metrics_port)
             except OSError as exc:
                 raise UsageError(f"bridge.metrics_port {self.config.metrics_port}: {exc.strerror}") from None
             log.info("metrics on http://127.0.0.1:%d/metrics", self.config.metrics_port)
@@ -381,22 +383,30 @@ class Service:
 
     # --- reporting -----------------------------------------------------------------------------
 
-    def stats(self) -> dict[str, Any]:
-        return {
-            "input": {"buffered": len(self.input), "dropped": self.input.dropped, "high_water": self.input.high_water},
-            "sources": {s.name: {"connected": s.connected, **s.counters} for s in self.sources},
-            "frames": dict(self.dispatcher.frames),
-            "errors": dict(self.dispatcher.errors),
-            "service": dict(self.counters),
-            "mqtt": self.mqtt.stats() if self.mqtt is not None else None,
-            "persist": self.store.stats(),  # calibration saves: errors, pending retries
-            "record": self.recorder.stats() if self.recorder is not None else None,
-            **({"geodetic": self.geodetic.stats()} if self.geodetic is not None else {}),
-            "nodes": {str(n): self._node_stats(n, p.state) for n, p in sorted(self.dispatcher.pipelines.items())},
+    def snapshot(self) -> Snapshot:
+        """Every counter and state at this moment (bridge/stats.py): what `bridge/stats` publishes,
+        what the metrics endpoint translates. The one place they are gathered."""
+        mqtt = self.mqtt
+        histograms = {} if mqtt is None else {
+            "publish_latency": HistogramView(tuple(mqtt.latency.cumulative()), mqtt.latency.sum),
+            "sample_delay": HistogramView(tuple(mqtt.sample_delay.cumulative()), mqtt.sample_delay.sum),
         }  # fmt: skip
+        pipelines = sorted(self.dispatcher.pipelines.items())
+        return Snapshot(
+            input={"buffered": len(self.input), "dropped": self.input.dropped, "high_water": self.input.high_water},
+            sources={s.name: SourceView(s.connected, dict(s.counters)) for s in self.sources},
+            frames=dict(self.dispatcher.frames),
+            frames_by_node=dict(self.dispatcher.node_frames),
+            errors=dict(self.dispatcher.errors),
+            service=dict(self.counters),
+            mqtt=mqtt.stats() if mqtt is not None else None,
+            mqtt_histograms=histograms,
+            persist=self.store.stats(),  # calibration saves: errors, pending retries
+            record=self.recorder.stats() if self.recorder is not None else None,
+            geodetic=self.geodetic.stats() if self.geodetic is not None else None,
+            nodes={n: NodeView(bool(self.node_online.get(n)), str(p.state), asdict(p.counters)) for n, p in pipelines},
+        )
 
-    def _node_stats(self, node: int, pipeline_state: str) -> dict[str, Any]:
-        """What the node's state topic says (`offline` when it is not online), and the pipeline's own state."""
-        online = bool(self.node_online.get(node))
-        state = str(pipeline_state)
-        return {"online": online, "state": state if online else "offline", "pipeline_state": state}
+    def stats(self) -> dict[str, Any]:
+        """The `<base>/bridge/stats` payload: the snapshot, serialised."""
+        return self.snapshot().as_dict()

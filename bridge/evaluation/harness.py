@@ -1,4 +1,4 @@
-"""`accelbridge evaluate`: how far each estimator ends from the simulator's truth, per sampling rate.
+"""The evaluation harness behind `accelbridge evaluate` (bridge/cli/evaluate.py): how far each estimator ends from the simulator's truth, per sampling rate.
 
 For every rate and seed a simulated board runs the scenario twice from the same random draw
 (same device, same noise): once in RAW mode and once in POSITION mode (the firmware integrating
@@ -23,12 +23,9 @@ figures like the paper's (position observed vs expected per axis, error over tim
 
 from __future__ import annotations
 
-import argparse
-import csv
 import dataclasses
 import math
 import pathlib
-import sys
 from collections.abc import Iterable
 from typing import Any, Final
 
@@ -36,18 +33,17 @@ import numpy as np
 
 from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
-from device_sim.cli import sensor_config
-from device_sim.sensor import ADC_CODES, PROFILES, SensorConfig, profile
+from device_sim.sensor import ADC_CODES, SensorConfig, profile
 from protocol import Axis, Mode, Position, RawSample, decode_can, encode_can
 
-from . import config as config_mod
-from .calibrate_cmd import FaceCollector
-from .dispatch import Dispatcher
-from .errors import UsageError
-from .pipeline import zupt
-from .pipeline.calibration import Calibration, CalibrationStore
-from .pipeline.kalman import A, AxisKalman
-from .pipeline.units import G0, counts_to_mps2, integrator_to_m, mean_counts
+from .. import config as config_mod
+from ..core.dispatch import Dispatcher
+from ..errors import UsageError
+from ..pipeline import zupt
+from ..pipeline.calibration import Calibration, CalibrationStore
+from ..pipeline.kalman import A, AxisKalman
+from ..pipeline.six_position import FaceCollector
+from ..pipeline.units import G0, counts_to_mps2, integrator_to_m, mean_counts
 
 DEFAULT_RATES: Final = (1, 5, 10, 25, 50, 100, 500, 1000)
 CALIBRATIONS: Final = ("rest", "six-position", "truth")
@@ -60,38 +56,6 @@ PAPER_TABLE: Final = {1: 98.3, 5: 44.9, 10: 20.6, 25: 26.5, 50: 21.9, 100: 29.4,
 EPOCH: Final = 1_700_000_000.0
 NODE: Final = 1
 MEAN_NORM_3D: Final = 2 * math.sqrt(2 / math.pi)
-
-
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("evaluate", help="final and RMS position error per sampling rate, against truth")
-    p.add_argument("--scenario", default="paper_sine_xyz")
-    p.add_argument("--profile", default="paper", help=f"sensor profile ({', '.join(PROFILES)})")
-    p.add_argument("--rates", default=",".join(map(str, DEFAULT_RATES)), help="sampling rates in Hz")
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
-    p.add_argument("--oversample", type=int, default=8)
-    p.add_argument("--calibration", choices=CALIBRATIONS, default="rest",
-                   help="rest: the bridge calibrates on the first second at rest, as live; six-position: "
-                        "first `accelbridge calibrate`'s fit on a simulated tumble of the same device, then "
-                        "the rest; truth: the simulator's exact zero-g, sensitivity matrix and gravity (the "
-                        "paper's assumption)")  # fmt: skip
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a sensor field of the profile (as in accelbridge sim)")
-    p.add_argument("--temp-ramp", type=float, default=0.0, help="degC per minute from 25 degC (temperature drift)")
-    p.add_argument("--config", type=pathlib.Path, help="bridge config (pipeline settings)")
-    p.add_argument("--detector", choices=DETECTORS, default="today",
-                   help="new: also run bridge/pipeline/zupt.py's detector, gated ZUPTs and re-levelling with the "
-                        "Python filter over the same samples (methods zupt-filtered, zupt-smoothed)")
-    p.add_argument("--realdata", type=pathlib.Path, nargs="?", const=pathlib.Path("../shared/data/xio-gait-tracking"),
-                   metavar="DIR", help="score the rest detectors on the gait recordings in DIR (default "
-                                       "../shared/data/xio-gait-tracking) instead of a scenario")
-    p.add_argument("--paper-float", action="store_true",
-                   help="the paper's Simulink experiment in floating point (no sensor, no ADC) under each "
-                        "reading of its 0.166 g noise, beside its table (bridge/paper_float.py)")
-    p.add_argument("--out", type=pathlib.Path, help="write the table: .md or .csv")
-    p.add_argument("--plot", type=pathlib.Path, help="write PNG figures into this directory")
-    p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=run)
 
 
 @dataclasses.dataclass
@@ -397,90 +361,3 @@ def plot(runs: list[Run], directory: pathlib.Path, title: str) -> list[pathlib.P
         plt.close(fig)
         out.append(path)
     return out
-
-
-def run_realdata(args: argparse.Namespace) -> int:
-    from . import stance
-
-    directory: pathlib.Path = args.realdata
-    if not directory.is_dir() or not any(directory.glob("*.csv")):
-        raise UsageError(f"--realdata {directory}: no .csv recordings there (see ../shared/data/README.md)")
-    if args.out is not None and args.out.suffix != ".md":
-        raise UsageError("--out with --realdata must end in .md")
-    text = (f"Rest detectors on {directory} (oversample {args.oversample}; labels: |gyro| < "
-            f"{stance.GYRO_REST_DPS:g} deg/s for >= {stance.MIN_REST_S:g} s; margin {1e3 * stance.MARGIN_S:g} ms)\n\n"
-            + stance.markdown(stance.evaluate_dir(directory, args.oversample)))  # fmt: skip
-    print(text)
-    if args.out is not None:
-        args.out.write_text(text)
-    return 0
-
-
-def run_paper_float(args: argparse.Namespace) -> int:
-    from . import paper_float
-
-    try:
-        rates = [float(x) for x in args.rates.split(",") if x.strip()]
-    except ValueError:
-        raise UsageError(f"--rates {args.rates!r}: give numbers separated by commas") from None
-    if not rates or any(not 0 < r <= 10000 for r in rates) or args.seeds < 1:
-        raise UsageError("--rates must be within 0..10000 Hz and --seeds >= 1")
-    text = (f"The paper's Kalman experiment in floating point, {args.seeds} seeds, mean final error\n\n"
-            + paper_float.table(rates, args.seeds))
-    print(text)
-    if args.out is not None:
-        args.out.write_text(text)
-    return 0
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.realdata is not None:
-        return run_realdata(args)
-    if args.paper_float:
-        return run_paper_float(args)
-    cfg = config_mod.load(args.config) if args.config else config_mod.parse({})
-    try:
-        rates = [float(x) for x in args.rates.split(",") if x.strip()]
-    except ValueError:
-        raise UsageError(f"--rates {args.rates!r}: give numbers separated by commas") from None
-    if not rates or any(not 0 < r <= 10000 for r in rates):
-        raise UsageError("--rates must be within 0..10000 Hz")
-    if args.seeds < 1:
-        raise UsageError("--seeds must be >= 1")
-    try:
-        scenarios.get(args.scenario, seed=0, duration_s=args.duration)
-    except KeyError as exc:
-        raise UsageError(f"unknown scenario {exc.args[0]!r} (see accelbridge sim --list)") from None
-    except ValueError as exc:
-        raise UsageError(f"scenario {args.scenario}: {exc}") from None
-    sensor = sensor_config(args.profile, args.set)
-    if args.out is not None and args.out.suffix not in (".md", ".csv"):
-        raise UsageError("--out must end in .md or .csv")
-    cases = [(rate, seed) for rate in rates for seed in range(args.seeds)]
-    runs: list[Run] = []
-    from rich.progress import Progress
-
-    with Progress(transient=True, disable=args.no_progress or not sys.stderr.isatty()) as progress:
-        task = progress.add_task("evaluate", total=len(cases))
-        for rate, seed in cases:
-            runs.append(run_case(args.scenario, sensor, rate, seed, args.duration, args.oversample, cfg,
-                                 args.calibration, args.temp_ramp, args.detector))  # fmt: skip
-            progress.advance(task)
-    rows = summarise(runs)
-    profile_text = args.profile + "".join(f", {item}" for item in args.set)
-    title = (f"{args.scenario} with the {profile_text} profile, {args.seeds} seeds, oversample {args.oversample}, "
-             f"calibration {args.calibration}" + (f", {args.temp_ramp:g} degC/min" if args.temp_ramp else ""))
-    text = markdown(rows, title)
-    print(text)
-    if args.out is not None:
-        if args.out.suffix == ".csv":
-            with args.out.open("w", newline="") as fh:
-                writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-                writer.writeheader()
-                writer.writerows(rows)
-        else:
-            args.out.write_text(text)
-    if args.plot is not None:
-        for path in plot(runs, args.plot, f"{args.scenario} {args.profile}"):
-            print(f"wrote {path}", file=sys.stderr)
-    return 0

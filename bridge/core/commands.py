@@ -29,9 +29,9 @@ from typing import Final
 
 from protocol import Command, Mode, Opcode, command_arg_problem, node_from_text
 
-from .config import HOST_COMMANDS, CommandsConfig
-from .errors import BridgeError
-from .pipeline.node import PERIOD_MAX_US, PERIOD_MIN_US
+from ..config import HOST_COMMANDS, CommandsConfig
+from ..errors import BridgeError
+from ..pipeline.node import PERIOD_MAX_US, PERIOD_MIN_US
 
 MAX_PAYLOAD: Final = 32
 NODE_MAX: Final = 127

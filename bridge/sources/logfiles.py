@@ -20,7 +20,7 @@ from typing import Final
 from protocol import FrameError, Message, UartDecoder, decode_can, decode_can_message
 from protocol.messages import ErrorKind
 
-from .errors import UsageError
+from ..errors import UsageError
 
 FORMATS: Final = ("auto", "candump", "asc", "blf", "csv", "uart")
 _SUFFIX_FORMAT: Final = {".log": "candump", ".asc": "asc", ".blf": "blf", ".csv": "csv", ".bin": "uart"}

@@ -15,11 +15,12 @@ import time
 
 import aiomqtt
 
-from . import config as config_mod
-from .config import Config, can_interface_problem
-from .errors import ConfigError, UsageError
-from .fs import TRANSIENT_ERRNOS, describe, write_problem
-from .service import Service
+from .. import config as config_mod
+from ..config import Config, can_interface_problem
+from ..core.logs import setup_logging
+from ..core.service import Service
+from ..errors import ConfigError, UsageError
+from ..fs import TRANSIENT_ERRNOS, describe, write_problem
 
 log = logging.getLogger("accelbridge.run")
 
@@ -30,33 +31,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--check", action="store_true", help="validate the config and exit")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until signalled)")
     p.set_defaults(func=run)
-
-
-class _JsonFormatter(logging.Formatter):
-    def format(self, record: logging.LogRecord) -> str:
-        out = {"t": round(record.created, 3), "level": record.levelname.lower(), "logger": record.name,
-               "msg": record.getMessage()}  # fmt: skip
-        if record.exc_info:
-            out["exc"] = self.formatException(record.exc_info)
-        return json.dumps(out)
-
-
-def setup_logging(cfg: Config) -> None:
-    handler = logging.StreamHandler(sys.stderr)
-    if cfg.log_format == "json":
-        handler.setFormatter(_JsonFormatter())
-    else:
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    root = logging.getLogger()
-    root.handlers[:] = [handler]
-    root.setLevel(cfg.log_level.upper())
-    quiet()
-
-
-def quiet() -> None:
-    # python-can's socketcand client warns on every partial TCP read ("Got incomplete message")
-    logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
-    logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
 
 
 def _exception_handler(loop: asyncio.AbstractEventLoop, context: dict[str, object]) -> None:

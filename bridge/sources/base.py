@@ -1,0 +1,110 @@
+"""Frame sources for the live service: python-can buses and UART ports.
+
+A source is a small class with one long-running `run()` that opens its link, pumps decoded
+events into the service's bounded input buffer, and when the link fails closes it and reopens
+it with capped, jittered backoff. One failing source never stalls another: each has its own
+task, and nothing here blocks the event loop (bus construction and sends run in threads).
+
+CAN reception goes through python-can's Notifier, in its thread mode, with a listener that
+hands frames to the loop in batches (buffer.ThreadFeeder): python-can's loop mode calls the
+listener once per frame through `call_soon_threadsafe`, and on fd-backed buses (slcan) it reads
+in the loop, where an unplugged adapter raises in every callback. Thread mode plus `on_error`
+lets the source see a failure and reopen. A silence watchdog reopens a link from which nothing
+has come for `SILENCE_S` (devices send STATUS at least once a second): python-can's socketcand
+client does not notice a closed TCP connection, and a pulled USB adapter may not raise.
+
+"""
+
+from __future__ import annotations
+
+import abc
+import asyncio
+import logging
+from collections import Counter
+from typing import Final
+
+from protocol import Command, FrameError, Message
+
+from ..backoff import Backoff
+from ..buffer import DropOldest
+from ..config import SourceConfig
+from ..errors import SourceError
+
+log = logging.getLogger("accelbridge.source")
+
+SILENCE_S: Final = 5.0
+OPEN_TIMEOUT_S: Final = 15.0
+THREAD_BUFFER: Final = 65536  # frames held between the Notifier thread and the loop
+NOTIFIER_TIMEOUT_S: Final = 0.2
+SEND_TIMEOUT_S: Final = 1.0
+UART_READ: Final = 4096
+
+#: (source name, receive or log timestamp, event)
+Item = tuple[str, float, Message | FrameError]
+
+
+class Source(abc.ABC):
+    def __init__(self, config: SourceConfig, out: DropOldest[Item]) -> None:
+        self.config = config
+        self.name = config.name
+        self.out = out
+        self.counters: Counter[str] = Counter()
+        self.connected = False
+        self.last_rx = 0.0  # loop time
+
+    def _set_connected(self, value: bool) -> None:
+        if value and not self.connected:
+            self.counters["connects"] += 1
+        self.connected = value
+
+    async def run(self) -> None:
+        """Open, pump, reopen: until cancelled."""
+        backoff = Backoff()
+        loop = asyncio.get_running_loop()
+        while True:
+            try:
+                async with asyncio.timeout(OPEN_TIMEOUT_S):
+                    await self._open()
+                log.info("source %s: connected (%s)", self.name, self.describe())
+                self.last_rx = loop.time()
+                self._set_connected(True)
+                backoff.reset()
+                await self._pump()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # any failure of the link: report once, reopen
+                self.counters["failures"] += 1
+                log.warning("source %s: %s", self.name, reason(exc))
+            finally:
+                self._set_connected(False)
+                await self._close()
+            delay = backoff.next_delay()
+            await asyncio.sleep(delay)
+
+    async def _watch_silence(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(1.0)
+            if loop.time() - self.last_rx > SILENCE_S:
+                raise SourceError(f"nothing received for {SILENCE_S:.0f} s")
+
+    @abc.abstractmethod
+    async def _open(self) -> None: ...
+
+    @abc.abstractmethod
+    async def _pump(self) -> None:
+        """Returns or raises when the link has failed."""
+
+    @abc.abstractmethod
+    async def _close(self) -> None: ...
+
+    @abc.abstractmethod
+    async def send(self, cmd: Command) -> None: ...
+
+    @abc.abstractmethod
+    def describe(self) -> str: ...
+
+
+def reason(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    return text.splitlines()[0][:200]

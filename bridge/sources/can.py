@@ -1,0 +1,141 @@
+"""A python-can bus as a source (any interface python-can has; bridge/sources/base.py says how
+sources run). Reception goes through python-can's Notifier in its thread mode (see base.py)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import threading
+from typing import Any
+
+from protocol import Command, decode_can_message, encode_can
+
+from ..buffer import DropOldest, ThreadFeeder
+from ..config import SourceConfig
+from ..errors import SourceError
+from .base import NOTIFIER_TIMEOUT_S, SEND_TIMEOUT_S, THREAD_BUFFER, Item, Source, reason
+
+
+class CanSource(Source):
+    """Any python-can bus. Keys the config leaves out come from python-can's own config."""
+
+    def __init__(self, config: SourceConfig, out: DropOldest[Item]) -> None:
+        super().__init__(config, out)
+        self._bus: Any = None
+        self._notifier: Any = None
+        self._failed: asyncio.Future[BaseException] | None = None
+        self.listeners: list[Any] = []  # extra python-can listeners (the recorder)
+
+    def describe(self) -> str:
+        return f"can interface={self.config.interface} channel={self.config.channel}"
+
+    def bus_kwargs(self) -> dict[str, Any]:
+        kwargs: dict[str, Any] = dict(self.config.options)
+        for key in ("interface", "channel", "bitrate"):
+            value = getattr(self.config, key)
+            if value is not None:
+                kwargs[key] = value
+        return kwargs
+
+    async def _open(self) -> None:
+        import can
+
+        loop = asyncio.get_running_loop()
+        opened: asyncio.Future[Any] = loop.create_future()
+
+        def open_bus() -> None:  # a daemon thread: socketcand retries its connect for 10 s
+            try:
+                bus = can.Bus(**self.bus_kwargs())
+            except BaseException as exc:
+                loop.call_soon_threadsafe(_settle, opened, None, exc)
+            else:
+                loop.call_soon_threadsafe(_settle, opened, bus, None)
+
+        threading.Thread(target=open_bus, name=f"open {self.name}", daemon=True).start()
+        self._bus = await opened
+        self._failed = loop.create_future()
+        feeder: ThreadFeeder[Any] = ThreadFeeder(loop, self._on_frames, THREAD_BUFFER)
+        self._feeder = feeder
+        source = self
+
+        class _Listener(can.Listener):
+            def on_message_received(self, msg: can.Message) -> None:
+                feeder.push(msg)
+
+            def on_error(self, exc: Exception) -> None:
+                loop.call_soon_threadsafe(source._fail, exc)
+
+        self._notifier = can.Notifier(self._bus, [_Listener(), *self.listeners], timeout=NOTIFIER_TIMEOUT_S)
+
+    def _fail(self, exc: BaseException) -> None:
+        if self._failed is not None and not self._failed.done():
+            self._failed.set_result(exc)
+
+    def _on_frames(self, msgs: list[Any]) -> None:
+        self.last_rx = asyncio.get_running_loop().time()
+        self.counters["frames"] += len(msgs)
+        name = self.name
+        items = [
+            (
+                name,
+                m.timestamp,
+                decode_can_message(m),
+            )
+            for m in msgs
+        ]  # fmt: skip
+        self.out.put_many(items)
+
+    async def _pump(self) -> None:
+        assert self._failed is not None
+        watchdog = asyncio.ensure_future(self._watch_silence())
+        try:
+            waiting: set[asyncio.Future[Any]] = {self._failed, watchdog}
+            done, _ = await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
+            if self._failed in done:
+                raise SourceError(f"bus failed: {reason(self._failed.result())}")
+            watchdog.result()
+        finally:
+            watchdog.cancel()
+            await asyncio.wait({watchdog})  # its end, not its error; a cancel of ours still raises
+
+    async def _close(self) -> None:
+        notifier, bus = self._notifier, self._bus
+        self._notifier = self._bus = None
+        if notifier is None and bus is None:
+            return
+
+        def close() -> None:
+            # the Notifier must stop before bus.shutdown(): its thread must not recv on a closed bus
+            if notifier is not None:
+                with contextlib.suppress(Exception):
+                    notifier.stop(timeout=1.0)
+            if bus is not None:
+                with contextlib.suppress(Exception):
+                    bus.shutdown()
+
+        await asyncio.to_thread(close)
+        dropped = getattr(self, "_feeder", None)
+        if dropped is not None and dropped.dropped:
+            self.counters["thread_dropped"] += dropped.dropped
+
+    async def send(self, cmd: Command) -> None:
+        import can
+
+        bus = self._bus
+        if bus is None:
+            raise SourceError(f"source {self.name} is not connected")
+        arbitration_id, data = encode_can(cmd)
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        async with asyncio.timeout(SEND_TIMEOUT_S * 2):  # (not wait_for: see UartSource._close)
+            await asyncio.to_thread(bus.send, msg, SEND_TIMEOUT_S)
+
+
+def _settle(fut: asyncio.Future[Any], value: Any, exc: BaseException | None) -> None:
+    if fut.done():  # cancelled while the thread was opening: close what it opened
+        if value is not None:
+            threading.Thread(target=value.shutdown, daemon=True).start()
+        return
+    if exc is not None:
+        fut.set_exception(exc)
+    else:
+        fut.set_result(value)
