@@ -50,16 +50,22 @@ class Dispatcher:
         return out
 
     def pipeline(self, node: int) -> NodePipeline:
+        """The node's pipeline, made from the config and the store when the node first speaks."""
         pipe = self.pipelines.get(node)
         if pipe is None:
             pipe = NodePipeline(node, config=self.config.pipeline, analog=self.config.analog(node), store=self.store,
                                 preset=self.presets.get(node), kernel=self.kernel,
                                 six_position=self.six_positions.get(node))  # fmt: skip
-            self.pipelines[node] = pipe
-            share = smoother_share(self.config, len(self.pipelines))
-            for p in self.pipelines.values():  # a new node: every node's share of smoother_total_mb
-                p.set_smoother_budget(share)
+            self.add_pipeline(pipe)
         return pipe
+
+    def add_pipeline(self, pipe: NodePipeline) -> None:
+        """A pipeline made elsewhere, for its node: the evaluation gives its nodes calibrations it
+        knows (the simulator's truth, a six-position fit of the same device) this way."""
+        self.pipelines[pipe.node] = pipe
+        share = smoother_share(self.config, len(self.pipelines))
+        for p in self.pipelines.values():  # a new node: every node's share of smoother_total_mb
+            p.set_smoother_budget(share)
 
     def feed(self, t: float, event: Message | FrameError) -> list[Estimate]:
         try:  # (free in CPython 3.11 until something raises)

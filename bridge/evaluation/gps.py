@@ -36,9 +36,8 @@ from device_sim.sensor import profile
 from protocol import decode_can, encode_can
 
 from .. import config as config_mod
-from ..core.dispatch import Dispatcher
 from ..gps.sink import GeodeticSink
-from ..pipeline.calibration import CalibrationStore
+from .harness import evaluation_dispatcher, six_position_calibration
 
 EPOCH: Final = 1_700_000_000.0
 NODE: Final = 1
@@ -86,10 +85,8 @@ def run(seed: int, duration: float, gps_cfg: sim_gps.GpsConfig | None, *, headin
     cfg = config_mod.parse({"nodes": {str(NODE): {"geodetic": table}}})
     six = None
     if SENSOR["six"]:  # `accelbridge calibrate`'s fit on a tumble of the same device (bridge/evaluation/harness.py)
-        from .harness import six_position_calibration
-
-        six = {NODE: six_position_calibration(cfg, sensor, Timing(10000, 8), seed)}
-    dispatcher = Dispatcher(cfg, store=CalibrationStore(None), six_positions=six)
+        six = six_position_calibration(cfg, sensor, Timing(10000, 8), seed)
+    dispatcher = evaluation_dispatcher(cfg, NODE, six_position=six)
     sink = GeodeticSink(cfg.geodetic, pipelines=dispatcher.pipelines, publish=None, base="eval")
     node = sink.nodes[NODE]
     trace = Trace()

@@ -39,7 +39,7 @@ from protocol import Axis, Mode, Position, RawSample, decode_can, encode_can
 from .. import config as config_mod
 from ..core.dispatch import Dispatcher
 from ..errors import UsageError
-from ..pipeline import zupt
+from ..pipeline import NodePipeline, zupt
 from ..pipeline.calibration import Calibration, CalibrationStore
 from ..pipeline.kalman import A, AxisKalman
 from ..pipeline.six_position import FaceCollector
@@ -130,6 +130,18 @@ def six_position_calibration(cfg: config_mod.Config, sensor: SensorConfig, timin
     return collector.fit()
 
 
+def evaluation_dispatcher(cfg: config_mod.Config, node: int, *, preset: Calibration | None = None,
+                          six_position: Calibration | None = None) -> Dispatcher:  # fmt: skip
+    """A Dispatcher whose `node` starts with the calibrations the evaluation knows: `preset` (the
+    simulator's truth: no rest calibration at all) and `six_position` (a fit of the same device);
+    nothing is read from or written to a state directory."""
+    store = CalibrationStore(None)
+    dispatcher = Dispatcher(cfg, store=store)
+    dispatcher.add_pipeline(NodePipeline(node, config=cfg.pipeline, analog=cfg.analog(node), store=store,
+                                         preset=preset, six_position=six_position))  # fmt: skip
+    return dispatcher
+
+
 def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, seed: int, duration: float | None,
              oversample: int, cfg: config_mod.Config, calibration: str = "rest",
              temp_ramp: float = 0.0, detector: str = "today") -> Run:  # fmt: skip
@@ -148,9 +160,9 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
     truth = {row.seq: np.array(row.position) for row in raw_board.truth}
     t_of = {row.seq: row.t for row in raw_board.truth}
 
-    presets = {NODE: truth_calibration(raw_board, sc, n)} if calibration == "truth" else None
-    six = {NODE: six_position_calibration(cfg, sensor, Timing(period_us, n), seed)} if calibration == "six-position" else None
-    dispatcher = Dispatcher(cfg, store=CalibrationStore(None), presets=presets, six_positions=six)
+    preset = truth_calibration(raw_board, sc, n) if calibration == "truth" else None
+    six = six_position_calibration(cfg, sensor, Timing(period_us, n), seed) if calibration == "six-position" else None
+    dispatcher = evaluation_dispatcher(cfg, NODE, preset=preset, six_position=six)
     filtered: dict[int, np.ndarray] = {}
     smoothed: dict[int, np.ndarray] = {}
     std: dict[str, dict[int, np.ndarray]] = {"filtered": {}, "smoothed": {}}
