@@ -105,6 +105,13 @@ class ZuptDetector:
     `noise_var` is the calibration's per-sample variance per axis, `gravity` the calibration
     rest's mean specific force (m/s^2): the detector starts at rest, as the pipeline does after
     calibrating.
+
+    Port-ready: the per-sample path (`update`) works on plain floats and on fixed-size rings
+    allocated here (one long window of samples and of per-sample rest statistics); nothing grows
+    with the length of a rest or of a move, and no numpy call is made per sample. Window means
+    are running sums of `f - g0` (g0: the calibration's gravity, fixed), which keeps the sums
+    small (no cancellation against 1 g), re-summed exactly every time the ring wraps so that
+    round-off cannot drift.
     """
 
     def __init__(self, *, period_s: float, noise_var: np.ndarray, gravity: np.ndarray,
@@ -116,9 +123,22 @@ class ZuptDetector:
         self.min_run = max(1, round(cfg.min_rest_s / period_s))
         self.retract_n = 2 * self.w  # a rest that ends this soon after its acceptance was not one
         self.sigma2 = max(float(np.mean(noise_var)), 1e-12) + (cfg.tremor_mg * 1e-3 * 9.80665) ** 2
-        self.g = float(np.linalg.norm(gravity))
-        self.gravity = np.asarray(gravity, float).copy()  # the current rest's (or last rest's) gravity
-        self._buf: deque[np.ndarray] = deque(maxlen=self.w_long)
+        g0 = [float(x) for x in gravity]
+        self._g0 = g0
+        self.g = math.sqrt(g0[0] ** 2 + g0[1] ** 2 + g0[2] ** 2)
+        self._grav = list(g0)  # the current rest's (or last rest's) gravity
+        n = self.w_long
+        self._n = n
+        self._ring = [0.0] * (3 * n)  # samples minus g0, ring of the last w_long
+        self._stat_ring = [0.0] * n  # per rest sample: the statistic, and the squared window-mean
+        self._ds_ring = [-1.0] * n  # deviations (-1: not counted in the learned spreads)
+        self._dl_ring = [-1.0] * n
+        self._head = 0  # next slot to write
+        self.filled = 0  # samples seen, capped at w_long
+        self._s1 = [0.0, 0.0, 0.0]  # sum over the last w samples (minus g0)
+        self._s2 = 0.0  # sum of |f - g0|^2 over the last w samples
+        self._l1 = [0.0, 0.0, 0.0]  # sum over the last w_long samples
+        self._c1 = [0.0, 0.0, 0.0]  # sum over the last min_run samples (a candidate's gravity)
         # learned: the statistic's level at rest, and the window means' spread at rest (m/s^2)
         self.level0 = 3.0 * (self.w - 1) / self.w  # white noise only
         self.level = self.level0
@@ -126,14 +146,29 @@ class ZuptDetector:
         self.sd_long = math.sqrt(self.sigma2 / self.w_long)
         self.at_rest = True
         self.run = 0  # quiet samples in a row (moving)
+        self._r0 = [0.0, 0.0, 0.0]  # the quiet run's sums: of f - g0 and of i (f - g0), i = 0.. in the run
+        self._r1 = [0.0, 0.0, 0.0]
         self.rest_len = 0
-        self._rest_sum = np.zeros(3)
-        self._rest_t: list[float] = []
-        self._dev_s: list[float] = []
-        self._dev_l: list[float] = []
-        self._hist_s: list[float] = []  # every rest sample's window-mean deviations
-        self._hist_l: list[float] = []
+        self._rest_sum = [0.0, 0.0, 0.0]  # of f - g0 over the rest
+        self._stat_sum = 0.0  # the rest's statistics, for the learned levels
+        self._stat_n = 0
+        self._ds_sum = 0.0
+        self._ds_n = 0
+        self._dl_sum = 0.0
+        self._dl_n = 0
+        self._trail_s = 0  # rest samples in a row (before this one) whose short deviation exceeded a third of its bound
+        self._trail_l = 0
         self.last_stat = 0.0
+
+    # --- read-outs (floats) -------------------------------------------------------------
+    @property
+    def gravity(self) -> np.ndarray:
+        """The current (or last) rest's mean specific force (m/s^2), for offline callers."""
+        return np.array(self._grav)
+
+    @gravity.setter
+    def gravity(self, value: np.ndarray) -> None:
+        self._grav = [float(x) for x in value]
 
     @property
     def gamma_in(self) -> float:
@@ -144,97 +179,240 @@ class ZuptDetector:
         return max(self.cfg.long_floor_mps2, self.cfg.vector_sd * self.sd_long)
 
     def statistic(self) -> float:
-        """SHOE (accelerometer part) over the last `w` samples, in units of sigma^2."""
-        win = list(self._buf)[-self.w :]
-        m = np.mean(win, axis=0)
-        norm = float(np.linalg.norm(m))
-        ref = m * (self.g / norm) if norm > 0 else m
-        dev = np.asarray(win) - ref
-        return float(np.sum(dev * dev)) / (self.w * self.sigma2)
+        """SHOE (accelerometer part) over the last `w` samples, in units of sigma^2.
 
-    def update(self, f: np.ndarray) -> tuple[Event, int]:
+        With d = f - g0, m = g0 + mean(d), ref = g m/|m| and e = g0 - ref:
+        sum |f_j - ref|^2 = sum |d_j + e|^2 = s2 + 2 e.s1 + w |e|^2."""
+        w = self.w
+        s1 = self._s1
+        mx, my, mz = self._g0[0] + s1[0] / w, self._g0[1] + s1[1] / w, self._g0[2] + s1[2] / w
+        norm = math.sqrt(mx * mx + my * my + mz * mz)
+        scale = self.g / norm if norm > 0.0 else 1.0
+        ex, ey, ez = self._g0[0] - mx * scale, self._g0[1] - my * scale, self._g0[2] - mz * scale
+        total = self._s2 + 2.0 * (ex * s1[0] + ey * s1[1] + ez * s1[2]) + w * (ex * ex + ey * ey + ez * ez)
+        return max(0.0, total) / (w * self.sigma2)
+
+    def window_mean(self, length: int) -> tuple[float, float, float]:
+        """Mean specific force over the last `length` samples (<= filled); one of the three
+        running sums when `length` is w, min_run or w_long, else summed from the ring."""
+        if length == self.w:
+            s = self._s1
+        elif length == self.min_run:
+            s = self._c1
+        elif length == self._n:
+            s = self._l1
+        else:
+            s = self._sum_last(length)
+        return (self._g0[0] + s[0] / length, self._g0[1] + s[1] / length, self._g0[2] + s[2] / length)
+
+    def _sum_last(self, length: int) -> list[float]:
+        n, ring = self._n, self._ring
+        out = [0.0, 0.0, 0.0]
+        for i in range(1, length + 1):
+            j = 3 * ((self._head - i) % n)
+            out[0] += ring[j]
+            out[1] += ring[j + 1]
+            out[2] += ring[j + 2]
+        return out
+
+    def run_still(self, length: int, bound_sd: float) -> bool:
+        """No axis of the quiet run's last `length` samples (the whole run when `length` is
+        the run) has a fitted slope beyond `bound_sd` of the slope's own noise (per sample)."""
+        m = self.run
+        if length != m or m < 3:
+            return False
+        # slope of d against i: (sum i d - mean(i) sum d) / sum (i - mean(i))^2
+        mean_i = (m - 1) / 2.0
+        sxx = m * (m * m - 1) / 12.0
+        bound = bound_sd * math.sqrt(self.sigma2 / sxx)
+        for a in range(3):
+            slope = (self._r1[a] - mean_i * self._r0[a]) / sxx
+            if abs(slope) >= bound:
+                return False
+        return True
+
+    # --- the per-sample path ------------------------------------------------------------
+    def _push(self, f0: float, f1: float, f2: float) -> None:
+        n, w, ring, head = self._n, self.w, self._ring, self._head
+        d0, d1, d2 = f0 - self._g0[0], f1 - self._g0[1], f2 - self._g0[2]
+        filled = self.filled
+        s1, l1, c1 = self._s1, self._l1, self._c1
+        if filled >= w:  # the sample leaving the short window
+            j = 3 * ((head - w) % n)
+            o0, o1, o2 = ring[j], ring[j + 1], ring[j + 2]
+            s1[0] -= o0
+            s1[1] -= o1
+            s1[2] -= o2
+            self._s2 -= o0 * o0 + o1 * o1 + o2 * o2
+        if filled >= self.min_run:
+            j = 3 * ((head - self.min_run) % n)
+            c1[0] -= ring[j]
+            c1[1] -= ring[j + 1]
+            c1[2] -= ring[j + 2]
+        if filled >= n:
+            j = 3 * head
+            l1[0] -= ring[j]
+            l1[1] -= ring[j + 1]
+            l1[2] -= ring[j + 2]
+        j = 3 * head
+        ring[j], ring[j + 1], ring[j + 2] = d0, d1, d2
+        s1[0] += d0
+        s1[1] += d1
+        s1[2] += d2
+        self._s2 += d0 * d0 + d1 * d1 + d2 * d2
+        c1[0] += d0
+        c1[1] += d1
+        c1[2] += d2
+        l1[0] += d0
+        l1[1] += d1
+        l1[2] += d2
+        self._head = (head + 1) % n
+        self.filled = min(filled + 1, n)
+        if self._head == 0 and self.filled == n:  # re-sum exactly once per lap: no drift
+            self._s1 = self._sum_last(w)
+            sq = 0.0
+            for i in range(1, w + 1):
+                j = 3 * ((self._head - i) % n)
+                sq += ring[j] ** 2 + ring[j + 1] ** 2 + ring[j + 2] ** 2
+            self._s2 = sq
+            self._c1 = self._sum_last(min(self.min_run, n))
+            self._l1 = self._sum_last(n)
+
+    def update(self, f: np.ndarray | tuple[float, float, float]) -> tuple[Event, int]:
         """One sample. Returns (event, n): CANDIDATE with the run length, END with the number
         of samples (this one included) that belong to the motion already."""
-        self._buf.append(np.asarray(f, float))
-        if len(self._buf) < self.w:
+        f0, f1, f2 = float(f[0]), float(f[1]), float(f[2])
+        self._push(f0, f1, f2)
+        if self.filled < self.w:
             return Event.NONE, 0
         stat = self.statistic()
         self.last_stat = stat
         if not self.at_rest:
-            self.run = self.run + 1 if stat < self.gamma_in else 0
+            if stat < self.gamma_in:
+                i = float(self.run)
+                d0, d1, d2 = f0 - self._g0[0], f1 - self._g0[1], f2 - self._g0[2]
+                r0, r1 = self._r0, self._r1
+                r0[0] += d0
+                r0[1] += d1
+                r0[2] += d2
+                r1[0] += i * d0
+                r1[1] += i * d1
+                r1[2] += i * d2
+                self.run += 1
+            else:
+                self._reset_run()
             return (Event.CANDIDATE, self.run) if self.run >= self.min_run else (Event.NONE, 0)
-        return self._at_rest(np.asarray(f, float), stat)
+        return self._at_rest(f0, f1, f2, stat)
 
-    def _at_rest(self, f: np.ndarray, stat: float) -> tuple[Event, int]:
+    def _reset_run(self) -> None:
+        self.run = 0
+        self._r0 = [0.0, 0.0, 0.0]
+        self._r1 = [0.0, 0.0, 0.0]
+
+    def _at_rest(self, f0: float, f1: float, f2: float, stat: float) -> tuple[Event, int]:
         cfg = self.cfg
-        buf = list(self._buf)
-        dev_s = float(np.linalg.norm(np.mean(buf[-self.w :], axis=0) - self.gravity))
-        long_ok = len(buf) >= self.w_long and self.rest_len >= self.w_long
-        dev_l = float(np.linalg.norm(np.mean(buf, axis=0) - self.gravity)) if long_ok else 0.0
+        g = self._grav
+        mx, my, mz = self.window_mean(self.w)
+        dev_s = math.sqrt((mx - g[0]) ** 2 + (my - g[1]) ** 2 + (mz - g[2]) ** 2)
+        long_ok = self.filled >= self._n and self.rest_len >= self._n
+        dev_l = 0.0
+        if long_ok:
+            mx, my, mz = self.window_mean(self._n)
+            dev_l = math.sqrt((mx - g[0]) ** 2 + (my - g[1]) ** 2 + (mz - g[2]) ** 2)
         thr_s = cfg.vector_sd * self.sd_short
         thr_l = self.long_threshold()
+        cap = self._n  # END hands back at most what the ring still holds
         if stat > cfg.exit_factor * self.gamma_in or dev_s > thr_s:
-            return Event.END, min(self.rest_len + 1, self.w + self._trailing(self._hist_s, thr_s / 3))
+            return Event.END, min(self.rest_len + 1, self.w + self._trail_s, cap)
         if long_ok and dev_l > thr_l:
-            return Event.END, min(self.rest_len + 1, self.w_long // 2 + self._trailing(self._hist_l, thr_l / 3))
+            return Event.END, min(self.rest_len + 1, self._n // 2 + self._trail_l, cap)
         self.rest_len += 1
-        self._rest_sum += f
-        self.gravity = self._rest_sum / self.rest_len
-        self._rest_t.append(stat)
-        self._hist_s.append(dev_s)
-        self._hist_l.append(dev_l)
-        if self.rest_len > self.w_long:  # the rest's mean has settled: its spreads describe the rest
-            self._dev_s.append(dev_s)
+        rs = self._rest_sum
+        rs[0] += f0 - self._g0[0]
+        rs[1] += f1 - self._g0[1]
+        rs[2] += f2 - self._g0[2]
+        k = self.rest_len
+        self._grav = [self._g0[0] + rs[0] / k, self._g0[1] + rs[1] / k, self._g0[2] + rs[2] / k]
+        self._trail_s = self._trail_s + 1 if dev_s > thr_s / 3 else 0
+        self._trail_l = self._trail_l + 1 if dev_l > thr_l / 3 else 0
+        # this sample's statistics, kept in the ring too so that end() can take back the last
+        # ones (already the next move's); the spreads count once the rest's mean has settled
+        slot = (self._head - 1) % self._n
+        self._stat_ring[slot] = stat
+        self._stat_sum += stat
+        self._stat_n += 1
+        settled = k > self._n
+        self._ds_ring[slot] = dev_s * dev_s if settled else -1.0
+        self._dl_ring[slot] = dev_l * dev_l if settled and long_ok else -1.0
+        if settled:
+            self._ds_sum += dev_s * dev_s
+            self._ds_n += 1
             if long_ok:
-                self._dev_l.append(dev_l)
+                self._dl_sum += dev_l * dev_l
+                self._dl_n += 1
         return Event.NONE, 0
 
-    @staticmethod
-    def _trailing(history: list[float], bound: float) -> int:
-        """Samples at the end of `history` above `bound`: where the motion already showed.
-        (A move's first samples lift the window means before they cross the exit bound.)"""
-        count = 0
-        for value in reversed(history):
-            if value <= bound:
-                break
-            count += 1
-        return count
-
     def accept(self, run: int) -> None:
-        """The candidate's last `run` samples are a rest: start it there (backdated)."""
-        buf = list(self._buf)[-run:]
+        """The candidate's last `run` samples (at most a long window) are a rest: start it
+        there (backdated)."""
+        run = max(1, min(run, self.filled))
+        s = self._sum_last(run)
         self.at_rest = True
-        self.rest_len = len(buf)
-        self._rest_sum = np.sum(buf, axis=0)
-        self.gravity = self._rest_sum / self.rest_len
-        self._rest_t, self._dev_s, self._dev_l = [], [], []
-        self._hist_s, self._hist_l = [], []
-        self.run = 0
+        self.rest_len = run
+        self._rest_sum = s
+        self._grav = [self._g0[0] + s[0] / run, self._g0[1] + s[1] / run, self._g0[2] + s[2] / run]
+        self._stat_sum, self._stat_n = 0.0, 0
+        self._ds_sum, self._ds_n, self._dl_sum, self._dl_n = 0.0, 0, 0.0, 0
+        self._trail_s = self._trail_l = 0
+        for i in range(self._n):
+            self._stat_ring[i], self._ds_ring[i], self._dl_ring[i] = 0.0, -1.0, -1.0
+        self._reset_run()
 
     def refuse(self) -> None:
         """The filter does not believe the candidate: stay moving (it is offered again)."""
 
-    def end(self, back: int, rest_f: np.ndarray | None = None) -> None:
-        """The rest is over; its last `back` samples are handed back to the motion. `rest_f`
-        (the rest's samples without those) re-levels exactly; else the running mean stays."""
+    def end(self, count: int) -> None:
+        """The rest is over: END's `count` samples (the one that ended it included) were
+        motion. The `count - 1` rest samples among them are taken back out of the rest's
+        gravity (re-levelling on the still part only) and out of its learned statistics."""
         cfg = self.cfg
-        if rest_f is not None and len(rest_f):
-            self.gravity = np.mean(rest_f, axis=0)
-        w = cfg.learn_weight
-        if len(self._rest_t) >= self.w:
-            level = float(np.median(self._rest_t))
-            self.level = min(self.level0 * cfg.max_level, max(self.level0, (1 - w) * self.level + w * level))
-            self.g = (1 - w) * self.g + w * float(np.linalg.norm(self.gravity))
-        if len(self._dev_s) >= self.w:
-            rms = math.sqrt(float(np.mean(np.square(self._dev_s))) / 3)
+        back = min(max(0, count - 1), self.rest_len, self._n - 1)
+        if 0 < back < self.rest_len:
+            n, ring = self._n, self._ring
+            rs = list(self._rest_sum)
+            for i in range(2, back + 2):  # the ring's newest entry is the END sample itself
+                slot = (self._head - i) % n
+                j = 3 * slot
+                rs[0] -= ring[j]
+                rs[1] -= ring[j + 1]
+                rs[2] -= ring[j + 2]
+                if self._stat_n > 0:
+                    self._stat_sum -= self._stat_ring[slot]
+                    self._stat_n -= 1
+                if self._ds_ring[slot] >= 0.0 and self._ds_n > 0:
+                    self._ds_sum -= self._ds_ring[slot]
+                    self._ds_n -= 1
+                if self._dl_ring[slot] >= 0.0 and self._dl_n > 0:
+                    self._dl_sum -= self._dl_ring[slot]
+                    self._dl_n -= 1
+            k = self.rest_len - back
+            self._grav = [self._g0[0] + rs[0] / k, self._g0[1] + rs[1] / k, self._g0[2] + rs[2] / k]
+        wt = cfg.learn_weight
+        if self._stat_n >= self.w:
+            level = self._stat_sum / self._stat_n
+            self.level = min(self.level0 * cfg.max_level, max(self.level0, (1 - wt) * self.level + wt * level))
+            gn = math.sqrt(self._grav[0] ** 2 + self._grav[1] ** 2 + self._grav[2] ** 2)
+            self.g = (1 - wt) * self.g + wt * gn
+        if self._ds_n >= self.w:
+            rms = math.sqrt(self._ds_sum / self._ds_n / 3)
             floor = math.sqrt(self.sigma2 / self.w)
-            self.sd_short = min(cfg.max_spread * floor, max(floor, (1 - w) * self.sd_short + w * rms))
-        if len(self._dev_l) >= self.w:
-            rms = math.sqrt(float(np.mean(np.square(self._dev_l))) / 3)
-            floor = math.sqrt(self.sigma2 / self.w_long)
-            self.sd_long = min(cfg.max_spread * floor, max(floor, (1 - w) * self.sd_long + w * rms))
+            self.sd_short = min(cfg.max_spread * floor, max(floor, (1 - wt) * self.sd_short + wt * rms))
+        if self._dl_n >= self.w:
+            rms = math.sqrt(self._dl_sum / self._dl_n / 3)
+            floor = math.sqrt(self.sigma2 / self._n)
+            self.sd_long = min(cfg.max_spread * floor, max(floor, (1 - wt) * self.sd_long + wt * rms))
         self.at_rest = False
-        self.run = 0
+        self._reset_run()
         self.rest_len = 0
 
 
@@ -293,7 +471,8 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
 
     g_seg = np.asarray(gravity, float).copy()  # gravity the moving filter subtracts
     rest_start = 0
-    saved: list[tuple[np.ndarray, np.ndarray]] = []  # filter state before each rest sample
+    # filter state before each of the rest's latest samples (END rewinds at most a long window)
+    saved: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=det.w_long + 1)
     seg_start = 0
     seg_state = (kf.x, kf.p)
     seg_anchor: Step | None = None
@@ -332,7 +511,7 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
                 for j in range(seg_start + len(speeds), k + 1):
                     step(f[j] - g_seg, False)
                     speeds.append(float(np.linalg.norm(kf.x[:, V])))
-                saved = []
+                saved.clear()
                 continue
             if event is Event.END:
                 # the last `count` samples (k included) moved: take their ZUPTs back
@@ -341,7 +520,7 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
                 first_moving = k - back
                 saved_k = saved[len(saved) - back] if back > 0 else (kf.x, kf.p)
                 kf.x, kf.p = saved_k
-                det.end(count, f[rest_start:first_moving])
+                det.end(count)
                 g_seg = det.gravity.copy()
                 rest[first_moving:k] = False
                 if first_moving > rest_start:
@@ -354,7 +533,7 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
                     step(f[j] - g_seg, False)
                     speeds.append(float(np.linalg.norm(kf.x[:, V])))
                     emit(j)
-                saved = []
+                saved.clear()
                 brisk = False
                 continue
             saved.append((kf.x, kf.p))
@@ -373,9 +552,9 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
         # counts as motion, and the gravity the rest reveals is measured where it is quietest.
         lost = (k - seg_start) * period_s > cfg.recover_s and count * period_s >= cfg.recover_run_s
         full_count = count
-        count = count if lost else min(count, det.min_run)
+        count = min(count, det.filled) if lost else min(count, det.min_run)
         j0 = k - count + 1
-        dg = np.mean(f[j0 : k + 1], axis=0) - g_seg
+        dg = np.array(det.window_mean(count)) - g_seg
         seg_len = max(1, j0 - seg_start)
         weights = _tilt_weights(speeds, j0 - seg_start, k + 1 - seg_start)
         share_s = float(np.sum(weights)) * period_s
@@ -395,8 +574,7 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
         # a gentle segment did not tilt the board: only the level hypothesis applies there
         tilt_ok = brisk and float(np.linalg.norm(dg)) <= tilt_max and d2_tilt <= cfg.gate_chi2
         level_ok = d2_level <= cfg.gate_chi2 and float(np.linalg.norm(dg)) <= tilt_max
-        still = full_count * period_s >= cfg.still_s and _still(f[k - full_count + 1 : k + 1], period_s,
-                                                                  det.sigma2, cfg.still_sd)  # fmt: skip
+        still = full_count * period_s >= cfg.still_s and det.run_still(full_count, cfg.still_sd)
         # ...but only with a gravity change a hand could have made (a slow move's acceleration
         # is near constant around its peak)
         lost = lost or (still and float(np.linalg.norm(dg)) <= tilt_max)
@@ -423,7 +601,7 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
         seg_s = seg_len * period_s
         p[:, P, P] += (np.abs(g_interp_to - g_seg) * (cfg.relevel_model * seg_s + cfg.relevel_lag_s) * seg_s / 2) ** 2
         kf.p = p
-        saved = []
+        saved.clear()
         for j in range(j0, k + 1):
             saved.append((kf.x, kf.p))
             st = step(f[j] - g_new, True)
@@ -446,14 +624,6 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
     out_s[~smoothed_done] = out_f[~smoothed_done]
     sd_s[~smoothed_done] = sd_f[~smoothed_done]
     return res
-
-
-def _still(f: np.ndarray, period_s: float, sigma2: float, bound_sd: float) -> bool:
-    """No axis of `f` has a fitted slope beyond `bound_sd` of the slope's own noise."""
-    n = len(f)
-    tau = (np.arange(n) - (n - 1) / 2) * period_s
-    slope = tau @ (f - f.mean(axis=0)) / float(tau @ tau)
-    return bool(np.all(np.abs(slope) < bound_sd * math.sqrt(sigma2 / float(tau @ tau))))
 
 
 def _tilt_weights(speeds: list[float], moving: int, total: int) -> np.ndarray:
@@ -479,7 +649,7 @@ def detect(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np
         if det.at_rest:
             if event is Event.END:
                 first_moving = k - count + 1
-                det.end(count, f[start:first_moving])
+                det.end(count)
                 rest[first_moving:k] = False
             else:
                 rest[k] = True
