@@ -50,6 +50,12 @@ from .kalman import A, AxisKalman, P, Step, V, rts
 
 #: chi-square, 3 degrees of freedom, 99.9 %
 CHI2_3DOF_999: Final = 16.27
+#: The learned rest level is the median of the rest's statistic, read from a histogram of
+#: log2(T / white-noise level) over [-4, 6): 64 bins of 11 % (the learned level is smoothed
+#: over rests with `learn_weight` anyway, and clamped to [1, max_level] x the white level).
+LEVEL_BINS: Final = 64
+LEVEL_LOG2_LO: Final = -4.0
+LEVEL_LOG2_SPAN: Final = 10.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -60,6 +66,7 @@ class ZuptConfig:
     gamma: float = 3.0  # quiet: T below gamma x the learned rest level
     exit_factor: float = 2.5  # at rest, T above exit_factor x the entry threshold ends it
     long_window_s: float = 0.3  # mean-vector exit test for slow onsets
+    max_back_s: float = 3.0  # END hands at most this much of a rest back to the motion (a slow onset's drift)
     long_floor_mps2: float = 0.015  # ...never tighter than this (1.5 mg)
     vector_sd: float = 6.0  # vector exits: this many learned sd (per axis) of the window mean at rest
     max_level: float = 40.0  # the learned rest level never grows past this x the noise-only level
@@ -127,12 +134,11 @@ class ZuptDetector:
         self._g0 = g0
         self.g = math.sqrt(g0[0] ** 2 + g0[1] ** 2 + g0[2] ** 2)
         self._grav = list(g0)  # the current rest's (or last rest's) gravity
-        n = self.w_long
+        # the ring: a long window, or as far back as END may hand samples to the motion
+        n = max(self.w_long, round(cfg.max_back_s / period_s))
         self._n = n
+        self.ring_len = n
         self._ring = [0.0] * (3 * n)  # samples minus g0, ring of the last w_long
-        self._stat_ring = [0.0] * n  # per rest sample: the statistic, and the squared window-mean
-        self._ds_ring = [-1.0] * n  # deviations (-1: not counted in the learned spreads)
-        self._dl_ring = [-1.0] * n
         self._head = 0  # next slot to write
         self.filled = 0  # samples seen, capped at w_long
         self._s1 = [0.0, 0.0, 0.0]  # sum over the last w samples (minus g0)
@@ -150,7 +156,10 @@ class ZuptDetector:
         self._r1 = [0.0, 0.0, 0.0]
         self.rest_len = 0
         self._rest_sum = [0.0, 0.0, 0.0]  # of f - g0 over the rest
-        self._stat_sum = 0.0  # the rest's statistics, for the learned levels
+        # the rest's statistics, for the learned level: a histogram (log-spaced bins) gives
+        # their median in fixed memory (the mean is pulled up by a rest's last, already moving,
+        # samples and by impacts)
+        self._hist = [0] * LEVEL_BINS
         self._stat_n = 0
         self._ds_sum = 0.0
         self._ds_n = 0
@@ -199,7 +208,7 @@ class ZuptDetector:
             s = self._s1
         elif length == self.min_run:
             s = self._c1
-        elif length == self._n:
+        elif length == self.w_long:
             s = self._l1
         else:
             s = self._sum_last(length)
@@ -249,8 +258,8 @@ class ZuptDetector:
             c1[0] -= ring[j]
             c1[1] -= ring[j + 1]
             c1[2] -= ring[j + 2]
-        if filled >= n:
-            j = 3 * head
+        if filled >= self.w_long:
+            j = 3 * ((head - self.w_long) % n)
             l1[0] -= ring[j]
             l1[1] -= ring[j + 1]
             l1[2] -= ring[j + 2]
@@ -276,7 +285,7 @@ class ZuptDetector:
                 sq += ring[j] ** 2 + ring[j + 1] ** 2 + ring[j + 2] ** 2
             self._s2 = sq
             self._c1 = self._sum_last(min(self.min_run, n))
-            self._l1 = self._sum_last(n)
+            self._l1 = self._sum_last(self.w_long)
 
     def update(self, f: np.ndarray | tuple[float, float, float]) -> tuple[Event, int]:
         """One sample. Returns (event, n): CANDIDATE with the run length, END with the number
@@ -314,10 +323,10 @@ class ZuptDetector:
         g = self._grav
         mx, my, mz = self.window_mean(self.w)
         dev_s = math.sqrt((mx - g[0]) ** 2 + (my - g[1]) ** 2 + (mz - g[2]) ** 2)
-        long_ok = self.filled >= self._n and self.rest_len >= self._n
+        long_ok = self.filled >= self.w_long and self.rest_len >= self.w_long
         dev_l = 0.0
         if long_ok:
-            mx, my, mz = self.window_mean(self._n)
+            mx, my, mz = self.window_mean(self.w_long)
             dev_l = math.sqrt((mx - g[0]) ** 2 + (my - g[1]) ** 2 + (mz - g[2]) ** 2)
         thr_s = cfg.vector_sd * self.sd_short
         thr_l = self.long_threshold()
@@ -325,7 +334,7 @@ class ZuptDetector:
         if stat > cfg.exit_factor * self.gamma_in or dev_s > thr_s:
             return Event.END, min(self.rest_len + 1, self.w + self._trail_s, cap)
         if long_ok and dev_l > thr_l:
-            return Event.END, min(self.rest_len + 1, self._n // 2 + self._trail_l, cap)
+            return Event.END, min(self.rest_len + 1, self.w_long // 2 + self._trail_l, cap)
         self.rest_len += 1
         rs = self._rest_sum
         rs[0] += f0 - self._g0[0]
@@ -335,15 +344,11 @@ class ZuptDetector:
         self._grav = [self._g0[0] + rs[0] / k, self._g0[1] + rs[1] / k, self._g0[2] + rs[2] / k]
         self._trail_s = self._trail_s + 1 if dev_s > thr_s / 3 else 0
         self._trail_l = self._trail_l + 1 if dev_l > thr_l / 3 else 0
-        # this sample's statistics, kept in the ring too so that end() can take back the last
-        # ones (already the next move's); the spreads count once the rest's mean has settled
-        slot = (self._head - 1) % self._n
-        self._stat_ring[slot] = stat
-        self._stat_sum += stat
+        # the learned levels take every rest sample, the last ones (which END may hand to the
+        # motion) included, as a median; the spreads count once the rest's mean has settled
+        self._hist[self._bin(stat)] += 1
         self._stat_n += 1
-        settled = k > self._n
-        self._ds_ring[slot] = dev_s * dev_s if settled else -1.0
-        self._dl_ring[slot] = dev_l * dev_l if settled and long_ok else -1.0
+        settled = k > self.w_long
         if settled:
             self._ds_sum += dev_s * dev_s
             self._ds_n += 1
@@ -351,6 +356,19 @@ class ZuptDetector:
                 self._dl_sum += dev_l * dev_l
                 self._dl_n += 1
         return Event.NONE, 0
+
+    def _bin(self, stat: float) -> int:
+        x = math.log2(max(stat, 1e-30) / self.level0)
+        return min(LEVEL_BINS - 1, max(0, int((x - LEVEL_LOG2_LO) * LEVEL_BINS / LEVEL_LOG2_SPAN)))
+
+    def _median_stat(self) -> float:
+        half = self._stat_n / 2.0
+        seen = 0
+        for i in range(LEVEL_BINS):
+            seen += self._hist[i]
+            if seen >= half:
+                return self.level0 * float(2.0 ** (LEVEL_LOG2_LO + (i + 0.5) * LEVEL_LOG2_SPAN / LEVEL_BINS))
+        return self.level0
 
     def accept(self, run: int) -> None:
         """The candidate's last `run` samples (at most a long window) are a rest: start it
@@ -361,11 +379,10 @@ class ZuptDetector:
         self.rest_len = run
         self._rest_sum = s
         self._grav = [self._g0[0] + s[0] / run, self._g0[1] + s[1] / run, self._g0[2] + s[2] / run]
-        self._stat_sum, self._stat_n = 0.0, 0
+        self._hist = [0] * LEVEL_BINS
+        self._stat_n = 0
         self._ds_sum, self._ds_n, self._dl_sum, self._dl_n = 0.0, 0, 0.0, 0
         self._trail_s = self._trail_l = 0
-        for i in range(self._n):
-            self._stat_ring[i], self._ds_ring[i], self._dl_ring[i] = 0.0, -1.0, -1.0
         self._reset_run()
 
     def refuse(self) -> None:
@@ -374,32 +391,23 @@ class ZuptDetector:
     def end(self, count: int) -> None:
         """The rest is over: END's `count` samples (the one that ended it included) were
         motion. The `count - 1` rest samples among them are taken back out of the rest's
-        gravity (re-levelling on the still part only) and out of its learned statistics."""
+        gravity (re-levelling on the still part only); the learned levels keep them (a median,
+        robust to a few moving samples)."""
         cfg = self.cfg
         back = min(max(0, count - 1), self.rest_len, self._n - 1)
         if 0 < back < self.rest_len:
             n, ring = self._n, self._ring
             rs = list(self._rest_sum)
             for i in range(2, back + 2):  # the ring's newest entry is the END sample itself
-                slot = (self._head - i) % n
-                j = 3 * slot
+                j = 3 * ((self._head - i) % n)
                 rs[0] -= ring[j]
                 rs[1] -= ring[j + 1]
                 rs[2] -= ring[j + 2]
-                if self._stat_n > 0:
-                    self._stat_sum -= self._stat_ring[slot]
-                    self._stat_n -= 1
-                if self._ds_ring[slot] >= 0.0 and self._ds_n > 0:
-                    self._ds_sum -= self._ds_ring[slot]
-                    self._ds_n -= 1
-                if self._dl_ring[slot] >= 0.0 and self._dl_n > 0:
-                    self._dl_sum -= self._dl_ring[slot]
-                    self._dl_n -= 1
             k = self.rest_len - back
             self._grav = [self._g0[0] + rs[0] / k, self._g0[1] + rs[1] / k, self._g0[2] + rs[2] / k]
         wt = cfg.learn_weight
         if self._stat_n >= self.w:
-            level = self._stat_sum / self._stat_n
+            level = self._median_stat()
             self.level = min(self.level0 * cfg.max_level, max(self.level0, (1 - wt) * self.level + wt * level))
             gn = math.sqrt(self._grav[0] ** 2 + self._grav[1] ** 2 + self._grav[2] ** 2)
             self.g = (1 - wt) * self.g + wt * gn
@@ -409,7 +417,7 @@ class ZuptDetector:
             self.sd_short = min(cfg.max_spread * floor, max(floor, (1 - wt) * self.sd_short + wt * rms))
         if self._dl_n >= self.w:
             rms = math.sqrt(self._dl_sum / self._dl_n / 3)
-            floor = math.sqrt(self.sigma2 / self._n)
+            floor = math.sqrt(self.sigma2 / self.w_long)
             self.sd_long = min(cfg.max_spread * floor, max(floor, (1 - wt) * self.sd_long + wt * rms))
         self.at_rest = False
         self._reset_run()
@@ -472,7 +480,7 @@ def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.
     g_seg = np.asarray(gravity, float).copy()  # gravity the moving filter subtracts
     rest_start = 0
     # filter state before each of the rest's latest samples (END rewinds at most a long window)
-    saved: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=det.w_long + 1)
+    saved: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=det.ring_len + 1)
     seg_start = 0
     seg_state = (kf.x, kf.p)
     seg_anchor: Step | None = None
