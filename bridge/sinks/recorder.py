@@ -90,22 +90,36 @@ class _AscWriter(can.ASCWriter):
         super().log_event(message, timestamp)
 
 
+class _BlfWriter(can.BLFWriter):
+    """python-can's BLFWriter with a flush. It buffers up to a 128 kB container and writes its
+    header only at stop(), so a killed bridge left an unreadable file; flush_all closes the
+    container and rewrites the header (start time, object count) as stop() does, through the
+    base class's own methods (python-can has no public flush for BLF: a subclass is the extension
+    point it offers; tests/system/test_record_formats.py reads the file after a kill -9)."""
+
+    def flush_all(self) -> None:
+        self._flush()
+        end = self.file.tell()
+        self.file.seek(0)
+        self._write_header(end)
+        self.file.seek(end)
+        self.file.flush()
+
+
 def _open_writer(path: pathlib.Path) -> Any:
-    if path.suffix.lower() == ".asc":
+    suffix = path.suffix.lower()
+    if suffix == ".asc":
         return _AscWriter(str(path))
+    if suffix == ".blf":
+        return _BlfWriter(str(path))
     return can.Logger(str(path))
 
 
 def _flush(writer: Any) -> None:
-    if isinstance(writer, can.BLFWriter):
-        # BLFWriter buffers up to a 128 kB container and writes its header only at stop(): close
-        # the container and rewrite the header (start time, object count) as stop() would.
-        writer._flush()  # noqa: SLF001  python-can has no public flush for BLF
-        end = writer.file.tell()
-        writer.file.seek(0)
-        writer._write_header(end)  # noqa: SLF001  the same header stop() writes; no public way
-        writer.file.seek(end)
-    writer.file.flush()
+    if isinstance(writer, _BlfWriter):
+        writer.flush_all()
+    else:
+        writer.file.flush()
 
 
 class Recorder(can.Listener):
