@@ -37,7 +37,7 @@ from ..config import Config, SourceConfig
 from ..core.logs import quiet
 from ..core.service import Service
 from ..errors import UsageError
-from ..pipeline import Estimate
+from ..pipeline import Estimate, EstimateKind
 
 #: The example config ships inside the package (config/bridge.example.toml in a checkout links to it).
 EXAMPLE_CONFIG: Final = pathlib.Path(__file__).resolve().parent.parent / "bridge.example.toml"
@@ -119,7 +119,7 @@ class View:
         self.errors: dict[int, deque[float]] = {}
 
     def on_estimate(self, est: Estimate) -> None:
-        if est.kind == "filtered":
+        if est.kind == EstimateKind.FILTERED:
             self.latest[est.node] = est
             row = self.truth.rows.get(est.node, {}).get(est.seq)
             if row is not None:

@@ -37,6 +37,7 @@ from protocol import decode_can, encode_can
 
 from .. import config as config_mod
 from ..gps.sink import GeodeticSink
+from ..pipeline import EstimateKind
 from .harness import evaluation_dispatcher, six_position_calibration
 
 EPOCH: Final = 1_700_000_000.0
@@ -103,7 +104,7 @@ def run(seed: int, duration: float, gps_cfg: sim_gps.GpsConfig | None, *, headin
                 trace.heading_travel_m = node.heading.travel_m
         for est in dispatcher.feed(EPOCH + t, event):
             sink(est)
-            if est.kind == "filtered" and est.seq % RECORD_EVERY == 0 and node.rotation is not None:
+            if est.kind == EstimateKind.FILTERED and est.seq % RECORD_EVERY == 0 and node.rotation is not None:
                 g, _ = sink.geodetic(node, est, node.rotation)
                 trace.t.append(est.t - EPOCH)
                 trace.enu.append(np.array(g["enu"]))

@@ -39,7 +39,7 @@ from protocol import Axis, Mode, Position, RawSample, decode_can, encode_can
 from .. import config as config_mod
 from ..core.dispatch import Dispatcher
 from ..errors import UsageError
-from ..pipeline import NodePipeline, zupt
+from ..pipeline import EstimateKind, NodePipeline, zupt
 from ..pipeline.calibration import Calibration, CalibrationStore
 from ..pipeline.kalman import A, AxisKalman
 from ..pipeline.six_position import FaceCollector
@@ -171,7 +171,7 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
         if isinstance(event, RawSample):
             raws.append(event)
         for est in dispatcher.feed(t, event):
-            (filtered if est.kind == "filtered" else smoothed)[est.seq] = np.array(est.position)
+            (filtered if est.kind == EstimateKind.FILTERED else smoothed)[est.seq] = np.array(est.position)
             std[est.kind][est.seq] = np.array(est.std)
     for est in dispatcher.drain():  # smoothing passes the run ended during (node.py: they run in slices)
         smoothed[est.seq] = np.array(est.position)

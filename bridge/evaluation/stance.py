@@ -35,7 +35,7 @@ from protocol import Mode, RawSample, Status, StatusFlag, decode_can, encode_can
 from protocol.messages import PROTOCOL_VERSION
 
 from .. import config as config_mod
-from ..pipeline import zupt
+from ..pipeline import EstimateKind, zupt
 from ..pipeline.node import NodePipeline
 from ..pipeline.units import G0
 
@@ -162,7 +162,7 @@ def run_detectors(rec: Recording, oversample: int = 8, seed: int = 0, cfg: confi
         msg = decode_can(can_id, data)
         assert isinstance(msg, RawSample)
         for est in pipe.on_message(msg, k / RATE_HZ):
-            if est.kind == "filtered":
+            if est.kind == EstimateKind.FILTERED:
                 today[k] = est.stationary
     # the new detector on the same counts, calibrated with the nominal analog chain (the
     # recording's device is a different one; its scale is what the NGIMU measured)

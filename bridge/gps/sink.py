@@ -39,7 +39,7 @@ from typing import Any, Final
 import numpy as np
 import orjson
 
-from ..pipeline import Estimate
+from ..pipeline import Estimate, EstimateKind
 from ..pipeline.node import FIX_POSITION_MAX_M, FIX_SD_MAX_M, FIX_SD_MIN_M
 from . import frames, nmea
 from .config import GeodeticConfig, NodeGeodetic
@@ -186,7 +186,7 @@ class GeodeticSink:
 
     def __call__(self, est: Estimate) -> None:
         node = self.nodes.get(est.node)
-        if node is None or est.kind != "filtered":
+        if node is None or est.kind != EstimateKind.FILTERED:
             return
         self._follow_restarts(node)
         node.last = est

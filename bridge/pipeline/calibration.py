@@ -14,6 +14,7 @@ directory), so a crash leaves either the old or the new calibration, never a tor
 from __future__ import annotations
 
 import contextlib
+import enum
 import errno
 import json
 import logging
@@ -43,6 +44,16 @@ REST_SD_MAX_G: Final = 0.02
 GRAVITY_TOLERANCE_G: Final = 0.15
 
 
+class CalibrationSource(enum.StrEnum):
+    """Where a calibration came from (its JSON `source`)."""
+
+    REST = "rest"  # the start-up rest alone: zero-g and gravity from the rest mean, nominal sensitivity
+    SIX_POSITION = "six_position"  # `accelbridge calibrate`'s fit (offset, 3x3 sensitivity)
+    SIX_POSITION_REST = "six_position+rest"  # the fit's sensitivity, gravity from the start-up rest
+    STORED = "stored"  # the node moved at start: the last one saved for it
+    MOVING_START = "moving_start"  # no rest within calibration_deadline_s: taken while moving
+
+
 @dataclass(frozen=True)
 class Calibration:
     zero_g_counts: tuple[float, float, float]
@@ -50,7 +61,7 @@ class Calibration:
     gravity_g: tuple[float, float, float]
     noise_var_mps2: tuple[float, float, float]  # per sample, at `oversample`
     oversample: int
-    source: str  # "rest", "six_position+rest", "stored"
+    source: str  # a CalibrationSource value
     at_rest: bool
     created: float
     tilt_deg: float = 0.0  # angle between gravity at the rest and the nearest sensor axis
@@ -101,11 +112,11 @@ class RestAccumulator:
         mean = self._sum / self.count
         var = np.clip(self._sq / self.count - mean * mean, 0, None) * self.count / max(1, self.count - 1)
         matrix = None
-        if sensitivity is not None and sensitivity.source.startswith("six_position"):
+        if sensitivity is not None and sensitivity.source in (CalibrationSource.SIX_POSITION, CalibrationSource.SIX_POSITION_REST):
             zero, cpg = np.array(sensitivity.zero_g_counts), np.array(sensitivity.counts_per_g)
             matrix = sensitivity.matrix()
             gravity = (mean - zero) / cpg if matrix is None else matrix @ (mean - zero)
-            source = "six_position+rest"
+            source = CalibrationSource.SIX_POSITION_REST
         else:
             cpg = counts_per_g
             reading_g = (mean - default_zero) / cpg
@@ -113,7 +124,7 @@ class RestAccumulator:
             gravity = np.zeros(3)
             gravity[axis] = 1.0 if reading_g[axis] >= 0 else -1.0
             zero = mean - gravity * cpg
-            source = "rest"
+            source = CalibrationSource.REST
         g_vec = (mean - default_zero) / counts_per_g if sensitivity is None else gravity
         norm = float(np.linalg.norm(g_vec))
         tilt = math.degrees(math.acos(min(1.0, float(np.max(np.abs(g_vec))) / norm))) if norm > 0 else 0.0

@@ -7,11 +7,17 @@ Schema is bridge/estimate.schema.json.
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 
 import orjson
 
 Vec = tuple[float, float, float]
+
+
+class EstimateKind(enum.StrEnum):
+    FILTERED = "filtered"  # causal, live: the `position` topic
+    SMOOTHED = "smoothed"  # RTS over a motion segment that ended in a rest: the `smoothed` topic
 
 
 @dataclass(slots=True)
@@ -22,7 +28,7 @@ class Estimate:
     node: int
     t: float
     seq: int
-    kind: str  # "filtered" (causal, live) or "smoothed" (RTS over a motion segment that ended in a rest)
+    kind: str  # an EstimateKind value
     position: Vec
     velocity: Vec
     acceleration: Vec

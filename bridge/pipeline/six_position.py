@@ -25,7 +25,7 @@ import numpy as np
 from protocol import RawSample, Status
 
 from .. import config as config_mod
-from .calibration import Calibration
+from .calibration import Calibration, CalibrationSource
 from .units import G0, mean_counts
 
 FACE_NAMES: Final = ("+x", "-x", "+y", "-y", "+z", "-z")
@@ -92,7 +92,7 @@ class FaceCollector:
         var = np.sum([v for _, v, _ in self.faces.values()], axis=0)
         noise = var / len(self.faces) / cpg**2 * G0**2  # per sample, (m/s^2)^2
         return Calibration(tuple(zero), tuple(cpg), (0.0, 0.0, 0.0), tuple(noise), self.oversample,  # type: ignore[arg-type]
-                           "six_position", True, time.time(), 0.0,
+                           CalibrationSource.SIX_POSITION, True, time.time(), 0.0,
                            tuple(float(v) for v in np.linalg.inv(s).ravel()))  # fmt: skip
 
 

@@ -48,7 +48,7 @@ import orjson
 from ..backoff import Backoff
 from ..buffer import DropOldest
 from ..config import MqttConfig
-from ..pipeline import Estimate
+from ..pipeline import Estimate, EstimateKind
 from .mqtt_client import Message, MqttClient, MqttError, Protocol, ProtocolRefused, Will, client_settings
 
 log = logging.getLogger("accelbridge.mqtt")
@@ -182,13 +182,13 @@ class MqttSink:
         if not dec.keep(est.seq, est.t):
             self.counters["decimated"] += 1
             return
-        if est.kind == "filtered":  # (smoothed ones are late by design: a whole segment)
+        if est.kind == EstimateKind.FILTERED:  # (smoothed ones are late by design: a whole segment)
             self.sample_delay.observe(time.time() - est.t)
             if self._canary_node is None and self.canary_enabled:
                 self._canary_node = est.node
                 self.canary_topic = f"{self.base}/{est.node}/position"
                 self._wake.set()
-        leaf = "position" if est.kind == "filtered" else "smoothed"
+        leaf = "position" if est.kind == EstimateKind.FILTERED else "smoothed"
         self.queue.put((f"{self.base}/{est.node}/{leaf}", est.to_json(), time.monotonic()))
         self._wake.set()
 
