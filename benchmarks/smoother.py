@@ -56,12 +56,12 @@ def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], tr
     for seq in range(samples):
         disp.feed(seq * period_s, moving(seq, period_s))
     held = tracemalloc.get_traced_memory()[0] - base
-    if trace:  # the history's part: what node.py and kalman.py hold (the kernel's allocations count on node.py's line)
+    if trace:  # the history's part: what the estimator holds (compiled, its allocations count on node.py's line)
         snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(True, "*/pipeline/node.py"),
-                                                          tracemalloc.Filter(True, "*/pipeline/kalman.py")])  # fmt: skip
+                                                          tracemalloc.Filter(True, "*/pipeline/estimator.py")])  # fmt: skip
         smoother = sum(st.size for st in snap.statistics("filename"))
     pipe = disp.pipelines[1]
-    history = pipe._core.history if pipe._core is not None else len(pipe._history)  # noqa: SLF001  the smoother's held steps are what this benchmark measures
+    history = pipe.smoother_history
     tracemalloc.reset_peak()
     for seq in range(samples, samples + 20000):  # a rest: the segment ends, the smoother runs
         t0, c0 = time.perf_counter(), time.thread_time()
@@ -101,7 +101,7 @@ def _steady(period_us: int, kernel: bool, samples: int, cfg: config_mod.Config) 
     held = tracemalloc.get_traced_memory()[0] - base
     tracemalloc.stop()
     pipe = disp.pipelines[1]
-    return {"kernel": pipe._core is not None, "period_us": period_us, "samples": samples,  # noqa: SLF001  which estimator actually ran (the kernel starts only in raw mode)
+    return {"kernel": pipe.estimator_module.COMPILED, "period_us": period_us, "samples": samples,
             "state": pipe.state, "node_kB": round(held / 1e3, 1)}  # fmt: skip
 
 
@@ -109,7 +109,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=27000)
     ap.add_argument("--period-us", type=int, default=100)
-    ap.add_argument("--python", action="store_true", help="the Python reference path (default: the kernel)")
+    ap.add_argument("--python", action="store_true", help="estimator.py interpreted (default: compiled)")
     ap.add_argument("--set", action="append", default=[], help="pipeline key=value (a float)")
     ap.add_argument(
         "--no-trace", action="store_true", help="time without tracemalloc (its hooks slow every allocation)"

@@ -31,15 +31,17 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 ROOT_USER = "user root\n" if os.geteuid() == 0 else ""
 
 
-#: Under CI the compiled kernel must have been built: a test that needs it fails, never skips
+#: Under CI the compiled estimator must have been built: a test that needs it fails, never skips
 #: (setup.py makes the extension required there, so a compile error fails the install too).
 CI: Final = bool(os.environ.get("CI"))
 
-#: For tests that need the compiled kernel: skipped where it was not built, except under CI.
-needs_kernel = pytest.mark.skipif(not KERNEL_AVAILABLE and not CI, reason="bridge.pipeline._kernel not built")
+#: For tests that need the compiled estimator: skipped where it was not built, except under CI.
+needs_kernel = pytest.mark.skipif(not KERNEL_AVAILABLE and not CI,
+                                  reason="bridge.pipeline.estimator is not compiled (setup.py could not build it)")  # fmt: skip
 
-#: Both implementations of the raw-mode estimator. The compiled one skips where it was not built,
-#: except under CI, where its absence must fail (NodePipeline(kernel=True) raises).
+#: Both builds of the estimator: estimator.py interpreted ("python") and compiled ("kernel"). The
+#: compiled one skips where it was not built, except under CI, where its absence must fail
+#: (NodePipeline(kernel=True) raises).
 KERNELS = [
     pytest.param(False, id="python"),
     pytest.param(True, id="kernel", marks=needs_kernel),

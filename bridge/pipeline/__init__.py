@@ -2,9 +2,13 @@
 
     units        counts -> g -> m/s^2 (the analog chain), on-board integrator units -> metres
     calibration  rest calibration (zero-g, gravity, noise -> R) and its per-node store
-    kalman       per-axis constant-acceleration Kalman filter and RTS smoother
-    rest         stationarity detector (zero-velocity updates)
-    node         NodePipeline: timing from seq, gaps, reboots, the stages above in order
+    params       FilterParams: what the estimator is told, computed once per node and period
+    estimator    the estimator: filter, rest detector, ZUPTs, bias, rewind, smoother (Cython
+                 pure-Python mode: compiled by setup.py, or run interpreted)
+    kalman       the model's reference: per-axis Kalman filter and RTS (filterpy holds it, zupt.py uses it)
+    rest         the start-up calibration's motion test; RestDetector (estimator.py's) for offline use
+    node         NodePipeline: lifecycle, timing from seq, gaps, reboots, calibration, position-mode
+                 frames, and the estimator
     estimate     the Estimate record and its JSON payload
 """
 

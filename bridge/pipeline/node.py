@@ -31,30 +31,35 @@ positions enter the filter as position measurements.
 Every refused input is counted in PipelineCounters; nothing here raises on remote input (and
 bridge/dispatch.py guards against a bug that would).
 
-Two implementations of the raw-mode estimator give the same estimates: `_kernel.Core` (C,
-bridge/pipeline/_kernel.c, used when it is built) and the Python path below (`_filter_step`,
-the reference, which also serves position mode and runs wherever the extension is missing).
-tests/bridge/test_kernel.py holds them to each other.
+The estimator itself (units, filter, rest detection, ZUPTs, bias, rewind, smoother) is one
+class of one source, estimator.Estimator: node.py computes its FilterParams once (from the config,
+the period and oversample, the calibration) whenever it starts or retimes one, and calls it per
+sample (`step_raw`, or `step_position` with the board's rest flag). setup.py compiles estimator.py
+with Cython; where it could not, the same file runs interpreted (`COMPILED` says which), and
+tests/bridge/test_kernel.py holds the two to each other.
 
-The smoother. Each filter step is kept in a history; when a motion segment ends in a rest, RTS
-runs backwards over it. The history is bounded in bytes (`pipeline.smoother_budget_mb`, or the
-node's share of `smoother_total_mb` that the Dispatcher hands it) and in time (`max_segment_s`):
-a longer segment drops its oldest steps, is smoothed over its newest part and counted
-(`truncated`). The pass itself is a queued job that advances SMOOTH_STEPS_PER_CALL steps per
-filter step of the node (the backward pass, then the estimates, oldest first), so that no
-single call blocks the event loop for a whole segment (docs/decisions.md, "Smoother memory").
+The smoother (estimator.py). Each filter step is kept in a history; when a motion segment ends
+in a rest, RTS runs backwards over it. The history is bounded in bytes (`pipeline.smoother_budget_mb`,
+or the node's share of `smoother_total_mb` that the Dispatcher hands it; estimator.STEP_BYTES a
+step) and in time (`max_segment_s`): a longer segment drops its oldest steps, is smoothed over its
+newest part and counted (`truncated`). The pass itself is a queued job that advances
+SMOOTH_STEPS_PER_CALL steps per filter step of the node (the backward pass, then the estimates,
+oldest first), so that no single call blocks the event loop for a whole segment
+(docs/decisions.md, "Smoother memory").
 """
 
 from __future__ import annotations
 
-import dataclasses
 import enum
+import functools
+import importlib.util
 import logging
 import math
+import pathlib
 import sys
 import time
-from collections import deque
 from dataclasses import asdict, dataclass, replace
+from types import ModuleType
 from typing import Any, Final
 
 import numpy as np
@@ -63,18 +68,17 @@ from protocol import Axis, IntegratorFlag, Mode, Position, RawSample, SeqEvent, 
 from protocol.messages import ADC_MAX, OVERSAMPLE_MAX, OVERSAMPLE_MIN, PROTOCOL_VERSION
 
 from ..config import AnalogConfig, Config, PipelineConfig
+from . import estimator
 from .calibration import Calibration, CalibrationStore, RestAccumulator
 from .estimate import Estimate
-from .kalman import A, AxisKalman, P, Step, V, process_noise, rts_backward, transition
-from .rest import MeanWander, RestDetector
-from .units import counts_to_mps2, integrator_to_m, mean_counts
+from .estimator import STEP_BYTES, Estimator
+from .kalman import P, V
+from .params import FilterParams
+from .rest import MeanWander
+from .units import integrator_to_m, mean_counts
 
-try:
-    from . import _kernel
-except ImportError:  # not built (no compiler at install time): the Python path does it all
-    _kernel = None  # type: ignore[assignment]
-
-KERNEL_AVAILABLE: Final = _kernel is not None
+#: The estimator is the compiled extension (setup.py), not estimator.py run interpreted.
+KERNEL_AVAILABLE: Final = estimator.COMPILED
 log = logging.getLogger("accelbridge.pipeline")
 
 #: Position-mode frames of one seq are held until all six arrive or this many newer seqs show up.
@@ -152,14 +156,10 @@ class FixResult:
 
 #: Smoothing work per filter step: backward-pass steps or smoothed estimates. The service's
 #: dispatch loop looks at its clock every 64 frames, and 64 of one node's calls must stay well
-#: under 50 ms in the Python path too (position-mode nodes always take it): at 32 they took 80 to
-#: 132 ms there (8 to 12 ms in the kernel), at 8 see docs/decisions.md. A segment of N steps is
-#: out 2N/8 samples after it ended (`benchmarks/smoother.py` measures both).
+#: under 50 ms where the estimator runs interpreted too: at 32 they took 80 to 132 ms in the
+#: (numpy) Python path of before issue 13 (8 to 12 ms compiled), at 8 see docs/decisions.md. A
+#: segment of N steps is out 2N/8 samples after it ended (`benchmarks/smoother.py` measures both).
 SMOOTH_STEPS_PER_CALL: Final = 8
-#: Bytes one history step holds in the Python path (a Step, its four arrays, the entry tuple),
-#: measured with tracemalloc by `benchmarks/smoother.py --python`; the kernel's is
-#: `_kernel.STEP_BYTES` (sizeof its step record).
-PY_STEP_BYTES: Final = 1400
 MB: Final = 1_000_000
 
 
@@ -200,17 +200,33 @@ def smoother_share(config: Config, nodes: int) -> int:
     return min(per_node, int(config.smoother_total_mb * MB) // max(1, nodes))
 
 
-class _SmoothJob:
-    """One ended segment's RTS pass, run a slice at a time (NodePipeline._advance_smoothing)."""
+@functools.cache
+def interpreted_estimator() -> ModuleType:
+    """estimator.py run interpreted, whether or not the compiled module shadows it (loaded from
+    the file under another name: NodePipeline(kernel=False), the equivalence tests)."""
+    if not estimator.COMPILED:
+        return estimator
+    path = pathlib.Path(estimator.__file__ or "").with_name("estimator.py")
+    name = "bridge.pipeline._estimator_interpreted"
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load {path}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
 
-    def __init__(self, history: deque[tuple[Step, float, int, bool]]) -> None:
-        entries = list(history)
-        last, t, seq, st = entries[-1]
-        entries[-1] = (dataclasses.replace(last), t, seq, st)  # the rest sample also starts the next segment
-        self.entries: list[tuple[Step, float, int, bool]] = entries
-        self.steps: list[Step] = [e[0] for e in entries]
-        self.k = len(entries) - 2  # the next step of the backward pass; < 0: estimates go out
-        self.e = 0  # the next estimate out
+
+def estimator_module(kernel: bool | None) -> ModuleType:
+    """The estimator to run: compiled (True: it must be built), interpreted (False), or
+    whichever is installed (None)."""
+    if kernel is None:
+        return estimator
+    if kernel:
+        if not estimator.COMPILED:
+            raise RuntimeError("bridge.pipeline.estimator is not compiled (setup.py could not build it)")
+        return estimator
+    return interpreted_estimator()
 
 
 class NodePipeline:
@@ -226,9 +242,9 @@ class NodePipeline:
         kernel: bool | None = None,
         smoother_budget_bytes: int | None = None,
     ) -> None:
-        if kernel and not KERNEL_AVAILABLE:
-            raise RuntimeError("bridge.pipeline._kernel is not built")
-        self.use_kernel = KERNEL_AVAILABLE if kernel is None else kernel
+        # kernel: the compiled estimator (True, required), estimator.py interpreted (False), or whichever is installed
+        self.estimator_module = estimator_module(kernel)
+        self._make_estimator: type[Estimator] = self.estimator_module.Estimator
         self.node = node
         self.config = config
         self.analog = analog
@@ -247,7 +263,7 @@ class NodePipeline:
         self._r = np.ones(3)  # measurement variance per axis, set by calibration
         budget = smoother_budget_bytes  # else the per-node budget, until the Dispatcher hands out its share
         self._smoother_budget = int(config.smoother_budget_mb * MB) if budget is None else budget
-        self._jobs: deque[_SmoothJob] = deque()
+        self._est: Estimator | None = None
         self._new_timeline()
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -256,23 +272,14 @@ class NodePipeline:
         """A new timeline and a new filter at a new origin; a raw node without a preset takes a
         new rest calibration unless `calibrate` is false and it has one already."""
         self._restart_timeline()
-        self._kf: AxisKalman | None = None
-        self._core: Any = None  # _kernel.Core for a raw node when the kernel is used
-        self._rewinds_before = self.counters.rewinds
-        self._rest: RestDetector | None = None
-        self._truncated_before = self.counters.truncated
-        self._history: deque[tuple[Step, float, int, bool]] = deque(maxlen=self._history_steps(PY_STEP_BYTES))
-        self._segment_truncated = False
-        self._jobs.clear()  # a new timeline: a pending pass of the old one is dropped (the kernel's goes with its Core)
+        self._est = None  # a new filter (a pass under way of the old timeline is dropped with it)
         self._assembly: dict[int, dict[str, Any]] = {}
         self._accumulator: RestAccumulator | None = None
         self._wander: MeanWander | None = None
         self._moving_samples = 0  # samples of calibration windows refused for motion
         self._moving_logged = False
-        self._bias = np.zeros(3)
+        self._bias = np.zeros(3)  # the new estimator's starting bias and its variance (it learns from there)
         self._bias_var = np.zeros(3)
-        self._recent: deque[tuple[Any, ...]] = deque(maxlen=2)
-        self._bias_pending: deque[np.ndarray] = deque()
         self._recovering = 0
         status = self.status
         if status is not None:
@@ -297,7 +304,6 @@ class NodePipeline:
         self._board_unwrapped: list[int] = [0, 0, 0]  # the same with their 32-bit wraps taken out
         self._anchor: float | None = None
         self._k = 0
-        self._k_prev: int | None = None
 
     def _start_accumulator(self) -> None:
         needed = max(2, math.ceil(self.config.calibration_s / self.period_s))
@@ -360,10 +366,8 @@ class NodePipeline:
                     log.warning("node %d: unsupported: %s (said at most once a minute; the state carries the reason)",
                                 self.node, reason)  # fmt: skip
                 # nothing runs until a supported STATUS starts a new timeline: free what ran
-                self._kf = self._core = self._rest = self._accumulator = None
-                self._history.clear()
+                self._est = self._accumulator = None
                 self._assembly = {}
-                self._jobs.clear()
                 self._restart_timeline()
             self.status = status
             return
@@ -390,25 +394,16 @@ class NodePipeline:
         timeline. The rest detector, the rewind window and the smoother's segment start afresh
         (they count samples of the old period). Anything else starts again."""
         status, cal, state = self.status, self.calibration, self.filter_state()
-        if (
-            status is None
-            or status.mode is not Mode.RAW
-            or cal is None
-            or self._accumulator is not None
-            or state is None
-        ):
+        est = self._est
+        if status is None or status.mode is not Mode.RAW or cal is None or self._accumulator is not None \
+                or state is None or est is None:  # fmt: skip
             self._new_timeline()
             return
-        if self._core is not None:  # the bias the compiled estimator learnt goes on
-            _, _, bias, bias_var = self._core.state()
-            self._bias, self._bias_var = np.frombuffer(bias).copy(), np.frombuffer(bias_var).copy()
-            self._core = None
         self._restart_timeline()
         self._r = cal.noise_var_for(status.oversample)
-        self._history.clear()
-        self._segment_ok = True
-        self._start_filter()
-        self.set_filter_state(*state)
+        est.configure(self._params())  # bias and passes under way go on
+        est.set_state(*state)
+        self._fast_path_limits()
         self.changed = True
 
     def _timeline(self, seq: int, t: float) -> float | None:
@@ -447,11 +442,11 @@ class NodePipeline:
         return anchor + self._k * self.period_s
 
     def on_raw_fast(self, msg: RawSample, t: float) -> list[Estimate] | None:
-        """The common case, or None: the compiled estimator runs and `msg` is the next sample
-        in sequence with sums in range. Anything else goes through on_message."""
-        core, tracker = self._core, self._seq
+        """The common case, or None: the node is running and `msg` is the next sample in
+        sequence with sums in range. Anything else goes through on_message."""
+        est, tracker = self._est, self._seq
         last = tracker.last
-        if core is None or last is None or msg.seq != (last + 1) & 0xFFFF or self.state is not _RUNNING:
+        if est is None or last is None or msg.seq != (last + 1) & 0xFFFF or self.state is not _RUNNING:
             return None
         limit = self._sum_limit
         x, y, z = msg.x, msg.y, msg.z
@@ -462,21 +457,16 @@ class NodePipeline:
         self.counters.samples += 1
         if x == 0 or y == 0 or z == 0 or x == limit or y == limit or z == limit:
             self.counters.saturated += 1  # (as _on_raw)
-        return self._core_step(core, msg.seq, self._anchor + self._k * self._period_s, x, y, z)  # type: ignore[operator]
+        return self._step_raw(est, msg.seq, self._anchor + self._k * self._period_s, x, y, z)  # type: ignore[operator]
 
-    def _core_step(self, core: Any, seq: int, t_sample: float, x: int, y: int, z: int) -> list[Estimate]:
-        out = core.step(self._k, seq, t_sample, x, y, z)
-        counters = self.counters
-        counters.rewinds = self._rewinds_before + core.rewinds
-        counters.truncated = self._truncated_before + core.truncated
+    def _step_raw(self, est: Estimator, seq: int, t_sample: float, x: int, y: int, z: int) -> list[Estimate]:
+        out = est.step_raw(self._k, seq, t_sample, x, y, z)
         if out is None:
             return self._diverged()
-        if not out:  # a non-finite acceleration (a calibration gone wrong): nothing to estimate
-            counters.bad_value += 1
-        elif self.state is _DIVERGED:
+        if out and self.state is _DIVERGED:  # (none: a non-finite acceleration, counted as bad_value)
             self._recover()
-        counters.estimates += len(out)
-        return out  # type: ignore[no-any-return]
+        self.counters.estimates += len(out)
+        return out
 
     def _on_raw(self, msg: RawSample, t: float) -> list[Estimate]:
         status = self.status
@@ -503,12 +493,12 @@ class NodePipeline:
         sums = (msg.x, msg.y, msg.z)
         if 0 in sums or limit in sums:  # every conversion of an axis clipped: counted (docs/decisions.md)
             self.counters.saturated += 1
-        if self._core is not None:
-            return self._core_step(self._core, msg.seq, t_sample, msg.x, msg.y, msg.z)
-        zero, cpg, gravity = self.calibration.arrays()
-        counts = mean_counts(sums, n)
-        accel = counts_to_mps2(counts, zero, cpg, gravity, self.calibration.matrix()) - self._bias
-        return self._filter_step(msg.seq, t_sample, A, accel, self._r)
+        est = self._est
+        if est is None:  # a raw node with a calibration has an estimator (_start_filter); a bug if not
+            self.counters.internal_errors += 1
+            self.restart()
+            return []
+        return self._step_raw(est, msg.seq, t_sample, msg.x, msg.y, msg.z)
 
     def _finish_calibration(self) -> None:
         accumulator, status = self._accumulator, self.status
@@ -555,56 +545,59 @@ class NodePipeline:
         self.state = NodeState.RUNNING
         self.changed = True
 
-    def _start_filter(self) -> None:
+    def _params(self) -> FilterParams:
+        """What the estimator is told about this node now (status, calibration, self._r)."""
         cfg, status, cal = self.config, self.status, self.calibration
-        if status is None:  # only called with a status
-            return
-        accel_var = self._r if cal is not None else np.full(3, 1.0)
-        pos_var = 0.0 if self.state is not NodeState.DIVERGED else LOST_VAR
+        period_us = 0 if status is None else status.period_us
         window = max(2, round(cfg.rest_window_s / self.period_s))
         if window > REST_WINDOW_MAX_SAMPLES:
             if not self._window_logged:
                 self._window_logged = True
                 log.warning("node %d: rest window %g s is %d samples at %d us: held at %d samples (%g s)", self.node,
-                            cfg.rest_window_s, window, status.period_us, REST_WINDOW_MAX_SAMPLES,
+                            cfg.rest_window_s, window, period_us, REST_WINDOW_MAX_SAMPLES,
                             REST_WINDOW_MAX_SAMPLES * self.period_s)  # fmt: skip
             window = REST_WINDOW_MAX_SAMPLES
-        rest = RestDetector(
-            window=window,
-            min_samples=max(1, round(cfg.rest_min_s / self.period_s)),
-            # the mean of `window` noisy samples wanders by sqrt(var/window): never call that motion
-            accel_mps2=cfg.rest_accel_mps2 + 3.0 * math.sqrt(float(np.sum(accel_var)) / window),
-            var_bound=cfg.rest_var_factor * float(np.sum(accel_var)),
-        )
-        if self.use_kernel and cal is not None and status.mode is Mode.RAW:
-            self._start_core(rest, pos_var, accel_var, cal, status)
-            return
-        self._kf = AxisKalman.at_rest(cfg.qc, accel_var, pos_var, pos_var)
-        self._rest = rest
-        self._recent = deque(maxlen=window)
-        self._bias_pending = deque()
-        self._k_prev = None
-
-    def _start_core(self, rest: RestDetector, pos_var: float, accel_var: np.ndarray, cal: Calibration,
-                    status: Status) -> None:  # fmt: skip
-        if self._core is not None:  # after a divergence: same node, same calibration, bias kept
-            self._core.restart(pos_var, accel_var.tolist())
-            return
-        cfg = self.config
-        self._rewinds_before = self.counters.rewinds
-        self._truncated_before = self.counters.truncated
-        self._sum_limit = status.oversample * ADC_MAX
-        self._period_s = self.period_s
-        self._core = _kernel.Core(
-            estimate=Estimate, node=self.node, qc=cfg.qc, r=self._r.tolist(), zupt_var=cfg.zupt_sd_mps**2,
-            bias_walk2=cfg.bias_walk_mps2**2, period_s=self.period_s, window=rest.window, need=rest.need,
-            rest_accel=rest.accel, var_bound=rest.var_bound, smoothing=cfg.smoothing,
-            history_steps=self._history_steps(_kernel.STEP_BYTES), zero=list(cal.zero_g_counts),
-            counts_per_g=list(cal.counts_per_g), gravity=list(cal.gravity_g), oversample=status.oversample,
-            bias=self._bias.tolist(), bias_var=self._bias_var.tolist(),
-            g_per_count=list(cal.g_per_count) if len(cal.g_per_count) == 9 else None,
+        accel_var = self._accel_var()
+        rest_accel, var_bound = FilterParams.rest_bounds(cfg, accel_var, window)
+        r = self._r
+        raw = status is not None and status.mode is Mode.RAW and cal is not None
+        return FilterParams(
+            qc=cfg.qc, r=(float(r[0]), float(r[1]), float(r[2])), zupt_var=cfg.zupt_sd_mps**2,
+            bias_walk2=cfg.bias_walk_mps2**2, period_s=self.period_s, window=window,
+            rest_min_samples=max(1, round(cfg.rest_min_s / self.period_s)), rest_accel=rest_accel,
+            var_bound=var_bound, smoothing=cfg.smoothing, history_steps=self._history_steps(),
             smooth_steps=SMOOTH_STEPS_PER_CALL,
+            oversample=1 if status is None else status.oversample,
+            zero=_vec3(cal.zero_g_counts) if raw and cal else (0.0, 0.0, 0.0),
+            counts_per_g=_vec3(cal.counts_per_g) if raw and cal else (1.0, 1.0, 1.0),
+            gravity=_vec3(cal.gravity_g) if raw and cal else (0.0, 0.0, 0.0),
+            g_per_count=tuple(float(v) for v in cal.g_per_count) if raw and cal and len(cal.g_per_count) == 9 else None,
         )  # fmt: skip
+
+    def _accel_var(self) -> tuple[float, float, float]:
+        """The filter's starting acceleration variance: the calibration's noise, else 1 (m/s^2)^2."""
+        if self.calibration is None:
+            return (1.0, 1.0, 1.0)
+        r = self._r
+        return (float(r[0]), float(r[1]), float(r[2]))
+
+    def _start_filter(self) -> None:
+        """A filter at the origin and at rest: a new estimator, or the node's restarted (after
+        a divergence: same calibration, bias kept, position unknown: LOST_VAR)."""
+        if self.status is None:  # only called with a status
+            return
+        pos_var = 0.0 if self.state is not NodeState.DIVERGED else LOST_VAR
+        if self._est is None:
+            self._est = self._make_estimator(self._params(), node=self.node, counters=self.counters,
+                                             bias=self._bias.tolist(), bias_var=self._bias_var.tolist())  # fmt: skip
+            self._fast_path_limits()
+        self._est.restart(pos_var, self._accel_var())
+
+    def _fast_path_limits(self) -> None:
+        status = self.status
+        if status is not None:
+            self._sum_limit = status.oversample * ADC_MAX
+            self._period_s = self.period_s
 
     def _diverged(self) -> list[Estimate]:
         """Restart the filter (same calibration, bias kept); the state says `diverged` until it
@@ -613,7 +606,6 @@ class NodePipeline:
         self.state, self.changed = NodeState.DIVERGED, True
         self._start_filter()
         self._recovering = max(RECOVERY_SAMPLES, round(RECOVERY_S / self.period_s))
-        self._history.clear()
         return []
 
     def _recover(self) -> None:
@@ -666,125 +658,47 @@ class NodePipeline:
         if not np.all(np.abs(pos) <= BOARD_POSITION_MAX_M):  # (false for NaN too)
             self.counters.bad_value += 1
             return []
-        r = np.full(3, self.config.position_sd_m**2)
-        if self._kf is None or self._board_jumped(pos, r):
-            if self._kf is not None:
+        r = self.config.position_sd_m**2
+        px, py, pz = float(pos[0]), float(pos[1]), float(pos[2])
+        est = self._est
+        # the board's position must pass the chi-square gate against the prediction
+        if est is None or not est.position_chi2(self._k, px, py, pz, r) <= FIX_GATE_CHI2:
+            if est is not None:
                 self.counters.jumps += 1
-            self._start_at_board(pos, integrator_to_m(np.array(entry["v"], dtype=float), cpg, self.period_s, 1), r)
-        return self._filter_step(seq, t_sample, P, pos, r, board_rest=all(entry["end"]))
+            est = self._start_at_board(pos, integrator_to_m(np.array(entry["v"], dtype=float), cpg, self.period_s, 1), r)
+        out = est.step_position(self._k, seq, t_sample, px, py, pz, all(entry["end"]))
+        if out is None:
+            return self._diverged()
+        if out and self.state is _DIVERGED:
+            self._recover()
+        self.counters.estimates += len(out)
+        return out
 
-    def _board_jumped(self, pos: np.ndarray, r: np.ndarray) -> bool:
-        """The board's position fails the chi-square gate (FIX_GATE_CHI2) against the prediction."""
-        kf = self._kf
-        if kf is None:
-            return True
-        dt = 0.0 if self._k_prev is None else (self._k - self._k_prev) * self.period_s
-        f = transition(dt)
-        x = kf.x @ f.T
-        p_pp = (f @ kf.p @ f.T)[:, P, P] + process_noise(dt, self.config.qc)[P, P]
-        d = pos - x[:, P]
-        return not float(np.sum(d * d / (p_pp + r))) <= FIX_GATE_CHI2
-
-    def _start_at_board(self, pos: np.ndarray, vel: np.ndarray, r: np.ndarray) -> None:
+    def _start_at_board(self, pos: np.ndarray, vel: np.ndarray, r: float) -> Estimator:
         """A position-mode filter that starts where the board says it is: position within the
         board's sd, velocity the board's with one sample's worth of position sd per period."""
-        self._r = r
+        self._r = np.full(3, r)
         self._start_filter()
-        kf = self._kf
-        if kf is None:  # _start_filter made one (position mode never runs the kernel)
-            return
-        vel_var = float(r[0]) / self.period_s**2
+        est = self._est
+        if est is None:  # _start_filter made one (a position-mode node has a status)
+            raise RuntimeError("no estimator after _start_filter")
+        accel_var = self._accel_var()
+        vel_var = r / self.period_s**2
         x = np.zeros((3, 3))
         x[:, P], x[:, V] = pos, np.where(np.isfinite(vel), vel, 0.0)
         p = np.zeros((3, 3, 3))
         for axis in range(3):
-            p[axis] = np.diag([float(r[axis]), vel_var, float(kf.p[axis, A, A])])
-        kf.x, kf.p = x, p
-        self._history.clear()
+            p[axis] = np.diag([r, vel_var, accel_var[axis]])
+        est.set_state(x, p)
         if self.state is not _DIVERGED:
             self.state, self.changed = NodeState.RUNNING, True
-
-    # --- the filter ------------------------------------------------------------------------
-
-    def _filter_step(self, seq: int, t_sample: float, component: int, z: np.ndarray, r: np.ndarray,
-                     board_rest: bool | None = None) -> list[Estimate]:  # fmt: skip
-        kf, rest = self._kf, self._rest
-        if kf is None or rest is None:  # unreachable by the mode table (ACCEPTS); a bug if not
-            self.counters.internal_errors += 1
-            self.restart()
-            return []
-        if not np.all(np.isfinite(z)):
-            self.counters.bad_value += 1
-            return []
-        dt = 0.0 if self._k_prev is None else (self._k - self._k_prev) * self.period_s
-        self._k_prev = self._k
-        stationary = rest.update(z) if board_rest is None else board_rest
-        if not stationary and self._recent:
-            self._rewind()  # the rest ended some samples ago: take back the ZUPTs the detector lagged into
-        before = (kf.x, kf.p)  # references: AxisKalman never writes its arrays in place
-        if dt > 0:
-            kf.predict(dt)
-            self._bias_var += self.config.bias_walk_mps2**2 * dt
-        kf.update(component, z, r)
-        if stationary:
-            kf.update(V, np.zeros(3), np.full(3, self.config.zupt_sd_mps**2))
-            if board_rest is None:
-                self._recent.append((*before, dt, component, z, r, seq, t_sample))
-                if component == A:
-                    self._learn_bias(z, r)
-        if kf.diverged():
-            return self._diverged()
-        if self.state is _DIVERGED:
-            self._recover()
-        out = [self._estimate(seq, t_sample, kf.x, kf.p, "filtered", stationary)]
-        if self.config.smoothing:
-            out += self._smooth(kf.step_record(), t_sample, seq, stationary)
-        self.counters.estimates += len(out)
-        return out
-
-    def _learn_bias(self, z: np.ndarray, r: np.ndarray) -> None:
-        """At rest the true acceleration is zero: what remains is bias. Samples are committed one
-        rest window late, so that the onset of a move (still called rest) never teaches it."""
-        self._bias_pending.append(z)
-        if len(self._bias_pending) > self._recent.maxlen:  # type: ignore[operator]
-            z_old = self._bias_pending.popleft()
-            gain = self._bias_var / (self._bias_var + r)
-            self._bias += gain * z_old
-            self._bias_var *= 1 - gain
-
-    def _rewind(self) -> None:
-        """Re-run the last rest window's samples without their zero-velocity updates.
-
-        The detector needs a window of evidence to say a rest is over, so the first samples of
-        a move were filtered as if at rest. Their estimates are out already (the live output is
-        causal) but the filter state, the smoother's segment and the bias learn the truth.
-        """
-        kf = self._kf
-        if kf is None:  # only called from _filter_step, which has a filter
-            return
-        entries = list(self._recent)
-        self._recent.clear()
-        self._bias_pending.clear()
-        kf.x, kf.p = entries[0][0], entries[0][1]
-        history = self._history
-        cut = len(history) - len(entries)  # the entry before the re-run ones starts the segment
-        keep = history[cut - 1] if cut > 0 else None
-        history.clear()
-        if keep is not None:
-            history.append(keep)
-        for _, _, dt, component, z, r, seq, t_sample in entries:
-            if dt > 0:
-                kf.predict(dt)
-            kf.update(component, z, r)
-            if self.config.smoothing:
-                self._push_history((kf.step_record(), t_sample, seq, False))
-        self.counters.rewinds += 1
+        return est
 
     # --- the smoother ----------------------------------------------------------------------
 
-    def _history_steps(self, step_bytes: int) -> int:
+    def _history_steps(self) -> int:
         """The history's length in steps: the byte budget, and max_segment_s once the period is known."""
-        steps = self._smoother_budget // step_bytes
+        steps = self._smoother_budget // STEP_BYTES
         if self.status is not None and self.status.period_us > 0:
             steps = min(steps, int(self.config.max_segment_s / self.period_s))
         return max(2, steps)
@@ -793,84 +707,25 @@ class NodePipeline:
         """A new byte budget for the history (the Dispatcher's share of smoother_total_mb). A
         segment under way that no longer fits loses its oldest steps, counted as truncated."""
         self._smoother_budget = nbytes
-        if self._core is not None:
-            self._core.set_history_steps(self._history_steps(_kernel.STEP_BYTES))
-            self.counters.truncated = self._truncated_before + self._core.truncated
-        steps = self._history_steps(PY_STEP_BYTES)
-        if steps != self._history.maxlen:
-            if len(self._history) > steps:
-                self._mark_truncated()
-            self._history = deque(self._history, maxlen=steps)  # keeps the newest
-
-    def _mark_truncated(self) -> None:
-        if not self._segment_truncated:
-            self._segment_truncated = True
-            self.counters.truncated += 1
-
-    def _push_history(self, entry: tuple[Step, float, int, bool]) -> None:
-        if len(self._history) == self._history.maxlen:  # full: the deque drops the oldest step
-            self._mark_truncated()
-        self._history.append(entry)
-
-    def _smooth(self, step: Step, t: float, seq: int, stationary: bool) -> list[Estimate]:
-        out = self._advance_smoothing() if self._jobs else []
-        history = self._history
-        was_moving = len(history) > 1
-        self._push_history((step, t, seq, stationary))
-        if not stationary:
-            return out
-        if was_moving:
-            self._jobs.append(_SmoothJob(history))
-        last = history[-1]  # the rest sample starts the next segment
-        history.clear()
-        history.append(last)
-        self._segment_truncated = False
-        return out
+        if self._est is not None:
+            self._est.set_history_steps(self._history_steps())
 
     def drain_smoothing(self) -> list[Estimate]:
         """Every pass under way run to its end, at once: for the end of an input (replay,
         evaluation), where no later sample would carry the rest out."""
-        out: list[Estimate] = self._core.drain() if self._core is not None else self._advance_smoothing(sys.maxsize)
+        out = self._est.drain() if self._est is not None else []
         self.counters.estimates += len(out)
-        return out
-
-    def _advance_smoothing(self, budget: int = SMOOTH_STEPS_PER_CALL) -> list[Estimate]:
-        """`budget` steps of the queued passes: backward steps, then estimates out."""
-        out: list[Estimate] = []
-        jobs = self._jobs
-        while budget > 0 and jobs:
-            job = jobs[0]
-            if job.k >= 0:
-                m = min(budget, job.k + 1)
-                rts_backward(job.steps, job.k - m + 1, job.k)
-                job.k -= m
-            else:
-                entries, steps = job.entries, job.steps
-                m = min(budget, len(entries) - job.e)
-                for i in range(job.e, job.e + m):
-                    _, tt, s, st = entries[i]
-                    step = steps[i]
-                    out.append(self._estimate(s, tt, step.x_post, step.p_post, "smoothed", st))
-                    entries[i] = steps[i] = None  # type: ignore[call-overload]  # freed as they go out
-                job.e += m
-                if job.e == len(entries):
-                    jobs.popleft()
-            budget -= m
         return out
 
     @property
     def smoothing_pending(self) -> int:
         """Smoothed estimates of ended segments not out yet (their passes are under way)."""
-        if self._core is not None:
-            return int(self._core.pending)
-        return sum(len(j.entries) - j.e for j in self._jobs)
+        return 0 if self._est is None else self._est.pending
 
-    def _estimate(self, seq: int, t: float, x: np.ndarray, p: np.ndarray, kind: str, stationary: bool) -> Estimate:
-        cols = x.T.tolist()  # rows: position, velocity, acceleration per axis
-        var = p.reshape(3, 9)[:, 0].tolist()
-        std = (math.sqrt(max(0.0, var[0])), math.sqrt(max(0.0, var[1])), math.sqrt(max(0.0, var[2])))
-        return Estimate(self.node, t, seq, kind, tuple(cols[P]), tuple(cols[V]), tuple(cols[A]),
-                        std, bool(stationary))  # fmt: skip
+    @property
+    def smoother_history(self) -> int:
+        """Steps the smoother holds now (bounded by the byte budget and max_segment_s)."""
+        return 0 if self._est is None else self._est.history
 
     def apply_fix(self, position: np.ndarray, sd: np.ndarray) -> FixResult:
         """An external position measurement (the paper's "recalibration points"), metres, with
@@ -904,42 +759,25 @@ class NodePipeline:
             self.set_filter_state(x, p)
             self.counters.fixes_reanchored += 1
         self._fix_refusals = 0
-        if self._core is not None:
-            if self._core.fix(z.tolist(), r.tolist()):
-                self._diverged()
-                return FixResult("diverged")
-            return FixResult()
-        kf = self._kf
-        if kf is None:  # filter_state() had one
+        est = self._est
+        if est is None:  # filter_state() had one
             return FixResult("not_running")
-        kf.update(P, z, r)
-        # the rest window's snapshots predate the fix: a rewind at the rest's end would restore
-        # one and drop the fix (and a re-anchor), so the rewind starts after it (the ZUPTs before stay)
-        self._recent.clear()
-        if kf.diverged():
+        if est.fix(z, r):
             self._diverged()
             return FixResult("diverged")
-        if self._history:  # the smoother sees the fix as part of the latest step
-            step = self._history[-1][0]
-            step.x_post, step.p_post = kf.x, kf.p
         return FixResult()
 
     def filter_state(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """The filter's x (3 axes, 3 states) and P (3, 3, 3), whichever implementation runs."""
-        if self._core is not None:
-            x, p, _, _ = self._core.state()
-            return np.frombuffer(x).reshape(3, 3).copy(), np.frombuffer(p).reshape(3, 3, 3).copy()
-        if self._kf is not None:
-            return self._kf.x, self._kf.p
-        return None
+        """The filter's x (3 axes, 3 states) and P (3, 3, 3), copies."""
+        if self._est is None:
+            return None
+        x, p, _, _ = self._est.state()
+        return x, p
 
     def set_filter_state(self, x: np.ndarray, p: np.ndarray) -> None:
         """Overwrite the filter state (the fix gate's re-anchor; tests provoke a numerical blow-up with it)."""
-        if self._core is not None:
-            self._core.set_state(np.ascontiguousarray(x, float).tobytes(), np.ascontiguousarray(p, float).tobytes())
-        elif self._kf is not None:
-            self._kf.x, self._kf.p = np.array(x, float), np.array(p, float)
-            self._recent.clear()  # a rewind never restores a state from before this one
+        if self._est is not None:
+            self._est.set_state(x, p)  # (a rewind never restores a state from before this one)
 
     # --- reporting -------------------------------------------------------------------------
 
@@ -955,6 +793,10 @@ class NodePipeline:
         out["calibration"] = None if self.calibration is None else self.calibration.summary()
         out["counters"] = asdict(self.counters)
         return out
+
+
+def _vec3(v: tuple[float, ...]) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
 
 
 __all__ = ["NODE_STATES", "Axis", "FixResult", "NodePipeline", "NodeState", "PipelineCounters"]

@@ -21,7 +21,7 @@ def counts_to_mps2(counts: np.ndarray, zero_g_counts: np.ndarray, counts_per_g: 
     With `g_per_count` (3x3, the inverse of a six-position fit's sensitivity matrix) cross-axis
     coupling and the mounting rotation come out too, and the result is in the board's frame;
     without it each axis is divided by its own sensitivity. The matrix product is written out
-    term by term in the order _kernel.c uses, so that both round alike.
+    term by term in the order estimator.py uses, so that both round alike.
     """
     d = counts - zero_g_counts
     if g_per_count is None:

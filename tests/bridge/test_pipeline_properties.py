@@ -41,7 +41,7 @@ from bridge.cli import main as cli_main
 from bridge.config import RecordConfig
 from bridge.dispatch import Dispatcher
 from bridge.pipeline.calibration import CalibrationStore
-from bridge.pipeline.node import ASSEMBLY_DEPTH, KERNEL_AVAILABLE, NODE_STATES, NodePipeline
+from bridge.pipeline.node import ASSEMBLY_DEPTH, KERNEL_AVAILABLE, NODE_STATES, REST_WINDOW_MAX_SAMPLES, NodePipeline
 from bridge.recorder import Recorder
 from protocol import Axis, IntegratorFlag, Message, Mode, Position, RawSample, Status, StatusFlag, Velocity
 from protocol.messages import OVERSAMPLE_MAX, OVERSAMPLE_MIN
@@ -253,16 +253,17 @@ def _check_bounded(pipe: NodePipeline) -> None:
     assert pipe.state in NODE_STATES, pipe.state
     assert pipe.counters.internal_errors == 0
     assert len(pipe._assembly) <= ASSEMBLY_DEPTH  # noqa: SLF001  bounded internals are the property tested
-    window = pipe._recent.maxlen or 2  # noqa: SLF001  bounded internals are the property tested
-    assert len(pipe._recent) <= window and len(pipe._bias_pending) <= window + 1  # noqa: SLF001  bounded internals are the property tested
-    if pipe.status is not None and pipe.period_s > 0:
+    est = pipe._est  # noqa: SLF001  bounded internals are the property tested
+    if est is not None and pipe.status is not None and pipe.period_s > 0:
+        window = est.params.window
+        assert window <= REST_WINDOW_MAX_SAMPLES
         # the smoother's segment: capped at max_segment_s (plus the rewind window it re-runs)
         cap = pipe.config.max_segment_s / pipe.period_s + window + 2
-        assert len(pipe._history) <= cap  # noqa: SLF001  bounded internals are the property tested
-        if pipe._core is not None:  # noqa: SLF001  bounded internals are the property tested
-            assert pipe._core.history <= cap  # noqa: SLF001  bounded internals are the property tested
-    if pipe._rest is not None:  # noqa: SLF001  bounded internals are the property tested
-        assert len(pipe._rest._buf) == pipe._rest.window  # noqa: SLF001  bounded internals are the property tested
+        assert est.history <= cap
+        if not pipe.estimator_module.COMPILED:  # the rings, where Python can see them
+            assert est._rec_len <= window and est._pend_len <= window  # noqa: SLF001  bounded internals are the property tested
+            assert len(est._rec) == window * 42 and len(est._pend) == 3 * (window + 1)  # noqa: SLF001  bounded internals are the property tested
+            assert len(est._rest._buf) == 3 * window  # noqa: SLF001  bounded internals are the property tested
 
 
 def _run(traffic: Traffic, kernel: bool) -> tuple[list[Any], Dispatcher]:

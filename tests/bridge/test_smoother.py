@@ -4,7 +4,6 @@ RTS pass goes out a slice per filter step instead of all at once."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import tracemalloc
 from typing import Any
@@ -16,8 +15,9 @@ from bridge import config as config_mod
 from bridge.dispatch import Dispatcher
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import Calibration
-from bridge.pipeline.kalman import P, V, rts
-from bridge.pipeline.node import KERNEL_AVAILABLE, PY_STEP_BYTES, SMOOTH_STEPS_PER_CALL
+from bridge.pipeline.estimator import STEP_BYTES
+from bridge.pipeline.kalman import P, Step, V, rts, transition
+from bridge.pipeline.node import KERNEL_AVAILABLE, SMOOTH_STEPS_PER_CALL
 from protocol import Mode, RawSample, Status, StatusFlag
 
 OVERSAMPLE = 8
@@ -46,15 +46,24 @@ def _dispatcher(kernel: bool, period_us: int, nodes: tuple[int, ...] = (1,), **k
 
 
 def _history_len(pipe: NodePipeline) -> int:
-    return pipe._core.history if pipe._core is not None else len(pipe._history)  # noqa: SLF001  the smoother's held steps (Python or compiled) are what is tested
+    return pipe.smoother_history
 
 
 def _step_bytes(kernel: bool) -> int:
-    if kernel:
-        from bridge.pipeline import _kernel
+    return STEP_BYTES  # the same compiled and interpreted (estimator.STEP_DOUBLES doubles)
 
-        return int(_kernel.STEP_BYTES)
-    return PY_STEP_BYTES
+
+def _job_steps(job: Any) -> tuple[list[Step], list[int]]:
+    """A queued pass of the interpreted estimator as kalman.Steps (for the reference rts) and seqs:
+    its ring of STEP_DOUBLES-double steps, laid out as estimator.py's offsets say."""
+    steps, seqs = [], []
+    for i in range(job.length):
+        o = job.at(i)
+        v = np.array(job.steps[o : o + STEP_BYTES // 8])
+        steps.append(Step(transition(float(v[0])), v[1:10].reshape(3, 3), v[10:37].reshape(3, 3, 3),
+                          v[37:46].reshape(3, 3), v[46:73].reshape(3, 3, 3)))  # fmt: skip
+        seqs.append(int(v[74]))
+    return steps, seqs
 
 
 def _smoother_bytes() -> int:
@@ -88,16 +97,16 @@ def test_history_is_bounded_in_bytes(kernel: bool, period_us: int) -> None:
 def test_truncated_segment_is_smoothed_over_its_newest_part() -> None:
     disp = _dispatcher(False, 10000, smoother_budget_mb=0.1)
     pipe = disp.pipelines[1]
-    cap = 100_000 // PY_STEP_BYTES
+    cap = 100_000 // STEP_BYTES
     seq, snapshot, smoothed = 0, None, []
     for seq in range(3000):
         msg = _moving(1, seq, 0.01) if seq < 500 else _resting(1, seq)
         out = disp.feed(seq * 0.01, msg)
         smoothed += [e for e in out if e.kind == "smoothed"]
-        jobs = pipe._jobs  # noqa: SLF001  the queued pass, which no output shows yet
+        est = pipe._est  # noqa: SLF001  the queued pass, which no output shows yet
+        jobs = est._jobs if est is not None else []  # noqa: SLF001  (the interpreted estimator's: kernel=False)
         if snapshot is None and jobs:  # the segment just ended: its pass is queued, not begun
-            job = jobs[0]
-            snapshot = ([dataclasses.replace(s) for s in job.steps], [e[2] for e in job.entries])
+            snapshot = _job_steps(jobs[0])
         if snapshot is not None and not jobs:
             break
     assert snapshot is not None and pipe.counters.truncated == 1
@@ -178,7 +187,7 @@ def test_kernel_truncates_like_the_python_path() -> None:
     """Byte budgets that give both paths the same cap (their steps differ in size), shrunk in the
     middle of a segment: the same estimates to 1e-9, the same counters."""
     cfg = config_mod.parse({})
-    caps = ((PY_STEP_BYTES, 400), (_step_bytes(True), 400))
+    caps = ((STEP_BYTES, 400), (STEP_BYTES, 400))
     outs, pipes = [], []
     for kernel, (step_bytes, cap) in zip((False, True), caps, strict=True):
         pipe = NodePipeline(1, config=cfg.pipeline, analog=cfg.analog(1), preset=PRESET, kernel=kernel,
@@ -195,7 +204,7 @@ def test_kernel_truncates_like_the_python_path() -> None:
         outs.append(out + pipe.drain_smoothing())
         pipes.append(pipe)
     slow, fast = outs
-    assert pipes[1]._core is not None and pipes[0]._core is None  # noqa: SLF001  both paths must really have run: one compiled, one Python
+    assert pipes[1].estimator_module.COMPILED and not pipes[0].estimator_module.COMPILED  # both really ran
     assert pipes[0].counters == pipes[1].counters and pipes[0].counters.truncated == 1
     assert 250 + 300 < sum(e.kind == "smoothed" for e in slow) < 250 + 1000
     assert len(slow) == len(fast)

@@ -53,12 +53,36 @@ def _run(venv: pathlib.Path, cwd: pathlib.Path, *args: str, timeout: float = 60)
 def test_sdist_carries_what_the_wheel_needs(dists: pathlib.Path) -> None:
     (sdist,) = dists.glob("*.tar.gz")
     names = {n.split("/", 1)[1] for n in tarfile.open(sdist).getnames() if "/" in n}
-    assert {"bridge/pipeline/_kernel.c", "bridge/estimate.schema.json", "protocol/SPEC.md",
-            "protocol/accelbridge.dbc", "protocol/vectors.json", "setup.py"} <= names  # fmt: skip
+    assert {"bridge/pipeline/estimator.py", "bridge/pipeline/estimator.pxd", "bridge/estimate.schema.json",
+            "protocol/SPEC.md", "protocol/accelbridge.dbc", "protocol/vectors.json", "setup.py"} <= names  # fmt: skip
     (wheel,) = dists.glob("*.whl")
     inside = set(zipfile.ZipFile(wheel).namelist())
     assert {"bridge/estimate.schema.json", "protocol/accelbridge.dbc", "protocol/vectors.json"} <= inside
-    assert any(n.startswith("bridge/pipeline/_kernel.") and n.endswith(".so") for n in inside), "compiled path missing"
+    assert any(n.startswith("bridge/pipeline/estimator.") and n.endswith(".so") for n in inside), "compiled path missing"
+    # the pure-Python fallback beside it: the same source, and the shim for a CPython without Cython
+    assert {"bridge/pipeline/estimator.py", "bridge/pipeline/_cython_shim.py"} <= inside
+
+
+FALLBACK = """
+import importlib.util, pathlib, sys
+sys.modules["cython"] = None  # import cython raises ImportError: a CPython without Cython
+import bridge.pipeline.estimator as compiled
+from bridge.pipeline.params import FilterParams
+path = pathlib.Path(compiled.__file__).with_name("estimator.py")
+spec = importlib.util.spec_from_file_location("bridge.pipeline._fallback", path)
+est = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(est)
+print(est.COMPILED, est.cython.__name__.rsplit("_", 1)[-1])
+class Counters:
+    rewinds = truncated = bad_value = 0
+params = FilterParams(qc=10.0, r=(1e-3,) * 3, zupt_var=4e-6, bias_walk2=1e-6, period_s=0.01, window=5,
+                      rest_min_samples=10, rest_accel=0.05, var_bound=0.02, smoothing=True, history_steps=100,
+                      smooth_steps=8, oversample=8, zero=(512.0,) * 3, counts_per_g=(204.8,) * 3, gravity=(0.0, 0.0, 1.0))
+e = est.Estimator(params, node=1, counters=Counters())
+e.restart(0.0, params.r)
+out = e.step_raw(0, 0, 0.0, 4096.0, 4096.0, 5734.4) + e.step_raw(1, 1, 0.01, 4096.0, 4096.0, 5734.4)
+print(len(out))
+"""
 
 
 def test_installed_commands_run_without_the_checkout(venv: pathlib.Path, tmp_path: pathlib.Path) -> None:
@@ -69,6 +93,10 @@ def test_installed_commands_run_without_the_checkout(venv: pathlib.Path, tmp_pat
     *files, kernel = where.stdout.split()
     assert all(f.startswith(str(venv)) for f in files), files  # the wheel's copy, not the checkout's
     assert kernel == "True"
+    # the fallback: the wheel's estimator.py run interpreted where no Cython is importable
+    fallback = _run(venv, tmp_path, "python", "-c", FALLBACK)
+    assert fallback.returncode == 0, fallback.stderr
+    assert fallback.stdout.split() == ["False", "shim", "2"], fallback.stdout
     assert _run(venv, tmp_path, "accelbridge", "--version").stdout.startswith("accelbridge ")
 
     log = tmp_path / "run.log"

@@ -1,0 +1,123 @@
+# The C types of estimator.py for Cython (an "augmenting" .pxd, as aioesphomeapi writes them):
+# estimator.py stays plain, typed Python that mypy checks and CPython runs; setup.py compiles it
+# with these declarations (annotation_typing off: the .py's annotations are for mypy only).
+# Keep every attribute the .py assigns declared here (a cdef class has no __dict__), and each
+# function's locals typed so that the per-sample path touches no Python object but the output.
+import cython
+from libc.math cimport isfinite, sqrt
+
+cdef double _G0, _DIVERGED_VAR, _HYST
+cdef Py_ssize_t _SD, _HMIN, _FDT, _XPRI, _PPRI, _XPOST, _PPOST, _T, _SEQ, _ST, _RS, _RDT, _RZ, _RT, _RSEQ
+
+@cython.locals(i=Py_ssize_t)
+cdef void _copy(double[::1] dst, Py_ssize_t d0, double[::1] src, Py_ssize_t s0, Py_ssize_t n) noexcept
+
+@cython.locals(col=Py_ssize_t, piv=Py_ssize_t, i=Py_ssize_t, j=Py_ssize_t, k=Py_ssize_t, t=double, m=double, s=double)
+cdef void _solve3(double[::1] b, double[::1] rhs) noexcept
+
+
+cdef class RestDetector:
+    cdef public Py_ssize_t window, min_samples
+    cdef public double accel, var_bound
+    cdef public bint stationary
+    cdef Py_ssize_t _need, _n, _i, _quiet
+    cdef double[::1] _buf
+    cdef double _sx, _sy, _sz, _qx, _qy, _qz
+
+    @cython.locals(buf=double[::1], i=Py_ssize_t)
+    cpdef void reset(self)
+
+    @cython.locals(buf=double[::1], j=Py_ssize_t, ox=double, oy=double, oz=double, n=double, mx=double, my=double,
+                   mz=double, var=double, v=double, mag=double, scale=double)
+    cdef bint _update(self, double x, double y, double z) noexcept
+
+
+cdef class _Job:
+    cdef public double[::1] steps
+    cdef public Py_ssize_t alloc, head, length, k, e
+
+    cdef Py_ssize_t at(self, Py_ssize_t i) noexcept
+
+
+cdef class Estimator:
+    cdef public object node, counters, params
+    cdef double[::1] _x, _p, _x_prior, _p_prior, _r, _zero, _cpg, _grav, _m, _bias, _bias_var, _sb, _sc, _sg
+    cdef double[::1] _hist, _rec, _pend
+    cdef Py_ssize_t _hist_alloc, _hist_head, _hist_len, _hist_max, _window, _rec_len, _rec_head, _pend_len, _pend_head
+    cdef Py_ssize_t _smooth_steps
+    cdef object _jobs
+    cdef double _qc, _zupt_var, _bias_walk2, _period_s, _f_dt
+    cdef int _oversample
+    cdef bint _smoothing, _has_m, _have_prev, _segment_truncated
+    cdef long long _k_prev
+    cdef RestDetector _rest
+
+    @cython.locals(x=double[::1], p=double[::1], i=Py_ssize_t, a=Py_ssize_t)
+    cdef void _start(self, double pos_var, double a0, double a1, double a2) noexcept
+
+    @cython.locals(x=double[::1], p=double[::1], h=double, dt2=double, dt3=double, dt4=double, dt5=double, qc=double,
+                   q00=double, q01=double, q02=double, q11=double, q12=double, q22=double, a=Py_ssize_t, b=Py_ssize_t,
+                   c=Py_ssize_t, x0=double, x1=double, x2=double, p00=double, p01=double, p02=double, p10=double,
+                   p11=double, p12=double, p20=double, p21=double, p22=double, f00=double, f01=double, f02=double,
+                   f10=double, f11=double, f12=double, n00=double, n01=double, n02=double, n10=double, n11=double,
+                   n12=double, n20=double, n21=double, n22=double)
+    cdef void _predict(self, double dt) noexcept
+
+    @cython.locals(x=double[::1], p=double[::1], a=Py_ssize_t, b=Py_ssize_t, c=Py_ssize_t, row=Py_ssize_t, z=double,
+                   r=double, c0=double, c1=double, c2=double, s=double, k0=double, k1=double, k2=double,
+                   innovation=double)
+    cdef void _update(self, Py_ssize_t comp, double z0, double z1, double z2, double r0, double r1, double r2) noexcept
+
+    @cython.locals(x=double[::1], p=double[::1], total=double, sp=double, worst=double, i=Py_ssize_t, a=Py_ssize_t)
+    cdef bint _diverged(self) noexcept
+
+    cpdef object step_raw(self, long long k, long long seq, double t, double sx, double sy, double sz)
+
+    @cython.locals(n=Py_ssize_t, i=Py_ssize_t, k=cython.longlong, t=double, period=double)
+    cpdef tuple step_raw_many(self, double anchor, const long long[:] ks, const long long[:] seqs,
+                              const long long[:] xs, const long long[:] ys, const long long[:] zs)
+
+    @cython.locals(n=double, zero=double[::1], cpg=double[::1], grav=double[::1], bias=double[::1], m=double[::1],
+                   r=double[::1], rec=double[::1], d0=double, d1=double, d2=double, g0=double, g1=double, g2=double,
+                   z0=double, z1=double, z2=double, dt=double, bw=double, zv=double, stationary=bint, o=Py_ssize_t,
+                   i=Py_ssize_t)
+    cdef bint _raw(self, long long k, long long seq, double t, double sx, double sy, double sz, list out) except -1
+
+    @cython.locals(dt=double, bw=double, zv=double, r=double[::1], i=Py_ssize_t)
+    cpdef object step_position(self, long long k, long long seq, double t, double px, double py, double pz,
+                               bint board_rest)
+
+    cdef bint _finish(self, long long seq, double t, bint stationary, list out) except -1
+
+    @cython.locals(dt=double, h=double, q00=double, x=double[::1], p=double[::1], total=double, a=Py_ssize_t,
+                   b=Py_ssize_t, c=Py_ssize_t, pred=double, row0=double, row1=double, row2=double, p_pp=double, d=double)
+    cpdef double position_chi2(self, long long k, double px, double py, double pz, double r)
+
+    @cython.locals(n=Py_ssize_t, w=Py_ssize_t, first=Py_ssize_t, rec=double[::1], keep=Py_ssize_t, src=Py_ssize_t,
+                   r=double[::1], i=Py_ssize_t, o=Py_ssize_t, dt=double)
+    cdef void _rewind(self)
+
+    @cython.locals(cap=Py_ssize_t, pend=double[::1], o=Py_ssize_t, bias=double[::1], bias_var=double[::1],
+                   r=double[::1], i=Py_ssize_t, gain=double)
+    cdef void _learn_bias(self, double z0, double z1, double z2) noexcept
+
+    cdef void _mark_truncated(self)
+
+    @cython.locals(drop=Py_ssize_t, cap=Py_ssize_t, grown=double[::1], i=Py_ssize_t, o=Py_ssize_t, h=double[::1])
+    cdef void _hist_push(self, double t, double seq, bint stationary)
+
+    @cython.locals(was_moving=bint, last=Py_ssize_t, fresh=double[::1])
+    cdef void _smooth(self, list out, double t, long long seq, bint stationary)
+
+    @cython.locals(job=_Job, m=Py_ssize_t, i=Py_ssize_t, o=Py_ssize_t, steps=double[::1])
+    cdef void _advance(self, list out, Py_ssize_t budget)
+
+    @cython.locals(dt=double, hh=double, ident=bint, b=double[::1], ct=double[::1], g=double[::1], a=Py_ssize_t,
+                   pk=Py_ssize_t, pp=Py_ssize_t, i=Py_ssize_t, j=Py_ssize_t, p0=double, p1=double, p2=double,
+                   xk=Py_ssize_t, xn=Py_ssize_t, xp=Py_ssize_t, dx0=double, dx1=double, dx2=double, pn=Py_ssize_t,
+                   gd0=double, gd1=double, gd2=double)
+    cdef void _rts_step(self, double[::1] h, Py_ssize_t s, Py_ssize_t nx) noexcept
+
+    @cython.locals(v0=double, v1=double, v2=double)
+    cdef object _emit(self, double[::1] xs, Py_ssize_t xo, double[::1] ps, Py_ssize_t po, double t, long long seq,
+                      str kind, bint stationary)

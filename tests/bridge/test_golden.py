@@ -1,0 +1,41 @@
+"""Replay output before and after issue 13 (one estimator, one source): the estimates of
+tests/bridge/golden_trace.py's trace, recorded by the code before it (the C kernel in raw mode,
+node.py's numpy filter in position mode; `python -m tests.bridge.golden_trace OUT` at commit
+34ade34), against today's estimator, compiled and interpreted. Discrete fields and times the
+same; numbers within 1e-9 relative (the position-mode filter then was numpy's matmul order,
+now the written-out one: 1e-13 apart); the counters the same."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import pathlib
+from typing import Any
+
+import pytest
+
+from tests.bridge import golden_trace
+from tests.support import KERNELS
+
+GOLDEN = pathlib.Path(__file__).parent / "data" / "estimator_golden.json.gz"
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_the_trace_gives_what_it_gave_before(kernel: bool, tmp_path: pathlib.Path) -> None:
+    with gzip.open(GOLDEN, "rt") as f:
+        before: dict[str, Any] = json.load(f)
+    estimates, disp = golden_trace.run(tmp_path, kernel=kernel)
+    now = json.loads(json.dumps(golden_trace.record(estimates, disp)))  # (JSON's keys and lists, as recorded)
+    assert len(now["estimates"]) == len(before["estimates"]) > 10000
+    numbers = 0
+    for a, b in zip(now["estimates"], before["estimates"], strict=True):
+        assert a[:5] == b[:5]  # node, seq, kind, stationary, t
+        if len(b) > 5:
+            numbers += 1
+            for x, y in zip(a[5], b[5], strict=True):
+                assert abs(x - y) <= 1e-9 * max(1.0, abs(y)), (a, b)
+    assert numbers > 1000
+    assert now["counters"] == before["counters"]
+    assert before["counters"]["1"]["diverged"] == 1 and before["counters"]["1"]["fixes"] == 1
+    assert before["counters"]["2"]["truncated"] == 1 and before["counters"]["1"]["rewinds"] > 0
+    assert {row[2] for row in before["estimates"] if row[0] == 3} == {"filtered", "smoothed"}  # position mode
