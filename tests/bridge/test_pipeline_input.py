@@ -148,13 +148,13 @@ def test_an_internal_error_restarts_only_that_node() -> None:
     def boom(*args: object) -> list:
         raise ZeroDivisionError("a bug")
 
-    broken._on_raw = boom  # type: ignore[method-assign]  # noqa: SLF001  a bug in this node's path, not a stub of what is tested
+    broken._step_raw = boom  # type: ignore[method-assign]  # noqa: SLF001  a bug in this node's path (fast or not), not a stub of what is tested
     for s in range(120, 125):
         assert disp.feed(s * 0.01, _rest(s, rng)) == []
     assert broken.counters.internal_errors == 5
     assert disp.pipelines[other].counters.internal_errors == 0
     assert disp.feed(1.3, RawSample(other, 130, *REST))  # the other node still estimates
-    del broken._on_raw  # noqa: SLF001  the bug goes away: the node works again, on a new timeline
+    del broken._step_raw  # noqa: SLF001  the bug goes away: the node works again, on a new timeline
     assert broken.state in NODE_STATES
     assert broken._seq.last is None  # noqa: SLF001  the timeline restarts: no seq kept
 
