@@ -8,7 +8,7 @@ Sections (none of this is a timed test; the test suite checks correctness, this 
               64-byte chunks as a serial port delivers them
 2. pipeline   samples/s on one core through the full per-node pipeline (calibration, filter,
               rest detection, bias, smoothing, JSON of every estimate) for 1, 8 and 64 nodes, the
-              same with the Python reference path instead of bridge/pipeline/_kernel.c, and
+              same with bridge/pipeline/estimator.py run interpreted instead of compiled, and
               the naive baseline in the same run: a filterpy 9-state KalmanFilter predict + update
               per sample and json.dumps per estimate, same model and noise settings
 3. scaling    cost per sample from 100 Hz to 10 kHz per node
@@ -163,7 +163,7 @@ def bench_pipeline(samples: int) -> tuple[list[dict[str, Any]], list[dict[str, A
         frames = frames_for(nodes, max(300, samples // nodes))
         n = sum(isinstance(m, RawSample) for _, m in frames)
         t, n_est, disp = run_pipeline(frames)
-        t_python, _, _ = run_pipeline(frames, kernel=False)  # the reference path, where _kernel is not built
+        t_python, _, _ = run_pipeline(frames, kernel=False)  # estimator.py interpreted: where it is not compiled
         t_naive = run_naive(naive_inputs(frames, disp), 0.01)
         tracemalloc.start()
         _, _, disp2 = run_pipeline(frames[: max(1, len(frames) // 4)])

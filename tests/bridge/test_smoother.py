@@ -182,6 +182,28 @@ def test_the_end_of_an_input_drains_the_passes_under_way(kernel: bool) -> None:
     assert {e.kind for e in drained} == {"smoothed"} and disp.drain() == []
 
 
+@pytest.mark.parametrize("kernel", PATHS)
+def test_a_new_period_keeps_the_passes_under_way(kernel: bool) -> None:
+    """A STATUS with a new period (same mode: the filter goes on, retimed) after a segment ended:
+    its smoothed estimates still go out. (Before issue 13 the compiled path dropped them.)"""
+    disp = _dispatcher(kernel, 1000)
+    pipe = disp.pipelines[1]
+    seq = 0
+    for seq in range(3000):
+        disp.feed(seq * 0.001, _moving(1, seq, 0.001) if seq < 2000 else _resting(1, seq))
+        if pipe.smoothing_pending:
+            break
+    pending = pipe.smoothing_pending
+    assert pending > 2000
+    disp.feed(seq * 0.001, Status(1, 1, Mode.RAW, OVERSAMPLE, StatusFlag.STREAMING | StatusFlag.CALIBRATED, 2000))
+    assert pipe.counters.restarts == 1 and pipe.smoothing_pending == pending
+    smoothed = [e for k in range(1, 600) for e in disp.feed(seq * 0.001 + k * 0.002, _resting(1, seq + k))
+                if e.kind == "smoothed"]  # fmt: skip
+    smoothed += disp.drain()
+    # (the retimed rest detector takes a window to call the rest again: a short segment of its own follows)
+    assert len([e for e in smoothed if e.seq <= seq]) == pending
+
+
 @pytest.mark.skipif(not KERNEL_AVAILABLE, reason="kernel not built")
 def test_kernel_truncates_like_the_python_path() -> None:
     """Byte budgets that give both paths the same cap (their steps differ in size), shrunk in the
