@@ -68,19 +68,29 @@ async def _bridge_session(tmp: pathlib.Path, broker: PrivateBroker, sim_args: li
         sim.stop()
 
 
-def _check_tracking(collector: Collector, truth: dict, samples: dict) -> None:
+def _check_tracking(collector: Collector, truth: dict, samples: dict | None) -> None:
+    """Estimates track the truth. With `samples` (what the board sent, per node), all but the
+    first 1.6 s arrive (calibration, the first STATUS); without (a pty, which drops what nobody
+    reads before the bridge opens it, however long the bridge takes to start), every sample from
+    the first estimate to the last one arrives and they span at least 2 s (a bridge that meets the
+    board moving waits for its next rest to calibrate)."""
     est = collector.estimates()
     assert est, "no estimates arrived"
     for e in est[:: max(1, len(est) // 200)]:
         jsonschema.validate(e, SCHEMA)
     for node in NODES:
         mine = [e for e in est if e["node"] == node]
-        # calibration (1 s) and the first STATUS cost the first samples; the rest all arrive
-        assert len(mine) >= samples[str(node)] - 160, (node, len(mine), samples)
-        errors = [np.linalg.norm(np.subtract(e["position"], truth[node, e["seq"]])) for e in mine]
+        if samples is not None:
+            assert len(mine) >= samples[str(node)] - 160, (node, len(mine), samples)
+        else:
+            span = mine[-1]["seq"] - mine[0]["seq"] + 1  # (no wrap: 16 s at 100 Hz)
+            assert len(mine) == span and span >= 200, (node, len(mine), span)
+        # the origin is where the node was when it calibrated: the truth there (0 from a start at rest)
+        origin = np.asarray(truth[node, mine[0]["seq"]])
+        errors = [np.linalg.norm(np.subtract(e["position"], truth[node, e["seq"]] - origin)) for e in mine]
         rms = float(np.sqrt(np.mean(np.square(errors))))
         assert rms < 0.25, (node, rms)
-        travelled = max(np.linalg.norm(truth[node, e["seq"]]) for e in mine)
+        travelled = max(np.linalg.norm(truth[node, e["seq"]] - origin) for e in mine)
         assert travelled > 0.3  # the scenario moved: tracking it is not trivially zero
         seqs = [e["seq"] for e in mine]
         assert seqs == sorted(seqs)
@@ -117,9 +127,11 @@ async def test_bridge_over_socketcand(tmp_path: pathlib.Path, broker: PrivateBro
 
 async def test_bridge_over_uart_pty(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
     source = lambda ready: uart_source(ready["device"])  # noqa: E731
-    collector, done, info = await _bridge_session(tmp_path, broker, ["--transport", "uart-pty"], source)
-    # the pty drops what nobody reads before the bridge opens it: compare what arrived
-    _check_tracking(collector, info["truth"], {k: v - 200 for k, v in done["samples"].items()})
+    # 16 s, not 9: a bridge that starts late meets the board moving and calibrates at its next
+    # rest; the scenario must still move after that for the tracking check to mean something
+    collector, done, info = await _bridge_session(tmp_path, broker, ["--transport", "uart-pty"], source, duration=16.0)
+    # the pty drops what nobody reads before the bridge opens it: what arrives must be whole
+    _check_tracking(collector, info["truth"], None)
     _check_states(collector)
 
 
