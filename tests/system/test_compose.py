@@ -36,11 +36,15 @@ def test_every_command_parses(name: str) -> None:
         assert cfg.mqtt.host in COMPOSE["services"]
 
 
-def test_dockerfile_copies_what_exists() -> None:
+def test_dockerfile_copies_what_exists_and_what_the_build_needs() -> None:
+    copied: set[str] = set()
     for line in (REPO / "Dockerfile").read_text().splitlines():
-        if line.startswith("COPY "):
+        if line.startswith("COPY ") and "--from=" not in line:  # (--from: a file of an earlier stage)
             for src in line.split()[1:-1]:
                 assert (REPO / src).exists(), src
+                copied.add(src)
+    # the build runs setup.py (the compiled estimator) over every package pyproject.toml names
+    assert {"pyproject.toml", "setup.py", "README.md", "protocol", "bridge", "device_sim"} <= copied, copied
 
 
 def test_only_loopback_is_published() -> None:
