@@ -17,7 +17,7 @@ from protocol import Command, FrameError, Message, RawSample
 
 from ..config import Config
 from ..pipeline import Estimate, NodePipeline
-from ..pipeline.calibration import Calibration, CalibrationStore
+from ..pipeline.calibration import CalibrationStore
 from ..pipeline.node import smoother_share
 
 log = logging.getLogger("accelbridge.dispatch")
@@ -25,13 +25,9 @@ ERROR_LOG_INTERVAL_S: Final = 60.0
 
 
 class Dispatcher:
-    def __init__(self, config: Config, *, store: CalibrationStore | None = None,
-                 presets: dict[int, Calibration] | None = None, kernel: bool | None = None,
-                 six_positions: dict[int, Calibration] | None = None) -> None:  # fmt: skip
+    def __init__(self, config: Config, *, store: CalibrationStore | None = None, kernel: bool | None = None) -> None:
         self.config = config
-        self.six_positions = six_positions or {}  # given from outside (the evaluation); else from the store
         self.kernel = kernel  # None: the compiled estimator when built (node.py)
-        self.presets = presets or {}
         self.store = store if store is not None else CalibrationStore(config.state_dir)
         self.pipelines: dict[int, NodePipeline] = {}
         self.errors: Counter[str] = Counter()
@@ -54,8 +50,7 @@ class Dispatcher:
         pipe = self.pipelines.get(node)
         if pipe is None:
             pipe = NodePipeline(node, config=self.config.pipeline, analog=self.config.analog(node), store=self.store,
-                                preset=self.presets.get(node), kernel=self.kernel,
-                                six_position=self.six_positions.get(node))  # fmt: skip
+                                kernel=self.kernel)  # fmt: skip
             self.add_pipeline(pipe)
         return pipe
 

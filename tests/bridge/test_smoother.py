@@ -38,8 +38,11 @@ def _resting(node: int, seq: int) -> RawSample:
 
 def _dispatcher(kernel: bool, period_us: int, nodes: tuple[int, ...] = (1,), **keys: Any) -> Dispatcher:
     bridge = {k: keys.pop(k) for k in list(keys) if k == "smoother_total_mb"}
-    disp = Dispatcher(config_mod.parse({"bridge": bridge, "pipeline": keys}), presets=dict.fromkeys(nodes, PRESET),
-                      kernel=kernel)  # fmt: skip
+    cfg = config_mod.parse({"bridge": bridge, "pipeline": keys})
+    disp = Dispatcher(cfg, kernel=kernel)
+    for node in nodes:  # calibrated from the start (PRESET): no rest calibration
+        disp.add_pipeline(NodePipeline(node, config=cfg.pipeline, analog=cfg.analog(node), store=disp.store,
+                                       preset=PRESET, kernel=kernel))  # fmt: skip
     for node in nodes:
         disp.feed(0.0, Status(node, 1, Mode.RAW, OVERSAMPLE, StatusFlag.STREAMING | StatusFlag.CALIBRATED, period_us))
     return disp

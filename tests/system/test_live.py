@@ -129,7 +129,7 @@ async def test_bridge_over_uart_pty(tmp_path: pathlib.Path, broker: PrivateBroke
     source = lambda ready: uart_source(ready["device"])  # noqa: E731
     # 16 s, not 9: a bridge that starts late meets the board moving and calibrates at its next
     # rest; the scenario must still move after that for the tracking check to mean something
-    collector, done, info = await _bridge_session(tmp_path, broker, ["--transport", "uart-pty"], source, duration=16.0)
+    collector, _, info = await _bridge_session(tmp_path, broker, ["--transport", "uart-pty"], source, duration=16.0)
     # the pty drops what nobody reads before the bridge opens it: what arrives must be whole
     _check_tracking(collector, info["truth"], None)
     _check_states(collector)
