@@ -37,10 +37,11 @@ mutants: $(STAMP)
 	bash tools/ensure_mosquitto.sh
 	PYTHON=$(BIN)/python bash tools/mutants/run.sh
 
-# mypy: pyproject.toml [tool.mypy] (strict over protocol, bridge, device_sim). `ruff format --check` is
-# not run yet: formatting the tree would rewrite every open branch's lines (issue 13, left for later).
+# mypy: pyproject.toml [tool.mypy] (strict over protocol, bridge, device_sim); ruff format --check and
+# ruff check (SLF: private access needs a justified noqa) over everything Python.
 lint: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/ruff format --check protocol bridge device_sim tests tools benchmarks firmware/tools setup.py
 	$(BIN)/ruff check protocol bridge device_sim tests tools benchmarks firmware/tools setup.py
 	$(BIN)/mypy
 

@@ -13,8 +13,10 @@ from bridge import config as config_mod
 from bridge.sinks.mqtt import MqttSink
 from tests.support import PrivateBroker
 
-PAYLOAD = b'{"node": 5, "t": 1700000000.016, "seq": 1, "kind": "filtered", "position": [0.1, 0.2, 0.3], ' \
-          b'"velocity": [0.0, 0.0, 0.0], "acceleration": [0.0, 0.0, 0.0], "std": [0.01, 0.01, 0.01], "stationary": false}'
+PAYLOAD = (
+    b'{"node": 5, "t": 1700000000.016, "seq": 1, "kind": "filtered", "position": [0.1, 0.2, 0.3], '
+    b'"velocity": [0.0, 0.0, 0.0], "acceleration": [0.0, 0.0, 0.0], "std": [0.01, 0.01, 0.01], "stationary": false}'
+)
 
 
 async def measure(url: str, n: int, protocol: str, qos: int) -> float:
@@ -57,7 +59,11 @@ def main() -> None:
             rates = [asyncio.run(measure(broker.url, args.messages, args.protocol, args.qos)) for _ in range(args.runs)]
         finally:
             broker.stop()
-    print(f"{args.messages} messages x {args.runs} runs, QoS {args.qos}, MQTT {args.protocol}: " + ", ".join(f"{r:,.0f}" for r in rates) + " messages/s")
+    print(
+        f"{args.messages} messages x {args.runs} runs, QoS {args.qos}, MQTT {args.protocol}: "
+        + ", ".join(f"{r:,.0f}" for r in rates)
+        + " messages/s"
+    )
 
 
 if __name__ == "__main__":

@@ -84,7 +84,7 @@ def bench_protocol(n: int) -> list[dict[str, Any]]:
 
     t_can = timed(decode_all)
     stream = b"".join(encode_uart(m) for m in msgs)
-    chunks = [stream[i:i + 64] for i in range(0, len(stream), 64)]
+    chunks = [stream[i : i + 64] for i in range(0, len(stream), 64)]
 
     def uart_all() -> None:
         dec = UartDecoder()
@@ -355,7 +355,9 @@ def _profile(fn: Any, top: int = 12) -> list[dict[str, Any]]:
     for (file, line, func), (_, calls, tottime, _, _) in sorted(stats.stats.items(),  # type: ignore[attr-defined]
                                                                  key=lambda kv: -kv[1][2])[:top]:  # fmt: skip
         where = f"{pathlib.Path(file).name}:{line}" if line else "(C)"
-        rows.append({"function": f"`{func}` {where}", "calls": f"{calls:,}", "own time": f"{100 * tottime / total:.0f} %"})
+        rows.append(
+            {"function": f"`{func}` {where}", "calls": f"{calls:,}", "own time": f"{100 * tottime / total:.0f} %"}
+        )
     return rows
 
 

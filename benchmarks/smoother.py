@@ -45,8 +45,9 @@ def resting(seq: int) -> RawSample:
 def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], trace: bool = True) -> dict[str, Any]:
     cfg = config_mod.parse({"pipeline": pipeline})
     disp = Dispatcher(cfg, kernel=kernel)
-    disp.add_pipeline(NodePipeline(1, config=cfg.pipeline, analog=cfg.analog(1), store=disp.store, preset=PRESET,
-                                   kernel=kernel))  # calibrated from the start: no rest calibration
+    disp.add_pipeline(
+        NodePipeline(1, config=cfg.pipeline, analog=cfg.analog(1), store=disp.store, preset=PRESET, kernel=kernel)
+    )  # calibrated from the start: no rest calibration
     period_s = period_us * 1e-6
     disp.feed(0.0, Status(1, 1, Mode.RAW, OVERSAMPLE, StatusFlag.STREAMING | StatusFlag.CALIBRATED, period_us))
     if trace:

@@ -155,7 +155,9 @@ class PipelineConfig:
     rest_accel_mps2: float = 0.05  # |mean acceleration| below this (gentle moves peak near 0.1)
     rest_var_factor: float = 6.0  # ...and variance below this many times the calibration noise
     smoothing: bool = True
-    max_segment_s: float = 120.0  # the smoother looks back at most this far: longer segments are smoothed over their newest part
+    max_segment_s: float = (
+        120.0  # the smoother looks back at most this far: longer segments are smoothed over their newest part
+    )
     #: the smoother's history per node, MB (1e6 bytes), 0.1 to 4096: it caps a segment's length in samples too
     smoother_budget_mb: float = 16.0
     bias_walk_mps2: float = 0.001  # accelerometer bias random walk, m/s^2 per sqrt(s), re-estimated at rests
@@ -330,7 +332,9 @@ def _mqtt(t: Table) -> MqttConfig:
         publish_rate_hz=t.get("publish_rate_hz", float, d.publish_rate_hz, _in("mqtt.publish_rate_hz")),
         buffer_size=t.get("buffer_size", int, d.buffer_size, _in("mqtt.buffer_size")),
         state_interval_s=t.get("state_interval_s", float, d.state_interval_s, _in("mqtt.state_interval_s")),
-        protocol=t.get("protocol", str, d.protocol, lambda v: None if v in ("5", "3.1.1") else 'must be "5" or "3.1.1"'),
+        protocol=t.get(
+            "protocol", str, d.protocol, lambda v: None if v in ("5", "3.1.1") else 'must be "5" or "3.1.1"'
+        ),
         max_packet_size=t.get("max_packet_size", int, d.max_packet_size, _in("mqtt.max_packet_size")),
         incoming_queue=t.get("incoming_queue", int, d.incoming_queue, _in("mqtt.incoming_queue")),
     )
@@ -459,9 +463,13 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
     log_level = bridge.get("log_level", str, "info",
                            lambda v: None if v in ("debug", "info", "warning", "error") else
                            "must be debug, info, warning or error")  # fmt: skip
-    log_format = bridge.get("log_format", str, "text", lambda v: None if v in ("text", "json") else "must be text or json")
+    log_format = bridge.get(
+        "log_format", str, "text", lambda v: None if v in ("text", "json") else "must be text or json"
+    )
     metrics_port = bridge.get("metrics_port", int, None, _in("bridge.metrics_port"))
-    smoother_total_mb = bridge.get("smoother_total_mb", float, Config().smoother_total_mb, _in("bridge.smoother_total_mb"))
+    smoother_total_mb = bridge.get(
+        "smoother_total_mb", float, Config().smoother_total_mb, _in("bridge.smoother_total_mb")
+    )
     bridge.done()
 
     sources_raw = root.get("sources", list, [])

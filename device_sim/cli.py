@@ -50,7 +50,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--mode", choices=("raw", "position"), default="raw")
     p.add_argument("--period-us", type=int, help=f"sample period (default {DEFAULT_PERIOD_US})")
     p.add_argument("--timing", choices=("seed",), help="seed: 842.5 us per triple, period = n triples")
-    p.add_argument("--oversample", type=int, help=f"conversions per sample 1..64 (default {DEFAULT_OVERSAMPLE}, seed 64)")
+    p.add_argument(
+        "--oversample", type=int, help=f"conversions per sample 1..64 (default {DEFAULT_OVERSAMPLE}, seed 64)"
+    )
     p.add_argument("--profile", default="datasheet", help="sensor error profile (see --list)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a sensor field")
     p.add_argument("--listing-compatible", action="store_true", help="reproduce the seed listing's bugs")
@@ -60,7 +62,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--channel", help="python-can channel (virtual, socketcan) or socketcand bus name")
     p.add_argument("--host", default="127.0.0.1", help="bind address of TCP transports")
     p.add_argument("--port", type=int, help="TCP port (socketcand default 29536, uart-tcp default: any free)")
-    p.add_argument("--wait-client", action="store_true", help="TCP transports: start once a client can receive (socketcand: after its rawmode handshake)")
+    p.add_argument(
+        "--wait-client",
+        action="store_true",
+        help="TCP transports: start once a client can receive (socketcand: after its rawmode handshake)",
+    )
     p.add_argument("--out", type=pathlib.Path, help="file transport: .log (candump), .asc, .blf or .bin (UART)")
     p.add_argument("--truth", type=pathlib.Path, help="write ground truth here (.csv or .npz)")
     p.add_argument("--adc-trace", type=pathlib.Path,

@@ -125,12 +125,28 @@ def sentences(sample: GpsSample, epoch: float) -> bytes:
     lon, ew = _angle(sample.lon_deg, 3, "EW")
     sd_e, sd_n, sd_u = sample.sd_enu
     parts = [
-        pynmea2.GGA("GP", "GGA", (hms, lat, ns, lon, ew, "1", "10", "1.0", f"{sample.alt_m:.3f}", "M", "0.000", "M",
-                                  "", "")),
-        pynmea2.GST("GP", "GST", (hms, "", f"{max(sd_e, sd_n):.3f}", f"{min(sd_e, sd_n):.3f}", "0.0",
-                                  f"{sd_n:.3f}", f"{sd_e:.3f}", f"{sd_u:.3f}")),
-        pynmea2.RMC("GP", "RMC", (hms, "A", lat, ns, lon, ew, "", "", f"{st.tm_mday:02d}{st.tm_mon:02d}{st.tm_year % 100:02d}",
-                                  "", "", "A")),
+        pynmea2.GGA(
+            "GP", "GGA", (hms, lat, ns, lon, ew, "1", "10", "1.0", f"{sample.alt_m:.3f}", "M", "0.000", "M", "", "")
+        ),
+        pynmea2.GST(
+            "GP",
+            "GST",
+            (
+                hms,
+                "",
+                f"{max(sd_e, sd_n):.3f}",
+                f"{min(sd_e, sd_n):.3f}",
+                "0.0",
+                f"{sd_n:.3f}",
+                f"{sd_e:.3f}",
+                f"{sd_u:.3f}",
+            ),
+        ),
+        pynmea2.RMC(
+            "GP",
+            "RMC",
+            (hms, "A", lat, ns, lon, ew, "", "", f"{st.tm_mday:02d}{st.tm_mon:02d}{st.tm_year % 100:02d}", "", "", "A"),
+        ),
     ]
     return "".join(f"{p}\r\n" for p in parts).encode("ascii")
 
@@ -263,11 +279,11 @@ async def start_sim(args: argparse.Namespace, board: Any, stop: asyncio.Event) -
     try:
         info = await out.start()
     except OSError as exc:
-
         raise UsageError(f"--gps-port {args.gps_port}: {exc.strerror or exc}") from None
     sim = SimGps(GpsReceiver(board.scenario, cfg, seed=args.seed), out)
     print(json.dumps({"event": "gps_ready", "rate_hz": cfg.rate_hz, "origin": list(cfg.origin),
                       "heading_deg": cfg.heading_deg, **info}), flush=True)  # fmt: skip
     sim.task = asyncio.get_running_loop().create_task(
-        run_receiver(sim.receiver, out, epoch=args.start_time, stop=stop), name="gps")
+        run_receiver(sim.receiver, out, epoch=args.start_time, stop=stop), name="gps"
+    )
     return sim

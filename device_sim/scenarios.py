@@ -460,8 +460,10 @@ def handheld(seed: int = 0, duration_s: float = 60.0, tremor_mg: float = 4.0,
     if tremor_mg > 0:
         parts += (Tremor.draw(rng, tremor_mg * 1e-3 * G0, tremor_band_hz),)
     attitude = TiltSchedule(np.array(starts), np.array(durations), np.stack(poses)) if starts else None
-    text = (f"hand-held: 0.2-1 m moves in 0.5-2 s, 0.15-1 s pauses, {tremor_mg:g} mg tremor at "
-            f"{tremor_band_hz[0]:g}-{tremor_band_hz[1]:g} Hz, {tilt_deg[0]:g}-{tilt_deg[1]:g} deg tilt per move")
+    text = (
+        f"hand-held: 0.2-1 m moves in 0.5-2 s, 0.15-1 s pauses, {tremor_mg:g} mg tremor at "
+        f"{tremor_band_hz[0]:g}-{tremor_band_hz[1]:g} Hz, {tilt_deg[0]:g}-{tilt_deg[1]:g} deg tilt per move"
+    )
     return Scenario("handheld", text, b.t, Sum(parts) if len(parts) > 1 else parts[0], attitude,
                     path_length_m=b.path_length)  # fmt: skip
 

@@ -15,7 +15,7 @@ from typing import Final
 from .can_codec import can_id
 from .messages import NODE_MAX, NODE_MIN, Axis, Mode, MsgType, Opcode
 
-_HEADER: Final = '''VERSION "accelbridge protocol 1"
+_HEADER: Final = """VERSION "accelbridge protocol 1"
 
 NS_ :
     CM_
@@ -28,7 +28,7 @@ BS_:
 
 BU_: HOST DEVICE
 
-'''
+"""
 
 # (name, start bit, length, signed, unit, min, max); little endian (Intel), scale 1, offset 0.
 _SIGNALS: Final[dict[MsgType, list[tuple[str, int, int, bool, str, int, int]]]] = {

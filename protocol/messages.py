@@ -29,6 +29,8 @@ def node_from_text(text: str, *, broadcast: bool = False) -> int | None:
         return None
     node = int(text)
     return node if (NODE_BROADCAST if broadcast else NODE_MIN) <= node <= NODE_MAX else None
+
+
 OVERSAMPLE_MIN: Final = 1
 OVERSAMPLE_MAX: Final = 64
 ADC_MAX: Final = 1023
@@ -209,9 +211,7 @@ def message_from_dict(obj: dict[str, Any]) -> Message:
         )
     if kind in ("position", "velocity"):
         cls = Position if kind == "position" else Velocity
-        return cls(
-            node, int(obj["seq"]), Axis[obj["axis"].upper()], IntegratorFlag(obj["flags"]), int(obj["value"])
-        )
+        return cls(node, int(obj["seq"]), Axis[obj["axis"].upper()], IntegratorFlag(obj["flags"]), int(obj["value"]))
     if kind == "command":
         return Command(node, Opcode[obj["opcode"].upper()], int(obj.get("arg", 0)))
     raise ValueError(f"unknown message type {kind!r}")

@@ -20,7 +20,16 @@ PACKAGES = ("protocol", "device_sim", "bridge")
 #: bridge's layers, lowest first: module-name prefixes (longest match wins).
 LAYERS: tuple[tuple[str, ...], ...] = (
     # foundations every layer uses: errors, configuration (gps.config is a section of it), files, retry, buffers
-    ("bridge", "bridge.errors", "bridge.tables", "bridge.config", "bridge.gps.config", "bridge.fs", "bridge.backoff", "bridge.buffer"),
+    (
+        "bridge",
+        "bridge.errors",
+        "bridge.tables",
+        "bridge.config",
+        "bridge.gps.config",
+        "bridge.fs",
+        "bridge.backoff",
+        "bridge.buffer",
+    ),
     ("bridge.pipeline",),  # one node's messages -> estimates; no I/O but the calibration store
     ("bridge.sources", "bridge.sinks"),  # frames in; estimates out (MQTT, recordings, metrics)
     ("bridge.core", "bridge.gps"),  # the service that wires sources, pipelines and sinks; the GPS chapter it attaches

@@ -37,7 +37,7 @@ def _cobs(seg: bytes) -> bytes | None:
         code = seg[i]
         if code == 0 or i + code > len(seg):
             return None
-        out += seg[i + 1:i + code]
+        out += seg[i + 1 : i + code]
         i += code
         if code < 0xFF and i < len(seg):
             out.append(0)
@@ -65,7 +65,7 @@ def _mutate(rng: random.Random, data: bytes) -> bytes:
             i = rng.randrange(len(b))
             b[i] ^= 1 << rng.randrange(8)
         elif op == 1 and b:
-            del b[rng.randrange(len(b)):]
+            del b[rng.randrange(len(b)) :]
         elif op == 2:
             b.insert(rng.randrange(len(b) + 1), rng.randrange(256))
         elif op == 3:
@@ -102,7 +102,7 @@ def main() -> int:
                 stream += b"\x00"
                 while i < len(stream):
                     step = rng.randint(1, 64)
-                    for event in decoder.feed(stream[i:i + step]):
+                    for event in decoder.feed(stream[i : i + step]):
                         if isinstance(event, FrameError) or encode_uart(event) in stream:
                             continue
                         # a corrupted frame that still passes CRC-16 is a valid frame by the spec

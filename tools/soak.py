@@ -118,8 +118,10 @@ async def main() -> int:
     print(f"  estimates received {received}, lost {lost}, duplicated {dup}; bridge dropped {stats['mqtt']['dropped']}, "
           f"input dropped {stats['input']['dropped']}, mqtt connects {stats['mqtt']['connects']}, subscriber connects {connects}")  # fmt: skip
     print(f"  RSS kB (t s, kB): {rss}")
-    print(f"  RSS from 60 s: {first[0]} -> {first[-1]} kB; after the first restart (t >= {settled:.0f} s): "
-          f"{warm[0]} -> {warm[-1]} kB ({growth:+.1f} %)")
+    print(
+        f"  RSS from 60 s: {first[0]} -> {first[-1]} kB; after the first restart (t >= {settled:.0f} s): "
+        f"{warm[0]} -> {warm[-1]} kB ({growth:+.1f} %)"
+    )
     return 0 if lost == stats["mqtt"]["dropped"] and abs(growth) <= 5 else 1
 
 

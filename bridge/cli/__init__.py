@@ -76,4 +76,3 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # `accelbridge decode x.log | head`
         sys.stderr.close()
         return 0
-

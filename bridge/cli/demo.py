@@ -188,8 +188,9 @@ async def _main(args: argparse.Namespace, cfg: Config) -> int:
     if cfg.mqtt.enabled and not _port_answers(cfg.mqtt.host, cfg.mqtt.port):
         port = _free_port("127.0.0.1", cfg.mqtt.port)
         broker = await _embedded_broker(port)
-        cfg = dataclasses.replace(cfg, mqtt=dataclasses.replace(cfg.mqtt, host="127.0.0.1", port=port, tls=False,
-                                                             protocol="3.1.1"))  # amqtt speaks 3.1.1 only
+        cfg = dataclasses.replace(
+            cfg, mqtt=dataclasses.replace(cfg.mqtt, host="127.0.0.1", port=port, tls=False, protocol="3.1.1")
+        )  # amqtt speaks 3.1.1 only
         print(f"no broker at {cfg.mqtt.host}:{cfg.mqtt.port}; started an embedded one on 127.0.0.1:{port}",
               file=sys.stderr)  # fmt: skip
     where = f"mqtt://{cfg.mqtt.host}:{cfg.mqtt.port}" if cfg.mqtt.enabled else "mqtt off"

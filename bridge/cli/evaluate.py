@@ -31,19 +31,37 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                         "first `accelbridge calibrate`'s fit on a simulated tumble of the same device, then "
                         "the rest; truth: the simulator's exact zero-g, sensitivity matrix and gravity (the "
                         "paper's assumption)")  # fmt: skip
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a sensor field of the profile (as in accelbridge sim)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a sensor field of the profile (as in accelbridge sim)",
+    )
     p.add_argument("--temp-ramp", type=float, default=0.0, help="degC per minute from 25 degC (temperature drift)")
     p.add_argument("--config", type=pathlib.Path, help="bridge config (pipeline settings)")
-    p.add_argument("--detector", choices=DETECTORS, default="today",
-                   help="new: also run bridge/pipeline/zupt.py's detector, gated ZUPTs and re-levelling with the "
-                        "Python filter over the same samples (methods zupt-filtered, zupt-smoothed)")
-    p.add_argument("--realdata", type=pathlib.Path, nargs="?", const=pathlib.Path("../shared/data/xio-gait-tracking"),
-                   metavar="DIR", help="score the rest detectors on the gait recordings in DIR (default "
-                                       "../shared/data/xio-gait-tracking) instead of a scenario")
-    p.add_argument("--paper-float", action="store_true",
-                   help="the paper's Simulink experiment in floating point (no sensor, no ADC) under each "
-                        "reading of its 0.166 g noise, beside its table (bridge/evaluation/paper_float.py)")
+    p.add_argument(
+        "--detector",
+        choices=DETECTORS,
+        default="today",
+        help="new: also run bridge/pipeline/zupt.py's detector, gated ZUPTs and re-levelling with the "
+        "Python filter over the same samples (methods zupt-filtered, zupt-smoothed)",
+    )
+    p.add_argument(
+        "--realdata",
+        type=pathlib.Path,
+        nargs="?",
+        const=pathlib.Path("../shared/data/xio-gait-tracking"),
+        metavar="DIR",
+        help="score the rest detectors on the gait recordings in DIR (default "
+        "../shared/data/xio-gait-tracking) instead of a scenario",
+    )
+    p.add_argument(
+        "--paper-float",
+        action="store_true",
+        help="the paper's Simulink experiment in floating point (no sensor, no ADC) under each "
+        "reading of its 0.166 g noise, beside its table (bridge/evaluation/paper_float.py)",
+    )
     p.add_argument("--out", type=pathlib.Path, help="write the table: .md or .csv")
     p.add_argument("--plot", type=pathlib.Path, help="write PNG figures into this directory")
     p.add_argument("--no-progress", action="store_true")
@@ -76,8 +94,10 @@ def run_paper_float(args: argparse.Namespace) -> int:
         raise UsageError(f"--rates {args.rates!r}: give numbers separated by commas") from None
     if not rates or any(not 0 < r <= 10000 for r in rates) or args.seeds < 1:
         raise UsageError("--rates must be within 0..10000 Hz and --seeds >= 1")
-    text = (f"The paper's Kalman experiment in floating point, {args.seeds} seeds, mean final error\n\n"
-            + paper_float.table(rates, args.seeds))
+    text = (
+        f"The paper's Kalman experiment in floating point, {args.seeds} seeds, mean final error\n\n"
+        + paper_float.table(rates, args.seeds)
+    )
     print(text)
     if args.out is not None:
         args.out.write_text(text)
@@ -119,8 +139,10 @@ def run(args: argparse.Namespace) -> int:
             progress.advance(task)
     rows = summarise(runs)
     profile_text = args.profile + "".join(f", {item}" for item in args.set)
-    title = (f"{args.scenario} with the {profile_text} profile, {args.seeds} seeds, oversample {args.oversample}, "
-             f"calibration {args.calibration}" + (f", {args.temp_ramp:g} degC/min" if args.temp_ramp else ""))
+    title = (
+        f"{args.scenario} with the {profile_text} profile, {args.seeds} seeds, oversample {args.oversample}, "
+        f"calibration {args.calibration}" + (f", {args.temp_ramp:g} degC/min" if args.temp_ramp else "")
+    )
     text = markdown(rows, title)
     print(text)
     if args.out is not None:

@@ -53,7 +53,7 @@ async def collect(cfg: config_mod.MqttConfig, wait: float) -> dict[str, Any]:
 
 
 def _take(out: dict[str, Any], base: str, topic: str, payload: bytes) -> None:
-    leaf = topic[len(base) + 1:]
+    leaf = topic[len(base) + 1 :]
     try:
         if leaf == "bridge/state":
             out["bridge"] = payload.decode(errors="replace")
@@ -77,13 +77,17 @@ def broker_problems(stats: object) -> list[str]:
     out = []
     if mqtt.get("refused"):
         topics = ", ".join(sorted(mqtt.get("refused_by_topic", {}))[:5])
-        out.append(f"the broker refused {mqtt['refused']} publishes (MQTT {mqtt.get('protocol', '?')} PUBACK): {topics}")
+        out.append(
+            f"the broker refused {mqtt['refused']} publishes (MQTT {mqtt.get('protocol', '?')} PUBACK): {topics}"
+        )
     for topic, reason in (mqtt.get("refused_subscriptions") or {}).items():
         out.append(f"the broker refused the bridge's subscription to {topic}: {reason}")
     canary = mqtt.get("canary")
     if isinstance(canary, dict) and canary.get("missing"):
-        out.append(f"canary: {canary['missing']} of the estimates published to {canary.get('topic')} never came back "
-                   f"(the broker may be refusing them; MQTT {mqtt.get('protocol', '?')} cannot say so)")
+        out.append(
+            f"canary: {canary['missing']} of the estimates published to {canary.get('topic')} never came back "
+            f"(the broker may be refusing them; MQTT {mqtt.get('protocol', '?')} cannot say so)"
+        )
     if mqtt.get("incoming_dropped"):
         out.append(f"the bridge dropped {mqtt['incoming_dropped']} incoming messages (mqtt.incoming_queue full)")
     return out

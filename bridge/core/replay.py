@@ -189,6 +189,5 @@ class SixPositionOnly(ReadOnlyStore):
     """A state directory's six-position calibrations only (the rest calibrations there are a live
     run's own output, newer than what it started with)."""
 
-
     def _load(self, node: int, kind: str) -> Calibration | None:
         return super()._load(node, kind) if kind == "six_position" else None

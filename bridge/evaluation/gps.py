@@ -185,10 +185,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bias-walk", type=float, default=0.5, help="m per sqrt(min)")
     p.add_argument("--warm", type=float, default=60.0, help="seconds of GPS before an outage")
     p.add_argument("--only", choices=("outage", "fused", "heading"), action="append")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a field of the datasheet sensor profile (as in accelbridge sim)")
-    p.add_argument("--calibration", choices=("rest", "six-position"), default="rest",
-                   help="six-position: first `accelbridge calibrate`'s fit on a simulated tumble of the same device")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a field of the datasheet sensor profile (as in accelbridge sim)",
+    )
+    p.add_argument(
+        "--calibration",
+        choices=("rest", "six-position"),
+        default="rest",
+        help="six-position: first `accelbridge calibrate`'s fit on a simulated tumble of the same device",
+    )
     args = p.parse_args(argv)
     SENSOR["six"] = args.calibration == "six-position"
     if args.set:

@@ -212,8 +212,10 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
         "filtered": np.array([filtered[s] for s in keep]),
         "smoothed": np.array([smoothed.get(s, filtered[s]) for s in keep]),
     }
-    stds = {"filtered": np.array([std["filtered"][s] for s in keep]),
-            "smoothed": np.array([std["smoothed"].get(s, std["filtered"][s]) for s in keep])}
+    stds = {
+        "filtered": np.array([std["filtered"][s] for s in keep]),
+        "smoothed": np.array([std["smoothed"].get(s, std["filtered"][s]) for s in keep]),
+    }
     if detector == "new":
         est_new, std_new, rest_flags = _new_detector(pipe.calibration, raws, keep, n, period, cfg)
         by_method.update(est_new)
@@ -227,8 +229,18 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
     # grows as b T^2 / 2 (zero when the calibration is given)
     rest_samples = scenarios.REST_S / period
     bias = 0.0 if calibration == "truth" else s_a / math.sqrt(rest_samples) * moving**2 / 2
-    return Run(rate, seed, times, np.array([truth[s] for s in keep]), by_method, floor, bias, getattr(sc, "path_length_m", None),
-               stds, onsets if detector == "new" else [])
+    return Run(
+        rate,
+        seed,
+        times,
+        np.array([truth[s] for s in keep]),
+        by_method,
+        floor,
+        bias,
+        getattr(sc, "path_length_m", None),
+        stds,
+        onsets if detector == "new" else [],
+    )
 
 
 def _onset_delays(sc: scenarios.Scenario, t: np.ndarray, rest: np.ndarray) -> list[float]:
@@ -271,8 +283,11 @@ def _new_detector(cal: Calibration, raws: list[RawSample], keep: list[int], n: i
                     config=zupt.ZuptConfig(zupt_sd_mps=cfg.pipeline.zupt_sd_mps))  # fmt: skip
     index = {m.seq: i for i, m in enumerate(samples)}
     rows = [index[s] for s in keep]
-    return ({"zupt-filtered": tr.filtered[rows], "zupt-smoothed": tr.smoothed[rows]},
-            {"zupt-filtered": tr.std_filtered[rows], "zupt-smoothed": tr.std_smoothed[rows]}, tr.rest[rows])
+    return (
+        {"zupt-filtered": tr.filtered[rows], "zupt-smoothed": tr.smoothed[rows]},
+        {"zupt-filtered": tr.std_filtered[rows], "zupt-smoothed": tr.std_smoothed[rows]},
+        tr.rest[rows],
+    )
 
 
 def _methods(runs: list[Run]) -> tuple[str, ...]:
@@ -331,14 +346,25 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
             lines.append(f"| {r['rate_hz']:g} | {r['path_m']:.1f} | "
                          + " | ".join(f"{100 * r[f'{m}_final'] / r['path_m']:.2f} %" for m in est) + " |")  # fmt: skip
     cov = [m for m in est if f"{m}_cover2sd" in rows[0]]
-    lines += ["", "Uncertainty (every sample and axis): share with |error| <= 2 std / median |error| / std "
-              "(a Gaussian: 95 % / 0.67):", "", "| rate (Hz) | " + " | ".join(cov) + " |", "|---|" + "---|" * len(cov)]
+    lines += [
+        "",
+        "Uncertainty (every sample and axis): share with |error| <= 2 std / median |error| / std "
+        "(a Gaussian: 95 % / 0.67):",
+        "",
+        "| rate (Hz) | " + " | ".join(cov) + " |",
+        "|---|" + "---|" * len(cov),
+    ]
     for r in rows:
         lines.append(f"| {r['rate_hz']:g} | " + " | ".join(
             f"{100 * r[f'{m}_cover2sd']:.1f} % / {r[f'{m}_median_err_over_std']:.2f}" for m in cov) + " |")  # fmt: skip
     if "onsets" in rows[0]:
-        lines += ["", "Motion onsets (new detector): delay from a move's start to the end of the rest", "",
-                  "| rate (Hz) | onsets | median (ms) | 90th percentile (ms) | within 20 ms |", "|---|---|---|---|---|"]
+        lines += [
+            "",
+            "Motion onsets (new detector): delay from a move's start to the end of the rest",
+            "",
+            "| rate (Hz) | onsets | median (ms) | 90th percentile (ms) | within 20 ms |",
+            "|---|---|---|---|---|",
+        ]
         for r in rows:
             lines.append(f"| {r['rate_hz']:g} | {r['onsets']} | {1e3 * r['onset_delay_median_s']:.0f} | "
                          f"{1e3 * r['onset_delay_p90_s']:.0f} | {100 * r['onset_within_20ms']:.0f} % |")  # fmt: skip

@@ -173,8 +173,7 @@ def run_detectors(rec: Recording, oversample: int = 8, seed: int = 0, cfg: confi
     noise = np.maximum(np.var(rest_f, axis=0, ddof=1), (G0 / np.array(analog.counts_per_g)) ** 2 / (12 * oversample))
     new = np.zeros(len(sums), bool)
     new[:cal_n] = True  # the calibration rest: both pipelines take it as given
-    new[cal_n:] = zupt.detect(f[cal_n:], 1 / RATE_HZ, noise_var=noise, gravity=np.mean(rest_f, axis=0),
-                               config=detector)
+    new[cal_n:] = zupt.detect(f[cal_n:], 1 / RATE_HZ, noise_var=noise, gravity=np.mean(rest_f, axis=0), config=detector)
     today[:cal_n] = True
     return {"today": today, "new": new}
 

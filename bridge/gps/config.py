@@ -84,7 +84,7 @@ def _fix_source(text: str, key: str) -> FixSource:
         host, port = _hostport(rest or "127.0.0.1:2947", key)
         return FixSource("gpsd", host=host, port=port)
     if kind == "nmea" and rest.startswith("tcp://"):
-        host, port = _hostport(rest[len("tcp://"):], key)
+        host, port = _hostport(rest[len("tcp://") :], key)
         return FixSource("nmea_tcp", host=host, port=port)
     if kind == "nmea" and rest.startswith("/"):
         path, _, baud = rest.partition("@")
@@ -113,8 +113,9 @@ def _node(node: int, table: Table, default: dict[str, Any]) -> NodeGeodetic:
         lon_deg=lon,
         height_m=merged.get("height", float, 0.0),
         heading_deg=None if heading is None else heading % 360.0,
-        rate_hz=merged.get("rate_hz", float, 1.0,
-                           lambda v: None if 0 < v <= MAX_RATE_HZ else f"must be > 0 and <= {MAX_RATE_HZ:g}"),
+        rate_hz=merged.get(
+            "rate_hz", float, 1.0, lambda v: None if 0 < v <= MAX_RATE_HZ else f"must be > 0 and <= {MAX_RATE_HZ:g}"
+        ),
         tcp=_hostport(tcp_text, merged.key("tcp")) if tcp_text else None,
         pty=merged.get("pty", str, "") or None,
         serial=merged.get("serial", str, "") or None,

@@ -90,8 +90,11 @@ def sentences(fix: GeoFix) -> list[str]:
         pynmea2.GGA(TALKER, "GGA", (hms, lat, ns, lon, ew, quality, "00", "", alt, "M", "0.000", "M", "", "")),
         pynmea2.RMC(TALKER, "RMC", (hms, "A", lat, ns, lon, ew, kn, track, date, "", "", mode)),
         pynmea2.VTG(TALKER, "VTG", (track, "T", "", "M", kn, "N", kmh, "K", mode)),
-        pynmea2.GST(TALKER, "GST", (hms, "", f"{smaj:.3f}", f"{smin:.3f}", f"{orient:.1f}",
-                                    f"{sd_n:.3f}", f"{sd_e:.3f}", f"{sd_u:.3f}")),
+        pynmea2.GST(
+            TALKER,
+            "GST",
+            (hms, "", f"{smaj:.3f}", f"{smin:.3f}", f"{orient:.1f}", f"{sd_n:.3f}", f"{sd_e:.3f}", f"{sd_u:.3f}"),
+        ),
         pynmea2.ZDA(TALKER, "ZDA", (hms, f"{st.tm_mday:02d}", f"{st.tm_mon:02d}", f"{st.tm_year:04d}", "00", "00")),
     ]
     return [str(p) for p in parts]

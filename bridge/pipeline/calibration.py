@@ -112,7 +112,10 @@ class RestAccumulator:
         mean = self._sum / self.count
         var = np.clip(self._sq / self.count - mean * mean, 0, None) * self.count / max(1, self.count - 1)
         matrix = None
-        if sensitivity is not None and sensitivity.source in (CalibrationSource.SIX_POSITION, CalibrationSource.SIX_POSITION_REST):
+        if sensitivity is not None and sensitivity.source in (
+            CalibrationSource.SIX_POSITION,
+            CalibrationSource.SIX_POSITION_REST,
+        ):
             zero, cpg = np.array(sensitivity.zero_g_counts), np.array(sensitivity.counts_per_g)
             matrix = sensitivity.matrix()
             gravity = (mean - zero) / cpg if matrix is None else matrix @ (mean - zero)

@@ -154,6 +154,7 @@ class FixResult:
     def __bool__(self) -> bool:
         return not self.reason
 
+
 #: Smoothing work per filter step: backward-pass steps or smoothed estimates. The service's
 #: dispatch loop looks at its clock every 64 frames, and 64 of one node's calls must stay well
 #: under 50 ms where the estimator runs interpreted too: at 32 they took 80 to 132 ms in the
@@ -665,7 +666,9 @@ class NodePipeline:
         if est is None or not est.position_chi2(self._k, px, py, pz, r) <= FIX_GATE_CHI2:
             if est is not None:
                 self.counters.jumps += 1
-            est = self._start_at_board(pos, integrator_to_m(np.array(entry["v"], dtype=float), cpg, self.period_s, 1), r)
+            est = self._start_at_board(
+                pos, integrator_to_m(np.array(entry["v"], dtype=float), cpg, self.period_s, 1), r
+            )
         out = est.step_position(self._k, seq, t_sample, px, py, pz, all(entry["end"]))
         if out is None:
             return self._diverged()

@@ -79,7 +79,9 @@ def _mqtt(snap: Snapshot) -> Iterator[Metric]:
         return
     yield _gauge("mqtt_connected", "1 while connected to the broker", 1.0 if mqtt.get("connected") else 0.0)
     yield _gauge("mqtt_queue_depth", "Messages waiting for the broker", mqtt.get("buffered", 0))
-    yield _counter("mqtt_dropped", "Messages dropped from the full outage buffer (oldest first)", mqtt.get("dropped", 0))
+    yield _counter(
+        "mqtt_dropped", "Messages dropped from the full outage buffer (oldest first)", mqtt.get("dropped", 0)
+    )
     yield _counter("mqtt_published", "Messages the broker accepted", mqtt.get("published", 0))
     yield _counter("mqtt_connects", "Connections made to the broker", mqtt.get("connects", 0))
     yield _counter("mqtt_decimated", "Estimates not published (above publish_rate_hz)", mqtt.get("decimated", 0))

@@ -340,7 +340,10 @@ class MqttClient:
             raise MqttError(f"no SUBACK within {timeout:.0f} s") from None
         finally:
             self._subacks.pop(mid, None)
-        return [Granted(t, None if rc.is_failure else rc.value, _reason(rc)) for (t, _), rc in zip(filters, codes, strict=False)]
+        return [
+            Granted(t, None if rc.is_failure else rc.value, _reason(rc))
+            for (t, _), rc in zip(filters, codes, strict=False)
+        ]
 
     async def unsubscribe(self, topics: list[str], timeout: float = CONNECT_TIMEOUT_S) -> None:
         assert self._loop is not None
@@ -384,10 +387,16 @@ class MqttClient:
         if not rc.is_failure:
             fut.set_result(None)
         elif rc.value in _VERSION_REFUSED and self.protocol is Protocol.V5:
-            fut.set_exception(ProtocolRefused(f'{self.settings.url} refused MQTT 5 ({rc}; mqtt.protocol = "5": '
-                                              f'set mqtt.protocol = "3.1.1" for a broker that speaks only 3.1.1)'))
+            fut.set_exception(
+                ProtocolRefused(
+                    f'{self.settings.url} refused MQTT 5 ({rc}; mqtt.protocol = "5": '
+                    f'set mqtt.protocol = "3.1.1" for a broker that speaks only 3.1.1)'
+                )
+            )
         elif rc.value in _VERSION_REFUSED:
-            fut.set_exception(ProtocolRefused(f'{self.settings.url} refused MQTT 3.1.1 ({rc}; mqtt.protocol = "3.1.1")'))
+            fut.set_exception(
+                ProtocolRefused(f'{self.settings.url} refused MQTT 3.1.1 ({rc}; mqtt.protocol = "3.1.1")')
+            )
         else:
             fut.set_exception(ConnectRefused(f"{self.settings.url} refused the connection: {rc}"))
 

@@ -36,7 +36,9 @@ NUMBERS_EVERY: Final = 7
 EPOCH: Final = 1.7e9
 
 
-def _frames(scenario: str, node: int, duration_s: float, period_us: int, mode: Mode = Mode.RAW) -> list[tuple[float, Any]]:
+def _frames(
+    scenario: str, node: int, duration_s: float, period_us: int, mode: Mode = Mode.RAW
+) -> list[tuple[float, Any]]:
     board = SimBoard(node=node, scenario=scenarios.get(scenario, seed=node, duration_s=duration_s + 1),
                      sensor=profile("datasheet"), timing=Timing(period_us, 8), mode=mode, seed=5)  # fmt: skip
     return [(EPOCH + t, m) for t, m in board.advance(duration_s)]

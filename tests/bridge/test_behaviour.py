@@ -40,8 +40,9 @@ def _moving_start(frames: list[tuple[float, object]], after_s: float = 3.0) -> l
 BOTH_PATHS: Final = [False, pytest.param(True, marks=pytest.mark.skipif(not KERNEL_AVAILABLE, reason="no kernel"))]
 
 
-def _run(frames: list[tuple[float, object]], store: CalibrationStore | None = None,
-         pipeline: dict[str, float] | None = None) -> tuple[list, Dispatcher]:
+def _run(
+    frames: list[tuple[float, object]], store: CalibrationStore | None = None, pipeline: dict[str, float] | None = None
+) -> tuple[list, Dispatcher]:
     disp = Dispatcher(config_mod.parse({"pipeline": pipeline or {}}), store=store or CalibrationStore(None))
     out = []
     for t, m in frames:
@@ -76,7 +77,9 @@ def test_unsupported_protocol_version_is_refused_and_counted() -> None:
     # the board is updated to the version we speak: it runs again from its next STATUS
     back = Status(9, PROTOCOL_VERSION, Mode.RAW, 8, StatusFlag.STREAMING | StatusFlag.CALIBRATED, 10000)
     t_end = frames[-1][0]
-    again = [(t_end + 0.01, back)] + [(t_end + 0.02 + t - frames[0][0], m) for t, m in frames if isinstance(m, RawSample)]
+    again = [(t_end + 0.01, back)] + [
+        (t_end + 0.02 + t - frames[0][0], m) for t, m in frames if isinstance(m, RawSample)
+    ]
     for t, m in again:
         out += disp.feed(t, m)  # type: ignore[arg-type]
     assert pipe.state == "running" and any(e.kind == "filtered" for e in out)
@@ -126,10 +129,15 @@ def test_mode_change_mid_stream_restarts_the_node() -> None:
     # the board switches at once; its STATUS saying so comes after the first frames of the new mode
     status_at = next(i for i, (_, m) in enumerate(switched) if isinstance(m, Status))
     early = [f for f in switched if not isinstance(f[1], Status)][:30]
-    switched = early + switched[status_at:status_at + 1] + [f for f in switched[status_at + 1:] if f not in early]
+    switched = early + switched[status_at : status_at + 1] + [f for f in switched[status_at + 1 :] if f not in early]
     out, disp = _run(raw + switched)
     pipe = disp.pipelines[9]
-    assert pipe.counters.restarts == 1 and pipe.counters.reboots == 0 and pipe.status is not None and pipe.status.mode is Mode.POSITION
+    assert (
+        pipe.counters.restarts == 1
+        and pipe.counters.reboots == 0
+        and pipe.status is not None
+        and pipe.status.mode is Mode.POSITION
+    )
     after = [e for e in out if e.kind == "filtered" and e.t > raw[-1][0]]
     assert len(after) > 400 and all(np.isfinite(e.position).all() for e in after)
 

@@ -64,7 +64,7 @@ def test_filter_and_smoother_agree_with_filterpy(seed: int) -> None:
             ref.update(np.zeros((3, 1)), R=np.eye(3) * zupt_var, H=_h9(V))
         assert ref.x.shape == (9, 1)
         ref_x = ref.x.reshape(3, 3)
-        ref_p = np.stack([ref.P[3 * a:3 * a + 3, 3 * a:3 * a + 3] for a in range(3)])
+        ref_p = np.stack([ref.P[3 * a : 3 * a + 3, 3 * a : 3 * a + 3] for a in range(3)])
         np.testing.assert_allclose(ours.x, ref_x, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(ours.p, ref_p, rtol=1e-9, atol=1e-15)
         steps.append(ours.step_record())
@@ -77,7 +77,7 @@ def test_filter_and_smoother_agree_with_filterpy(seed: int) -> None:
     qs = [block_diag(*(process_noise(round(s.f[0, 1], 6), qc),) * 3) for s in steps[2:]] + [np.zeros((9, 9))]
     x_ref, p_ref, _, _ = rts_smoother(np.array(xs_ref[1:]), np.array(ps_ref[1:]), Fs=fs, Qs=qs)
     np.testing.assert_allclose(xs, x_ref.reshape(-1, 3, 3), rtol=1e-7, atol=1e-10)
-    p_ref_axes = np.stack([[p[3 * a:3 * a + 3, 3 * a:3 * a + 3] for a in range(3)] for p in p_ref])
+    p_ref_axes = np.stack([[p[3 * a : 3 * a + 3, 3 * a : 3 * a + 3] for a in range(3)] for p in p_ref])
     np.testing.assert_allclose(ps, p_ref_axes, rtol=1e-6, atol=1e-12)
     assert ps[0, 0, P, P] <= steps[1].p_post[0, P, P] + 1e-15  # smoothing never adds uncertainty
 

@@ -61,7 +61,9 @@ REST_SUMS = (512 * OVERSAMPLE, 512 * OVERSAMPLE, round(716.8 * OVERSAMPLE))
 SIX = np.linalg.inv(np.array([[204.0, 3.1, -2.2], [-1.7, 199.5, 4.0], [2.5, -3.3, 210.2]]))
 
 
-def _params(period_s: float, *, matrix: bool, smoothing: bool, history: int, window: int, position: bool) -> FilterParams:
+def _params(
+    period_s: float, *, matrix: bool, smoothing: bool, history: int, window: int, position: bool
+) -> FilterParams:
     noise = 1e-3 if not position else 1e-4
     zero, cpg = np.array([512.0, 512.5, 511.7]), np.array([204.8, 205.1, 204.2])
     d = np.array(REST_SUMS) / OVERSAMPLE - zero
@@ -152,7 +154,9 @@ class _Pair:
             ks = np.arange(self.k + 1, self.k + n + 1, dtype=np.int64)
             seqs = ks & 0xFFFF
             noise = self.rng.normal(0, 2.0, (3, n))
-            sums = [np.round(REST_SUMS[i] + amplitude * np.sin(ks * 0.05) + noise[i]).astype(np.int64) for i in range(3)]
+            sums = [
+                np.round(REST_SUMS[i] + amplitude * np.sin(ks * 0.05) + noise[i]).astype(np.int64) for i in range(3)
+            ]
             results = self.both("step_raw_many", 1.7e9, ks, seqs, *sums)
             assert results[0][1] == results[1][1]
             self.k += n

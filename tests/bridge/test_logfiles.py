@@ -55,8 +55,10 @@ def test_binary_junk_log_is_exit_2_in_a_subprocess(tmp_path: pathlib.Path) -> No
         result = cli(command, str(path))
         assert result.returncode == 2, result.stderr
         assert "Traceback" not in result.stderr
-        assert result.stderr.strip().splitlines() == [f"accelbridge {command}: error: {path}: not a candump file: "
-                                                      + result.stderr.split("not a candump file: ")[1].strip()]
+        assert result.stderr.strip().splitlines() == [
+            f"accelbridge {command}: error: {path}: not a candump file: "
+            + result.stderr.split("not a candump file: ")[1].strip()
+        ]
 
 
 def _simulated(tmp: pathlib.Path, suffix: str) -> pathlib.Path:

@@ -30,7 +30,7 @@ def test_score_counts_found_false_and_delays() -> None:
     rest = np.zeros(1600, bool)
     rest[440:600] = True  # found, 100 ms late onset, on time at the end
     rest[1000:1080] = True  # 40 % of the second: not found
-    rest[1400:1400 + rate // 10] = True  # 100 ms of false rest
+    rest[1400 : 1400 + rate // 10] = True  # 100 ms of false rest
     rest[600:606] = True  # within the 20 ms margin: not false
     s = stance.score(rest, labels)
     assert (s.labelled, s.found) == (2, 1)

@@ -80,7 +80,9 @@ def test_smoother_beats_the_filter(tmp_path: pathlib.Path) -> None:
     filt = [e for e in lines if e["kind"] == "filtered" and (e["node"], e["seq"]) in smoothed]
 
     def rms(items: list[dict]) -> float:
-        return float(np.sqrt(np.mean([np.sum(np.subtract(e["position"], truth[e["node"], e["seq"]]) ** 2) for e in items])))
+        return float(
+            np.sqrt(np.mean([np.sum(np.subtract(e["position"], truth[e["node"], e["seq"]]) ** 2) for e in items]))
+        )
 
     assert rms([smoothed[e["node"], e["seq"]] for e in filt]) < rms(filt)
 

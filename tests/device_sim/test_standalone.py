@@ -14,7 +14,9 @@ NO_BRIDGE = "import runpy, sys; sys.modules['bridge'] = None; sys.argv[0] = 'dev
 
 
 def _sim(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-c", NO_BRIDGE, *args], capture_output=True, text=True, cwd=REPO, timeout=60)
+    return subprocess.run(
+        [sys.executable, "-c", NO_BRIDGE, *args], capture_output=True, text=True, cwd=REPO, timeout=60
+    )
 
 
 def test_simulator_runs_without_the_bridge(tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -164,10 +164,26 @@ def test_integrator_matches_device_sim_bit_for_bit(probe: Probe) -> None:
                 want = []
                 for axis in range(3):
                     flags = 2 if step.wrapped[axis] else 0
-                    want.append((4, 9, seq.to_bytes(2, "little") + bytes((axis, flags)) + step.position[axis].to_bytes(4, "little", signed=True)))
+                    want.append(
+                        (
+                            4,
+                            9,
+                            seq.to_bytes(2, "little")
+                            + bytes((axis, flags))
+                            + step.position[axis].to_bytes(4, "little", signed=True),
+                        )
+                    )
                 for axis in range(3):
                     flags = 1 if step.movement_end[axis] else 0
-                    want.append((5, 9, seq.to_bytes(2, "little") + bytes((axis, flags)) + step.velocity[axis].to_bytes(4, "little", signed=True)))
+                    want.append(
+                        (
+                            5,
+                            9,
+                            seq.to_bytes(2, "little")
+                            + bytes((axis, flags))
+                            + step.velocity[axis].to_bytes(4, "little", signed=True),
+                        )
+                    )
                 assert got == want, (oversample, kind, seq)
                 seq += 1
         assert wrapped == (oversample == 1), "only the full-scale push wraps the 32-bit position"

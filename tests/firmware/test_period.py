@@ -1,6 +1,6 @@
 """The shortest period the firmware realises, measured in simavr (firmware/README.md quotes it).
 
-    .venv/bin/python -m pytest tests/firmware/test_period.py -q -s   # prints the realised periods
+.venv/bin/python -m pytest tests/firmware/test_period.py -q -s   # prints the realised periods
 """
 
 from __future__ import annotations

@@ -101,7 +101,9 @@ def test_a_fix_enters_the_filter_in_the_board_frame(kernel: bool) -> None:
                                                          "heading_deg": 30.0, "tcp": ""}}}})  # fmt: skip
     pipe = NodePipeline(7, config=cfg.pipeline, analog=cfg.analog(7), store=CalibrationStore(None), kernel=kernel)
     sink = GeodeticSink(cfg.geodetic, pipelines={7: pipe}, publish=None, base="accelbridge")
-    pipe.on_message(Status(7, 1, Mode.RAW, 8, StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED, 10000), 0.0)
+    pipe.on_message(
+        Status(7, 1, Mode.RAW, 8, StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED, 10000), 0.0
+    )
     rest = (8 * 512 + 8 * 60, 8 * 512, 8 * 700)  # gravity partly on x: a pitched board
     rng = np.random.default_rng(1)
     origin = frames.Origin(*ORIGIN)
@@ -110,7 +112,9 @@ def test_a_fix_enters_the_filter_in_the_board_frame(kernel: bool) -> None:
     outcomes, last = [], None
     for s in range(400):
         noise = rng.integers(-2, 3, 3)
-        for est in pipe.on_message(RawSample(7, s, *(int(v + d) for v, d in zip(rest, noise, strict=True))), 1e9 + s * 0.01):
+        for est in pipe.on_message(
+            RawSample(7, s, *(int(v + d) for v, d in zip(rest, noise, strict=True))), 1e9 + s * 0.01
+        ):
             sink(est)
             last = est
         if s >= 200 and s % 20 == 0:

@@ -146,7 +146,11 @@ def test_the_simulators_own_geodesy_follows_the_same_convention() -> None:
         gravity = rng.normal(size=3)
         gravity[2] = abs(gravity[2]) + 1.0  # tilted, never with x vertical
         heading = float(rng.uniform(-360.0, 360.0))
-        np.testing.assert_allclose(geodesy.board_to_enu(gravity, heading), frames.board_to_enu(gravity, heading), atol=1e-12)
+        np.testing.assert_allclose(
+            geodesy.board_to_enu(gravity, heading), frames.board_to_enu(gravity, heading), atol=1e-12
+        )
         origin = (float(rng.uniform(-89, 89)), float(rng.uniform(-180, 180)), float(rng.uniform(-100, 3000)))
         enu = rng.normal(scale=1000.0, size=3)
-        np.testing.assert_allclose(geodesy.Origin(*origin).to_geodetic(enu), frames.Origin(*origin).to_geodetic(enu), atol=1e-9)
+        np.testing.assert_allclose(
+            geodesy.Origin(*origin).to_geodetic(enu), frames.Origin(*origin).to_geodetic(enu), atol=1e-9
+        )

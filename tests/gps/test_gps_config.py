@@ -23,7 +23,13 @@ def test_defaults_and_inheritance() -> None:
                   "3": {"geodetic": {"heading_deg": -90, "tcp": "127.0.0.1:10111"}}, "4": {"counts_per_g": 200}})  # fmt: skip
     assert cfg.geodetic is not None and [n.node for n in cfg.geodetic.nodes] == [3]  # node 4 has no frame
     n = cfg.geodetic.node(3)
-    assert n is not None and (n.lat_deg, n.lon_deg, n.height_m, n.heading_deg, n.rate_hz) == (10.0, 20.0, 0.0, 270.0, 2.0)
+    assert n is not None and (n.lat_deg, n.lon_deg, n.height_m, n.heading_deg, n.rate_hz) == (
+        10.0,
+        20.0,
+        0.0,
+        270.0,
+        2.0,
+    )
     assert n.tcp == ("127.0.0.1", 10111) and n.fixes is None
     assert config_mod.parse({}).geodetic is None
 
@@ -44,7 +50,7 @@ def test_bad_values_name_the_key(table: dict, message: str) -> None:
 
 
 def test_user_mistakes_exit_2_in_one_line(tmp_path: pathlib.Path) -> None:
-    bad = write_config(tmp_path / "bad.toml", '[nodes.3.geodetic]\nlat = 0\nlon = 200\n')
+    bad = write_config(tmp_path / "bad.toml", "[nodes.3.geodetic]\nlat = 0\nlon = 200\n")
     r = cli("run", "--config", str(bad), "--check")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "nodes.3.geodetic.lon" in r.stderr
     with socket.socket() as taken:  # the NMEA port is taken: one line, exit 2, before anything runs

@@ -23,11 +23,15 @@ REST = (8 * 512, 8 * 512, 8 * 717)
 
 
 def _run(sink: GeodeticSink, pipe: NodePipeline, n: int) -> None:
-    pipe.on_message(Status(7, 1, Mode.RAW, 8, StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED, 10000), 0.0)
+    pipe.on_message(
+        Status(7, 1, Mode.RAW, 8, StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED, 10000), 0.0
+    )
     rng = np.random.default_rng(0)
     for s in range(n):
         noise = rng.integers(-2, 3, 3)
-        for est in pipe.on_message(RawSample(7, s, *(int(v + d) for v, d in zip(REST, noise, strict=True))), 1e9 + 0.005 + s * 0.01):
+        for est in pipe.on_message(
+            RawSample(7, s, *(int(v + d) for v, d in zip(REST, noise, strict=True))), 1e9 + 0.005 + s * 0.01
+        ):
             sink(est)
 
 
@@ -90,14 +94,18 @@ def test_a_recalibration_keeps_the_node_where_it_was() -> None:
     published: list[tuple[str, bytes]] = []
     sink = GeodeticSink(cfg.geodetic, pipelines={7: pipe}, publish=lambda t, p: published.append((t, p)), base="ab")
     lat, lon, alt = frames.Origin(0.0, 0.0, 0.0).to_geodetic(np.array([0.0, 5.0, 0.0]))
-    pipe.on_message(Status(7, 1, Mode.RAW, 8, StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED, 10000), 0.0)
+    pipe.on_message(
+        Status(7, 1, Mode.RAW, 8, StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED, 10000), 0.0
+    )
     rng = np.random.default_rng(0)
     outcomes: list[str] = []
     for s in range(900):
         if s == 500:
             pipe.recalibrate()
         noise = rng.integers(-2, 3, 3)
-        for est in pipe.on_message(RawSample(7, s, *(int(v + d) for v, d in zip(REST, noise, strict=True))), 1e9 + s * 0.01):
+        for est in pipe.on_message(
+            RawSample(7, s, *(int(v + d) for v, d in zip(REST, noise, strict=True))), 1e9 + s * 0.01
+        ):
             sink(est)
         if 200 <= s < 480 and s % 20 == 0:  # 5 m from the configured origin: re-anchored, then agreeing
             outcomes.append(sink.apply_gps(7, lat, lon, alt, (1e-4, 1e-4, 1e-4)))

@@ -35,8 +35,13 @@ i32 = st.integers(-(1 << 31), (1 << 31) - 1)
 
 raw = st.builds(RawSample, nodes, u16, u16, u16, u16)
 status = st.builds(
-    Status, nodes, st.integers(0, 255), st.sampled_from(Mode), st.integers(1, 64),
-    st.integers(0, 255).map(StatusFlag), st.integers(1, 0xFFFFFFFF),
+    Status,
+    nodes,
+    st.integers(0, 255),
+    st.sampled_from(Mode),
+    st.integers(1, 64),
+    st.integers(0, 255).map(StatusFlag),
+    st.integers(1, 0xFFFFFFFF),
 )
 integrator = st.one_of(
     st.builds(Position, nodes, u16, st.sampled_from(Axis), st.integers(0, 255).map(IntegratorFlag), i32),

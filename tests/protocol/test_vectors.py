@@ -96,8 +96,16 @@ def test_cantools_decodes_vectors_like_the_codec(dbc: cantools.database.Database
     if "axis" in expected:
         expected["axis"] = {"x": 0, "y": 1, "z": 2}[expected["axis"]]
     if "opcode" in expected:
-        expected["opcode"] = {"start": 1, "stop": 2, "set_mode": 3, "set_period": 4, "set_oversample": 5,
-                              "calibrate": 6, "reset_integrator": 7, "request_status": 8}[expected["opcode"]]
+        expected["opcode"] = {
+            "start": 1,
+            "stop": 2,
+            "set_mode": 3,
+            "set_period": 4,
+            "set_oversample": 5,
+            "calibrate": 6,
+            "reset_integrator": 7,
+            "request_status": 8,
+        }[expected["opcode"]]
     assert signals == expected
     message = dbc.get_message_by_frame_id(frame_id)
     assert message.name.endswith("BROADCAST" if ours["node"] == 0 else f"_{ours['node']}")

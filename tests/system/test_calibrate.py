@@ -24,15 +24,18 @@ def test_six_position_calibration_from_a_tumble(tmp_path: pathlib.Path) -> None:
                "--scenario", "tumble", "--realtime", "--set", "nonlinearity_fs=0", stderr=tmp_path / "sim.err")  # fmt: skip
     try:
         ready = sim.event("ready")
-        cfg = write_config(tmp_path / "bridge.toml", f"""
+        cfg = write_config(
+            tmp_path / "bridge.toml",
+            f"""
 [bridge]
 state_dir = "state"
 [mqtt]
 enabled = false
 [[sources]]
 type = "uart"
-port = "{ready['url']}"
-""")
+port = "{ready["url"]}"
+""",
+        )
         result = cli("calibrate", "--config", str(cfg), "--node", str(node), "--hold", "1.5", "--timeout", "60")
     finally:
         sim.stop()

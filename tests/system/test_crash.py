@@ -148,4 +148,3 @@ async def test_the_process_exits_1_with_one_line(tmp_path: pathlib.Path, broker:
     states = await retained_states(broker.port, {"accelbridge/bridge/state", f"accelbridge/{NODE}/state"})
     assert states["accelbridge/bridge/state"] == b"offline"
     assert json.loads(states[f"accelbridge/{NODE}/state"])["online"] is False
-

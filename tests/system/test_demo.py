@@ -48,7 +48,9 @@ async def test_demo_streams_positions(tmp_path: pathlib.Path, embedded: bool) ->
         broker = PrivateBroker(tmp_path)
         broker.start()
         port = broker.port
-    cfg = write_config(tmp_path / "demo.toml", f'[bridge]\nstate_dir = "state"\n[mqtt]\nurl = "mqtt://127.0.0.1:{port}"\n')
+    cfg = write_config(
+        tmp_path / "demo.toml", f'[bridge]\nstate_dir = "state"\n[mqtt]\nurl = "mqtt://127.0.0.1:{port}"\n'
+    )
     proc = _demo(cfg, 9.0, tmp_path / "demo.err")
     try:
         await asyncio.to_thread(wait_port, port, 20.0)

@@ -252,8 +252,13 @@ async def test_overload_keeps_queues_bounded(tmp_path: pathlib.Path, broker: Pri
     sim = Proc("sim", "--play", str(log), "--transport", "socketcand", "--port", str(port), "--wait-client",
                "--realtime", stderr=tmp_path / "sim.err")  # fmt: skip
     ready = sim.event("ready")
-    cfg = _cfg(tmp_path, broker.port, socketcand_source(ready["port"], ready["channel"]),
-               extra="publish_rate_hz = 10000.0\nqos = 2\n", buffer_size=300)
+    cfg = _cfg(
+        tmp_path,
+        broker.port,
+        socketcand_source(ready["port"], ready["channel"]),
+        extra="publish_rate_hz = 10000.0\nqos = 2\n",
+        buffer_size=300,
+    )
     received: list[tuple[int, int]] = []
 
     async def listen() -> None:

@@ -110,7 +110,8 @@ async def test_bridge_over_socketcand(tmp_path: pathlib.Path, broker: PrivateBro
     port = free_port()
     source = lambda ready: socketcand_source(ready["port"], ready["channel"])  # noqa: E731
     collector, done, info = await _bridge_session(
-        tmp_path, broker, ["--transport", "socketcand", "--port", str(port), "--wait-client"], source)
+        tmp_path, broker, ["--transport", "socketcand", "--port", str(port), "--wait-client"], source
+    )
     _check_tracking(collector, info["truth"], done["samples"])
     _check_states(collector)
     assert info["stats"]["errors"] == {}
@@ -160,8 +161,14 @@ async def test_bridge_over_uart_tcp_with_commands(tmp_path: pathlib.Path, broker
             await client.publish("accelbridge/3/cmd/stop", b" ", qos=1, retain=True)  # (empty would delete)
 
     collector, done, info = await _bridge_session(
-        tmp_path, broker, ["--transport", "uart-tcp", "--wait-client"], source, extra=extra, during=during,
-        before=before)
+        tmp_path,
+        broker,
+        ["--transport", "uart-tcp", "--wait-client"],
+        source,
+        extra=extra,
+        during=during,
+        before=before,
+    )
     states3 = [json.loads(p) for p in collector.topic("accelbridge/3/state")]
     assert any(s.get("period_us") == 20000 for s in states3), "set_period did not reach the board"
     assert all(json.loads(p).get("period_us") == 10000 for p in collector.topic("accelbridge/4/state")

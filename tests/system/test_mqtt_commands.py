@@ -17,12 +17,13 @@ NODE = 41
 FLOOD = 2000
 
 
-
 async def test_commands_refused_limited_and_logged_in_bounds(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
     sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", str(NODE), "--realtime", "--duration", "40",
                stderr=tmp_path / "sim.err")  # fmt: skip
     ready = sim.event("ready")
-    cfg = write_config(tmp_path / "bridge.toml", f"""
+    cfg = write_config(
+        tmp_path / "bridge.toml",
+        f"""
 [bridge]
 state_dir = "state"
 [mqtt]
@@ -34,7 +35,8 @@ enabled = true
 allow = ["request_status", "stop", "start", "set_period"]
 rate_per_s = 0.01
 burst = 2
-{uart_source(ready["url"])}""")
+{uart_source(ready["url"])}""",
+    )
     bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
     topic = f"accelbridge/{NODE}/cmd"
     try:

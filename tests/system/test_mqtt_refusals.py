@@ -44,7 +44,9 @@ def _acl_broker(tmp: pathlib.Path) -> Iterator[int]:
     port = free_port()
     (tmp / "acl").write_text(ACL)
     conf = tmp / "acl.conf"
-    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\nacl_file {tmp / 'acl'}\npersistence false\n{ROOT_USER}")
+    conf.write_text(
+        f"listener {port} 127.0.0.1\nallow_anonymous true\nacl_file {tmp / 'acl'}\npersistence false\n{ROOT_USER}"
+    )
     with (tmp / "mosquitto.log").open("wb") as log:
         proc = subprocess.Popen([MOSQUITTO, "-c", str(conf)], stdout=log, stderr=log)
     try:
@@ -62,7 +64,7 @@ def _nats(tmp: pathlib.Path) -> Iterator[int]:
     conf = tmp / "nats.conf"
     conf.write_text(f"""server_name: accelbridge_test
 listen: 127.0.0.1:{port}
-jetstream {{ store_dir: "{tmp / 'js'}" }}
+jetstream {{ store_dir: "{tmp / "js"}" }}
 mqtt {{ listen: 127.0.0.1:{mqtt_port} }}
 authorization {{ users: [ {{ user: bridge, password: pw, permissions: {{ subscribe: {{ deny: ["accelbridge.*.cmd.*"] }} }} }} ] }}
 """)
@@ -135,7 +137,6 @@ def _bridge_cfg(tmp: pathlib.Path, port: int, source: str, mqtt: str = "", table
                                              f"state_interval_s = 0.5\n{mqtt}\n{tables}\n{source}")  # fmt: skip
 
 
-
 @pytest.mark.parametrize("protocol", ["5", "3.1.1"])
 async def test_bridge_reports_what_the_broker_refuses(tmp_path: pathlib.Path, protocol: str) -> None:
     """ACL: only accelbridge/bridge/# may be published. MQTT 5: every refused estimate and state is
@@ -148,8 +149,9 @@ async def test_bridge_reports_what_the_broker_refuses(tmp_path: pathlib.Path, pr
         bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
         try:
             if protocol == "5":
-                stats = await stats_until(port, lambda s: s["mqtt"].get("refused_by_topic", {}).get(
-                    "accelbridge/31/position", 0) > 200)
+                stats = await stats_until(
+                    port, lambda s: s["mqtt"].get("refused_by_topic", {}).get("accelbridge/31/position", 0) > 200
+                )
                 refused = stats["mqtt"]["refused_by_topic"]
                 assert refused["accelbridge/31/position"] > 200 and refused["accelbridge/31/state"] >= 1
             else:

@@ -15,7 +15,9 @@ async def test_metrics_and_status(tmp_path: pathlib.Path, broker: PrivateBroker)
                stderr=tmp_path / "sim.err")  # fmt: skip
     ready = sim.event("ready")
     metrics_port = free_port()
-    cfg = write_config(tmp_path / "bridge.toml", f"""
+    cfg = write_config(
+        tmp_path / "bridge.toml",
+        f"""
 [bridge]
 state_dir = "state"
 metrics_port = {metrics_port}
@@ -25,8 +27,9 @@ url = "{broker.url}"
 [[sources]]
 type = "uart"
 name = "sim"
-port = "{ready['url']}"
-""")
+port = "{ready["url"]}"
+""",
+    )
     bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
     key = 'accelbridge_frames_total{node="21",type="RawSample"}'
     try:  # conditions with deadlines: how soon they hold is this machine's business
@@ -45,7 +48,9 @@ port = "{ready['url']}"
     assert second["accelbridge_publish_latency_seconds_count"] > 100
     # every published filtered estimate's delay from its sample time, in buckets up to 30 s
     assert second["accelbridge_sample_delay_seconds_count"] > 100
-    assert second['accelbridge_sample_delay_seconds_bucket{le="+Inf"}'] == second["accelbridge_sample_delay_seconds_count"]
+    assert (
+        second['accelbridge_sample_delay_seconds_bucket{le="+Inf"}'] == second["accelbridge_sample_delay_seconds_count"]
+    )
     buckets = [v for k, v in second.items() if k.startswith("accelbridge_sample_delay_seconds_bucket")]
     assert buckets == sorted(buckets) and len(buckets) > 5  # cumulative (how fast they fill is make bench's)
     assert second['accelbridge_node_online{node="21"}'] == 1.0

@@ -58,7 +58,9 @@ def test_sdist_carries_what_the_wheel_needs(dists: pathlib.Path) -> None:
     (wheel,) = dists.glob("*.whl")
     inside = set(zipfile.ZipFile(wheel).namelist())
     assert {"bridge/estimate.schema.json", "protocol/accelbridge.dbc", "protocol/vectors.json"} <= inside
-    assert any(n.startswith("bridge/pipeline/estimator.") and n.endswith(".so") for n in inside), "compiled path missing"
+    assert any(n.startswith("bridge/pipeline/estimator.") and n.endswith(".so") for n in inside), (
+        "compiled path missing"
+    )
     # the pure-Python fallback beside it: the same source, and the shim for a CPython without Cython
     assert {"bridge/pipeline/estimator.py", "bridge/pipeline/_cython_shim.py"} <= inside
 

@@ -168,7 +168,9 @@ async def test_recording_onto_a_full_disk(tmp_path: pathlib.Path, broker: Privat
         frames = 0
         for path in sorted((disk / "rec").glob(f"*{suffix}")):
             with contextlib.suppress(Exception):  # the files cut short by the full disk
-                reader = can.ASCReader(str(path), relative_timestamp=False) if suffix == ".asc" else can.LogReader(str(path))
+                reader = (
+                    can.ASCReader(str(path), relative_timestamp=False) if suffix == ".asc" else can.LogReader(str(path))
+                )
                 for _ in reader:
                     frames += 1
         assert frames >= 100

@@ -16,7 +16,9 @@ async def test_recorded_log_replays_to_the_live_estimates(tmp_path: pathlib.Path
     sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", "31", "--realtime", "--duration", "6",
                stderr=tmp_path / "sim.err")  # fmt: skip
     ready = sim.event("ready")
-    cfg = write_config(tmp_path / "bridge.toml", f"""
+    cfg = write_config(
+        tmp_path / "bridge.toml",
+        f"""
 [bridge]
 state_dir = "state"
 [mqtt]
@@ -26,8 +28,9 @@ path = "rec/bridge.log"
 max_seconds = 3.0
 [[sources]]
 type = "uart"
-port = "{ready['url']}"
-""")
+port = "{ready["url"]}"
+""",
+    )
     live: list[dict] = []
     async with aiomqtt.Client("127.0.0.1", broker.port) as client:
         await client.subscribe("accelbridge/31/position", qos=1)

@@ -23,7 +23,9 @@ def _openssl(*args: str) -> None:
 
 
 def _pki(d: pathlib.Path, name: str) -> tuple[pathlib.Path, pathlib.Path, pathlib.Path]:
-    ca_key, ca, key, csr, cert = (d / f"{name}-{x}" for x in ("ca.key", "ca.pem", "server.key", "server.csr", "server.pem"))
+    ca_key, ca, key, csr, cert = (
+        d / f"{name}-{x}" for x in ("ca.key", "ca.pem", "server.key", "server.csr", "server.pem")
+    )
     _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(ca_key), "-out", str(ca), "-days", "2",
              "-subj", f"/CN=accelbridge test CA {name}")  # fmt: skip
     _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(csr), "-subj", "/CN=127.0.0.1")
@@ -57,7 +59,9 @@ def tls_broker(tmp_path: pathlib.Path):  # type: ignore[no-untyped-def]
 
 
 def _cfg(tmp: pathlib.Path, port: int, ca: pathlib.Path, source: str, password_file: str) -> pathlib.Path:
-    return write_config(tmp / "bridge.toml", f"""
+    return write_config(
+        tmp / "bridge.toml",
+        f"""
 [bridge]
 state_dir = "state"
 [mqtt]
@@ -68,7 +72,8 @@ password_file = "{password_file}"
 [[sources]]
 type = "uart"
 port = "{source}"
-""")
+""",
+    )
 
 
 async def test_tls_password_acl(tmp_path: pathlib.Path, tls_broker: tuple[int, pathlib.Path]) -> None:
@@ -80,7 +85,9 @@ async def test_tls_password_acl(tmp_path: pathlib.Path, tls_broker: tuple[int, p
     cfg = _cfg(tmp_path, port, ca, ready["url"], str(tmp_path / "pw"))
     context = ssl.create_default_context(cafile=str(ca))
     seen: list[tuple[str, bytes]] = []
-    async with aiomqtt.Client("127.0.0.1", port, username="reader", password="reader-pw", tls_context=context) as client:
+    async with aiomqtt.Client(
+        "127.0.0.1", port, username="reader", password="reader-pw", tls_context=context
+    ) as client:
         await client.subscribe("accelbridge/#", qos=1)
         bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
         try:
