@@ -69,7 +69,9 @@ def test_the_rest_window_is_bounded_in_samples(kernel: bool) -> None:
     d = Dispatcher(config_mod.parse({"pipeline": {"rest_window_s": 10, "rest_min_s": 5, "calibration_s": 0.05,
                                                   "smoothing": False}}), store=CalibrationStore(None), kernel=kernel)  # fmt: skip
     rng = np.random.default_rng(1)
-    noise = rng.integers(-20, 21, size=(30_000, 3))
+    # the window holds 5,000 samples once full (after the 500 of calibration): the interpreted build
+    # under tracemalloc takes 2 ms a sample, so it gets 12,000 (over twice the cap), compiled 30,000
+    noise = rng.integers(-20, 21, size=(30_000 if kernel else 12_000, 3))
     tracemalloc.start()
     try:
         d.feed(0.0, Status(NODE, 1, Mode.RAW, 64, FLAGS | StatusFlag.BOOTED, 100))
