@@ -1,17 +1,9 @@
-"""`accelbridge calibrate --node N`: six-position calibration, sensitivity matrix and offset
-(the fit: bridge/pipeline/six_position.py).
+"""`accelbridge calibrate --node N`: six-position calibration of a live node.
 
 Put the board on each of its six faces in turn (any order) and hold it still; the command reads
-the node's RAW samples from the configured sources (run it instead of the bridge, or beside it
-on a shared CAN bus), waits for a rest on each face, and fits the linear model
-`counts = zero + S g` (g in the board's frame, in g) from the six mean count vectors m:
-
-    S[:, i] = (m(+i up) - m(-i up)) / 2,   zero = the mean of the six m
-
-which is exact for that model with six faces. S holds per-axis sensitivity on its diagonal and
-cross-axis coupling plus the mounting rotation off it; the bridge applies its inverse, so the
-estimates come out in the board's frame. The result goes to the state directory as
-`node-N.six_position.json`; the bridge then measures only gravity at its start-up rest.
+the node's RAW samples from the configured sources (run it instead of the bridge, or beside it on
+a shared CAN bus) and prints the fit. The model, the fit and where the result is stored are
+bridge/pipeline/six_position.py's docstring.
 """
 
 from __future__ import annotations
