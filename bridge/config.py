@@ -141,6 +141,10 @@ class AnalogConfig:
     zero_g_counts: tuple[float, float, float] = (512.0, 512.0, 512.0)
 
 
+#: pipeline.rest_detector's values (PipelineConfig)
+REST_DETECTORS: Final = ("window", "zupt")
+
+
 @dataclass(frozen=True, slots=True)
 class PipelineConfig:
     calibration_s: float = 1.0
@@ -154,6 +158,9 @@ class PipelineConfig:
     rest_min_s: float = 0.3
     rest_accel_mps2: float = 0.05  # |mean acceleration| below this (gentle moves peak near 0.1)
     rest_var_factor: float = 6.0  # ...and variance below this many times the calibration noise
+    #: raw-mode rest detection: "window" (estimator.py's moving window, the rest_* keys above) or
+    #: "zupt" (issue 14's: rotation-invariant entry, velocity gate, re-levelling; pipeline/zupt.py)
+    rest_detector: str = "window"
     smoothing: bool = True
     max_segment_s: float = (
         120.0  # the smoother looks back at most this far: longer segments are smoothed over their newest part
@@ -391,6 +398,9 @@ def _pipeline(t: Table) -> PipelineConfig:
         default = getattr(d, name)
         if isinstance(default, bool):
             values[name] = t.get(name, bool, default)
+        elif isinstance(default, str):
+            values[name] = t.get(name, str, default, lambda v: None if v in REST_DETECTORS else
+                                 "must be " + " or ".join(f'"{d}"' for d in REST_DETECTORS))  # fmt: skip
         else:  # a numeric key without a range fails tests/bridge/test_config.py; > 0 until it has one
             check = RANGES[key].problem if (key := f"pipeline.{name}") in RANGES else _positive
             values[name] = t.get(name, float, float(default), check)

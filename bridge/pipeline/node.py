@@ -76,10 +76,13 @@ from .kalman import P, V
 from .params import FilterParams
 from .rest import MeanWander
 from .units import integrator_to_m, mean_counts
+from .zupt_estimator import ZuptEstimator
 
 #: The estimator is the compiled extension (setup.py), not estimator.py run interpreted.
 KERNEL_AVAILABLE: Final = estimator.COMPILED
 log = logging.getLogger("accelbridge.pipeline")
+#: what a node runs: estimator.py's, or zupt.py's tracker with `rest_detector = "zupt"` (raw mode)
+AnyEstimator = Estimator | ZuptEstimator
 
 #: Position-mode frames of one seq are held until all six arrive or this many newer seqs show up.
 ASSEMBLY_DEPTH: Final = 4
@@ -264,7 +267,7 @@ class NodePipeline:
         self._r = np.ones(3)  # measurement variance per axis, set by calibration
         budget = smoother_budget_bytes  # else the per-node budget, until the Dispatcher hands out its share
         self._smoother_budget = int(config.smoother_budget_mb * MB) if budget is None else budget
-        self._est: Estimator | None = None
+        self._est: AnyEstimator | None = None
         self._new_timeline()
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -460,7 +463,7 @@ class NodePipeline:
             self.counters.saturated += 1  # (as _on_raw)
         return self._step_raw(est, msg.seq, self._anchor + self._k * self._period_s, x, y, z)  # type: ignore[operator]
 
-    def _step_raw(self, est: Estimator, seq: int, t_sample: float, x: int, y: int, z: int) -> list[Estimate]:
+    def _step_raw(self, est: AnyEstimator, seq: int, t_sample: float, x: int, y: int, z: int) -> list[Estimate]:
         out = est.step_raw(self._k, seq, t_sample, x, y, z)
         if out is None:
             return self._diverged()
@@ -589,8 +592,10 @@ class NodePipeline:
             return
         pos_var = 0.0 if self.state is not NodeState.DIVERGED else LOST_VAR
         if self._est is None:
-            self._est = self._make_estimator(self._params(), node=self.node, counters=self.counters,
-                                             bias=self._bias.tolist(), bias_var=self._bias_var.tolist())  # fmt: skip
+            zupt = self.config.rest_detector == "zupt" and self.status.mode is Mode.RAW
+            make = ZuptEstimator if zupt else self._make_estimator
+            self._est = make(self._params(), node=self.node, counters=self.counters,
+                             bias=self._bias.tolist(), bias_var=self._bias_var.tolist())  # fmt: skip
             self._fast_path_limits()
         self._est.restart(pos_var, self._accel_var())
 
@@ -677,7 +682,7 @@ class NodePipeline:
         self.counters.estimates += len(out)
         return out
 
-    def _start_at_board(self, pos: np.ndarray, vel: np.ndarray, r: float) -> Estimator:
+    def _start_at_board(self, pos: np.ndarray, vel: np.ndarray, r: float) -> AnyEstimator:
         """A position-mode filter that starts where the board says it is: position within the
         board's sd, velocity the board's with one sample's worth of position sd per period."""
         self._r = np.full(3, r)
@@ -795,6 +800,8 @@ class NodePipeline:
                        oversample=st.oversample, flags=int(st.flags))  # fmt: skip
         out["calibration"] = None if self.calibration is None else self.calibration.summary()
         out["counters"] = asdict(self.counters)
+        if isinstance(self._est, ZuptEstimator):  # rest_detector = "zupt": its rests and tilts
+            out["rests"] = self._est.report()
         return out
 
 

@@ -437,14 +437,281 @@ def gate_distance(v: np.ndarray, p_vv: np.ndarray, dg: np.ndarray, seg_s: float,
     return float(np.sum(v_relevel**2 / var)), v_relevel
 
 
-# --- the offline estimator -----------------------------------------------------------------
+# --- the estimator around the detector -----------------------------------------------------
+
+FILTERED: Final = "filtered"
+SMOOTHED: Final = "smoothed"
+#: (kind, sample index, the caller's tag of that sample, x (3 axes, 3 states), P (3, 3, 3), stationary)
+Output = tuple[str, int, object, np.ndarray, np.ndarray, bool]
+#: what a rest's acceptance replaced, until it can no longer be retracted: segment start and
+#: state, anchor, gravity, the moving samples' speeds, brisk
+Undo = tuple[int, tuple[np.ndarray, np.ndarray], Step | None, np.ndarray, list[float], bool]
+
+
+class ZuptTracker:
+    """The detector, the gate, re-levelling and the segment smoother around one filter
+    (kalman.AxisKalman), one sample at a time: what the live pipeline runs
+    (pipeline/zupt_estimator.py) and what track() loops over offline, so that `evaluate
+    --detector new` measures the code a node runs.
+
+    `step(f, tag)` takes one specific force (m/s^2, sensor axes, gravity included) and returns
+    its outputs: the causal estimate of this sample (FILTERED, published at once), and, when a
+    rest is accepted and can no longer be retracted (`retract_n` samples later), the smoothed
+    pass over the motion segment before it (SMOOTHED, from the sample before the segment to the
+    acceptance; a later pass may cover a sample again, and then supersedes). `tag` is carried
+    into the outputs for the sample (the live adapter's time and seq).
+
+    Memory is bounded: the segment's samples (specific force, speed; at most `history_steps`:
+    a longer segment is re-based, its older part never smoothed, counted in `truncated`), and
+    at rest a window of `ring_len` samples for END's rewind.
+    """
+
+    def __init__(self, *, period_s: float, noise_var: np.ndarray, gravity: np.ndarray, qc: float,
+                 config: ZuptConfig | None = None, pos_var: float = 0.0, accel_var: np.ndarray | None = None,
+                 history_steps: int = 1 << 62, marks: bool = False) -> None:  # fmt: skip
+        cfg = config or ZuptConfig()
+        self.cfg = cfg
+        self.period_s = period_s
+        self.det = ZuptDetector(period_s=period_s, noise_var=noise_var, gravity=gravity, config=cfg)
+        self.r = np.asarray(noise_var, float).copy()
+        self.zupt_r = np.full(3, cfg.zupt_sd_mps**2)
+        self.kf = AxisKalman.at_rest(qc, self.r if accel_var is None else accel_var, pos_var, pos_var)
+        self.history_steps = max(2, history_steps)
+        self.k = -1  # index of the latest sample
+        self._f: deque[tuple[np.ndarray, object]] = deque()  # (specific force, tag) of samples _base.. k
+        self._base = 0
+        self.g_seg = np.asarray(gravity, float).copy()  # gravity the moving filter subtracts
+        self.rest_start = 0
+        # filter state before each of the rest's latest samples (END rewinds at most a long window)
+        self.saved: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.det.ring_len + 1)
+        self.seg_start = 0
+        self.seg_state = (self.kf.x, self.kf.p)
+        self.seg_anchor: Step | None = None
+        self.brisk = False  # the segment had brisk motion (where a hand tilts)
+        self.speeds: list[float] = []  # the moving filter's speed at each sample of the segment
+        self.undo: Undo | None = None
+        self.accepted_at = 0
+        self.pending: list[Output] = []  # the last acceptance's smoothed pass, until it is final
+        # what happened (track() and the node's state read these); live, only the latest few
+        # rests are kept (`accepted` counts them all)
+        keep = None if marks else 8
+        self.rests: deque[tuple[int, int]] = deque(maxlen=keep)
+        self.tilts_deg: deque[float] = deque(maxlen=keep)
+        self.accepted = 0
+        self.refused = 0
+        self.retracted = 0
+        self.truncated = 0
+        #: rest flag changes ([start, end), value) in order, for track(); None: not kept (live)
+        self.marks: list[tuple[int, int, bool]] | None = [] if marks else None
+
+    # --- helpers ----------------------------------------------------------------------------
+    def _force(self, j: int) -> np.ndarray:
+        return self._f[j - self._base][0]
+
+    def _tag(self, j: int) -> object:
+        return self._f[j - self._base][1] if j >= self._base else None
+
+    def _mark(self, start: int, end: int, value: bool) -> None:
+        if self.marks is not None and end > start:
+            self.marks.append((start, end, value))
+
+    def _filter(self, a: np.ndarray, zupt: bool) -> Step:
+        kf = self.kf
+        kf.predict(self.period_s)
+        kf.update(A, a, self.r)
+        if zupt:
+            kf.update(V, np.zeros(3), self.zupt_r)
+        return kf.step_record()
+
+    def _moving_step(self, j: int) -> None:
+        self._filter(self._force(j) - self.g_seg, False)
+        self.speeds.append(float(np.linalg.norm(self.kf.x[:, V])))
+
+    def _release(self) -> list[Output]:
+        out, self.pending = self.pending, []
+        self.undo = None
+        return out
+
+    def rebase(self) -> list[Output]:
+        """The filter state was set from outside (a fix, a re-anchor): the segment starts again
+        after this sample (its older part is never re-run, which would drop the fix), and a
+        pending pass is final. Returns that pass."""
+        out = self._release()
+        kf = self.kf
+        self.seg_anchor = Step(kf.step_record().f, kf.x, kf.p, kf.x, kf.p)
+        self.seg_start = self.k + 1
+        self.seg_state = (kf.x, kf.p)
+        self.speeds = []
+        self.saved.clear()
+        return out
+
+    def drain(self) -> list[Output]:
+        """The pending pass, at the end of an input."""
+        return self._release()
+
+    @property
+    def held(self) -> int:
+        """Samples held for the segment and the rewind."""
+        return len(self._f)
+
+    # --- the per-sample path --------------------------------------------------------------
+    def step(self, f: np.ndarray, tag: object = None) -> list[Output]:
+        self.k += 1
+        k = self.k
+        self._f.append((f, tag))
+        out: list[Output] = []
+        if self.undo is not None and k - self.accepted_at >= self.det.retract_n:
+            out += self._release()  # the rest has lasted: its acceptance is final
+        self._decide(k, f, out)
+        kf = self.kf
+        out.append((FILTERED, k, tag, kf.x, kf.p, self.det.at_rest))
+        # bound what is held: the segment while moving (or while a retraction may re-run it),
+        # a rewind's worth at rest
+        if self.det.at_rest and self.undo is None:
+            keep_from = k - self.det.ring_len
+        else:
+            if k + 1 - self.seg_start >= self.history_steps:
+                self.truncated += 1
+                out += self.rebase()
+            keep_from = self.seg_start
+        while self._base < keep_from:
+            self._f.popleft()
+            self._base += 1
+        return out
+
+    def _decide(self, k: int, f: np.ndarray, out: list[Output]) -> None:
+        det, kf, cfg = self.det, self.kf, self.cfg
+        event, count = det.update(f)
+        if det.at_rest:
+            if event is Event.END and self.undo is not None:
+                # a "rest" that ended at once (two SHOE windows after its acceptance) was motion:
+                # retract it whole (filter, gravity, segment) and re-run the samples since the
+                # segment began; its smoothed pass is dropped
+                seg_start, seg_state, self.seg_anchor, g_seg, speeds, self.brisk = self.undo
+                self.undo = None
+                self.pending = []
+                det.end(count)
+                det.gravity = g_seg.copy()
+                self._mark(self.rest_start, k, False)
+                if self.tilts_deg:
+                    self.tilts_deg.pop()
+                self.accepted -= 1
+                self.retracted += 1
+                self.seg_start, self.seg_state, self.g_seg = seg_start, seg_state, g_seg
+                kf.x, kf.p = seg_state
+                self.speeds = list(speeds)
+                for j in range(seg_start + len(speeds), k + 1):
+                    self._moving_step(j)
+                self.saved.clear()
+                return
+            if event is Event.END:
+                # the last `count` samples (k included) moved: take their ZUPTs back
+                back = min(count - 1, len(self.saved))  # (fewer after a rebase at rest)
+                first_moving = k - back
+                kf.x, kf.p = self.saved[len(self.saved) - back] if back > 0 else (kf.x, kf.p)
+                det.end(back + 1)
+                self.g_seg = det.gravity.copy()
+                self._mark(first_moving, k, False)
+                if first_moving > self.rest_start:
+                    self.rests.append((self.rest_start, first_moving))
+                self.seg_anchor = Step(kf.step_record().f, kf.x, kf.p, kf.x, kf.p)
+                self.seg_start, self.seg_state = first_moving, (kf.x, kf.p)
+                self.speeds = []
+                for j in range(first_moving, k + 1):
+                    self._moving_step(j)
+                self.saved.clear()
+                self.brisk = False
+                return
+            self.saved.append((kf.x, kf.p))
+            self._filter(f - det.gravity, True)
+            self._mark(k, k + 1, True)
+            return
+        self._moving_step(k)
+        self.brisk = self.brisk or float(np.linalg.norm(f - self.g_seg)) > cfg.brisk_mps2
+        if event is Event.CANDIDATE:
+            self._candidate(k, count, out)
+
+    def _candidate(self, k: int, count: int, out: list[Output]) -> None:
+        det, kf, cfg, period_s = self.det, self.kf, self.cfg, self.period_s
+        seg_start, g_seg, speeds = self.seg_start, self.g_seg, self.speeds
+        # The candidate is its latest `min_run` samples: what came before them was refused (or is
+        # the slow end of a deceleration, which a rotation-invariant test cannot see), so it
+        # counts as motion, and the gravity the rest reveals is measured where it is quietest.
+        lost = (k - seg_start) * period_s > cfg.recover_s and count * period_s >= cfg.recover_run_s
+        full_count = count
+        count = min(count, det.filled) if lost else min(count, det.min_run)
+        count = min(count, k + 1 - seg_start)  # (never into the rest before the segment)
+        j0 = k - count + 1
+        dg = np.array(det.window_mean(count)) - g_seg
+        seg_len = max(1, j0 - seg_start)
+        weights = _tilt_weights(speeds, j0 - seg_start, k + 1 - seg_start)
+        share_s = float(np.sum(weights)) * period_s
+        # two hypotheses: the board tilted during the segment (re-level, with the tilt bounded by
+        # what a hand does), or it did not (gravity as the last rest left it)
+        # The velocity variance the gate uses: white measurement noise integrated over the
+        # segment (R dt T per axis). The filter's own P_vv, with qc = 10, is ~10x larger than
+        # its real error on these scenarios (the published std problem of issue 14) and would
+        # let a slow move's 0.1 m/s pass as zero; the smaller of the two is used.
+        v_var = np.minimum(kf.p[:, V, V], self.r * period_s * (k - seg_start + 1) * period_s)
+        d2_tilt, _ = gate_distance(kf.x[:, V], v_var, dg, seg_len * period_s, share_s, cfg)
+        d2_level, _ = gate_distance(kf.x[:, V], v_var, np.zeros(3), seg_len * period_s, 0.0, cfg)
+        tilt_deg = min(cfg.max_tilt_deg, cfg.tilt_rate_dps * seg_len * period_s)
+        tilt_max = det.long_threshold()
+        if self.brisk:
+            tilt_max = max(tilt_max, math.sin(math.radians(tilt_deg)) * det.g)
+        # a gentle segment did not tilt the board: only the level hypothesis applies there
+        dg_norm = float(np.linalg.norm(dg))
+        tilt_ok = self.brisk and dg_norm <= tilt_max and d2_tilt <= cfg.gate_chi2
+        level_ok = d2_level <= cfg.gate_chi2 and dg_norm <= tilt_max
+        still = full_count * period_s >= cfg.still_s and det.run_still(full_count, cfg.still_sd)
+        # ...but only with a gravity change a hand could have made (a slow move's acceleration
+        # is near constant around its peak)
+        lost = lost or (still and dg_norm <= tilt_max)
+        if cfg.gate and not lost and not (tilt_ok or level_ok):
+            self.refused += 1
+            det.refuse()
+            return
+        # accepted: re-run the segment with interpolated gravity, the rest from j0 with ZUPTs
+        self.undo = (seg_start, self.seg_state, self.seg_anchor, g_seg.copy(), speeds[: j0 - seg_start], self.brisk)
+        self.accepted_at = k
+        det.accept(count)
+        g_new = det.gravity.copy()
+        relevel = tilt_ok and not (level_ok and d2_level <= d2_tilt)
+        g_to = g_new if relevel or lost or not cfg.gate else g_seg
+        cos_tilt = float(g_new @ g_seg) / float(np.linalg.norm(g_new) * np.linalg.norm(g_seg))
+        self.tilts_deg.append(math.degrees(math.acos(min(1.0, cos_tilt))))
+        self.accepted += 1
+        kf.x, kf.p = self.seg_state
+        steps: list[Step] = [] if self.seg_anchor is None else [self.seg_anchor]
+        for j in range(seg_start, j0):
+            s = weights[j - seg_start]
+            steps.append(self._filter(self._force(j) - (g_seg + s * (g_to - g_seg)), False))
+        # the interpolation's own error, into the position covariance (honest std after a tilt)
+        p = kf.p.copy()
+        seg_s = seg_len * period_s
+        p[:, P, P] += (np.abs(g_to - g_seg) * (cfg.relevel_model * seg_s + cfg.relevel_lag_s) * seg_s / 2) ** 2
+        kf.p = p
+        self.saved.clear()
+        for j in range(j0, k + 1):
+            self.saved.append((kf.x, kf.p))
+            st = self._filter(self._force(j) - g_new, True)
+            if j == j0:
+                steps.append(st)
+        self._mark(j0, k + 1, True)
+        if len(steps) > 1:
+            xs, ps = rts(steps)
+            first = seg_start - (1 if self.seg_anchor is not None else 0)
+            self.pending = [(SMOOTHED, first + i, self._tag(first + i), xs[i], ps[i], not seg_start <= first + i < j0)
+                            for i in range(len(steps)) if first + i >= 0]  # fmt: skip
+        self.rest_start = j0
+        self.g_seg = g_new
 
 
 @dataclass
 class Track:
     """What track() gives per sample (N rows), and per rest."""
 
-    filtered: np.ndarray  # (N, 3) causal position
+    filtered: np.ndarray  # (N, 3) causal position: what the live pipeline publishes
     smoothed: np.ndarray  # (N, 3) after re-levelling and RTS of each segment ending in a rest
     std_filtered: np.ndarray  # (N, 3)
     std_smoothed: np.ndarray  # (N, 3)
@@ -457,181 +724,39 @@ class Track:
 
 def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.ndarray, qc: float,
           config: ZuptConfig | None = None) -> Track:  # fmt: skip
-    """Run the detector with the Python filter over specific forces `f` (N, 3, m/s^2).
+    """ZuptTracker over specific forces `f` (N, 3, m/s^2), offline.
 
-    The trace starts right after the calibration rest (at rest, gravity known). Live output is
-    causal (`filtered`); `smoothed` re-runs each motion segment with gravity interpolated
-    between its two rests and smooths it (RTS), as a pipeline does once the segment ends.
+    The trace starts right after the calibration rest (at rest, gravity known). `filtered` is
+    the live output (causal); `smoothed` the last pass that covered each sample (the filtered
+    value where none did), as a consumer of the smoothed topic ends up with.
     """
-    cfg = config or ZuptConfig()
     n = len(f)
-    det = ZuptDetector(period_s=period_s, noise_var=noise_var, gravity=gravity, config=cfg)
-    r = np.asarray(noise_var, float)
-    zupt_r = np.full(3, cfg.zupt_sd_mps**2)
-    kf = AxisKalman.at_rest(qc, r)
-    out_f = np.zeros((n, 3))
-    out_s = np.zeros((n, 3))
-    sd_f = np.zeros((n, 3))
-    sd_s = np.zeros((n, 3))
+    tr = ZuptTracker(period_s=period_s, noise_var=noise_var, gravity=gravity, qc=qc, config=config, marks=True)
+    out_f, out_s, sd_f, sd_s = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
     smoothed_done = np.zeros(n, bool)
     rest = np.zeros(n, bool)
-    res = Track(out_f, out_s, sd_f, sd_s, rest)
+    marks = tr.marks if tr.marks is not None else []
 
-    g_seg = np.asarray(gravity, float).copy()  # gravity the moving filter subtracts
-    rest_start = 0
-    # filter state before each of the rest's latest samples (END rewinds at most a long window)
-    saved: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=det.ring_len + 1)
-    seg_start = 0
-    seg_state = (kf.x, kf.p)
-    seg_anchor: Step | None = None
-    brisk = False  # the segment had brisk motion (where a hand tilts)
-    speeds: list[float] = []  # the moving filter's speed at each sample of the segment
-    # what a rest's acceptance replaced, until the rest has lasted a long window
-    undo: tuple[int, tuple[np.ndarray, np.ndarray], Step | None, np.ndarray, list[float], bool] | None = None
-    accepted_at = 0
-
-    def emit(k: int) -> None:
-        out_f[k] = kf.x[:, P]
-        sd_f[k] = np.sqrt(np.maximum(kf.p[:, P, P], 0.0))
-
-    def step(a: np.ndarray, zupt: bool) -> Step:
-        kf.predict(period_s)
-        kf.update(A, a, r)
-        if zupt:
-            kf.update(V, np.zeros(3), zupt_r)
-        return kf.step_record()
+    def take(outputs: list[Output]) -> None:
+        for kind, j, _, x, p, _ in outputs:
+            pos, sd = x[:, P], np.sqrt(np.maximum(p[:, P, P], 0.0))
+            if kind == FILTERED:
+                out_f[j], sd_f[j] = pos, sd
+            elif j < n:
+                out_s[j], sd_s[j] = pos, sd
+                smoothed_done[j] = True
 
     for k in range(n):
-        event, count = det.update(f[k])
-        if det.at_rest:
-            if event is Event.END and undo is not None and k - accepted_at < det.retract_n:
-                # a "rest" that ended at once (two SHOE windows after its acceptance) was motion: retract it whole
-                # (filter, gravity, segment) and re-run the samples since the segment began
-                seg_start, seg_state, seg_anchor, g_seg, speeds, brisk = undo
-                undo = None
-                det.end(count)
-                det.gravity = g_seg.copy()
-                rest[rest_start:k] = False
-                res.tilts_deg.pop()
-                res.retracted += 1
-                kf.x, kf.p = seg_state
-                speeds = list(speeds)
-                for j in range(seg_start + len(speeds), k + 1):
-                    step(f[j] - g_seg, False)
-                    speeds.append(float(np.linalg.norm(kf.x[:, V])))
-                saved.clear()
-                continue
-            if event is Event.END:
-                # the last `count` samples (k included) moved: take their ZUPTs back
-                undo = None
-                back = count - 1
-                first_moving = k - back
-                saved_k = saved[len(saved) - back] if back > 0 else (kf.x, kf.p)
-                kf.x, kf.p = saved_k
-                det.end(count)
-                g_seg = det.gravity.copy()
-                rest[first_moving:k] = False
-                if first_moving > rest_start:
-                    res.rests.append((rest_start, first_moving))
-                anchor = kf.step_record()
-                seg_anchor = Step(anchor.f, kf.x, kf.p, kf.x, kf.p)
-                seg_start, seg_state = first_moving, (kf.x, kf.p)
-                speeds = []
-                for j in range(first_moving, k + 1):
-                    step(f[j] - g_seg, False)
-                    speeds.append(float(np.linalg.norm(kf.x[:, V])))
-                    emit(j)
-                saved.clear()
-                brisk = False
-                continue
-            saved.append((kf.x, kf.p))
-            step(f[k] - det.gravity, True)
-            rest[k] = True
-            emit(k)
-            continue
-        step(f[k] - g_seg, False)
-        speeds.append(float(np.linalg.norm(kf.x[:, V])))
-        emit(k)
-        brisk = brisk or float(np.linalg.norm(f[k] - g_seg)) > cfg.brisk_mps2
-        if event is not Event.CANDIDATE:
-            continue
-        # The candidate is its latest `min_run` samples: what came before them was refused (or is
-        # the slow end of a deceleration, which a rotation-invariant test cannot see), so it
-        # counts as motion, and the gravity the rest reveals is measured where it is quietest.
-        lost = (k - seg_start) * period_s > cfg.recover_s and count * period_s >= cfg.recover_run_s
-        full_count = count
-        count = min(count, det.filled) if lost else min(count, det.min_run)
-        j0 = k - count + 1
-        dg = np.array(det.window_mean(count)) - g_seg
-        seg_len = max(1, j0 - seg_start)
-        weights = _tilt_weights(speeds, j0 - seg_start, k + 1 - seg_start)
-        share_s = float(np.sum(weights)) * period_s
-        # two hypotheses: the board tilted during the segment (re-level, with the tilt bounded by
-        # what a hand does), or it did not (gravity as the last rest left it)
-        # The velocity variance the gate uses: white measurement noise integrated over the
-        # segment (R dt T per axis). The filter's own P_vv, with qc = 10, is ~10x larger than
-        # its real error on these scenarios (the published std problem of issue 14) and would
-        # let a slow move's 0.1 m/s pass as zero; the smaller of the two is used.
-        v_var = np.minimum(kf.p[:, V, V], r * period_s * (k - seg_start + 1) * period_s)
-        d2_tilt, _ = gate_distance(kf.x[:, V], v_var, dg, seg_len * period_s, share_s, cfg)
-        d2_level, _ = gate_distance(kf.x[:, V], v_var, np.zeros(3), seg_len * period_s, 0.0, cfg)
-        tilt_deg = min(cfg.max_tilt_deg, cfg.tilt_rate_dps * seg_len * period_s)
-        tilt_max = det.long_threshold()
-        if brisk:
-            tilt_max = max(tilt_max, math.sin(math.radians(tilt_deg)) * det.g)
-        # a gentle segment did not tilt the board: only the level hypothesis applies there
-        tilt_ok = brisk and float(np.linalg.norm(dg)) <= tilt_max and d2_tilt <= cfg.gate_chi2
-        level_ok = d2_level <= cfg.gate_chi2 and float(np.linalg.norm(dg)) <= tilt_max
-        still = full_count * period_s >= cfg.still_s and det.run_still(full_count, cfg.still_sd)
-        # ...but only with a gravity change a hand could have made (a slow move's acceleration
-        # is near constant around its peak)
-        lost = lost or (still and float(np.linalg.norm(dg)) <= tilt_max)
-        if cfg.gate and not lost and not (tilt_ok or level_ok):
-            res.refused += 1
-            det.refuse()
-            continue
-        # accepted: re-run the segment with interpolated gravity, the rest from j0 with ZUPTs
-        undo = (seg_start, seg_state, seg_anchor, g_seg.copy(), speeds[: j0 - seg_start], brisk)
-        accepted_at = k
-        det.accept(count)
-        g_new = det.gravity.copy()
-        relevel = tilt_ok and not (level_ok and d2_level <= d2_tilt)
-        g_interp_to = g_new if relevel or lost or not cfg.gate else g_seg
-        cos_tilt = float(g_new @ g_seg) / float(np.linalg.norm(g_new) * np.linalg.norm(g_seg))
-        res.tilts_deg.append(math.degrees(math.acos(min(1.0, cos_tilt))))
-        kf.x, kf.p = seg_state
-        steps: list[Step] = [] if seg_anchor is None else [seg_anchor]
-        for j in range(seg_start, j0):
-            s = weights[j - seg_start]
-            steps.append(step(f[j] - (g_seg + s * (g_interp_to - g_seg)), False))
-        # the interpolation's own error, into the position covariance (honest std after a tilt)
-        p = kf.p.copy()
-        seg_s = seg_len * period_s
-        p[:, P, P] += (np.abs(g_interp_to - g_seg) * (cfg.relevel_model * seg_s + cfg.relevel_lag_s) * seg_s / 2) ** 2
-        kf.p = p
-        saved.clear()
-        for j in range(j0, k + 1):
-            saved.append((kf.x, kf.p))
-            st = step(f[j] - g_new, True)
-            if j == j0:
-                steps.append(st)
-            rest[j] = True
-        if len(steps) > 1:
-            xs, ps = rts(steps)
-            first = seg_start - (1 if seg_anchor is not None else 0)
-            for i, (x, pp) in enumerate(zip(xs, ps, strict=True)):
-                j = first + i
-                if 0 <= j < n:
-                    out_s[j] = x[:, P]
-                    sd_s[j] = np.sqrt(np.maximum(pp[:, P, P], 0.0))
-                    smoothed_done[j] = True
-        rest_start = j0
-        g_seg = g_new
-    if det.at_rest and rest_start < n:
-        res.rests.append((rest_start, n))
+        take(tr.step(f[k]))
+        for start, end, value in marks:
+            rest[start:end] = value
+        marks.clear()
+    take(tr.drain())
+    if tr.det.at_rest and tr.rest_start < n:
+        tr.rests.append((tr.rest_start, n))
     out_s[~smoothed_done] = out_f[~smoothed_done]
     sd_s[~smoothed_done] = sd_f[~smoothed_done]
-    return res
+    return Track(out_f, out_s, sd_f, sd_s, rest, list(tr.rests), list(tr.tilts_deg), tr.refused, tr.retracted)
 
 
 def _tilt_weights(speeds: list[float], moving: int, total: int) -> np.ndarray:

@@ -42,6 +42,7 @@ from bridge.config import RecordConfig
 from bridge.core.dispatch import Dispatcher
 from bridge.pipeline.calibration import CalibrationStore
 from bridge.pipeline.node import ASSEMBLY_DEPTH, KERNEL_AVAILABLE, NODE_STATES, REST_WINDOW_MAX_SAMPLES, NodePipeline
+from bridge.pipeline.zupt_estimator import ZuptEstimator
 from bridge.sinks.recorder import Recorder
 from protocol import Axis, IntegratorFlag, Message, Mode, Position, RawSample, Status, StatusFlag, Velocity
 from protocol.messages import OVERSAMPLE_MAX, OVERSAMPLE_MIN
@@ -237,8 +238,8 @@ def _traffic(op_list: list[tuple[Any, ...]]) -> Traffic:
 # --- the run -----------------------------------------------------------------------------------
 
 
-def _config() -> config_mod.Config:
-    return config_mod.parse({"pipeline": PIPELINE})
+def _config(**pipeline: Any) -> config_mod.Config:
+    return config_mod.parse({"pipeline": {**PIPELINE, **pipeline}})
 
 
 def _check_estimate(e: Any) -> None:
@@ -254,6 +255,11 @@ def _check_bounded(pipe: NodePipeline) -> None:
     assert pipe.counters.internal_errors == 0
     assert len(pipe._assembly) <= ASSEMBLY_DEPTH  # noqa: SLF001  bounded internals are the property tested
     est = pipe._est  # noqa: SLF001  bounded internals are the property tested
+    if isinstance(est, ZuptEstimator):
+        tracker = est.tracker
+        assert est.history <= max(tracker.history_steps, tracker.det.ring_len + 1)
+        assert len(tracker.pending) <= tracker.history_steps + tracker.det.retract_n + 1
+        return
     if est is not None and pipe.status is not None and pipe.period_s > 0:
         window = est.params.window
         assert window <= REST_WINDOW_MAX_SAMPLES
@@ -266,8 +272,8 @@ def _check_bounded(pipe: NodePipeline) -> None:
             assert len(est._rest._buf) == 3 * window  # noqa: SLF001  bounded internals are the property tested
 
 
-def _run(traffic: Traffic, kernel: bool) -> tuple[list[Any], Dispatcher]:
-    disp = Dispatcher(_config(), store=CalibrationStore(None), kernel=kernel)
+def _run(traffic: Traffic, kernel: bool, cfg: config_mod.Config | None = None) -> tuple[list[Any], Dispatcher]:
+    disp = Dispatcher(cfg or _config(), store=CalibrationStore(None), kernel=kernel)
     out: list[Any] = []
     actions = list(traffic.actions)
     with np.errstate(over="ignore", invalid="ignore"):  # a diverging filter is expected input here
@@ -352,6 +358,19 @@ def test_generated_traffic_through_the_dispatcher(op_list: list[tuple[Any, ...]]
         assert disp_fast.pipelines[node].counters == pipe.counters
         assert disp_fast.pipelines[node].state == pipe.state
     _same(fast, slow)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@_with_examples
+@given(ops())
+def test_generated_traffic_with_the_zupt_detector(op_list: list[tuple[Any, ...]]) -> None:
+    """The same properties with `rest_detector = "zupt"` (bridge/pipeline/zupt_estimator.py):
+    no exception, finite schema-valid estimates, bounded state, documented states."""
+    out, disp = _run(_traffic(op_list), kernel=False, cfg=_config(rest_detector="zupt"))
+    for pipe in disp.pipelines.values():
+        if isinstance(pipe._est, ZuptEstimator):  # noqa: SLF001  which estimator ran
+            event("zupt estimator ran")
+    event(f"smoothed {any(e.kind == 'smoothed' for e in out)}")
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

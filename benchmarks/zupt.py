@@ -1,0 +1,59 @@
+"""What `rest_detector = "zupt"` costs beside the default (issue 14; docs/decisions.md).
+
+    .venv/bin/python -m benchmarks.zupt [--samples N] [--nodes N]
+
+The same frames as `make bench`'s pipeline section (the simulator's stop_and_go at 100 Hz,
+oversample 8, a rest calibration first) through the Dispatcher with each detector, every
+estimate serialised; samples/s on one core, best of three. Not part of `make bench` (whose
+figures are the default pipeline's): this answers "how many nodes can one core run with the
+new detector".
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from bridge import config as config_mod
+from bridge.core.dispatch import Dispatcher
+from bridge.pipeline.calibration import CalibrationStore
+from protocol import RawSample
+
+from .run import frames_for, timed
+
+
+def run(frames: list, detector: str) -> tuple[float, int]:
+    best = float("inf")
+    n_est = 0
+    for _ in range(3):
+        disp = Dispatcher(config_mod.parse({"pipeline": {"rest_detector": detector}}), store=CalibrationStore(None))
+        count = 0
+
+        def go(disp: Dispatcher = disp) -> None:
+            nonlocal count
+            for t, m in frames:
+                for est in disp.feed(t, m):
+                    est.to_json()
+                    count += 1
+
+        best = min(best, timed(go))
+        n_est = count
+    return best, n_est
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=20000, help="per node")
+    ap.add_argument("--nodes", type=int, default=1)
+    args = ap.parse_args()
+    frames = frames_for(args.nodes, args.samples)
+    n = sum(isinstance(m, RawSample) for _, m in frames)
+    print("| detector | samples | samples/s | us/sample | estimates |")
+    print("|---|---|---|---|---|")
+    for detector in ("window", "zupt"):
+        t, n_est = run(frames, detector)
+        print(f"| {detector} | {n} | {n / t:,.0f} | {t / n * 1e6:.1f} | {n_est} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,223 @@
+"""The live form of issue 14's detector: zupt.ZuptTracker behind estimator.Estimator's interface.
+
+`[pipeline] rest_detector = "zupt"` makes a raw-mode node run this instead of estimator.py's
+moving-window detector (position mode always runs estimator.py: the board decides its rests).
+The detector, the velocity gate, re-levelling and the segment smoother are zupt.py's, the same
+code `accelbridge evaluate --detector new` measures offline (tests/pipeline/test_zupt_live.py
+holds the two equal); this module only turns RAW_SAMPLE sums into specific force (units.py's
+chain, written as estimator.py writes it) and the tracker's outputs into Estimates.
+
+What differs from estimator.py, by design (docs/decisions.md, "The zupt detector"):
+* no bias learner: each rest re-levels (its mean specific force is the gravity subtracted
+  next), which takes a bias out with the tilt;
+* a smoothed pass is published once its rest can no longer be retracted (`retract_n` samples
+  after the acceptance, 60 ms at 100 Hz), all at once; a sample can be smoothed again by the
+  next segment's pass, which then supersedes;
+* a fix or a state set from outside re-bases the segment: its older part is not smoothed;
+* interpreted Python with numpy per sample (kalman.AxisKalman): several times the cost of the
+  compiled estimator (`make bench` does not measure it; benchmarks/run.py's pipeline section is
+  the default detector).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, Final, cast
+
+import numpy as np
+
+from .estimate import Estimate, EstimateKind
+from .kalman import P, process_noise, transition
+from .params import FilterParams
+from .units import G0
+from .zupt import FILTERED, Output, ZuptConfig, ZuptTracker
+
+if TYPE_CHECKING:
+    from .estimator import Counters
+
+#: a gap in the timeline is filled with the last sample for at most this long (step_raw)
+GAP_FILL_S: Final = 1.0
+
+
+class ZuptEstimator:
+    """One raw-mode node's estimator with zupt.py's detector (the module docstring).
+
+    The same constructor and methods as estimator.Estimator, so node.py drives either."""
+
+    def __init__(self, params: FilterParams, *, node: int, counters: Counters,
+                 bias: Sequence[float] = (0.0, 0.0, 0.0), bias_var: Sequence[float] = (0.0, 0.0, 0.0)) -> None:  # fmt: skip
+        del bias, bias_var  # re-levelling at each rest takes the bias out (module docstring)
+        self.node = node
+        self.counters = counters
+        self._held: list[Output] = []  # a pass that a restart ended, out with the next sample
+        self._k_prev: int | None = None
+        self.configure(params)
+
+    def configure(self, params: FilterParams) -> None:
+        """Take `params`: a new filter at the origin with zero variance, at rest (`restart` and
+        `set_state` say otherwise); a pass under way is kept."""
+        if params.oversample < 1 or params.history_steps < 2:
+            raise ValueError("oversample must be >= 1 and history_steps >= 2")
+        if params.g_per_count is not None and len(params.g_per_count) != 9:
+            raise ValueError("g_per_count needs 9 values")
+        self.params = params
+        self._m = None if params.g_per_count is None else np.array(params.g_per_count, float).reshape(3, 3)
+        self._start(0.0, params.r)
+
+    def _start(self, pos_var: float, accel_var: Sequence[float] | np.ndarray) -> None:
+        p = self.params
+        old = getattr(self, "tracker", None)
+        if old is not None:
+            self._held += old.drain()
+        self.tracker = ZuptTracker(
+            period_s=p.period_s, noise_var=np.array(p.r, float), gravity=np.array(p.gravity, float) * G0, qc=p.qc,
+            config=ZuptConfig(zupt_sd_mps=math.sqrt(p.zupt_var)), pos_var=pos_var,
+            accel_var=np.array(accel_var, float), history_steps=p.history_steps,
+        )  # fmt: skip
+        self._k_prev = None
+        self._last_f: np.ndarray | None = None
+        self._truncated_seen = 0
+
+    def restart(self, pos_var: float, accel_var: Sequence[float] | np.ndarray) -> None:
+        """A fresh filter at the origin and at rest (position and velocity variance `pos_var`)."""
+        self._start(float(pos_var), accel_var)
+
+    # --- per sample ------------------------------------------------------------------------
+
+    def specific_force(self, sx: float, sy: float, sz: float) -> np.ndarray:
+        """units.py's chain for one RAW_SAMPLE's sums, gravity kept (m/s^2, sensor axes)."""
+        p, n = self.params, self.params.oversample
+        d0, d1, d2 = sx / n - p.zero[0], sy / n - p.zero[1], sz / n - p.zero[2]
+        m = self._m
+        if m is None:
+            g = (d0 / p.counts_per_g[0], d1 / p.counts_per_g[1], d2 / p.counts_per_g[2])
+        else:
+            g = (m[0, 0] * d0 + m[0, 1] * d1 + m[0, 2] * d2, m[1, 0] * d0 + m[1, 1] * d1 + m[1, 2] * d2,
+                 m[2, 0] * d0 + m[2, 1] * d1 + m[2, 2] * d2)  # fmt: skip
+        return np.array([g[0] * G0, g[1] * G0, g[2] * G0])
+
+    def step_raw(self, k: int, seq: int, t: float, sx: float, sy: float, sz: float) -> list[Estimate] | None:
+        """One RAW_SAMPLE (as estimator.Estimator.step_raw): its estimates, or None when the
+        filter diverged. The detector counts samples, so a gap of the timeline (k jumps) is
+        filled with the last specific force held, unpublished, for up to GAP_FILL_S; a longer
+        gap's remainder is time the filter does not see (its position is lost anyway)."""
+        f = self.specific_force(sx, sy, sz)
+        if not np.all(np.isfinite(f)):
+            self.counters.bad_value += 1
+            return []
+        tr = self.tracker
+        outputs: list[Output] = []
+        if self._k_prev is not None and self._last_f is not None:
+            fill = min(k - self._k_prev - 1, round(GAP_FILL_S / self.params.period_s))
+            for _ in range(max(0, fill)):
+                outputs += tr.step(self._last_f, None)
+        self._k_prev = k
+        self._last_f = f
+        outputs += tr.step(f, (t, seq))
+        if tr.truncated != self._truncated_seen:
+            self.counters.truncated += tr.truncated - self._truncated_seen
+            self._truncated_seen = tr.truncated
+        if tr.kf.diverged():
+            return None
+        if self._held:
+            outputs, self._held = self._held + outputs, []
+        return self._estimates(outputs)
+
+    def step_raw_many(self, anchor: float, ks: Any, seqs: Any, xs: Any, ys: Any, zs: Any) -> tuple[list[Estimate], int]:
+        """A batch (as estimator.Estimator.step_raw_many)."""
+        out: list[Estimate] = []
+        period = self.params.period_s
+        for i in range(len(ks)):
+            k = int(ks[i])
+            got = self.step_raw(k, int(seqs[i]), anchor + k * period, float(xs[i]), float(ys[i]), float(zs[i]))
+            if got is None:
+                return out, i + 1
+            out += got
+        return out, len(ks)
+
+    def step_position(self, k: int, seq: int, t: float, px: float, py: float, pz: float,
+                      board_rest: bool) -> list[Estimate] | None:  # fmt: skip
+        raise TypeError("position mode runs estimator.Estimator (node.py chooses)")
+
+    def _estimates(self, outputs: list[Output]) -> list[Estimate]:
+        smoothing = self.params.smoothing
+        out: list[Estimate] = []
+        for kind, _, tag, x, p, stationary in outputs:
+            if tag is None or (kind != FILTERED and not smoothing):
+                continue  # (no tag: a gap's fill, or the anchor of a segment older than this filter)
+            t, seq = cast(tuple[float, int], tag)  # step_raw's tags
+            sd = np.sqrt(np.maximum(p[:, P, P], 0.0))
+            out.append(Estimate(self.node, t, seq, EstimateKind.FILTERED if kind == FILTERED else EstimateKind.SMOOTHED,
+                                (float(x[0, 0]), float(x[1, 0]), float(x[2, 0])),
+                                (float(x[0, 1]), float(x[1, 1]), float(x[2, 1])),
+                                (float(x[0, 2]), float(x[1, 2]), float(x[2, 2])),
+                                (float(sd[0]), float(sd[1]), float(sd[2])), bool(stationary)))  # fmt: skip
+        return out
+
+    def position_chi2(self, k: int, px: float, py: float, pz: float, r: float) -> float:
+        """The Mahalanobis distance^2 of a position from the prediction to timeline index k."""
+        kf = self.tracker.kf
+        dt = (k - self._k_prev) * self.params.period_s if self._k_prev is not None else 0.0
+        f = transition(dt)
+        x = kf.x @ f.T
+        pp = f @ kf.p @ f.T + process_noise(dt, self.params.qc)
+        d = np.array([px, py, pz]) - x[:, P]
+        return float(np.sum(d * d / (pp[:, P, P] + r)))
+
+    # --- outside the per-sample path -------------------------------------------------------
+
+    def fix(self, position: Sequence[float] | np.ndarray, var: Sequence[float] | np.ndarray) -> bool:
+        """An external position measurement; True when the filter diverged. The segment
+        re-bases after it (the module docstring)."""
+        tr = self.tracker
+        tr.kf.update(P, np.array(position, float), np.array(var, float))
+        self._held += tr.rebase()
+        return tr.kf.diverged()
+
+    def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of x (3 axes, 3 states), P (3, 3, 3), and a zero bias and bias variance."""
+        kf = self.tracker.kf
+        return kf.x.copy(), kf.p.copy(), np.zeros(3), np.zeros(3)
+
+    def set_state(self, x: Sequence[float] | np.ndarray, p: Sequence[float] | np.ndarray) -> None:
+        """Overwrite x (9 values) and P (27), row-major; the segment re-bases."""
+        xs = np.array(x, dtype=float).reshape(-1)
+        ps = np.array(p, dtype=float).reshape(-1)
+        if xs.shape != (9,) or ps.shape != (27,):
+            raise ValueError("x must be 9 and p 27 values")
+        tr = self.tracker
+        tr.kf.x, tr.kf.p = xs.reshape(3, 3), ps.reshape(3, 3, 3)
+        self._held += tr.rebase()
+
+    def set_history_steps(self, n: int) -> None:
+        """A new cap on the segment held (node.py set_smoother_budget); applied from the next sample."""
+        if n < 2:
+            raise ValueError("history_steps must be >= 2")
+        self.tracker.history_steps = n
+
+    def drain(self) -> list[Estimate]:
+        """The pending smoothed pass, at the end of an input."""
+        outputs, self._held = self._held + self.tracker.drain(), []
+        return self._estimates(outputs)
+
+    @property
+    def pending(self) -> int:
+        """Smoothed estimates waiting for their rest to be final."""
+        return len(self.tracker.pending) + len(self._held)
+
+    @property
+    def history(self) -> int:
+        """Samples held for the segment and the rewind."""
+        return self.tracker.held
+
+    def report(self) -> dict[str, Any]:
+        """For the node's state: rests accepted, refused candidates (samples), retracted rests,
+        and the last rest's tilt against the one before (degrees: the gravity it re-levelled to)."""
+        tr = self.tracker
+        return {"detector": "zupt", "rests": tr.accepted, "refused": tr.refused, "retracted": tr.retracted,
+                "last_tilt_deg": round(tr.tilts_deg[-1], 3) if tr.tilts_deg else None}  # fmt: skip
+
+    @property
+    def jobs(self) -> int:
+        return 1 if self.pending else 0
