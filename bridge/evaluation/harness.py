@@ -44,6 +44,7 @@ from ..pipeline.calibration import Calibration, CalibrationStore
 from ..pipeline.kalman import A, AxisKalman
 from ..pipeline.six_position import FaceCollector
 from ..pipeline.units import G0, counts_to_mps2, integrator_to_m, mean_counts
+from ..pipeline.zupt_estimator import zupt_config
 
 DEFAULT_RATES: Final = (1, 5, 10, 25, 50, 100, 500, 1000)
 CALIBRATIONS: Final = ("rest", "six-position", "truth")
@@ -280,7 +281,7 @@ def _new_detector(cal: Calibration, raws: list[RawSample], keep: list[int], n: i
     f = np.array([counts_to_mps2(mean_counts((m.x, m.y, m.z), n), zero, cpg, np.zeros(3), cal.matrix())
                   for m in samples])  # fmt: skip
     tr = zupt.track(f, period, noise_var=cal.noise_var_for(n), gravity=gravity * G0, qc=cfg.pipeline.qc,
-                    config=zupt.ZuptConfig(zupt_sd_mps=cfg.pipeline.zupt_sd_mps))  # fmt: skip
+                    config=zupt_config(cfg.pipeline.zupt_sd_mps, fitted=cal.matrix() is not None))  # fmt: skip
     index = {m.seq: i for i, m in enumerate(samples)}
     rows = [index[s] for s in keep]
     return (

@@ -98,6 +98,17 @@ class ZuptConfig:
     # a velocity error of this x the segment's length is plausible at the next rest
     gravity_sd_mps2: float = 0.002
     zupt_sd_mps: float = 0.002
+    # The published std (issue 14's "honest std"; docs/accuracy.md). The filter's qc when set,
+    # else the caller's: the samples measure the acceleration, so qc only covers its change
+    # within a period (the pipeline's qc = 10 made the std 10x the error). And a share of each
+    # accepted rest's velocity correction times the segment's length, added to the position
+    # variance (1 sd): a large correction says the segment's model (gravity, tilt, the
+    # decisions) was off, and the re-run and smoother take out most of it, not all.
+    qc: float | None = 0.01
+    correction_share: float = 0.25
+    # the sensitivity's relative sd per axis that the calibration leaves: a scale error moves the
+    # position by that share of each segment's displacement (zupt_estimator.zupt_config sets it)
+    scale_sd: float = 0.0
 
 
 class Event(enum.Enum):
@@ -475,6 +486,7 @@ class ZuptTracker:
         self.det = ZuptDetector(period_s=period_s, noise_var=noise_var, gravity=gravity, config=cfg)
         self.r = np.asarray(noise_var, float).copy()
         self.zupt_r = np.full(3, cfg.zupt_sd_mps**2)
+        qc = qc if cfg.qc is None else cfg.qc
         self.kf = AxisKalman.at_rest(qc, self.r if accel_var is None else accel_var, pos_var, pos_var)
         self.history_steps = max(2, history_steps)
         self.k = -1  # index of the latest sample
@@ -690,6 +702,8 @@ class ZuptTracker:
         p = kf.p.copy()
         seg_s = seg_len * period_s
         p[:, P, P] += (np.abs(g_to - g_seg) * (cfg.relevel_model * seg_s + cfg.relevel_lag_s) * seg_s / 2) ** 2
+        p[:, P, P] += (cfg.correction_share * np.abs(kf.x[:, V]) * seg_s) ** 2
+        p[:, P, P] += (cfg.scale_sd * (kf.x[:, P] - self.seg_state[0][:, P])) ** 2
         kf.p = p
         self.saved.clear()
         for j in range(j0, k + 1):

@@ -38,6 +38,16 @@ if TYPE_CHECKING:
 
 #: a gap in the timeline is filled with the last sample for at most this long (step_raw)
 GAP_FILL_S: Final = 1.0
+#: the relative sensitivity sd left by a calibration without a six-position fit: the
+#: LIS3L02AL's +-10 % as a uniform spread (0.1 / sqrt(3)); a fit leaves its own, taken as none
+NOMINAL_SCALE_SD: Final = 0.1 / math.sqrt(3.0)
+
+
+def zupt_config(zupt_sd_mps: float, *, fitted: bool) -> ZuptConfig:
+    """The detector's settings for a node: its ZUPT sd, and the sensitivity's uncertainty by
+    whether the calibration has a six-position fit (`fitted`). The live node and `evaluate
+    --detector new` both take it from here."""
+    return ZuptConfig(zupt_sd_mps=zupt_sd_mps, scale_sd=0.0 if fitted else NOMINAL_SCALE_SD)
 
 
 class ZuptEstimator:
@@ -72,7 +82,7 @@ class ZuptEstimator:
             self._held += old.drain()
         self.tracker = ZuptTracker(
             period_s=p.period_s, noise_var=np.array(p.r, float), gravity=np.array(p.gravity, float) * G0, qc=p.qc,
-            config=ZuptConfig(zupt_sd_mps=math.sqrt(p.zupt_var)), pos_var=pos_var,
+            config=zupt_config(math.sqrt(p.zupt_var), fitted=p.g_per_count is not None), pos_var=pos_var,
             accel_var=np.array(accel_var, float), history_steps=p.history_steps,
         )  # fmt: skip
         self._k_prev = None
@@ -161,7 +171,7 @@ class ZuptEstimator:
         dt = (k - self._k_prev) * self.params.period_s if self._k_prev is not None else 0.0
         f = transition(dt)
         x = kf.x @ f.T
-        pp = f @ kf.p @ f.T + process_noise(dt, self.params.qc)
+        pp = f @ kf.p @ f.T + process_noise(dt, kf.qc)
         d = np.array([px, py, pz]) - x[:, P]
         return float(np.sum(d * d / (pp[:, P, P] + r)))
 

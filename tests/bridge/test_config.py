@@ -153,7 +153,11 @@ ROWS: list[tuple[str, dict, str]] = [
         "pipeline.rest_var_factor: must be 1..10000 (got 0.5)",
     ),
     ("pipeline.smoothing", {"pipeline": {"smoothing": 1}}, "pipeline.smoothing: must be bool (got int)"),
-    ("pipeline.rest_detector", {"pipeline": {"rest_detector": "shoe"}}, 'pipeline.rest_detector: must be "window" or "zupt"'),
+    (
+        "pipeline.rest_detector",
+        {"pipeline": {"rest_detector": "shoe"}},
+        'pipeline.rest_detector: must be "window" or "zupt"',
+    ),
     ("pipeline.rest_detector", {"pipeline": {"rest_detector": 1}}, "pipeline.rest_detector: must be str"),
     ("pipeline.max_segment_s", {"pipeline": {"max_segment_s": 1e6}}, "pipeline.max_segment_s: must be 0.1..3600"),
     (

@@ -18,7 +18,7 @@ from bridge.errors import ConfigError
 from bridge.evaluation import harness
 from bridge.pipeline import EstimateKind, zupt
 from bridge.pipeline.units import G0, counts_to_mps2, mean_counts
-from bridge.pipeline.zupt_estimator import ZuptEstimator
+from bridge.pipeline.zupt_estimator import ZuptEstimator, zupt_config
 from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
 from device_sim.sensor import profile
@@ -72,7 +72,7 @@ def test_the_live_node_gives_what_evaluate_measures_offline(scenario: str, rate:
     f = np.array([counts_to_mps2(mean_counts((m.x, m.y, m.z), OVERSAMPLE), zero, cpg, np.zeros(3), cal.matrix())
                   for m in raws])  # fmt: skip
     tr = zupt.track(f, 1.0 / rate, noise_var=cal.noise_var_for(OVERSAMPLE), gravity=gravity * G0,
-                    qc=cfg.pipeline.qc, config=zupt.ZuptConfig(zupt_sd_mps=cfg.pipeline.zupt_sd_mps))  # fmt: skip
+                    qc=cfg.pipeline.qc, config=zupt_config(cfg.pipeline.zupt_sd_mps, fitted=cal.matrix() is not None))  # fmt: skip
     seqs = [m.seq for m in raws]
     assert sorted(filtered) == seqs
     live_f = np.array([filtered[s] for s in seqs])
@@ -139,3 +139,17 @@ def test_a_divergence_restarts_the_zupt_estimator() -> None:
     assert pipe.counters.diverged == 1
     assert isinstance(pipe._est, ZuptEstimator)  # noqa: SLF001  the restart keeps the detector
     assert after and all(np.all(np.isfinite(e.position)) for e in after)
+
+
+@pytest.mark.parametrize("calibration", ["six-position", "rest"])
+def test_the_new_detector_s_std_describes_its_error_on_stop_and_go(calibration: str) -> None:
+    """Issue 14's honest std on a short case of evaluate's own (2 seeds, 30 s, 100 Hz). Before:
+    with a six-position fit the median |error|/std was 0.10 (the pipeline's qc = 10: the std ten
+    times the error); with the rest calibration alone and qc = 0.01 but no sensitivity term,
+    2.07 with 49 % covered (a nominal sensitivity's error is a share of each displacement)."""
+    cfg = config_mod.Config()
+    runs = [harness.run_case("stop_and_go", "datasheet", 100, seed, 30.0, OVERSAMPLE, cfg, calibration=calibration,
+                             detector="new") for seed in (0, 1)]  # fmt: skip
+    row = harness.summarise(runs)[0]
+    assert 0.3 <= row["zupt-smoothed_median_err_over_std"] <= 1.2, row
+    assert row["zupt-smoothed_cover2sd"] >= 0.8, row
