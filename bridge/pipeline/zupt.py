@@ -98,13 +98,15 @@ class ZuptConfig:
     # a velocity error of this x the segment's length is plausible at the next rest
     gravity_sd_mps2: float = 0.002
     zupt_sd_mps: float = 0.002
-    # The published std (issue 14's "honest std"; docs/accuracy.md). The filter's qc when set,
-    # else the caller's: the samples measure the acceleration, so qc only covers its change
-    # within a period (the pipeline's qc = 10 made the std 10x the error). And a share of each
-    # accepted rest's velocity correction times the segment's length, added to the position
-    # variance (1 sd): a large correction says the segment's model (gravity, tilt, the
-    # decisions) was off, and the re-run and smoother take out most of it, not all.
-    qc: float | None = 0.01
+    # The published std (issue 14's "honest std"; docs/accuracy.md). The estimate runs with the
+    # caller's qc (the pipeline's 10: a hand's tremor needs the gain); the published covariance
+    # is a second filter's over the same measurements and decisions with `qc_std` (the samples
+    # measure the acceleration, so the jerk only covers its change within a period: qc = 10
+    # made the std 10x the error). Added to the published position variance at each accepted
+    # rest (1 sd): a share of the rest's velocity correction times the segment's length (a large
+    # correction says the segment's model, gravity, tilt or decisions, was off; the re-run and
+    # smoother take out most of it, not all).
+    qc_std: float = 0.01
     correction_share: float = 0.25
     # the sensitivity's relative sd per axis that the calibration leaves: a scale error moves the
     # position by that share of each segment's displacement (zupt_estimator.zupt_config sets it)
@@ -454,9 +456,11 @@ FILTERED: Final = "filtered"
 SMOOTHED: Final = "smoothed"
 #: (kind, sample index, the caller's tag of that sample, x (3 axes, 3 states), P (3, 3, 3), stationary)
 Output = tuple[str, int, object, np.ndarray, np.ndarray, bool]
+#: both filters' (x, P): the estimate's, and the published covariance's (x, P) (ZuptTracker.pub)
+State = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 #: what a rest's acceptance replaced, until it can no longer be retracted: segment start and
 #: state, anchor, gravity, the moving samples' speeds, brisk
-Undo = tuple[int, tuple[np.ndarray, np.ndarray], Step | None, np.ndarray, list[float], bool]
+Undo = tuple[int, State, tuple[Step, Step] | None, np.ndarray, list[float], bool]
 
 
 class ZuptTracker:
@@ -486,8 +490,9 @@ class ZuptTracker:
         self.det = ZuptDetector(period_s=period_s, noise_var=noise_var, gravity=gravity, config=cfg)
         self.r = np.asarray(noise_var, float).copy()
         self.zupt_r = np.full(3, cfg.zupt_sd_mps**2)
-        qc = qc if cfg.qc is None else cfg.qc
-        self.kf = AxisKalman.at_rest(qc, self.r if accel_var is None else accel_var, pos_var, pos_var)
+        a_var = self.r if accel_var is None else accel_var
+        self.kf = AxisKalman.at_rest(qc, a_var, pos_var, pos_var)
+        self.pub = AxisKalman.at_rest(cfg.qc_std, a_var, pos_var, pos_var)  # its P is what is published
         self.history_steps = max(2, history_steps)
         self.k = -1  # index of the latest sample
         self._f: deque[tuple[np.ndarray, object]] = deque()  # (specific force, tag) of samples _base.. k
@@ -495,10 +500,10 @@ class ZuptTracker:
         self.g_seg = np.asarray(gravity, float).copy()  # gravity the moving filter subtracts
         self.rest_start = 0
         # filter state before each of the rest's latest samples (END rewinds at most a long window)
-        self.saved: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.det.ring_len + 1)
+        self.saved: deque[State] = deque(maxlen=self.det.ring_len + 1)
         self.seg_start = 0
-        self.seg_state = (self.kf.x, self.kf.p)
-        self.seg_anchor: Step | None = None
+        self.seg_state = self.state()
+        self.seg_anchor: tuple[Step, Step] | None = None
         self.brisk = False  # the segment had brisk motion (where a hand tilts)
         self.speeds: list[float] = []  # the moving filter's speed at each sample of the segment
         self.undo: Undo | None = None
@@ -527,13 +532,24 @@ class ZuptTracker:
         if self.marks is not None and end > start:
             self.marks.append((start, end, value))
 
-    def _filter(self, a: np.ndarray, zupt: bool) -> Step:
-        kf = self.kf
-        kf.predict(self.period_s)
-        kf.update(A, a, self.r)
-        if zupt:
-            kf.update(V, np.zeros(3), self.zupt_r)
-        return kf.step_record()
+    def state(self) -> State:
+        """Both filters' x and P (AxisKalman never writes them in place: references suffice)."""
+        return self.kf.x, self.kf.p, self.pub.x, self.pub.p
+
+    def set_state(self, st: State) -> None:
+        self.kf.x, self.kf.p, self.pub.x, self.pub.p = st
+
+    def _anchor(self) -> tuple[Step, Step]:
+        kf, pub = self.kf, self.pub
+        return (Step(kf.step_record().f, kf.x, kf.p, kf.x, kf.p), Step(pub.step_record().f, pub.x, pub.p, pub.x, pub.p))
+
+    def _filter(self, a: np.ndarray, zupt: bool) -> tuple[Step, Step]:
+        for kf in (self.kf, self.pub):
+            kf.predict(self.period_s)
+            kf.update(A, a, self.r)
+            if zupt:
+                kf.update(V, np.zeros(3), self.zupt_r)
+        return self.kf.step_record(), self.pub.step_record()
 
     def _moving_step(self, j: int) -> None:
         self._filter(self._force(j) - self.g_seg, False)
@@ -549,10 +565,9 @@ class ZuptTracker:
         after this sample (its older part is never re-run, which would drop the fix), and a
         pending pass is final. Returns that pass."""
         out = self._release()
-        kf = self.kf
-        self.seg_anchor = Step(kf.step_record().f, kf.x, kf.p, kf.x, kf.p)
+        self.seg_anchor = self._anchor()
         self.seg_start = self.k + 1
-        self.seg_state = (kf.x, kf.p)
+        self.seg_state = self.state()
         self.speeds = []
         self.saved.clear()
         return out
@@ -575,8 +590,7 @@ class ZuptTracker:
         if self.undo is not None and k - self.accepted_at >= self.det.retract_n:
             out += self._release()  # the rest has lasted: its acceptance is final
         self._decide(k, f, out)
-        kf = self.kf
-        out.append((FILTERED, k, tag, kf.x, kf.p, self.det.at_rest))
+        out.append((FILTERED, k, tag, self.kf.x, self.pub.p, self.det.at_rest))
         # bound what is held: the segment while moving (or while a retraction may re-run it),
         # a rewind's worth at rest
         if self.det.at_rest and self.undo is None:
@@ -592,7 +606,7 @@ class ZuptTracker:
         return out
 
     def _decide(self, k: int, f: np.ndarray, out: list[Output]) -> None:
-        det, kf, cfg = self.det, self.kf, self.cfg
+        det, cfg = self.det, self.cfg
         event, count = det.update(f)
         if det.at_rest:
             if event is Event.END and self.undo is not None:
@@ -610,7 +624,7 @@ class ZuptTracker:
                 self.accepted -= 1
                 self.retracted += 1
                 self.seg_start, self.seg_state, self.g_seg = seg_start, seg_state, g_seg
-                kf.x, kf.p = seg_state
+                self.set_state(seg_state)
                 self.speeds = list(speeds)
                 for j in range(seg_start + len(speeds), k + 1):
                     self._moving_step(j)
@@ -620,21 +634,22 @@ class ZuptTracker:
                 # the last `count` samples (k included) moved: take their ZUPTs back
                 back = min(count - 1, len(self.saved))  # (fewer after a rebase at rest)
                 first_moving = k - back
-                kf.x, kf.p = self.saved[len(self.saved) - back] if back > 0 else (kf.x, kf.p)
+                if back > 0:
+                    self.set_state(self.saved[len(self.saved) - back])
                 det.end(back + 1)
                 self.g_seg = det.gravity.copy()
                 self._mark(first_moving, k, False)
                 if first_moving > self.rest_start:
                     self.rests.append((self.rest_start, first_moving))
-                self.seg_anchor = Step(kf.step_record().f, kf.x, kf.p, kf.x, kf.p)
-                self.seg_start, self.seg_state = first_moving, (kf.x, kf.p)
+                self.seg_anchor = self._anchor()
+                self.seg_start, self.seg_state = first_moving, self.state()
                 self.speeds = []
                 for j in range(first_moving, k + 1):
                     self._moving_step(j)
                 self.saved.clear()
                 self.brisk = False
                 return
-            self.saved.append((kf.x, kf.p))
+            self.saved.append(self.state())
             self._filter(f - det.gravity, True)
             self._mark(k, k + 1, True)
             return
@@ -693,27 +708,31 @@ class ZuptTracker:
         cos_tilt = float(g_new @ g_seg) / float(np.linalg.norm(g_new) * np.linalg.norm(g_seg))
         self.tilts_deg.append(math.degrees(math.acos(min(1.0, cos_tilt))))
         self.accepted += 1
-        kf.x, kf.p = self.seg_state
-        steps: list[Step] = [] if self.seg_anchor is None else [self.seg_anchor]
+        self.set_state(self.seg_state)
+        steps: list[tuple[Step, Step]] = [] if self.seg_anchor is None else [self.seg_anchor]
         for j in range(seg_start, j0):
             s = weights[j - seg_start]
             steps.append(self._filter(self._force(j) - (g_seg + s * (g_to - g_seg)), False))
         # the interpolation's own error, into the position covariance (honest std after a tilt)
-        p = kf.p.copy()
         seg_s = seg_len * period_s
-        p[:, P, P] += (np.abs(g_to - g_seg) * (cfg.relevel_model * seg_s + cfg.relevel_lag_s) * seg_s / 2) ** 2
-        p[:, P, P] += (cfg.correction_share * np.abs(kf.x[:, V]) * seg_s) ** 2
-        p[:, P, P] += (cfg.scale_sd * (kf.x[:, P] - self.seg_state[0][:, P])) ** 2
+        relevel = (np.abs(g_to - g_seg) * (cfg.relevel_model * seg_s + cfg.relevel_lag_s) * seg_s / 2) ** 2
+        p = kf.p.copy()
+        p[:, P, P] += relevel
         kf.p = p
+        p = self.pub.p.copy()  # the published covariance also takes the correction and scale terms
+        p[:, P, P] += relevel + (cfg.correction_share * np.abs(kf.x[:, V]) * seg_s) ** 2
+        p[:, P, P] += (cfg.scale_sd * (kf.x[:, P] - self.seg_state[0][:, P])) ** 2
+        self.pub.p = p
         self.saved.clear()
         for j in range(j0, k + 1):
-            self.saved.append((kf.x, kf.p))
+            self.saved.append(self.state())
             st = self._filter(self._force(j) - g_new, True)
             if j == j0:
                 steps.append(st)
         self._mark(j0, k + 1, True)
         if len(steps) > 1:
-            xs, ps = rts(steps)
+            xs, _ = rts([m for m, _ in steps])
+            _, ps = rts([q for _, q in steps])
             first = seg_start - (1 if self.seg_anchor is not None else 0)
             self.pending = [(SMOOTHED, first + i, self._tag(first + i), xs[i], ps[i], not seg_start <= first + i < j0)
                             for i in range(len(steps)) if first + i >= 0]  # fmt: skip

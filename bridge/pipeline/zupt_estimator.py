@@ -128,7 +128,7 @@ class ZuptEstimator:
         if tr.truncated != self._truncated_seen:
             self.counters.truncated += tr.truncated - self._truncated_seen
             self._truncated_seen = tr.truncated
-        if tr.kf.diverged():
+        if tr.kf.diverged() or tr.pub.diverged():
             return None
         if self._held:
             outputs, self._held = self._held + outputs, []
@@ -167,7 +167,7 @@ class ZuptEstimator:
 
     def position_chi2(self, k: int, px: float, py: float, pz: float, r: float) -> float:
         """The Mahalanobis distance^2 of a position from the prediction to timeline index k."""
-        kf = self.tracker.kf
+        kf = self.tracker.pub  # the published covariance (its x follows the same measurements)
         dt = (k - self._k_prev) * self.params.period_s if self._k_prev is not None else 0.0
         f = transition(dt)
         x = kf.x @ f.T
@@ -181,14 +181,16 @@ class ZuptEstimator:
         """An external position measurement; True when the filter diverged. The segment
         re-bases after it (the module docstring)."""
         tr = self.tracker
-        tr.kf.update(P, np.array(position, float), np.array(var, float))
+        for kf in (tr.kf, tr.pub):
+            kf.update(P, np.array(position, float), np.array(var, float))
         self._held += tr.rebase()
-        return tr.kf.diverged()
+        return tr.kf.diverged() or tr.pub.diverged()
 
     def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Copies of x (3 axes, 3 states), P (3, 3, 3), and a zero bias and bias variance."""
-        kf = self.tracker.kf
-        return kf.x.copy(), kf.p.copy(), np.zeros(3), np.zeros(3)
+        """Copies of x (3 axes, 3 states), the published P (3, 3, 3), and a zero bias and bias
+        variance."""
+        tr = self.tracker
+        return tr.kf.x.copy(), tr.pub.p.copy(), np.zeros(3), np.zeros(3)
 
     def set_state(self, x: Sequence[float] | np.ndarray, p: Sequence[float] | np.ndarray) -> None:
         """Overwrite x (9 values) and P (27), row-major; the segment re-bases."""
@@ -197,7 +199,7 @@ class ZuptEstimator:
         if xs.shape != (9,) or ps.shape != (27,):
             raise ValueError("x must be 9 and p 27 values")
         tr = self.tracker
-        tr.kf.x, tr.kf.p = xs.reshape(3, 3), ps.reshape(3, 3, 3)
+        tr.set_state((xs.reshape(3, 3), ps.reshape(3, 3, 3), xs.reshape(3, 3).copy(), ps.reshape(3, 3, 3).copy()))
         self._held += tr.rebase()
 
     def set_history_steps(self, n: int) -> None:
