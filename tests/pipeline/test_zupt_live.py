@@ -80,6 +80,9 @@ def test_the_live_node_gives_what_evaluate_measures_offline(scenario: str, rate:
     # the run moved, rested and was smoothed: the comparison is not of zeros
     assert len(tr.rests) >= 3 and np.max(np.abs(live_f)) > 0.1
     assert len(smoothed) > len(seqs) // 3
+    report = pipe.describe()["rests"]  # the retained state reports the rests and the last tilt
+    assert report["rests"] == pipe._est.tracker.accepted >= 1  # noqa: SLF001  the tracker's own count
+    assert isinstance(report["last_tilt_deg"], float) and 0.0 <= report["last_tilt_deg"] < 10.0
     row = {s: i for i, s in enumerate(seqs)}
     for s, pos in smoothed.items():
         np.testing.assert_allclose(pos, tr.smoothed[row[s]], rtol=0, atol=1e-9)
