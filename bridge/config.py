@@ -142,7 +142,7 @@ class AnalogConfig:
 
 
 #: pipeline.rest_detector's values (PipelineConfig)
-REST_DETECTORS: Final = ("window", "zupt")
+REST_DETECTORS: Final = ("window", "zupt", "zupt-foot")
 
 
 @dataclass(frozen=True, slots=True)
@@ -158,8 +158,9 @@ class PipelineConfig:
     rest_min_s: float = 0.3
     rest_accel_mps2: float = 0.05  # |mean acceleration| below this (gentle moves peak near 0.1)
     rest_var_factor: float = 6.0  # ...and variance below this many times the calibration noise
-    #: raw-mode rest detection: "window" (estimator.py's moving window, the rest_* keys above) or
+    #: raw-mode rest detection: "window" (estimator.py's moving window, the rest_* keys above),
     #: "zupt" (issue 14's: rotation-invariant entry, velocity gate, re-levelling; pipeline/zupt.py)
+    #: or "zupt-foot" (the same for a foot-mounted board: stance sway allowed, no gate)
     rest_detector: str = "window"
     smoothing: bool = True
     max_segment_s: float = (

@@ -12,7 +12,9 @@ into the detectors:
 * ``today``: the bridge's own pipeline (node.py with its RestDetector, as configured by
   default, rest calibration on the first second), its published `stationary` flag;
 * ``new``: bridge/pipeline/zupt.py's detector alone (no velocity gate: a foot that rotates
-  without a gyroscope has no meaningful velocity), on the same calibrated samples.
+  without a gyroscope has no meaningful velocity), on the same calibrated samples;
+* ``new-live``: a node running it live (`rest_detector = "zupt-foot"`), its published
+  `stationary` flag, on the same frames.
 
 Score: a labelled rest is *found* when the detector holds rest for at least half of it; *false
 rest* is detector-rest time outside every labelled rest widened by `margin_s` at each edge, as
@@ -46,11 +48,8 @@ MARGIN_S: Final = 0.02
 FULL_SCALE_G: Final = 2.0
 DEFAULT_DIR: Final = pathlib.Path("../shared/data/xio-gait-tracking")
 NODE: Final = 1
-#: The new detector's settings for a foot: a stance carries 15-45 mg of sway and impact ringing
-#: (measured on these recordings), far above a hand's tremor. Chosen on these two recordings
-#: (docs/accuracy.md, "Real motion"), so the figures they give are not an independent test.
-FOOT_CONFIG: Final = zupt.ZuptConfig(tremor_mg=18.0, vector_sd=10.0, long_floor_mps2=0.25, exit_factor=4.0,
-                                     min_rest_s=0.1, max_spread=30.0, gate=False)  # fmt: skip
+#: The new detector's settings for a foot (zupt.FOOT, what `rest_detector = "zupt-foot"` runs).
+FOOT_CONFIG: Final = zupt.FOOT
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,7 +174,29 @@ def run_detectors(rec: Recording, oversample: int = 8, seed: int = 0, cfg: confi
     new[:cal_n] = True  # the calibration rest: both pipelines take it as given
     new[cal_n:] = zupt.detect(f[cal_n:], 1 / RATE_HZ, noise_var=noise, gravity=np.mean(rest_f, axis=0), config=detector)
     today[:cal_n] = True
-    return {"today": today, "new": new}
+    return {"today": today, "new": new, "new-live": _live(sums, oversample, cfg, cal_n)}
+
+
+def _live(sums: np.ndarray, oversample: int, cfg: config_mod.Config, cal_n: int) -> np.ndarray:
+    """The published `stationary` flag of a node running `rest_detector = "zupt-foot"` (its
+    own rest calibration, the nominal analog chain), fed the same frames through the CAN codec.
+    It differs from `new` (zupt.detect) where the live tracker starts a rest at its latest
+    `min_rest_s` samples (detect backdates it to the whole quiet run) and where a rest is
+    retracted; a flag is causal (never re-written)."""
+    live_cfg = dataclasses.replace(cfg, pipeline=dataclasses.replace(cfg.pipeline, rest_detector="zupt-foot"))
+    pipe = NodePipeline(NODE, config=live_cfg.pipeline, analog=live_cfg.analog(NODE))
+    period_us = round(1e6 / RATE_HZ)
+    pipe.on_message(Status(NODE, PROTOCOL_VERSION, Mode.RAW, oversample, StatusFlag.STREAMING, period_us), 0.0)
+    flags = np.zeros(len(sums), bool)
+    flags[:cal_n] = True
+    for k, (x, y, z) in enumerate(sums.tolist()):
+        can_id, data = encode_can(RawSample(NODE, k & 0xFFFF, x, y, z))
+        msg = decode_can(can_id, data)
+        assert isinstance(msg, RawSample)
+        for est in pipe.on_message(msg, k / RATE_HZ):
+            if est.kind == EstimateKind.FILTERED:
+                flags[k] = est.stationary
+    return flags
 
 
 def evaluate_dir(directory: pathlib.Path, oversample: int = 8, seed: int = 0) -> dict[str, dict[str, Score]]:

@@ -576,6 +576,7 @@ class NodePipeline:
             counts_per_g=_vec3(cal.counts_per_g) if raw and cal else (1.0, 1.0, 1.0),
             gravity=_vec3(cal.gravity_g) if raw and cal else (0.0, 0.0, 0.0),
             g_per_count=tuple(float(v) for v in cal.g_per_count) if raw and cal and len(cal.g_per_count) == 9 else None,
+            rest_detector=cfg.rest_detector,
         )  # fmt: skip
 
     def _accel_var(self) -> tuple[float, float, float]:
@@ -592,7 +593,7 @@ class NodePipeline:
             return
         pos_var = 0.0 if self.state is not NodeState.DIVERGED else LOST_VAR
         if self._est is None:
-            zupt = self.config.rest_detector == "zupt" and self.status.mode is Mode.RAW
+            zupt = self.config.rest_detector != "window" and self.status.mode is Mode.RAW
             make = ZuptEstimator if zupt else self._make_estimator
             self._est = make(self._params(), node=self.node, counters=self.counters,
                              bias=self._bias.tolist(), bias_var=self._bias_var.tolist())  # fmt: skip

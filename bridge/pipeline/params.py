@@ -34,6 +34,7 @@ class FilterParams:
     counts_per_g: tuple[float, float, float] = (1.0, 1.0, 1.0)
     gravity: tuple[float, float, float] = (0.0, 0.0, 0.0)  # g, sensor frame
     g_per_count: tuple[float, ...] | None = None  # 9 values, row-major: a six-position fit's inverse
+    rest_detector: str = "window"  # config.REST_DETECTORS: "zupt..." runs zupt_estimator.py (node.py chooses)
 
     @staticmethod
     def rest_bounds(cfg: PipelineConfig, accel_var: tuple[float, float, float], window: int) -> tuple[float, float]:

@@ -1,7 +1,7 @@
 """The live form of issue 14's detector: zupt.ZuptTracker behind estimator.Estimator's interface.
 
-`[pipeline] rest_detector = "zupt"` makes a raw-mode node run this instead of estimator.py's
-moving-window detector (position mode always runs estimator.py: the board decides its rests).
+`[pipeline] rest_detector = "zupt"` (hand-held) or `"zupt-foot"` (foot-mounted: zupt.FOOT) makes
+a raw-mode node run this instead of estimator.py's moving-window detector (position mode always runs estimator.py: the board decides its rests).
 The detector, the velocity gate, re-levelling and the segment smoother are zupt.py's, the same
 code `accelbridge evaluate --detector new` measures offline (tests/pipeline/test_zupt_live.py
 holds the two equal); this module only turns RAW_SAMPLE sums into specific force (units.py's
@@ -21,6 +21,7 @@ What differs from estimator.py, by design (docs/decisions.md, "The zupt detector
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, Final, cast
@@ -31,7 +32,7 @@ from .estimate import Estimate, EstimateKind
 from .kalman import P, process_noise, transition
 from .params import FilterParams
 from .units import G0
-from .zupt import FILTERED, Output, ZuptConfig, ZuptTracker
+from .zupt import FILTERED, FOOT, Output, ZuptConfig, ZuptTracker
 
 if TYPE_CHECKING:
     from .estimator import Counters
@@ -43,11 +44,12 @@ GAP_FILL_S: Final = 1.0
 NOMINAL_SCALE_SD: Final = 0.1 / math.sqrt(3.0)
 
 
-def zupt_config(zupt_sd_mps: float, *, fitted: bool) -> ZuptConfig:
-    """The detector's settings for a node: its ZUPT sd, and the sensitivity's uncertainty by
-    whether the calibration has a six-position fit (`fitted`). The live node and `evaluate
-    --detector new` both take it from here."""
-    return ZuptConfig(zupt_sd_mps=zupt_sd_mps, scale_sd=0.0 if fitted else NOMINAL_SCALE_SD)
+def zupt_config(zupt_sd_mps: float, *, fitted: bool, foot: bool = False) -> ZuptConfig:
+    """The detector's settings for a node: hand-held (ZuptConfig's defaults) or foot-mounted
+    (zupt.FOOT), its ZUPT sd, and the sensitivity's uncertainty by whether the calibration has a
+    six-position fit (`fitted`). The live node and `evaluate --detector new` both take it from here."""
+    return dataclasses.replace(FOOT if foot else ZuptConfig(), zupt_sd_mps=zupt_sd_mps,
+                               scale_sd=0.0 if fitted else NOMINAL_SCALE_SD)  # fmt: skip
 
 
 class ZuptEstimator:
@@ -82,7 +84,8 @@ class ZuptEstimator:
             self._held += old.drain()
         self.tracker = ZuptTracker(
             period_s=p.period_s, noise_var=np.array(p.r, float), gravity=np.array(p.gravity, float) * G0, qc=p.qc,
-            config=zupt_config(math.sqrt(p.zupt_var), fitted=p.g_per_count is not None), pos_var=pos_var,
+            config=zupt_config(math.sqrt(p.zupt_var), fitted=p.g_per_count is not None,
+                               foot=p.rest_detector == "zupt-foot"), pos_var=pos_var,
             accel_var=np.array(accel_var, float), history_steps=p.history_steps,
         )  # fmt: skip
         self._k_prev = None

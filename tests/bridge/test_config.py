@@ -156,7 +156,7 @@ ROWS: list[tuple[str, dict, str]] = [
     (
         "pipeline.rest_detector",
         {"pipeline": {"rest_detector": "shoe"}},
-        'pipeline.rest_detector: must be "window" or "zupt"',
+        'pipeline.rest_detector: must be "window" or "zupt" or "zupt-foot"',
     ),
     ("pipeline.rest_detector", {"pipeline": {"rest_detector": 1}}, "pipeline.rest_detector: must be str"),
     ("pipeline.max_segment_s", {"pipeline": {"max_segment_s": 1e6}}, "pipeline.max_segment_s: must be 0.1..3600"),

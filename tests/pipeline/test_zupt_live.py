@@ -91,7 +91,7 @@ def test_the_live_node_gives_what_evaluate_measures_offline(scenario: str, rate:
 
 def test_the_default_key_keeps_the_window_detector_and_a_bad_value_is_one_line() -> None:
     assert config_mod.Config().pipeline.rest_detector == "window"
-    with pytest.raises(ConfigError, match=r'pipeline.rest_detector.*"window" or "zupt"'):
+    with pytest.raises(ConfigError, match=r'pipeline.rest_detector.*"window" or "zupt" or "zupt-foot"'):
         config_mod.parse({"pipeline": {"rest_detector": "shoe"}})
 
 
