@@ -11,7 +11,7 @@ from collections import Counter, defaultdict
 from protocol import FrameError, Position, RawSample, SeqTracker, message_to_dict, type_name
 from protocol.messages import Axis
 
-from ..sources.logfiles import FORMATS, LogSkip, LogStop, read_frames
+from ..sources.logfiles import FORMATS, Frames
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -26,16 +26,9 @@ def run(args: argparse.Namespace) -> int:
     per_type: Counter[str] = Counter()
     errors: Counter[str] = Counter()
     seqs: dict[int, SeqTracker] = defaultdict(SeqTracker)
-    stop: LogStop | None = None
-    skipped = 0
     out = sys.stdout
-    for t, event in read_frames(args.file, args.format):
-        if isinstance(event, LogStop):
-            stop = event
-            break
-        if isinstance(event, LogSkip):
-            skipped += 1
-            continue
+    frames = Frames(args.file, args.format)
+    for t, event in frames:
         if isinstance(event, FrameError):
             errors[event.kind.value] += 1
             if args.errors:
@@ -52,9 +45,9 @@ def run(args: argparse.Namespace) -> int:
         "errors": dict(sorted(errors.items())),
         "seq_gaps": {str(n): s.missing for n, s in sorted(seqs.items())},
     }
-    if skipped:
-        summary["skipped_lines"] = skipped
-    if stop is not None:
-        summary["stopped_early"] = stop.reason
+    if frames.skipped:
+        summary["skipped_lines"] = frames.skipped
+    if frames.stop is not None:
+        summary["stopped_early"] = frames.stop.reason
     print(json.dumps(summary), file=sys.stderr)
     return 0

@@ -30,7 +30,7 @@ from .. import config as config_mod
 from ..errors import UsageError
 from ..pipeline.calibration import Calibration, CalibrationStore, FixedStore, ReadOnlyStore, calibration_from_dict
 from ..sinks.recorder import sidecar_path
-from ..sources.logfiles import LogSkip, LogStop, read_frames
+from ..sources.logfiles import Frames
 from .dispatch import Dispatcher
 
 #: how far a recorded frame time may be from the time a sidecar names (candump keeps microseconds)
@@ -123,16 +123,10 @@ def replay(path: pathlib.Path, cfg: config_mod.Config, out: IO[bytes], fmt: str 
     node_t: dict[int, float] = {}
     node_same: dict[int, int] = {}
     applied = late = 0
-    stop: LogStop | None = None
-    written = skipped = 0
+    written = 0
     bar = progress
-    for t, event in read_frames(path, fmt):
-        if isinstance(event, LogStop):
-            stop = event
-            break
-        if isinstance(event, LogSkip):
-            skipped += 1
-            continue
+    frames = Frames(path, fmt)
+    for t, event in frames:
         t = 0.0 if t is None else t
         pending = actions.get(event.node) if actions and isinstance(event, DEVICE_MESSAGES) else None
         while pending and t > pending[0]["after_t"] + MATCH_TOLERANCE_S:  # its frame is not in the file
@@ -168,10 +162,10 @@ def replay(path: pathlib.Path, cfg: config_mod.Config, out: IO[bytes], fmt: str 
     if sidecar is not None:
         summary["sidecar"] = {"applied": applied, "late": late, "not_reached": sum(map(len, actions.values())),
                               "bad_lines": sidecar.bad_lines}  # fmt: skip
-    if skipped:
-        summary["skipped_lines"] = skipped
-    if stop is not None:
-        summary["stopped_early"] = stop.reason
+    if frames.skipped:
+        summary["skipped_lines"] = frames.skipped
+    if frames.stop is not None:
+        summary["stopped_early"] = frames.stop.reason
     return summary
 
 

@@ -197,6 +197,28 @@ def read_frames(path: pathlib.Path, fmt: str = "auto") -> Iterator[Read]:
         raise UsageError(f"{path}: not a {fmt} file: nothing in it reads as a frame")
 
 
+@dataclass
+class Frames:
+    """read_frames for a caller that only wants the frames: iterating yields (t, frame or
+    FrameError); skipped lines are counted in `skipped`, and `stop` holds the LogStop that ended
+    the file early, if one did (decode and replay both read logs this way)."""
+
+    path: pathlib.Path
+    fmt: str = "auto"
+    skipped: int = 0
+    stop: LogStop | None = None
+
+    def __iter__(self) -> Iterator[tuple[float | None, Event]]:
+        for t, event in read_frames(self.path, self.fmt):
+            if isinstance(event, LogStop):
+                self.stop = event
+                return
+            if isinstance(event, LogSkip):
+                self.skipped += 1
+                continue
+            yield t, event
+
+
 def _what(event: Message | FrameError | LogSkip | LogStop) -> str:
     if isinstance(event, (LogSkip, LogStop)):
         return event.reason
