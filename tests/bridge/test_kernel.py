@@ -5,7 +5,8 @@ The interpreted module is loaded here straight from the .py file under another n
 run in one process. Two levels: the Estimator itself on hypothesis-generated traces (raw and
 position mode, rests and moves, gaps, fixes, set_state, restarts, retimes, smoother budgets,
 batches), and whole nodes through the Dispatcher on simulated input that exercises every
-branch (rewinds, bias learning, smoothing, the segment cap, sequence gaps, a reboot, a fix).
+branch (tests/bridge/golden_trace.py's: rewinds, bias learning, smoothing, the segment cap,
+sequence gaps, a reboot, a divergence, a fix).
 Under CI the compiled module must be there: these tests fail, never skip, without it."""
 
 from __future__ import annotations
@@ -22,15 +23,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bridge import config as config_mod
-from bridge.core.dispatch import Dispatcher
 from bridge.pipeline import estimator
-from bridge.pipeline.calibration import Calibration, CalibrationStore
 from bridge.pipeline.params import FilterParams
-from device_sim import scenarios
-from device_sim.board import SimBoard, Timing
-from device_sim.sensor import profile
-from protocol import Mode, RawSample, Status, StatusFlag
+from tests.bridge import golden_trace
 from tests.support import CI, needs_kernel
 
 
@@ -280,71 +275,23 @@ def test_a_batch_equals_sample_by_sample() -> None:
 # --- whole nodes through the Dispatcher ---------------------------------------------------------
 
 
-def _frames(scenario: str, node: int, duration_s: float, period_us: int) -> list[tuple[float, object]]:
-    board = SimBoard(node=node, scenario=scenarios.get(scenario, seed=node, duration_s=duration_s + 1),
-                     sensor=profile("datasheet"), timing=Timing(period_us, 8), seed=5)  # fmt: skip
-    return [(1.7e9 + t, m) for t, m in board.advance(duration_s)]
-
-
-def _input() -> list[tuple[float, object]]:
-    frames = _frames("stop_and_go", 1, 40.0, 10000) + _frames("random_smooth", 2, 30.0, 5000)
-    frames.sort(key=lambda f: f[0])
-    out = []
-    for t, m in frames:
-        if isinstance(m, RawSample) and m.node == 1 and 1500 <= m.seq < 1530 and m.seq % 7:
-            continue  # lost frames: gaps predicted across
-        out.append((t, m))
-    # node 2 reboots half way (BOOTED): a new timeline, a new calibration, a new filter
-    half = len(out) // 2
-    t_half = out[half][0]
-    boot = Status(2, 1, Mode.RAW, 8, StatusFlag.BOOTED | StatusFlag.STREAMING | StatusFlag.CALIBRATED, 5000)
-    rebooted = []
-    for t, m in out[half:]:
-        if isinstance(m, RawSample) and m.node == 2:
-            m = dataclasses.replace(m, seq=(m.seq + 20000) % 65536)
-        rebooted.append((t, m))
-    return [*out[:half], (t_half, boot), *rebooted]
-
-
-def _six_position(store: CalibrationStore) -> None:
-    """Node 2 has a six-position fit on record: the full-matrix conversion (cross-axis terms)."""
-    s = np.array([[204.0, 3.1, -2.2], [-1.7, 199.5, 4.0], [2.5, -3.3, 210.2]])
-    zero = (512.3, 515.8, 508.9)
-    store.save(2, Calibration(zero, tuple(np.diag(s)), (0.0, 0.0, 0.0), (1e-4,) * 3, 8, "six_position",  # type: ignore[arg-type]
-                              True, 0.0, 0.0, tuple(np.linalg.inv(s).ravel())), "six_position")  # fmt: skip
-
-
-def _run(kernel: bool, frames: list[tuple[float, object]], tmp: pathlib.Path) -> tuple[list[Any], Dispatcher]:
-    cfg = config_mod.parse({"pipeline": {"max_segment_s": 6.0}})  # some moves outlast the smoother's cap
-    store = CalibrationStore(tmp / ("kernel" if kernel else "python"))
-    _six_position(store)
-    disp = Dispatcher(cfg, store=store, kernel=kernel)
-    out = []
-    for i, (t, m) in enumerate(frames):
-        out += disp.feed(t, m)  # type: ignore[arg-type]
-        if i == len(frames) * 3 // 4:  # a fix 5 cm from the believed position (further fails the gate)
-            state = disp.pipelines[1].filter_state()
-            assert state is not None
-            assert disp.pipelines[1].apply_fix(state[0][:, 0] + np.array([0.04, -0.03, 0.0]), np.full(3, 0.05))
-    return out + disp.drain(), disp
-
-
 @needs_kernel
 def test_compiled_node_equals_the_interpreted_one(tmp_path: pathlib.Path) -> None:
-    frames = _input()
-    fast, disp_fast = _run(True, frames, tmp_path)
-    slow, disp_slow = _run(False, frames, tmp_path)
+    # golden_trace's input: rewinds, bias learning, smoothing, the segment cap, gaps, a reboot,
+    # a six-position node, a position-mode node, a divergence and a fix
+    fast, disp_fast = golden_trace.run(tmp_path / "compiled", kernel=True)
+    slow, disp_slow = golden_trace.run(tmp_path / "interpreted", kernel=False)
     assert len(fast) == len(slow) > 10000
     kinds = {e.kind for e in slow}
     assert kinds == {"filtered", "smoothed"}
     assert _same(fast, slow) < 1e-9
     # both builds must really have run: one compiled, one interpreted
     assert disp_fast.pipelines[1].estimator_module.COMPILED and not disp_slow.pipelines[1].estimator_module.COMPILED
-    for node in (1, 2):
+    for node in (1, 2, 3):
         c_fast, c_slow = disp_fast.pipelines[node].counters, disp_slow.pipelines[node].counters
         assert c_fast == c_slow
     counters = disp_slow.pipelines[1].counters
-    assert counters.rewinds > 0 and counters.gaps > 0 and counters.fixes == 1
+    assert counters.rewinds > 0 and counters.gaps > 0 and counters.fixes == 1 and counters.diverged == 1
     assert disp_slow.pipelines[2].counters.reboots == 1
     assert disp_slow.pipelines[2].counters.truncated > 0  # smoothed over the newest max_segment_s, both alike
     cal2 = disp_slow.pipelines[2].calibration
