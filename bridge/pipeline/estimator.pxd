@@ -71,6 +71,11 @@ cdef class Estimator:
     @cython.locals(x=double[::1], p=double[::1], total=double, sp=double, worst=double, i=Py_ssize_t, a=Py_ssize_t)
     cdef bint _diverged(self) noexcept
 
+    cdef double _timestep(self, long long k) noexcept
+
+    @cython.locals(bw=double, i=Py_ssize_t)
+    cdef void _elapse(self, double dt) noexcept
+
     cpdef object step_raw(self, long long k, long long seq, double t, double sx, double sy, double sz)
 
     @cython.locals(n=Py_ssize_t, i=Py_ssize_t, k=cython.longlong, t=double, period=double)
@@ -79,11 +84,10 @@ cdef class Estimator:
 
     @cython.locals(n=double, zero=double[::1], cpg=double[::1], grav=double[::1], bias=double[::1], m=double[::1],
                    r=double[::1], rec=double[::1], d0=double, d1=double, d2=double, g0=double, g1=double, g2=double,
-                   z0=double, z1=double, z2=double, dt=double, bw=double, zv=double, stationary=bint, o=Py_ssize_t,
-                   i=Py_ssize_t)
+                   z0=double, z1=double, z2=double, dt=double, zv=double, stationary=bint, o=Py_ssize_t)
     cdef bint _raw(self, long long k, long long seq, double t, double sx, double sy, double sz, list out) except -1
 
-    @cython.locals(dt=double, bw=double, zv=double, r=double[::1], i=Py_ssize_t)
+    @cython.locals(dt=double, zv=double, r=double[::1])
     cpdef object step_position(self, long long k, long long seq, double t, double px, double py, double pz,
                                bint board_rest)
 

@@ -459,6 +459,21 @@ class Estimator:
 
     # --- per sample ------------------------------------------------------------------------
 
+    def _timestep(self, k: int) -> float:
+        """The time since the previous sample (timeline index k: a gap spans its missing periods)."""
+        dt = (k - self._k_prev) * self._period_s if self._have_prev else 0.0
+        self._k_prev = k
+        self._have_prev = True
+        return dt
+
+    def _elapse(self, dt: float) -> None:
+        """The filter predicted `dt` ahead, and the bias's variance walked as long."""
+        if dt > 0:
+            self._predict(dt)
+            bw = self._bias_walk2 * dt
+            for i in range(3):
+                self._bias_var[i] += bw
+
     def step_raw(self, k: int, seq: int, t: float, sx: float, sy: float, sz: float) -> list[Estimate] | None:
         """One RAW_SAMPLE: the sums, k its index on the node's timeline, t its time. Its
         estimates (none for a non-finite acceleration, counted as bad_value), or None when the
@@ -505,9 +520,7 @@ class Estimator:
         if not (isfinite(z0) and isfinite(z1) and isfinite(z2)):
             self.counters.bad_value += 1
             return True
-        dt = (k - self._k_prev) * self._period_s if self._have_prev else 0.0
-        self._k_prev = k
-        self._have_prev = True
+        dt = self._timestep(k)
         stationary = self._rest._update(z0, z1, z2)  # noqa: SLF001  this module's own class (a C call compiled)
         if not stationary and self._rec_len > 0:
             self._rewind()
@@ -515,11 +528,7 @@ class Estimator:
             o = self._rec_head * _RS
             _copy(self._rec, o, self._x, 0, 9)
             _copy(self._rec, o + 9, self._p, 0, 27)
-        if dt > 0:
-            self._predict(dt)
-            bw = self._bias_walk2 * dt
-            for i in range(3):
-                self._bias_var[i] += bw
+        self._elapse(dt)
         r = self._r
         self._update(2, z0, z1, z2, r[0], r[1], r[2])
         if stationary:
@@ -547,14 +556,8 @@ class Estimator:
         if not (isfinite(px) and isfinite(py) and isfinite(pz)):
             self.counters.bad_value += 1
             return out
-        dt = (k - self._k_prev) * self._period_s if self._have_prev else 0.0
-        self._k_prev = k
-        self._have_prev = True
-        if dt > 0:
-            self._predict(dt)
-            bw = self._bias_walk2 * dt
-            for i in range(3):
-                self._bias_var[i] += bw
+        dt = self._timestep(k)
+        self._elapse(dt)
         r = self._r
         self._update(0, px, py, pz, r[0], r[1], r[2])
         if board_rest:
