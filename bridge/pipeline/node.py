@@ -268,6 +268,7 @@ class NodePipeline:
         budget = smoother_budget_bytes  # else the per-node budget, until the Dispatcher hands out its share
         self._smoother_budget = int(config.smoother_budget_mb * MB) if budget is None else budget
         self._est: AnyEstimator | None = None
+        self._zupt = False  # self._est is a ZuptEstimator
         self._new_timeline()
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -467,6 +468,9 @@ class NodePipeline:
         out = est.step_raw(self._k, seq, t_sample, x, y, z)
         if out is None:
             return self._diverged()
+        if self._zupt and est.report_changed:  # type: ignore[union-attr]  # (only a ZuptEstimator when set)
+            est.report_changed = False  # type: ignore[union-attr]
+            self.changed = True  # a rest accepted or retracted: the retained state says so
         if out and self.state is _DIVERGED:  # (none: a non-finite acceleration, counted as bad_value)
             self._recover()
         self.counters.estimates += len(out)
@@ -594,6 +598,7 @@ class NodePipeline:
         pos_var = 0.0 if self.state is not NodeState.DIVERGED else LOST_VAR
         if self._est is None:
             zupt = self.config.rest_detector != "window" and self.status.mode is Mode.RAW
+            self._zupt = zupt
             make = ZuptEstimator if zupt else self._make_estimator
             self._est = make(self._params(), node=self.node, counters=self.counters,
                              bias=self._bias.tolist(), bias_var=self._bias_var.tolist())  # fmt: skip

@@ -67,6 +67,7 @@ class ZuptConfig:
     exit_factor: float = 2.5  # at rest, T above exit_factor x the entry threshold ends it
     long_window_s: float = 0.3  # mean-vector exit test for slow onsets
     max_back_s: float = 3.0  # END hands at most this much of a rest back to the motion (a slow onset's drift)
+    max_back_samples: int = 2000  # ...and at most this many samples (memory: 10 kHz would hold 30,000 steps)
     long_floor_mps2: float = 0.015  # ...never tighter than this (1.5 mg)
     vector_sd: float = 6.0  # vector exits: this many learned sd (per axis) of the window mean at rest
     max_level: float = 40.0  # the learned rest level never grows past this x the noise-only level
@@ -156,7 +157,7 @@ class ZuptDetector:
         self.g = math.sqrt(g0[0] ** 2 + g0[1] ** 2 + g0[2] ** 2)
         self._grav = list(g0)  # the current rest's (or last rest's) gravity
         # the ring: a long window, or as far back as END may hand samples to the motion
-        n = max(self.w_long, round(cfg.max_back_s / period_s))
+        n = max(self.w_long, min(round(cfg.max_back_s / period_s), cfg.max_back_samples))
         self._n = n
         self.ring_len = n
         self._ring = [0.0] * (3 * n)  # samples minus g0, ring of the last w_long
@@ -175,7 +176,10 @@ class ZuptDetector:
         self.run = 0  # quiet samples in a row (moving)
         self._r0 = [0.0, 0.0, 0.0]  # the quiet run's sums: of f - g0 and of i (f - g0), i = 0.. in the run
         self._r1 = [0.0, 0.0, 0.0]
-        self.rest_len = 0
+        # the detector starts in the calibration's rest: that rest's gravity counts as a long
+        # window of samples at g0 (else the rest's gravity would be its first noisy sample, and
+        # the exit test would end the start-up rest on noise at 250 Hz and up)
+        self.rest_len = self.w_long
         self._rest_sum = [0.0, 0.0, 0.0]  # of f - g0 over the rest
         # the rest's statistics, for the learned level: a histogram (log-spaced bins) gives
         # their median in fixed memory (the mean is pulled up by a rest's last, already moving,
@@ -583,6 +587,14 @@ class ZuptTracker:
     def drain(self) -> list[Output]:
         """The pending pass, at the end of an input."""
         return self._release()
+
+    def skip(self, dt: float) -> list[Output]:
+        """`dt` seconds without samples (a link outage): both filters predict across it (the
+        position goes on at its velocity, the uncertainty grows), and the segment re-bases after
+        it (a re-run cannot replay time it has no samples for). Returns a pass made final."""
+        for kf in (self.kf, self.pub):
+            kf.predict(dt)
+        return self.rebase()
 
     @property
     def held(self) -> int:

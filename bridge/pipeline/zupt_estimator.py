@@ -37,8 +37,9 @@ from .zupt import FILTERED, FOOT, Output, ZuptConfig, ZuptTracker
 if TYPE_CHECKING:
     from .estimator import Counters
 
-#: a gap in the timeline is filled with the last sample for at most this long (step_raw)
-GAP_FILL_S: Final = 1.0
+#: a gap in the timeline is filled with the last sample for at most this long (the detector
+#: counts samples); the filters predict across the rest of a longer one (step_raw)
+GAP_FILL_S: Final = 0.1
 #: the relative sensitivity sd left by a calibration without a six-position fit: the
 #: LIS3L02AL's +-10 % as a uniform spread (0.1 / sqrt(3)); a fit leaves its own, taken as none
 NOMINAL_SCALE_SD: Final = 0.1 / math.sqrt(3.0)
@@ -75,22 +76,38 @@ class ZuptEstimator:
             raise ValueError("g_per_count needs 9 values")
         self.params = params
         self._m = None if params.g_per_count is None else np.array(params.g_per_count, float).reshape(3, 3)
-        self._start(0.0, params.r)
+        self._start(0.0, params.r, keep_state=True)
 
-    def _start(self, pos_var: float, accel_var: Sequence[float] | np.ndarray) -> None:
+    def _start(self, pos_var: float, accel_var: Sequence[float] | np.ndarray, keep_state: bool = False) -> None:
+        """A new tracker for new params or after a divergence. What the old one learned goes on:
+        the gravity in use (re-levelled at the last rest: the calibration's would leak every tilt
+        since, 9 degrees are 1.5 m/s^2), the learned rest level, the counts of the report, and with
+        `keep_state` (a retime: node.py sets the state next) both filters' states."""
         p = self.params
-        old = getattr(self, "tracker", None)
+        old: ZuptTracker | None = getattr(self, "tracker", None)
+        gravity = np.array(p.gravity, float) * G0
         if old is not None:
             self._held += old.drain()
-        self.tracker = ZuptTracker(
-            period_s=p.period_s, noise_var=np.array(p.r, float), gravity=np.array(p.gravity, float) * G0, qc=p.qc,
+            gravity = old.det.gravity if old.det.at_rest else old.g_seg.copy()
+        tr = ZuptTracker(
+            period_s=p.period_s, noise_var=np.array(p.r, float), gravity=gravity, qc=p.qc,
             config=zupt_config(math.sqrt(p.zupt_var), fitted=p.g_per_count is not None,
                                foot=p.rest_detector == "zupt-foot"), pos_var=pos_var,
             accel_var=np.array(accel_var, float), history_steps=p.history_steps,
         )  # fmt: skip
+        if old is not None:
+            tr.det.level, tr.det.g = old.det.level, old.det.g
+            tr.accepted, tr.refused, tr.retracted = old.accepted, old.refused, old.retracted
+            tr.tilts_deg.extend(old.tilts_deg)
+            if keep_state:
+                tr.set_state(old.state())
+                tr.seg_state = tr.state()
+        self.tracker = tr
         self._k_prev = None
         self._last_f: np.ndarray | None = None
         self._truncated_seen = 0
+        self._reported = (tr.accepted, tr.retracted)
+        self.report_changed = False
 
     def restart(self, pos_var: float, accel_var: Sequence[float] | np.ndarray) -> None:
         """A fresh filter at the origin and at rest (position and velocity variance `pos_var`)."""
@@ -113,18 +130,22 @@ class ZuptEstimator:
     def step_raw(self, k: int, seq: int, t: float, sx: float, sy: float, sz: float) -> list[Estimate] | None:
         """One RAW_SAMPLE (as estimator.Estimator.step_raw): its estimates, or None when the
         filter diverged. The detector counts samples, so a gap of the timeline (k jumps) is
-        filled with the last specific force held, unpublished, for up to GAP_FILL_S; a longer
-        gap's remainder is time the filter does not see (its position is lost anyway)."""
+        filled with the last specific force held, unpublished, for up to GAP_FILL_S; across the
+        rest of a longer gap both filters predict (ZuptTracker.skip), so the std grows with it."""
         f = self.specific_force(sx, sy, sz)
         if not np.all(np.isfinite(f)):
             self.counters.bad_value += 1
             return []
         tr = self.tracker
         outputs: list[Output] = []
-        if self._k_prev is not None and self._last_f is not None:
-            fill = min(k - self._k_prev - 1, round(GAP_FILL_S / self.params.period_s))
-            for _ in range(max(0, fill)):
+        if self._k_prev is not None and self._last_f is not None and k - self._k_prev > 1:
+            period = self.params.period_s
+            missing = k - self._k_prev - 1
+            fill = min(missing, round(GAP_FILL_S / period))
+            for _ in range(fill):
                 outputs += tr.step(self._last_f, None)
+            if missing > fill:  # the rest of the gap: predicted across, uncertainty and all
+                outputs += tr.skip((missing - fill) * period)
         self._k_prev = k
         self._last_f = f
         outputs += tr.step(f, (t, seq))
@@ -133,6 +154,9 @@ class ZuptEstimator:
             self._truncated_seen = tr.truncated
         if tr.kf.diverged() or tr.pub.diverged():
             return None
+        if (tr.accepted, tr.retracted) != self._reported:  # the node republishes its state
+            self._reported = (tr.accepted, tr.retracted)
+            self.report_changed = True
         if self._held:
             outputs, self._held = self._held + outputs, []
         return self._estimates(outputs)
@@ -196,13 +220,20 @@ class ZuptEstimator:
         return tr.kf.x.copy(), tr.pub.p.copy(), np.zeros(3), np.zeros(3)
 
     def set_state(self, x: Sequence[float] | np.ndarray, p: Sequence[float] | np.ndarray) -> None:
-        """Overwrite x (9 values) and P (27), row-major; the segment re-bases."""
-        xs = np.array(x, dtype=float).reshape(-1)
+        """Overwrite x (9 values) and the published P (27), row-major; the segment re-bases. The
+        estimate's own covariance (qc = 10, the gate's) takes the same change as the published
+        one (a re-anchor's added variance, a retime's state as it was), or `p` itself where that
+        would not leave it a covariance."""
+        xs = np.array(x, dtype=float).reshape(3, 3)
         ps = np.array(p, dtype=float).reshape(-1)
-        if xs.shape != (9,) or ps.shape != (27,):
+        if xs.size != 9 or ps.shape != (27,):
             raise ValueError("x must be 9 and p 27 values")
         tr = self.tracker
-        tr.set_state((xs.reshape(3, 3), ps.reshape(3, 3, 3), xs.reshape(3, 3).copy(), ps.reshape(3, 3, 3).copy()))
+        pub = ps.reshape(3, 3, 3)
+        own = tr.kf.p + (pub - tr.pub.p)
+        if not (np.all(np.isfinite(own)) and np.all(np.diagonal(own, axis1=1, axis2=2) >= 0.0)):
+            own = pub.copy()
+        tr.set_state((xs, own, xs.copy(), pub.copy()))
         self._held += tr.rebase()
 
     def set_history_steps(self, n: int) -> None:
@@ -230,7 +261,7 @@ class ZuptEstimator:
         """For the node's state: rests accepted, refused candidates (samples), retracted rests,
         and the last rest's tilt against the one before (degrees: the gravity it re-levelled to)."""
         tr = self.tracker
-        return {"detector": "zupt", "rests": tr.accepted, "refused": tr.refused, "retracted": tr.retracted,
+        return {"detector": self.params.rest_detector, "rests": tr.accepted, "refused": tr.refused, "retracted": tr.retracted,
                 "last_tilt_deg": round(tr.tilts_deg[-1], 3) if tr.tilts_deg else None}  # fmt: skip
 
     @property

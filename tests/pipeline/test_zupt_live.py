@@ -22,7 +22,7 @@ from bridge.pipeline.zupt_estimator import ZuptEstimator, zupt_config
 from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
 from device_sim.sensor import profile
-from protocol import Mode, RawSample
+from protocol import Mode, RawSample, Status, StatusFlag
 
 NODE = harness.NODE
 OVERSAMPLE = 8
@@ -156,3 +156,130 @@ def test_the_new_detector_s_std_describes_its_error_on_stop_and_go(calibration: 
     row = harness.summarise(runs)[0]
     assert 0.3 <= row["zupt-smoothed_median_err_over_std"] <= 1.2, row
     assert row["zupt-smoothed_cover2sd"] >= 0.8, row
+
+
+# --- what an outside review found (helper-17's reproducers, 2026-12-15) --------------------------
+
+
+def _tilt(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([0.0, np.sin(a), np.cos(a)]) * G0
+
+
+def _status(period_us: int = 10000, oversample: int = OVERSAMPLE, booted: bool = True) -> Status:
+    flags = StatusFlag.CALIBRATED | StatusFlag.STREAMING | (StatusFlag.BOOTED if booted else StatusFlag(0))
+    return Status(node=NODE, version=1, mode=Mode.RAW, oversample=oversample, flags=flags, period_us=period_us)
+
+
+def _raw(seq: int, f: np.ndarray, rng: np.random.Generator, n: int = OVERSAMPLE) -> RawSample:
+    c = 512 + 204.8 * f / G0 + rng.normal(0, 0.01 * 204.8, 3)  # 10 mg of noise per sample
+    c = np.clip(np.round(c * n), 0, 1023 * n).astype(int)
+    return RawSample(NODE, seq & 0xFFFF, int(c[0]), int(c[1]), int(c[2]))
+
+
+def _tilted_moves(tilts: list[float], period: float = 0.01) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """3 s still, then per entry a 1 s move along x (2 m/s^2 sine) while the board tilts about x by
+    that many degrees, then 2 s still: specific forces and true positions."""
+    fs: list[np.ndarray] = []
+    truth: list[np.ndarray] = []
+    pos, vel, ang = np.zeros(3), np.zeros(3), 0.0
+
+    def emit(f: np.ndarray, a: np.ndarray) -> None:
+        nonlocal pos, vel
+        fs.append(f)
+        vel = vel + a * period
+        pos = pos + vel * period
+        truth.append(pos.copy())
+
+    for _ in range(int(3.0 / period)):
+        emit(_tilt(ang), np.zeros(3))
+    for tl in tilts:
+        n = int(1.0 / period)
+        for i in range(n):
+            a = np.array([2.0 * np.sin(2 * np.pi * i / n), 0.0, 0.0])
+            emit(_tilt(ang + tl * i / n) + a, a)
+        ang += tl
+        for _ in range(int(2.0 / period)):
+            emit(_tilt(ang), np.zeros(3))
+    return fs, truth
+
+
+@pytest.mark.parametrize("rate", [250, 1000])
+def test_a_still_board_stays_at_rest_after_its_calibration(rate: int) -> None:
+    """The start-up rest's gravity was its first noisy sample: at 250 Hz and up the exit test
+    ended the rest on noise and a phantom move of 4-8 cm followed."""
+    rng = np.random.default_rng(0)
+    disp = harness.evaluation_dispatcher(_config(), NODE)
+    period = 1.0 / rate
+    disp.feed(1.7e9, _status(period_us=round(period * 1e6)))
+    filtered = []
+    for i in range(int(3.0 * rate)):
+        filtered += [e for e in disp.feed(1.7e9 + (i + 1) * period, _raw(i, _tilt(0.0), rng)) if e.kind == "filtered"]
+    assert len(filtered) > rate  # past the 1 s calibration
+    assert all(e.stationary for e in filtered)
+    assert max(float(np.linalg.norm(e.position)) for e in filtered) < 1e-3
+
+
+def test_a_retime_keeps_the_gravity_the_last_rest_levelled_to() -> None:
+    """Three moves each tilting the board 3 degrees, then (at rest) a new oversample: the new
+    tracker started from the calibration's gravity, 9 degrees stale, and ended 15 m off."""
+    fs, truth = _tilted_moves([3.0, 3.0, 3.0, 0.0, 0.0])
+    at = 300 + 3 * 300 + 150  # in the rest after the third tilted move
+    finals = {}
+    for retime in (False, True):
+        rng = np.random.default_rng(0)
+        disp = harness.evaluation_dispatcher(_config(), NODE)
+        disp.feed(1.7e9, _status())
+        last = None
+        for i, f in enumerate(fs):
+            t = 1.7e9 + (i + 1) * 0.01
+            if retime and i == at:
+                disp.feed(t, _status(oversample=16, booted=False))
+            for e in disp.feed(t, _raw(i, f, rng, n=16 if retime and i >= at else OVERSAMPLE)):
+                if e.kind == "filtered":
+                    last = e
+        assert last is not None
+        finals[retime] = float(np.linalg.norm(np.array(last.position) - truth[last.seq]))
+        report = disp.pipelines[NODE].describe()["rests"]
+        assert report["rests"] >= 4, report  # the counts go on across the retime
+    assert finals[True] < 0.2 and finals[True] < 2 * finals[False] + 0.05, finals
+
+
+def test_a_long_gap_grows_the_std_and_a_ring_is_bounded_in_samples() -> None:
+    rng = np.random.default_rng(1)
+    fs, _ = _tilted_moves([0.0] * 5)
+    disp = harness.evaluation_dispatcher(_config(), NODE)
+    disp.feed(1.7e9, _status())
+    before = after = None
+    for i, f in enumerate(fs):
+        if 350 <= i < 1350:  # 10 s lost from the middle of the first move
+            continue
+        for e in disp.feed(1.7e9 + (i + 1) * 0.01, _raw(i, f, rng)):
+            if e.kind == "filtered":
+                if i < 350:
+                    before = e
+                elif after is None:
+                    after = e
+    assert before is not None and after is not None
+    assert min(after.std) > 100 * max(before.std) and min(after.std) > 1.0  # the position is not known
+    # the END rewind ring at 10 kHz: 3 s would be 30,000 samples; held at the long window
+    # (0.3 s, 3,000) there, at max_back_samples (2,000) at 1 kHz
+    det = zupt.ZuptDetector(period_s=1e-4, noise_var=np.full(3, 1e-4), gravity=_tilt(0.0))
+    assert det.ring_len == det.w_long == 3000
+    det = zupt.ZuptDetector(period_s=1e-3, noise_var=np.full(3, 1e-4), gravity=_tilt(0.0))
+    assert det.ring_len == 2000
+
+
+def test_the_state_names_the_detector_and_is_republished_at_each_rest() -> None:
+    _, _, frames = _frames("handheld", 100, 0, 12.0)
+    disp = harness.evaluation_dispatcher(_config(rest_detector="zupt-foot"), NODE)
+    pipe = disp.pipelines[NODE]
+    changes = 0
+    for t, msg in frames:
+        disp.feed(t, msg)
+        if pipe.changed and pipe.state == "running":
+            pipe.changed = False  # what the service does once it has published the state
+            changes += 1
+    report = pipe.describe()["rests"]
+    assert report["detector"] == "zupt-foot"
+    assert report["rests"] >= 3 and changes >= report["rests"], (report, changes)
