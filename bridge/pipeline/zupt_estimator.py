@@ -14,9 +14,11 @@ What differs from estimator.py, by design (docs/decisions.md, "The zupt detector
   after the acceptance, 60 ms at 100 Hz), all at once; a sample can be smoothed again by the
   next segment's pass, which then supersedes;
 * a fix or a state set from outside re-bases the segment: its older part is not smoothed;
-* interpreted Python with numpy per sample (kalman.AxisKalman): several times the cost of the
-  compiled estimator (`make bench` does not measure it; benchmarks/run.py's pipeline section is
-  the default detector).
+* a gap is filled with the last sample for up to GAP_FILL_S and predicted across beyond;
+* interpreted Python with numpy per sample (kalman.AxisKalman): about 20x the cost of the
+  compiled estimator (`python -m benchmarks.zupt`; `make bench` measures the default), and a
+  rest's acceptance re-runs and smooths its segment in one call (estimator.py slices that work):
+  after a long move one call can take a few hundred ms.
 """
 
 from __future__ import annotations
