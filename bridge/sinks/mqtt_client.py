@@ -84,6 +84,12 @@ class ConnectRefused(MqttError):
     """CONNACK said no: bad credentials, not authorised, server unavailable..."""
 
 
+def _retrieve(fut: asyncio.Future[Any]) -> None:
+    """Mark a future's exception as seen (whoever awaits it still gets it)."""
+    if not fut.cancelled():
+        fut.exception()
+
+
 class ProtocolRefused(ConnectRefused):
     """The broker does not speak the configured MQTT version (a config problem, not transient)."""
 
@@ -212,6 +218,9 @@ class MqttClient:
         loop = self._loop = asyncio.get_running_loop()
         self._loop_thread = threading.get_ident()
         self._connected, self._lost = loop.create_future(), loop.create_future()
+        # a CONNACK refusal that arrives after this attempt was given up (cancelled at shutdown,
+        # timed out) must not surface as asyncio's "Future exception was never retrieved"
+        self._connected.add_done_callback(_retrieve)
         s = self.settings
         props = None
         if s.protocol is Protocol.V5:

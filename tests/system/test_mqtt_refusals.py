@@ -85,6 +85,41 @@ def _mqtt_cfg(port: int, **keys: Any) -> config_mod.MqttConfig:
 # --- the adapter -----------------------------------------------------------------------------------
 
 
+async def test_a_refusal_after_a_cancelled_connect_is_no_unretrieved_future() -> None:
+    """A broker that refuses MQTT 5 only after the bridge gave the attempt up (shutdown while
+    connecting): asyncio logged "Future exception was never retrieved" with the ProtocolRefused
+    (seen once in CI, on a 3.1.1-only broker stopped after 3 s)."""
+    refused = asyncio.Event()
+
+    async def broker(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await reader.read(256)  # the CONNECT
+        await asyncio.sleep(0.3)
+        writer.write(bytes([0x20, 0x03, 0x00, 0x84, 0x00]))  # CONNACK: 0x84 Unsupported protocol version
+        await writer.drain()
+        refused.set()
+        await asyncio.sleep(0.5)
+        writer.close()
+
+    server = await asyncio.start_server(broker, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    async with server:
+        client = MqttClient(client_settings(_mqtt_cfg(port)))
+        attempt = asyncio.create_task(client.__aenter__())
+        await asyncio.sleep(0.1)
+        attempt.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await attempt
+        await asyncio.wait_for(refused.wait(), 5)
+        await asyncio.sleep(0.2)  # the refusal is read now, by the socket still registered
+        connected = client._connected  # noqa: SLF001  the future asyncio would report at collection
+        assert connected is not None and connected.done()
+        # asyncio logs "Future exception was never retrieved" when such a future is collected
+        # with this flag still set (at the process's exit in CI); reading it first would clear it
+        assert not connected._log_traceback  # noqa: SLF001  asyncio's own flag for exactly that
+        assert isinstance(connected.exception(), ProtocolRefused)
+        client._close()  # noqa: SLF001  what the sink does with an attempt it gave up
+
+
 async def test_adapter_reads_puback_reason_codes(tmp_path: pathlib.Path) -> None:
     with _acl_broker(tmp_path) as port:
         async with MqttClient(client_settings(_mqtt_cfg(port))) as v5:
