@@ -102,8 +102,11 @@ def bench_protocol(n: int) -> list[dict[str, Any]]:
 # --- 2. pipeline ---------------------------------------------------------------------------------
 
 
-def run_pipeline(frames: list[tuple[float, Any]], kernel: bool | None = None) -> tuple[float, int, Dispatcher]:
-    cfg = config_mod.parse({})
+def run_pipeline(frames: list[tuple[float, Any]], kernel: bool | None = None,
+                 pipeline: dict[str, Any] | None = None) -> tuple[float, int, Dispatcher]:  # fmt: skip
+    """Seconds to feed `frames` (every estimate serialised), estimates, the Dispatcher; `pipeline`:
+    [pipeline] keys over the defaults."""
+    cfg = config_mod.parse({"pipeline": pipeline or {}})
     disp = Dispatcher(cfg, store=CalibrationStore(None), kernel=kernel)
     n_est = 0
 

@@ -13,31 +13,15 @@ from __future__ import annotations
 
 import argparse
 
-from bridge import config as config_mod
-from bridge.core.dispatch import Dispatcher
-from bridge.pipeline.calibration import CalibrationStore
 from protocol import RawSample
 
-from .run import frames_for, timed
+from .run import frames_for, run_pipeline
 
 
 def run(frames: list, detector: str) -> tuple[float, int]:
-    best = float("inf")
-    n_est = 0
-    for _ in range(3):
-        disp = Dispatcher(config_mod.parse({"pipeline": {"rest_detector": detector}}), store=CalibrationStore(None))
-        count = 0
-
-        def go(disp: Dispatcher = disp) -> None:
-            nonlocal count
-            for t, m in frames:
-                for est in disp.feed(t, m):
-                    est.to_json()
-                    count += 1
-
-        best = min(best, timed(go))
-        n_est = count
-    return best, n_est
+    """Best of three runs of the pipeline section's loop (benchmarks.run.run_pipeline)."""
+    runs = [run_pipeline(frames, pipeline={"rest_detector": detector}) for _ in range(3)]
+    return min(t for t, _, _ in runs), runs[0][1]
 
 
 def main() -> int:

@@ -151,18 +151,7 @@ def run_detectors(rec: Recording, oversample: int = 8, seed: int = 0, cfg: confi
     """Per-sample rest flags of today's pipeline and of the new detector, same samples."""
     cfg = cfg or config_mod.parse({})
     sums = to_counts(rec.accel_g, oversample, seed)
-    period_us = round(1e6 / RATE_HZ)
-    pipe = NodePipeline(NODE, config=cfg.pipeline, analog=cfg.analog(NODE))
-    status = Status(NODE, PROTOCOL_VERSION, Mode.RAW, oversample, StatusFlag.STREAMING, period_us)
-    pipe.on_message(status, 0.0)
-    today = np.zeros(len(sums), bool)
-    for k, (x, y, z) in enumerate(sums.tolist()):
-        can_id, data = encode_can(RawSample(NODE, k & 0xFFFF, x, y, z))
-        msg = decode_can(can_id, data)
-        assert isinstance(msg, RawSample)
-        for est in pipe.on_message(msg, k / RATE_HZ):
-            if est.kind == EstimateKind.FILTERED:
-                today[k] = est.stationary
+    today = _published_flags(sums, oversample, cfg)
     # the new detector on the same counts, calibrated with the nominal analog chain (the
     # recording's device is a different one; its scale is what the NGIMU measured)
     analog = cfg.analog(NODE)
@@ -174,21 +163,22 @@ def run_detectors(rec: Recording, oversample: int = 8, seed: int = 0, cfg: confi
     new[:cal_n] = True  # the calibration rest: both pipelines take it as given
     new[cal_n:] = zupt.detect(f[cal_n:], 1 / RATE_HZ, noise_var=noise, gravity=np.mean(rest_f, axis=0), config=detector)
     today[:cal_n] = True
-    return {"today": today, "new": new, "new-live": _live(sums, oversample, cfg, cal_n)}
-
-
-def _live(sums: np.ndarray, oversample: int, cfg: config_mod.Config, cal_n: int) -> np.ndarray:
-    """The published `stationary` flag of a node running `rest_detector = "zupt-foot"` (its
-    own rest calibration, the nominal analog chain), fed the same frames through the CAN codec.
-    It differs from `new` (zupt.detect) where the live tracker starts a rest at its latest
-    `min_rest_s` samples (detect backdates it to the whole quiet run) and where a rest is
-    retracted; a flag is causal (never re-written)."""
+    # a node running the new detector live: it differs from `new` (zupt.detect) where the live
+    # tracker starts a rest at its latest `min_rest_s` samples (detect backdates it to the whole
+    # quiet run) and where a rest is retracted; a published flag is causal (never re-written)
     live_cfg = dataclasses.replace(cfg, pipeline=dataclasses.replace(cfg.pipeline, rest_detector="zupt-foot"))
-    pipe = NodePipeline(NODE, config=live_cfg.pipeline, analog=live_cfg.analog(NODE))
+    live = _published_flags(sums, oversample, live_cfg)
+    live[:cal_n] = True
+    return {"today": today, "new": new, "new-live": live}
+
+
+def _published_flags(sums: np.ndarray, oversample: int, cfg: config_mod.Config) -> np.ndarray:
+    """The `stationary` flag a node with `cfg` publishes per sample (its own rest calibration,
+    the nominal analog chain), fed the sums as RAW_SAMPLEs through the CAN codec."""
+    pipe = NodePipeline(NODE, config=cfg.pipeline, analog=cfg.analog(NODE))
     period_us = round(1e6 / RATE_HZ)
     pipe.on_message(Status(NODE, PROTOCOL_VERSION, Mode.RAW, oversample, StatusFlag.STREAMING, period_us), 0.0)
     flags = np.zeros(len(sums), bool)
-    flags[:cal_n] = True
     for k, (x, y, z) in enumerate(sums.tolist()):
         can_id, data = encode_can(RawSample(NODE, k & 0xFFFF, x, y, z))
         msg = decode_can(can_id, data)
