@@ -30,7 +30,6 @@ import contextlib
 import datetime as dt
 import errno
 import logging
-import math
 import pathlib
 import threading
 import time
@@ -47,6 +46,7 @@ from ..backoff import Backoff
 from ..config import RecordConfig
 from ..errors import UsageError
 from ..fs import TRANSIENT_ERRNOS, describe, write_problem
+from ..sources.asc import AscWriter
 
 log = logging.getLogger("accelbridge.recorder")
 
@@ -71,25 +71,6 @@ def check_writable(config: RecordConfig) -> None:
         raise UsageError(f"record.path {config.path}: cannot create files in {config.path.parent}: {describe(exc)}")
 
 
-class _AscWriter(can.ASCWriter):
-    """python-can's ASCWriter with the time base on a whole millisecond.
-
-    The writer puts the first frame's time in the "Begin Triggerblock" line to the millisecond
-    only, and every offset relative to the exact time: read with absolute timestamps, a file was
-    up to 1 ms off. Starting the offsets at the millisecond written makes them exact (to the
-    microsecond the offsets keep)."""
-
-    def log_event(self, message: str, timestamp: float | None = None) -> None:
-        if not self.header_written and message and timestamp is not None:
-            ms = math.floor(timestamp * 1000)
-            self.started = self.last_timestamp = ms / 1000
-            start = dt.datetime.fromtimestamp(ms // 1000).replace(microsecond=(ms % 1000) * 1000)
-            self.file.write(f"Begin Triggerblock {self._format_header_datetime(start)}\n")
-            self.header_written = True
-            super().log_event("Start of measurement")
-        super().log_event(message, timestamp)
-
-
 class _BlfWriter(can.BLFWriter):
     """python-can's BLFWriter with a flush. It buffers up to a 128 kB container and writes its
     header only at stop(), so a killed bridge left an unreadable file; flush_all closes the
@@ -109,7 +90,7 @@ class _BlfWriter(can.BLFWriter):
 def _open_writer(path: pathlib.Path) -> Any:
     suffix = path.suffix.lower()
     if suffix == ".asc":
-        return _AscWriter(str(path))
+        return AscWriter(str(path))
     if suffix == ".blf":
         return _BlfWriter(str(path))
     return can.Logger(str(path))

@@ -3,10 +3,10 @@
 A source like any other, for `decode` and `replay`: it yields (timestamp or None, event) where
 the event is a protocol message or a FrameError. Corrupt content is yielded and counted by the
 caller: a frame that does not decode as a FrameError, a line of a line-oriented log (candump,
-csv) that is not a frame as a LogSkip (read on), a broken block of a binary log or a line python-
-can's ASC reader refuses as a final LogStop (what was read stays). A file that cannot be opened,
-or in which nothing reads as a frame (not a log at all), raises UsageError: one line, exit 2.
-.asc files are read with absolute timestamps (python-can's ASCReader defaults to relative ones).
+csv, asc) that is not a frame as a LogSkip (read on), a broken block of a binary log as a final
+LogStop (what was read stays). A file that cannot be opened, or in which nothing reads as a frame
+(not a log at all), raises UsageError: one line, exit 2. .asc files are read with absolute
+timestamps, whatever the machine's time zone (bridge/sources/asc.py).
 """
 
 from __future__ import annotations
@@ -77,9 +77,6 @@ def _can_reader(path: pathlib.Path, fmt: str):  # type: ignore[no-untyped-def]
     import can  # imported here: `decode` of a UART capture needs no python-can
 
     try:
-        if fmt == "asc":
-            # python-can's default is relative to the file's start: the live run's times are absolute
-            return can.ASCReader(str(path), relative_timestamp=False)
         return can.BLFReader(str(path))
     except Exception as exc:  # python-can raises assorted types for unreadable headers
         raise UsageError(f"{path}: not a readable {fmt} log: {_one_line(exc)}") from None
@@ -153,6 +150,17 @@ def _csv(path: pathlib.Path) -> Iterator[Read]:
             yield None, LogSkip(f"line {number}: {_one_line(exc)}")
 
 
+def _asc(path: pathlib.Path) -> Iterator[Read]:
+    from .asc import read_asc  # imports python-can: `decode` of a UART capture needs none
+
+    for item in read_asc(path):
+        if isinstance(item, str):
+            yield None, LogSkip(item)
+            continue
+        t, msg = item
+        yield t, decode_can_message(msg)
+
+
 def _python_can(path: pathlib.Path, fmt: str) -> Iterator[Read]:
     reader = _can_reader(path, fmt)
     try:
@@ -182,7 +190,7 @@ def read_frames(path: pathlib.Path, fmt: str = "auto") -> Iterator[Read]:
     corrupt past some point. A file in which nothing reads (no frame, only junk) raises UsageError."""
     fmt = resolve_format(path, fmt)
     _check_readable(path)
-    readers = {"uart": _uart, "candump": _candump, "csv": _csv}
+    readers = {"uart": _uart, "candump": _candump, "csv": _csv, "asc": _asc}
     inner = readers[fmt](path) if fmt in readers else _python_can(path, fmt)
     frames = junk = 0
     for t, event in inner:
