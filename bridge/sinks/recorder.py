@@ -17,6 +17,10 @@ Theory of operation:
   disk) closes the file, is logged once per kind (errno) and counted; frames are dropped (counted)
   until a retry with capped, jittered backoff opens a new file. Nothing here raises into a Notifier
   thread (which would tear the CAN source down) or into the dispatcher (which would stop the service).
+- **A file deleted under it is noticed.** At every flush and housekeeping tick the open files are
+  checked for a link count of zero (deleted, or their directory removed): the frames in them are
+  counted lost (`frames_lost`, `files_lost`), it is logged, and a new file is opened (its directory
+  made again), so `writing: 1` means a file that can still be read.
 - **A sidecar beside each file**, `<file>.meta.jsonl`: what an estimate depended on other than the
   frames (the calibrations the pipelines loaded, every accepted fix and host command, with where in
   the stream it was applied), for `accelbridge replay` (bridge/core/replay.py) to apply in the same place.
@@ -30,6 +34,7 @@ import contextlib
 import datetime as dt
 import errno
 import logging
+import os
 import pathlib
 import threading
 import time
@@ -122,7 +127,8 @@ class Recorder(can.Listener):
         self._retry_at = 0.0
         self._backoff = Backoff(RETRY_INITIAL_S, RETRY_MAX_S)
         self._logged: set[str] = set()
-        self.counters: Counter[str] = Counter()  # frames, dropped, errors, files, meta_dropped
+        #: frames, dropped, errors, files, meta_dropped, refused, frames_lost, files_lost
+        self.counters: Counter[str] = Counter()
         #: called (under the lock, in any thread) after every new file; the records each returns
         #: go into the new sidecar (the service's: the calibrations in force)
         self.on_open: list[Callable[[], list[dict[str, Any]]]] = []
@@ -245,6 +251,7 @@ class Recorder(can.Listener):
                 elif now - self._dirty_since >= FLUSH_S:
                     _flush(self._writer)
                     self._dirty_since = None
+                    self._check_linked()
             except OSError as exc:
                 self.counters["dropped"] += 1
                 self._failed(exc, "to")
@@ -280,12 +287,30 @@ class Recorder(can.Listener):
         with self._lock:
             if not self._ensure_open():
                 return
-            if self._dirty_since is not None and self._clock() - self._dirty_since >= FLUSH_S:
-                try:
+            try:
+                if self._dirty_since is not None and self._clock() - self._dirty_since >= FLUSH_S:
                     _flush(self._writer)
                     self._dirty_since = None
-                except OSError as exc:
-                    self._failed(exc, "to")
+                self._check_linked()
+            except OSError as exc:
+                self._failed(exc, "to")
+
+    def _check_linked(self) -> None:
+        """A file whose last name is gone (deleted, its directory removed) takes writes that nobody
+        can read: count what was in it, say so, and open a new one (under the lock)."""
+        gone = [f for f in (self._writer.file, self._meta) if os.fstat(f.fileno()).st_nlink == 0]
+        if not gone:
+            return
+        lost = self._file_frames if self._writer.file in gone else 0
+        self.counters["files_lost"] += 1
+        self.counters["frames_lost"] += lost
+        log.warning("record: %s was deleted while recording (%d frames in it lost); writing a new file",
+                    self.path if self._writer.file in gone else sidecar_path(self.path or self.config.path), lost)  # fmt: skip
+        self._close()
+        try:
+            self._open()
+        except OSError as exc:
+            self._failed(exc, "a new file beside")
 
     def stats(self) -> dict[str, Any]:
         return {**self.counters, "writing": int(self._writer is not None)}
