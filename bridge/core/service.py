@@ -145,6 +145,8 @@ class Service:
             from ..gps.sink import attach
 
             self.geodetic = attach(self)
+            if self.geodetic is not None and self.recorder is not None:
+                self.geodetic.fix_listeners.append(self._on_gps_fix)
 
     # --- the run -------------------------------------------------------------------------------
 
@@ -334,10 +336,12 @@ class Service:
                 raise CommandRefused(f"node {fix.node} has not been seen", "unknown_node")
             if not self.gate.fix_bucket(fix.node).take():
                 raise CommandRefused(f"rate limit for node {fix.node}", "rate_limited")
-            if not (result := pipe.apply_fix(np.array(fix.position), np.array(fix.sd))):
+            result = pipe.apply_fix(np.array(fix.position), np.array(fix.sd))
+            # refused ones too: a refusal changes the filter's state (the count that re-anchors it)
+            self._meta("fix", fix.node, position=list(fix.position), sd=list(fix.sd), applied=bool(result))
+            if not result:
                 raise CommandRefused(f"node {fix.node}: fix refused ({result.reason})", result.reason)
             self.counters["fixes_applied"] += 1
-            self._meta("fix", fix.node, position=list(fix.position), sd=list(fix.sd))
         except CommandRefused as refused:
             self.counters[f"fixes_refused_{refused.counter}"] += 1
             self.gate.refused(f"fix for {node_text[:8]}", refused)
@@ -352,6 +356,11 @@ class Service:
             return
         self.recorder.meta({"event": event, "node": node, "t": time.time(), "after_t": self._node_t.get(node),
                             "after_n": self._node_same.get(node, 0), **fields})  # fmt: skip
+
+    def _on_gps_fix(self, node: int, position: np.ndarray, sd: np.ndarray, applied: bool) -> None:
+        """A GPS fix (NMEA, gpsd, MQTT geodetic) as the filter got it: local metres, board frame."""
+        self._meta("fix", node, position=[float(v) for v in position], sd=[float(v) for v in sd], applied=applied,
+                   source="gps")  # fmt: skip
 
     def _on_load(self, node: int, kind: str, cal: Calibration | None) -> None:
         record = None if cal is None else asdict(cal)

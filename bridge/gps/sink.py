@@ -125,6 +125,9 @@ class GeodeticSink:
         self.base = base
         self.nodes: dict[int, _Node] = {}
         self.sources: dict[int, Any] = {}  # node -> fixes.FixSourceTask, while running
+        #: called with (node, position, sd, applied) for every fix handed to a filter, board frame,
+        #: refused ones too (a refusal changes the filter's state): the recording's sidecar
+        self.fix_listeners: list[Callable[[int, np.ndarray, np.ndarray, bool], None]] = []
         for c in config.nodes:
             node = _Node(c, frames.Origin(c.lat_deg, c.lon_deg, c.height_m), HeadingEstimator())
             node.heading_deg = c.heading_deg
@@ -306,7 +309,10 @@ class GeodeticSink:
         pos_board = rotation.T @ enu
         # the filter takes one variance per board axis: the diagonal of the rotated covariance
         var_board = np.diag(rotation.T @ np.diag(sd**2) @ rotation)
-        result = pipe.apply_fix(pos_board, np.sqrt(var_board))
+        sd_board = np.sqrt(var_board)
+        result = pipe.apply_fix(pos_board, sd_board)
+        for listener in self.fix_listeners:
+            listener(node.cfg.node, pos_board, sd_board, bool(result))
         if result:  # NodePipeline.FixResult: true when applied, else its reason
             node.last_gps_t = node.last.t
             return "applied"

@@ -127,6 +127,52 @@ async def test_six_position_calibration_and_fixes_replay(tmp_path: pathlib.Path,
     assert apart > 1e-3
 
 
+ORIGIN = (46.0, 7.0, 1500.0)
+GEODETIC = (f"[commands]\nfixes = true\nrate_per_s = 50.0\nburst = 50\n[nodes.{NODE}.geodetic]\n"
+            f'lat = {ORIGIN[0]}\nlon = {ORIGIN[1]}\nheight = {ORIGIN[2]}\nheading_deg = 0.0\nrate_hz = 10.0\ntcp = ""\n')  # fmt: skip
+
+
+async def test_gps_fixes_and_refused_fixes_replay(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    """GPS fixes (MQTT geodetic here: NMEA and gpsd fixes take the same path into the filter) and
+    refused fixes (a refusal counts towards re-anchoring) are in the sidecar: replay gives the
+    live estimates, bit for bit."""
+    from bridge.gps import frames
+
+    origin = frames.Origin(*ORIGIN)
+    sim, ready = _sim(tmp_path, 30)
+    collector, sub = await Collector.started(broker.port)
+    try:
+        bridge = Proc("run", "--config", str(_config(tmp_path, broker, ready["url"], ".log", GEODETIC)),
+                      stderr=tmp_path / "bridge.err")  # fmt: skip
+        try:
+            async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+                for n in range(6):  # the node's own geodetic estimate, a few cm off, with a 5 cm accuracy
+                    await _until(lambda n=n: len(_positions(collector)) >= 150 + 40 * n, bridge)
+                    geo = json.loads(collector.topic(f"accelbridge/{NODE}/geodetic")[-1])
+                    lat, lon, alt = origin.to_geodetic(np.add(geo["enu"], [0.02, -0.01, 0.005]))
+                    fix = {"lat": lat, "lon": lon, "alt": alt, "h_acc": 0.05, "v_acc": 0.05}
+                    await client.publish(f"accelbridge/{NODE}/fix", json.dumps(fix), qos=1)
+                await _until(lambda: len(_positions(collector)) >= 420, bridge)
+                here = _positions(collector)[-1]["position"]
+                for _ in range(6):  # 3 m away: refused, until enough of them re-anchor the filter
+                    far = {"position": [here[0] + 3.0, here[1], here[2]], "sd": 0.05}
+                    await client.publish(f"accelbridge/{NODE}/fix", json.dumps(far), qos=1)
+            await _until(lambda: len(_positions(collector)) >= 700, bridge)
+            assert bridge.stop(signal.SIGINT) == 0, (tmp_path / "bridge.err").read_text()[-2000:]
+        finally:
+            bridge.stop()
+    finally:
+        sim.stop()
+        sub.cancel()
+    live = _positions(collector)[:700]
+    (recording,) = _recordings(tmp_path, ".log")
+    meta = [json.loads(line) for line in (recording.parent / (recording.name + ".meta.jsonl")).read_text().splitlines()]
+    fixes = [m for m in meta if m["event"] == "fix"]
+    assert any(m.get("source") == "gps" and m["applied"] for m in fixes), fixes
+    assert any(m.get("source") != "gps" and not m["applied"] for m in fixes), fixes
+    _assert_equal(live, _replay(tmp_path, recording), 600)
+
+
 @pytest.mark.parametrize("suffix", [".log", ".asc"])
 async def test_a_restart_never_overwrites(tmp_path: pathlib.Path, broker: PrivateBroker, suffix: str) -> None:
     digests = []
