@@ -76,7 +76,7 @@ def test_the_housekeeping_tick_flushes_when_frames_stop(tmp_path: pathlib.Path, 
     recorder.stop()
 
 
-@pytest.mark.parametrize("suffix", [".log", ".asc"])
+@pytest.mark.parametrize("suffix", SUFFIXES)
 def test_a_deleted_recording_directory_is_noticed_and_made_again(tmp_path: pathlib.Path, suffix: str,
                                                                  caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
     clock = Clock()
