@@ -22,8 +22,8 @@ Theory of operation:
   counted lost (`frames_lost`, `files_lost`), it is logged, and a new file is opened (its directory
   made again), so `writing: 1` means a file that can still be read.
 - **A sidecar beside each file**, `<file>.meta.jsonl`: what an estimate depended on other than the
-  frames (the calibrations the pipelines loaded, every accepted fix and host command, with where in
-  the stream it was applied), for `accelbridge replay` (bridge/core/replay.py) to apply in the same place.
+  frames (the calibrations the pipelines loaded, every fix handed to a filter, refused or not, and
+  every host command, with where in the stream it was applied), for `accelbridge replay` (bridge/core/replay.py) to apply in the same place.
 
 Only a path that cannot be written at start is a user error (UsageError, exit 2): check_writable().
 """

@@ -132,4 +132,5 @@ def read_asc(path: pathlib.Path) -> Iterator[tuple[float, can.Message] | str]:
                 elif found := _BASE_LINE.match(line):
                     base = found["base"].lower()
             except Exception as exc:  # python-can raises assorted types for a mangled line
-                yield f"line {number}: {type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+                text = str(exc).splitlines()[0][:200] if str(exc) else "?"
+                yield f"line {number}: {type(exc).__name__}: {text}"

@@ -38,7 +38,7 @@ class LogStop:
 
 @dataclass(frozen=True, slots=True)
 class LogSkip:
-    """A line of a line-oriented log (candump, csv) that is not a frame: skipped, counted by the caller."""
+    """A line of a line-oriented log (candump, csv, asc) that is not a frame: skipped, counted by the caller."""
 
     reason: str
 
