@@ -10,8 +10,8 @@ hands frames to the loop in batches (buffer.ThreadFeeder): python-can's loop mod
 listener once per frame through `call_soon_threadsafe`, and on fd-backed buses (slcan) it reads
 in the loop, where an unplugged adapter raises in every callback. Thread mode plus `on_error`
 lets the source see a failure and reopen. A silence watchdog reopens a link from which nothing
-has come for `SILENCE_S` (devices send STATUS at least once a second): python-can's socketcand
-client does not notice a closed TCP connection, and a pulled USB adapter may not raise.
+has come for `SILENCE_S` (devices send STATUS at least once a second): a socketcand server may
+stop sending without closing, and a pulled USB adapter may not raise.
 
 """
 

@@ -1,19 +1,29 @@
 """A python-can bus as a source (any interface python-can has; bridge/sources/base.py says how
-sources run). Reception goes through python-can's Notifier in its thread mode (see base.py)."""
+sources run). Reception goes through python-can's Notifier in its thread mode (see base.py).
+
+`interface = "socketcand"` opens bridge/sources/socketcand.py's client instead of python-can's
+(that module says why). A bus opens in a thread of its own; while one is still opening (a driver
+that blocks past the open timeout) no second is started, so a retrying source holds at most one
+opening thread and whatever it opened. Counts kept on the far side of the thread boundary (the
+Notifier's buffer drops, `thread_dropped`; socketcand's skipped lines, `malformed_lines`) are
+brought into the source's counters as frames arrive and when the bus closes.
+"""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
 import threading
-from typing import Any
+from typing import Any, Final
 
 from protocol import Command, decode_can_message, encode_can
 
 from ..buffer import DropOldest, ThreadFeeder
 from ..config import SourceConfig
 from ..errors import SourceError
-from .base import NOTIFIER_TIMEOUT_S, SEND_TIMEOUT_S, THREAD_BUFFER, Item, Source, reason
+from .base import NOTIFIER_TIMEOUT_S, SEND_TIMEOUT_S, THREAD_BUFFER, Item, Source, log, reason
+
+COUNTERS_S: Final = 1.0  # how often counts kept in the bus's thread are brought over without frames
 
 
 class CanSource(Source):
@@ -25,6 +35,9 @@ class CanSource(Source):
         self._notifier: Any = None
         self._failed: asyncio.Future[BaseException] | None = None
         self.listeners: list[Any] = []  # extra python-can listeners (the recorder)
+        self._opening: threading.Thread | None = None
+        self._feeder: ThreadFeeder[Any] | None = None
+        self._counted = {"thread_dropped": 0, "malformed_lines": 0}  # of the open bus, already in counters
 
     def describe(self) -> str:
         return f"can interface={self.config.interface} channel={self.config.channel}"
@@ -40,19 +53,25 @@ class CanSource(Source):
     async def _open(self) -> None:
         import can
 
+        from .socketcand import make_bus
+
+        if self._opening is not None and self._opening.is_alive():
+            raise SourceError("the previous attempt to open the bus has not returned yet (not starting another)")
         loop = asyncio.get_running_loop()
         opened: asyncio.Future[Any] = loop.create_future()
 
-        def open_bus() -> None:  # a daemon thread: socketcand retries its connect for 10 s
+        def open_bus() -> None:  # a daemon thread: a driver may block in its constructor
             try:
-                bus = can.Bus(**self.bus_kwargs())
+                bus = make_bus(self.bus_kwargs())
             except BaseException as exc:
                 loop.call_soon_threadsafe(_settle, opened, None, exc)
             else:
                 loop.call_soon_threadsafe(_settle, opened, bus, None)
 
-        threading.Thread(target=open_bus, name=f"open {self.name}", daemon=True).start()
+        self._opening = threading.Thread(target=open_bus, name=f"open {self.name}", daemon=True)
+        self._opening.start()
         self._bus = await opened
+        self._counted = dict.fromkeys(self._counted, 0)
         self._failed = loop.create_future()
         feeder: ThreadFeeder[Any] = ThreadFeeder(loop, self._on_frames, THREAD_BUFFER)
         self._feeder = feeder
@@ -71,8 +90,21 @@ class CanSource(Source):
         if self._failed is not None and not self._failed.done():
             self._failed.set_result(exc)
 
+    def _sync_counters(self, bus: Any, feeder: ThreadFeeder[Any] | None) -> None:
+        if bus is None:  # a batch drained after the bus closed: counted at its close
+            return
+        now = {"thread_dropped": 0 if feeder is None else feeder.dropped,
+               "malformed_lines": getattr(bus, "malformed", 0)}  # fmt: skip
+        if now["malformed_lines"] and not self._counted["malformed_lines"]:
+            log.warning("source %s: skipped a line that is not a frame (%r); further ones are counted in "
+                        "malformed_lines", self.name, getattr(bus, "last_malformed", ""))  # fmt: skip
+        for key, value in now.items():
+            self.counters[key] += value - self._counted[key]
+            self._counted[key] = value
+
     def _on_frames(self, msgs: list[Any]) -> None:
         self.last_rx = asyncio.get_running_loop().time()
+        self._sync_counters(self._bus, self._feeder)
         self.counters["frames"] += len(msgs)
         name = self.name
         items = [
@@ -90,7 +122,10 @@ class CanSource(Source):
         watchdog = asyncio.ensure_future(self._watch_silence())
         try:
             waiting: set[asyncio.Future[Any]] = {self._failed, watchdog}
-            done, _ = await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
+            done: set[asyncio.Future[Any]] = set()
+            while not done:  # counts from the far side of the thread also when no frame comes
+                done, _ = await asyncio.wait(waiting, timeout=COUNTERS_S, return_when=asyncio.FIRST_COMPLETED)
+                self._sync_counters(self._bus, self._feeder)
             if self._failed in done:
                 raise SourceError(f"bus failed: {reason(self._failed.result())}")
             watchdog.result()
@@ -114,9 +149,8 @@ class CanSource(Source):
                     bus.shutdown()
 
         await asyncio.to_thread(close)
-        dropped = getattr(self, "_feeder", None)
-        if dropped is not None and dropped.dropped:
-            self.counters["thread_dropped"] += dropped.dropped
+        self._sync_counters(bus, self._feeder)
+        self._feeder = None
 
     async def send(self, cmd: Command) -> None:
         import can

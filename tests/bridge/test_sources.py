@@ -1,0 +1,267 @@
+"""The CAN source against socketcand peers it does not control, over real loopback TCP: a server
+that sends lines that are not frames, and servers that accept a connection and never answer.
+
+The source runs in this process (its `run()` in the test's loop, python-can's Notifier in its
+thread) so that the threads and descriptors it holds can be counted; the peers are small asyncio
+servers speaking socketcand's ASCII protocol, hostile where the test says so.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import socket
+import threading
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+
+import pytest
+
+from bridge.backoff import Backoff
+from bridge.buffer import DropOldest
+from bridge.config import SourceConfig
+from bridge.sources import Item, base, socketcand
+from bridge.sources import can as can_source
+from bridge.sources.can import CanSource
+from device_sim.transports import socketcand_frame
+from protocol import FrameError, Mode, RawSample, Status, StatusFlag, encode_can
+from tests.support import until
+
+Session = Callable[[asyncio.StreamReader, asyncio.StreamWriter], Awaitable[None]]
+
+
+@contextlib.asynccontextmanager
+async def server(session: Session) -> AsyncIterator[int]:
+    """A loopback TCP server running `session` for each client; yields its port."""
+    tasks: set[asyncio.Task[None]] = set()
+
+    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        tasks.add(asyncio.current_task())  # type: ignore[arg-type]
+        try:
+            await session(reader, writer)
+        except (ConnectionError, asyncio.IncompleteReadError):
+            pass
+        finally:
+            writer.close()
+
+    srv = await asyncio.start_server(serve, "127.0.0.1", 0)
+    try:
+        yield srv.sockets[0].getsockname()[1]
+    finally:
+        srv.close()
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+
+
+async def handshake(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    writer.write(b"< hi >")
+    await writer.drain()
+    await reader.readuntil(b">")  # < open vcan0 >
+    writer.write(b"< ok >")
+    await writer.drain()
+    await reader.readuntil(b">")  # < rawmode >
+    writer.write(b"< ok >")
+    await writer.drain()
+
+
+def source(port: int, out: DropOldest[Item]) -> CanSource:
+    config = SourceConfig(type="can", name="hostile", interface="socketcand", channel="vcan0",
+                          options=(("host", "127.0.0.1"), ("port", port)))  # fmt: skip
+    return CanSource(config, out)
+
+
+def line(msg: Status | RawSample, t: float = 1.0) -> str:
+    return socketcand_frame(t, *encode_can(msg))
+
+
+STATUS = Status(node=5, version=1, mode=Mode.RAW, oversample=1, flags=StatusFlag.STREAMING, period_us=10000)
+#: lines a socketcand peer might send that are not frames, each to be skipped and counted once
+NOT_FRAMES = [
+    "< frame 185 1.0 zz >",  # data not hex
+    "< frame XYZ 1.0 00 >",  # identifier not hex
+    "< frame 185 nan 0011 >",  # no time
+    "< frame 185 1.0 001122334455667788 >",  # 9 bytes on classic CAN
+    "< frame 800 1.0 00 >",  # an 11-bit identifier past 0x7FF
+    "< frame 185 >",  # torn short
+    "< bogus words >",
+    "stray text between lines",
+    "< frame 185 1.0 00 < frame",  # torn by the next line's '<'
+]
+
+
+async def test_lines_that_are_not_frames_are_skipped_and_counted() -> None:
+    """Every valid frame around them arrives, on one connection: nothing reopens."""
+    samples = [RawSample(node=5, seq=i, x=512 + i, y=512, z=612) for i in range(40)]
+    good = [line(STATUS)] + [line(s, 1.0 + i / 100) for i, s in enumerate(samples)]
+    stream = []
+    for i, text in enumerate(good):
+        stream.append(text)
+        if i % 4 == 1 and i // 4 < len(NOT_FRAMES):
+            stream.append(NOT_FRAMES[i // 4])
+    assert sum(t in NOT_FRAMES for t in stream) == len(NOT_FRAMES)
+
+    async def session(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await handshake(reader, writer)
+        await asyncio.sleep(0.05)  # python-can's client compared its last reply whole
+        for text in stream:  # one segment per line, then the whole stream in one
+            writer.write(text.encode())
+            await writer.drain()
+            await asyncio.sleep(0.002)
+        writer.write("".join(stream).encode())
+        await writer.drain()
+        await asyncio.sleep(60)
+
+    out: DropOldest[Item] = DropOldest(10_000)
+    async with server(session) as port:
+        src = source(port, out)
+        task = asyncio.create_task(src.run())
+        try:
+            await until(lambda: len(out) >= 2 * len(good) or src.counters["failures"] > 0, 30,
+                        "every frame, or a failure")  # fmt: skip
+            await until(lambda: src.counters["malformed_lines"] >= 2 * len(NOT_FRAMES)
+                        or src.counters["failures"] > 0, 30, "every line counted")  # fmt: skip
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+    events = [event for _, _, event in out.take(len(out))]
+    assert src.counters["failures"] == 0 and src.counters["connects"] == 1, dict(src.counters)
+    assert not any(isinstance(e, FrameError) for e in events)
+    assert events == ([STATUS, *samples] * 2)
+    assert src.counters["malformed_lines"] == 2 * len(NOT_FRAMES), dict(src.counters)
+
+
+def _threads() -> int:
+    return threading.active_count()
+
+
+def _fds() -> int:
+    return len(os.listdir("/proc/self/fd"))
+
+
+# hostile peers; each reads until the client hangs up, so that its end of a connection closes
+# when the source's does and the descriptors counted are the source's
+
+
+async def _silent(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    await reader.read()
+
+
+async def _hi_only(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    writer.write(b"< hi >")
+    await writer.drain()
+    await reader.read()
+
+
+async def _no_rawmode(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    writer.write(b"< hi >")
+    await writer.drain()
+    await reader.readuntil(b">")
+    writer.write(b"< ok >")
+    await writer.drain()
+    await reader.read()
+
+
+async def _babble(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    while not reader.at_eof():  # never a '>'
+        writer.write(b"<" + b"x" * 1000)
+        await writer.drain()
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(0.01):
+                await reader.read(4096)
+
+
+@pytest.mark.parametrize("session", [_silent, _hi_only, _no_rawmode, _babble],
+                         ids=["silent", "hi-only", "no-rawmode", "babbles"])  # fmt: skip
+async def test_a_peer_that_never_answers_holds_nothing(monkeypatch: pytest.MonkeyPatch, session: Session) -> None:
+    """Retrying against it, the source holds at most one opening thread and one socket; once it
+    stops, every thread and descriptor it took is given back, while the peer is still there."""
+    # short deadlines so that several retries fit in the test; the source's open timeout stays
+    # longer than the bus's own deadline, as in the shipped constants
+    monkeypatch.setattr(socketcand, "OPEN_DEADLINE_S", 0.3)
+    monkeypatch.setattr(base, "OPEN_TIMEOUT_S", 0.6)
+    monkeypatch.setattr(base, "Backoff", lambda: Backoff(initial_s=0.05, max_s=0.1))
+    await asyncio.to_thread(lambda: None)  # asyncio's executor thread (the source closes in it) exists
+    async with server(session) as port:
+        threads, fds = _threads(), _fds()
+        src = source(port, DropOldest(16))
+        task = asyncio.create_task(src.run())
+        most_threads = most_fds = 0
+        try:
+            while src.counters["failures"] < 6:
+                most_threads, most_fds = max(most_threads, _threads() - threads), max(most_fds, _fds() - fds)
+                await asyncio.sleep(0.02)
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+        assert src.counters["connects"] == 0
+        # one opening thread; its socket and the peer's end of it (and one more of each while the
+        # peer has yet to see the last close)
+        assert most_threads <= 1, most_threads
+        assert most_fds <= 4, most_fds
+        deadline = time.monotonic() + 20
+        while (_threads() > threads or _fds() > fds) and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)  # the opening thread ends within the bus's deadline
+        assert _threads() <= threads, "the opening thread never ended"
+        assert _fds() <= fds, "a socket is still open"
+
+
+class _ThreadServer:
+    """A socketcand peer in a thread of its own, so that it writes while the loop is blocked: the
+    handshake, then `burst` once `go` is set."""
+
+    def __init__(self, burst: bytes) -> None:
+        self.burst = burst
+        self.go = threading.Event()
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        conn, _ = self.listener.accept()
+        with conn:
+            conn.sendall(b"< hi >")
+            for _ in range(2):
+                while b">" not in conn.recv(256):
+                    pass
+                conn.sendall(b"< ok >")
+            self.go.wait(30)
+            conn.sendall(self.burst)
+            conn.recv(1)  # until the client hangs up
+
+    def close(self) -> None:
+        self.listener.close()
+
+
+async def test_drops_between_the_notifier_thread_and_the_loop_are_counted(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A loop too busy to drain the Notifier's buffer: what it drops is `thread_dropped`, live
+    (while the bus is open, not only when it closes), and with the frames that got through it is
+    every frame sent; the frames kept are the newest."""
+    held = 8
+    monkeypatch.setattr(can_source, "THREAD_BUFFER", held)
+    sent = 300
+    burst = "".join(line(RawSample(node=5, seq=i, x=1, y=2, z=3), 1.0 + i / 1000) for i in range(sent))
+    peer = _ThreadServer(burst.encode())
+    out: DropOldest[Item] = DropOldest(10_000)
+    src = source(peer.port, out)
+    task = asyncio.create_task(src.run())
+    try:
+        await until(lambda: src.connected, 20, "connected")
+        feeder = src._feeder  # noqa: SLF001 (the buffer under test)
+        assert feeder is not None
+        peer.go.set()
+        # this loop does not run until the thread's buffer has overflowed by all but `held`
+        blocked_until = time.monotonic() + 30
+        while feeder.dropped < sent - held and time.monotonic() < blocked_until:
+            time.sleep(0.01)
+        await until(lambda: src.counters["frames"] + src.counters["thread_dropped"] >= sent, 20, "all counted")
+        assert src.connected
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        peer.close()
+    assert src.counters["thread_dropped"] == sent - held, dict(src.counters)
+    assert src.counters["frames"] == held == len(out)
+    assert [e.seq for _, _, e in out.take(held)] == list(range(sent - held, sent))  # type: ignore[union-attr]
