@@ -37,7 +37,7 @@ from ..sinks.recorder import Recorder
 from ..sources import Item, Source, make_source
 from ..sources.can import CanSource
 from ..stats import HistogramView, NodeView, Snapshot, SourceView
-from .commands import CommandGate, CommandRefused, HostCommand, parse_fix
+from .commands import CommandGate, CommandRefused, HostCommand, LogLimiter, parse_fix
 from .dispatch import Dispatcher
 
 log = logging.getLogger("accelbridge.service")
@@ -112,6 +112,9 @@ class Service:
         self.dispatcher = Dispatcher(config, store=store)
         self.gate = CommandGate(config.commands)
         self.counters: Counter[str] = Counter()
+        #: a send that fails fails again each housekeeping tick (a STATUS request per silent node
+        #: to an unplugged source): counted in send_failures, logged rate-limited
+        self._log_send = LogLimiter(log)
         self.listeners: list[EstimateListener] = []
         self.mqtt: MqttSink | None = None
         if config.mqtt.enabled:
@@ -377,7 +380,8 @@ class Service:
             await source.send(cmd)
         except Exception as exc:
             self.counters["send_failures"] += 1
-            log.warning("source %s: could not send %s to node %d: %s", source.name, cmd.opcode.name, cmd.node, exc)
+            self._log_send(logging.WARNING, "source %s: could not send %s to node %d: %s", source.name,
+                           cmd.opcode.name, cmd.node, exc)  # fmt: skip
         else:
             self.counters[counter] += 1
 
