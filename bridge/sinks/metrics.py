@@ -2,13 +2,18 @@
 
 Nothing is counted twice and nothing costs anything per frame: the collector turns the snapshot
 (bridge/stats.py) that `bridge/stats` also publishes into metric families when Prometheus asks.
-Served on 127.0.0.1 only.
+Served on 127.0.0.1 only, by at most MAX_CONNECTIONS threads, each connection within a deadline
+(a scraper that connects and sends nothing, or a byte at a time, holds a thread for 5 s at most).
 """
 
 from __future__ import annotations
 
+import io
+import socket
 import socketserver
 import threading
+import time
+from collections import Counter
 from collections.abc import Callable, Iterator
 from typing import Any, Final
 from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
@@ -24,6 +29,14 @@ PREFIX = "accelbridge_"
 #: 115 were still unanswered after 20 s (tests/bridge/test_metrics_server.py with 5 here).
 #: The kernel caps it at net.core.somaxconn (4096 on this machine).
 LISTEN_BACKLOG: Final = 1024
+#: connections handled at once, a thread each: prometheus_client's server takes a thread per
+#: connection with no timeout (3,000 half-sent requests held 2,830 threads); Prometheus itself
+#: needs one, a few dashboards a few more
+MAX_CONNECTIONS: Final = 16
+#: a connection's whole request head must arrive within this, and each write of the answer
+REQUEST_DEADLINE_S: Final = 5.0
+HEAD_MAX: Final = 8192
+SLOT_POLL_S: Final = 0.5  # how often a full server waiting for a slot checks for shutdown
 
 
 class SnapshotCollector:
@@ -96,15 +109,81 @@ def _mqtt(snap: Snapshot) -> Iterator[Metric]:
 
 
 class _Server(socketserver.ThreadingMixIn, WSGIServer):
-    """prometheus_client's ThreadingWSGIServer, with a listen backlog for many scrapers."""
+    """prometheus_client's ThreadingWSGIServer, with a listen backlog for many scrapers, at most
+    MAX_CONNECTIONS handled at once (one thread each; the next connection waits in the backlog,
+    not accepted, until one ends) and a deadline on each (`_Handler`)."""
 
     daemon_threads = True  # a hung scraper never holds up the bridge's exit
     request_queue_size = LISTEN_BACKLOG
 
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._slots = threading.BoundedSemaphore(MAX_CONNECTIONS)
+        self._closing = False
+        self.counters: Counter[str] = Counter()  # requests that ran out of time or failed
 
-class _Quiet(WSGIRequestHandler):
+    def process_request(self, request: Any, client_address: Any) -> None:
+        while not self._slots.acquire(timeout=SLOT_POLL_S):
+            if self._closing:
+                self.shutdown_request(request)
+                return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self._slots.release()
+            raise
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._slots.release()
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        """A scraper that times out or hangs up is counted, not printed as a traceback."""
+        self.counters["errors"] += 1
+
+    def shutdown(self) -> None:
+        self._closing = True
+        super().shutdown()
+
+
+class _Handler(WSGIRequestHandler):
+    """Reads the request head within REQUEST_DEADLINE_S in all (a client sending a byte at a time
+    is cut off too, which a per-read timeout alone would not do), then answers from it."""
+
+    timeout = REQUEST_DEADLINE_S  # each socket operation, the answer's writes too
+
+    def handle(self) -> None:
+        head = _read_head(self.connection, time.monotonic() + REQUEST_DEADLINE_S)
+        if head is None:
+            self.server.counters["timed_out"] += 1  # type: ignore[attr-defined]
+            return
+        self.rfile = io.BytesIO(head)
+        super().handle()
+
     def log_message(self, format: str, *args: Any) -> None:  # the base class names it `format`
         """One line per scrape on stderr is noise; the bridge logs its own way."""
+
+
+def _read_head(sock: socket.socket, deadline: float) -> bytes | None:
+    """An HTTP request's head (to the blank line), or None if it is not all there by `deadline`
+    or is longer than HEAD_MAX (a scrape's is under 300 bytes; only a GET is served)."""
+    head = b""
+    while b"\r\n\r\n" not in head and b"\n\n" not in head:
+        left = deadline - time.monotonic()
+        if left <= 0 or len(head) > HEAD_MAX:
+            return None
+        sock.settimeout(left)
+        try:
+            data = sock.recv(4096)
+        except OSError:
+            return None
+        if not data:
+            return None
+        head += data
+    sock.settimeout(REQUEST_DEADLINE_S)
+    return head
 
 
 def serve(snapshot: Callable[[], Snapshot], port: int) -> WSGIServer:
@@ -112,6 +191,6 @@ def serve(snapshot: Callable[[], Snapshot], port: int) -> WSGIServer:
     `snapshot()` (Service.snapshot); the caller may `shutdown()` the server."""
     registry = CollectorRegistry()
     registry.register(SnapshotCollector(snapshot))
-    server = make_server("127.0.0.1", port, make_wsgi_app(registry), _Server, handler_class=_Quiet)
+    server = make_server("127.0.0.1", port, make_wsgi_app(registry), _Server, handler_class=_Handler)
     threading.Thread(target=server.serve_forever, name="metrics", daemon=True).start()
     return server
