@@ -11,7 +11,9 @@ listener once per frame through `call_soon_threadsafe`, and on fd-backed buses (
 in the loop, where an unplugged adapter raises in every callback. Thread mode plus `on_error`
 lets the source see a failure and reopen. A silence watchdog reopens a link from which nothing
 has come for `SILENCE_S` (devices send STATUS at least once a second): a socketcand server may
-stop sending without closing, and a pulled USB adapter may not raise.
+stop sending without closing, and a pulled USB adapter may not raise. A link that keeps failing
+for one reason (a simulator that has ended) is logged when the reason is new, then once every
+`FAILURE_REPEAT_S` with the count in between; `failures` counts every one.
 
 """
 
@@ -38,6 +40,7 @@ THREAD_BUFFER: Final = 65536  # frames held between the Notifier thread and the 
 NOTIFIER_TIMEOUT_S: Final = 0.2
 SEND_TIMEOUT_S: Final = 1.0
 UART_READ: Final = 4096
+FAILURE_REPEAT_S: Final = 60.0  # a link failing the same way again is said at most this often
 
 #: (source name, receive or log timestamp, event)
 Item = tuple[str, float, Message | FrameError]
@@ -51,6 +54,23 @@ class Source(abc.ABC):
         self.counters: Counter[str] = Counter()
         self.connected = False
         self.last_rx = 0.0  # loop time
+        self.last_error = ""  # why the link last failed, until it connects again
+        self._repeats = 0  # failures with that same reason not logged since the last line
+        self._said_at = 0.0
+
+    def _log_failure(self, text: str, now: float) -> None:
+        """A new reason is logged at once; the same one again (a server that is simply not
+        there, retried with backoff) once every FAILURE_REPEAT_S with the count in between."""
+        if text != self.last_error:
+            self.last_error, self._repeats, self._said_at = text, 0, now
+            log.warning("source %s: %s", self.name, text)
+        elif now - self._said_at >= FAILURE_REPEAT_S:
+            log.warning("source %s: %s (%d more times since the last line; retrying)", self.name, text,
+                        self._repeats + 1)  # fmt: skip
+            self._repeats, self._said_at = 0, now
+        else:
+            self._repeats += 1
+            log.debug("source %s: %s", self.name, text)
 
     def _set_connected(self, value: bool) -> None:
         if value and not self.connected:
@@ -66,6 +86,7 @@ class Source(abc.ABC):
                 async with asyncio.timeout(OPEN_TIMEOUT_S):
                     await self._open()
                 log.info("source %s: connected (%s)", self.name, self.describe())
+                self.last_error, self._repeats = "", 0
                 self.last_rx = loop.time()
                 self._set_connected(True)
                 backoff.reset()
@@ -74,7 +95,7 @@ class Source(abc.ABC):
                 raise
             except Exception as exc:  # any failure of the link: report once, reopen
                 self.counters["failures"] += 1
-                log.warning("source %s: %s", self.name, reason(exc))
+                self._log_failure(reason(exc), loop.time())
             finally:
                 self._set_connected(False)
                 await self._close()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import os
 import socket
 import threading
@@ -265,3 +266,30 @@ async def test_drops_between_the_notifier_thread_and_the_loop_are_counted(monkey
     assert src.counters["thread_dropped"] == sent - held, dict(src.counters)
     assert src.counters["frames"] == held == len(out)
     assert [e.seq for _, _, e in out.take(held)] == list(range(sent - held, sent))  # type: ignore[union-attr]
+
+
+async def test_a_link_failing_the_same_way_is_logged_once_then_with_a_count(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Nothing listening (a simulator that has ended): the first refusal is a warning, the
+    retries are counted and said again once every FAILURE_REPEAT_S, not on every retry."""
+    monkeypatch.setattr(base, "Backoff", lambda: Backoff(initial_s=0.02, max_s=0.04))
+    listener = socket.create_server(("127.0.0.1", 0))
+    port = listener.getsockname()[1]
+    listener.close()  # nothing listens there now
+    src = source(port, DropOldest(16))
+    caplog.set_level(logging.WARNING, logger="accelbridge.source")
+    task = asyncio.create_task(src.run())
+    try:
+        await until(lambda: src.counters["failures"] >= 8, 30, "eight failures")
+        warned = [r for r in caplog.records if r.name == "accelbridge.source"]
+        assert len(warned) == 1, [r.getMessage() for r in warned]
+        assert "refused" in warned[0].getMessage().lower()
+        monkeypatch.setattr(base, "FAILURE_REPEAT_S", 0.0)  # the next retry is past the repeat interval
+        seen = src.counters["failures"]
+        await until(lambda: src.counters["failures"] > seen, 30, "one more failure")
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+    again = [r.getMessage() for r in caplog.records if r.name == "accelbridge.source"][1]
+    assert "more times since the last line" in again, again
