@@ -2,7 +2,8 @@
 
 Prints one JSON line `{"event": "ready", ...}` when the transport is up (with the pty path or
 TCP port to connect to) and `{"event": "done", ...}` at the end. Ctrl-C or SIGTERM end the
-run cleanly.
+run cleanly. A live run lasts its scenario's duration (`--duration`): stderr says so when it starts
+and when it ends, since a bridge connected to it sees only a link that went away.
 """
 
 from __future__ import annotations
@@ -224,6 +225,9 @@ async def _main(args: argparse.Namespace, boards: list[SimBoard], link: Link, tr
         await _wait_client(args, link, stop)
         sim_gps = await gps.start_sim(args, boards[0], stop)
         duration = args.duration if args.duration is not None else max(b.scenario.duration_s for b in boards)
+        if args.transport != "file":
+            _say(f"running {args.scenario} for {duration:g} s, then the boards stop and the {args.transport} link "
+                 f"closes (--duration to run longer; Ctrl-C or SIGTERM end it sooner)")  # fmt: skip
         result = await run_boards(boards, link, duration_s=duration, realtime=realtime,
                                   epoch=args.start_time, truth=truth, stop=stop)  # fmt: skip
     finally:
@@ -238,7 +242,22 @@ async def _main(args: argparse.Namespace, boards: list[SimBoard], link: Link, tr
         except OSError as exc:
             raise UsageError(f"--adc-trace {args.adc_trace}: {exc.strerror}") from exc
     _emit_done(result, link)
+    _say_end(args, result, stop)
     return 0
+
+
+def _say(text: str) -> None:
+    """A line for the person at the terminal (stdout carries the JSON events)."""
+    print(f"sim: {text}", file=sys.stderr, flush=True)
+
+
+def _say_end(args: argparse.Namespace, result: RunResult, stop: asyncio.Event) -> None:
+    if args.transport == "file":
+        return
+    how = "stopped" if stop.is_set() else "ended"
+    _say(
+        f"{how} after {result.sim_seconds:.1f} s; the {args.transport} link is closed and the boards send nothing more"
+    )
 
 
 async def _play(args: argparse.Namespace, frames: list[Any], link: Link) -> int:
@@ -250,6 +269,7 @@ async def _play(args: argparse.Namespace, frames: list[Any], link: Link) -> int:
     finally:
         await link.close()
     _emit_done(result, link)
+    _say_end(args, result, stop)
     return 0
 
 

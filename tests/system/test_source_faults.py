@@ -4,10 +4,12 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import json
 import pathlib
 
-from protocol import RawSample, encode_uart
-from tests.support import PrivateBroker, Proc, bridge_config, uart_source, until
+from protocol import Command, Opcode, RawSample, UartDecoder, encode_uart
+from tests.support import PrivateBroker, Proc, bridge_config, cli, free_port, uart_source, until, write_config
 
 NODES = range(30, 50)
 
@@ -52,3 +54,74 @@ async def test_status_requests_to_an_unplugged_source_log_rate_limited(tmp_path:
     lines = [line for line in text.splitlines() if "could not send" in line]
     assert len(lines) <= 12, "\n".join(lines[:30])
     assert "more like this not logged" in lines[-1]
+
+
+def _calibrate_cfg(tmp_path: pathlib.Path, url: str) -> pathlib.Path:
+    return write_config(tmp_path / "bridge.toml", f'[bridge]\nstate_dir = "state"\n[mqtt]\nenabled = false\n'
+                                                  f"{uart_source(url, 'uart')}")  # fmt: skip
+
+
+def test_calibrate_says_when_nothing_arrives(tmp_path: pathlib.Path) -> None:
+    """No source connects: it says so, with the source's error, before its timeout, and the
+    timeout's error carries the reason."""
+    port = free_port()  # nothing listens there
+    result = cli("calibrate", "--config", str(_calibrate_cfg(tmp_path, f"socket://127.0.0.1:{port}")),
+                 "--node", "3", "--timeout", "8")  # fmt: skip
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    waiting = [line for line in result.stderr.splitlines() if "waiting:" in line]
+    assert waiting and "nothing received from any source" in waiting[0] and "uart not connected" in waiting[0]
+    assert "timed out" in result.stderr.splitlines()[-1] and "nothing received" in result.stderr.splitlines()[-1]
+
+
+def test_calibrate_names_the_nodes_it_hears_when_not_its_own(tmp_path: pathlib.Path) -> None:
+    sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", "7", "--node", "9", "--realtime",
+               "--duration", "60", stderr=tmp_path / "sim.err")  # fmt: skip
+    try:
+        ready = sim.event("ready")
+        result = cli("calibrate", "--config", str(_calibrate_cfg(tmp_path, ready["url"])), "--node", "3",
+                     "--timeout", "8")  # fmt: skip
+    finally:
+        sim.stop()
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert "no frames from node 3; heard from node(s) 7, 9 (is --node right?)" in result.stderr, result.stderr
+
+
+async def test_calibrate_asks_a_node_without_a_status_for_one(tmp_path: pathlib.Path) -> None:
+    """Samples from the node but never a STATUS (the calibration needs its oversampling): it
+    says so and sends the node REQUEST_STATUS."""
+    commands: list[object] = []
+
+    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        decoder = UartDecoder()
+        seq = 0
+        while not reader.at_eof():
+            writer.write(b"".join(encode_uart(RawSample(node=3, seq=(seq + i) % 65536, x=512, y=512, z=612))
+                                  for i in range(10)))  # fmt: skip
+            seq += 10
+            await writer.drain()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(0.1):
+                    commands.extend(e for e in decoder.feed(await reader.read(4096)) if isinstance(e, Command))
+
+    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    try:
+        result = await asyncio.to_thread(cli, "calibrate", "--config",
+                                         str(_calibrate_cfg(tmp_path, f"socket://127.0.0.1:{port}")),
+                                         "--node", "3", "--timeout", "8")  # fmt: skip
+    finally:
+        server.close()
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert "node 3: frames but no STATUS yet (asked it for one)" in result.stderr, result.stderr
+    assert Command(3, Opcode.REQUEST_STATUS, 0) in commands, commands
+
+
+def test_sim_says_when_its_run_ends(tmp_path: pathlib.Path) -> None:
+    """A live run lasts its scenario: stderr says how long when it starts and that the link is
+    closed when it ends (stdout keeps the JSON events)."""
+    result = cli("sim", "--transport", "uart-tcp", "--node", "3", "--duration", "0.5")
+    assert result.returncode == 0, result.stderr
+    first, last = result.stderr.splitlines()[0], result.stderr.splitlines()[-1]
+    assert first.startswith("sim: running stop_and_go for 0.5 s, then the boards stop") and "--duration" in first
+    assert last.startswith("sim: ended after 0.5 s; the uart-tcp link is closed")
+    assert [json.loads(line)["event"] for line in result.stdout.splitlines()] == ["ready", "done"]
