@@ -99,8 +99,9 @@ class CanSource(Source):
             log.warning("source %s: skipped a line that is not a frame (%r); further ones are counted in "
                         "malformed_lines", self.name, getattr(bus, "last_malformed", ""))  # fmt: skip
         for key, value in now.items():
-            self.counters[key] += value - self._counted[key]
-            self._counted[key] = value
+            if value != self._counted[key]:
+                self.counters[key] += value - self._counted[key]
+                self._counted[key] = value
 
     def _on_frames(self, msgs: list[Any]) -> None:
         self.last_rx = asyncio.get_running_loop().time()

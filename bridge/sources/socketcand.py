@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 import select
 import socket
+import threading
 import time
 from collections import deque
 from typing import Any, Final
@@ -52,6 +53,7 @@ class SocketcandBus(can.BusABC):
         self._rx: deque[can.Message] = deque()
         self._text = ""
         self._torn = False
+        self._send_lock = threading.Lock()  # sends come from a thread each: one line at a time
         deadline = time.monotonic() + OPEN_DEADLINE_S
         self._sock = socket.create_connection((host, int(port)), timeout=OPEN_DEADLINE_S)
         try:
@@ -67,6 +69,7 @@ class SocketcandBus(can.BusABC):
         except BaseException:
             self._sock.close()
             raise
+        self._feed("")  # frames that came in the same segment as the last reply
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
 
     def _expect(self, word: str, deadline: float) -> None:
@@ -154,7 +157,8 @@ class SocketcandBus(can.BusABC):
             can_id = f"{msg.arbitration_id & CAN_STD_MAX:03X}"
         data = " ".join(f"{b:02X}" for b in msg.data[: msg.dlc])
         try:
-            self._sock.sendall(f"< send {can_id} {msg.dlc:X} {data} >".encode("ascii"))
+            with self._send_lock:
+                self._sock.sendall(f"< send {can_id} {msg.dlc:X} {data} >".encode("ascii"))
         except TimeoutError as exc:
             self._torn = True
             raise can.CanOperationError(f"socketcand: send not taken within {SEND_TIMEOUT_S:g} s") from exc

@@ -293,3 +293,28 @@ async def test_a_link_failing_the_same_way_is_logged_once_then_with_a_count(
         await asyncio.gather(task, return_exceptions=True)
     again = [r.getMessage() for r in caplog.records if r.name == "accelbridge.source"][1]
     assert "more times since the last line" in again, again
+
+
+async def test_frames_in_the_same_segment_as_the_last_reply_are_not_held() -> None:
+    """A server that streams right after `< ok >` (no pause): the first frames come in the
+    handshake's last read and are delivered without waiting for more data."""
+
+    async def session(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        writer.write(b"< hi >")
+        await reader.readuntil(b">")
+        writer.write(b"< ok >")
+        await reader.readuntil(b">")
+        writer.write(b"< ok >" + line(STATUS).encode())  # then nothing more
+        await writer.drain()
+        await reader.read()
+
+    out: DropOldest[Item] = DropOldest(16)
+    async with server(session) as port:
+        src = source(port, out)
+        task = asyncio.create_task(src.run())
+        try:
+            await until(lambda: len(out) > 0 or src.counters["failures"] > 0, 20, "the STATUS")
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+    assert [e for _, _, e in out.take(16)] == [STATUS], dict(src.counters)
