@@ -125,3 +125,16 @@ def test_sim_says_when_its_run_ends(tmp_path: pathlib.Path) -> None:
     assert first.startswith("sim: running stop_and_go for 0.5 s, then the boards stop") and "--duration" in first
     assert last.startswith("sim: ended after 0.5 s; the uart-tcp link is closed")
     assert [json.loads(line)["event"] for line in result.stdout.splitlines()] == ["ready", "done"]
+
+
+def test_calibrate_says_when_the_node_is_not_in_raw_mode(tmp_path: pathlib.Path) -> None:
+    sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", "3", "--mode", "position",
+               "--realtime", "--duration", "60", stderr=tmp_path / "sim.err")  # fmt: skip
+    try:
+        ready = sim.event("ready")
+        result = cli("calibrate", "--config", str(_calibrate_cfg(tmp_path, ready["url"])), "--node", "3",
+                     "--timeout", "8")  # fmt: skip
+    finally:
+        sim.stop()
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert "node 3 is in position mode: calibration reads raw samples" in result.stderr, result.stderr
