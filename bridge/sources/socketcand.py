@@ -60,7 +60,7 @@ class SocketcandBus(can.BusABC):
             if tcp_tune:
                 self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self._expect("hi", deadline)
-            self._sock.settimeout(max(0.0, deadline - time.monotonic()))
+            self._sock.settimeout(max(0.01, deadline - time.monotonic()))  # 0 would mean non-blocking
             self._sock.sendall(f"< open {channel} >".encode("ascii"))
             self._expect("ok", deadline)
             self._sock.sendall(b"< rawmode >")
