@@ -7,9 +7,23 @@ import asyncio
 import contextlib
 import json
 import pathlib
+import time
 
+from device_sim.transports import socketcand_frame
 from protocol import Command, Opcode, RawSample, UartDecoder, encode_uart
-from tests.support import PrivateBroker, Proc, bridge_config, cli, free_port, uart_source, until, write_config
+from tests.support import (
+    Collector,
+    PrivateBroker,
+    Proc,
+    bridge_config,
+    clean_exit,
+    cli,
+    free_port,
+    socketcand_source,
+    uart_source,
+    until,
+    write_config,
+)
 
 NODES = range(30, 50)
 
@@ -138,3 +152,59 @@ def test_calibrate_says_when_the_node_is_not_in_raw_mode(tmp_path: pathlib.Path)
         sim.stop()
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     assert "node 3 is in position mode: calibration reads raw samples" in result.stderr, result.stderr
+
+
+async def test_a_malformed_socketcand_line_costs_only_itself(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+    """A board's frames over socketcand with a line that is not a frame every 100 frames (the
+    field trial's `< frame 185 1.0 zz >`): the bridge keeps its one connection, publishes
+    estimates throughout, counts every bad line and logs no traceback."""
+    import can
+
+    log = tmp_path / "board.log"
+    made = cli("sim", "--transport", "file", "--out", str(log), "--node", "4", "--duration", "8")
+    assert made.returncode == 0, made.stderr
+    frames = [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(log))]
+    bad = "< frame 185 1.0 zz >"
+    bad_sent = 0
+    streamed = asyncio.Event()
+
+    async def session(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        nonlocal bad_sent
+        writer.write(b"< hi >")
+        await reader.readuntil(b">")
+        writer.write(b"< ok >")
+        await reader.readuntil(b">")
+        writer.write(b"< ok >")
+        start, t0 = time.time(), frames[0][0]
+        for i, (t, arbitration_id, data) in enumerate(frames):
+            if (delay := (t - t0) - (time.time() - start)) > 0:
+                await asyncio.sleep(delay)  # the board's own pace
+            text = socketcand_frame(start + t - t0, arbitration_id, data)
+            if i % 100 == 50:
+                text += bad
+                bad_sent += 1
+            writer.write(text.encode())
+        await writer.drain()
+        streamed.set()
+        await reader.read()
+
+    server = await asyncio.start_server(session, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    cfg = bridge_config(tmp_path / "bridge.toml", broker.url, socketcand_source(port, name="board"))
+    collector, sub = await Collector.started(broker.port)
+    err = tmp_path / "bridge.err"
+    bridge = Proc("run", "--config", str(cfg), "--duration", "60", stderr=err)
+    try:
+        await asyncio.wait_for(streamed.wait(), 40)
+        await until(lambda: "source board: skipped a line" in err.read_text(), 10, "the warning")
+    finally:
+        stats = clean_exit(await asyncio.to_thread(bridge.stop), err)
+        sub.cancel()
+        server.close()
+    board = stats["sources"]["board"]
+    assert board["connects"] == 1 and board.get("failures", 0) == 0, board
+    assert board["malformed_lines"] == bad_sent > 5, board
+    assert board["frames"] == len(frames)
+    estimates = [e for e in collector.estimates() if e.get("node", 4) == 4]
+    assert len(estimates) > 100, len(estimates)
+    assert err.read_text().count("skipped a line") == 1
