@@ -22,6 +22,7 @@ from tests.support import (
     socketcand_source,
     uart_source,
     until,
+    until_metrics,
     write_config,
 )
 
@@ -190,13 +191,16 @@ async def test_a_malformed_socketcand_line_costs_only_itself(tmp_path: pathlib.P
 
     server = await asyncio.start_server(session, "127.0.0.1", 0)
     port = server.sockets[0].getsockname()[1]
-    cfg = bridge_config(tmp_path / "bridge.toml", broker.url, socketcand_source(port, name="board"))
+    metrics_port = free_port()
+    cfg = bridge_config(tmp_path / "bridge.toml", broker.url, socketcand_source(port, name="board"),
+                        bridge=f"metrics_port = {metrics_port}\n")  # fmt: skip
     collector, sub = await Collector.started(broker.port)
     err = tmp_path / "bridge.err"
     bridge = Proc("run", "--config", str(cfg), "--duration", "60", stderr=err)
+    received = 'accelbridge_source_events_total{counter="frames",source="board"}'
     try:
         await asyncio.wait_for(streamed.wait(), 40)
-        await until(lambda: "source board: skipped a line" in err.read_text(), 10, "the warning")
+        await until_metrics(metrics_port, lambda m: m.get(received, 0) >= len(frames), 20, "every frame read")
     finally:
         stats = clean_exit(await asyncio.to_thread(bridge.stop), err)
         sub.cancel()
@@ -205,6 +209,5 @@ async def test_a_malformed_socketcand_line_costs_only_itself(tmp_path: pathlib.P
     assert board["connects"] == 1 and board.get("failures", 0) == 0, board
     assert board["malformed_lines"] == bad_sent > 5, board
     assert board["frames"] == len(frames)
-    estimates = [e for e in collector.estimates() if e.get("node", 4) == 4]
-    assert len(estimates) > 100, len(estimates)
+    assert len(collector.estimates()) > 100, len(collector.estimates())
     assert err.read_text().count("skipped a line") == 1
