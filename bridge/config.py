@@ -12,11 +12,13 @@ config/bridge.example.toml for every key with its default.
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import pathlib
 import re
 import socket
+import stat
 import tomllib
 import urllib.parse
 from collections.abc import Callable
@@ -26,6 +28,7 @@ from typing import Any, Final, TypeVar
 from protocol import Opcode, node_from_text
 
 from .errors import ConfigError
+from .state import user_state_dir
 from .tables import Table
 
 T = TypeVar("T")
@@ -239,6 +242,9 @@ class Config:
     default_analog: AnalogConfig = AnalogConfig()
     node_analog: tuple[tuple[int, AnalogConfig], ...] = ()
     state_dir: pathlib.Path = pathlib.Path(".accelbridge-state")
+    #: where versions before 0.3 kept state when `bridge.state_dir` is not set (beside the config
+    #: file); None when the config sets it. bridge/state.py moves what it finds there to state_dir.
+    legacy_state_dir: pathlib.Path | None = None
     record: RecordConfig | None = None
     log_level: str = "info"
     log_format: str = "text"
@@ -282,7 +288,31 @@ def _analog(table: Table, base: AnalogConfig) -> AnalogConfig:
     return AnalogConfig(cpg, zero)
 
 
-def _secret(t: Table) -> str | None:
+#: bytes read from a file the config names at most: /dev/zero or a FIFO must not hang `--check`
+CONFIG_FILE_MAX: Final = 1 << 20
+#: a password is an MQTT string: at most 65535 bytes of UTF-8, plus a line end and some slack
+PASSWORD_FILE_MAX: Final = MQTT_STRING_MAX + 16
+
+
+def read_regular(path: pathlib.Path, limit: int) -> bytes:
+    """The bytes of a regular file of at most `limit` bytes; OSError otherwise.
+
+    Opened without blocking (a FIFO's open waits for a writer) and checked on the open
+    descriptor, so a device, a FIFO or a file swapped in between is refused, not read for ever."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    with os.fdopen(fd, "rb") as f:
+        info = os.fstat(fd)
+        if stat.S_ISDIR(info.st_mode):
+            raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR))
+        if not stat.S_ISREG(info.st_mode):
+            raise OSError(errno.EINVAL, "not a regular file (a device or a FIFO would never end)")
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise OSError(errno.EFBIG, f"larger than {limit} bytes")
+    return data
+
+
+def _secret(t: Table, base_dir: pathlib.Path) -> str | None:
     password = t.get("password", str, None)
     env = t.get("password_env", str, None)
     path = t.get("password_file", str, None)
@@ -297,17 +327,17 @@ def _secret(t: Table) -> str | None:
     elif path:
         key = "password_file"
         try:
-            secret = pathlib.Path(path).read_bytes().decode("utf-8").strip()
+            secret = read_regular(base_dir / path, PASSWORD_FILE_MAX).decode("utf-8").strip()
         except OSError as exc:
-            raise ConfigError(f"{t.key('password_file')}: cannot read {path}: {exc.strerror}") from exc
+            raise ConfigError(f"{t.key('password_file')}: cannot read {base_dir / path}: {exc.strerror}") from exc
         except UnicodeDecodeError:
-            raise ConfigError(f"{t.key('password_file')}: {path} is not UTF-8 text") from None
+            raise ConfigError(f"{t.key('password_file')}: {base_dir / path} is not UTF-8 text") from None
     if secret is not None and len(secret.encode("utf-8", "surrogatepass")) > MQTT_STRING_MAX:
         raise ConfigError(f"{t.key(key)}: must be at most {MQTT_STRING_MAX} bytes")  # never the value itself
     return secret
 
 
-def _mqtt(t: Table) -> MqttConfig:
+def _mqtt(t: Table, base_dir: pathlib.Path) -> MqttConfig:
     d = MqttConfig()
     url = t.get("url", str, d.url)
     parsed = urllib.parse.urlsplit(url)
@@ -332,10 +362,10 @@ def _mqtt(t: Table) -> MqttConfig:
         client_id=t.get("client_id", str, "", _mqtt_string) or f"accelbridge-{socket.gethostname()}-{os.getpid()}",
         qos=qos,
         username=t.get("username", str, url_user, _mqtt_string),
-        password=_secret(t) or url_password,
-        ca_file=t.get("ca_file", str, None),
-        cert_file=t.get("cert_file", str, None),
-        key_file=t.get("key_file", str, None),
+        password=_secret(t, base_dir) or url_password,
+        ca_file=_path_key(t, "ca_file", base_dir),
+        cert_file=_path_key(t, "cert_file", base_dir),
+        key_file=_path_key(t, "key_file", base_dir),
         keepalive_s=t.get("keepalive_s", int, d.keepalive_s, _in("mqtt.keepalive_s")),
         publish_rate_hz=t.get("publish_rate_hz", float, d.publish_rate_hz, _in("mqtt.publish_rate_hz")),
         buffer_size=t.get("buffer_size", int, d.buffer_size, _in("mqtt.buffer_size")),
@@ -356,6 +386,12 @@ def _mqtt(t: Table) -> MqttConfig:
         raise ConfigError(f"{t.key('url')}: the user name {problem}")
     t.done()
     return cfg
+
+
+def _path_key(t: Table, name: str, base_dir: pathlib.Path) -> str | None:
+    """A file key: relative to the config file's directory, as state_dir and record.path are."""
+    value = t.get(name, str, None, _path_text)
+    return None if value is None else str(base_dir / value)
 
 
 def _url_port(key: str, parsed: urllib.parse.SplitResult, range_key: str) -> int | None:
@@ -411,7 +447,7 @@ def _pipeline(t: Table) -> PipelineConfig:
     return PipelineConfig(**values)
 
 
-def _source(t: Table, index: int, names: set[str]) -> SourceConfig:
+def _source(t: Table, index: int, names: set[str], base_dir: pathlib.Path) -> SourceConfig:
     kind = t.get("type", str, "", lambda v: None if v in ("can", "uart") else "must be 'can' or 'uart'")
     if not kind:
         raise ConfigError(f"{t.key('type')}: missing (can or uart)")
@@ -424,6 +460,8 @@ def _source(t: Table, index: int, names: set[str]) -> SourceConfig:
         channel = t.get("channel", (str, int), None, lambda v: _path_text(v) if isinstance(v, str) else None)
         bitrate = t.get("bitrate", int, None, _in("sources[].bitrate"))
         options = t.get("options", dict, {})
+        for key in sorted(set(options) & {"interface", "channel", "bitrate"}):
+            raise ConfigError(f"{t.key('options')}.{key}: set {key} beside options, not in them")
         if interface == "udp_multicast":
             raise ConfigError(f"{t.key('interface')}: udp_multicast is not supported (it leaves the host)")
         if interface is not None and (problem := can_interface_problem(interface)) is not None:
@@ -440,6 +478,8 @@ def _source(t: Table, index: int, names: set[str]) -> SourceConfig:
         parsed = urllib.parse.urlsplit(port)
         if not parsed.hostname or _url_port(t.key("port"), parsed, "sources[].port port") is None:
             raise ConfigError(f"{t.key('port')}: socket:// URLs need host and port")
+    elif "://" not in port:  # a device path (pyserial's URLs, loop:// rfc2217:// ..., stay as they are)
+        port = str(base_dir / port)
     baudrate = t.get("baudrate", int, 115200, _in("sources[].baudrate"))
     t.done()
     return SourceConfig("uart", name, port=port, baudrate=baudrate)
@@ -467,10 +507,33 @@ def _geodetic(nodes: dict[str, Any]) -> Any:
     return parse_geodetic(nodes)
 
 
+def _integers_problem(value: Any, path: str) -> None:
+    """TOML integers are 64-bit (TOML 1.0, "Integer"); tomllib reads any length, and float() or
+    the range messages would raise OverflowError on a longer one deep in a check."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _integers_problem(v, f"{path}.{k}" if path else str(k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _integers_problem(v, f"{path}[{i}]")
+    elif isinstance(value, int) and not isinstance(value, bool) and not INT64_MIN <= value <= INT64_MAX:
+        raise ConfigError(f"{path}: integer out of range (TOML integers are 64-bit)")
+
+
+INT64_MIN: Final = -(1 << 63)
+INT64_MAX: Final = (1 << 63) - 1
+LEGACY_STATE_DIR: Final = ".accelbridge-state"  # the default before 0.3: beside the config file
+
+
 def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> Config:
+    _integers_problem(data, "")
     root = Table(data, "")
     bridge = root.sub("bridge")
-    state_dir = pathlib.Path(bridge.get("state_dir", str, ".accelbridge-state", _path_text))
+    given = bridge.get("state_dir", str, None, _path_text)
+    if given is None:
+        state_dir, legacy = user_state_dir(), base_dir / LEGACY_STATE_DIR
+    else:
+        state_dir, legacy = base_dir / given, None
     log_level = bridge.get("log_level", str, "info",
                            lambda v: None if v in ("debug", "info", "warning", "error") else
                            "must be debug, info, warning or error")  # fmt: skip
@@ -485,15 +548,19 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
 
     sources_raw = root.get("sources", list, [])
     names: set[str] = set()
-    sources = tuple(_source(Table(s, f"sources[{i}]"), i, names) for i, s in enumerate(sources_raw))
+    sources = tuple(_source(Table(s, f"sources[{i}]"), i, names, base_dir) for i, s in enumerate(sources_raw))
 
     nodes = root.sub("nodes")
     default_analog = _analog(nodes.sub("default"), AnalogConfig())
     node_analog = []
+    seen: dict[int, str] = {}
     for key in sorted(k for k in nodes.data if k != "default"):
         node = node_from_text(key)
         if node is None:
             raise ConfigError(f"{nodes.key(key)}: node tables are 'default' or a node id 1..127")
+        if node in seen:  # "5" and "05" are two TOML keys for one node: one table would be ignored
+            raise ConfigError(f"{nodes.key(key)}: node {node} is already configured as [nodes.{seen[node]}]")
+        seen[node] = key
         node_analog.append((node, _analog(nodes.sub(key), default_analog)))
     nodes.done()
 
@@ -515,12 +582,13 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
 
     cfg = Config(
         sources=sources,
-        mqtt=_mqtt(root.sub("mqtt")),
+        mqtt=_mqtt(root.sub("mqtt"), base_dir),
         commands=_commands(root.sub("commands")),
         pipeline=_pipeline(root.sub("pipeline")),
         default_analog=default_analog,
         node_analog=tuple(node_analog),
-        state_dir=state_dir if state_dir.is_absolute() else base_dir / state_dir,
+        state_dir=state_dir,
+        legacy_state_dir=legacy,
         record=record,
         log_level=log_level,
         log_format=log_format,
@@ -538,7 +606,7 @@ def _path_text(v: str) -> str | None:
 
 def load(path: pathlib.Path) -> Config:
     try:
-        raw = path.read_bytes()
+        raw = read_regular(path, CONFIG_FILE_MAX)
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such config file") from None
     except OSError as exc:

@@ -24,6 +24,7 @@ from ..errors import UsageError
 from ..pipeline.calibration import CalibrationStore
 from ..pipeline.six_position import FACE_NAMES, FaceCollector, cross_axis_pct
 from ..sources import Item, make_source
+from ..state import settle
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -74,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{args.config}: no [[sources]] to read the node from")
     if not args.hold > 0 or not args.timeout > 0:
         raise UsageError("--hold and --timeout must be > 0")
+    cfg = settle(cfg, lambda line: print(f"accelbridge calibrate: {line}", file=sys.stderr))
     collector = asyncio.run(_collect(cfg, args))
     cal = collector.fit()
     CalibrationStore(cfg.state_dir).save(args.node, cal, "six_position")

@@ -38,6 +38,7 @@ from ..core.logs import quiet
 from ..core.service import Service
 from ..errors import UsageError
 from ..pipeline import Estimate, EstimateKind
+from ..state import demo_state_dir, settle
 
 #: The example config ships inside the package (config/bridge.example.toml in a checkout links to it).
 EXAMPLE_CONFIG: Final = pathlib.Path(__file__).resolve().parent.parent / "bridge.example.toml"
@@ -197,6 +198,7 @@ async def _main(args: argparse.Namespace, cfg: Config) -> int:
     hint = f"subscribe: mosquitto_sub -h {cfg.mqtt.host} -p {cfg.mqtt.port} -t '{cfg.mqtt.base_topic}/#' -v"
     print(f"accelbridge demo: nodes {', '.join(map(str, NODES))} on a virtual CAN bus -> {where}", file=sys.stderr)
     print(hint, file=sys.stderr)
+    print(f"calibrations of the simulated boards: {cfg.state_dir}", file=sys.stderr)
 
     channel = f"accelbridge-demo-{os.getpid()}"
     cfg = demo_config(cfg, channel)
@@ -256,6 +258,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_mod.load(path) if path is not None else config_mod.parse({})
     if not args.duration > 0:
         raise UsageError("--duration must be > 0")
+    cfg = settle(demo_state_dir(cfg), lambda line: print(f"accelbridge demo: {line}", file=sys.stderr))
     try:
         scenarios.get(args.scenario, seed=0, duration_s=10.0)
         profile(args.profile)

@@ -12,6 +12,7 @@ from .. import config as config_mod
 from ..core.replay import SixPositionOnly, replay
 from ..errors import UsageError
 from ..sources.logfiles import FORMATS
+from ..state import settle
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -51,8 +52,10 @@ class _Progress:
 
 def run(args: argparse.Namespace) -> int:
     cfg = config_mod.load(args.config) if args.config else config_mod.parse({})
-    # the config's six-position calibrations (only with --config: the default state_dir is relative
-    # to wherever replay runs, and a replay must not pick up some other bridge's state by accident)
+    # the config's six-position calibrations (only with --config: a replay must not pick up the
+    # user's bridge state by accident); read where they are, never moved by a replay
+    if args.config:
+        cfg = settle(cfg, lambda line: print(f"accelbridge replay: {line}", file=sys.stderr), move=False)
     store = SixPositionOnly(cfg.state_dir) if args.config else None
     progress = _Progress(args.file) if not args.no_progress and sys.stderr.isatty() else None
     if args.out is None:

@@ -6,21 +6,24 @@ import argparse
 import asyncio
 import contextlib
 import importlib
+import inspect
 import json
 import logging
 import pathlib
 import signal
 import sys
 import time
+from typing import Final
 
 import aiomqtt
 
 from .. import config as config_mod
-from ..config import Config, can_interface_problem
+from ..config import RANGES, Config, can_interface_problem
 from ..core.logs import setup_logging
 from ..core.service import Service
 from ..errors import ConfigError, UsageError
 from ..fs import TRANSIENT_ERRNOS, describe, write_problem
+from ..state import settle
 
 log = logging.getLogger("accelbridge.run")
 
@@ -83,6 +86,59 @@ def _backend_problem(interface: str) -> str | None:
     return None
 
 
+#: option types of interfaces whose constructor says nothing (no annotation, no default)
+OPTION_TYPES: Final[dict[str, dict[str, type]]] = {"socketcand": {"host": str, "port": int}}
+_SIMPLE: Final[dict[str, type]] = {"int": int, "float": float, "str": str, "bool": bool}
+
+
+def _option_type(interface: str, param: inspect.Parameter) -> type | None:
+    """The simple type an interface's constructor wants for one keyword, if it says."""
+    if (known := OPTION_TYPES.get(interface, {}).get(param.name)) is not None:
+        return known
+    ann = param.annotation
+    if isinstance(ann, str):
+        ann = _SIMPLE.get(ann, ann)
+    if ann in _SIMPLE.values():
+        return ann  # type: ignore[no-any-return]
+    default = param.default
+    if param.annotation is inspect.Parameter.empty and type(default) in _SIMPLE.values():
+        return type(default)
+    return None
+
+
+def _options_problem(interface: str, options: tuple[tuple[str, object], ...]) -> str | None:
+    """Whether can.Bus(**options) would take these keywords: a wrong one is a config mistake that
+    every reopen would repeat, so `--check` refuses it (the interface's signature, and
+    OPTION_TYPES where it has none)."""
+    from can.interfaces import BACKENDS
+
+    module, name = BACKENDS[interface]
+    try:
+        params = inspect.signature(getattr(importlib.import_module(module), name)).parameters
+    except (TypeError, ValueError):  # no signature to read: python-can will say at open
+        return None
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    for key, value in options:
+        param = params.get(key)
+        if param is None:
+            if takes_any:
+                continue
+            known = ", ".join(k for k, p in params.items() if k != "channel" and p.kind is not p.VAR_POSITIONAL)
+            return f"{key}: the {interface} interface takes no such option (it takes: {known})"
+        want = _option_type(interface, param)
+        if want is None:
+            continue
+        ok = isinstance(value, want) and (want is bool or not isinstance(value, bool))
+        if want is float and isinstance(value, int) and not isinstance(value, bool):
+            ok = True
+        if not ok:
+            return f"{key}: the {interface} interface wants {want.__name__} (got {type(value).__name__})"
+        port_problem = RANGES["sources[].port port"].problem
+        if key == "port" and isinstance(value, int) and (problem := port_problem(value)) is not None:
+            return f"{key}: {problem}"
+    return None
+
+
 def preflight(cfg: Config, path: pathlib.Path) -> list[str]:
     """Every check `run` makes before it opens a source or connects; `run --check` runs exactly
     these. Raises UsageError for what would stop the service; returns warnings for what would
@@ -106,6 +162,8 @@ def preflight(cfg: Config, path: pathlib.Path) -> list[str]:
                 raise ConfigError(f"sources[{i}].interface (from python-can's config): {problem}")
         if (problem := _backend_problem(str(interface))) is not None:
             raise ConfigError(f"sources[{i}].interface: {problem}")
+        if (problem := _options_problem(str(interface), source.options)) is not None:
+            raise ConfigError(f"sources[{i}].options.{problem}")
     if cfg.record is not None:
         if (why := _unwritable(cfg.record.path.parent)) is not None:
             raise ConfigError(f"record.path: cannot write in {cfg.record.path.parent}: {why}")
@@ -122,13 +180,21 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_mod.load(args.config)
     if args.duration is not None and not args.duration > 0:
         raise UsageError("--duration must be > 0")
+    notes: list[str] = []
+    cfg = settle(cfg, notes.append, move=not args.check)
     warnings = preflight(cfg, args.config)
     if args.check:
+        for note in notes:
+            print(f"accelbridge run: {note}", file=sys.stderr)
         for warning in warnings:
             print(f"accelbridge run: warning: {warning}", file=sys.stderr)
-        print(f"{args.config}: ok ({len(cfg.sources)} sources, mqtt {cfg.mqtt.url if cfg.mqtt.enabled else 'off'})")
+        print(f"{args.config}: ok ({len(cfg.sources)} sources, mqtt {cfg.mqtt.url if cfg.mqtt.enabled else 'off'}, "
+              f"state in {cfg.state_dir})")  # fmt: skip
         return 0
     setup_logging(cfg)  # the service logs preflight's warnings itself (CalibrationStore.check_writable)
+    for note in notes:
+        log.info("%s", note)
+    log.info("state in %s", cfg.state_dir)
     try:
         service = Service(cfg)
     except OSError as exc:  # only the recorder opens a file here; preflight tried its directory just now

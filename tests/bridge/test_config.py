@@ -86,6 +86,8 @@ ROWS: list[tuple[str, dict, str]] = [
         "mqtt.password_file: cannot read /nonexistent/pw: No such file or directory",
     ),
     ("mqtt.password_file", {"mqtt": {"password_file": "/"}}, "mqtt.password_file: cannot read /: Is a directory"),
+    ("mqtt.password_file", {"mqtt": {"password_file": "/dev/zero"}}, "cannot read /dev/zero: not a regular file"),
+    ("mqtt.password_file", {"mqtt": {"password_file": "/dev/null"}}, "cannot read /dev/null: not a regular file"),
     ("mqtt.ca_file", {"mqtt": {"ca_file": "/nonexistent.pem", "url": "mqtts://h"}}, "mqtt.ca_file: no such file"),
     ("mqtt.ca_file", {"mqtt": {"ca_file": A_FILE}}, "mqtt.url: certificates are set, so the URL must be mqtts://"),
     ("mqtt.cert_file", {"mqtt": {"cert_file": "/nonexistent.pem", "url": "mqtts://h"}}, "mqtt.cert_file: no such file"),
@@ -233,6 +235,8 @@ ROWS: list[tuple[str, dict, str]] = [
     ("sources[].bitrate", _can(bitrate=0), "sources[0].bitrate: must be 1..8000000 (got 0)"),
     ("sources[].bitrate", _can(bitrate=10**9), "sources[0].bitrate: must be 1..8000000 (got 1000000000)"),
     ("sources[].options", _can(options="fast"), "sources[0].options: must be dict (got str)"),
+    ("sources[].options", _can(options={"channel": "y"}), "sources[0].options.channel: set channel beside options"),
+    ("sources[].options", _can(options={"bitrate": 1}), "sources[0].options.bitrate: set bitrate beside options"),
     (
         "sources[].port",
         {"sources": [{"type": "uart"}]},
@@ -279,6 +283,7 @@ KEYS_OF_FIELD = {
     "bridge.pipeline": ["pipeline"], "bridge.default_analog": [], "bridge.node_analog": ["nodes.N"],
     "bridge.record": ["record"],
     "bridge.geodetic": ["nodes.N.geodetic"],  # its own keys: tests/gps/test_config.py
+    "bridge.legacy_state_dir": [],  # not a key: where state_dir was by default before 0.3
 }  # fmt: skip
 SECTIONS = {
     config_mod.Config: ["bridge"], config_mod.MqttConfig: ["mqtt"], config_mod.CommandsConfig: ["commands"],
@@ -430,6 +435,10 @@ def _env_without_can_config(home: pathlib.Path) -> dict[str, str]:
         ),
         (NO_BROKER + '[record]\npath = "blocker/rec/bridge.log"\n' + VIRTUAL, "record.path: cannot write in"),
         (NO_BROKER + '[record]\npath = "adir.log"\n' + VIRTUAL, "adir.log exists and is not a file"),
+        (
+            NO_BROKER + VIRTUAL.replace("virtual", "socketcand") + 'options = { host = "127.0.0.1", port = "x" }\n',
+            "sources[0].options.port: the socketcand interface wants int (got str)",
+        ),
     ],
 )
 def test_run_and_check_refuse_alike(tmp_path: pathlib.Path, toml: str | bytes, expect: str) -> None:
@@ -542,3 +551,141 @@ def test_user_mistakes_exit_2(argv: list[str]) -> None:
 def test_check_validates_without_running() -> None:
     result = cli("run", "--config", str(REPO / "config" / "bridge.example.toml"), "--check")
     assert result.returncode == 0 and "ok" in result.stdout
+
+
+HUGE = 10**400  # what tomllib reads from a 401-digit integer
+
+
+@pytest.mark.parametrize(
+    ("data", "key"),
+    [
+        ({"mqtt": {"keepalive_s": HUGE}}, "mqtt.keepalive_s"),  # an int key
+        ({"mqtt": {"publish_rate_hz": -HUGE}}, "mqtt.publish_rate_hz"),  # a float key
+        ({"nodes": {"default": {"counts_per_g": [1, 2, HUGE]}}}, "nodes.default.counts_per_g[2]"),
+        ({"nodes": {"3": {"geodetic": {"lat": 1, "lon": HUGE}}}}, "nodes.3.geodetic.lon"),
+        ({"commands": {"nodes": [HUGE]}}, "commands.nodes[0]"),
+        (_can(options={"port": HUGE}), "sources[0].options.port"),
+        ({"surprise": HUGE}, "surprise"),  # refused as too long before it is refused as unknown
+        ({"record": {"path": "x.log", "max_bytes": 2**63}}, "record.max_bytes"),
+    ],
+)
+def test_integers_beyond_64_bits_are_refused_by_key(data: dict, key: str) -> None:
+    """TOML integers are 64-bit; a longer one is refused naming its key, never an OverflowError."""
+    with pytest.raises(ConfigError) as info:
+        config_mod.parse(data)
+    assert str(info.value) == f"{key}: integer out of range (TOML integers are 64-bit)"
+
+
+def test_the_64_bit_edges_reach_the_key_checks() -> None:
+    with pytest.raises(ConfigError, match=r"mqtt.keepalive_s: must be 1..65535 \(got 9.22337e\+18\)"):
+        config_mod.parse({"mqtt": {"keepalive_s": 2**63 - 1}})
+    with pytest.raises(ConfigError, match=r"mqtt.publish_rate_hz: must be 0\.01\.\.100000"):
+        config_mod.parse({"mqtt": {"publish_rate_hz": -(2**63)}})
+
+
+def test_a_huge_integer_in_a_file_exits_2_in_one_line(tmp_path: pathlib.Path) -> None:
+    path = tmp_path / "bridge.toml"
+    path.write_text(f"[mqtt]\npublish_rate_hz = {'9' * 400}\n{VIRTUAL}")
+    result = cli("run", "--config", str(path), "--check")
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result
+    assert (
+        result.stderr.strip()
+        == "accelbridge run: error: mqtt.publish_rate_hz: integer out of range (TOML integers are 64-bit)"
+    )
+
+
+@pytest.mark.parametrize(("a", "b"), [("5", "05"), ("7", "007"), ("05", "005")])
+def test_two_keys_for_one_node_are_refused(a: str, b: str) -> None:
+    data = {"nodes": {a: {"counts_per_g": 200.0}, b: {"counts_per_g": 210.0}}}
+    first, second = sorted((a, b))
+    with pytest.raises(ConfigError) as info:
+        config_mod.parse(data)
+    assert str(info.value) == f"nodes.{second}: node {int(a)} is already configured as [nodes.{first}]"
+    # one node table under either spelling is still that node
+    assert config_mod.parse({"nodes": {b: {"counts_per_g": 210.0}}}).analog(int(a)).counts_per_g == (210.0,) * 3
+
+
+def test_files_the_config_names_are_never_read_for_ever(tmp_path: pathlib.Path) -> None:
+    """A FIFO (open waits for a writer) or a device (reads never end) is refused at once."""
+    fifo = tmp_path / "pw.fifo"
+    os.mkfifo(fifo)
+    with pytest.raises(ConfigError, match=f"mqtt.password_file: cannot read {fifo}: not a regular file"):
+        config_mod.parse({"mqtt": {"password_file": str(fifo)}})
+    with pytest.raises(ConfigError, match=f"{fifo}: cannot read: not a regular file"):
+        config_mod.load(fifo)
+    big = tmp_path / "pw.big"
+    big.write_bytes(b"x" * (config_mod.PASSWORD_FILE_MAX + 1))
+    with pytest.raises(ConfigError, match=f"cannot read {big}: larger than {config_mod.PASSWORD_FILE_MAX} bytes"):
+        config_mod.parse({"mqtt": {"password_file": str(big)}})
+    big.write_bytes(b"#" * (config_mod.CONFIG_FILE_MAX + 1))
+    with pytest.raises(ConfigError, match=f"{big}: cannot read: larger than"):
+        config_mod.load(big)
+
+
+def test_every_path_is_relative_to_the_config_file(tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Files, state, record and device paths resolve against the config file's directory, wherever
+    the bridge is started; absolute paths stay as they are."""
+    here = tmp_path / "etc"
+    here.mkdir()
+    for name in ("ca.pem", "client.pem", "client.key"):
+        (here / name).write_text("-----\n")
+    (here / "pw").write_text("s3cret\n")
+    path = here / "bridge.toml"
+    path.write_text('[bridge]\nstate_dir = "state"\n'
+                    '[mqtt]\nurl = "mqtts://127.0.0.1"\nca_file = "ca.pem"\ncert_file = "client.pem"\n'
+                    'key_file = "client.key"\npassword_file = "pw"\n[record]\npath = "rec/x.log"\n'
+                    '[[sources]]\ntype = "uart"\nport = "tty-link"\n'
+                    '[[sources]]\ntype = "uart"\nport = "/dev/ttyUSB0"\n'
+                    '[[sources]]\ntype = "uart"\nport = "socket://127.0.0.1:5555"\n')  # fmt: skip
+    elsewhere = tmp_path / "cwd"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    cfg = config_mod.load(pathlib.Path("..") / "etc" / "bridge.toml")
+    etc = here.resolve()
+    assert (cfg.mqtt.ca_file, cfg.mqtt.cert_file, cfg.mqtt.key_file) == tuple(
+        str(etc / n) for n in ("ca.pem", "client.pem", "client.key"))  # fmt: skip
+    assert cfg.mqtt.password == "s3cret"
+    assert (cfg.state_dir, cfg.record and cfg.record.path) == (etc / "state", etc / "rec" / "x.log")
+    assert [s.port for s in cfg.sources] == [str(etc / "tty-link"), "/dev/ttyUSB0", "socket://127.0.0.1:5555"]
+
+
+@pytest.mark.parametrize(
+    ("interface", "options", "expect"),
+    [
+        (
+            "socketcand",
+            {"host": "127.0.0.1", "port": "x"},
+            "sources[0].options.port: the socketcand interface wants int (got str)",
+        ),
+        ("socketcand", {"host": "127.0.0.1", "port": 0}, "sources[0].options.port: must be 1..65535 (got 0)"),
+        (
+            "socketcand",
+            {"host": 1, "port": 29536},
+            "sources[0].options.host: the socketcand interface wants str (got int)",
+        ),
+        (
+            "socketcand",
+            {"host": "h", "port": 1, "tcp_tune": "yes"},
+            "options.tcp_tune: the socketcand interface wants bool",
+        ),
+        (
+            "slcan",
+            {"tty_baudrate": "115200"},
+            "sources[0].options.tty_baudrate: the slcan interface wants int (got str)",
+        ),
+        ("slcan", {"rtscts": 1}, "sources[0].options.rtscts: the slcan interface wants bool (got int)"),
+        ("virtual", {"rx_queue_size": 1.5}, "sources[0].options.rx_queue_size: the virtual interface wants int"),
+    ],
+)
+def test_can_options_are_checked_against_the_interface(interface: str, options: dict, expect: str) -> None:
+    """can.Bus(**options) with a wrong keyword fails every reopen: --check refuses it first."""
+    from bridge.cli.run import preflight
+
+    cfg = config_mod.parse({"mqtt": {"enabled": False}, **_can(interface=interface, options=options)})
+    with pytest.raises(ConfigError) as info:
+        preflight(cfg, pathlib.Path("bridge.toml"))
+    assert expect in str(info.value)
+    good = {"socketcand": {"host": "127.0.0.1", "port": 29536, "tcp_tune": True}, "slcan": {"tty_baudrate": 115200},
+            "virtual": {"rx_queue_size": 8, "receive_own_messages": True}}[interface]  # fmt: skip
+    preflight(config_mod.parse({"mqtt": {"enabled": False}, **_can(interface=interface, options=good)}),
+              pathlib.Path("bridge.toml"))  # fmt: skip
