@@ -2,19 +2,32 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
+# Two stamps: the demo needs only the service's dependencies; the tests, tools/ and benchmarks/
+# need the [test] extra too (scipy, matplotlib, filterpy, cantools: most of the download).
+# pip runs without --quiet so that each package it fetches, builds and installs shows on a line.
+SERVICE := $(VENV)/.installed-service
 STAMP := $(VENV)/.installed
+PIP := $(BIN)/pip install --progress-bar on
 
 .PHONY: demo test bench fuzz soak lint clean venv mutants
 
-$(STAMP): pyproject.toml
+$(SERVICE): pyproject.toml setup.py
+	@echo "== .venv: the service and its dependencies (pip's progress follows)"
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(PIP) --upgrade pip
+	$(PIP) -e .
+	touch $(SERVICE)
+
+# the [test] extra's requirements, not the project again (that would compile the estimator twice)
+$(STAMP): $(SERVICE)
+	@echo "== .venv: the test extra (pytest, hypothesis, scipy, matplotlib, filterpy, cantools, ...)"
+	$(BIN)/python -c "import tomllib; print(*tomllib.load(open('pyproject.toml', 'rb'))['project']['optional-dependencies']['test'], sep='\n')" > $(VENV)/test-requirements.txt
+	$(PIP) -r $(VENV)/test-requirements.txt
 	touch $(STAMP)
 
 venv: $(STAMP)
 
-demo: $(STAMP)
+demo: $(SERVICE)
 	$(BIN)/accelbridge demo $(DEMO_ARGS)
 
 test: $(STAMP)
@@ -40,7 +53,7 @@ mutants: $(STAMP)
 # mypy: pyproject.toml [tool.mypy] (strict over protocol, bridge, device_sim); ruff format --check and
 # ruff check (SLF: private access needs a justified noqa) over everything Python.
 lint: $(STAMP)
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(PIP) --quiet -e '.[dev]'
 	$(BIN)/ruff format --check protocol bridge device_sim tests tools benchmarks firmware/tools setup.py
 	$(BIN)/ruff check protocol bridge device_sim tests tools benchmarks firmware/tools setup.py
 	$(BIN)/mypy

@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib
 import pathlib
 import sys
+from typing import Final
 
 from device_sim import scenarios
 from device_sim.cli import sensor_config
@@ -104,7 +106,25 @@ def run_paper_float(args: argparse.Namespace) -> int:
     return 0
 
 
+#: options that need an extra: (option, module, extra)
+NEEDS_EXTRA: Final = (("plot", "matplotlib", "eval"),)
+
+
+def _extras_problem(args: argparse.Namespace) -> str | None:
+    """Checked before any work: a missing extra must not surface after minutes of simulation."""
+    for option, module, extra in NEEDS_EXTRA:
+        if getattr(args, option, None) is None:
+            continue
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            return f"--{option} needs {module}, which is not installed: pip install 'accelbridge[{extra}]'"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
+    if (problem := _extras_problem(args)) is not None:
+        raise UsageError(problem)
     if args.realdata is not None:
         return run_realdata(args)
     if args.paper_float:
