@@ -141,14 +141,20 @@ def test_bit_flips_truncations_and_fill_runs_resync(msgs, data) -> None:
     else:
         frame[0:0] = b"\xff" * data.draw(st.integers(1, 200))
     stream = b"".join(frames)
-    events = UartDecoder().feed(stream)
+    decoder = UartDecoder()
+    events = decoder.feed(stream)
     got = _valid_messages(events)
-    # everything after the damaged frame comes through: resync within one frame
-    assert got[-(len(msgs) - victim - 1) :] == msgs[victim + 1 :]
-    for msg in got:
-        assert msg in msgs
-    if action in ("zeros",):
-        assert got == msgs  # idle fill between frames loses nothing
+    refused = [e for e in events if isinstance(e, FrameError)]
+    # every refusal is an event and is counted, by its kind
+    assert sum(v for k, v in decoder.counters.items() if k != "messages") == len(refused)
+    assert decoder.counters["messages"] == len(got)
+    if action == "zeros" or (action == "truncate" and len(frame) == 1):
+        # idle fill between frames loses nothing; a frame cut to its delimiter is no frame at all
+        assert got == (msgs if action == "zeros" else msgs[:victim] + msgs[victim + 1 :]) and not refused
+    else:
+        # the damaged frame is refused and counted, the others come through: resync within one frame
+        assert got == msgs[:victim] + msgs[victim + 1 :]
+        assert refused
 
 
 def test_overlong_run_is_reported_once_then_resyncs() -> None:
