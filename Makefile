@@ -34,6 +34,7 @@ test: $(STAMP)
 	bash tools/ensure_mosquitto.sh
 	bash tools/ensure_firmware_toolchain.sh
 	bash tools/ensure_gpsd.sh
+	bash tools/ensure_nats.sh
 	$(BIN)/python -m pytest -q --durations=20 $(PYTEST_ARGS)
 
 bench: $(STAMP)

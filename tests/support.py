@@ -17,7 +17,7 @@ import sys
 import time
 import urllib.request
 from collections.abc import Callable, Iterator
-from typing import Any, Final
+from typing import Any, Final, NoReturn
 
 import aiomqtt
 import numpy as np
@@ -34,6 +34,20 @@ ROOT_USER = "user root\n" if os.geteuid() == 0 else ""
 #: Under CI the compiled estimator must have been built: a test that needs it fails, never skips
 #: (setup.py makes the extension required there, so a compile error fails the install too).
 CI: Final = bool(os.environ.get("CI"))
+
+
+def unavailable(reason: str) -> NoReturn:
+    """Skip a test whose tool, privilege or build is missing here; under CI fail instead: CI
+    installs every tool (the Makefile's ensure scripts), so a skip there would hide the test."""
+    if CI:
+        pytest.fail(f"under CI (env CI is set) this must not skip: {reason}")
+    pytest.skip(reason)
+
+
+def needs(available: bool, reason: str) -> pytest.MarkDecorator:
+    """A marker: skip where not `available`, except under CI, where the test runs and fails."""
+    return pytest.mark.skipif(not available and not CI, reason=reason)
+
 
 #: For tests that need the compiled estimator: skipped where it was not built, except under CI.
 needs_kernel = pytest.mark.skipif(not KERNEL_AVAILABLE and not CI,

@@ -14,12 +14,13 @@ import pytest
 from bridge import config as config_mod
 from bridge.core.dispatch import Dispatcher
 from bridge.pipeline.calibration import CalibrationStore
-from bridge.pipeline.node import FIX_REANCHOR_AFTER, KERNEL_AVAILABLE
+from bridge.pipeline.node import FIX_REANCHOR_AFTER
 from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
 from device_sim.sensor import profile
 from protocol import Mode, Position, RawSample, Status, StatusFlag
 from protocol.messages import ADC_MAX, PROTOCOL_VERSION
+from tests.support import needs_kernel
 
 
 def _board(scenario: str, mode: Mode = Mode.RAW, duration_s: float = 10.0, node: int = 9) -> list[tuple[float, object]]:
@@ -37,7 +38,7 @@ def _moving_start(frames: list[tuple[float, object]], after_s: float = 3.0) -> l
 
 
 #: the Python path, and the compiled estimator where it is built
-BOTH_PATHS: Final = [False, pytest.param(True, marks=pytest.mark.skipif(not KERNEL_AVAILABLE, reason="no kernel"))]
+BOTH_PATHS: Final = [False, pytest.param(True, marks=needs_kernel)]
 
 
 def _run(

@@ -11,10 +11,13 @@ import dataclasses
 import os
 import pathlib
 import re
+import subprocess
+from typing import Final
 
 import pytest
 
 from bridge import config as config_mod
+from bridge.cli import main
 from bridge.errors import ConfigError
 from tests.support import REPO, cli
 
@@ -399,11 +402,12 @@ def test_password_sources(tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatc
         ("[pipeline]\nwhat = 1\n", "pipeline.what"),
     ],
 )
-def test_cli_exits_2_with_one_line(tmp_path: pathlib.Path, toml: str, expect: str) -> None:
+def test_cli_exits_2_with_one_line(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str], toml: str,
+                                   expect: str) -> None:  # fmt: skip
     path = tmp_path / "bad.toml"
     path.write_text(toml)
     for argv in (["run", "--config", str(path)], ["replay", "x.log", "--config", str(path)]):
-        result = cli(*argv)
+        result = in_process(capsys, *argv)
         assert result.returncode == 2, result
         assert expect in result.stderr
         assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
@@ -411,6 +415,26 @@ def test_cli_exits_2_with_one_line(tmp_path: pathlib.Path, toml: str, expect: st
 
 VIRTUAL = '[[sources]]\ntype = "can"\ninterface = "virtual"\nchannel = "ab-test"\n'
 NO_BROKER = "[mqtt]\nenabled = false\n"
+#: refusals also run as real processes: a decode error of the file, python-can's own config read
+#: from $HOME, the record directory's probe
+KEEP_SUBPROCESS: Final = (
+    b"# caf\xe9\n" + VIRTUAL.encode(),
+    NO_BROKER + '[[sources]]\ntype = "can"\nchannel = "x"\n',
+    NO_BROKER + '[record]\npath = "blocker/rec/bridge.log"\n' + VIRTUAL,
+)
+
+
+def in_process(capsys: pytest.CaptureFixture[str], *argv: str) -> subprocess.CompletedProcess[str]:
+    """`accelbridge ARGV` run by bridge.cli.main in this process (a refusal returns before any
+    service starts): what cli() gives, without a Python start-up per case. A few cases stay in
+    subprocesses (KEEP_SUBPROCESS), so that the real entry point and exit path are held too."""
+    capsys.readouterr()
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:  # argparse's own refusals
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(list(argv), code, out, err)
 
 
 def _env_without_can_config(home: pathlib.Path) -> dict[str, str]:
@@ -441,16 +465,21 @@ def _env_without_can_config(home: pathlib.Path) -> dict[str, str]:
         ),
     ],
 )
-def test_run_and_check_refuse_alike(tmp_path: pathlib.Path, toml: str | bytes, expect: str) -> None:
+def test_run_and_check_refuse_alike(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str],
+                                    monkeypatch: pytest.MonkeyPatch, toml: str | bytes, expect: str) -> None:  # fmt: skip
     """`run --check` refuses what `run` refuses, with the same line, before connecting anywhere."""
     path = tmp_path / "bad.toml"
     path.write_bytes(toml if isinstance(toml, bytes) else toml.encode())
     (tmp_path / "blocker").write_text("a file where the record directory would go\n")
     (tmp_path / "adir.log").mkdir()
     env = _env_without_can_config(tmp_path)
+    subprocess_too = toml in KEEP_SUBPROCESS
+    for key in [k for k in os.environ if k.startswith("CAN_")]:
+        monkeypatch.delenv(key)
+    monkeypatch.setenv("HOME", str(tmp_path))
     lines = []
     for argv in (["run", "--config", str(path), "--check"], ["run", "--config", str(path), "--duration", "30"]):
-        result = cli(*argv, env=env)
+        result = cli(*argv, env=env) if subprocess_too else in_process(capsys, *argv)
         assert result.returncode == 2, result
         assert expect in result.stderr, result.stderr
         assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
@@ -541,8 +570,8 @@ def test_non_utf8_password_file(tmp_path: pathlib.Path) -> None:
         ["decode", "/nonexistent.log"],
     ],
 )
-def test_user_mistakes_exit_2(argv: list[str]) -> None:
-    result = cli(*argv)
+def test_user_mistakes_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    result = cli(*argv) if argv in (["run"], ["nosuch"], ["sim", "--node", "0"]) else in_process(capsys, *argv)
     assert result.returncode == 2, result
     assert "Traceback" not in result.stderr
     assert result.stderr.strip()

@@ -17,12 +17,13 @@ from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import Calibration
 from bridge.pipeline.estimator import STEP_BYTES
 from bridge.pipeline.kalman import P, Step, V, rts, transition
-from bridge.pipeline.node import KERNEL_AVAILABLE, SMOOTH_STEPS_PER_CALL
+from bridge.pipeline.node import SMOOTH_STEPS_PER_CALL
 from protocol import Mode, RawSample, Status, StatusFlag
+from tests.support import needs_kernel
 
 OVERSAMPLE = 8
 PRESET = Calibration((512.0,) * 3, (204.8,) * 3, (0.0, 0.0, 1.0), (1e-3,) * 3, OVERSAMPLE, "rest", True, 0.0)  # type: ignore[arg-type]
-PATHS = [False, pytest.param(True, marks=pytest.mark.skipif(not KERNEL_AVAILABLE, reason="kernel not built"))]
+PATHS = [False, pytest.param(True, marks=needs_kernel)]
 
 
 def _moving(node: int, seq: int, period_s: float) -> RawSample:
@@ -207,7 +208,7 @@ def test_a_new_period_keeps_the_passes_under_way(kernel: bool) -> None:
     assert len([e for e in smoothed if e.seq <= seq]) == pending
 
 
-@pytest.mark.skipif(not KERNEL_AVAILABLE, reason="kernel not built")
+@needs_kernel
 def test_kernel_truncates_like_the_python_path() -> None:
     """Byte budgets that give both paths the same cap (their steps differ in size), shrunk in the
     middle of a segment: the same estimates to 1e-9, the same counters."""

@@ -27,6 +27,7 @@ from tests.support import (
     Proc,
     cli,
     free_port,
+    needs,
     stats_until,
     uart_source,
     wait_port,
@@ -34,7 +35,7 @@ from tests.support import (
 )
 
 NATS = shutil.which("nats-server") or "/usr/sbin/nats-server"
-needs_nats = pytest.mark.skipif(not pathlib.Path(NATS).exists(), reason="nats-server is not installed")
+needs_nats = needs(pathlib.Path(NATS).exists(), "nats-server is not installed (tools/ensure_nats.sh installs it)")
 #: anonymous clients may read everything of accelbridge's but publish only under accelbridge/bridge/
 ACL = "topic read accelbridge/#\ntopic readwrite accelbridge/bridge/#\n"
 

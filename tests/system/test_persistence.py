@@ -22,7 +22,7 @@ from typing import Any
 import can
 import pytest
 
-from tests.support import Collector, PrivateBroker, Proc, bridge_config, socketcand_source, uart_source
+from tests.support import Collector, PrivateBroker, Proc, bridge_config, socketcand_source, uart_source, unavailable
 
 NODE = 9
 RUN_OF = 300  # consecutive samples published while the disk fails
@@ -34,7 +34,7 @@ def small_disk(path: pathlib.Path, size: str = "256k") -> Iterator[pathlib.Path]
     path.mkdir(parents=True)
     mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True)
     if mounted.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.decode().strip()}")
+        unavailable(f"cannot mount a tmpfs here: {mounted.stderr.decode().strip()}")
     try:
         yield path
     finally:
