@@ -181,16 +181,19 @@ def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise UsageError("--duration must be > 0")
     notes: list[str] = []
-    cfg = settle(cfg, notes.append, move=not args.check)
-    warnings = preflight(cfg, args.config)
+    # nothing is moved before every check passed: a refused config leaves the old state in place
+    planned = settle(cfg, notes.append, move=False)
+    warnings = preflight(planned, args.config)
     if args.check:
         for note in notes:
             print(f"accelbridge run: {note}", file=sys.stderr)
         for warning in warnings:
             print(f"accelbridge run: warning: {warning}", file=sys.stderr)
         print(f"{args.config}: ok ({len(cfg.sources)} sources, mqtt {cfg.mqtt.url if cfg.mqtt.enabled else 'off'}, "
-              f"state in {cfg.state_dir})")  # fmt: skip
+              f"state in {planned.state_dir})")  # fmt: skip
         return 0
+    notes.clear()
+    cfg = settle(cfg, notes.append)
     setup_logging(cfg)  # the service logs preflight's warnings itself (CalibrationStore.check_writable)
     for note in notes:
         log.info("%s", note)

@@ -119,3 +119,15 @@ def test_run_says_where_state_is_and_moves_the_old_one(tmp_path: pathlib.Path) -
     assert len(moved) == 1 and f"{etc / '.accelbridge-state'} (the default before 0.3) to {new}" in moved[0]
     assert any(f"state in {new}" in line for line in run.stderr.splitlines()), run.stderr
     assert (new / "node-1.rest.json").is_file() and not (etc / ".accelbridge-state").exists()
+
+
+def test_a_refused_config_moves_nothing(tmp_path: pathlib.Path) -> None:
+    etc = tmp_path / "etc"
+    (etc / ".accelbridge-state").mkdir(parents=True)
+    (etc / ".accelbridge-state" / "node-1.rest.json").write_text(json.dumps(CAL))
+    (etc / "blocker").write_text("")
+    (etc / "bridge.toml").write_text(MINIMAL + '[record]\npath = "blocker/x.log"\n')
+    env = {**os.environ, "XDG_STATE_HOME": str(tmp_path / "xdg")}
+    run = cli("run", "--config", str(etc / "bridge.toml"), "--duration", "0.5", env=env)
+    assert run.returncode == 2 and "record.path: cannot write in" in run.stderr, run
+    assert (etc / ".accelbridge-state" / "node-1.rest.json").is_file() and not (tmp_path / "xdg").exists()
