@@ -460,8 +460,8 @@ def _source(t: Table, index: int, names: set[str], base_dir: pathlib.Path) -> So
         channel = t.get("channel", (str, int), None, lambda v: _path_text(v) if isinstance(v, str) else None)
         bitrate = t.get("bitrate", int, None, _in("sources[].bitrate"))
         options = t.get("options", dict, {})
-        for key in sorted(set(options) & {"interface", "channel", "bitrate"}):
-            raise ConfigError(f"{t.key('options')}.{key}: set {key} beside options, not in them")
+        if clash := sorted(set(options) & {"interface", "channel", "bitrate"}):  # can.Bus would take either
+            raise ConfigError(f"{t.key('options')}.{clash[0]}: set {clash[0]} beside options, not in them")
         if interface == "udp_multicast":
             raise ConfigError(f"{t.key('interface')}: udp_multicast is not supported (it leaves the host)")
         if interface is not None and (problem := can_interface_problem(interface)) is not None:
