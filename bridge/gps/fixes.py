@@ -40,6 +40,9 @@ from .config import FixSource, NodeGeodetic
 log = logging.getLogger("accelbridge.gps.fixes")
 
 GST_MAX_AGE_S: Final = 1.5
+#: a gpsd TPV without epx/epy waits this long for its epoch's GST (gpsd 3.22 sends the GST just
+#: after the TPV, from the same burst of the receiver's sentences) before it goes with eph
+GST_WAIT_S: Final = 0.2
 MAX_LINE: Final = 4096  # bytes: an NMEA sentence is at most 82, a gpsd report a few hundred
 MAX_MQTT_FIX: Final = 512
 GPSD_WATCH: Final = b'?WATCH={"enable":true,"json":true};\n'
@@ -81,6 +84,15 @@ class NmeaFixParser:
         self.counters: Counter[str] = Counter()
         self._gst: tuple[float, tuple[float, float, float]] | None = None
         self._seen_gga = False
+
+    deadline: Final[None] = None  # nothing is held back (GpsdFixParser pairs TPV and GST)
+
+    def feed(self, text: str, now: float) -> list[GpsFix]:
+        fix = self.line(text)
+        return [] if fix is None else [fix]
+
+    def flush(self, now: float) -> list[GpsFix]:
+        return []
 
     def line(self, text: str) -> GpsFix | None:
         text = text.strip()
@@ -168,49 +180,107 @@ class NmeaFixParser:
 
 
 class GpsdFixParser:
-    """gpsd's JSON reports -> fixes from TPV with mode >= 2 (GST reports lend their sigmas)."""
+    """gpsd's JSON reports -> fixes from TPV with mode >= 2 (GST reports lend their sigmas).
 
-    def __init__(self) -> None:
+    gpsd 3.22 reports an epoch's TPV before its GST (older versions and other receivers the
+    other way round), so a TPV that needs the GST's sigmas (no epx/epy) is held until the GST
+    of its time arrives, the TPV of another epoch does, or GST_WAIT_S has passed (`flush`):
+    then it goes with eph. `gpsd_sigmas_{epx,gst,eph}` count which accuracy each fix carried."""
+
+    def __init__(self, *, gst_wait_s: float = GST_WAIT_S) -> None:
         self.counters: Counter[str] = Counter()
+        self.gst_wait_s = gst_wait_s
         self._gst: tuple[str, tuple[float, float, float]] | None = None
+        #: a TPV waiting for its GST: (time, its fix, its eph sigmas or None, deadline on the caller's clock)
+        self._pending: tuple[str, GpsFix, tuple[float, float, float] | None, float] | None = None
 
-    def _sigmas(self, obj: Any) -> tuple[float, float, float] | None:
-        epx, epy, epv, eph = obj.get("epx"), obj.get("epy"), obj.get("epv"), obj.get("eph")
-        if _finite(epx, epy) and epx > 0 and epy > 0:
-            return (epx / 2, epy / 2, epv / 2 if _finite(epv) and epv > 0 else max(epx, epy))
-        if self._gst is not None and self._gst[0] == obj.get("time"):
-            return self._gst[1]
+    @property
+    def deadline(self) -> float | None:
+        """When `flush` has a held fix to give (the caller's monotonic clock); None: nothing held."""
+        return None if self._pending is None else self._pending[3]
+
+    def flush(self, now: float) -> list[GpsFix]:
+        """The held TPV, with its eph sigmas, once its GST is GST_WAIT_S late."""
+        if self._pending is None or now < self._pending[3]:
+            return []
+        return self._release()
+
+    def _release(self) -> list[GpsFix]:
+        assert self._pending is not None
+        _, fix, eph, _ = self._pending
+        self._pending = None
+        if eph is None:  # neither epx/epy, nor eph, nor its GST
+            self.counters["gpsd_unusable"] += 1
+            return []
+        self.counters["gpsd_sigmas_eph"] += 1
+        return [GpsFix(fix.lat_deg, fix.lon_deg, fix.alt_m, eph)]
+
+    @staticmethod
+    def _eph(obj: Any) -> tuple[float, float, float] | None:
+        epv, eph = obj.get("epv"), obj.get("eph")
         if _finite(eph) and eph > 0:
             h = eph / 2 / SQRT2
             return (h, h, epv / 2 if _finite(epv) and epv > 0 else 2 * h)
         return None
 
-    def line(self, text: str) -> GpsFix | None:
+    def line(self, text: str, now: float = 0.0) -> GpsFix | None:
+        """One report -> the latest fix it completes (`feed` gives all of them)."""
+        fixes = self.feed(text, now)
+        return fixes[-1] if fixes else None
+
+    def feed(self, text: str, now: float) -> list[GpsFix]:
+        """One report (`now`: the caller's monotonic clock) -> the fixes it completes, oldest first."""
         try:
             obj: Any = json.loads(text)
         except (ValueError, RecursionError):  # RecursionError: a few thousand nested brackets
             self.counters["gpsd_bad_json"] += 1
-            return None
-        if isinstance(obj, dict) and obj.get("class") == "GST":
+            return []
+        if not isinstance(obj, dict) or obj.get("class") not in ("GST", "TPV"):
+            return []
+        out: list[GpsFix] = []
+        when = obj.get("time")
+        if obj["class"] == "TPV" and self._pending is not None and self._pending[0] != when:
+            out += self._release()  # another epoch began: its GST is not coming
+        if obj["class"] == "GST":
             sds: tuple[Any, Any, Any] = (obj.get("lon"), obj.get("lat"), obj.get("alt"))  # _finite checks them
-            if _finite(*sds) and all(v > 0 for v in sds) and isinstance(obj.get("time"), str):
-                self._gst = (obj["time"], (float(sds[0]), float(sds[1]), float(sds[2])))
-            return None
-        if not isinstance(obj, dict) or obj.get("class") != "TPV":
-            return None
+            if _finite(*sds) and all(v > 0 for v in sds) and isinstance(when, str):
+                self._gst = (when, (float(sds[0]), float(sds[1]), float(sds[2])))
+                if self._pending is not None and self._pending[0] == when:
+                    fix = self._pending[1]
+                    self._pending = None
+                    self.counters["gpsd_sigmas_gst"] += 1
+                    out.append(GpsFix(fix.lat_deg, fix.lon_deg, fix.alt_m, self._gst[1]))
+            return out
+        return out + self._on_tpv(obj, now)
+
+    def _on_tpv(self, obj: Any, now: float) -> list[GpsFix]:
         if not isinstance(obj.get("mode"), int) or obj["mode"] < 2 or obj.get("status") in (5, 6):
             self.counters["gpsd_no_fix"] += 1  # no fix, or dead reckoning (gpsd STATUS_DR/GNSSDR)
-            return None
+            return []
         lat: Any = obj.get("lat")  # Any: _finite checks it
         lon: Any = obj.get("lon")
-        sd = self._sigmas(obj)
-        if not _finite(lat, lon) or sd is None:
+        if not _finite(lat, lon):
             self.counters["gpsd_unusable"] += 1
-            return None
+            return []
         alt: Any = obj.get("altHAE")
         if not _finite(alt) and _finite(obj.get("alt")):
             alt = obj["alt"] + (obj["geoidSep"] if _finite(obj.get("geoidSep")) else 0.0)
-        return GpsFix(float(lat), float(lon), float(alt) if _finite(alt) and obj["mode"] >= 3 else None, sd)
+        height = float(alt) if _finite(alt) and obj["mode"] >= 3 else None
+        epx, epy, epv = obj.get("epx"), obj.get("epy"), obj.get("epv")
+        if _finite(epx, epy) and epx > 0 and epy > 0:
+            self.counters["gpsd_sigmas_epx"] += 1
+            sd = (epx / 2, epy / 2, epv / 2 if _finite(epv) and epv > 0 else max(epx, epy))
+            return [GpsFix(float(lat), float(lon), height, sd)]
+        when = obj.get("time")
+        if self._gst is not None and self._gst[0] == when:  # its GST came first
+            self.counters["gpsd_sigmas_gst"] += 1
+            return [GpsFix(float(lat), float(lon), height, self._gst[1])]
+        fix = GpsFix(float(lat), float(lon), height, (math.nan, math.nan, math.nan))  # sigmas to come
+        if not isinstance(when, str):  # no time to pair a GST with
+            self._pending = ("", fix, self._eph(obj), now)
+            return self._release()
+        self._pending = (when, fix, self._eph(obj), now + self.gst_wait_s)
+        return []
 
 
 def parse_mqtt_fix(payload: bytes) -> GpsFix | None:
@@ -301,9 +371,19 @@ class FixSourceTask:
         """Complete lines of at most MAX_LINE bytes; longer ones are counted and skipped to their end."""
         buf = bytearray()
         overlong = False  # inside a line already counted as too long
+        loop = asyncio.get_running_loop()
+        idle_at = loop.time() + self.idle_s
         while True:
-            async with asyncio.timeout(self.idle_s):
-                chunk = await reader.read(READ_CHUNK)
+            held = self.parser.deadline  # a fix waiting for its epoch's GST: wake up for it
+            try:
+                async with asyncio.timeout_at(idle_at if held is None else min(idle_at, held)):
+                    chunk = await reader.read(READ_CHUNK)
+            except TimeoutError:
+                if held is None or loop.time() >= idle_at:
+                    raise
+                yield b""  # no line: time for the parser's held fix
+                continue
+            idle_at = loop.time() + self.idle_s
             if not chunk:
                 return
             if self._lines_bucket.level() < 1.0:  # flooded: drop what came unsplit, to the next newline,
@@ -347,14 +427,11 @@ class FixSourceTask:
                 if self.source.kind == "gpsd":
                     writer.write(GPSD_WATCH)
                 async for line in self._lines(reader):
-                    backoff.reset()  # only a source that sends resets it: accept-and-close backs off
-                    fix = self.parser.line(line.decode("ascii", "replace"))
-                    if fix is None:
-                        continue
-                    if not self._bucket.take():
-                        self.counters["fixes_rate_limited"] += 1
-                        continue
-                    self.counters[f"fixes_{self.apply(fix)}"] += 1
+                    now = asyncio.get_running_loop().time()
+                    if line:
+                        backoff.reset()  # only a source that sends resets it: accept-and-close backs off
+                        self._apply(self.parser.feed(line.decode("ascii", "replace"), now))
+                    self._apply(self.parser.flush(now))
             except TimeoutError:
                 self.counters["idle_timeouts"] += 1
                 log.debug("node %d: GPS source silent for %.0f s: reconnecting", self.cfg.node, self.idle_s)
@@ -363,10 +440,18 @@ class FixSourceTask:
                 log.debug("node %d: GPS source read: %s", self.cfg.node, exc)
             finally:
                 self.connected = False
+                self._apply(self.parser.flush(math.inf))  # a fix still waiting for its GST
                 writer.close()
                 with contextlib.suppress(Exception):
                     await writer.wait_closed()
             await asyncio.sleep(backoff.next_delay())
+
+    def _apply(self, fixes: list[GpsFix]) -> None:
+        for fix in fixes:
+            if not self._bucket.take():
+                self.counters["fixes_rate_limited"] += 1
+                continue
+            self.counters[f"fixes_{self.apply(fix)}"] += 1
 
     def stats(self) -> dict[str, Any]:
         return {"connected": self.connected, **self.counters, **self.parser.counters}

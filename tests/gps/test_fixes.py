@@ -13,7 +13,7 @@ import pytest
 from bridge import config as config_mod
 from bridge.core.commands import CommandRefused
 from bridge.gps import frames, nmea
-from bridge.gps.fixes import GpsdFixParser, NmeaFixParser, parse_mqtt_fix
+from bridge.gps.fixes import GST_WAIT_S, GpsdFixParser, NmeaFixParser, parse_mqtt_fix
 from bridge.gps.sink import GeodeticSink
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import CalibrationStore
@@ -72,14 +72,51 @@ def test_gpsd_tpv_halves_the_95_percent_figures() -> None:
     del old["altHAE"]
     assert p.line(json.dumps(old)).alt_m == 79.0  # type: ignore[union-attr]
     # no epx/epy (no satellites for DOPs): the GST of the same time, else eph halved over two axes
-    bare = {"class": "TPV", "mode": 3, "lat": 51.5, "lon": -0.1, "altHAE": 80.0, "time": "T1", "eph": 8.0}
-    assert p.line(json.dumps(bare)).sd_enu == pytest.approx((4 / math.sqrt(2), 4 / math.sqrt(2), 8 / math.sqrt(2)))  # type: ignore[union-attr]
+    bare = {"class": "TPV", "mode": 3, "lat": 51.5, "lon": -0.1, "altHAE": 80.0, "time": "T0", "eph": 8.0}
+    assert p.line(json.dumps(bare)) is None  # held for its GST
+    assert p.flush(GST_WAIT_S / 2) == []
+    eph = p.flush(GST_WAIT_S)  # its GST is late: eph
+    assert [f.sd_enu for f in eph] == [pytest.approx((4 / math.sqrt(2), 4 / math.sqrt(2), 8 / math.sqrt(2)))]
     assert p.line(json.dumps({"class": "GST", "time": "T1", "lat": 1.5, "lon": 1.2, "alt": 3.0})) is None
-    assert p.line(json.dumps(bare)).sd_enu == (1.2, 1.5, 3.0)  # type: ignore[union-attr]
-    for bad in ({**tpv, "mode": 1}, {**tpv, "status": 5}, {**tpv, "epx": None}, {"class": "SKY"}):
+    assert p.line(json.dumps({**bare, "time": "T1"})).sd_enu == (1.2, 1.5, 3.0)  # type: ignore[union-attr]
+    for bad in ({**tpv, "mode": 1}, {**tpv, "status": 5}, {**tpv, "epx": None, "eph": None}, {"class": "SKY"}):
         assert p.line(json.dumps(bad)) is None
     assert p.line("{not json") is None
     assert p.counters["gpsd_no_fix"] == 2 and p.counters["gpsd_unusable"] == 1 and p.counters["gpsd_bad_json"] == 1
+    assert p.counters["gpsd_sigmas_epx"] == 2 and p.counters["gpsd_sigmas_eph"] == 1
+    assert p.counters["gpsd_sigmas_gst"] == 1
+
+
+def _tpv(t: str, **more: float) -> str:
+    return json.dumps({"class": "TPV", "mode": 3, "lat": 51.5, "lon": -0.1, "altHAE": 80.0, "time": t, "eph": 17.1,
+                       **more})  # fmt: skip
+
+
+def _gst(t: str) -> str:
+    return json.dumps({"class": "GST", "time": t, "lat": 1.3, "lon": 1.1, "alt": 2.5})
+
+
+@pytest.mark.parametrize("order", ["tpv_first", "gst_first"])
+def test_gpsd_pairs_a_tpv_with_its_epochs_gst_whichever_comes_first(order: str) -> None:
+    """gpsd 3.22 reports an epoch's TPV and then its GST: the fix waits for the GST's sigmas
+    (1.1/1.3 m), not eph's 6.05 m per axis; a GST of another epoch lends nothing."""
+    p = GpsdFixParser()
+    fixes = []
+    for k in range(5):
+        t = f"2026-12-20T06:00:0{k}.000Z"
+        reports = [_tpv(t), _gst(t)] if order == "tpv_first" else [_gst(t), _tpv(t)]
+        for r in reports:
+            fixes += p.feed(r, now=float(k))
+            fixes += p.flush(float(k))
+    assert [f.sd_enu for f in fixes] == [(1.1, 1.3, 2.5)] * 5
+    assert p.counters["gpsd_sigmas_gst"] == 5 and p.counters["gpsd_sigmas_eph"] == 0
+    # a TPV whose GST never comes goes with eph at the next epoch's report, or after GST_WAIT_S
+    assert p.feed(_tpv("2026-12-20T06:00:05.000Z"), now=5.0) == []
+    late = p.feed(_tpv("2026-12-20T06:00:06.000Z"), now=6.0)
+    assert [f.sd_enu[:2] for f in late] == [pytest.approx((17.1 / 2 / math.sqrt(2),) * 2)]
+    assert p.feed(_gst("2026-12-20T06:00:05.000Z"), now=6.01) == []  # too late for 06 (and 05 is gone)
+    assert p.flush(6.0 + GST_WAIT_S)[0].sd_enu[:2] == pytest.approx((17.1 / 2 / math.sqrt(2),) * 2)
+    assert p.counters["gpsd_sigmas_eph"] == 2 and p.deadline is None
 
 
 def test_mqtt_geodetic_fix() -> None:
