@@ -26,10 +26,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import logging
 import math
 import os
 import pathlib
+import stat
 import tty
 from collections import Counter
 from collections.abc import Callable
@@ -56,25 +58,41 @@ Publish = Callable[[str, bytes], None]
 
 
 class _FdWriter:
-    """NMEA out on a pty (its device linked at `link`) or an already existing serial device."""
+    """NMEA out on a pty (its device linked at `link`) or an already existing serial device.
+
+    Nothing of the user's is overwritten or grown: the pty's link is made only where nothing is,
+    or over a dangling link (one a killed bridge left: its pty went with it), and removed at
+    close only while it still names this pty; `serial` must be a character device (a regular
+    file there would be appended to for ever). OSError says what is wrong with the path."""
 
     def __init__(self, *, pty_link: str | None = None, serial: str | None = None) -> None:
         self.dropped = 0
         self._keep: int | None = None
         self.link: pathlib.Path | None = None
         if pty_link is not None:
+            link = pathlib.Path(pty_link)
+            if link.exists():  # a file, a directory, a live link (another program's pty, a real port)
+                raise OSError(errno.EEXIST, "exists (the pty's link is only made where nothing is, or over a "
+                              "dangling link)")  # fmt: skip
             master, slave = os.openpty()
             tty.setraw(slave)  # no echo, no CR/LF translation
             os.set_blocking(master, False)
             self.fd, self._keep = master, slave  # the slave stays open: no EIO while nobody reads
             self.device = os.ttyname(slave)
-            self.link = pathlib.Path(pty_link)
-            if self.link.is_symlink():
-                self.link.unlink()
-            self.link.symlink_to(self.device)
+            try:
+                if link.is_symlink():  # dangling (exists() is false)
+                    link.unlink()
+                link.symlink_to(self.device)
+            except OSError:
+                self.close()
+                raise
+            self.link = link
         else:
             assert serial is not None
             self.fd = os.open(serial, os.O_WRONLY | os.O_NOCTTY | os.O_NONBLOCK)
+            if not stat.S_ISCHR(os.fstat(self.fd).st_mode):
+                os.close(self.fd)
+                raise OSError(errno.ENOTTY, "not a serial port (a character device)")
             self.device = serial
 
     def write(self, data: bytes) -> None:
@@ -90,9 +108,10 @@ class _FdWriter:
             if fd is not None:
                 with contextlib.suppress(OSError):
                     os.close(fd)
-        if self.link is not None and self.link.is_symlink():
+        if self.link is not None:
             with contextlib.suppress(OSError):
-                self.link.unlink()
+                if os.readlink(self.link) == self.device:  # not a link someone made there since
+                    self.link.unlink()
 
 
 @dataclass
@@ -145,7 +164,10 @@ class GeodeticSink:
                     raise OSError(f"nodes.{n.cfg.node}.geodetic.tcp {n.server.host}:{n.server.port}: "
                                   f"{exc.strerror}") from None  # fmt: skip
             if n.cfg.pty is not None:
-                w = _FdWriter(pty_link=n.cfg.pty)
+                try:
+                    w = _FdWriter(pty_link=n.cfg.pty)
+                except OSError as exc:
+                    raise OSError(f"nodes.{n.cfg.node}.geodetic.pty {n.cfg.pty}: {exc.strerror}") from None
                 n.writers.append(w)
                 log.info("node %d: NMEA on pty %s (%s)", n.cfg.node, w.device, n.cfg.pty)
             if n.cfg.serial is not None:

@@ -365,12 +365,35 @@ async def test_many_clients_are_bounded() -> None:
     await server.start()
     try:
         conns = [await asyncio.open_connection("127.0.0.1", server.port) for _ in range(200)]
-        await until(lambda: server.clients + server.counters["clients_refused"] == 200, 10, "every client handled")
-        assert server.clients == MAX_CLIENTS
+        await until(lambda: server.counters["clients_connected"] == 200, 10, "every client handled")
+        assert server.clients == MAX_CLIENTS and server.counters["clients_evicted"] == 200 - MAX_CLIENTS
         server.broadcast(GGA)
         got = await asyncio.gather(*(r.read(len(GGA)) for r, _ in conns))
         assert sum(g == GGA for g in got) == MAX_CLIENTS and sum(g == b"" for g in got) == 200 - MAX_CLIENTS
         for _, w in conns:
+            w.close()
+    finally:
+        await server.close()
+
+
+async def test_idle_clients_cannot_lock_consumers_out() -> None:
+    """MAX_CLIENTS clients that connect and never read: a consumer connected before them keeps
+    its place, and one that comes after them gets in (an idle client is evicted)."""
+    server = NmeaServer(host="127.0.0.1", port=0, name="attack")
+    await server.start()
+    try:
+        early_r, early_w = await asyncio.open_connection("127.0.0.1", server.port)
+        await until(lambda: server.clients == 1, 10, "the early consumer")
+        idle = [await asyncio.open_connection("127.0.0.1", server.port) for _ in range(MAX_CLIENTS)]
+        handled = lambda: server.counters["clients_connected"] + server.counters["clients_refused"]  # noqa: E731
+        await until(lambda: handled() == MAX_CLIENTS + 1, 10, "the idle clients")
+        late_r, late_w = await asyncio.open_connection("127.0.0.1", server.port)
+        await until(lambda: handled() == MAX_CLIENTS + 2, 10, "the late consumer")
+        server.broadcast(GGA)
+        assert await asyncio.wait_for(late_r.readexactly(len(GGA)), 10) == GGA
+        assert await asyncio.wait_for(early_r.readexactly(len(GGA)), 10) == GGA
+        assert server.clients == MAX_CLIENTS and server.counters["clients_evicted"] == 2
+        for _, w in [*idle, (early_r, early_w), (late_r, late_w)]:
             w.close()
     finally:
         await server.close()

@@ -10,6 +10,7 @@ import pathlib
 
 import numpy as np
 import pynmea2
+import pytest
 
 from bridge import config as config_mod
 from bridge.gps.sink import GeodeticSink
@@ -118,3 +119,52 @@ def test_a_recalibration_keeps_the_node_where_it_was() -> None:
     assert abs(before[-1]["enu"][1] - 5.0) < 0.05
     assert abs(after[-1]["enu"][1] - 5.0) < 0.05, after[-1]  # not back at the configured origin
     assert sink.apply_gps(7, lat, lon, alt, (1e-4, 1e-4, 1e-4)) == "applied"
+
+
+def _sink(tmp_path: pathlib.Path, **outputs: str) -> GeodeticSink:
+    cfg = config_mod.parse({"nodes": {"7": {"geodetic": {"lat": 0.0, "lon": 0.0, "tcp": "", **outputs}}}})
+    return GeodeticSink(cfg.geodetic, pipelines={}, publish=None, base="ab")
+
+
+async def test_pty_and_serial_paths_never_take_over_what_is_there(tmp_path: pathlib.Path) -> None:
+    """A pty path that is a live link, a file or a directory is refused in one line and left as
+    it was; a dangling link (a killed bridge's) is replaced, and removed at close; a serial path
+    that is a regular file is refused and not written."""
+    target = tmp_path / "real-port"
+    target.write_bytes(b"")
+    live = tmp_path / "gps0"
+    live.symlink_to(target)
+    plain = tmp_path / "plain"
+    plain.write_bytes(b"mine")
+    for path in (live, plain, tmp_path):
+        sink = _sink(tmp_path, pty=str(path))
+        try:
+            with pytest.raises(OSError, match=rf"nodes\.7\.geodetic\.pty {path}: exists"):
+                await sink.start()
+        finally:
+            await sink.close()
+    assert live.is_symlink() and os.readlink(live) == str(target) and plain.read_bytes() == b"mine"
+    dangling = tmp_path / "stale"
+    dangling.symlink_to(tmp_path / "gone")
+    sink = _sink(tmp_path, pty=str(dangling))
+    await sink.start()
+    assert os.readlink(dangling).startswith("/dev/pts/")
+    await sink.close()
+    assert not dangling.is_symlink()
+    sink = _sink(tmp_path, serial=str(plain))
+    try:
+        with pytest.raises(OSError, match=r"nodes\.7\.geodetic\.serial .*plain: not a serial port"):
+            await sink.start()
+    finally:
+        await sink.close()
+    assert plain.read_bytes() == b"mine"
+
+
+async def test_a_link_replaced_while_running_is_not_removed(tmp_path: pathlib.Path) -> None:
+    link = tmp_path / "nmea7"
+    sink = _sink(tmp_path, pty=str(link))
+    await sink.start()
+    link.unlink()
+    link.symlink_to(tmp_path / "someone-elses")  # made by another program since
+    await sink.close()
+    assert link.is_symlink() and os.readlink(link) == str(tmp_path / "someone-elses")
