@@ -15,6 +15,9 @@ and take everything from `[nodes.default.geodetic]`, the bridge-wide defaults):
                     pty, optionally "@baud"), "gpsd:host:port"; default none. MQTT fixes on
                     `<base>/<node>/fix` follow `commands.fixes` like the local-metres form.
     fix_sd_m        1-sigma horizontal error assumed for an NMEA fix without GST (default 5)
+    origin_sd_m     1-sigma error of lat/lon per axis, metres (default 3: read off a map; a
+                    surveyed point is better); height's is twice that. Published in h_acc/v_acc
+                    until a GPS fix is applied, which it lets correct the origin
 
 Parsed once by bridge/config.py (one call); ConfigError names the key like everything else.
 """
@@ -33,6 +36,7 @@ from ..tables import Table
 
 DEFAULT_TCP: Final = "127.0.0.1:10110"  # the registered NMEA-0183 port
 MAX_RATE_HZ: Final = 100.0
+MAX_ORIGIN_SD_M: Final = 1e4  # the filter's bound on a fix's sd (pipeline.node.FIX_SD_MAX_M)
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,6 +61,7 @@ class NodeGeodetic:
     serial: str | None = None
     fixes: FixSource | None = None
     fix_sd_m: float = 5.0
+    origin_sd_m: float = 3.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,6 +99,10 @@ def _fix_source(text: str, key: str) -> FixSource:
     raise ConfigError(f"{key}: must be nmea:tcp://host:port, nmea:/dev/PATH[@baud] or gpsd:host:port")
 
 
+def _origin_sd(v: float) -> str | None:
+    return None if 0 < v <= MAX_ORIGIN_SD_M else f"must be > 0 and <= {MAX_ORIGIN_SD_M:g}"
+
+
 def _node(node: int, table: Table, default: dict[str, Any]) -> NodeGeodetic:
     merged = Table({**default, **table.data}, table.path)
 
@@ -121,6 +130,7 @@ def _node(node: int, table: Table, default: dict[str, Any]) -> NodeGeodetic:
         serial=merged.get("serial", str, "") or None,
         fixes=_fix_source(fixes_text, merged.key("fixes")) if fixes_text else None,
         fix_sd_m=merged.get("fix_sd_m", float, 5.0, lambda v: None if v > 0 else "must be > 0"),
+        origin_sd_m=merged.get("origin_sd_m", float, 3.0, _origin_sd),
     )
     merged.done()
     return cfg

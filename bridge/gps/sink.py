@@ -15,7 +15,15 @@ Smoothed estimates are not converted: they arrive a whole motion segment late, a
 GPS consumer nor the geodetic topic can use a past epoch.
 
 GPS fixes in (fixes.py parses them; `apply_gps`) are turned into the node's board frame with
-the same rotation and enter the filter with their stated accuracy. Until a node's heading is
+the same rotation and enter the filter with their stated accuracy.
+
+What the accuracy says: the filter knows where the node is relative to where it started, not
+where that is on the earth. So h_acc/v_acc add the configured origin's error (`origin_sd_m`)
+until a GPS fix reaches the filter; the first one adds it to the filter's position variance
+first, so the fixes can move a resting node that its rest detector holds sure of itself
+(a filter restart carries the then published accuracy over the same way). And they are never
+below the latest applied fix's own accuracy: a receiver's error is mostly a bias that wanders
+over minutes, so a hundred fixes of it are not a hundred times better than one. Until a node's heading is
 known (configured, or learned by heading.py from the first fixes against the integrated
 track), no geodetic output is made and fixes only teach the heading.
 
@@ -42,6 +50,7 @@ import numpy as np
 import orjson
 
 from ..pipeline import Estimate, EstimateKind
+from ..pipeline.kalman import P
 from ..pipeline.node import FIX_POSITION_MAX_M, FIX_SD_MAX_M, FIX_SD_MIN_M
 from . import frames, nmea
 from .config import GeodeticConfig, NodeGeodetic
@@ -131,6 +140,11 @@ class _Node:
     epoch_key: tuple[int, ...] = ()
     last_gps_t: float = -math.inf
     last: Estimate | None = None
+    #: ENU variance (m^2) of the filter's origin on the earth not yet in the filter's covariance
+    origin_var: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    #: ENU variance of the latest applied fix: the published accuracy's floor
+    fix_var: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    last_cov: np.ndarray | None = None  # the latest published ENU covariance
     server: NmeaServer | None = None
     writers: list[_FdWriter] = field(default_factory=list)
     counters: Counter[str] = field(default_factory=Counter)
@@ -148,6 +162,7 @@ class GeodeticSink:
             node = _Node(c, frames.Origin(c.lat_deg, c.lon_deg, c.height_m), HeadingEstimator())
             node.heading_deg = c.heading_deg
             node.heading_sd_deg = 0.0 if c.heading_deg is not None else None
+            node.origin_var = np.square([c.origin_sd_m, c.origin_sd_m, 2 * c.origin_sd_m])
             if c.tcp is not None:
                 node.server = NmeaServer(host=c.tcp[0], port=c.tcp[1], name=f"node {c.node}")
             self.nodes[c.node] = node
@@ -229,6 +244,8 @@ class GeodeticSink:
             return
         if node.epoch_key and node.last is not None and node.rotation is not None:
             node.offset = node.offset + node.rotation @ np.array(node.last.position)
+            if node.last_cov is not None:  # the new filter starts sure of its zero: it is known this well
+                node.origin_var = np.maximum(np.diag(node.last_cov), node.origin_var)
             node.counters["origin_moves"] += 1
             log.info("node %d: filter restarted: its origin moves to ENU %s", node.cfg.node,
                      np.round(node.offset, 3).tolist())  # fmt: skip
@@ -256,7 +273,9 @@ class GeodeticSink:
         """The geodetic JSON of an estimate, and its ENU covariance."""
         enu = node.offset + rotation @ np.array(est.position)
         v_enu = rotation @ np.array(est.velocity)
-        cov = frames.covariance_to_enu(rotation, np.square(est.std))
+        cov = frames.covariance_to_enu(rotation, np.square(est.std)) + np.diag(node.origin_var)
+        cov += np.diag(np.maximum(node.fix_var - np.diag(cov), 0.0))  # (a diagonal added: still PSD)
+        node.last_cov = cov
         lat, lon, alt = node.origin.to_geodetic(enu)
         h_acc, v_acc = frames.accuracies(cov)
         speed, track = frames.velocity_to_speed_track(v_enu)
@@ -328,11 +347,26 @@ class GeodeticSink:
         pos_board = rotation.T @ enu
         # the filter takes one variance per board axis: the diagonal of the rotated covariance
         var_board = np.diag(rotation.T @ np.diag(sd**2) @ rotation)
+        if np.any(node.origin_var > 0):
+            self._unsure_of_origin(node, pipe, rotation)
         result = pipe.apply_fix(pos_board, np.sqrt(var_board))
         if result:  # NodePipeline.FixResult: true when applied, else its reason
             node.last_gps_t = node.last.t
+            node.fix_var = np.square(sd) if alt is not None else np.array([sd[0] ** 2, sd[1] ** 2, 0.0])
             return "applied"
         return f"refused_{getattr(result, 'reason', '') or 'unknown'}"
+
+    @staticmethod
+    def _unsure_of_origin(node: _Node, pipe: Any, rotation: np.ndarray) -> None:
+        """The origin's error into the filter's position variance (board axes), once per filter."""
+        state = pipe.filter_state()
+        if state is None:
+            return
+        x, p = state
+        p[:, P, P] += np.diag(rotation.T @ np.diag(node.origin_var) @ rotation)  # P_pp + v: still PSD
+        pipe.set_filter_state(x, p)
+        node.origin_var = np.zeros(3)
+        node.counters["origin_released"] += 1
 
     # --- reporting -------------------------------------------------------------------------------
 

@@ -17,7 +17,6 @@ from bridge.gps.fixes import GST_WAIT_S, GpsdFixParser, NmeaFixParser, parse_mqt
 from bridge.gps.sink import GeodeticSink
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import CalibrationStore
-from bridge.pipeline.node import FIX_REANCHOR_AFTER
 from protocol import Mode, RawSample, Status, StatusFlag
 from tests.support import KERNELS
 
@@ -156,11 +155,10 @@ def test_a_fix_enters_the_filter_in_the_board_frame(kernel: bool) -> None:
             last = est
         if s >= 200 and s % 20 == 0:
             outcomes.append(sink.apply_gps(7, lat, lon, alt, (1e-4, 1e-4, 1e-4)))  # sharper than the rest's own sd
-    # the board rested at the configured origin, sure of it: the first fixes 5 m away fail the
-    # innovation gate until FIX_REANCHOR_AFTER in a row re-anchor the filter; the rest agree
-    refused = FIX_REANCHOR_AFTER - 1
-    assert outcomes[:refused] == ["refused_innovation"] * refused and set(outcomes[refused:]) == {"applied"}
-    assert pipe.counters.fixes == len(outcomes) - refused and pipe.counters.fixes_reanchored == 1
+    # the board rested at the configured origin, sure of where it is relative to it but not of
+    # the origin (origin_sd_m 3): the first fix 5 m away passes the gate and moves it there
+    assert set(outcomes) == {"applied"} and pipe.counters.fixes == len(outcomes)
+    assert pipe.counters.fixes_reanchored == 0 and sink.stats()["7"]["origin_released"] == 1
     assert last is not None and pipe.calibration is not None
     r = frames.board_to_enu(pipe.calibration.gravity_g, 30.0)
     assert np.allclose(r @ np.array(last.position), target_enu, atol=0.05), r @ np.array(last.position)

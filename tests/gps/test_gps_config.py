@@ -41,6 +41,8 @@ def test_defaults_and_inheritance() -> None:
     ({"3": {"geodetic": {"lat": 0, "lon": 0, "tcp": "nowhere"}}}, "nodes.3.geodetic.tcp: must be host:port"),
     ({"3": {"geodetic": {"lat": 0, "lon": 0, "fixes": "udp://x"}}}, "nodes.3.geodetic.fixes: must be"),
     ({"3": {"geodetic": {"lat": 0, "lon": 0, "colour": 1}}}, "nodes.3.geodetic.colour: unknown key"),
+    ({"3": {"geodetic": {"lat": 0, "lon": 0, "origin_sd_m": 0}}}, "nodes.3.geodetic.origin_sd_m: must be > 0"),
+    ({"3": {"geodetic": {"lat": 0, "lon": 0, "origin_sd_m": 1e5}}}, "nodes.3.geodetic.origin_sd_m: must be > 0"),
     ({"3": {"geodetic": {"lat": 0, "lon": 0}}, "4": {"geodetic": {"lat": 0, "lon": 0}}}, "one NMEA port per node"),
     ({"3": {"geodetic": 5}}, "nodes.3.geodetic: must be a table"),
 ])  # fmt: skip

@@ -16,7 +16,6 @@ from bridge import config as config_mod
 from bridge.gps.sink import GeodeticSink
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import CalibrationStore
-from bridge.pipeline.node import FIX_REANCHOR_AFTER
 from protocol import Mode, RawSample, Status, StatusFlag
 from tests.support import free_port
 
@@ -108,10 +107,9 @@ def test_a_recalibration_keeps_the_node_where_it_was() -> None:
             RawSample(7, s, *(int(v + d) for v, d in zip(REST, noise, strict=True))), 1e9 + s * 0.01
         ):
             sink(est)
-        if 200 <= s < 480 and s % 20 == 0:  # 5 m from the configured origin: re-anchored, then agreeing
+        if 200 <= s < 480 and s % 20 == 0:  # 5 m from the configured origin (its sd 3 m): applied
             outcomes.append(sink.apply_gps(7, lat, lon, alt, (1e-4, 1e-4, 1e-4)))
-    refused = FIX_REANCHOR_AFTER - 1
-    assert outcomes[:refused] == ["refused_innovation"] * refused and set(outcomes[refused:]) == {"applied"}
+    assert set(outcomes) == {"applied"}
     geo = [json.loads(p) for t, p in published if t == "ab/7/geodetic"]
     before = [g for g in geo if g["t"] < 1e9 + 5.0]
     after = [g for g in geo if g["t"] > 1e9 + 6.5]
