@@ -117,11 +117,16 @@ FIX_SD_MAX_M: Final = 1e4
 #: ... and so is one whose innovation's Mahalanobis distance^2 against the filter's covariance plus
 #: the fix's own exceeds the chi-square quantile 0.9999 on 3 degrees of freedom (scipy.stats.chi2.ppf).
 FIX_GATE_CHI2: Final = 21.107513466160444
-#: ... unless this many fixes in a row failed it: then the filter, not the fixes, is taken to be
-#: wrong (an over-confident covariance after dead reckoning, an origin that was not where the node
-#: was), its position variance grows by the innovation squared and the fix is applied. One absurd
-#: fix is refused; a source that keeps saying the same thing is believed (docs/decisions.md).
-FIX_REANCHOR_AFTER: Final = 5
+#: ... unless the refused fixes agree with each other (their innovations within FIX_GATE_CHI2 of
+#: the newest's, against both fixes' variances and the filter's) for FIX_REANCHOR_S of the filter's
+#: time and at least FIX_REANCHOR_AFTER fixes: then the filter, not the fixes, is taken to be wrong
+#: (an over-confident covariance after dead reckoning, an origin that was not where the node was),
+#: its position variance grows by the innovation squared and the fix is applied. A burst of
+#: multipath glitches (up to a second, however many fixes) is refused and the true fixes after it
+#: pass; a source that keeps saying the same thing is believed (docs/decisions.md).
+FIX_REANCHOR_AFTER: Final = 3
+FIX_REANCHOR_S: Final = 1.5
+FIX_STREAK_MAX: Final = 64  # refused fixes remembered (MAX_FIX_RATE_HZ 25 x 1.5 s is 38)
 #: Position-mode boards: a position beyond this (m, after unwrapping) is refused (`bad_value`); the
 #: board's own positions must also pass FIX_GATE_CHI2 against the filter's prediction, or the filter
 #: starts again at the board's position and velocity (`jumps`: the board's origin moved, or the
@@ -189,7 +194,7 @@ class PipelineCounters:
     wrong_mode: int = 0  # samples of a kind the node's mode does not send
     bad_time: int = 0  # non-finite or absurd arrival times where an anchor was needed
     calibration_moving: int = 0  # start-up calibration windows refused because the node moved
-    fixes_reanchored: int = 0  # fixes applied after FIX_REANCHOR_AFTER refusals in a row (the filter was wrong)
+    fixes_reanchored: int = 0  # fixes applied after refused ones agreed for FIX_REANCHOR_S (the filter was wrong)
     internal_errors: int = 0  # bugs caught by the dispatcher's last-resort guard (node restarted)
     jumps: int = 0  # position-mode positions the filter could not have predicted: restarted at the board's
 
@@ -255,7 +260,8 @@ class NodePipeline:
         self.store = store or CalibrationStore(None)
         self.six_position = six_position or self.store.load(node, "six_position")
         self.counters = PipelineCounters()
-        self._fix_refusals = 0  # innovation-gate refusals in a row (FIX_REANCHOR_AFTER)
+        #: refused fixes that agree, oldest first: (board time on the timeline, innovation, variance)
+        self._fix_streak: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.status: Status | None = None
         self.calibration: Calibration | None = None
         self.state = NodeState.WAITING_STATUS
@@ -765,14 +771,14 @@ class NodePipeline:
         r = s * s
         innovation = z - x[:, P]
         if not float(np.sum(innovation * innovation / (p[:, P, P] + r))) <= FIX_GATE_CHI2:
-            self._fix_refusals += 1
-            if self._fix_refusals < FIX_REANCHOR_AFTER:
+            streak = self._agreeing(innovation, r, p[:, P, P])
+            if len(streak) < FIX_REANCHOR_AFTER or streak[-1][0] - streak[0][0] < FIX_REANCHOR_S:
                 return FixResult("innovation")
             p = p.copy()  # P_pp + e^2 keeps each axis' covariance positive semi-definite
             p[:, P, P] += innovation * innovation
             self.set_filter_state(x, p)
             self.counters.fixes_reanchored += 1
-        self._fix_refusals = 0
+        self._fix_streak = []
         est = self._est
         if est is None:  # filter_state() had one
             return FixResult("not_running")
@@ -780,6 +786,22 @@ class NodePipeline:
             self._diverged()
             return FixResult("diverged")
         return FixResult()
+
+    def _agreeing(
+        self, innovation: np.ndarray, r: np.ndarray, p_pp: np.ndarray
+    ) -> list[tuple[float, np.ndarray, np.ndarray]]:
+        """The refused fixes up to this one that agree with it, oldest first. Their clock is the
+        board's (samples on this timeline times the period): live and replay alike, and a new
+        timeline (its clock starts again) forgets the old one's."""
+        now = self._k * self.period_s
+        keep: list[tuple[float, np.ndarray, np.ndarray]] = [(now, innovation, r)]
+        for t, e, v in reversed(self._fix_streak):
+            d = e - innovation
+            if t > now or not float(np.sum(d * d / (v + r + p_pp))) <= FIX_GATE_CHI2:
+                break
+            keep.append((t, e, v))
+        self._fix_streak = keep[FIX_STREAK_MAX - 1 :: -1] if len(keep) > FIX_STREAK_MAX else keep[::-1]
+        return self._fix_streak
 
     def filter_state(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The filter's x (3 axes, 3 states) and P (3, 3, 3), copies."""

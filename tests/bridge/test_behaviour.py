@@ -14,7 +14,7 @@ import pytest
 from bridge import config as config_mod
 from bridge.core.dispatch import Dispatcher
 from bridge.pipeline.calibration import CalibrationStore
-from bridge.pipeline.node import FIX_REANCHOR_AFTER, KERNEL_AVAILABLE
+from bridge.pipeline.node import KERNEL_AVAILABLE
 from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
 from device_sim.sensor import profile
@@ -152,13 +152,18 @@ def test_fix_right_after_calibration_holds(kernel: bool) -> None:
     def run(with_fix: bool, rest_end: int) -> list:
         disp = Dispatcher(config_mod.parse({}), store=CalibrationStore(None), kernel=kernel)
         filtered: list = []
-        applied = tries = 0
+        applied = False
         for t, m in frames:
             filtered += [e for e in disp.feed(t, m) if e.kind == "filtered"]  # type: ignore[arg-type]
-            # far from the believed position: the gate re-anchors on the FIX_REANCHOR_AFTER-th try
-            if with_fix and not applied and len(filtered) >= rest_end - 12 and tries < FIX_REANCHOR_AFTER:
-                tries += 1
-                applied = bool(disp.pipelines[9].apply_fix(fix, np.full(3, 1e-5)))
+            if with_fix and not applied and len(filtered) >= rest_end - 12:
+                # far from the believed position: the filter is made unsure of it first (as the
+                # geodetic sink does with its origin's error), so the gate takes the fix at once
+                pipe = disp.pipelines[9]
+                state = pipe.filter_state()
+                assert state is not None
+                state[1][:, 0, 0] += 1.0
+                pipe.set_filter_state(*state)
+                applied = bool(pipe.apply_fix(fix, np.full(3, 1e-5)))
         assert not with_fix or applied
         return filtered
 

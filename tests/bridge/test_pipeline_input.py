@@ -21,7 +21,7 @@ from bridge.config import RecordConfig
 from bridge.core.dispatch import Dispatcher
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import CalibrationStore
-from bridge.pipeline.node import FIX_REANCHOR_AFTER, NODE_STATES, PERIOD_MAX_US, PERIOD_MIN_US
+from bridge.pipeline.node import FIX_REANCHOR_S, NODE_STATES, PERIOD_MAX_US, PERIOD_MIN_US
 from bridge.sinks.recorder import Recorder
 from protocol import Axis, IntegratorFlag, Mode, Position, RawSample, Status, StatusFlag, Velocity
 from tests.support import KERNELS, REPO, cli
@@ -226,33 +226,51 @@ def test_a_plausible_fix_after_long_dead_reckoning_is_taken(kernel: bool) -> Non
     assert pipe.counters.fixes == 1
 
 
+def _rest_for(disp: Dispatcher, s: int, samples: int, rng: np.random.Generator) -> int:
+    """`samples` more rest samples (0.01 s each) from seq `s`: board time passes between fixes."""
+    for k in range(s, s + samples):
+        disp.feed(1000.0 + k * 0.01, _rest(k, rng))
+    return s + samples
+
+
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_a_source_that_keeps_saying_the_same_thing_is_believed(kernel: bool) -> None:
-    """An over-confident filter (a wrong origin) refuses the first fixes; FIX_REANCHOR_AFTER in a
-    row re-anchor it, and an agreeing fix after that passes the gate by itself."""
+    """An over-confident filter (a wrong origin) refuses the first fixes; once they have agreed
+    for FIX_REANCHOR_S of board time they re-anchor it, and an agreeing fix after that passes the
+    gate by itself. Any number of them at one instant (a burst) does not."""
     disp, _ = _calibrated(kernel)
     pipe = disp.pipelines[NODE]
     target = np.array([0.0, 3.0, 0.0])
-    results = [pipe.apply_fix(target, np.full(3, 0.01)) for _ in range(FIX_REANCHOR_AFTER)]
-    assert [r.reason for r in results] == ["innovation"] * (FIX_REANCHOR_AFTER - 1) + [""]
+    assert {pipe.apply_fix(target, np.full(3, 0.01)).reason for _ in range(20)} == {"innovation"}
+    rng = np.random.default_rng(7)
+    s, results = 150, []
+    while not (results and results[-1]) and len(results) < 10:
+        s = _rest_for(disp, s, 50, rng)
+        results.append(pipe.apply_fix(target, np.full(3, 0.01)))
+    assert [r.reason for r in results] == ["innovation"] * (math.ceil(FIX_REANCHOR_S / 0.5) - 1) + [""]
     assert pipe.counters.fixes_reanchored == 1 and pipe.counters.fixes == 1
     after = pipe.filter_state()
     assert after is not None and np.allclose(after[0][:, 0], target, atol=0.02)
     assert pipe.apply_fix(target, np.full(3, 0.01))  # agrees now: no refusal, no re-anchoring
     assert pipe.counters.fixes_reanchored == 1
-    rng = np.random.default_rng(7)
-    out = [e for s in range(150, 160) for e in disp.feed(3.0, _rest(s, rng))]
+    out = [e for k in range(s, s + 10) for e in disp.feed(1000.0 + k * 0.01, _rest(k, rng))]
     _check(out)
     assert np.allclose(out[-1].position, target, atol=0.02)
 
 
-def test_an_accepted_fix_resets_the_refusal_count() -> None:
+def test_an_accepted_fix_or_a_disagreeing_one_ends_the_streak() -> None:
     disp, _ = _calibrated(False)
     pipe = disp.pipelines[NODE]
-    for _ in range(FIX_REANCHOR_AFTER - 1):
-        assert not pipe.apply_fix(np.array([0.0, 3.0, 0.0]), np.full(3, 0.01))
-    assert pipe.apply_fix(np.array([0.0, 0.001, 0.0]), np.full(3, 0.01))  # where it is: taken, count reset
-    assert not pipe.apply_fix(np.array([0.0, 3.0, 0.0]), np.full(3, 0.01))
+    rng = np.random.default_rng(7)
+    s = 150
+    for _ in range(2):  # 1.2 s of refusals, a fix where the node is, 1.2 s more: never 1.5 s in a row
+        for _ in range(4):
+            assert not pipe.apply_fix(np.array([0.0, 3.0, 0.0]), np.full(3, 0.01))
+            s = _rest_for(disp, s, 40, rng)
+        assert pipe.apply_fix(np.array([0.0, 0.001, 0.0]), np.full(3, 0.01))  # where it is: taken, streak ended
+    for k in range(12):  # 3 s of fixes 3 m off, but each side in turn: they do not agree
+        assert not pipe.apply_fix(np.array([0.0, 3.0 if k % 2 else -3.0, 0.0]), np.full(3, 0.01))
+        s = _rest_for(disp, s, 25, rng)
     assert pipe.counters.fixes_reanchored == 0
 
 

@@ -122,19 +122,24 @@ async def test_fix_over_mqtt_moves_the_estimate_and_bad_ones_are_refused(tmp_pat
         await client.publish(topic, b"[1, 2, 3]", qos=1)  # not the fix object
         await client.publish(topic, b'{"position": [1, 2], "sd": 0.01}', qos=1)  # two coordinates
         await client.publish("accelbridge/99/fix", b'{"position": [1, 2, 3], "sd": 0.01}', qos=1)  # no such node
+
         # 10 um: far surer than the filter (its own sd at rest is ~0.5 mm), and 0.55 m from where it
-        # knows it is: the innovation gate refuses it until FIX_REANCHOR_AFTER in a row re-anchor it
-        for _ in range(FIX_REANCHOR_AFTER):
-            await client.publish(topic, json.dumps({"position": fix, "sd": 1e-5}).encode(), qos=1)
-        await until(lambda: any(np.allclose(e["position"], fix, atol=0.01) for e in collector.estimates()
-                                if e["node"] == NODE), 10, "an estimate at the fix")  # fmt: skip
+        # knows it is: the innovation gate refuses it until such fixes have agreed for
+        # FIX_REANCHOR_S of the board's time; then they re-anchor it. One every 0.2 s until then.
+        def at_fix() -> bool:
+            return any(np.allclose(e["position"], fix, atol=0.01) for e in collector.estimates() if e["node"] == NODE)
+
+        async with asyncio.timeout(30):
+            while not at_fix():
+                await client.publish(topic, json.dumps({"position": fix, "sd": 1e-5}).encode(), qos=1)
+                await asyncio.sleep(0.2)  # the sender's pace, not a bound: the loop waits on the estimate
 
     async def before(client: aiomqtt.Client) -> None:  # a stale fix waits on the broker for the bridge
         await client.publish(f"accelbridge/{NODE}/fix", b'{"position": [1, 2, 3], "sd": 0.01}', qos=1, retain=True)
 
     s = await _session(tmp_path, broker, "--scenario", "still", tables=COMMANDS, during=during, before=before)
     service = s.stats["service"]
-    assert service["fixes_applied"] == 1 and service["fixes_refused_innovation"] == FIX_REANCHOR_AFTER - 1
+    assert service["fixes_applied"] >= 1 and service["fixes_refused_innovation"] >= FIX_REANCHOR_AFTER - 1
     assert s.states()[-1]["counters"]["fixes_reanchored"] == 1
     assert service["fixes_refused_retained"] == 1
     assert service["fixes_refused_bad_payload"] == 1 and service["fixes_refused_bad_value"] == 1
