@@ -21,7 +21,7 @@ from bridge.config import RecordConfig
 from bridge.core.dispatch import Dispatcher
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import CalibrationStore
-from bridge.pipeline.node import FIX_REANCHOR_S, NODE_STATES, PERIOD_MAX_US, PERIOD_MIN_US
+from bridge.pipeline.node import FIX_GATE_CHI2, FIX_REANCHOR_S, NODE_STATES, PERIOD_MAX_US, PERIOD_MIN_US
 from bridge.sinks.recorder import Recorder
 from protocol import Axis, IntegratorFlag, Mode, Position, RawSample, Status, StatusFlag, Velocity
 from tests.support import KERNELS, REPO, cli
@@ -224,6 +224,26 @@ def test_a_plausible_fix_after_long_dead_reckoning_is_taken(kernel: bool) -> Non
     after = pipe.filter_state()
     assert after is not None and abs(after[0][0, 0] - 30.0) < 0.1
     assert pipe.counters.fixes == 1
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_the_gate_sits_at_its_chi_square(kernel: bool) -> None:
+    """One axis 1 m sd: a fix 8 sigma off, or just beyond sqrt(FIX_GATE_CHI2) (4.6), is refused;
+    one just inside is taken. (A gate 10 times wider, 14.5 sigma, would take the first two.)"""
+    disp, _ = _calibrated(kernel)
+    pipe = disp.pipelines[NODE]
+    state = pipe.filter_state()
+    assert state is not None
+    x, p = state
+    p[:, 0, 0] = 1.0  # position variance 1 m^2 on every axis
+    pipe.set_filter_state(x, p)
+    sd = 1e-3
+    edge = math.sqrt(FIX_GATE_CHI2 * (1.0 + sd * sd))  # in filter sigmas, with the fix's own variance
+    for k, taken in ((8.0 / edge, False), (1.02, False), (0.98, True)):
+        z = x[:, 0] + np.array([k * edge, 0.0, 0.0])
+        result = pipe.apply_fix(z, np.full(3, sd))
+        assert bool(result) is taken and result.reason == ("" if taken else "innovation"), (k, result)
+    assert pipe.counters.fixes == 1 and pipe.counters.fixes_refused == 2 and pipe.counters.fixes_reanchored == 0
 
 
 def _rest_for(disp: Dispatcher, s: int, samples: int, rng: np.random.Generator) -> int:
