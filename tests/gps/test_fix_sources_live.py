@@ -13,7 +13,17 @@ import pytest
 
 from bridge.gps import frames
 from tests.gps.gpsd import gpsd, need_gpsd, tpv_epoch, tpv_reports
-from tests.support import Collector, PrivateBroker, Proc, bridge_config, clean_exit, free_port, read_truth, uart_source
+from tests.support import (
+    Collector,
+    PrivateBroker,
+    Proc,
+    bridge_config,
+    clean_exit,
+    free_port,
+    read_truth,
+    uart_source,
+    until,
+)
 
 ORIGIN = (60.1699, 24.9384, 30.0)
 HEADING = 35.0
@@ -42,7 +52,8 @@ async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path
         tables = (f"[nodes.3.geodetic]\nlat = {ORIGIN[0]}\nlon = {ORIGIN[1]}\nheight = {ORIGIN[2]}\n"
                   f'heading_deg = {HEADING}\nrate_hz = 5.0\ntcp = "{f"127.0.0.1:{nmea_out}" if nmea_out else ""}"\n'
                   f'fixes = "{source}"\n')  # fmt: skip
-        cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["url"]), tables=tables)
+        cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["url"]), tables=tables,
+                            mqtt="state_interval_s = 0.5")  # fmt: skip
         collector, sub = await Collector.started(broker.port)
         bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
         # the bridge retries its fix source (backoff) until the receiver, or gpsd, is there
@@ -51,13 +62,17 @@ async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path
         async with gpsd(tmp_path, gps_port, port=gpsd_port) if via == "gpsd" else _nothing(gps_port):
             tpvs: list[dict] = []
             try:
-                async with asyncio.timeout(40):
-                    while sum(json.loads(p)["fix"] == "gps" for p in collector.topic("accelbridge/3/geodetic")) < 15:
-                        await asyncio.sleep(0.2)
+                # conditions, not counts of time: 15 fixes applied (the bridge's stats say so) and
+                # 15 epochs published while they were used
+                await until(lambda: _applied(collector) >= 15 and _gps_epochs(collector) >= 15, 40, "15 fixes used")
                 if nmea_out:
                     (tmp_path / "out").mkdir()
                     async with gpsd(tmp_path / "out", nmea_out) as out_port:
                         tpvs = await tpv_reports(out_port, 10)
+                    # every epoch gpsd reported is published on the geodetic topic too: wait for
+                    # the broker to deliver the last ones before the bridge stops
+                    await until(lambda: all(round(tpv_epoch(t), 2) in _epochs(collector) for t in tpvs), 20,
+                                "the geodetic epochs of gpsd's reports")  # fmt: skip
                 code = bridge.stop(signal.SIGINT)
             finally:
                 bridge.stop()
@@ -73,9 +88,27 @@ async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path
     assert np.median(errs) < 3.0, errs  # within the receiver's noise (2.5 m CEP) of the truth: the right place
     if nmea_out:  # while fixes are used, gpsd reads a GPS fix (quality 1): no dead-reckoning status
         by_t = {round(g["t"], 2): g for g in geo}
-        matched = [(t, by_t[round(tpv_epoch(t), 2)]) for t in tpvs if round(tpv_epoch(t), 2) in by_t]
-        assert len(matched) >= 8 and all(g["fix"] == "gps" for _, g in matched), matched
-        assert all(t.get("status", 1) == 1 for t, _ in matched), matched
+        matched = [(t, by_t[round(tpv_epoch(t), 2)]) for t in tpvs]
+        assert len(matched) == len(tpvs) == 10 and any(g["fix"] == "gps" for _, g in matched), matched
+        # (a fix more than 2 s late on a loaded machine makes an epoch dead reckoning: gpsd says so too)
+        assert all((t.get("status", 1) == 1) == (g["fix"] == "gps") for t, g in matched), matched
+
+
+def _geo(collector: Collector) -> list[dict]:
+    return [json.loads(p) for p in collector.topic("accelbridge/3/geodetic")]
+
+
+def _gps_epochs(collector: Collector) -> int:
+    return sum(g["fix"] == "gps" for g in _geo(collector))
+
+
+def _epochs(collector: Collector) -> set[float]:
+    return {round(g["t"], 2) for g in _geo(collector)}
+
+
+def _applied(collector: Collector) -> int:
+    stats = collector.topic("accelbridge/bridge/stats")
+    return int(json.loads(stats[-1]).get("geodetic", {}).get("3", {}).get("gps_fix_applied", 0)) if stats else 0
 
 
 class _nothing:
