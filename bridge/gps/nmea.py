@@ -14,7 +14,11 @@ sentence back with pynmea2 and a real gpsd. What the fields carry:
   the local geoid undulation, within about -107..+85 m worldwide). docs/decisions.md.
 - GST: the 1-sigma latitude, longitude and altitude errors (metres) and the error ellipse's
   semi-axes and orientation, from the ENU covariance.
-- No satellites are used: GGA says 00 and HDOP is left empty (there is no dilution to give).
+- Satellites and HDOP. The bridge uses no satellites itself: while dead reckoning GGA says 00;
+  while GPS fixes are used the count is the receiver's, which the bridge does not have, so the
+  field is empty (unknown), never 00 beside quality 1. HDOP carries the horizontal accuracy for
+  consumers that read nothing else: HDOP = h_acc / HDOP_UERE_M, so that HDOP times a UERE of
+  9.5 m is h_acc, and gpsd 3.22's eph (HDOP x 19 m, its 95 % figure) is 2 h_acc.
 """
 
 from __future__ import annotations
@@ -31,6 +35,10 @@ TALKER: Final = "GP"
 MINUTE_DECIMALS: Final = 7
 KNOTS_PER_MPS: Final = 3600.0 / 1852.0
 KMH_PER_MPS: Final = 3.6
+#: the range error HDOP is scaled by (1-sigma, metres): gpsd 3.22 reads eph = HDOP x 19 m, its
+#: 95 % (2-sigma) figure (measured: HDOP 0.9 gives eph 17.1), so h_acc / 9.5 m makes its eph 2 h_acc
+HDOP_UERE_M: Final = 9.5
+HDOP_MAX: Final = 99.99  # the field's width; a larger dilution says no more than "very poor"
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,9 +93,11 @@ def sentences(fix: GeoFix) -> list[str]:
     cov = fix.cov_enu
     sd_e, sd_n, sd_u = (math.sqrt(max(0.0, cov[i, i])) for i in range(3))
     smaj, smin, orient = _ellipse(cov[:2, :2])
+    hdop = f"{min(HDOP_MAX, max(0.01, math.hypot(sd_e, sd_n) / HDOP_UERE_M)):.2f}"
+    satellites = "" if fix.gps else "00"  # the receiver's count is not known here; dead reckoning uses none
     date = f"{st.tm_mday:02d}{st.tm_mon:02d}{st.tm_year % 100:02d}"
     parts = [
-        pynmea2.GGA(TALKER, "GGA", (hms, lat, ns, lon, ew, quality, "00", "", alt, "M", "0.000", "M", "", "")),
+        pynmea2.GGA(TALKER, "GGA", (hms, lat, ns, lon, ew, quality, satellites, hdop, alt, "M", "0.000", "M", "", "")),
         pynmea2.RMC(TALKER, "RMC", (hms, "A", lat, ns, lon, ew, kn, track, date, "", "", mode)),
         pynmea2.VTG(TALKER, "VTG", (track, "T", "", "M", kn, "N", kmh, "K", mode)),
         pynmea2.GST(

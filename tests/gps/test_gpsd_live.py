@@ -71,6 +71,8 @@ async def test_gpsd_reads_the_bridge_nmea(tmp_path: pathlib.Path, broker: Privat
         assert abs(tpv["lon"] - g["lon"]) <= res, (tpv, g)
         assert abs(tpv["altHAE"] - g["alt"]) <= 0.0005 + 5e-5, (tpv, g)  # 3 decimals sent, 4 printed
         assert g["fix"] in ("dead_reckoning", "rest") and tpv.get("status") == STATUS_DR, (tpv, g)
+        # gpsd's eph (HDOP x 19 m) is the bridge's 2 h_acc, to HDOP's 2 decimals
+        assert abs(tpv["eph"] - 2 * g["h_acc"]) <= 19 * 0.005 + 1e-3, (tpv, g)
         kinds += g["fix"] == "dead_reckoning"
     assert matched >= 20, (matched, sorted(geo)[:5], [t["time"] for t in tpvs[:5]])
     assert kinds > 0, seen  # the walk moves while gpsd listens: dead reckoning, not only rests

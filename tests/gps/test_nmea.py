@@ -50,6 +50,13 @@ def test_gps_quality_and_block_framing() -> None:
     assert lines[-1] == b"" and len(lines) == 6
     gga = pynmea2.parse(lines[0].decode(), check=True)
     assert gga.gps_qual == 1 and pynmea2.parse(lines[1].decode(), check=True).mode_indicator == "A"
+    # quality 1 is never beside 00 satellites (the receiver's count is unknown here: empty), and
+    # HDOP carries h_acc (sqrt(0.04 + 0.09) m) over HDOP_UERE_M
+    assert gga.num_sats == "" and float(gga.horizontal_dil) == pytest.approx(
+        math.sqrt(0.13) / nmea.HDOP_UERE_M, abs=0.005
+    )
+    estimated = pynmea2.parse(nmea.sentences(_fix(10.0, 20.0))[0], check=True)
+    assert estimated.gps_qual == 6 and estimated.num_sats == "00" and float(estimated.horizontal_dil) > 0
     bad = lines[0].decode()[:-1] + ("0" if lines[0][-1:] != b"0" else "1")
     with pytest.raises(pynmea2.ChecksumError):
         pynmea2.parse(bad, check=True)
