@@ -15,7 +15,9 @@ Smoothed estimates are not converted: they arrive a whole motion segment late, a
 GPS consumer nor the geodetic topic can use a past epoch.
 
 GPS fixes in (fixes.py parses them; `apply_gps`) are turned into the node's board frame with
-the same rotation and enter the filter with their stated accuracy.
+the same rotation and enter the filter with their stated accuracy. Until a node's heading is
+known (configured, or learned by heading.py from the first fixes against the integrated
+track), no geodetic output is made and fixes only teach the heading.
 
 What the accuracy says: the filter knows where the node is relative to where it started, not
 where that is on the earth. So h_acc/v_acc add the configured origin's error (`origin_sd_m`)
@@ -23,9 +25,7 @@ until a GPS fix reaches the filter; the first one adds it to the filter's positi
 first, so the fixes can move a resting node that its rest detector holds sure of itself
 (a filter restart carries the then published accuracy over the same way). And they are never
 below the latest applied fix's own accuracy: a receiver's error is mostly a bias that wanders
-over minutes, so a hundred fixes of it are not a hundred times better than one. Until a node's heading is
-known (configured, or learned by heading.py from the first fixes against the integrated
-track), no geodetic output is made and fixes only teach the heading.
+over minutes, so a hundred fixes of it are not a hundred times better than one.
 
 Remote input never raises here: refusals are counted in `counters`.
 """
