@@ -45,7 +45,7 @@ NODE: Final = 1
 ORIGIN: Final = (48.137154, 11.576124, 519.0)
 OUTAGES: Final = (10.0, 30.0, 60.0)
 RECORD_EVERY: Final = 10  # samples: 10 Hz of the 100 Hz stream is recorded
-SENSOR: dict[str, Any] = {"sensor": None, "six": False}  # --set overrides; --calibration six-position
+SENSOR: dict[str, Any] = {"sensor": None, "six": False, "origin_sd": None}  # --set; --calibration; --origin-sd
 
 
 @dataclass
@@ -81,6 +81,8 @@ def run(seed: int, duration: float, gps_cfg: sim_gps.GpsConfig | None, *, headin
     receiver = sim_gps.GpsReceiver(sc, rx_config, seed=seed)
     fixes = receiver.until(duration) if gps_cfg is not None else []
     table: dict[str, Any] = {"lat": ORIGIN[0], "lon": ORIGIN[1], "height": ORIGIN[2], "tcp": ""}
+    if SENSOR["origin_sd"] is not None:
+        table["origin_sd_m"] = SENSOR["origin_sd"]
     if heading_known:
         table["heading_deg"] = true_heading
     cfg = config_mod.parse({"nodes": {str(NODE): {"geodetic": table}}})
@@ -193,6 +195,13 @@ def main(argv: list[str] | None = None) -> int:
         help="override a field of the datasheet sensor profile (as in accelbridge sim)",
     )
     p.add_argument(
+        "--origin-sd",
+        type=float,
+        default=None,
+        metavar="M",
+        help="the geodetic origin's origin_sd_m (default: the bridge's, 3 m; the simulated origin is exact)",
+    )
+    p.add_argument(
         "--calibration",
         choices=("rest", "six-position"),
         default="rest",
@@ -200,6 +209,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
     SENSOR["six"] = args.calibration == "six-position"
+    if args.origin_sd is not None and not 0 < args.origin_sd <= 1e4:
+        print("bridge.evaluation.gps: --origin-sd must be > 0 and <= 10000 (metres)", file=sys.stderr)
+        return 2
+    SENSOR["origin_sd"] = args.origin_sd
     if args.set:
         from device_sim.cli import sensor_config
 
