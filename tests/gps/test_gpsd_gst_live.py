@@ -14,7 +14,7 @@ import pytest
 
 from bridge.gps import nmea
 from bridge.gps.config import FixSource, NodeGeodetic
-from bridge.gps.fixes import FixSourceTask, GpsFix
+from bridge.gps.fixes import FixSourceTask, GpsdFixParser, GpsFix
 from tests.gps.gpsd import gpsd, need_gpsd
 from tests.support import until
 
@@ -58,6 +58,10 @@ async def test_gpsd_fixes_carry_the_receivers_gst_sigmas(tmp_path: pathlib.Path)
     async with server, gpsd(tmp_path, server.sockets[0].getsockname()[1]) as port:
         source = FixSourceTask(NodeGeodetic(node=3, lat_deg=60.17, lon_deg=24.94), FixSource("gpsd", "127.0.0.1", port),
                                apply)  # fmt: skip
+        # a loaded machine may hold gpsd between its TPV and GST: wait longer than GST_WAIT_S, so
+        # what is tested is the pairing of gpsd's order, not the scheduler (test_fixes.py: the wait)
+        assert isinstance(source.parser, GpsdFixParser)
+        source.parser.gst_wait_s = 10.0
         task = asyncio.create_task(source.run())
         try:
             await until(lambda: len(fixes) >= 10, 40, "10 fixes through gpsd")
