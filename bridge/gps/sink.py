@@ -19,6 +19,14 @@ the same rotation and enter the filter with their stated accuracy. Until a node'
 known (configured, or learned by heading.py from the first fixes against the integrated
 track), no geodetic output is made and fixes only teach the heading.
 
+What the accuracy says: the filter knows where the node is relative to where it started, not
+where that is on the earth. So h_acc/v_acc add the configured origin's error (`origin_sd_m`)
+until a GPS fix reaches the filter; the first one adds it to the filter's position variance
+first, so the fixes can move a resting node that its rest detector holds sure of itself
+(a filter restart carries the then published accuracy over the same way). And they are never
+below the latest applied fix's own accuracy: a receiver's error is mostly a bias that wanders
+over minutes, so a hundred fixes of it are not a hundred times better than one.
+
 Remote input never raises here: refusals are counted in `counters`.
 """
 
@@ -26,10 +34,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import logging
 import math
 import os
 import pathlib
+import stat
 import tty
 from collections import Counter
 from collections.abc import Callable
@@ -40,6 +50,7 @@ import numpy as np
 import orjson
 
 from ..pipeline import Estimate, EstimateKind
+from ..pipeline.kalman import P
 from ..pipeline.node import FIX_POSITION_MAX_M, FIX_SD_MAX_M, FIX_SD_MIN_M
 from . import frames, nmea
 from .config import GeodeticConfig, NodeGeodetic
@@ -56,25 +67,41 @@ Publish = Callable[[str, bytes], None]
 
 
 class _FdWriter:
-    """NMEA out on a pty (its device linked at `link`) or an already existing serial device."""
+    """NMEA out on a pty (its device linked at `link`) or an already existing serial device.
+
+    Nothing of the user's is overwritten or grown: the pty's link is made only where nothing is,
+    or over a dangling link (one a killed bridge left: its pty went with it), and removed at
+    close only while it still names this pty; `serial` must be a character device (a regular
+    file there would be appended to for ever). OSError says what is wrong with the path."""
 
     def __init__(self, *, pty_link: str | None = None, serial: str | None = None) -> None:
         self.dropped = 0
         self._keep: int | None = None
         self.link: pathlib.Path | None = None
         if pty_link is not None:
+            link = pathlib.Path(pty_link)
+            if link.exists():  # a file, a directory, a live link (another program's pty, a real port)
+                raise OSError(errno.EEXIST, "exists (the pty's link is only made where nothing is, or over a "
+                              "dangling link)")  # fmt: skip
             master, slave = os.openpty()
             tty.setraw(slave)  # no echo, no CR/LF translation
             os.set_blocking(master, False)
             self.fd, self._keep = master, slave  # the slave stays open: no EIO while nobody reads
             self.device = os.ttyname(slave)
-            self.link = pathlib.Path(pty_link)
-            if self.link.is_symlink():
-                self.link.unlink()
-            self.link.symlink_to(self.device)
+            try:
+                if link.is_symlink():  # dangling (exists() is false)
+                    link.unlink()
+                link.symlink_to(self.device)
+            except OSError:
+                self.close()
+                raise
+            self.link = link
         else:
             assert serial is not None
             self.fd = os.open(serial, os.O_WRONLY | os.O_NOCTTY | os.O_NONBLOCK)
+            if not stat.S_ISCHR(os.fstat(self.fd).st_mode):
+                os.close(self.fd)
+                raise OSError(errno.ENOTTY, "not a serial port (a character device)")
             self.device = serial
 
     def write(self, data: bytes) -> None:
@@ -90,9 +117,10 @@ class _FdWriter:
             if fd is not None:
                 with contextlib.suppress(OSError):
                     os.close(fd)
-        if self.link is not None and self.link.is_symlink():
+        if self.link is not None:
             with contextlib.suppress(OSError):
-                self.link.unlink()
+                if os.readlink(self.link) == self.device:  # not a link someone made there since
+                    self.link.unlink()
 
 
 @dataclass
@@ -112,6 +140,11 @@ class _Node:
     epoch_key: tuple[int, ...] = ()
     last_gps_t: float = -math.inf
     last: Estimate | None = None
+    #: ENU variance (m^2) of the filter's origin on the earth not yet in the filter's covariance
+    origin_var: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    #: ENU variance of the latest applied fix: the published accuracy's floor
+    fix_var: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    last_cov: np.ndarray | None = None  # the latest published ENU covariance
     server: NmeaServer | None = None
     writers: list[_FdWriter] = field(default_factory=list)
     counters: Counter[str] = field(default_factory=Counter)
@@ -132,6 +165,7 @@ class GeodeticSink:
             node = _Node(c, frames.Origin(c.lat_deg, c.lon_deg, c.height_m), HeadingEstimator())
             node.heading_deg = c.heading_deg
             node.heading_sd_deg = 0.0 if c.heading_deg is not None else None
+            node.origin_var = np.square([c.origin_sd_m, c.origin_sd_m, 2 * c.origin_sd_m])
             if c.tcp is not None:
                 node.server = NmeaServer(host=c.tcp[0], port=c.tcp[1], name=f"node {c.node}")
             self.nodes[c.node] = node
@@ -148,7 +182,10 @@ class GeodeticSink:
                     raise OSError(f"nodes.{n.cfg.node}.geodetic.tcp {n.server.host}:{n.server.port}: "
                                   f"{exc.strerror}") from None  # fmt: skip
             if n.cfg.pty is not None:
-                w = _FdWriter(pty_link=n.cfg.pty)
+                try:
+                    w = _FdWriter(pty_link=n.cfg.pty)
+                except OSError as exc:
+                    raise OSError(f"nodes.{n.cfg.node}.geodetic.pty {n.cfg.pty}: {exc.strerror}") from None
                 n.writers.append(w)
                 log.info("node %d: NMEA on pty %s (%s)", n.cfg.node, w.device, n.cfg.pty)
             if n.cfg.serial is not None:
@@ -210,6 +247,8 @@ class GeodeticSink:
             return
         if node.epoch_key and node.last is not None and node.rotation is not None:
             node.offset = node.offset + node.rotation @ np.array(node.last.position)
+            if node.last_cov is not None:  # the new filter starts sure of its zero: it is known this well
+                node.origin_var = np.maximum(np.diag(node.last_cov), node.origin_var)
             node.counters["origin_moves"] += 1
             log.info("node %d: filter restarted: its origin moves to ENU %s", node.cfg.node,
                      np.round(node.offset, 3).tolist())  # fmt: skip
@@ -237,7 +276,9 @@ class GeodeticSink:
         """The geodetic JSON of an estimate, and its ENU covariance."""
         enu = node.offset + rotation @ np.array(est.position)
         v_enu = rotation @ np.array(est.velocity)
-        cov = frames.covariance_to_enu(rotation, np.square(est.std))
+        cov = frames.covariance_to_enu(rotation, np.square(est.std)) + np.diag(node.origin_var)
+        cov += np.diag(np.maximum(node.fix_var - np.diag(cov), 0.0))  # (a diagonal added: still PSD)
+        node.last_cov = cov
         lat, lon, alt = node.origin.to_geodetic(enu)
         h_acc, v_acc = frames.accuracies(cov)
         speed, track = frames.velocity_to_speed_track(v_enu)
@@ -309,14 +350,29 @@ class GeodeticSink:
         pos_board = rotation.T @ enu
         # the filter takes one variance per board axis: the diagonal of the rotated covariance
         var_board = np.diag(rotation.T @ np.diag(sd**2) @ rotation)
+        if np.any(node.origin_var > 0):
+            self._unsure_of_origin(node, pipe, rotation)
         sd_board = np.sqrt(var_board)
         result = pipe.apply_fix(pos_board, sd_board)
         for listener in self.fix_listeners:
             listener(node.cfg.node, pos_board, sd_board, bool(result))
         if result:  # NodePipeline.FixResult: true when applied, else its reason
             node.last_gps_t = node.last.t
+            node.fix_var = np.square(sd) if alt is not None else np.array([sd[0] ** 2, sd[1] ** 2, 0.0])
             return "applied"
         return f"refused_{getattr(result, 'reason', '') or 'unknown'}"
+
+    @staticmethod
+    def _unsure_of_origin(node: _Node, pipe: Any, rotation: np.ndarray) -> None:
+        """The origin's error into the filter's position variance (board axes), once per filter."""
+        state = pipe.filter_state()
+        if state is None:
+            return
+        x, p = state
+        p[:, P, P] += np.diag(rotation.T @ np.diag(node.origin_var) @ rotation)  # P_pp + v: still PSD
+        pipe.set_filter_state(x, p)
+        node.origin_var = np.zeros(3)
+        node.counters["origin_released"] += 1
 
     # --- reporting -------------------------------------------------------------------------------
 
