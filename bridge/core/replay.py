@@ -80,6 +80,8 @@ def read_sidecar(path: pathlib.Path) -> Sidecar | None:
                           "after_n": int(rec["after_n"]), "name": str(rec.get("name", ""))}  # fmt: skip
                 if event == "fix":
                     action["position"], action["sd"] = _triple(rec["position"]), _triple(rec["sd"])
+                    if rec.get("widen") is not None:
+                        action["widen"] = _triple(rec["widen"])
                 if event == "fix" or rec.get("applied") is True:
                     out.actions.setdefault(action["node"], deque()).append(action)
         except (ValueError, KeyError, TypeError, OverflowError):
@@ -174,6 +176,8 @@ def _apply(dispatcher: Dispatcher, action: dict[str, Any]) -> None:
     if pipe is None:
         return
     if action["event"] == "fix":
+        if "widen" in action:
+            pipe.widen_position(np.array(action["widen"], float))
         pipe.apply_fix(np.array(action["position"], float), np.array(action["sd"], float))
     elif action.get("name") == "recalibrate":
         pipe.recalibrate()

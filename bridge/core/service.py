@@ -360,10 +360,14 @@ class Service:
         self.recorder.meta({"event": event, "node": node, "t": time.time(), "after_t": self._node_t.get(node),
                             "after_n": self._node_same.get(node, 0), **fields})  # fmt: skip
 
-    def _on_gps_fix(self, node: int, position: np.ndarray, sd: np.ndarray, applied: bool) -> None:
-        """A GPS fix (NMEA, gpsd, MQTT geodetic) as the filter got it: local metres, board frame."""
+    def _on_gps_fix(
+        self, node: int, position: np.ndarray, sd: np.ndarray, applied: bool, widened: np.ndarray | None
+    ) -> None:
+        """A GPS fix (NMEA, gpsd, MQTT geodetic) as the filter got it: local metres, board frame;
+        `widened`, the origin's variance added to the filter's position just before it."""
+        extra = {} if widened is None else {"widen": [float(v) for v in widened]}
         self._meta("fix", node, position=[float(v) for v in position], sd=[float(v) for v in sd], applied=applied,
-                   source="gps")  # fmt: skip
+                   source="gps", **extra)  # fmt: skip
 
     def _on_load(self, node: int, kind: str, cal: Calibration | None) -> None:
         record = None if cal is None else asdict(cal)

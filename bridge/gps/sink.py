@@ -50,7 +50,6 @@ import numpy as np
 import orjson
 
 from ..pipeline import Estimate, EstimateKind
-from ..pipeline.kalman import P
 from ..pipeline.node import FIX_POSITION_MAX_M, FIX_SD_MAX_M, FIX_SD_MIN_M
 from . import frames, nmea
 from .config import GeodeticConfig, NodeGeodetic
@@ -160,7 +159,7 @@ class GeodeticSink:
         self.sources: dict[int, Any] = {}  # node -> fixes.FixSourceTask, while running
         #: called with (node, position, sd, applied) for every fix handed to a filter, board frame,
         #: refused ones too (a refusal changes the filter's state): the recording's sidecar
-        self.fix_listeners: list[Callable[[int, np.ndarray, np.ndarray, bool], None]] = []
+        self.fix_listeners: list[Callable[[int, np.ndarray, np.ndarray, bool, np.ndarray | None], None]] = []
         for c in config.nodes:
             node = _Node(c, frames.Origin(c.lat_deg, c.lon_deg, c.height_m), HeadingEstimator())
             node.heading_deg = c.heading_deg
@@ -350,12 +349,11 @@ class GeodeticSink:
         pos_board = rotation.T @ enu
         # the filter takes one variance per board axis: the diagonal of the rotated covariance
         var_board = np.diag(rotation.T @ np.diag(sd**2) @ rotation)
-        if np.any(node.origin_var > 0):
-            self._unsure_of_origin(node, pipe, rotation)
+        widened = self._unsure_of_origin(node, pipe, rotation) if np.any(node.origin_var > 0) else None
         sd_board = np.sqrt(var_board)
         result = pipe.apply_fix(pos_board, sd_board)
         for listener in self.fix_listeners:
-            listener(node.cfg.node, pos_board, sd_board, bool(result))
+            listener(node.cfg.node, pos_board, sd_board, bool(result), widened)
         if result:  # NodePipeline.FixResult: true when applied, else its reason
             node.last_gps_t = node.last.t
             node.fix_var = np.square(sd) if alt is not None else np.array([sd[0] ** 2, sd[1] ** 2, 0.0])
@@ -363,16 +361,15 @@ class GeodeticSink:
         return f"refused_{getattr(result, 'reason', '') or 'unknown'}"
 
     @staticmethod
-    def _unsure_of_origin(node: _Node, pipe: Any, rotation: np.ndarray) -> None:
-        """The origin's error into the filter's position variance (board axes), once per filter."""
-        state = pipe.filter_state()
-        if state is None:
-            return
-        x, p = state
-        p[:, P, P] += np.diag(rotation.T @ np.diag(node.origin_var) @ rotation)  # P_pp + v: still PSD
-        pipe.set_filter_state(x, p)
+    def _unsure_of_origin(node: _Node, pipe: Any, rotation: np.ndarray) -> np.ndarray | None:
+        """The origin's error into the filter's position variance (board axes), once per filter;
+        returns what was added (the sidecar records it, so that replay widens alike)."""
+        var = np.diag(rotation.T @ np.diag(node.origin_var) @ rotation)
+        if not pipe.widen_position(var):
+            return None
         node.origin_var = np.zeros(3)
         node.counters["origin_released"] += 1
+        return var
 
     # --- reporting -------------------------------------------------------------------------------
 

@@ -815,6 +815,17 @@ class NodePipeline:
         if self._est is not None:
             self._est.set_state(x, p)  # (a rewind never restores a state from before this one)
 
+    def widen_position(self, var: np.ndarray) -> bool:
+        """Add `var` (m^2 per board axis) to the position variance: an error the fixes carry that
+        the filter did not know of (a geodetic origin's). False when there is no filter yet."""
+        state = self.filter_state()
+        if state is None:
+            return False
+        x, p = state
+        p[:, 0, 0] += var  # P_pp + v: still PSD
+        self.set_filter_state(x, p)
+        return True
+
     # --- reporting -------------------------------------------------------------------------
 
     def describe(self, online: bool = True) -> dict[str, Any]:
