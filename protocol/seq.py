@@ -64,5 +64,13 @@ class SeqTracker:
         """How many samples the most recent GAP skipped."""
         return self._last_missing
 
+    def resume(self, seq: int, missing: int) -> None:
+        """`seq` after a gap of `missing` samples that the caller counted by other means (an
+        outage that hid whole wraps of the counter: no delta of seq alone can say it)."""
+        self.gaps += 1
+        self.missing += missing
+        self._last_missing = missing
+        self.last = seq
+
     def reset(self) -> None:
         self.last = None

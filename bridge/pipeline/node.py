@@ -2,11 +2,15 @@
 
 Theory of operation. A node is created when it first speaks. Until its first STATUS the
 pipeline knows neither oversample nor period, so samples are counted (`no_status`) and dropped
-(the service asks the node for a STATUS). Sample time is `anchor + k * period`, where `anchor`
-is the timestamp of the first sample frame seen and k counts samples from there (seq deltas,
-unwrapped), so transport jitter never enters the filter; a gap of m samples is predicted
-across in one step of (m + 1) periods. An arrival time that is not finite or beyond
-ARRIVAL_MAX_S never becomes an anchor (`bad_time`): the next good one does.
+(the service asks the node for a STATUS). k counts samples from the first sample frame seen (seq
+deltas, unwrapped); a gap of m samples is predicted across in one step of (m + 1) periods. Sample
+time is k on a SampleClock (sample_clock.py), anchored at the first frame's arrival: the seq count,
+with the board's rate and any disagreement taken from the arrivals' lower envelope, so transport
+jitter never enters the filter and a board off its nominal period does not drift (`clock_ppm`).
+After a silence of more than half a seq wrap by the arrival clock (_reconcile), whole wraps are
+counted from the arrival clock (`seq_wraps`): seq alone cannot tell an outage of 70 s from one of
+4.5 s at 1 kHz. An arrival time that is not finite or beyond ARRIVAL_MAX_S never becomes an anchor
+(`bad_time`) nor enters the clock: the next good one does.
 
 States (NodeState) and what each accepts:
 
@@ -75,6 +79,7 @@ from .estimator import STEP_BYTES, Estimator
 from .kalman import P, V
 from .params import FilterParams
 from .rest import MeanWander
+from .sample_clock import Outage, SampleClock
 from .units import integrator_to_m, mean_counts
 from .zupt_estimator import ZuptEstimator
 
@@ -193,6 +198,10 @@ class PipelineCounters:
     internal_errors: int = 0  # bugs caught by the dispatcher's last-resort guard (node restarted)
     jumps: int = 0  # position-mode positions the filter could not have predicted: restarted at the board's
 
+    seq_wraps: int = (
+        0  # whole seq wraps hidden in outages, counted by the arrival clock (their samples are in `missing`)
+    )
+    resyncs: int = 0  # sample times re-anchored on the arrival clock (it disagreed with seq: sample_clock.py)
     saturated: int = 0  # raw samples with an axis at the ADC's clip (sum 0 or oversample*ADC_MAX)
     truncated: int = 0  # motion segments longer than the smoother's history: smoothed over their newest part
 
@@ -269,6 +278,7 @@ class NodePipeline:
         self._smoother_budget = int(config.smoother_budget_mb * MB) if budget is None else budget
         self._est: AnyEstimator | None = None
         self._zupt = False  # self._est is a ZuptEstimator
+        self._ppm = 0.0  # the board's clock rate as last measured: a new timeline starts from it
         self._new_timeline()
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -307,7 +317,10 @@ class NodePipeline:
         self._seq = SeqTracker()
         self._board_last: list[int] | None = None  # position mode: the last integrator values, and
         self._board_unwrapped: list[int] = [0, 0, 0]  # the same with their 32-bit wraps taken out
-        self._anchor: float | None = None
+        clock = getattr(self, "_clock", None)
+        if clock is not None and clock.ppm is not None:
+            self._ppm = clock.ppm  # the same oscillator after a reboot or a new period
+        self._clock: SampleClock | None = None  # made by the first sample (it anchors the timeline)
         self._k = 0
 
     def _start_accumulator(self) -> None:
@@ -415,16 +428,18 @@ class NodePipeline:
         """Sample time for `seq`, or None for a duplicate/late frame or one that would need an
         anchor but arrived at a non-finite or absurd time (counted)."""
         good_t = -ARRIVAL_MAX_S <= t <= ARRIVAL_MAX_S  # false for NaN too
-        if self._seq.last is None and not good_t:
-            self.counters.bad_time += 1
-            return None
-        event = self._seq.observe(seq)
-        if event is SeqEvent.FIRST:
-            self._anchor, self._k = t, 0
-        elif event is SeqEvent.NEXT:
+        tracker, clock = self._seq, self._clock
+        if tracker.last is None or clock is None:
+            return self._anchor(seq, t, good_t)
+        if good_t and clock.periods_since(self._k, t) > clock.half_wrap:
+            return self._reconcile(seq, t, clock)
+        event = tracker.observe(seq)
+        if event is SeqEvent.NEXT:
             self._k += 1
         elif event is SeqEvent.GAP:
-            self._k += self._seq.last_missing + 1
+            k_last = self._k
+            self._k += tracker.last_missing + 1
+            clock.skip(k_last, self._k)
             self.counters.gaps += 1
             self.counters.missing += self._seq.last_missing
         elif event is SeqEvent.DUPLICATE:
@@ -434,35 +449,76 @@ class NodePipeline:
             self.counters.late += 1
             return None
         else:  # RESTART: the counter went far back without a BOOTED status: a reboot all the same
-            self.counters.reboots += 1
-            self._new_timeline()
-            if not good_t:
-                self.counters.bad_time += 1
-                return None
-            self._seq.observe(seq)
-            self._anchor, self._k = t, 0
-        anchor = self._anchor
-        if anchor is None:  # unreachable: every branch that observed a seq has an anchor
+            return self._rebooted(seq, t, good_t)
+        t_sample = clock.stamp(self._k)
+        if good_t:
+            clock.observe(self._k, t)
+        return t_sample
+
+    def _anchor(self, seq: int, t: float, good_t: bool) -> float | None:
+        """The first sample of a timeline: its arrival anchors the clock."""
+        if not good_t:
+            self.counters.bad_time += 1
             return None
-        return anchor + self._k * self.period_s
+        self._seq.observe(seq)
+        self._k = 0
+        self._clock = SampleClock(self.period_s, 0, t, ppm=self._ppm, counters=self.counters)
+        return t
+
+    def _rebooted(self, seq: int, t: float, good_t: bool) -> float | None:
+        self.counters.reboots += 1
+        self._new_timeline()
+        return self._anchor(seq, t, good_t)
+
+    def _reconcile(self, seq: int, t: float, clock: SampleClock) -> float | None:
+        """The arrival clock says more than half a seq wrap passed since the last sample: seq
+        cannot say how many wraps, the arrival clock can (SampleClock.outage)."""
+        last = self._seq.last
+        if last is None:  # _timeline checked
+            return None
+        kind, n, wraps = clock.outage(self._k, t, seq - last)
+        if kind is Outage.REBOOT:
+            return self._rebooted(seq, t, True)
+        self._k += n
+        if kind is Outage.WRAPS:
+            clock.skip(self._k - n, self._k)
+            self.counters.seq_wraps += wraps
+        else:
+            clock.resync(self._k, t)
+        self._seq.resume(seq, n - 1)
+        self.counters.gaps += 1
+        self.counters.missing += n - 1
+        t_sample = clock.stamp(self._k)
+        clock.observe(self._k, t)
+        return t_sample
 
     def on_raw_fast(self, msg: RawSample, t: float) -> list[Estimate] | None:
         """The common case, or None: the node is running and `msg` is the next sample in
-        sequence with sums in range. Anything else goes through on_message."""
-        est, tracker = self._est, self._seq
+        sequence with sums in range, arriving within half a seq wrap of its time and inside its
+        clock's block. Anything else goes through on_message."""
+        est, tracker, clock = self._est, self._seq, self._clock
         last = tracker.last
         if est is None or last is None or msg.seq != (last + 1) & 0xFFFF or self.state is not _RUNNING:
+            return None
+        k = self._k + 1
+        if clock is None or k >= clock.block_end:  # (a clock whenever seq has a last) the block closes
             return None
         limit = self._sum_limit
         x, y, z = msg.x, msg.y, msg.z
         if x > limit or y > limit or z > limit:
             return None
+        t_sample = clock.seg_t + (k - clock.seg_k) * clock.seg_p  # SampleClock.stamp, inlined
+        e = t - t_sample
+        if e > clock.late_s:  # an outage hid seq wraps: _reconcile
+            return None
         tracker.last = msg.seq  # SeqTracker.observe's NEXT branch, inlined
-        self._k += 1
+        self._k = k
+        if e < clock.emin and t >= -ARRIVAL_MAX_S:  # SampleClock.observe, inlined (NaN: false)
+            clock.emin, clock.emin_k = e, k
         self.counters.samples += 1
         if x == 0 or y == 0 or z == 0 or x == limit or y == limit or z == limit:
             self.counters.saturated += 1  # (as _on_raw)
-        return self._step_raw(est, msg.seq, self._anchor + self._k * self._period_s, x, y, z)  # type: ignore[operator]
+        return self._step_raw(est, msg.seq, t_sample, x, y, z)
 
     def _step_raw(self, est: AnyEstimator, seq: int, t_sample: float, x: int, y: int, z: int) -> list[Estimate]:
         out = est.step_raw(self._k, seq, t_sample, x, y, z)
@@ -804,6 +860,8 @@ class NodePipeline:
         if st is not None:
             out.update(version=st.version, mode=st.mode.name.lower(), period_us=st.period_us,
                        oversample=st.oversample, flags=int(st.flags))  # fmt: skip
+        ppm = None if self._clock is None else self._clock.ppm
+        out["clock_ppm"] = None if ppm is None else round(ppm, 1)  # the board's oscillator, + fast (sample_clock.py)
         out["calibration"] = None if self.calibration is None else self.calibration.summary()
         out["counters"] = asdict(self.counters)
         if isinstance(self._est, ZuptEstimator):  # rest_detector = "zupt": its rests and tilts

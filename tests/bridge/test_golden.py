@@ -2,7 +2,7 @@
 tests/bridge/golden_trace.py's trace, recorded by the code before it (the C kernel in raw mode,
 node.py's numpy filter in position mode; `python -m tests.bridge.golden_trace OUT` at commit
 34ade34), against today's estimator, compiled and interpreted. Discrete fields and times the
-same; numbers within 1e-9 relative (the position-mode filter then was numpy's matmul order,
+same (times to TIME_EQUAL_S); numbers within 1e-9 relative (the position-mode filter then was numpy's matmul order,
 now the written-out one: 1e-13 apart); the counters the same."""
 
 from __future__ import annotations
@@ -18,6 +18,9 @@ from tests.bridge import golden_trace
 from tests.support import KERNELS
 
 GOLDEN = pathlib.Path(__file__).parent / "data" / "estimator_golden.json.gz"
+#: The simulator's arrivals are exact, so sample times fitted to them (pipeline/sample_clock.py) are the
+#: recorded anchor + k * period but for rounding: 1.7e9 s carries 2.4e-7 s of it.
+TIME_EQUAL_S = 1e-6
 
 
 @pytest.mark.parametrize("kernel", KERNELS)
@@ -29,13 +32,15 @@ def test_the_trace_gives_what_it_gave_before(kernel: bool, tmp_path: pathlib.Pat
     assert len(now["estimates"]) == len(before["estimates"]) > 10000
     numbers = 0
     for a, b in zip(now["estimates"], before["estimates"], strict=True):
-        assert a[:5] == b[:5]  # node, seq, kind, stationary, t
+        assert a[:4] == b[:4]  # node, seq, kind, stationary
+        assert abs(a[4] - b[4]) <= TIME_EQUAL_S, (a, b)
         if len(b) > 5:
             numbers += 1
             for x, y in zip(a[5], b[5], strict=True):
                 assert abs(x - y) <= 1e-9 * max(1.0, abs(y)), (a, b)
     assert numbers > 1000
-    assert now["counters"] == before["counters"]
+    for node, counters in now["counters"].items():  # counters added since are 0 on this trace
+        assert counters == {**dict.fromkeys(counters, 0), **before["counters"][node]}
     assert before["counters"]["1"]["diverged"] == 1 and before["counters"]["1"]["fixes"] == 1
     assert before["counters"]["2"]["truncated"] == 1 and before["counters"]["1"]["rewinds"] > 0
     assert {row[2] for row in before["estimates"] if row[0] == 3} == {"filtered", "smoothed"}  # position mode

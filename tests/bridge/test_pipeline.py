@@ -38,13 +38,15 @@ def _feed(pipe: NodePipeline, seqs: range | list[int], t0: float = 1000.0, jitte
     return out
 
 
-def test_time_comes_from_seq_not_from_arrival(tmp_path: pathlib.Path) -> None:
+def test_time_comes_from_seq_and_the_arrivals_envelope(tmp_path: pathlib.Path) -> None:
     pipe = _pipe(tmp_path)
     pipe.on_message(_status(), 999.0)
     est = [e for e in _feed(pipe, range(0, 300), jitter=0.05) if e.kind == "filtered"]
     assert pipe.state == "running" and len(est) == 200  # 1 s (100 samples) of calibration first
     t = np.array([e.t for e in est])
-    np.testing.assert_allclose(np.diff(t), 0.01, rtol=1e-9)  # host jitter of 50 ms does not enter
+    # host jitter of 50 ms enters only through each block's earliest arrival (pipeline/sample_clock.py)
+    np.testing.assert_allclose(np.diff(t), 0.01, rtol=0.02)
+    np.testing.assert_allclose(t, [1000.0 + e.seq * 0.01 for e in est], atol=0.01)
     assert all(e.stationary for e in est[-50:])
     assert max(abs(p) for e in est for p in e.position) < 1e-3
     stored = CalibrationStore(tmp_path).load(7)

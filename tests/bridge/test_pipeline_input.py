@@ -352,7 +352,7 @@ def test_a_non_finite_or_absurd_arrival_time_never_becomes_a_sample_time(kernel:
     out = disp.feed(bad, _rest(3, rng)) + disp.feed(bad, _rest(4, rng))
     assert out == [] and pipe.counters.bad_time == 7
     disp.feed(2000.0, _rest(5, rng))
-    assert pipe._anchor == 2000.0  # noqa: SLF001  the timeline's anchor, which no output shows until a sample
+    assert pipe._clock is not None and pipe._clock.t0 == 2000.0  # noqa: SLF001  the anchor, which no output shows until a sample
 
 
 def test_a_nan_timestamp_through_replay_is_not_published(tmp_path: pathlib.Path) -> None:

@@ -1,0 +1,147 @@
+"""Sample times against the true time: outages longer than a seq wrap, boards whose oscillator is
+off its nominal period, a board that pauses, a host that stalls, bogus arrival times.
+
+Each test drives the real Dispatcher with frames built from protocol's own message classes, as a
+board would send them (seq u16, one sample per true period), arriving after a transport latency
+of 0.5 to 4 ms with one frame in a hundred 40 ms late; each estimate's `t` is checked against
+the true time of the sample it stamps (the truth plus the least latency)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bridge import config as config_mod
+from bridge.core.dispatch import Dispatcher
+from bridge.pipeline.calibration import CalibrationStore
+from bridge.pipeline.sample_clock import CLOCK_TOLERANCE_S
+from protocol import Mode, RawSample, Status, StatusFlag
+
+NODE = 9
+REST = (8 * 512, 8 * 512, 8 * 717)  # flat and still: z reads 1 g
+BOOT = StatusFlag.CALIBRATED | StatusFlag.STREAMING | StatusFlag.BOOTED
+EPOCH = 1.7e9
+LATENCY_MIN_S = 0.0005
+#: the issue's target: every estimate within 50 ms of its true time
+TIME_OK_S = 0.05
+
+
+class Board:
+    """A raw-mode board at rest: sample i is taken at true time i * period / (1 + fast)."""
+
+    def __init__(self, period_us: int, *, fast: float = 0.0, seed: int = 1) -> None:
+        self.period_us = period_us
+        self.period_s = period_us * 1e-6 / (1 + fast)
+        self.rng = np.random.default_rng(seed)
+        self.disp = Dispatcher(config_mod.parse({}), store=CalibrationStore(None))
+        self.disp.feed(EPOCH, Status(NODE, 1, Mode.RAW, 8, BOOT, period_us))
+        self.index: dict[int, int] = {}  # seq -> the latest sample index sent with it
+        self.worst = 0.0
+        self.estimates = 0
+        self.pause_s = 0.0  # the board stopped sampling this long (its seq stood still)
+
+    def true_time(self, i: int) -> float:
+        return EPOCH + i * self.period_s + self.pause_s
+
+    def send(self, indices: range, *, delay_s: float = 0.0, arrival_s: float | None = None) -> None:
+        """Samples `indices`, each arriving after its latency (plus `delay_s`), or all at `arrival_s`."""
+        n = len(indices)
+        latency = LATENCY_MIN_S + self.rng.uniform(0.0, 0.0035, n) + (self.rng.random(n) < 0.01) * 0.04
+        noise = self.rng.integers(-2, 3, (n, 3))
+        for j, i in enumerate(indices):
+            seq = i & 0xFFFF
+            self.index[seq] = i
+            msg = RawSample(NODE, seq, *(int(v + d) for v, d in zip(REST, noise[j], strict=True)))
+            t = self.true_time(i) + latency[j] + delay_s if arrival_s is None else arrival_s
+            self.check(self.disp.feed(t, msg))
+
+    def check(self, estimates: list) -> None:
+        for e in estimates:
+            self.estimates += 1
+            self.worst = max(self.worst, abs(e.t - LATENCY_MIN_S - self.true_time(self.index[e.seq])))
+
+    @property
+    def pipe(self):  # type: ignore[no-untyped-def]
+        return self.disp.pipelines[NODE]
+
+    def samples(self, seconds: float) -> int:
+        return round(seconds / self.period_s)
+
+
+@pytest.mark.parametrize(
+    ("period_us", "outage_s"),
+    [(1000, 70.0), (10_000, 11 * 60.0), (100, 6.6), (1000, 65.536), (1000, 65.52), (1000, 33.0), (1000, 200.0)],
+    ids=["1kHz-70s", "100Hz-11min", "10kHz-6.6s", "lands-on-the-next-seq", "lands-late", "half-a-wrap", "3-wraps"],
+)
+def test_an_outage_longer_than_a_seq_wrap_keeps_every_time(period_us: int, outage_s: float) -> None:
+    """The silent node resumes at the seq it has reached: the arrival clock counts the wraps seq
+    cannot show, and every estimate after it is on time (as is the count of missing samples)."""
+    board = Board(period_us)
+    before, gap = board.samples(5.0), board.samples(outage_s)
+    board.send(range(before))
+    board.send(range(before + gap, before + gap + board.samples(5.0)))
+    pipe = board.pipe
+    assert board.estimates > board.samples(8.0) and board.worst < TIME_OK_S, board.worst
+    assert pipe.state == "running" and pipe.counters.reboots == 0
+    assert pipe.counters.gaps == 1 and pipe.counters.missing == gap
+    assert pipe.counters.seq_wraps == (gap + 1) // 65536 and pipe.counters.resyncs == 0
+
+
+@pytest.mark.parametrize("fast", [0.02, -0.02, 100e-6])
+def test_a_board_off_its_nominal_period_keeps_its_time(fast: float) -> None:
+    """2 % fast for 10 minutes at 1 kHz (seq time alone is 12 s ahead by then), 2 % slow, a
+    crystal's 100 ppm: on time throughout, and the node's state says how fast the board runs."""
+    board = Board(1000, fast=fast)
+    board.send(range(board.samples(600.0 if fast == 0.02 else 60.0)))
+    assert board.worst < TIME_OK_S, board.worst
+    ppm = board.pipe.describe()["clock_ppm"]
+    assert ppm == pytest.approx(fast * 1e6, abs=20.0)
+    assert board.pipe.counters.resyncs == 0
+
+
+def test_an_outage_on_a_fast_board_keeps_its_time() -> None:
+    board = Board(1000, fast=0.02)
+    board.send(range(board.samples(30.0)))
+    start = board.samples(100.0)
+    board.send(range(start, start + board.samples(5.0)))
+    assert board.worst < TIME_OK_S and board.pipe.counters.seq_wraps == 1 and board.pipe.counters.reboots == 0
+
+
+def test_a_board_that_pauses_is_put_back_on_time() -> None:
+    """The board stops sampling for 2 s and goes on with the next seq: seq time is 2 s behind
+    until two blocks of arrivals agree that it moved; then the arrival clock wins (a resync)."""
+    board = Board(1000)
+    board.send(range(board.samples(5.0)))
+    board.pause_s = 2.0
+    first = board.samples(5.0)
+    board.send(range(first, first + board.samples(1.0)))
+    assert board.pipe.counters.resyncs == 1
+    board.worst = 0.0
+    board.send(range(first + board.samples(1.0), first + board.samples(6.0)))
+    assert board.worst < TIME_OK_S
+
+
+def test_a_stalled_host_or_a_bogus_time_moves_no_sample_time() -> None:
+    """Arrivals that are late (a reader stalled for 1 s, its backlog delivered at once) or absurdly
+    early (one frame stamped at 0) are not the board's time: nothing is re-anchored."""
+    board = Board(1000)
+    board.send(range(board.samples(5.0)))
+    stall = range(board.samples(5.0), board.samples(6.0))
+    board.send(stall, arrival_s=board.true_time(stall[-1]) + 0.001)
+    board.send(range(board.samples(6.0), board.samples(8.0)))
+    i = board.samples(8.0)
+    board.send(range(i, i + 1), arrival_s=0.0)
+    board.send(range(i + 1, board.samples(12.0)))
+    assert board.worst < CLOCK_TOLERANCE_S / 10 and board.pipe.counters.resyncs == 0
+    assert board.pipe.counters.gaps == 0
+
+
+def test_a_reboot_during_an_outage_is_still_a_reboot() -> None:
+    """Seq starts again at 0 after 70 s (the BOOTED STATUS was lost): whole wraps cannot explain it."""
+    board = Board(1000)
+    board.send(range(board.samples(5.0)))
+    board.pause_s = 75.0  # the rebooted board's sample 0 is taken at 80 s
+    board.index.clear()
+    board.send(range(board.samples(0.5)))
+    assert board.pipe.counters.reboots == 1 and board.pipe.state == "calibrating"
+    assert board.pipe.counters.seq_wraps == 0 and board.pipe.counters.resyncs == 0
