@@ -64,6 +64,12 @@ class SeqTracker:
         """How many samples the most recent GAP skipped."""
         return self._last_missing
 
+    def continues(self, seq: int) -> bool:
+        """`seq` goes on from the last one (at most REORDER_WINDOW on) and is not a counter that
+        restarted at 0: what a reboot's first sample cannot look like."""
+        last = self.last
+        return last is not None and 1 <= (seq - last) % SEQ_MODULO <= REORDER_WINDOW <= seq
+
     def resume(self, seq: int, missing: int) -> None:
         """`seq` after a gap of `missing` samples that the caller counted by other means (an
         outage that hid whole wraps of the counter: no delta of seq alone can say it)."""

@@ -23,9 +23,15 @@ States (NodeState) and what each accepts:
     unsupported     a STATUS this bridge cannot serve (protocol version, period outside
                     PERIOD_MIN_US..PERIOD_MAX_US): every sample is counted (`unsupported`)
 
+A STATUS whose period, oversample, mode or version flaps (STATUS_FLAPS_MAX changes in a row, each
+within STATUS_SETTLE_SAMPLES samples of the last) makes the node `unsupported`, its reason saying
+so, until the STATUS holds that long (`status_flaps`). A BOOTED STATUS of a running timeline is
+confirmed by the next sample: a seq that goes on is no reboot (`booted_ignored`, the state's
+reason says so), so a flag stuck on does not restart the calibration for ever.
+
 A sample the node's mode does not send (RAW_SAMPLE in position or idle mode, POSITION or
 VELOCITY in raw or idle mode) is counted (`wrong_mode`) and dropped. A reboot (STATUS with
-BOOTED, or seq jumping far back) starts the node again: new timeline, new filter, a new rest
+BOOTED and seq back at 0, or seq jumping far back) starts the node again: new timeline, new filter, a new rest
 calibration. A changed period or oversample keeps the calibration and the filter's estimate
 and goes on from the next sample (a new anchor); a changed mode starts a new origin but keeps
 the calibration. Raw nodes first rest-calibrate (calibration.py), waiting for a rest if they
@@ -102,6 +108,12 @@ PERIOD_MAX_US: Final = 10_000_000
 REST_WINDOW_MAX_SAMPLES: Final = 5000
 #: A node's `unsupported` warning is logged at most once per this (s); its state carries the reason.
 UNSUPPORTED_LOG_INTERVAL_S: Final = 60.0
+#: A STATUS that changes the node's timing (version, mode, period or oversample) within this many
+#: samples of the previous change is a flap, and this many flaps in a row make the node
+#: `unsupported` (its reason says flapping) until its STATUS holds for as many samples: each change
+#: restarts or retimes the filter, which costs several samples' worth of CPU (docs/decisions.md).
+STATUS_SETTLE_SAMPLES: Final = 100
+STATUS_FLAPS_MAX: Final = 3
 #: An arrival time beyond this (seconds, either sign; the year 2286 as epoch time) is absurd.
 ARRIVAL_MAX_S: Final = 1e10
 #: After a divergence the state says `diverged` until the filter has run this long, and at least
@@ -201,6 +213,8 @@ class PipelineCounters:
     seq_wraps: int = (
         0  # whole seq wraps hidden in outages, counted by the arrival clock (their samples are in `missing`)
     )
+    status_flaps: int = 0  # STATUS timing changes while flapping (STATUS_FLAPS_MAX): not acted on
+    booted_ignored: int = 0  # STATUS BOOTED whose next sample went on with the seq: no reboot
     resyncs: int = 0  # sample times re-anchored on the arrival clock (it disagreed with seq: sample_clock.py)
     saturated: int = 0  # raw samples with an axis at the ADC's clip (sum 0 or oversample*ADC_MAX)
     truncated: int = 0  # motion segments longer than the smoother's history: smoothed over their newest part
@@ -279,6 +293,11 @@ class NodePipeline:
         self._est: AnyEstimator | None = None
         self._zupt = False  # self._est is a ZuptEstimator
         self._ppm = 0.0  # the board's clock rate as last measured: a new timeline starts from it
+        self._timing_changed_at = -STATUS_SETTLE_SAMPLES  # samples + unsupported at the last timing change
+        self._flaps = 0  # timing changes in a row within STATUS_SETTLE_SAMPLES of the one before
+        self._flapping = False  # unsupported for flapping: it ends once the STATUS holds
+        self._boot_pending = False  # a BOOTED STATUS waits for the next sample's seq to confirm it
+        self._status_note: str | None = None  # a STATUS flag not acted on, and why (the state says it)
         self._new_timeline()
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -322,6 +341,9 @@ class NodePipeline:
             self._ppm = clock.ppm  # the same oscillator after a reboot or a new period
         self._clock: SampleClock | None = None  # made by the first sample (it anchors the timeline)
         self._k = 0
+        if getattr(self, "_boot_pending", False):  # a new timeline anyway: nothing to confirm
+            self._boot_pending = False
+            self._fast_path_limits()
 
     def _start_accumulator(self) -> None:
         needed = max(2, math.ceil(self.config.calibration_s / self.period_s))
@@ -352,7 +374,7 @@ class NodePipeline:
         if status is None:
             self.counters.no_status += 1
             return []
-        if self.state is _UNSUPPORTED:
+        if self.state is _UNSUPPORTED and not self._settled():
             self.counters.unsupported += 1
             return []
         if not isinstance(msg, ACCEPTS[status.mode]):
@@ -374,29 +396,26 @@ class NodePipeline:
         return None
 
     def _on_status(self, status: Status) -> None:
+        old = self.status
+        if old is not None and _timing(old) != _timing(status) and self._flapping_status(status):
+            return
         reason = self.unsupported_reason(status)
         if reason is not None:
             if self.state is not NodeState.UNSUPPORTED or reason != self.reason:
-                self.state, self.reason, self.changed = NodeState.UNSUPPORTED, reason, True
-                now = time.monotonic()  # a board flipping its STATUS would log a line per frame
-                if now - self._unsupported_logged >= UNSUPPORTED_LOG_INTERVAL_S:
-                    self._unsupported_logged = now
-                    log.warning("node %d: unsupported: %s (said at most once a minute; the state carries the reason)",
-                                self.node, reason)  # fmt: skip
-                # nothing runs until a supported STATUS starts a new timeline: free what ran
-                self._est = self._accumulator = None
-                self._assembly = {}
-                self._restart_timeline()
+                self._unsupported(reason)
             self.status = status
             return
-        old = self.status
         self.status, self.reason = status, None
         if old is None or self.state is NodeState.UNSUPPORTED:
             self._new_timeline()
             return
         if StatusFlag.BOOTED in status.flags:
-            self.counters.reboots += 1
-            self._new_timeline()
+            if self._seq.last is None or _timing(old) != _timing(status):  # nothing to wait for: start again now
+                self.counters.reboots += 1
+                self._new_timeline()
+            else:  # a reboot restarts seq at 0: the next sample's seq confirms it (_timeline)
+                self._boot_pending = True
+                self._sum_limit = -1  # so the fast path declines every sample until then
         elif old.mode != status.mode:
             self.counters.restarts += 1
             self._new_timeline(calibrate=False)
@@ -405,6 +424,53 @@ class NodePipeline:
             self._retime()
         elif old.flags != status.flags:
             self.changed = True
+
+    def _unsupported(self, reason: str) -> None:
+        self.state, self.reason, self.changed = NodeState.UNSUPPORTED, reason, True
+        now = time.monotonic()  # a board flipping its STATUS would log a line per frame
+        if now - self._unsupported_logged >= UNSUPPORTED_LOG_INTERVAL_S:
+            self._unsupported_logged = now
+            log.warning("node %d: unsupported: %s (said at most once a minute; the state carries the reason)",
+                        self.node, reason)  # fmt: skip
+        # nothing runs until a supported STATUS starts a new timeline: free what ran
+        self._est = self._accumulator = None
+        self._assembly = {}
+        self._boot_pending = False
+        self._restart_timeline()
+
+    def _flapping_status(self, status: Status) -> bool:
+        """A STATUS that changes the node's timing: true when it is a flap too many (the node is
+        `unsupported` for flapping, this STATUS kept for when it ends) or one while flapping."""
+        now = self.counters.samples + self.counters.unsupported
+        self._flaps = self._flaps + 1 if now - self._timing_changed_at < STATUS_SETTLE_SAMPLES else 0
+        self._timing_changed_at = now
+        if self._flaps < STATUS_FLAPS_MAX:
+            return False
+        self.counters.status_flaps += 1
+        self.status = status
+        if not self._flapping:
+            self._flapping = True
+            self._unsupported(f"STATUS flapping: its period, oversample, mode or version changed {self._flaps + 1} "
+                              f"times, each within {STATUS_SETTLE_SAMPLES} samples of the last; samples are "
+                              f"dropped until it holds for {STATUS_SETTLE_SAMPLES} samples")  # fmt: skip
+        return True
+
+    def _settled(self) -> bool:
+        """An unsupported node that was flapping, whose STATUS has now held STATUS_SETTLE_SAMPLES
+        samples: it goes on with that STATUS (a new timeline, calibration kept), true; or false."""
+        status = self.status
+        if not self._flapping or status is None:
+            return False
+        if self.counters.samples + self.counters.unsupported - self._timing_changed_at < STATUS_SETTLE_SAMPLES:
+            return False
+        self._flapping, self._flaps = False, 0
+        reason = self.unsupported_reason(status)
+        if reason is not None:
+            self.reason, self.changed = reason, True  # what it settled on is unsupported itself
+            return False
+        self.reason = None
+        self._new_timeline(calibrate=False)
+        return True
 
     def _retime(self) -> None:
         """A new period or oversample, same mode: a raw node keeps its calibration (R rescaled to
@@ -429,6 +495,16 @@ class NodePipeline:
         anchor but arrived at a non-finite or absurd time (counted)."""
         good_t = -ARRIVAL_MAX_S <= t <= ARRIVAL_MAX_S  # false for NaN too
         tracker, clock = self._seq, self._clock
+        if self._boot_pending:
+            self._boot_pending = False
+            self._fast_path_limits()
+            if not tracker.continues(seq):
+                return self._rebooted(seq, t, good_t)
+            self.counters.booted_ignored += 1  # a flag stuck on, or a STATUS from before a reset
+            self._status_note = (
+                f"STATUS said BOOTED but seq went on ({self.counters.booted_ignored} times): not a reboot"
+            )
+            self.changed = True
         if tracker.last is None or clock is None:
             return self._anchor(seq, t, good_t)
         if good_t and clock.periods_since(self._k, t) > clock.half_wrap:
@@ -467,6 +543,7 @@ class NodePipeline:
 
     def _rebooted(self, seq: int, t: float, good_t: bool) -> float | None:
         self.counters.reboots += 1
+        self._status_note = None
         self._new_timeline()
         return self._anchor(seq, t, good_t)
 
@@ -855,8 +932,9 @@ class NodePipeline:
         """The retained `<base>/<node>/state` payload."""
         st = self.status
         out: dict[str, Any] = {"node": self.node, "state": str(self.state) if online else "offline", "online": online}
-        if self.reason is not None:
-            out["reason"] = self.reason
+        reason = self.reason or self._status_note
+        if reason is not None:
+            out["reason"] = reason
         if st is not None:
             out.update(version=st.version, mode=st.mode.name.lower(), period_us=st.period_us,
                        oversample=st.oversample, flags=int(st.flags))  # fmt: skip
@@ -867,6 +945,11 @@ class NodePipeline:
         if isinstance(self._est, ZuptEstimator):  # rest_detector = "zupt": its rests and tilts
             out["rests"] = self._est.report()
         return out
+
+
+def _timing(status: Status) -> tuple[int, Mode, int, int]:
+    """What of a STATUS restarts or retimes a node when it changes."""
+    return (status.version, status.mode, status.oversample, status.period_us)
 
 
 def _vec3(v: tuple[float, ...]) -> tuple[float, float, float]:

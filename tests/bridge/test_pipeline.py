@@ -76,9 +76,10 @@ def test_reboot_reinitialises(tmp_path: pathlib.Path) -> None:
     pipe.on_message(_status(), 0.0)
     _feed(pipe, range(0, 400))
     assert pipe.counters.calibrations == 1
-    pipe.on_message(_status(), 5.0)  # BOOTED again
+    pipe.on_message(_status(), 5.0)  # BOOTED again: its first sample, seq 0, confirms it
+    est = _feed(pipe, [0], t0=5.0)
     assert pipe.counters.reboots == 1 and pipe.state == "calibrating"
-    est = _feed(pipe, range(0, 150), t0=5.0)
+    est += _feed(pipe, range(1, 150), t0=5.0)
     assert pipe.counters.calibrations == 2 and est and est[0].t == pytest.approx(5.0 + 1.0)
     # a seq far back without a status is a reboot all the same
     _feed(pipe, range(150, 300), t0=5.0)
