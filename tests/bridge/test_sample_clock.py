@@ -107,6 +107,18 @@ def test_an_outage_on_a_fast_board_keeps_its_time() -> None:
     assert board.worst < TIME_OK_S and board.pipe.counters.seq_wraps == 1 and board.pipe.counters.reboots == 0
 
 
+def test_an_outage_before_the_rate_is_known_is_counted_by_the_arrival_clock() -> None:
+    """A 2 % fast board silent for 70 s after 0.2 s (before its first block: no rate yet): seq plus
+    whole wraps on the nominal period cannot agree with the arrivals (1.4 s apart), so the arrival
+    clock's count wins (a resync), and the times are right."""
+    board = Board(1000, fast=0.02)
+    board.send(range(board.samples(0.2)))
+    start = board.samples(70.2)
+    board.send(range(start, start + board.samples(5.0)))
+    assert board.worst < TIME_OK_S, board.worst
+    assert board.pipe.counters.resyncs == 1 and board.pipe.counters.reboots == 0 and board.pipe.counters.gaps == 1
+
+
 def test_a_board_that_pauses_is_put_back_on_time() -> None:
     """The board stops sampling for 2 s and goes on with the next seq: seq time is 2 s behind
     until two blocks of arrivals agree that it moved; then the arrival clock wins (a resync)."""
