@@ -11,8 +11,9 @@ single late frame (a stalled reader, a backlog) never moves it.
 - rate: each block gives a point (k, arrival - k * nominal period); a least-squares line through
   the points, with forgetting (CLOCK_MEMORY_BLOCKS), is the board's true period. `ppm` says how
   much faster than nominal the board runs (positive: fast, its samples come early).
-- stamps: between block ends, sample times are a straight line in k that reaches the fitted
-  line one block later, so they stay continuous and increasing while the rate is learnt.
+- stamps: between block ends, sample times are a straight line in k at the fitted period, and
+  one more than CLOCK_DEADBAND_S off the fitted line reaches it CLOCK_STEER_BLOCKS blocks later, so
+  they stay continuous and increasing while the rate is learnt.
 - disagreement: a block whose earliest arrival is off the fitted line by more than `tolerance`
   (CLOCK_TOLERANCE_PERIODS periods or CLOCK_TOLERANCE_S, whichever is larger: far more than a
   transport's jitter, far less than an outage) starts the line again at the arrivals
@@ -45,6 +46,11 @@ CLOCK_TOLERANCE_PERIODS: Final = 10
 CLOCK_TOLERANCE_S: Final = 0.05
 #: A board is not believed to run off its nominal period by more than this (10 %).
 CLOCK_PPM_MAX: Final = 100_000.0
+#: Stamps within this of the fitted line are not steered (their spacing stays the fitted period:
+#: a line that moves by the jitter of one block's earliest arrival would otherwise show in it) ...
+CLOCK_DEADBAND_S: Final = 0.002
+#: ... and further off they reach it over this many blocks.
+CLOCK_STEER_BLOCKS: Final = 4
 #: A steering segment's period stays within this factor of nominal (stamps always increase).
 _STEER_MAX: Final = 0.5
 
@@ -159,8 +165,12 @@ class SampleClock:
         self._steer(k, s_k, nominal)
 
     def _steer(self, k: int, s_k: float, nominal: float) -> None:
-        target = nominal + self._line(k) if self._w > 0 else s_k
-        p = self.period_eff + (target - s_k) / self.block
+        off = nominal + self._line(k) - s_k if self._w > 0 else 0.0
+        p = (
+            self.period_eff
+            if abs(off) <= CLOCK_DEADBAND_S
+            else self.period_eff + off / (self.block * CLOCK_STEER_BLOCKS)
+        )
         lo, hi = self.period_s * (1 - _STEER_MAX), self.period_s * (1 + _STEER_MAX)
         self.seg_t, self.seg_k, self.seg_p = s_k, k, min(hi, max(lo, p))
         self._next_block(k)

@@ -183,7 +183,7 @@ async def test_bridge_over_uart_tcp_with_commands(tmp_path: pathlib.Path, broker
     # node 3 kept streaming (the retained stops were ignored) at the new period
     later = [e for e in collector.estimates() if e["node"] == 3]
     gaps = np.diff([e["t"] for e in later[-50:]])
-    assert np.allclose(gaps, 0.02, atol=1e-6)
+    assert np.allclose(gaps, 0.02, rtol=1e-3)  # at the board's period as fitted to its arrivals (sample_clock.py)
 
 
 async def test_last_will_when_the_bridge_dies(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
