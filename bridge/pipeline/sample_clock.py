@@ -11,9 +11,9 @@ single late frame (a stalled reader, a backlog) never moves it.
 - rate: each block gives a point (k, arrival - k * nominal period); a least-squares line through
   the points, with forgetting (CLOCK_MEMORY_BLOCKS), is the board's true period. `ppm` says how
   much faster than nominal the board runs (positive: fast, its samples come early).
-- stamps: between block ends, sample times are a straight line in k at the fitted period, and
-  one more than CLOCK_DEADBAND_S off the fitted line reaches it CLOCK_STEER_BLOCKS blocks later, so
-  they stay continuous and increasing while the rate is learnt.
+- stamps: between block ends, sample times are a straight line in k at the fitted period; one
+  more than CLOCK_DEADBAND_S off the fitted line steers by what is beyond it over
+  CLOCK_STEER_BLOCKS blocks, so they stay continuous and increasing while the rate is learnt.
 - disagreement: a block whose earliest arrival is off the fitted line by more than `tolerance`
   (CLOCK_TOLERANCE_PERIODS periods or CLOCK_TOLERANCE_S, whichever is larger: far more than a
   transport's jitter, far less than an outage) starts the line again at the arrivals
@@ -166,11 +166,10 @@ class SampleClock:
 
     def _steer(self, k: int, s_k: float, nominal: float) -> None:
         off = nominal + self._line(k) - s_k if self._w > 0 else 0.0
-        p = (
-            self.period_eff
-            if abs(off) <= CLOCK_DEADBAND_S
-            else self.period_eff + off / (self.block * CLOCK_STEER_BLOCKS)
-        )
+        # continuous in `off` (no step at the deadband's edge): a replay of the arrivals rounded to
+        # the microsecond must give the live run's times
+        steer = math.copysign(max(0.0, abs(off) - CLOCK_DEADBAND_S), off)
+        p = self.period_eff + steer / (self.block * CLOCK_STEER_BLOCKS)
         lo, hi = self.period_s * (1 - _STEER_MAX), self.period_s * (1 + _STEER_MAX)
         self.seg_t, self.seg_k, self.seg_p = s_k, k, min(hi, max(lo, p))
         self._next_block(k)

@@ -157,3 +157,23 @@ def test_a_reboot_during_an_outage_is_still_a_reboot() -> None:
     board.send(range(board.samples(0.5)))
     assert board.pipe.counters.reboots == 1 and board.pipe.state == "calibrating"
     assert board.pipe.counters.seq_wraps == 0 and board.pipe.counters.resyncs == 0
+
+
+def test_arrivals_rounded_to_the_microsecond_give_the_same_times() -> None:
+    """What a replay of a recording sees (candump keeps microseconds): the same times to 2 us,
+    whatever the jitter (here a loaded host's, 20 ms on average at 100 Hz: the stamps keep
+    crossing the steering's deadband)."""
+    rng = np.random.default_rng(5)
+    n = 6000
+    arrivals = EPOCH + np.arange(n) * 1e-2 + rng.exponential(0.02, n)
+    times = []
+    for rounded in (False, True):
+        disp = Dispatcher(config_mod.parse({}), store=CalibrationStore(None))
+        disp.feed(EPOCH, Status(NODE, 1, Mode.RAW, 8, BOOT, 10_000))
+        out = []
+        for i in range(n):
+            t = round(float(arrivals[i]), 6) if rounded else float(arrivals[i])
+            out += disp.feed(t, RawSample(NODE, i & 0xFFFF, *REST))
+        times.append(np.array([e.t for e in out if e.kind == "filtered"]))
+    assert len(times[0]) == len(times[1]) > n // 2
+    assert np.max(np.abs(times[0] - times[1])) <= 2e-6

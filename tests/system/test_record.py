@@ -59,6 +59,7 @@ port = "{ready["url"]}"
     assert len(live) == expected == 500  # 6 s at 100 Hz
     for e in live:
         again = dict(replayed[e["seq"]])
-        # the candump format keeps timestamps to the microsecond: the anchor may round by 1 us
-        assert abs(again.pop("t") - e["t"]) <= 2e-6
+        # the candump format keeps timestamps to the microsecond: the anchor may round by 1 us, and
+        # the board's rate fitted over the first blocks extrapolates their rounding (sample_clock.py)
+        assert abs(again.pop("t") - e["t"]) <= 20e-6
         assert again == {k: v for k, v in e.items() if k != "t"}  # the rest bit for bit
