@@ -31,8 +31,8 @@ reason says so), so a flag stuck on does not restart the calibration for ever.
 
 A sample the node's mode does not send (RAW_SAMPLE in position or idle mode, POSITION or
 VELOCITY in raw or idle mode) is counted (`wrong_mode`) and dropped. A reboot (STATUS with
-BOOTED and seq back at 0, or seq jumping far back) starts the node again: new timeline, new filter, a new rest
-calibration. A changed period or oversample keeps the calibration and the filter's estimate
+BOOTED and seq back at 0, or seq jumping far back) starts the node again: new timeline, new
+filter, a new rest calibration. A changed period or oversample keeps the calibration and the filter's estimate
 and goes on from the next sample (a new anchor); a changed mode starts a new origin but keeps
 the calibration. Raw nodes first rest-calibrate (calibration.py), waiting for a rest if they
 move (docs/decisions.md, "Pipeline input"); position-mode nodes integrate on board, and their
@@ -210,9 +210,7 @@ class PipelineCounters:
     internal_errors: int = 0  # bugs caught by the dispatcher's last-resort guard (node restarted)
     jumps: int = 0  # position-mode positions the filter could not have predicted: restarted at the board's
 
-    seq_wraps: int = (
-        0  # whole seq wraps hidden in outages, counted by the arrival clock (their samples are in `missing`)
-    )
+    seq_wraps: int = 0  # whole seq wraps hidden in outages, counted by the arrival clock (in `missing` too)
     status_flaps: int = 0  # STATUS timing changes while flapping (STATUS_FLAPS_MAX): not acted on
     booted_ignored: int = 0  # STATUS BOOTED whose next sample went on with the seq: no reboot
     resyncs: int = 0  # sample times re-anchored on the arrival clock (it disagreed with seq: sample_clock.py)
