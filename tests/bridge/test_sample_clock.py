@@ -8,11 +8,14 @@ the true time of the sample it stamps (the truth plus the least latency)."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from bridge import config as config_mod
 from bridge.core.dispatch import Dispatcher
+from bridge.gps.sink import GeodeticSink
 from bridge.pipeline.calibration import CalibrationStore
 from bridge.pipeline.sample_clock import CLOCK_TOLERANCE_S
 from protocol import Mode, RawSample, Status, StatusFlag
@@ -177,3 +180,36 @@ def test_arrivals_rounded_to_the_microsecond_give_the_same_times() -> None:
         times.append(np.array([e.t for e in out if e.kind == "filtered"]))
     assert len(times[0]) == len(times[1]) > n // 2
     assert np.max(np.abs(times[0] - times[1])) <= 2e-6
+
+
+async def test_geodetic_and_nmea_times_follow_the_corrected_clock() -> None:
+    """The geodetic JSON and NMEA sentences take their time from the estimates: a 2 % fast board
+    after a minute is on time there too (seq time alone would be 1.2 s ahead)."""
+    cfg = config_mod.parse({"nodes": {str(NODE): {"geodetic": {"lat": -10.0, "lon": -60.0, "heading_deg": 10.0,
+                                                               "rate_hz": 4}}}})  # fmt: skip
+    board = Board(10_000, fast=0.02)
+    published: list[tuple[str, bytes]] = []
+    sink = GeodeticSink(cfg.geodetic, pipelines=board.disp.pipelines, publish=lambda t, p: published.append((t, p)),
+                        base="ab")  # fmt: skip
+    await sink.start()
+    try:
+        check = board.check
+
+        def both(estimates: list) -> None:
+            check(estimates)
+            for est in estimates:
+                sink(est)
+
+        board.check = both  # type: ignore[method-assign]
+        board.send(range(board.samples(60.0)))
+    finally:
+        await sink.close()
+    geo = [json.loads(p) for t, p in published if t == f"ab/{NODE}/geodetic"]
+    nmea = [p.decode() for t, p in published if t == f"ab/{NODE}/nmea"]
+    assert geo and nmea and board.worst < TIME_OK_S
+    true_end = board.true_time(board.samples(60.0) - 1) + LATENCY_MIN_S
+    assert abs(geo[-1]["t"] - true_end) < 0.25 + TIME_OK_S  # (one epoch a quarter second)
+    zda = [ln for ln in nmea[-1].split("\r\n") if "ZDA" in ln][-1]
+    hms = zda.split(",")[1]
+    seconds = int(hms[:2]) * 3600 + int(hms[2:4]) * 60 + float(hms[4:])
+    assert abs(seconds - true_end % 86400) < 0.25 + TIME_OK_S
