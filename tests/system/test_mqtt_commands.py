@@ -51,7 +51,10 @@ burst = 2
                 await client.publish("accelbridge/0/cmd/request_status", b"0", qos=1)  # broadcast
             for _ in range(FLOOD):
                 await client.publish(f"{topic}/launch", b"0", qos=1)
-        running = await stats_until(broker.port, lambda s: s["service"].get("commands_refused_not_allowed") == FLOOD)
+        # at least: an exact count never seen (one lost or repeated under load) would hide what the asserts below say
+        running = await stats_until(
+            broker.port, lambda s: s["service"].get("commands_refused_not_allowed", 0) >= FLOOD, timeout=45
+        )
     finally:
         assert bridge.stop(signal.SIGINT) == 0
         sim.stop()
@@ -59,6 +62,7 @@ burst = 2
     err = (tmp_path / "bridge.err").read_text()
     stats = json.loads(err.strip().splitlines()[-1])
     service, mqtt = stats["service"], stats["mqtt"]
+    assert service["commands_refused_not_allowed"] == FLOOD, service
     assert service["commands_refused_retained"] == 2
     assert service["commands_refused_empty"] == 1
     # one bucket per board: 2 tokens for 5 unicasts and 5 broadcasts together (not 2 each)
