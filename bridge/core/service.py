@@ -198,7 +198,7 @@ class Service:
         for node in self.dispatcher.pipelines:  # every node's final state says offline: so do the stats
             self.node_online[node] = False
         if self.mqtt is not None and mqtt_task is not None:
-            final = {f"{self.mqtt.base}/{n}/state": orjson.dumps(p.describe(online=False))
+            final = {f"{self.mqtt.base}/{n}/state": self.mqtt.node_state_payload(p.describe(online=False))
                      for n, p in self.dispatcher.pipelines.items()}  # fmt: skip
             delivered = False
             if not mqtt_task.done():

@@ -4,7 +4,8 @@ Topics under the base (default `accelbridge`):
 
     <base>/bridge/state        retained "online" / "offline" (the last will), online on every connect
     <base>/bridge/stats        JSON counters every state_interval_s (not retained)
-    <base>/<node>/state        retained JSON: online/offline, version, mode, period, calibration, counters
+    <base>/<node>/state        retained JSON: online/offline, version, mode, period, calibration, counters,
+                               availability_topic (the bridge state it depends on)
     <base>/<node>/position     one JSON estimate per sample ("kind": "filtered"), decimated to publish_rate_hz
     <base>/<node>/smoothed     smoothed estimates of a motion segment once it ends in a rest
     <base>/<node>/cmd/<name>   commands in (never retained; only when commands.enabled)
@@ -15,6 +16,31 @@ buffer is delivered at the configured QoS. Node states are kept apart, latest pe
 republished on every connect, so a retained state is never lost to overload. The client is
 built inside the running loop on each connection attempt, and the reconnect waits with capped,
 jittered backoff.
+
+Availability, the one rule for every subscriber (`accelbridge status`, a dashboard, a client
+library): a node is available only while its own state says `"online": true` AND the bridge
+state its `availability_topic` names (`<base>/bridge/state`) says `online`. Only the bridge
+state has a last will, so after a crash (kill -9, power) the node states still say online
+and the bridge state says offline: the node is not available. Subscribers that read states
+without an `availability_topic` (an older bridge) use `<base>/bridge/state`.
+
+One bridge per base topic: two bridges under one base overwrite each other's retained states.
+Each bridge's stats carry a random `instance` id, and the sink listens to `<base>/bridge/stats`:
+stats from another instance are counted (`base_topic_clash`), logged once and listed in its
+stats (`base_topic_shared_with`). Bridges that share a base topic by design would each publish
+under a topic of their own (their own availability_topic), which this does not listen to.
+
+One session per client id: a broker that gives the session to another client with the same
+client id says so in MQTT 5 ("Session taken over"): logged as that, counted
+(`session_taken_over`), and retried only after TAKEOVER_BACKOFF_INITIAL_S, doubling to
+TAKEOVER_BACKOFF_MAX_S, so two bridges with one client id do not take it from each other
+many times a second. A broker that just closes the socket (MQTT 3.1.1, and Mosquitto 2.0 with
+MQTT 5 on a takeover) says nothing: the reconnect backoff is reset only by a session that lasted
+STABLE_SESSION_S, and SHORT_SESSIONS_WARN such short sessions in a row are logged once, naming
+the client id as a likely cause.
+
+Packet size: a publish bigger than the broker's CONNACK Maximum Packet Size is never sent: it is
+dropped, counted (`too_large`, and as a refusal of its topic) and logged once per topic.
 
 Refusals: with MQTT 5 (mqtt.protocol = "5", the default) the broker's PUBACK and SUBACK reason
 codes are read; a refused publish or subscription is counted (`refused`, `refused_by_topic`,
@@ -38,6 +64,7 @@ import collections
 import contextlib
 import logging
 import math
+import secrets
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -49,7 +76,18 @@ from ..backoff import Backoff
 from ..buffer import DropOldest
 from ..config import MqttConfig
 from ..pipeline import Estimate, EstimateKind
-from .mqtt_client import Message, MqttClient, MqttError, Protocol, ProtocolRefused, Will, client_settings
+from .mqtt_client import (
+    ClosedByBroker,
+    Message,
+    MqttClient,
+    MqttError,
+    PacketTooLarge,
+    Protocol,
+    ProtocolRefused,
+    SessionTakenOver,
+    Will,
+    client_settings,
+)
 
 log = logging.getLogger("accelbridge.mqtt")
 
@@ -61,6 +99,11 @@ CANARY_ON_S: Final = 2.0  # the canary listens this long...
 CANARY_PERIOD_S: Final = 20.0  # ...in every this long
 MAX_REFUSED_TOPICS: Final = 256  # distinct refused topics remembered (then only counted)
 DRAIN_TIMEOUT_S: Final = 3.0
+STABLE_SESSION_S: Final = 30.0  # a session this long resets the reconnect backoff (3x BACKOFF_MAX_S)
+SHORT_SESSIONS_WARN: Final = 3  # sessions in a row the broker closed before STABLE_SESSION_S: logged once
+TAKEOVER_BACKOFF_INITIAL_S: Final = 30.0  # after "Session taken over": the other client keeps it this long...
+TAKEOVER_BACKOFF_MAX_S: Final = 300.0  # ...doubling on every takeover up to this
+MAX_CLASHES: Final = 16  # other instances remembered on the base topic (then only counted)
 ONLINE: Final = b"online"
 OFFLINE: Final = b"offline"
 
@@ -142,6 +185,13 @@ class MqttSink:
                  on_fix: FixHandler | None = None) -> None:  # fmt: skip
         self.config = config
         self.base = config.base_topic
+        self.state_topic = f"{self.base}/bridge/state"  # every node state's availability_topic
+        self.stats_topic = f"{self.base}/bridge/stats"
+        self.instance = secrets.token_hex(4)  # this process's bridge: tells our stats from another's
+        self.clashes: set[str] = set()  # other instances seen publishing stats under our base topic
+        self.backoff = Backoff()
+        self.takeover_backoff = Backoff(TAKEOVER_BACKOFF_INITIAL_S, TAKEOVER_BACKOFF_MAX_S)
+        self.retry_in_s = 0.0  # the wait before the next connection attempt (stats)
         self.commands_enabled = commands_enabled
         self.on_command = on_command
         self.fixes_enabled = fixes_enabled
@@ -203,16 +253,26 @@ class MqttSink:
         self._wake.set()
 
     def node_state(self, node: int, state: dict[str, object]) -> None:
-        """A node's retained state, stamped with when it was made (`accelbridge status` shows its age:
-        a state is published on a change, so its counters are as old as that)."""
-        self.set_retained(f"{self.base}/{node}/state", orjson.dumps({**state, "at": round(time.time(), 3)}))
+        """A node's retained state (node_state_payload)."""
+        self.set_retained(f"{self.base}/{node}/state", self.node_state_payload(state))
+
+    def node_state_payload(self, state: dict[str, object]) -> bytes:
+        """A node state as published: stamped with when it was made (`accelbridge status` shows its
+        age: a state is published on a change, so its counters are as old as that) and with the
+        bridge state it depends on (the availability rule in the module docstring)."""
+        return orjson.dumps({**state, "at": round(time.time(), 3), "availability_topic": self.state_topic})
 
     def stats(self) -> dict[str, Any]:
         """Counters, and where the latency goes: p50/p99 upper bucket bounds in ms, from a
         filtered sample's time to its queueing here (source, transport, dispatch, pipeline) and
         from the queue to the broker's acknowledgement."""
         out: dict[str, Any] = {**self.counters, "buffered": len(self.queue), "dropped": self.queue.dropped,
-                               "connected": int(self.connected), "protocol": self.protocol.value}  # fmt: skip
+                               "connected": int(self.connected), "protocol": self.protocol.value,
+                               "instance": self.instance}  # fmt: skip
+        if self.clashes:
+            out["base_topic_shared_with"] = sorted(self.clashes)
+        if not self.connected and self.retry_in_s:
+            out["retry_in_s"] = round(self.retry_in_s, 3)
         client = self._client
         if client is not None and client.incoming.dropped:
             out["incoming_dropped"] = client.incoming.dropped
@@ -240,6 +300,39 @@ class MqttSink:
             if first:
                 log.warning("mqtt: the broker refused a publish to %s: %s (counted from now on in mqtt.refused, "
                             "not logged again)", topic, reason)  # fmt: skip
+
+    def _too_large(self, exc: PacketTooLarge) -> None:
+        """A publish bigger than the broker takes: dropped (never sent, so never retried) and counted."""
+        self.counters["too_large"] += 1
+        self._refused(exc.topic, str(exc))
+
+    async def _publish_retained(self, client: MqttClient, topic: str, payload: bytes) -> None:
+        try:
+            refusal = await client.publish(topic, payload, qos=1, retain=True)
+        except PacketTooLarge as exc:
+            self._too_large(exc)
+            return
+        if refusal is not None:
+            self._refused(topic, refusal)
+
+    def _other_bridge(self, payload: bytes) -> None:
+        """bridge/stats under our base topic: ours, or another bridge's (a clash: module docstring)."""
+        try:
+            mqtt = orjson.loads(payload).get("mqtt")
+            instance = mqtt.get("instance") if isinstance(mqtt, dict) else None
+        except (orjson.JSONDecodeError, AttributeError):
+            instance = None
+        if instance == self.instance:
+            return
+        other = instance[:16] if isinstance(instance, str) else "unknown"
+        self.counters["base_topic_clash"] += 1
+        if other not in self.clashes and len(self.clashes) < MAX_CLASHES:
+            if not self.clashes:
+                log.warning("mqtt: another bridge (instance %s; this one is %s) publishes under base topic %s: the "
+                            "two overwrite each other's retained states (bridge/state, node states), so neither's "
+                            "availability can be trusted; give each bridge its own mqtt.base_topic (counted in "
+                            "mqtt.base_topic_clash)", other, self.instance, self.base)  # fmt: skip
+            self.clashes.add(other)
 
     def _on_ack(self, mid: int, refusal: str | None) -> None:
         item = self._inflight.pop(mid, None)
@@ -300,29 +393,63 @@ class MqttSink:
         settings = client_settings(self.config, client_id=f"{self.config.client_id}-final", will=will)
         async with MqttClient(settings) as client:
             for topic, payload in final.items():
-                await client.publish(topic, payload, qos=1, retain=True)
+                await self._publish_retained(client, topic, payload)
             await client.publish(f"{self.base}/bridge/state", OFFLINE, qos=1, retain=True)
 
     async def run(self) -> None:
-        """Connect, publish, reconnect: until cancelled."""
-        backoff = Backoff()
+        """Connect, publish, reconnect: until cancelled (the module docstring says how long it waits)."""
         will = Will(f"{self.base}/bridge/state", OFFLINE, qos=1, retain=True)
         settings = client_settings(self.config, will=will, max_inflight=MAX_INFLIGHT)
+        short_sessions = 0  # in a row, closed by the broker before STABLE_SESSION_S
+        refusal_logged = short_logged = False
         while True:
+            began: float | None = None
+            delay: float | None = None
             try:
                 async with MqttClient(settings, on_ack=self._on_ack) as client:
+                    began = time.monotonic()
                     self._client = client
                     self.connected = True
                     self.counters["connects"] += 1
-                    backoff.reset()
+                    refusal_logged = False
                     log.info("mqtt: connected to %s (MQTT %s)", self.config.url, self.protocol.value)
                     await self._session(client)
             except Exception as exc:
                 self.counters["disconnects"] += 1
                 root = _root(exc)
+                stable = began is not None and time.monotonic() - began >= STABLE_SESSION_S
+                if stable:
+                    self.backoff.reset()
+                    short_sessions = 0
                 if isinstance(root, ProtocolRefused):
                     self.counters["protocol_refused"] += 1
-                    log.error("mqtt: %s", _first_line(root))
+                    if not refusal_logged:  # a config problem: said once (until a connect), then counted
+                        refusal_logged = True
+                        log.error("mqtt: %s (retrying; counted in mqtt.protocol_refused, not logged again)",
+                                  _first_line(root))  # fmt: skip
+                elif isinstance(root, SessionTakenOver):
+                    self.counters["session_taken_over"] += 1
+                    delay = self.takeover_backoff.next_delay()
+                    if self.counters["session_taken_over"] == 1:
+                        log.error("mqtt: %s: two bridges with one mqtt.client_id take the session from each other; "
+                                  "give each its own client_id (or leave it unset). Retrying in %.0f s, longer "
+                                  "on every takeover (counted in mqtt.session_taken_over)",
+                                  _first_line(root), delay)  # fmt: skip
+                    else:
+                        log.warning("mqtt: session taken over again (%d times); retrying in %.0f s",
+                                    self.counters["session_taken_over"], delay)  # fmt: skip
+                elif isinstance(root, ClosedByBroker) and began is not None and not stable:
+                    self.counters["closed_by_broker"] += 1
+                    short_sessions += 1
+                    if short_sessions == SHORT_SESSIONS_WARN and not short_logged:
+                        short_logged = True
+                        log.warning("mqtt: the broker closed %d sessions in a row within %.0f s of connecting, without "
+                                    'a reason: is another client connecting with client_id "%s" (two bridges '
+                                    "with one mqtt.client_id take the session from each other)? Reconnecting "
+                                    "with a growing backoff", short_sessions, STABLE_SESSION_S,
+                                    settings.client_id)  # fmt: skip
+                    else:
+                        log.warning("mqtt: %s; reconnecting", _first_line(root))
                 elif isinstance(root, MqttError | OSError | TimeoutError):
                     log.warning("mqtt: %s; reconnecting", _first_line(root))
                 else:
@@ -333,15 +460,13 @@ class MqttSink:
                 self._canary_live = False
                 self._canary_sent.clear()  # what was on its way when the session ended proves nothing
                 self._canary_early = 0
-            await asyncio.sleep(backoff.next_delay())
+            self.retry_in_s = delay if delay is not None else self.backoff.next_delay()
+            await asyncio.sleep(self.retry_in_s)
 
     async def _session(self, client: MqttClient) -> None:
-        topic = f"{self.base}/bridge/state"
-        refusal = await client.publish(topic, ONLINE, qos=1, retain=True)
-        if refusal is not None:
-            self._refused(topic, refusal)
+        await self._publish_retained(client, self.state_topic, ONLINE)
         self._dirty = dict(self._states)  # republish every retained state on every connect
-        filters = []
+        filters = [(self.stats_topic, 0)]  # another bridge's stats under our base topic: a clash
         if self.commands_enabled:
             filters.append((f"{self.base}/+/cmd/+", 1))
         if self.fixes_enabled:
@@ -402,20 +527,19 @@ class MqttSink:
                 if self._dirty:
                     states, self._dirty = self._dirty, {}
                     try:
-                        refusals = await asyncio.gather(*(client.publish(t, p, qos=1, retain=True)
-                                                          for t, p in states.items()))  # fmt: skip
+                        await asyncio.gather(*(self._publish_retained(client, t, p) for t, p in states.items()))
                     except BaseException:
                         self._dirty = {**states, **self._dirty}
                         raise
-                    for t, refusal in zip(states, refusals, strict=True):
-                        if refusal is not None:
-                            self._refused(t, refusal)
                 if not inflight:
                     self._last_ack = time.monotonic()  # the timeout counts from the first unacknowledged message
                 batch = self.queue.take(min(BATCH, MAX_INFLIGHT - len(inflight)))
                 for i, item in enumerate(batch):
                     try:
                         mid = client.publish_nowait(item[0], item[1], qos)
+                    except PacketTooLarge as exc:
+                        self._too_large(exc)
+                        continue
                     except MqttError:
                         self.queue.push_front(batch[i:])
                         raise
@@ -446,6 +570,9 @@ class MqttSink:
     def _received(self, message: Message, prefix: list[str]) -> None:
         if message.topic == self.canary_topic:
             self._canary_back()
+            return
+        if message.topic == self.stats_topic:
+            self._other_bridge(message.payload)
             return
         parts = message.topic.split("/")
         if len(parts) == len(prefix) + 2 and parts[-1] == "fix":

@@ -21,6 +21,13 @@ reason code, and its SUBACK result needs its private paho client to read in cont
   - MQTT 5 CONNECT carries Maximum Packet Size, so the broker never sends a bigger packet (it
     drops it for this client); MQTT 3.1.1 has no such field and paho reads any packet whole,
     so there the broker's own `max_packet_size` is the only bound.
+  - the other way round, the broker's CONNACK may carry its own Maximum Packet Size (MQTT 5): a
+    publish that would be bigger is never sent (a broker disconnects a client that sends one, and
+    a retained state re-sent first on every connect would then loop): PacketTooLarge instead.
+  - why a connection ended is told apart: the broker's DISCONNECT reason (MQTT 5; "Session taken
+    over" when another client connected with this client id), the broker closing the socket
+    without one, or no answer within keepalive_s. Only the broker closing the socket on an MQTT 5
+    CONNECT reads as "does not speak MQTT 5"; a CONNACK slower than keepalive_s is a slow broker.
 What a 3.1.1 broker cannot say: a refused publish is acknowledged like a delivered one (the
 sink's self-subscription canary counts them instead); QoS 2's PUBREC reason code is ignored by
 paho 2.x, and QoS 0 has no acknowledgement at all.
@@ -28,7 +35,12 @@ paho 2.x, and QoS 0 has no acknowledgement at all.
 Errors (all MqttError):
     MqttError             the connection failed or was lost; the caller reconnects
      +-- ConnectRefused   the broker answered CONNECT with a refusal (reason in the text)
-          +-- ProtocolRefused   ...because of the protocol version: names mqtt.protocol
+     |    +-- ProtocolRefused   ...because of the protocol version: names mqtt.protocol
+     +-- SessionTakenOver the broker gave the session to another client with the same client id
+     +-- ClosedByBroker   the broker closed the socket without a reason (an MQTT 3.1.1 broker's
+     |                    only way to end a session; some MQTT 5 brokers' on a takeover too)
+     +-- PacketTooLarge   one publish was not sent (bigger than the broker takes); the
+                          connection is fine and the caller goes on with the next message
 """
 
 from __future__ import annotations
@@ -62,6 +74,9 @@ MISC_LOOP_S: Final = 1.0  # paho's loop_misc: keepalive pings and its own timeou
 INCOMING_BATCH: Final = 64
 #: paho's CONNACK codes for "wrong protocol version": 3.1.1's return code 1, MQTT 5's 0x84
 _VERSION_REFUSED: Final = frozenset({1, 0x84})
+SESSION_TAKEN_OVER: Final = 0x8E  # MQTT 5 DISCONNECT reason code
+_KEEPALIVE_TIMEOUT: Final = 0x8D  # what paho reports for its own keepalive timeout
+_NORMAL: Final = 0x00
 
 #: (mid, refusal reason or None): a publish acknowledged by the broker
 AckHandler = Callable[[int, str | None], None]
@@ -92,6 +107,29 @@ def _retrieve(fut: asyncio.Future[Any]) -> None:
 
 class ProtocolRefused(ConnectRefused):
     """The broker does not speak the configured MQTT version (a config problem, not transient)."""
+
+
+class SessionTakenOver(MqttError):
+    """The broker ended this session because another client connected with its client id."""
+
+
+class ClosedByBroker(MqttError):
+    """The broker (or something on the way) closed the socket without saying why."""
+
+
+class PacketTooLarge(MqttError):
+    """This one publish is bigger than the broker's Maximum Packet Size: it was not sent."""
+
+    def __init__(self, topic: str, size: int, limit: int) -> None:
+        super().__init__(f"Packet too large: {size} bytes, the broker takes at most {limit} (not sent)")
+        self.topic, self.size, self.limit = topic, size, limit
+
+
+def publish_size(topic: str, payload: bytes, qos: int, protocol: Protocol) -> int:
+    """The bytes of the PUBLISH packet paho writes (what a broker's Maximum Packet Size counts)."""
+    remaining = 2 + len(topic.encode()) + len(payload) + (2 if qos else 0) + (1 if protocol is Protocol.V5 else 0)
+    length_bytes = 1 + (remaining >= 128) + (remaining >= 16_384) + (remaining >= 2_097_152)
+    return 1 + length_bytes + remaining
 
 
 @dataclass(frozen=True, slots=True)
@@ -183,6 +221,8 @@ class MqttClient:
         self._misc: asyncio.Task[None] | None = None
         self._fd = -1
         self._loop_thread = -1
+        #: the broker's Maximum Packet Size from its CONNACK (MQTT 5), None: it named none
+        self.broker_max_packet: int | None = None
         self._paho = self._build()
 
     @property
@@ -237,7 +277,10 @@ class MqttClient:
             self._close()
             raise MqttError(f"no CONNACK from {s.url} within {CONNECT_TIMEOUT_S:.0f} s") from None
         if not self._connected.done():
+            lost = self._lost.exception()
             self._close()
+            if not isinstance(lost, ClosedByBroker):  # (our keepalive ran out: a slow broker, not a refusal)
+                raise MqttError(f"no CONNACK: {lost} (a slow broker, not a protocol problem)") from None
             if s.protocol is Protocol.V5:
                 # paho reports no reason: the broker closed the connection on an MQTT 5 CONNECT
                 raise ProtocolRefused(f"{s.url} closed the connection before acknowledging an MQTT 5 CONNECT "
@@ -302,8 +345,12 @@ class MqttClient:
 
     def publish_nowait(self, topic: str, payload: bytes, qos: int, retain: bool = False) -> int | None:
         """Hand a message to paho: its mid (acknowledged later through on_ack), or None when
-        it is already written (QoS 0). Raises MqttError when paho refuses it (disconnected)."""
+        it is already written (QoS 0). Raises MqttError when paho refuses it (disconnected), and
+        PacketTooLarge, having sent nothing, when it is bigger than the broker takes."""
         self.check()
+        limit = self.broker_max_packet
+        if limit is not None and (size := publish_size(topic, payload, qos, self.protocol)) > limit:
+            raise PacketTooLarge(topic, size, limit)
         info = self._paho.publish(topic, payload, qos, retain)
         if info.rc != paho.MQTT_ERR_SUCCESS:
             raise MqttError(f"could not publish: {paho.error_string(info.rc)}")
@@ -311,7 +358,8 @@ class MqttClient:
 
     async def publish(self, topic: str, payload: bytes, qos: int = 1, retain: bool = False,
                       timeout: float = CONNECT_TIMEOUT_S) -> str | None:  # fmt: skip
-        """Publish and wait for the acknowledgement: None, or the broker's refusal reason."""
+        """Publish and wait for the acknowledgement: None, or the broker's refusal reason
+        (PacketTooLarge, as publish_nowait, when it was not sent)."""
         assert self._loop is not None
         fut: asyncio.Future[str | None] = self._loop.create_future()
         mid = self.publish_nowait(topic, payload, qos, retain)
@@ -394,6 +442,8 @@ class MqttClient:
         if fut is None or fut.done():
             return
         if not rc.is_failure:
+            limit = getattr(props, "MaximumPacketSize", None)
+            self.broker_max_packet = limit if isinstance(limit, int) and limit > 0 else None
             fut.set_result(None)
         elif rc.value in _VERSION_REFUSED and self.protocol is Protocol.V5:
             fut.set_exception(
@@ -410,7 +460,22 @@ class MqttClient:
             fut.set_exception(ConnectRefused(f"{self.settings.url} refused the connection: {rc}"))
 
     def _on_disconnect(self, client: paho.Client, userdata: Any, flags: Any, rc: ReasonCode, props: Any = None) -> None:
-        self._fail(MqttError(f"disconnected: {rc}" if rc.is_failure or rc.value else "disconnected"))
+        self._fail(self._why_disconnected(bool(getattr(flags, "is_disconnect_packet_from_server", False)), rc))
+
+    def _why_disconnected(self, from_broker: bool, rc: ReasonCode) -> MqttError:
+        """paho reports a socket the broker closed as "Unspecified error", like a DISCONNECT that
+        says so: the flag tells them apart, and each gets a sentence that says what happened."""
+        s = self.settings
+        if from_broker and rc.value == SESSION_TAKEN_OVER:
+            return SessionTakenOver(f'{s.url} gave this session to another client with client_id "{s.client_id}" '
+                                    f"(MQTT 5 DISCONNECT: {rc})")  # fmt: skip
+        if from_broker:
+            return MqttError(f"{s.url} disconnected this client: {rc}")
+        if rc.value == _KEEPALIVE_TIMEOUT:
+            return MqttError(f"no answer from {s.url} within keepalive_s ({s.keepalive_s} s)")
+        if rc.value == _NORMAL:
+            return MqttError("disconnected")
+        return ClosedByBroker(f"{s.url} closed the connection without a reason")
 
     def _on_publish(self, client: paho.Client, userdata: Any, mid: int, rc: ReasonCode, props: Any) -> None:
         refusal = str(rc) if rc.is_failure else None
