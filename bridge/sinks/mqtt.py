@@ -36,8 +36,9 @@ client id says so in MQTT 5 ("Session taken over"): logged as that, counted
 TAKEOVER_BACKOFF_MAX_S, so two bridges with one client id do not take it from each other
 many times a second. A broker that just closes the socket (MQTT 3.1.1, and Mosquitto 2.0 with
 MQTT 5 on a takeover) says nothing: the reconnect backoff is reset only by a session that lasted
-STABLE_SESSION_S, and SHORT_SESSIONS_WARN such short sessions in a row are logged once, naming
-the client id as a likely cause.
+STABLE_SESSION_S, and after SHORT_SESSIONS_WARN such short sessions in a row (with no failed
+connect between them, which a broker restart would show) it is logged once, naming the client
+id as a likely cause, and the takeover backoff applies.
 
 Packet size: a publish bigger than the broker's CONNACK Maximum Packet Size is never sent: it is
 dropped, counted (`too_large`, and as a refusal of its topic) and logged once per topic.
@@ -418,9 +419,10 @@ class MqttSink:
                 self.counters["disconnects"] += 1
                 root = _root(exc)
                 stable = began is not None and time.monotonic() - began >= STABLE_SESSION_S
+                if stable or began is None:  # (a failed connect between them: a broker restart, not a clash)
+                    short_sessions = 0
                 if stable:
                     self.backoff.reset()
-                    short_sessions = 0
                 if isinstance(root, ProtocolRefused):
                     self.counters["protocol_refused"] += 1
                     if not refusal_logged:  # a config problem: said once (until a connect), then counted
@@ -441,13 +443,16 @@ class MqttSink:
                 elif isinstance(root, ClosedByBroker) and began is not None and not stable:
                     self.counters["closed_by_broker"] += 1
                     short_sessions += 1
+                    if short_sessions >= SHORT_SESSIONS_WARN:  # most likely a takeover the broker does not name
+                        delay = self.takeover_backoff.next_delay()
                     if short_sessions == SHORT_SESSIONS_WARN and not short_logged:
                         short_logged = True
                         log.warning("mqtt: the broker closed %d sessions in a row within %.0f s of connecting, without "
                                     'a reason: is another client connecting with client_id "%s" (two bridges '
-                                    "with one mqtt.client_id take the session from each other)? Reconnecting "
-                                    "with a growing backoff", short_sessions, STABLE_SESSION_S,
-                                    settings.client_id)  # fmt: skip
+                                    "with one mqtt.client_id take the session from each other), or does the broker "
+                                    "refuse something it cannot name (MQTT 3.1.1)? Retrying in %.0f s, longer each "
+                                    "time (counted in mqtt.closed_by_broker)", short_sessions, STABLE_SESSION_S,
+                                    settings.client_id, delay)  # fmt: skip
                     else:
                         log.warning("mqtt: %s; reconnecting", _first_line(root))
                 elif isinstance(root, MqttError | OSError | TimeoutError):

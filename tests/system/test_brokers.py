@@ -22,7 +22,6 @@ import aiomqtt
 import pytest
 
 from bridge import config as config_mod
-from bridge.backoff import BACKOFF_INITIAL_S
 from bridge.sinks.mqtt import SHORT_SESSIONS_WARN, TAKEOVER_BACKOFF_INITIAL_S, MqttSink
 from bridge.sinks.mqtt_client import MqttClient, MqttError, ProtocolRefused, client_settings
 from tests.support import MOSQUITTO, ROOT_USER, Proc, cli, free_port, uart_source, until, wait_port, write_config
@@ -182,7 +181,8 @@ async def test_sessions_the_broker_keeps_closing_back_off_and_name_the_client_id
 ) -> None:
     """Mosquitto 2.0 closes the old connection of a client id taken over without a DISCONNECT: the
     bridges saw "Unspecified error" and took it from each other 52 times in 30 s, because every
-    connect reset the backoff. Short sessions do not reset it now, and they are named."""
+    connect reset the backoff. Short sessions do not reset it, three in a row are named and
+    waited out like a takeover."""
     caplog.set_level(logging.INFO, "accelbridge.mqtt")
     with _mosquitto(tmp_path) as port:
         a, b = MqttSink(_cfg(port, client_id="twin")), MqttSink(_cfg(port, client_id="twin"))
@@ -191,8 +191,8 @@ async def test_sessions_the_broker_keeps_closing_back_off_and_name_the_client_id
                         >= SHORT_SESSIONS_WARN, 40, "sessions closed by the broker")  # fmt: skip
             loser = a if a.counters["closed_by_broker"] >= SHORT_SESSIONS_WARN else b
             delay = loser.retry_in_s
-    # each short session doubled the backoff's ceiling: after the third, the wait is >= its half
-    assert delay >= BACKOFF_INITIAL_S * 2 ** (SHORT_SESSIONS_WARN - 1) / 2, (delay, loser.counters)
+    # after the third short session in a row, the wait is a takeover's (at least half of it: jitter)
+    assert delay >= TAKEOVER_BACKOFF_INITIAL_S / 2, (delay, loser.counters)
     messages = [r.getMessage() for r in caplog.records]
     named = [m for m in messages if "sessions in a row" in m]
     assert 1 <= len(named) <= 2 and '"twin"' in named[0], messages[-10:]  # (once per bridge at most)
@@ -206,7 +206,7 @@ async def test_two_bridges_on_one_base_topic_are_detected(tmp_path: pathlib.Path
     """Each says so once in its log; `status` names both instances. The second runs MQTT 3.1.1,
     which returns a client's own messages to it (so its own stats must not count)."""
     with _mosquitto(tmp_path) as port:
-        procs = []
+        procs, codes = [], []
         for name, protocol in (("a", "5"), ("b", "3.1.1")):
             cfg = write_config(tmp_path / f"{name}.toml", f'[bridge]\nstate_dir = "state-{name}"\n[mqtt]\n'
                                f'url = "mqtt://127.0.0.1:{port}"\nclient_id = "bridge-{name}"\n'
@@ -216,11 +216,12 @@ async def test_two_bridges_on_one_base_topic_are_detected(tmp_path: pathlib.Path
             errs = [tmp_path / "a.err", tmp_path / "b.err"]
             await until(lambda: all(e.exists() and "another bridge" in e.read_text() for e in errs), 30,
                         "both bridges logged the clash")  # fmt: skip
-            status = await asyncio.to_thread(cli, "status", "--config", str(tmp_path / "a.toml"), "--wait", "1.5",
-                                             env={**os.environ, "COLUMNS": "200"})  # fmt: skip
+            status = await asyncio.to_thread(cli, "status", "--config", str(tmp_path / "a.toml"), "--wait", "3")
+            codes = [procs[1].stop(signal.SIGINT)]  # its final "offline" now stands for the running one too
+            after = await asyncio.to_thread(cli, "status", "--config", str(tmp_path / "a.toml"), "--wait", "3")
         finally:
-            codes = [p.stop(signal.SIGINT) for p in procs]
-    assert codes == [0, 0]
+            codes += [p.stop(signal.SIGINT) for p in procs]
+    assert codes == [0, 0, 0]
     for err in errs:
         text = err.read_text()
         assert text.count("another bridge") == 1 and "mqtt.base_topic" in text, text[-2000:]
@@ -228,6 +229,7 @@ async def test_two_bridges_on_one_base_topic_are_detected(tmp_path: pathlib.Path
         assert len(final["base_topic_shared_with"]) == 1 and final["instance"] not in final["base_topic_shared_with"]
     assert status.returncode == 0, status.stderr
     assert "2 bridges publish under accelbridge" in status.stdout, status.stdout
+    assert "bridge: offline" in after.stdout and "publishes stats under accelbridge while" in after.stdout, after.stdout
 
 
 async def test_one_bridge_alone_reports_no_clash(tmp_path: pathlib.Path) -> None:
