@@ -86,10 +86,10 @@ def _take(out: dict[str, Any], base: str, topic: str, payload: bytes) -> None:
     elif leaf == "bridge/stats":
         try:
             stats = json.loads(payload)
-        except ValueError:
+        except (ValueError, RecursionError):  # (RecursionError: nested deeper than the parser goes)
             return _unreadable(out, topic, "not JSON")
         out["stats"] = stats
-        instance = (stats.get("mqtt") or {}).get("instance") if isinstance(stats, dict) else None
+        instance = _dict(_dict(stats).get("mqtt")).get("instance")
         if isinstance(instance, str) and instance not in out["instances"] and len(out["instances"]) < MAX_UNREADABLE:
             out["instances"].append(instance)
     elif leaf.endswith("/state") and leaf.count("/") == 1:
@@ -97,7 +97,7 @@ def _take(out: dict[str, Any], base: str, topic: str, payload: bytes) -> None:
             return _unreadable(out, topic, "the topic is not a node id")
         try:
             state = json.loads(payload)
-        except ValueError:
+        except (ValueError, RecursionError):
             return _unreadable(out, topic, "not JSON")
         if not isinstance(state, dict):
             return _unreadable(out, topic, f"a JSON {_JSON_KIND.get(type(state), 'value')}, not an object")

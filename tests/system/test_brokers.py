@@ -304,6 +304,7 @@ HOSTILE: dict[str, bytes] = {
     "5": b'"running"',
     "6": json.dumps({"online": True, "state": "[/]", "counters": [1, 2], "calibration": "x"}).encode(),
     "7": json.dumps({"online": "yes", "state": "[bold red]pwned[/bold red]", "mode": ":skull:"}).encode(),
+    "9": b"[" * 30_000 + b"]" * 30_000,  # JSON nested deeper than the parser recurses
     "8": json.dumps(
         {"online": True, "state": "\x1b[31mred\x1b]0;title\x07", "at": "soon", "counters": {"samples": "\x1b[2J"}}
     ).encode(),
@@ -317,6 +318,7 @@ async def test_status_refuses_hostile_states_and_renders_no_remote_markup(tmp_pa
                 await client.publish(f"accelbridge/{node}/state", payload, qos=1, retain=True)
             await client.publish("accelbridge/x1b/state", b"{}", qos=1, retain=True)  # not a node id
             await client.publish("accelbridge/bridge/state", b"online\x1b[5m", qos=1, retain=True)
+            await client.publish("accelbridge/bridge/stats", b'{"mqtt": [1], "x": "\\u001b[2J"}', qos=1, retain=True)
         cfg = write_config(tmp_path / "b.toml", f'[mqtt]\nurl = "mqtt://127.0.0.1:{port}"\n')
         table = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--wait", "1",
                                         env={**os.environ, "COLUMNS": "250"})  # fmt: skip
@@ -324,7 +326,7 @@ async def test_status_refuses_hostile_states_and_renders_no_remote_markup(tmp_pa
     assert table.returncode == 0 and "Traceback" not in table.stderr, table.stderr[-2000:]
     out = table.stdout
     assert "\x1b" not in out and "\x07" not in out, repr(out)
-    for node, why in (("1", "not JSON"), ("2", "a JSON array"), ("3", "a JSON number"), ("4", "a JSON null"),
+    for node, why in (("1", "not JSON"), ("9", "not JSON"), ("2", "a JSON array"), ("3", "a JSON number"), ("4", "a JSON null"),
                       ("5", "a JSON string")):  # fmt: skip
         assert f"accelbridge/{node}/state: refused ({why}, not an object" in out or (
             why == "not JSON" and f"accelbridge/{node}/state: refused (not JSON)" in out
@@ -334,9 +336,9 @@ async def test_status_refuses_hostile_states_and_renders_no_remote_markup(tmp_pa
     assert "[/]" in out and "[bold red]pwned[/bold red]" in out and ":skull:" in out, out
     assert "?[31mred" in out, out
     rows = {x.strip("│ ").split(" ")[0]: x for x in out.splitlines() if x.startswith("│")}
-    assert set(rows) >= {"6", "7", "8"} and not set(rows) & {"1", "2", "3", "4", "5"}, out
+    assert set(rows) >= {"6", "7", "8"} and not set(rows) & {"1", "2", "3", "4", "5", "9"}, out
     assert re.search(r"│\s+no\s+│", rows["7"]), rows["7"]  # "online": "yes" is not true
-    assert as_json.returncode == 0 and json.loads(as_json.stdout)["unreadable"] == 6
+    assert as_json.returncode == 0 and json.loads(as_json.stdout)["unreadable"] == 7
 
 
 # --- what a broker's CONNACK says, and what it does not ------------------------------------------------
