@@ -7,14 +7,30 @@ from __future__ import annotations
 import json
 import pathlib
 import signal
+from collections.abc import Iterator
 
 import aiomqtt
+import pytest
 
 from bridge.core.commands import LOG_BURST
 from tests.support import PrivateBroker, Proc, stats_until, uart_source, write_config
 
 NODE = 41
 FLOOD = 2000
+
+
+@pytest.fixture
+def broker(tmp_path: pathlib.Path) -> Iterator[PrivateBroker]:
+    """A private Mosquitto that queues the whole flood for the bridge: its default
+    max_queued_messages (1000) dropped the flood's tail whenever load slowed the bridge's
+    reading ("Outgoing messages are being dropped"), and the counts below never came."""
+    b = PrivateBroker(tmp_path)
+    b.conf.write_text(b.conf.read_text() + f"max_queued_messages {4 * FLOOD}\n")
+    b.start()
+    try:
+        yield b
+    finally:
+        b.stop()
 
 
 async def test_commands_refused_limited_and_logged_in_bounds(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
