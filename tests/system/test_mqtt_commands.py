@@ -7,14 +7,30 @@ from __future__ import annotations
 import json
 import pathlib
 import signal
+from collections.abc import Iterator
 
 import aiomqtt
+import pytest
 
 from bridge.core.commands import LOG_BURST
 from tests.support import PrivateBroker, Proc, stats_until, uart_source, write_config
 
 NODE = 41
 FLOOD = 2000
+
+
+@pytest.fixture
+def broker(tmp_path: pathlib.Path) -> Iterator[PrivateBroker]:
+    """A private Mosquitto that queues the whole flood for the bridge: its default
+    max_queued_messages (1000) dropped the flood's tail whenever load slowed the bridge's
+    reading ("Outgoing messages are being dropped"), and the counts below never came."""
+    b = PrivateBroker(tmp_path)
+    b.conf.write_text(b.conf.read_text() + f"max_queued_messages {4 * FLOOD}\n")
+    b.start()
+    try:
+        yield b
+    finally:
+        b.stop()
 
 
 async def test_commands_refused_limited_and_logged_in_bounds(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
@@ -51,7 +67,10 @@ burst = 2
                 await client.publish("accelbridge/0/cmd/request_status", b"0", qos=1)  # broadcast
             for _ in range(FLOOD):
                 await client.publish(f"{topic}/launch", b"0", qos=1)
-        running = await stats_until(broker.port, lambda s: s["service"].get("commands_refused_not_allowed") == FLOOD)
+        # at least: an exact count never seen (one lost or repeated under load) would hide what the asserts below say
+        running = await stats_until(
+            broker.port, lambda s: s["service"].get("commands_refused_not_allowed", 0) >= FLOOD, timeout=45
+        )
     finally:
         assert bridge.stop(signal.SIGINT) == 0
         sim.stop()
@@ -59,6 +78,7 @@ burst = 2
     err = (tmp_path / "bridge.err").read_text()
     stats = json.loads(err.strip().splitlines()[-1])
     service, mqtt = stats["service"], stats["mqtt"]
+    assert service["commands_refused_not_allowed"] == FLOOD, service
     assert service["commands_refused_retained"] == 2
     assert service["commands_refused_empty"] == 1
     # one bucket per board: 2 tokens for 5 unicasts and 5 broadcasts together (not 2 each)
