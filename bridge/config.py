@@ -73,6 +73,7 @@ RANGES: Final[dict[str, Range]] = {
     "commands.burst": Range(1, 1000),
     "pipeline.calibration_s": Range(0.05, 60),
     "pipeline.calibration_deadline_s": Range(0, 3600),
+    "pipeline.start_velocity_sd_mps": Range(0, 1000),
     "pipeline.qc": Range(1e-6, 1e9),  # tools/qc_sweep.py runs 10..1e7 (docs/accuracy.md)
     "pipeline.zupt_sd_mps": Range(1e-6, 10),
     "pipeline.position_sd_m": Range(1e-6, 100),
@@ -150,6 +151,10 @@ class PipelineConfig:
     calibration_s: float = 1.0
     #: a node moving at start-up waits this long for a rest before its calibration is taken anyway
     calibration_deadline_s: float = 10.0
+    #: the velocity sd a raw node's filter starts with, until its first rest: a start cannot be known
+    #: to be at rest (constant velocity reads as rest). 0: taken as at rest, the filter starting
+    #: after the start-up calibration instead of at its first sample
+    start_velocity_sd_mps: float = 10.0
     #: white-noise jerk spectral density, (m/s^3)^2/Hz; see docs/estimator.md for the choice
     qc: float = 10.0
     zupt_sd_mps: float = 0.002

@@ -23,6 +23,7 @@ import os
 import pathlib
 import tempfile
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any, Final
@@ -42,6 +43,22 @@ SAVE_RETRY_MAX_S: Final = 30.0
 REST_SD_MAX_G: Final = 0.02
 #: The rest mean's magnitude must be within this of 1 g.
 GRAVITY_TOLERANCE_G: Final = 0.15
+#: A rest's spread is its sensor's noise: on every axis the window's variance is at most this many
+#: times what its samples SPREAD_LAGS_S apart differ by (half the mean squared difference, averaged
+#: over the lags), which a move slow next to them leaves out. White noise gives 1, and so does a hand's
+#: tremor (4 Hz and up: its differences are as large); a still board, with its real 1/f noise and drift,
+#: up to 1.9; windows of a gentle move that passes the bounds above 6 and more (docs/decisions.md).
+SPREAD_RATIO_MAX: Final = 4.0
+#: The lags of that test (s; one sample at least): several, so that no tremor period fits them all.
+SPREAD_LAGS_S: Final = (0.025, 0.05, 0.1)
+#: ... and one sensor's three axes are about as noisy: at rest their noise variances differ by less
+#: than this factor (chip noise within 2x, the quantisation's share up to 3x more where the mean sits
+#: between two codes); the tail of a move in one axis' window makes it 20x to 700x.
+AXIS_NOISE_RATIO_MAX: Final = 16.0
+#: A start-up window whose noise variance is above this many times the stored calibration's, on
+#: some axis, contradicts it: the sensor did not get noisier, the board moved. (Two rests of one
+#: quantisation-limited sensor differ by up to about 4x: where the mean sits between two codes.)
+STORED_NOISE_RATIO_MAX: Final = 10.0
 
 
 class CalibrationSource(enum.StrEnum):
@@ -95,17 +112,42 @@ class Calibration:
 class RestAccumulator:
     """Collects per-conversion mean counts while a node rests."""
 
-    def __init__(self, needed: int) -> None:
+    def __init__(self, needed: int, period_s: float = 0.0) -> None:
         self.needed = needed
         self._sum = np.zeros(3)
         self._sq = np.zeros(3)
+        # SPREAD_LAGS_S in samples (none that the window cannot hold twice: no test there)
+        lags = {max(1, round(lag / period_s)) for lag in SPREAD_LAGS_S} if period_s > 0 else set()
+        self._lags = sorted(lag for lag in lags if 2 * lag < needed)
+        self._dsq = np.zeros((len(self._lags), 3))  # squared differences at each lag
+        self._recent: deque[np.ndarray] = deque(maxlen=max(self._lags, default=1))
         self.count = 0
 
     def add(self, counts: np.ndarray) -> bool:
         self._sum += counts
         self._sq += counts * counts
+        recent = self._recent
+        for i, lag in enumerate(self._lags):
+            if len(recent) >= lag:
+                d = counts - recent[-lag]
+                self._dsq[i] += d * d
+        recent.append(counts)
         self.count += 1
         return self.count >= self.needed
+
+    def spread_ratio(self, oversample: int) -> float:
+        """The window's variance over what its noise gives (SPREAD_RATIO_MAX), on the worst axis,
+        both floored at the quantisation's 1/(12 oversample) counts^2: about 1 at rest, far more for
+        a move. 0 where the window is too short for the lags (no evidence either way)."""
+        lags = [lag for lag in self._lags if self.count > 2 * lag]
+        if not lags:
+            return 0.0
+        floor = 1.0 / (12 * oversample)
+        mean = self._sum / self.count
+        var = np.maximum((self._sq / self.count - mean * mean) * self.count / (self.count - 1), floor)
+        noise = np.mean([self._dsq[i] / (2 * (self.count - lag)) for i, lag in enumerate(self._lags) if lag in lags],
+                        axis=0)  # fmt: skip
+        return float(np.max(var / np.maximum(noise, floor)))
 
     def result(self, *, oversample: int, counts_per_g: np.ndarray, default_zero: np.ndarray,
                sensitivity: Calibration | None = None) -> Calibration:  # fmt: skip
@@ -133,13 +175,30 @@ class RestAccumulator:
         tilt = math.degrees(math.acos(min(1.0, float(np.max(np.abs(g_vec))) / norm))) if norm > 0 else 0.0
         sd_g = np.sqrt(var) / cpg
         g_norm = float(np.linalg.norm(gravity if matrix is not None else (mean - zero) / cpg))
-        at_rest = bool(np.all(sd_g < REST_SD_MAX_G) and abs(g_norm - 1) < GRAVITY_TOLERANCE_G)
+        at_rest = bool(np.all(sd_g < REST_SD_MAX_G) and abs(g_norm - 1) < GRAVITY_TOLERANCE_G
+                       and self.spread_ratio(oversample) <= SPREAD_RATIO_MAX)  # fmt: skip
         # quantisation alone leaves a floor: an ideal, noiseless device must not get R = 0
         floor = (G0 / cpg) ** 2 / (12 * oversample)
         noise = np.maximum(var / cpg**2 * G0**2, floor)
+        at_rest = at_rest and axes_agree(noise)
         return Calibration(tuple(zero), tuple(cpg), tuple(gravity), tuple(noise), oversample, source,
                            at_rest, time.time(), tilt,
                            () if matrix is None else tuple(float(v) for v in matrix.ravel()))  # fmt: skip
+
+
+def axes_agree(noise_var: Any) -> bool:
+    """The three axes' noise variances are one sensor's at rest (AXIS_NOISE_RATIO_MAX)."""
+    noise = np.asarray(noise_var, dtype=float)
+    return bool(np.max(noise) <= AXIS_NOISE_RATIO_MAX * np.min(noise))
+
+
+def contradiction(fresh: Calibration, stored: Calibration) -> str | None:
+    """Why a fresh start-up calibration cannot be the same sensor at rest as the stored one, or None."""
+    ratio = fresh.noise_var_for(fresh.oversample) / stored.noise_var_for(fresh.oversample)
+    axis = int(np.argmax(ratio))
+    if not ratio[axis] <= STORED_NOISE_RATIO_MAX:
+        return f"{'xyz'[axis]} noise variance {float(ratio[axis]):.3g} times the stored one"
+    return None
 
 
 class CalibrationStore:

@@ -53,7 +53,7 @@ cdef class Estimator:
     cdef RestDetector _rest
 
     @cython.locals(x=double[::1], p=double[::1], i=Py_ssize_t, a=Py_ssize_t)
-    cdef void _start(self, double pos_var, double a0, double a1, double a2) noexcept
+    cdef void _start(self, double pos_var, double vel_var, double a0, double a1, double a2) noexcept
 
     @cython.locals(x=double[::1], p=double[::1], h=double, dt2=double, dt3=double, dt4=double, dt5=double, qc=double,
                    q00=double, q01=double, q02=double, q11=double, q12=double, q22=double, a=Py_ssize_t, b=Py_ssize_t,

@@ -306,11 +306,11 @@ class Estimator:
         self._window = self._rest.window
         self._rec = _zeros(self._window * _RS)
         self._pend = _zeros((self._window + 1) * 3)
-        self._start(0.0, 0.0, 0.0, 0.0)
+        self._start(0.0, 0.0, 0.0, 0.0, 0.0)
 
     # --- the filter (kalman.py) ------------------------------------------------------------
 
-    def _start(self, pos_var: float, a0: float, a1: float, a2: float) -> None:
+    def _start(self, pos_var: float, vel_var: float, a0: float, a1: float, a2: float) -> None:
         x, p = self._x, self._p
         for i in range(9):
             x[i] = 0.0
@@ -320,7 +320,7 @@ class Estimator:
             self._p_prior[i] = 0.0
         for a in range(3):
             p[9 * a] = pos_var
-            p[9 * a + 4] = pos_var
+            p[9 * a + 4] = vel_var
         p[8] = a0
         p[17] = a1
         p[26] = a2
@@ -336,10 +336,12 @@ class Estimator:
         self._hist_head = 0
         self._segment_truncated = False
 
-    def restart(self, pos_var: float, accel_var: Sequence[float] | np.ndarray) -> None:
-        """A fresh filter at the origin and at rest: position and velocity variance `pos_var`,
-        acceleration variance `accel_var` per axis. The bias is kept, and so are passes under way."""
-        self._start(float(pos_var), float(accel_var[0]), float(accel_var[1]), float(accel_var[2]))
+    def restart(self, pos_var: float, accel_var: Sequence[float] | np.ndarray, vel_var: float | None = None) -> None:
+        """A fresh filter at the origin with velocity 0: position variance `pos_var`, velocity
+        variance `vel_var` (None: `pos_var`), acceleration variance `accel_var` per axis. The bias
+        is kept, and so are passes under way."""
+        v = float(pos_var) if vel_var is None else float(vel_var)
+        self._start(float(pos_var), v, float(accel_var[0]), float(accel_var[1]), float(accel_var[2]))
 
     def _predict(self, dt: float) -> None:
         """F = [[1, dt, dt^2/2], [0, 1, dt], [0, 0, 1]], P = F P F^T + Q, symmetrised; each

@@ -58,6 +58,7 @@ import math
 import pathlib
 import sys
 import time
+from array import array
 from dataclasses import asdict, dataclass, replace
 from types import ModuleType
 from typing import Any, Final
@@ -69,8 +70,8 @@ from protocol.messages import ADC_MAX, OVERSAMPLE_MAX, OVERSAMPLE_MIN, PROTOCOL_
 
 from ..config import AnalogConfig, Config, PipelineConfig
 from . import estimator
-from .calibration import Calibration, CalibrationStore, RestAccumulator
-from .estimate import Estimate
+from .calibration import SPREAD_RATIO_MAX, Calibration, CalibrationStore, RestAccumulator, axes_agree, contradiction
+from .estimate import Estimate, EstimateKind
 from .estimator import STEP_BYTES, Estimator
 from .kalman import P, V
 from .params import FilterParams
@@ -84,6 +85,12 @@ log = logging.getLogger("accelbridge.pipeline")
 #: what a node runs: estimator.py's, or zupt.py's tracker with `rest_detector = "zupt"` (raw mode)
 AnyEstimator = Estimator | ZuptEstimator
 
+#: A raw node's start-up calibration holds its samples (k, seq, t and the three sums: 48 bytes
+#: each) so that the filter runs from the first one, where the node was met, once it is calibrated;
+#: beyond this many the oldest half is let go (the filter then starts later: 82 s at 100 Hz, 8 s
+#: at 1 kHz), which bounds the memory (393 kB a node) and the one call that runs them.
+HOLD_MAX_SAMPLES: Final = 8192
+_HELD: Final = 6  # doubles a held sample
 #: Position-mode frames of one seq are held until all six arrive or this many newer seqs show up.
 ASSEMBLY_DEPTH: Final = 4
 #: Supported sample periods. Below 100 us the rest window alone would hold thousands of steps;
@@ -127,6 +134,14 @@ FIX_REANCHOR_AFTER: Final = 5
 #: starts again at the board's position and velocity (`jumps`: the board's origin moved, or the
 #: bridge met it mid-travel).
 BOARD_POSITION_MAX_M: Final = FIX_POSITION_MAX_M
+
+
+class StartKind(enum.StrEnum):
+    """How a raw node's filter last started (its state's `start`)."""
+
+    REST = "rest"  # the start-up window was a rest by every test (calibration.py)
+    MOVING = "moving"  # it moved at start: a stored calibration, or a later window's, is in use
+    CALIBRATED = "calibrated"  # with a calibration at hand, no start-up window (a preset, a mode change)
 
 
 class NodeState(enum.StrEnum):
@@ -269,6 +284,7 @@ class NodePipeline:
         self._smoother_budget = int(config.smoother_budget_mb * MB) if budget is None else budget
         self._est: AnyEstimator | None = None
         self._zupt = False  # self._est is a ZuptEstimator
+        self._override_stored = False  # `recalibrate`: the next rest replaces a stored calibration it contradicts
         self._new_timeline()
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -283,6 +299,10 @@ class NodePipeline:
         self._wander: MeanWander | None = None
         self._moving_samples = 0  # samples of calibration windows refused for motion
         self._moving_logged = False
+        self._held = array("d")  # the start-up calibration's samples (HOLD_MAX_SAMPLES, _HELD)
+        self.start_kind: StartKind | None = None
+        #: the filter has seen a rest since it started (before, its velocity is unknown)
+        self.velocity_known = False
         self._bias = np.zeros(3)  # the new estimator's starting bias and its variance (it learns from there)
         self._bias_var = np.zeros(3)
         self._recovering = 0
@@ -293,6 +313,7 @@ class NodePipeline:
                     self.calibration, calibrate = self.preset, False
                 if self.calibration is not None and not calibrate:
                     self._r = self.calibration.noise_var_for(status.oversample)
+                    self.start_kind = StartKind.CALIBRATED
                     self._start_filter()
                     self.state = NodeState.RUNNING
                 else:
@@ -312,14 +333,16 @@ class NodePipeline:
 
     def _start_accumulator(self) -> None:
         needed = max(2, math.ceil(self.config.calibration_s / self.period_s))
-        self._accumulator = RestAccumulator(needed)
+        self._accumulator = RestAccumulator(needed, self.period_s)
         oversample = 1 if self.status is None else self.status.oversample
         self._wander = MeanWander(needed, 1.0 / (12 * oversample))
 
     def recalibrate(self) -> None:
-        """Run the rest calibration again from the next sample (the `recalibrate` command)."""
+        """Run the rest calibration again from the next sample (the `recalibrate` command): the
+        operator's word, so a rest that contradicts the stored calibration replaces it."""
         self.calibration = None
         self._new_timeline()
+        self._override_stored = True
 
     def restart(self) -> None:
         """A new timeline and filter, calibration kept (after an internal error: dispatch.py)."""
@@ -471,6 +494,8 @@ class NodePipeline:
         if self._zupt and est.report_changed:  # type: ignore[union-attr]  # (only a ZuptEstimator when set)
             est.report_changed = False  # type: ignore[union-attr]
             self.changed = True  # a rest accepted or retracted: the retained state says so
+        if not self.velocity_known:
+            self._saw_rest(out)
         if out and self.state is _DIVERGED:  # (none: a non-finite acceleration, counted as bad_value)
             self._recover()
         self.counters.estimates += len(out)
@@ -493,8 +518,10 @@ class NodePipeline:
             counts = mean_counts((msg.x, msg.y, msg.z), n)
             if self._wander is not None:
                 self._wander.add(counts)
+            if self._holds():
+                self._hold(msg.seq, t_sample, msg.x, msg.y, msg.z)
             if self._accumulator.add(counts):
-                self._finish_calibration()
+                return self._finish_calibration()
             return []
         if self.calibration is None:
             return []
@@ -508,10 +535,12 @@ class NodePipeline:
             return []
         return self._step_raw(est, msg.seq, t_sample, msg.x, msg.y, msg.z)
 
-    def _finish_calibration(self) -> None:
+    def _finish_calibration(self) -> list[Estimate]:
+        """A start-up window is complete: take it, or the stored calibration, or wait for the next
+        window; once calibrated, start the filter at the first sample held and run it over them."""
         accumulator, status = self._accumulator, self.status
         if accumulator is None or status is None:  # only called while calibrating
-            return
+            return []
         n = status.oversample
         fresh = accumulator.result(
             oversample=n,
@@ -520,14 +549,25 @@ class NodePipeline:
             sensitivity=self.six_position,
         )
         stored = self.store.load(self.node)
-        if fresh.at_rest:
+        against = None if stored is None or self._override_stored else contradiction(fresh, stored)
+        # the block means of a rest stay put (a move's tail at one end of the window moves them)
+        wanders = self._wander is not None and self._wander.decides and self._wander.moving()
+        if fresh.at_rest and not wanders and against is None:
             self.calibration = fresh
+            self.start_kind = StartKind.REST
             self.store.save(self.node, fresh)
         elif stored is not None:
-            # moving at start (a bridge restart mid-motion): the stored calibration is better
+            # moving at start (a bridge restart mid-motion): the stored calibration is better, and stays
+            if fresh.at_rest and against is not None:
+                log.warning("node %d: its start-up window contradicts the stored calibration (%s): taken as "
+                            "moving, the stored one is used and kept (`recalibrate` at rest replaces it)",
+                            self.node, against)  # fmt: skip
             self.calibration = Calibration(**{**asdict(stored), "source": "stored"})
-        elif self._wander is not None and not self._wander.moving():
+            self.start_kind = StartKind.MOVING
+        elif (self._wander is not None and not self._wander.moving()
+              and accumulator.spread_ratio(n) <= SPREAD_RATIO_MAX and axes_agree(fresh.noise_var_mps2)):  # fmt: skip
             self.calibration = fresh  # not a rest by calibration.py's bounds, but steady: a noisy sensor
+            self.start_kind = StartKind.REST
         else:
             # moving, nothing stored: wait for a rest, one window after another, until the deadline
             self.counters.calibration_moving += 1
@@ -540,10 +580,14 @@ class NodePipeline:
                     log.warning("node %d: moving during its start-up calibration (noise %.3g m/s^2): waiting for "
                                 "a rest, at most %g s", self.node, noise, deadline)  # fmt: skip
                 self._start_accumulator()
-                return
+                return []
             log.warning("node %d: no rest within %g s: calibration taken while moving (source moving_start, noise "
                         "%.3g m/s^2); expect drift, recalibrate at rest", self.node, deadline, noise)  # fmt: skip
             self.calibration = replace(fresh, source="moving_start")
+            self.start_kind = StartKind.MOVING
+        if self._moving_samples:  # a later window's rest: the node moved before it
+            self.start_kind = StartKind.MOVING
+        self._override_stored = False
         self.counters.calibrations += 1
         rest_samples = accumulator.count
         self._accumulator = self._wander = None
@@ -552,6 +596,44 @@ class NodePipeline:
         self._start_filter()
         self.state = NodeState.RUNNING
         self.changed = True
+        return self._run_held()
+
+    def _holds(self) -> bool:
+        """The filter will start at the first calibration sample (estimator.py's; zupt.py's starts
+        in the calibration's rest), so the samples are held until then."""
+        return self.config.start_velocity_sd_mps > 0 and self.config.rest_detector == "window"
+
+    def _hold(self, seq: int, t: float, x: int, y: int, z: int) -> None:
+        held = self._held
+        if len(held) >= HOLD_MAX_SAMPLES * _HELD:
+            del held[: HOLD_MAX_SAMPLES // 2 * _HELD]
+        held.extend((float(self._k), float(seq), t, float(x), float(y), float(z)))
+
+    def _run_held(self) -> list[Estimate]:
+        """The filter over the samples its calibration held, from the first: their filtered
+        estimates are late and dropped but the last (this sample's); smoothed ones go out (the
+        motion from where the node was met to its first rest, when it moved)."""
+        held, self._held = self._held, array("d")
+        est = self._est
+        if est is None or not held:
+            return []
+        out: list[Estimate] = []
+        last = len(held) - _HELD
+        for o in range(0, len(held), _HELD):
+            got = est.step_raw(int(held[o]), int(held[o + 1]), held[o + 2], held[o + 3], held[o + 4], held[o + 5])
+            if got is None:
+                return out + self._diverged()
+            self._saw_rest(got)
+            out += got if o == last else [e for e in got if e.kind == EstimateKind.SMOOTHED]
+        self.counters.estimates += len(out)
+        return out
+
+    def _saw_rest(self, out: list[Estimate]) -> None:
+        """The velocity is known from the filter's first rest on (its state says so)."""
+        for e in out:
+            if e.stationary and e.kind == EstimateKind.FILTERED:
+                self.velocity_known = self.changed = True
+                return
 
     def _params(self) -> FilterParams:
         """What the estimator is told about this node now (status, calibration, self._r)."""
@@ -591,11 +673,14 @@ class NodePipeline:
         return (float(r[0]), float(r[1]), float(r[2]))
 
     def _start_filter(self) -> None:
-        """A filter at the origin and at rest: a new estimator, or the node's restarted (after
-        a divergence: same calibration, bias kept, position unknown: LOST_VAR)."""
+        """A filter at the origin with velocity 0: a new estimator, or the node's restarted (after
+        a divergence: same calibration, bias kept, position unknown: LOST_VAR). Its velocity is
+        unknown (`start_velocity_sd_mps`) until its first rest: a start in motion cannot be told
+        from one at rest while the velocity is constant."""
         if self.status is None:  # only called with a status
             return
         pos_var = 0.0 if self.state is not NodeState.DIVERGED else LOST_VAR
+        vel_var = max(pos_var, self.config.start_velocity_sd_mps**2)
         if self._est is None:
             zupt = self.config.rest_detector != "window" and self.status.mode is Mode.RAW
             self._zupt = zupt
@@ -603,7 +688,8 @@ class NodePipeline:
             self._est = make(self._params(), node=self.node, counters=self.counters,
                              bias=self._bias.tolist(), bias_var=self._bias_var.tolist())  # fmt: skip
             self._fast_path_limits()
-        self._est.restart(pos_var, self._accel_var())
+        self._est.restart(pos_var, self._accel_var(), vel_var)
+        self.velocity_known = vel_var == 0.0 or self._zupt  # (zupt.py's starts in the calibration's rest)
 
     def _fast_path_limits(self) -> None:
         status = self.status
@@ -805,6 +891,8 @@ class NodePipeline:
             out.update(version=st.version, mode=st.mode.name.lower(), period_us=st.period_us,
                        oversample=st.oversample, flags=int(st.flags))  # fmt: skip
         out["calibration"] = None if self.calibration is None else self.calibration.summary()
+        if self.start_kind is not None:
+            out["start"] = {"kind": str(self.start_kind), "velocity_known": self.velocity_known}
         out["counters"] = asdict(self.counters)
         if isinstance(self._est, ZuptEstimator):  # rest_detector = "zupt": its rests and tilts
             out["rests"] = self._est.report()

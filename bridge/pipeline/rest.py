@@ -59,6 +59,11 @@ class MeanWander:
             self._block_sum = np.zeros(3)
             self._in_block = 0
 
+    @property
+    def decides(self) -> bool:
+        """The window had enough samples for its blocks (else `moving` is true whatever it held)."""
+        return len(self._means) >= self.BLOCKS and self._n >= 2
+
     def moving(self) -> bool:
         """True when the block means wander; with too few samples for blocks, always true."""
         if len(self._means) < self.BLOCKS or self._n < 2:

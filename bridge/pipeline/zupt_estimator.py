@@ -111,8 +111,12 @@ class ZuptEstimator:
         self._reported = (tr.accepted, tr.retracted)
         self.report_changed = False
 
-    def restart(self, pos_var: float, accel_var: Sequence[float] | np.ndarray) -> None:
-        """A fresh filter at the origin and at rest (position and velocity variance `pos_var`)."""
+    def restart(self, pos_var: float, accel_var: Sequence[float] | np.ndarray, vel_var: float | None = None) -> None:
+        """A fresh filter at the origin and at rest (position and velocity variance `pos_var`).
+        `vel_var` is not used: this detector starts in the start-up calibration's rest (zupt.py
+        ZuptDetector), which node.py takes only from a window that passed the rest tests, and
+        node.py starts it there, not at the first sample held (estimator.Estimator's start)."""
+        del vel_var
         self._start(float(pos_var), accel_var)
 
     # --- per sample ------------------------------------------------------------------------

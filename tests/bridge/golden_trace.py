@@ -72,7 +72,8 @@ def _six_position(store: CalibrationStore) -> None:
 
 def run(tmp: pathlib.Path, **dispatcher: Any) -> tuple[list[Any], Dispatcher]:
     """The trace's estimates (fed, then drained) and the Dispatcher that made them."""
-    cfg = config_mod.parse({"pipeline": {"max_segment_s": 6.0}})
+    # the start as the record's code took it: at rest when its calibration ends, velocity known
+    cfg = config_mod.parse({"pipeline": {"max_segment_s": 6.0, "start_velocity_sd_mps": 0.0}})
     store = CalibrationStore(tmp)
     _six_position(store)
     disp = Dispatcher(cfg, store=store, **dispatcher)

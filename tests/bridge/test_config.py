@@ -128,6 +128,11 @@ ROWS: list[tuple[str, dict, str]] = [
         {"pipeline": {"calibration_deadline_s": -1}},
         "pipeline.calibration_deadline_s: must be 0..3600 (got -1)",
     ),
+    (
+        "pipeline.start_velocity_sd_mps",
+        {"pipeline": {"start_velocity_sd_mps": -1}},
+        "pipeline.start_velocity_sd_mps: must be 0..1000 (got -1)",
+    ),
     ("pipeline.qc", {"pipeline": {"qc": -1.0}}, "pipeline.qc: must be 1e-06..1000000000 (got -1)"),
     ("pipeline.qc", {"pipeline": {"qc": "big"}}, "pipeline.qc: must be float (got str)"),
     ("pipeline.qc", {"pipeline": {"qc": INF}}, "pipeline.qc: must be finite"),

@@ -42,7 +42,8 @@ def test_time_comes_from_seq_not_from_arrival(tmp_path: pathlib.Path) -> None:
     pipe = _pipe(tmp_path)
     pipe.on_message(_status(), 999.0)
     est = [e for e in _feed(pipe, range(0, 300), jitter=0.05) if e.kind == "filtered"]
-    assert pipe.state == "running" and len(est) == 200  # 1 s (100 samples) of calibration first
+    # 1 s (100 samples) of calibration first: the filter then runs over them, its first estimate the 100th's
+    assert pipe.state == "running" and len(est) == 201
     t = np.array([e.t for e in est])
     np.testing.assert_allclose(np.diff(t), 0.01, rtol=1e-9)  # host jitter of 50 ms does not enter
     assert all(e.stationary for e in est[-50:])
@@ -77,7 +78,8 @@ def test_reboot_reinitialises(tmp_path: pathlib.Path) -> None:
     pipe.on_message(_status(), 5.0)  # BOOTED again
     assert pipe.counters.reboots == 1 and pipe.state == "calibrating"
     est = _feed(pipe, range(0, 150), t0=5.0)
-    assert pipe.counters.calibrations == 2 and est and est[0].t == pytest.approx(5.0 + 1.0)
+    first = next(e for e in est if e.kind == "filtered")
+    assert pipe.counters.calibrations == 2 and first.t == pytest.approx(5.0 + 0.99)
     # a seq far back without a status is a reboot all the same
     _feed(pipe, range(150, 300), t0=5.0)
     _feed(pipe, range(0, 10), t0=9.0)

@@ -346,7 +346,9 @@ def test_a_non_finite_or_absurd_arrival_time_never_becomes_a_sample_time(kernel:
     assert pipe.counters.bad_time == 5 and pipe.counters.samples == 0
     for s in range(5, 200):
         out += disp.feed(1000.0 + s * 0.01, _rest(s, rng))
-    assert out and out[0].t == pytest.approx(1000.0 + 1.05)  # the first finite time anchors the timeline
+    assert out and out[0].t == pytest.approx(1000.0 + 0.05)  # the first finite time anchors the timeline
+    first_filtered = next(e for e in out if e.kind == "filtered")  # (smoothed ones: the calibration's samples)
+    assert first_filtered.t == pytest.approx(1000.0 + 1.04)  # the 100th sample completes the calibration
     _check(out)
     # a reboot (seq far back) needs a new anchor: a bad time then waits for a good one again
     out = disp.feed(bad, _rest(3, rng)) + disp.feed(bad, _rest(4, rng))

@@ -62,11 +62,11 @@ def test_replay_tracks_truth_and_is_deterministic(tmp_path: pathlib.Path, suffix
         rms, zero = _rms(mine, truth), _rms_of_zero(mine, truth)
         assert rms < 2 * measured, (kind, node, rms)
         assert rms < zero / 8, (kind, node, rms, zero)  # far better than answering "at the origin"
-    # every sample after the 1 s calibration has a filtered estimate, in order
+    # every sample from the one that completes the 1 s calibration on has a filtered estimate, in order
     filtered = [e["seq"] for e in lines if e["kind"] == "filtered" and e["node"] == 5]
     assert filtered == list(range(filtered[0], filtered[0] + len(filtered)))
     samples = sum(1 for node, _ in truth if node == 5)
-    assert len(filtered) == samples - 100
+    assert len(filtered) == samples - 99
 
 
 def test_smoother_beats_the_filter(tmp_path: pathlib.Path) -> None:

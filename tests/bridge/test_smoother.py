@@ -98,7 +98,9 @@ def test_history_is_bounded_in_bytes(kernel: bool, period_us: int) -> None:
 
 
 def test_truncated_segment_is_smoothed_over_its_newest_part() -> None:
-    disp = _dispatcher(False, 10000, smoother_budget_mb=0.1)
+    # the start's velocity taken as known: with it unknown until a rest, the segment's covariance
+    # reaches 1e3 m^2 and the two RTS codes' rounding exceeds this test's 1e-12 m
+    disp = _dispatcher(False, 10000, smoother_budget_mb=0.1, start_velocity_sd_mps=0.0)
     pipe = disp.pipelines[1]
     cap = 100_000 // STEP_BYTES
     seq, snapshot, smoothed = 0, None, []

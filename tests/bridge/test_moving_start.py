@@ -1,0 +1,157 @@
+"""A bridge that starts, or restarts, while its board moves: the filter starts with the velocity
+unknown until its first rest and runs from the first sample it met (held through the start-up
+calibration), a start-up window that is not a rest by every test is never taken as one, and a
+calibration that contradicts the stored one is never saved over it (docs/decisions.md, "Pipeline:
+a start in motion"). The case: a 40 s shuttle of gentle 0.3 m moves (2 s each, 1.5 s rests), whose
+peak-velocity windows pass the rest bounds of calibration.py (sd under 0.02 g) all the same."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import pathlib
+from typing import Any, Final
+
+import numpy as np
+import pytest
+
+from bridge import config as config_mod
+from bridge.core.dispatch import Dispatcher
+from bridge.pipeline import NodePipeline
+from bridge.pipeline.calibration import Calibration, CalibrationStore
+from device_sim import scenarios
+from device_sim.board import SimBoard, Timing
+from device_sim.sensor import profile
+from protocol import Mode, RawSample, Status, StatusFlag
+from tests.support import KERNELS
+
+NODE: Final = 9
+DURATION_S: Final = 40.0
+#: where the case is joined: its start, rests (63, 739 is a move's tail), peak velocity (300, 1000),
+#: a move's deceleration (363), an onset (161), later moves (1587, 1932, 2622)
+JOINS: Final = (0, 63, 161, 300, 363, 739, 1000, 1587, 1932, 2622)
+
+
+def _shuttle(distance_m: float = 0.3, move_s: float = 2.0, rest_s: float = 1.5) -> scenarios.Scenario:
+    b = scenarios.PiecewiseBuilder().rest(scenarios.REST_S)
+    sign = 1.0
+    while b.t + move_s + rest_s <= DURATION_S:
+        b.move(b.p + np.array([sign * distance_m, 0.0, 0.0]), move_s).rest(rest_s)
+        sign = -sign
+    b.rest(DURATION_S - b.t + 1.0)
+    return scenarios.Scenario("shuttle", "0.3 m there and back, 1.5 s rests", DURATION_S + 1.0, b.build())
+
+
+_CASE: dict[str, Any] = {}
+
+
+def _case() -> tuple[list[tuple[float, Any]], dict[int, np.ndarray]]:
+    """The board's frames (100 Hz, oversample 8, datasheet sensor) and its true position per seq."""
+    if not _CASE:
+        board = SimBoard(node=NODE, scenario=_shuttle(), sensor=profile("datasheet"), timing=Timing(10000, 8), seed=2)
+        _CASE["frames"] = [(1.7e9 + t, m) for t, m in board.advance(DURATION_S)]
+        _CASE["truth"] = {row.seq: np.array(row.position) for row in board.truth}
+    return _CASE["frames"], _CASE["truth"]
+
+
+def _join(k: int, kernel: bool, store: CalibrationStore | None = None, **pipeline: Any) -> tuple[float, Dispatcher]:
+    """The bridge meets the board at sample k (its STATUS, then samples from k on): the final error
+    of the position measured from where it was met, and the Dispatcher."""
+    frames, truth = _case()
+    status = next(m for _, m in frames if isinstance(m, Status))
+    joined = [(frames[0][0], status)] + [(t, m) for t, m in frames if isinstance(m, RawSample) and m.seq >= k]
+    disp = Dispatcher(config_mod.parse({"pipeline": pipeline}), store=store or CalibrationStore(None), kernel=kernel)
+    out = []
+    for t, m in joined:
+        out += disp.feed(t, m)
+    filtered = [e for e in out if e.kind == "filtered"]
+    last = filtered[-1]
+    return float(np.linalg.norm(np.array(last.position) - (truth[last.seq] - truth[k]))), disp
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_joining_the_shuttle_anywhere_ends_where_a_clean_start_does(kernel: bool) -> None:
+    clean, _ = _join(0, kernel)
+    assert clean < 0.01
+    for k in JOINS if kernel else JOINS[2:6]:
+        error, disp = _join(k, kernel)
+        pipe = disp.pipelines[NODE]
+        # (before: 9 m at peak velocity, its calibration taken on the move as a rest)
+        assert error <= 0.02 + 2 * clean, (k, error)
+        assert pipe.calibration is not None and pipe.calibration.at_rest, k
+        assert max(pipe.calibration.noise_var_mps2) < 4 * min(pipe.calibration.noise_var_mps2), k
+        state = pipe.describe()["start"]
+        assert state["velocity_known"] and state["kind"] == ("rest" if k in (0, 63) else "moving"), (k, state)
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_a_restart_in_motion_keeps_the_good_stored_calibration(kernel: bool, tmp_path: pathlib.Path) -> None:
+    store = CalibrationStore(tmp_path)
+    clean, _ = _join(0, kernel, store)
+    good = store.load(NODE)
+    assert good is not None and good.at_rest
+    for k in (300, 1000):  # the bridge restarts at peak velocity
+        error, disp = _join(k, kernel, store)
+        pipe = disp.pipelines[NODE]
+        assert store.load(NODE) == good, k  # (before: overwritten with x noise 230x y's)
+        assert pipe.calibration is not None and pipe.calibration.source == "stored"
+        assert pipe.describe()["start"] == {"kind": "moving", "velocity_known": True}
+        assert error <= 0.02 + 2 * clean, (k, error)
+
+
+def test_a_rest_that_contradicts_the_stored_calibration_is_not_saved_unless_asked(
+    tmp_path: pathlib.Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A still board whose noise is 20x the stored calibration's: the sensor did not get noisier,
+    so the window is taken as motion (a vibrating stand, a conveyor): the stored one is used and
+    kept, with a warning. The operator's `recalibrate` at rest replaces it."""
+    store = CalibrationStore(tmp_path)
+    _join(0, False, store)
+    good = store.load(NODE)
+    assert good is not None
+    quiet = dataclasses.replace(good, noise_var_mps2=tuple(v / 20 for v in good.noise_var_mps2))
+    store.save(NODE, quiet)
+    with caplog.at_level(logging.WARNING):
+        _, disp = _join(0, False, store)
+    pipe = disp.pipelines[NODE]
+    assert store.load(NODE) == quiet and pipe.calibration is not None and pipe.calibration.source == "stored"
+    assert any("contradicts the stored calibration" in r.getMessage() for r in caplog.records)
+    # `recalibrate`: the next rest is the operator's word
+    frames, _ = _case()
+    pipe.recalibrate()
+    t0 = frames[-1][0] + 1.0
+    for i in range(150):
+        disp.feed(t0 + i * 0.01, RawSample(NODE, (5000 + i) & 0xFFFF, *_still(i)))
+    saved = store.load(NODE)
+    assert saved is not None and saved != quiet and saved.source == "rest" and pipe.calibration == saved
+
+
+def _still(i: int) -> tuple[int, int, int]:
+    """Sums of a board at rest, z up, with a count of noise (oversample 8)."""
+    rng = np.random.default_rng(i)
+    noise = rng.integers(-8, 9, 3)
+    return (512 * 8 + int(noise[0]), 512 * 8 + int(noise[1]), round(716.8 * 8) + int(noise[2]))
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_the_velocity_is_unknown_until_the_first_rest(kernel: bool) -> None:
+    """A node started with a calibration at hand (a preset) in the middle of a constant-velocity
+    stretch cannot know it moves: its velocity sd is start_velocity_sd_mps, its position sd grows
+    with it, and its state says so until the first rest."""
+    cfg = config_mod.parse({})
+    preset = Calibration((512.0,) * 3, (204.8,) * 3, (0.0, 0.0, 1.0), (1e-3,) * 3, 8, "rest", True, 0.0)  # type: ignore[arg-type]
+    disp = Dispatcher(cfg, kernel=kernel)
+    disp.add_pipeline(NodePipeline(NODE, config=cfg.pipeline, analog=cfg.analog(NODE), store=disp.store,
+                                   preset=preset, kernel=kernel))  # fmt: skip
+    disp.feed(0.0, Status(NODE, 1, Mode.RAW, 8, StatusFlag.STREAMING | StatusFlag.CALIBRATED, 10000))
+    pipe = disp.pipelines[NODE]
+    out = []
+    for i in range(20):  # 0.2 s: shorter than a rest takes to be found (rest_min_s)
+        out += disp.feed(0.01 * i, RawSample(NODE, i, *_still(i)))
+    assert pipe.describe()["start"] == {"kind": "calibrated", "velocity_known": False}
+    sd = out[-1].std[0]
+    assert sd > 1.0  # 0.19 s at 10 m/s sd (before: 0.0 m, the start taken as a rest)
+    for i in range(20, 100):
+        out += disp.feed(0.01 * i, RawSample(NODE, i, *_still(i)))
+    assert pipe.describe()["start"] == {"kind": "calibrated", "velocity_known": True}
+    assert out[-1].std[0] < 0.01
