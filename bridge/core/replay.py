@@ -53,6 +53,8 @@ class Sidecar:
     loads: dict[tuple[int, str], list[Calibration | None]] = field(default_factory=dict)
     actions: dict[int, deque[dict[str, Any]]] = field(default_factory=dict)
     bad_lines: int = 0
+    #: calibrations refused (calibration.calibration_problem), each with its reason: loaded as none
+    refused: list[str] = field(default_factory=list)
 
 
 def read_sidecar(path: pathlib.Path) -> Sidecar | None:
@@ -72,7 +74,11 @@ def read_sidecar(path: pathlib.Path) -> Sidecar | None:
                 raise TypeError("not an object")
             event = rec["event"]
             if event == "calibration":
-                cal = None if rec["calibration"] is None else _checked(calibration_from_dict(rec["calibration"]))
+                try:
+                    cal = None if rec["calibration"] is None else _checked(calibration_from_dict(rec["calibration"]))
+                except ValueError as exc:  # none a sensor could have: the live store would refuse it too
+                    out.refused.append(f"node {_node(rec)} {rec['kind']}: {exc}")
+                    cal = None
                 out.loads.setdefault((_node(rec), str(rec["kind"])), []).append(cal)
             elif event in ("fix", "command") and rec.get("after_t") is not None:
                 # normalised here, so that nothing in a sidecar can fail mid-replay
@@ -160,8 +166,11 @@ def replay(path: pathlib.Path, cfg: config_mod.Config, out: IO[bytes], fmt: str 
         "nodes": {str(n): p.describe()["counters"] for n, p in sorted(dispatcher.pipelines.items())},
     }
     if sidecar is not None:
-        summary["sidecar"] = {"applied": applied, "late": late, "not_reached": sum(map(len, actions.values())),
-                              "bad_lines": sidecar.bad_lines}  # fmt: skip
+        side: dict[str, object] = {"applied": applied, "late": late, "not_reached": sum(map(len, actions.values())),
+                                   "bad_lines": sidecar.bad_lines}  # fmt: skip
+        if sidecar.refused:
+            side["refused_calibrations"] = sidecar.refused
+        summary["sidecar"] = side
     if frames.skipped:
         summary["skipped_lines"] = frames.skipped
     if frames.stop is not None:

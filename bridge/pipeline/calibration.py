@@ -30,6 +30,8 @@ from typing import Any, Final
 
 import numpy as np
 
+from protocol.messages import ADC_MAX, OVERSAMPLE_MAX, OVERSAMPLE_MIN
+
 from ..backoff import Backoff
 from ..fs import describe, write_problem
 from .units import G0
@@ -240,13 +242,17 @@ class CalibrationStore:
             return pending
         path = self._path(node, kind)
         try:
-            return calibration_from_dict(json.loads(path.read_text()))
+            cal = calibration_from_dict(json.loads(path.read_text()))
+            if (kind == "six_position") != (cal.source == CalibrationSource.SIX_POSITION):
+                raise ValueError(f"a {kind} file holds a calibration of source {cal.source}")
+            return cal
         except FileNotFoundError:
             return None
         except (OSError, ValueError, TypeError, KeyError) as exc:  # there, but unreadable: not the same as none
             self.corrupt += 1
-            log.warning("state: %s cannot be used (%s: %s); node %d calibrates afresh and the file is "
-                        "overwritten at its next save", path, type(exc).__name__, exc, node)  # fmt: skip
+            then = ("runs on the configured [analog] sensitivity until `accelbridge calibrate` writes a new one"
+                    if kind == "six_position" else "calibrates afresh and the file is overwritten at its next save")  # fmt: skip
+            log.warning("state: %s cannot be used (%s: %s); node %d %s", path, type(exc).__name__, exc, node, then)
             return None
 
     def save(self, node: int, cal: Calibration, kind: str = "rest") -> None:
@@ -331,11 +337,69 @@ class ReadOnlyStore(CalibrationStore):
 
 
 def calibration_from_dict(data: dict[str, Any]) -> Calibration:
-    """A Calibration from its JSON form (asdict, lists for tuples); TypeError when keys do not fit."""
+    """A Calibration from its JSON form (asdict, lists for tuples): TypeError when keys do not fit,
+    ValueError (the reason) when it is not one a sensor could have (`calibration_problem`)."""
     if not isinstance(data, dict):
         raise TypeError(f"a calibration is a JSON object, not {type(data).__name__}")
     fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-    return Calibration(**fields)
+    cal = Calibration(**fields)
+    problem = calibration_problem(cal)
+    if problem is not None:
+        raise ValueError(problem)
+    return cal
+
+
+def _numbers(value: Any, n: int) -> list[float] | None:
+    """`value` as n finite numbers (bool is not one), or None."""
+    if not isinstance(value, tuple | list) or len(value) != n:
+        return None
+    if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+        return None
+    out = [float(v) for v in value]
+    return out if all(math.isfinite(v) for v in out) else None
+
+
+def calibration_problem(cal: Calibration) -> str | None:
+    """Why `cal` cannot be a calibration of this board's sensor, or None. Read from a state file or a
+    recording's sidecar, each field must hold what the pipeline divides by or multiplies with: a
+    zero or NaN sensitivity, a singular matrix, a noise of 0, would leave a node running that never
+    estimates, or stop a replay."""
+    if cal.source not in set(CalibrationSource):
+        return f"source {cal.source!r} is none of {', '.join(CalibrationSource)}"
+    triples = {name: _numbers(getattr(cal, name), 3) for name in ("zero_g_counts", "counts_per_g", "gravity_g",
+                                                                   "noise_var_mps2")}  # fmt: skip
+    for name, values in triples.items():
+        if values is None:
+            return f"{name} must be 3 finite numbers (got {getattr(cal, name)!r})"
+    zero, cpg, gravity, noise = (triples[k] or [] for k in ("zero_g_counts", "counts_per_g", "gravity_g",
+                                                              "noise_var_mps2"))  # fmt: skip
+    if not all(0 <= v <= ADC_MAX for v in zero):
+        return f"zero_g_counts {zero} outside the ADC's 0..{ADC_MAX}"
+    if not all(1 <= abs(v) <= ADC_MAX for v in cpg):  # 1 g under a count, or more than the ADC spans
+        return f"counts_per_g {cpg} outside 1..{ADC_MAX} in size"
+    six = cal.source == CalibrationSource.SIX_POSITION  # a fit: no gravity, and its noise is not R
+    if not six and not 0.5 <= math.hypot(*gravity) <= 1.5:
+        return f"gravity_g {gravity} is not about 1 g"
+    if not all(v > 0 if not six else v >= 0 for v in noise):
+        return f"noise_var_mps2 {noise} must be above 0"
+    if not isinstance(cal.oversample, int) or isinstance(cal.oversample, bool) or \
+            not OVERSAMPLE_MIN <= cal.oversample <= OVERSAMPLE_MAX:  # fmt: skip
+        return f"oversample {cal.oversample!r} outside {OVERSAMPLE_MIN}..{OVERSAMPLE_MAX}"
+    if not isinstance(cal.at_rest, bool):
+        return f"at_rest must be true or false (got {cal.at_rest!r})"
+    if _numbers((cal.created, cal.tilt_deg), 2) is None:
+        return "created and tilt_deg must be finite numbers"
+    if len(cal.g_per_count) != 0:
+        matrix = _numbers(cal.g_per_count, 9)
+        if matrix is None:
+            return "g_per_count must be empty or 9 finite numbers"
+        m = np.array(matrix).reshape(3, 3)
+        if float(np.linalg.det(m)) == 0.0:
+            return "g_per_count is singular"
+        sensitivity = np.diag(np.linalg.inv(m))
+        if not all(1 <= abs(v) <= ADC_MAX for v in sensitivity):
+            return f"g_per_count's sensitivity {sensitivity.round(3).tolist()} outside 1..{ADC_MAX} in size"
+    return None
 
 
 def write_atomic(path: pathlib.Path, text: str) -> None:
