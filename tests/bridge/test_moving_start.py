@@ -18,7 +18,7 @@ import pytest
 from bridge import config as config_mod
 from bridge.core.dispatch import Dispatcher
 from bridge.pipeline import NodePipeline
-from bridge.pipeline.calibration import Calibration, CalibrationStore
+from bridge.pipeline.calibration import Calibration, CalibrationStore, RestAccumulator
 from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
 from device_sim.sensor import profile
@@ -155,3 +155,26 @@ def test_the_velocity_is_unknown_until_the_first_rest(kernel: bool) -> None:
         out += disp.feed(0.01 * i, RawSample(NODE, i, *_still(i)))
     assert pipe.describe()["start"] == {"kind": "calibrated", "velocity_known": True}
     assert out[-1].std[0] < 0.01
+
+
+def _window(accel_mps2: np.ndarray, seed: int = 0) -> Calibration:
+    """RestAccumulator's result for 1 s at 100 Hz (oversample 8) of a board z up that feels
+    `accel_mps2` (100 samples, the same on x, y and z: a diagonal move, so that the axes agree)."""
+    rng = np.random.default_rng(seed)
+    acc = RestAccumulator(100, 0.01)
+    for a in accel_mps2:
+        g = np.array([a, a, a]) / 9.80665 + np.array([0.0, 0.0, 1.0])
+        sums = np.round(8 * (512 + 204.8 * g) + rng.normal(0, 3, 3))  # about 0.4 counts per conversion
+        acc.add(sums / 8)
+    return acc.result(oversample=8, counts_per_g=np.full(3, 204.8), default_zero=np.full(3, 512.0))
+
+
+def test_a_start_up_window_is_a_rest_only_if_its_spread_is_its_noise() -> None:
+    """Calibration.at_rest: a gentle move's window (a 0.3 m/s^2 hump, well inside the rest bounds,
+    its axes alike) is no rest; a still board and a hand's 8 Hz, 4 mg tremor are."""
+    t = np.arange(100) * 0.01
+    still, tremor, hump = np.zeros(100), 0.04 * np.sin(2 * np.pi * 8.0 * t), 0.3 * np.sin(np.pi * t)
+    assert _window(still).at_rest and _window(tremor).at_rest
+    moving = _window(hump)
+    assert max(np.sqrt(moving.noise_var_mps2)) / 9.80665 < 0.02  # (the bounds alone take it for a rest)
+    assert not moving.at_rest

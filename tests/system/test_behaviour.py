@@ -224,7 +224,10 @@ async def test_smoothed_topic_is_published_and_beats_the_filter(tmp_path: pathli
     for e in smoothed[:: max(1, len(smoothed) // 100)]:
         jsonschema.validate(e, SCHEMA)
     filtered = {e["seq"]: e for e in s.estimates()}
-    assert {e["seq"] for e in smoothed} <= set(filtered)  # one smoothed per filtered sample of a segment
+    # one smoothed per filtered sample of a segment, and the start-up calibration's samples (the filter
+    # ran over them once calibrated: their filtered estimates were late, not published)
+    assert all(e["seq"] < min(filtered) for e in smoothed if e["seq"] not in filtered)
+    smoothed = [e for e in smoothed if e["seq"] in filtered]
     rms_s, zero = _rms(smoothed, s.truth)
     rms_f, _ = _rms([filtered[e["seq"]] for e in smoothed], s.truth)
     assert rms_s < rms_f < zero / 5, (rms_s, rms_f, zero)

@@ -73,7 +73,7 @@ def _check_tracking(collector: Collector, truth: dict, samples: dict | None) -> 
     first 1.6 s arrive (calibration, the first STATUS); without (a pty, which drops what nobody
     reads before the bridge opens it, however long the bridge takes to start), every sample from
     the first estimate to the last one arrives and they span at least 2 s (a bridge that meets the
-    board moving waits for its next rest to calibrate)."""
+    board moving waits for its next rest to calibrate; its positions count from the first sample it met)."""
     est = collector.estimates()
     assert est, "no estimates arrived"
     for e in est[:: max(1, len(est) // 200)]:
@@ -85,8 +85,10 @@ def _check_tracking(collector: Collector, truth: dict, samples: dict | None) -> 
         else:
             span = mine[-1]["seq"] - mine[0]["seq"] + 1  # (no wrap: 16 s at 100 Hz)
             assert len(mine) == span and span >= 200, (node, len(mine), span)
-        # the origin is where the node was when it calibrated: the truth there (0 from a start at rest)
-        origin = np.asarray(truth[node, mine[0]["seq"]])
+        # the origin is where the bridge met the node (0 from a start at rest): its first sample, the
+        # first smoothed estimate's when the filter ran over the samples its calibration held
+        met = min(e["seq"] for e in collector.estimates("smoothed") + mine if e["node"] == node)
+        origin = np.asarray(truth[node, met])
         errors = [np.linalg.norm(np.subtract(e["position"], truth[node, e["seq"]] - origin)) for e in mine]
         rms = float(np.sqrt(np.mean(np.square(errors))))
         assert rms < 0.25, (node, rms)
