@@ -89,7 +89,7 @@ AnyEstimator = Estimator | ZuptEstimator
 #: each) so that the filter runs from the first one, where the node was met, once it is calibrated;
 #: beyond this many the oldest half is let go (the filter then starts later: 10 to 20 s before its
 #: rest at 100 Hz, 1 to 2 s at 1 kHz), which bounds the memory (98 kB a node) and the one call that
-#: runs them, smoothing included: 34 ms compiled, 0.6 s interpreted (docs/decisions.md).
+#: runs them, smoothing included: 13 to 34 ms compiled, 0.6 s interpreted (docs/decisions.md).
 HOLD_MAX_SAMPLES: Final = 2048
 _HELD: Final = 6  # doubles a held sample
 #: Position-mode frames of one seq are held until all six arrive or this many newer seqs show up.
