@@ -623,6 +623,7 @@ class NodePipeline:
         for o in range(0, len(held), _HELD):
             got = est.step_raw(int(held[o]), int(held[o + 1]), held[o + 2], held[o + 3], held[o + 4], held[o + 5])
             if got is None:
+                self.counters.estimates += len(out)
                 return out + self._diverged()
             self._saw_rest(got)
             out += got if o == last else [e for e in got if e.kind == EstimateKind.SMOOTHED]

@@ -63,7 +63,8 @@ async def test_pty_tcp_and_mqtt_outputs(tmp_path: pathlib.Path) -> None:
     geo = [json.loads(p) for t, p in published if t == "ab/7/geodetic"]
     assert 7 <= len(geo) <= 9
     steps = np.diff([g["t"] for g in geo])
-    assert np.allclose(steps, 0.25, atol=0.011)  # one epoch per period of estimate time
+    # the first epoch is the first estimate's, then one per period of estimate time, aligned to whole periods
+    assert 0 < steps[0] <= 0.25 + 0.011 and np.allclose(steps[1:], 0.25, atol=0.011)
     assert [t for t, _ in published if t.endswith("/nmea")] and geo[-1]["fix"] == "rest"
     for data in (tcp, pty):
         lines = [ln for ln in data.decode().split("\r\n") if ln.startswith("$")]
