@@ -8,6 +8,8 @@ peak-velocity windows pass the rest bounds of calibration.py (sd under 0.02 g) a
 from __future__ import annotations
 
 import dataclasses
+import io
+import json
 import logging
 import pathlib
 from typing import Any, Final
@@ -17,12 +19,13 @@ import pytest
 
 from bridge import config as config_mod
 from bridge.core.dispatch import Dispatcher
+from bridge.core.replay import replay
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import Calibration, CalibrationStore, RestAccumulator
 from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
 from device_sim.sensor import profile
-from protocol import Mode, RawSample, Status, StatusFlag
+from protocol import Mode, RawSample, Status, StatusFlag, encode_can
 from tests.support import KERNELS
 
 NODE: Final = 9
@@ -178,3 +181,25 @@ def test_a_start_up_window_is_a_rest_only_if_its_spread_is_its_noise() -> None:
     moving = _window(hump)
     assert max(np.sqrt(moving.noise_var_mps2)) / 9.80665 < 0.02  # (the bounds alone take it for a rest)
     assert not moving.at_rest
+
+
+def test_replay_of_a_log_cut_at_peak_velocity(tmp_path: pathlib.Path) -> None:
+    """`accelbridge replay` of a candump log that starts at sample 300 (its STATUS first): the
+    same pipeline, through the file reader and the CAN codec."""
+    frames, truth = _case()
+    status = next(m for _, m in frames if isinstance(m, Status))
+    cut = [(frames[0][0], status)] + [(t, m) for t, m in frames if isinstance(m, RawSample) and m.seq >= 300]
+    log = tmp_path / "cut.log"
+    lines = []
+    for t, m in cut:
+        can_id, data = encode_can(m)
+        lines.append(f"({t:.6f}) vcan0 {can_id:03X}#{data.hex().upper()}\n")
+    log.write_text("".join(lines))
+    out = io.BytesIO()
+    summary: dict[str, Any] = replay(log, config_mod.parse({}), out)
+    assert summary["nodes"][str(NODE)]["internal_errors"] == 0
+    filtered = [e for e in map(json.loads, out.getvalue().splitlines()) if e["kind"] == "filtered"]
+    last = filtered[-1]
+    clean, _ = _join(0, False)
+    error = float(np.linalg.norm(np.array(last["position"]) - (truth[last["seq"]] - truth[300])))
+    assert error <= 0.02 + 2 * clean, error  # (before: 9 m)
