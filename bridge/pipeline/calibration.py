@@ -23,11 +23,14 @@ import os
 import pathlib
 import tempfile
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any, Final
 
 import numpy as np
+
+from protocol.messages import ADC_MAX, OVERSAMPLE_MAX, OVERSAMPLE_MIN
 
 from ..backoff import Backoff
 from ..fs import describe, write_problem
@@ -42,6 +45,22 @@ SAVE_RETRY_MAX_S: Final = 30.0
 REST_SD_MAX_G: Final = 0.02
 #: The rest mean's magnitude must be within this of 1 g.
 GRAVITY_TOLERANCE_G: Final = 0.15
+#: A rest's spread is its sensor's noise: on every axis the window's variance is at most this many
+#: times what its samples SPREAD_LAGS_S apart differ by (half the mean squared difference, averaged
+#: over the lags), which a move slow next to them leaves out. White noise gives 1, and so does a hand's
+#: tremor (4 Hz and up: its differences are as large); a still board, with its real 1/f noise and drift,
+#: up to 1.9; windows of a gentle move that passes the bounds above 6 and more (docs/decisions.md).
+SPREAD_RATIO_MAX: Final = 4.0
+#: The lags of that test (s; one sample at least): several, so that no tremor period fits them all.
+SPREAD_LAGS_S: Final = (0.025, 0.05, 0.1)
+#: ... and one sensor's three axes are about as noisy: at rest their noise variances differ by less
+#: than this factor (chip noise within 2x, the quantisation's share up to 3x more where the mean sits
+#: between two codes); the tail of a move in one axis' window makes it 20x to 700x.
+AXIS_NOISE_RATIO_MAX: Final = 16.0
+#: A start-up window whose noise variance is above this many times the stored calibration's, on
+#: some axis, contradicts it: the sensor did not get noisier, the board moved. (Two rests of one
+#: quantisation-limited sensor differ by up to about 4x: where the mean sits between two codes.)
+STORED_NOISE_RATIO_MAX: Final = 10.0
 
 
 class CalibrationSource(enum.StrEnum):
@@ -95,17 +114,42 @@ class Calibration:
 class RestAccumulator:
     """Collects per-conversion mean counts while a node rests."""
 
-    def __init__(self, needed: int) -> None:
+    def __init__(self, needed: int, period_s: float = 0.0) -> None:
         self.needed = needed
         self._sum = np.zeros(3)
         self._sq = np.zeros(3)
+        # SPREAD_LAGS_S in samples (none that the window cannot hold twice: no test there)
+        lags = {max(1, round(lag / period_s)) for lag in SPREAD_LAGS_S} if period_s > 0 else set()
+        self._lags = sorted(lag for lag in lags if 2 * lag < needed)
+        self._dsq = np.zeros((len(self._lags), 3))  # squared differences at each lag
+        self._recent: deque[np.ndarray] = deque(maxlen=max(self._lags, default=1))
         self.count = 0
 
     def add(self, counts: np.ndarray) -> bool:
         self._sum += counts
         self._sq += counts * counts
+        recent = self._recent
+        for i, lag in enumerate(self._lags):
+            if len(recent) >= lag:
+                d = counts - recent[-lag]
+                self._dsq[i] += d * d
+        recent.append(counts)
         self.count += 1
         return self.count >= self.needed
+
+    def spread_ratio(self, oversample: int) -> float:
+        """The window's variance over what its noise gives (SPREAD_RATIO_MAX), on the worst axis,
+        both floored at the quantisation's 1/(12 oversample) counts^2: about 1 at rest, far more for
+        a move. 0 where the window is too short for the lags (no evidence either way)."""
+        lags = [lag for lag in self._lags if self.count > 2 * lag]
+        if not lags:
+            return 0.0
+        floor = 1.0 / (12 * oversample)
+        mean = self._sum / self.count
+        var = np.maximum((self._sq / self.count - mean * mean) * self.count / (self.count - 1), floor)
+        noise = np.mean([self._dsq[i] / (2 * (self.count - lag)) for i, lag in enumerate(self._lags) if lag in lags],
+                        axis=0)  # fmt: skip
+        return float(np.max(var / np.maximum(noise, floor)))
 
     def result(self, *, oversample: int, counts_per_g: np.ndarray, default_zero: np.ndarray,
                sensitivity: Calibration | None = None) -> Calibration:  # fmt: skip
@@ -133,13 +177,30 @@ class RestAccumulator:
         tilt = math.degrees(math.acos(min(1.0, float(np.max(np.abs(g_vec))) / norm))) if norm > 0 else 0.0
         sd_g = np.sqrt(var) / cpg
         g_norm = float(np.linalg.norm(gravity if matrix is not None else (mean - zero) / cpg))
-        at_rest = bool(np.all(sd_g < REST_SD_MAX_G) and abs(g_norm - 1) < GRAVITY_TOLERANCE_G)
+        at_rest = bool(np.all(sd_g < REST_SD_MAX_G) and abs(g_norm - 1) < GRAVITY_TOLERANCE_G
+                       and self.spread_ratio(oversample) <= SPREAD_RATIO_MAX)  # fmt: skip
         # quantisation alone leaves a floor: an ideal, noiseless device must not get R = 0
         floor = (G0 / cpg) ** 2 / (12 * oversample)
         noise = np.maximum(var / cpg**2 * G0**2, floor)
+        at_rest = at_rest and axes_agree(noise)
         return Calibration(tuple(zero), tuple(cpg), tuple(gravity), tuple(noise), oversample, source,
                            at_rest, time.time(), tilt,
                            () if matrix is None else tuple(float(v) for v in matrix.ravel()))  # fmt: skip
+
+
+def axes_agree(noise_var: Any) -> bool:
+    """The three axes' noise variances are one sensor's at rest (AXIS_NOISE_RATIO_MAX)."""
+    noise = np.asarray(noise_var, dtype=float)
+    return bool(np.max(noise) <= AXIS_NOISE_RATIO_MAX * np.min(noise))
+
+
+def contradiction(fresh: Calibration, stored: Calibration) -> str | None:
+    """Why a fresh start-up calibration cannot be the same sensor at rest as the stored one, or None."""
+    ratio = fresh.noise_var_for(fresh.oversample) / stored.noise_var_for(fresh.oversample)
+    axis = int(np.argmax(ratio))
+    if not ratio[axis] <= STORED_NOISE_RATIO_MAX:
+        return f"{'xyz'[axis]} noise variance {float(ratio[axis]):.3g} times the stored one"
+    return None
 
 
 class CalibrationStore:
@@ -181,13 +242,17 @@ class CalibrationStore:
             return pending
         path = self._path(node, kind)
         try:
-            return calibration_from_dict(json.loads(path.read_text()))
+            cal = calibration_from_dict(json.loads(path.read_text()))
+            if (kind == "six_position") != (cal.source == CalibrationSource.SIX_POSITION):
+                raise ValueError(f"a {kind} file holds a calibration of source {cal.source}")
+            return cal
         except FileNotFoundError:
             return None
         except (OSError, ValueError, TypeError, KeyError) as exc:  # there, but unreadable: not the same as none
             self.corrupt += 1
-            log.warning("state: %s cannot be used (%s: %s); node %d calibrates afresh and the file is "
-                        "overwritten at its next save", path, type(exc).__name__, exc, node)  # fmt: skip
+            then = ("runs on the configured [analog] sensitivity until `accelbridge calibrate` writes a new one"
+                    if kind == "six_position" else "calibrates afresh and the file is overwritten at its next save")  # fmt: skip
+            log.warning("state: %s cannot be used (%s: %s); node %d %s", path, type(exc).__name__, exc, node, then)
             return None
 
     def save(self, node: int, cal: Calibration, kind: str = "rest") -> None:
@@ -272,11 +337,69 @@ class ReadOnlyStore(CalibrationStore):
 
 
 def calibration_from_dict(data: dict[str, Any]) -> Calibration:
-    """A Calibration from its JSON form (asdict, lists for tuples); TypeError when keys do not fit."""
+    """A Calibration from its JSON form (asdict, lists for tuples): TypeError when keys do not fit,
+    ValueError (the reason) when it is not one a sensor could have (`calibration_problem`)."""
     if not isinstance(data, dict):
         raise TypeError(f"a calibration is a JSON object, not {type(data).__name__}")
     fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-    return Calibration(**fields)
+    cal = Calibration(**fields)
+    problem = calibration_problem(cal)
+    if problem is not None:
+        raise ValueError(problem)
+    return cal
+
+
+def _numbers(value: Any, n: int) -> list[float] | None:
+    """`value` as n finite numbers (bool is not one), or None."""
+    if not isinstance(value, tuple | list) or len(value) != n:
+        return None
+    if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+        return None
+    out = [float(v) for v in value]
+    return out if all(math.isfinite(v) for v in out) else None
+
+
+def calibration_problem(cal: Calibration) -> str | None:
+    """Why `cal` cannot be a calibration of this board's sensor, or None. Read from a state file or a
+    recording's sidecar, each field must hold what the pipeline divides by or multiplies with: a
+    zero or NaN sensitivity, a singular matrix, a noise of 0, would leave a node running that never
+    estimates, or stop a replay."""
+    if cal.source not in set(CalibrationSource):
+        return f"source {cal.source!r} is none of {', '.join(CalibrationSource)}"
+    triples = {name: _numbers(getattr(cal, name), 3) for name in ("zero_g_counts", "counts_per_g", "gravity_g",
+                                                                   "noise_var_mps2")}  # fmt: skip
+    for name, values in triples.items():
+        if values is None:
+            return f"{name} must be 3 finite numbers (got {getattr(cal, name)!r})"
+    zero, cpg, gravity, noise = (triples[k] or [] for k in ("zero_g_counts", "counts_per_g", "gravity_g",
+                                                              "noise_var_mps2"))  # fmt: skip
+    if not all(0 <= v <= ADC_MAX for v in zero):
+        return f"zero_g_counts {zero} outside the ADC's 0..{ADC_MAX}"
+    if not all(1 <= abs(v) <= ADC_MAX for v in cpg):  # 1 g under a count, or more than the ADC spans
+        return f"counts_per_g {cpg} outside 1..{ADC_MAX} in size"
+    six = cal.source == CalibrationSource.SIX_POSITION  # a fit: no gravity, and its noise is not R
+    if not six and not 0.5 <= math.hypot(*gravity) <= 1.5:
+        return f"gravity_g {gravity} is not about 1 g"
+    if not all(v > 0 if not six else v >= 0 for v in noise):
+        return f"noise_var_mps2 {noise} must be above 0"
+    if not isinstance(cal.oversample, int) or isinstance(cal.oversample, bool) or \
+            not OVERSAMPLE_MIN <= cal.oversample <= OVERSAMPLE_MAX:  # fmt: skip
+        return f"oversample {cal.oversample!r} outside {OVERSAMPLE_MIN}..{OVERSAMPLE_MAX}"
+    if not isinstance(cal.at_rest, bool):
+        return f"at_rest must be true or false (got {cal.at_rest!r})"
+    if _numbers((cal.created, cal.tilt_deg), 2) is None:
+        return "created and tilt_deg must be finite numbers"
+    if len(cal.g_per_count) != 0:
+        matrix = _numbers(cal.g_per_count, 9)
+        if matrix is None:
+            return "g_per_count must be empty or 9 finite numbers"
+        m = np.array(matrix).reshape(3, 3)
+        if float(np.linalg.det(m)) == 0.0:
+            return "g_per_count is singular"
+        sensitivity = np.diag(np.linalg.inv(m))
+        if not all(1 <= abs(v) <= ADC_MAX for v in sensitivity):
+            return f"g_per_count's sensitivity {sensitivity.round(3).tolist()} outside 1..{ADC_MAX} in size"
+    return None
 
 
 def write_atomic(path: pathlib.Path, text: str) -> None:

@@ -42,7 +42,8 @@ def test_time_comes_from_seq_and_the_arrivals_envelope(tmp_path: pathlib.Path) -
     pipe = _pipe(tmp_path)
     pipe.on_message(_status(), 999.0)
     est = [e for e in _feed(pipe, range(0, 300), jitter=0.05) if e.kind == "filtered"]
-    assert pipe.state == "running" and len(est) == 200  # 1 s (100 samples) of calibration first
+    # 1 s (100 samples) of calibration first: the filter then runs over them, its first estimate the 100th's
+    assert pipe.state == "running" and len(est) == 201
     t = np.array([e.t for e in est])
     # host jitter of 50 ms enters only through each block's earliest arrival (pipeline/sample_clock.py)
     np.testing.assert_allclose(np.diff(t), 0.01, rtol=0.02)
@@ -80,7 +81,8 @@ def test_reboot_reinitialises(tmp_path: pathlib.Path) -> None:
     est = _feed(pipe, [0], t0=5.0)
     assert pipe.counters.reboots == 1 and pipe.state == "calibrating"
     est += _feed(pipe, range(1, 150), t0=5.0)
-    assert pipe.counters.calibrations == 2 and est and est[0].t == pytest.approx(5.0 + 1.0)
+    first = next(e for e in est if e.kind == "filtered")
+    assert pipe.counters.calibrations == 2 and first.t == pytest.approx(5.0 + 0.99)
     # a seq far back without a status is a reboot all the same
     _feed(pipe, range(150, 300), t0=5.0)
     _feed(pipe, range(0, 10), t0=9.0)
