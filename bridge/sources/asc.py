@@ -10,7 +10,8 @@ wall-clock time to the millisecond, with no time zone. Theory of operation:
 - **The zone is written down.** The wall clock is the recording machine's local time (what CANoe
   and python-can's readers show), and a comment line before the Triggerblock says its UTC offset
   (`// Triggerblock time zone UTC+05:30`). read_asc applies that offset, and reads a file without
-  one as UTC: the same file gives the same times on every machine, whatever its zone.
+  one as UTC: the same file gives the same times on every machine, whatever its zone. A zone
+  line that does not read is reported like a mangled line.
 - **A mangled line is one line.** python-can's reader stops at the first line it cannot parse;
   read_asc hands it each frame line on its own, so a bad line is reported (a LogSkip-style reason)
   and the next one read. Lines that are not frames (events, statistics, comments) are passed over
@@ -41,8 +42,9 @@ _DATE: Final = re.compile(
 _TRIGGER: Final = re.compile(r"begin\s+triggerblock\s+(?P<date>.+)", re.IGNORECASE)
 _DATE_LINE: Final = re.compile(r"date\s+(?P<date>.+)", re.IGNORECASE)
 _BASE_LINE: Final = re.compile(r"base\s+(?P<base>hex|dec)\b", re.IGNORECASE)
-_ZONE_LINE: Final = re.compile(r"//\s*triggerblock time zone\s+UTC(?P<sign>[+-])(?P<h>\d{2}):(?P<m>\d{2})\s*$",
+_ZONE_LINE: Final = re.compile(r"//\s*triggerblock time zone\s+UTC(?P<sign>[+-])(?P<h>\d{2}):(?P<m>[0-5]\d)\s*$",
                                re.IGNORECASE)  # fmt: skip
+_ZONE_COMMENT: Final = re.compile(r"//\s*triggerblock time zone\b", re.IGNORECASE)  # one that may not read
 #: python-can's own test for a line it parses as a frame (can/io/asc.py ASC_MESSAGE_REGEX)
 _FRAME_LINE: Final = re.compile(r"\d+\.\d+\s+(\d+\s+(\w+\s+(Tx|Rx)|ErrorFrame)|CANFD)", re.ASCII | re.IGNORECASE)
 
@@ -82,22 +84,32 @@ class AscWriter(can.ASCWriter):
     """python-can's ASCWriter with the time base written exactly: the Triggerblock on the first
     frame's whole millisecond, in three digits, with its zone on the line before, and every
     offset relative to that millisecond (python-can's are relative to the exact time, so a file
-    read with absolute times was up to 1 ms off)."""
+    read with absolute times was up to 1 ms off). A frame earlier than its block's start (the
+    clock set back) begins a new Triggerblock."""
 
     def _format_header_datetime(self, when: dt.datetime) -> str:  # python-can's hook for both header dates
         return format_date(when)
 
     def log_event(self, message: str, timestamp: float | None = None) -> None:
-        if not self.header_written and message and timestamp is not None:
-            ms = math.floor(timestamp * 1000)
-            self.started = self.last_timestamp = ms / 1000
-            start = dt.datetime.fromtimestamp(ms // 1000, dt.UTC).astimezone()  # local, with its offset
-            start = start.replace(microsecond=(ms % 1000) * 1000)
-            offset = start.utcoffset() or dt.timedelta(0)
-            self.file.write(f"{zone_line(offset)}\nBegin Triggerblock {format_date(start)}\n")
-            self.header_written = True
-            super().log_event("Start of measurement")
+        if message and timestamp is not None and (not self.header_written or timestamp < self.started):
+            # an offset cannot be negative (python-can's writer put such a frame down in absolute
+            # seconds): a clock set back starts a new Triggerblock, which both readers follow
+            if self.header_written:
+                self.file.write("End TriggerBlock\n")
+            self._begin(timestamp)
         super().log_event(message, timestamp)
+
+    def _begin(self, timestamp: float) -> None:
+        first = not self.header_written
+        ms = math.floor(timestamp * 1000)
+        self.started = self.last_timestamp = ms / 1000
+        start = dt.datetime.fromtimestamp(ms // 1000, dt.UTC).astimezone()  # local, with its offset
+        start = start.replace(microsecond=(ms % 1000) * 1000)
+        offset = start.utcoffset() or dt.timedelta(0)
+        self.file.write(f"{zone_line(offset)}\nBegin Triggerblock {format_date(start)}\n")
+        self.header_written = True
+        if first:
+            super().log_event("Start of measurement")
 
 
 def read_asc(path: pathlib.Path) -> Iterator[tuple[float, can.Message] | str]:
@@ -127,6 +139,8 @@ def read_asc(path: pathlib.Path) -> Iterator[tuple[float, can.Message] | str]:
                 elif found := _ZONE_LINE.match(line):
                     sign = -1 if found["sign"] == "-" else 1
                     zone = dt.timezone(sign * dt.timedelta(hours=int(found["h"]), minutes=int(found["m"])))
+                elif _ZONE_COMMENT.match(line):  # read as UTC in silence, it would shift every time
+                    raise ValueError(f"not a time zone: {line[:60]!r} (the zone before it is kept)")
                 elif found := _DATE_LINE.match(line):
                     start = parse_date(found["date"], zone)
                 elif found := _BASE_LINE.match(line):

@@ -146,3 +146,26 @@ def test_a_mangled_line_is_skipped_and_counted(tmp_path: pathlib.Path) -> None:
     got = [t for t, _ in frames]
     assert frames.skipped == len(MANGLED) + 1 and frames.stop is None
     assert got == _times(path)
+
+
+def test_a_clock_stepped_back_mid_recording_keeps_every_frames_time(tmp_path: pathlib.Path) -> None:
+    """The wall clock set back (NTP) after the first frame: python-can's writer put the frames
+    before the Triggerblock's time down as absolute seconds (56 years into the file)."""
+    sent = [START + 0.25, START + 0.35, START - 0.4, START - 0.3, START + 0.45]
+    path = _record(tmp_path, _frames(sent))
+    assert max(abs(a - b) for a, b in zip(_times(path), sent, strict=True)) < 1e-6
+    local = [m.timestamp for m in can.ASCReader(str(path), relative_timestamp=False)]  # python-can reads it too
+    assert len(local) == len(sent)
+
+
+@pytest.mark.parametrize("zone_text", ["UTC+5:30", "UTC +05:30", "UTC+05:99", "IST", "UTC+25:00"])
+def test_a_zone_line_that_does_not_read_is_reported(tmp_path: pathlib.Path, zone_text: str) -> None:
+    """Read silently as UTC, such a file replayed hours off with nothing said."""
+    sent = [START + 0.5 + i / 100 for i in range(5)]
+    path = _record(tmp_path, _frames(sent))
+    text = path.read_text()
+    (zone_line,) = [line for line in text.splitlines() if "time zone" in line]
+    path.write_text(text.replace(zone_line, f"// Triggerblock time zone {zone_text}"))
+    frames = Frames(path)
+    assert len([t for t, _ in frames]) == len(sent)
+    assert frames.skipped == 1
