@@ -23,6 +23,7 @@ the bus then fails and the source reopens it.
 from __future__ import annotations
 
 import math
+import re
 import select
 import socket
 import threading
@@ -170,6 +171,8 @@ class SocketcandBus(can.BusABC):
         self._sock.close()
 
 
+_HEX: Final = re.compile(r"[0-9A-Fa-f]+")
+_TIME: Final = re.compile(r"[0-9]+(\.[0-9]+)?")  # secs.usecs
 #: a line that is understood and carries no frame (a server's `< echo >` or `< ok >`)
 _IGNORED: Final = can.Message()
 
@@ -183,15 +186,20 @@ def parse_line(inner: str) -> can.Message | None:
         return None
     if words[0] in ("ok", "echo") and len(words) == 1:
         return _IGNORED
-    if words[0] not in ("frame", "error") or len(words) < 3:
+    # int() and float() also take signs, 0x, digit separators, nan and exponents: none is socketcand's
+    if (
+        words[0] not in ("frame", "error")
+        or len(words) < 3
+        or not _HEX.fullmatch(words[1])
+        or not _TIME.fullmatch(words[2])
+    ):
         return None
     try:
-        can_id, timestamp = int(words[1], 16), float(words[2])
         data = bytes.fromhex("".join(words[3:]))
     except ValueError:
         return None
-    extended = len(words[1]) != 3
-    if not math.isfinite(timestamp) or timestamp < 0 or can_id > (CAN_EXT_MAX if extended else CAN_STD_MAX):
+    can_id, timestamp, extended = int(words[1], 16), float(words[2]), len(words[1]) != 3
+    if not math.isfinite(timestamp) or can_id > (CAN_EXT_MAX if extended else CAN_STD_MAX):  # 400 digits: inf
         return None
     if words[0] == "error":
         return can.Message(timestamp=timestamp, arbitration_id=can_id, is_error_frame=True, data=b"\x00",

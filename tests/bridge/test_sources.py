@@ -85,6 +85,10 @@ NOT_FRAMES = [
     "< frame 185 nan 0011 >",  # no time
     "< frame 185 1.0 001122334455667788 >",  # 9 bytes on classic CAN
     "< frame 800 1.0 00 >",  # an 11-bit identifier past 0x7FF
+    "< frame -85 1.0 00 >",  # a sign: Python's int() reads it (as -0x85)
+    "< frame +85 1.0 00 >",
+    "< frame 0x5 1.0 00 >",
+    "< frame 185 1_0.5 00 >",  # float() reads digit separators
     "< frame 185 >",  # torn short
     "< bogus words >",
     "stray text between lines",
@@ -94,7 +98,7 @@ NOT_FRAMES = [
 
 async def test_lines_that_are_not_frames_are_skipped_and_counted() -> None:
     """Every valid frame around them arrives, on one connection: nothing reopens."""
-    samples = [RawSample(node=5, seq=i, x=512 + i, y=512, z=612) for i in range(40)]
+    samples = [RawSample(node=5, seq=i, x=512 + i, y=512, z=612) for i in range(60)]
     good = [line(STATUS)] + [line(s, 1.0 + i / 100) for i, s in enumerate(samples)]
     stream = []
     for i, text in enumerate(good):
