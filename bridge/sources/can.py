@@ -95,7 +95,7 @@ class CanSource(Source):
             return
         now = {"thread_dropped": 0 if feeder is None else feeder.dropped,
                "malformed_lines": getattr(bus, "malformed", 0)}  # fmt: skip
-        if now["malformed_lines"] and not self._counted["malformed_lines"]:
+        if now["malformed_lines"] and not self.counters["malformed_lines"]:  # the first on any connection
             log.warning("source %s: skipped a line that is not a frame (%r); further ones are counted in "
                         "malformed_lines", self.name, getattr(bus, "last_malformed", ""))  # fmt: skip
         for key, value in now.items():

@@ -322,3 +322,29 @@ async def test_frames_in_the_same_segment_as_the_last_reply_are_not_held() -> No
             task.cancel()
             await asyncio.gather(task, return_exceptions=True)
     assert [e for _, _, e in out.take(16)] == [STATUS], dict(src.counters)
+
+
+async def test_malformed_lines_are_warned_of_once_per_source(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A peer that sends a line that is not a frame and hangs up, on every connection: the
+    warning says further ones are counted, so it is not said again on each reconnection."""
+    monkeypatch.setattr(base, "Backoff", lambda: Backoff(initial_s=0.02, max_s=0.04))
+
+    async def session(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await handshake(reader, writer)
+        writer.write(b"< frame 185 1.0 zz >")
+        await writer.drain()
+
+    caplog.set_level(logging.WARNING, logger="accelbridge.source")
+    out: DropOldest[Item] = DropOldest(100)
+    async with server(session) as port:
+        src = source(port, out)
+        task = asyncio.create_task(src.run())
+        try:
+            await until(lambda: src.counters["malformed_lines"] >= 4, 30, "four connections' lines counted")
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+    warned = [r.getMessage() for r in caplog.records if "not a frame" in r.getMessage()]
+    assert len(warned) == 1, warned
