@@ -22,7 +22,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from protocol import Command, Mode, Opcode, RawSample, Status, StatusFlag
+from protocol import Command, FrameError, Mode, Opcode, RawSample, Status, StatusFlag
 
 from .. import config as config_mod
 from ..buffer import DropOldest
@@ -47,8 +47,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 
 class _Watch:
     """What has come in, to say why no face is being captured: nothing from any source (and why
-    each is not connected), other nodes only (a wrong --node), the node without a STATUS (asked for
-    one), in a mode other than raw, or not streaming."""
+    each is not connected), only frames that do not decode, other nodes only (a wrong --node), the
+    node without a STATUS (asked for one), in a mode other than raw, or not streaming."""
 
     def __init__(self, node: int, sources: list[Source]) -> None:
         self.node = node
@@ -57,8 +57,12 @@ class _Watch:
         self.via: dict[str, Source] = {}  # sources the node was heard on
         self.status: Status | None = None
         self.samples = 0
+        self.not_ours = 0  # frames that do not decode (another device on the bus, or corrupt)
 
     def feed(self, source_name: str, event: object) -> None:
+        if isinstance(event, FrameError):
+            self.not_ours += 1
+            return
         node = getattr(event, "node", None)
         if node is None:
             return
@@ -76,6 +80,10 @@ class _Watch:
         if not self.heard:
             states = "; ".join(f"{s.name} " + ("connected" if s.connected else "not connected"
                                                + (f": {s.last_error}" if s.last_error else "")) for s in self.sources)  # fmt: skip
+            junk = sum(s.counters["malformed_lines"] for s in self.sources)
+            if self.not_ours or junk:  # a bus with other traffic, or a link that is not the board's
+                return (f"no protocol frame yet: {self.not_ours} frames that do not decode (another device's, "
+                        f"or corrupt), {junk} lines that are not frames ({states})")  # fmt: skip
             return f"nothing received from any source yet ({states})"
         if node not in self.heard:
             others = ", ".join(str(n) for n in sorted(self.heard)[:10])

@@ -211,3 +211,32 @@ async def test_a_malformed_socketcand_line_costs_only_itself(tmp_path: pathlib.P
     assert board["frames"] == len(frames)
     assert len(collector.estimates()) > 100, len(collector.estimates())
     assert err.read_text().count("skipped a line") == 1
+
+
+async def test_calibrate_says_when_what_arrives_is_not_the_protocol(tmp_path: pathlib.Path) -> None:
+    """A bus with other traffic only (another device's extended frames, lines that are not frames):
+    it said "nothing received from any source yet (can0 connected)"."""
+
+    async def session(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        writer.write(b"< hi >")
+        await reader.readuntil(b">")
+        writer.write(b"< ok >")
+        await reader.readuntil(b">")
+        writer.write(b"< ok >")
+        with contextlib.suppress(ConnectionError):
+            while True:
+                writer.write(b"< frame 18FEF100 1.000000 0011 >< frame 185 1.0 zz >")
+                await writer.drain()
+                await asyncio.sleep(0.02)
+
+    server = await asyncio.start_server(session, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    cfg = write_config(tmp_path / "bridge.toml", f'[bridge]\nstate_dir = "state"\n[mqtt]\nenabled = false\n'
+                                                 f"{socketcand_source(port, name='can0')}")  # fmt: skip
+    try:
+        result = await asyncio.to_thread(cli, "calibrate", "--config", str(cfg), "--node", "3", "--timeout", "5")
+    finally:
+        server.close()
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    waiting = [line for line in result.stderr.splitlines() if "waiting:" in line]
+    assert waiting and "do not decode" in waiting[0] and "not frames" in waiting[0], result.stderr
