@@ -148,6 +148,21 @@ class _Server(socketserver.ThreadingMixIn, WSGIServer):
         super().shutdown()
 
 
+class _CutCollector:
+    """The endpoint's own count of the connections it cut off (`timed_out`: no whole request head
+    within the deadline, or one too long) or that failed mid-answer (`errors`)."""
+
+    def __init__(self, server: _Server) -> None:
+        self.server = server
+
+    def collect(self) -> Iterator[Metric]:
+        cut = CounterMetricFamily(PREFIX + "metrics_connections_cut", "Scrape connections cut off or failed, by reason",
+                                  labels=["reason"])  # fmt: skip
+        for reason in ("timed_out", "errors"):
+            cut.add_metric([reason], self.server.counters[reason])
+        yield cut
+
+
 class _Handler(WSGIRequestHandler):
     """Reads the request head within REQUEST_DEADLINE_S in all (a client sending a byte at a time
     is cut off too, which a per-read timeout alone would not do), then answers from it."""
@@ -192,5 +207,6 @@ def serve(snapshot: Callable[[], Snapshot], port: int) -> WSGIServer:
     registry = CollectorRegistry()
     registry.register(SnapshotCollector(snapshot))
     server = make_server("127.0.0.1", port, make_wsgi_app(registry), _Server, handler_class=_Handler)
+    registry.register(_CutCollector(server))
     threading.Thread(target=server.serve_forever, name="metrics", daemon=True).start()
     return server

@@ -122,6 +122,8 @@ def test_a_request_sent_a_byte_at_a_time_is_cut_off(monkeypatch: pytest.MonkeyPa
             with contextlib.suppress(ConnectionResetError):
                 assert sock.recv(65536) == b""
         assert server.counters["timed_out"] == 1  # type: ignore[attr-defined]
+        # and a scraper can see it: counted where nobody could read it, it was not reported at all
+        assert b'accelbridge_metrics_connections_cut_total{reason="timed_out"} 1.0' in _scrape_blocking(port)
     finally:
         server.shutdown()
         server.server_close()
