@@ -37,6 +37,11 @@ MAX_CONNECTIONS: Final = 16
 REQUEST_DEADLINE_S: Final = 5.0
 HEAD_MAX: Final = 8192
 SLOT_POLL_S: Final = 0.5  # how often a full server waiting for a slot checks for shutdown
+#: a connection still without its whole request head after this gives its slot up when another
+#: connection waits for one (a scraper sends its head at once): else MAX_CONNECTIONS clients that
+#: send half a request hold every slot to the deadline, again and again, and no scrape gets in
+YIELD_AFTER_S: Final = 0.5
+HEAD_POLL_S: Final = 0.1  # how often a handler reading a head looks whether another waits
 
 
 class SnapshotCollector:
@@ -111,7 +116,8 @@ def _mqtt(snap: Snapshot) -> Iterator[Metric]:
 class _Server(socketserver.ThreadingMixIn, WSGIServer):
     """prometheus_client's ThreadingWSGIServer, with a listen backlog for many scrapers, at most
     MAX_CONNECTIONS handled at once (one thread each; the next connection waits in the backlog,
-    not accepted, until one ends) and a deadline on each (`_Handler`)."""
+    not accepted, until one ends; one still without its request head then gives its slot up)
+    and a deadline on each (`_Handler`)."""
 
     daemon_threads = True  # a hung scraper never holds up the bridge's exit
     request_queue_size = LISTEN_BACKLOG
@@ -120,13 +126,19 @@ class _Server(socketserver.ThreadingMixIn, WSGIServer):
         super().__init__(*args, **kwargs)
         self._slots = threading.BoundedSemaphore(MAX_CONNECTIONS)
         self._closing = False
+        self.waiting = threading.Event()  # set while an accepted connection waits for a slot
         self.counters: Counter[str] = Counter()  # requests that ran out of time or failed
 
     def process_request(self, request: Any, client_address: Any) -> None:
-        while not self._slots.acquire(timeout=SLOT_POLL_S):
-            if self._closing:
-                self.shutdown_request(request)
-                return
+        if not self._slots.acquire(blocking=False):
+            self.waiting.set()
+            try:
+                while not self._slots.acquire(timeout=SLOT_POLL_S):
+                    if self._closing:
+                        self.shutdown_request(request)
+                        return
+            finally:
+                self.waiting.clear()
         try:
             super().process_request(request, client_address)
         except BaseException:
@@ -170,7 +182,7 @@ class _Handler(WSGIRequestHandler):
     timeout = REQUEST_DEADLINE_S  # each socket operation, the answer's writes too
 
     def handle(self) -> None:
-        head = _read_head(self.connection, time.monotonic() + REQUEST_DEADLINE_S)
+        head = _read_head(self.connection, time.monotonic() + REQUEST_DEADLINE_S, self.server.waiting)  # type: ignore[attr-defined]
         if head is None:
             self.server.counters["timed_out"] += 1  # type: ignore[attr-defined]
             return
@@ -181,17 +193,21 @@ class _Handler(WSGIRequestHandler):
         """One line per scrape on stderr is noise; the bridge logs its own way."""
 
 
-def _read_head(sock: socket.socket, deadline: float) -> bytes | None:
+def _read_head(sock: socket.socket, deadline: float, waiting: threading.Event) -> bytes | None:
     """An HTTP request's head (to the blank line), or None if it is not all there by `deadline`
-    or is longer than HEAD_MAX (a scrape's is under 300 bytes; only a GET is served)."""
+    (or after YIELD_AFTER_S while another connection `waiting` for a slot) or is longer than
+    HEAD_MAX (a scrape's is under 300 bytes; only a GET is served)."""
     head = b""
+    yield_at = time.monotonic() + YIELD_AFTER_S
     while b"\r\n\r\n" not in head and b"\n\n" not in head:
-        left = deadline - time.monotonic()
-        if left <= 0 or len(head) > HEAD_MAX:
+        now = time.monotonic()
+        if now >= deadline or len(head) > HEAD_MAX or (now >= yield_at and waiting.is_set()):
             return None
-        sock.settimeout(left)
+        sock.settimeout(min(deadline - now, HEAD_POLL_S))
         try:
             data = sock.recv(4096)
+        except TimeoutError:
+            continue
         except OSError:
             return None
         if not data:

@@ -127,3 +127,28 @@ def test_a_request_sent_a_byte_at_a_time_is_cut_off(monkeypatch: pytest.MonkeyPa
     finally:
         server.shutdown()
         server.server_close()
+
+
+def test_a_scrape_is_answered_while_half_sent_requests_hold_every_slot(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Twice MAX_CONNECTIONS connections that send half a request and wait, under a 60 s deadline:
+    a scrape behind them waited for their deadline (64 local clients kept Prometheus, with its
+    10 s timeout, out for good); a connection without its whole head yields its slot when
+    another waits."""
+    server, port = _serve(monkeypatch, 60.0)
+    socks = []
+    try:
+        for _ in range(2 * metrics.MAX_CONNECTIONS):
+            sock = socket.create_connection(("127.0.0.1", port), timeout=60)
+            sock.sendall(b"GET /metrics HTTP/1.0\r\nHost: 127")
+            socks.append(sock)
+        with socket.create_connection(("127.0.0.1", port), timeout=40) as sock:  # well before 60 s
+            sock.sendall(b"GET /metrics HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n")
+            answer = b""
+            while data := sock.recv(65536):
+                answer += data
+        assert answer.startswith(b"HTTP/1.0 200"), answer[:80]
+    finally:
+        for sock in socks:
+            sock.close()
+        server.shutdown()
+        server.server_close()
