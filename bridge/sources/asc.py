@@ -102,6 +102,8 @@ class AscWriter(can.ASCWriter):
     def _begin(self, timestamp: float) -> None:
         first = not self.header_written
         ms = math.floor(timestamp * 1000)
+        if ms / 1000 > timestamp:  # timestamp * 1000 rounded up to a whole ms: the block is never after its frame
+            ms -= 1
         self.started = self.last_timestamp = ms / 1000
         start = dt.datetime.fromtimestamp(ms // 1000, dt.UTC).astimezone()  # local, with its offset
         start = start.replace(microsecond=(ms % 1000) * 1000)

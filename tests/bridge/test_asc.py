@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import collections.abc
 import json
+import math
 import os
 import pathlib
 import time
@@ -169,3 +170,14 @@ def test_a_zone_line_that_does_not_read_is_reported(tmp_path: pathlib.Path, zone
     frames = Frames(path)
     assert len([t for t, _ in frames]) == len(sent)
     assert frames.skipped == 1
+
+
+def test_a_first_frame_a_hair_before_a_millisecond_keeps_its_time(tmp_path: pathlib.Path) -> None:
+    """For some times a float step below a whole millisecond, t * 1000 rounds up to it: the block
+    began after its first frame, which python-can's writer then put down in absolute seconds
+    (rare for a clock's times, but a time a server sends as `secs.usecs` can be any float)."""
+    first = math.nextafter(START + 0.153, 0.0)
+    assert math.floor(first * 1000) / 1000 > first  # the case
+    sent = [first + i / 100 for i in range(5)]
+    path = _record(tmp_path, _frames(sent))
+    assert max(abs(a - b) for a, b in zip(_times(path), sent, strict=True)) < 1e-6
