@@ -59,8 +59,8 @@ def _num(x: float) -> str:
 
 
 #: Every numeric key's range, by key path (`[]` stands for any index, `N` for a node table). The
-#: upper bounds are about memory and sense: windows and buffers are allocated up front (issue 12
-#: reports `pipeline.rest_window_s = 1e7` taking 4 GB in 8 s). config/bridge.example.toml states
+#: upper bounds are about memory and sense: windows and buffers are allocated up front, so an
+#: absurd window would take gigabytes before the first sample. config/bridge.example.toml states
 #: each range beside its key, and tests/bridge/test_config.py holds the two equal.
 RANGES: Final[dict[str, Range]] = {
     "bridge.metrics_port": Range(1, 65535),
@@ -153,7 +153,7 @@ class PipelineConfig:
     calibration_s: float = 1.0
     #: a node moving at start-up waits this long for a rest before its calibration is taken anyway
     calibration_deadline_s: float = 10.0
-    #: white-noise jerk spectral density, (m/s^3)^2/Hz; see docs/estimator.md for the choice
+    #: white-noise jerk spectral density, (m/s^3)^2/Hz; docs/accuracy.md ("What the estimator does") says why 10
     qc: float = 10.0
     zupt_sd_mps: float = 0.002
     position_sd_m: float = 0.01  # measurement sd of a position-mode node's on-board position
@@ -162,7 +162,7 @@ class PipelineConfig:
     rest_accel_mps2: float = 0.05  # |mean acceleration| below this (gentle moves peak near 0.1)
     rest_var_factor: float = 6.0  # ...and variance below this many times the calibration noise
     #: raw-mode rest detection: "window" (estimator.py's moving window, the rest_* keys above),
-    #: "zupt" (issue 14's: rotation-invariant entry, velocity gate, re-levelling; pipeline/zupt.py)
+    #: "zupt" (rotation-invariant entry, velocity gate, re-levelling; pipeline/zupt.py)
     #: or "zupt-foot" (the same for a foot-mounted board: stance sway allowed, no gate)
     rest_detector: str = "window"
     smoothing: bool = True
@@ -250,7 +250,7 @@ class Config:
     log_format: str = "text"
     metrics_port: int | None = None
     smoother_total_mb: float = 256.0  # all nodes' smoother histories together, MB, 1 to 65536 (docs/decisions.md)
-    geodetic: Any = None  # bridge.gps.config.GeodeticConfig: nodes with a geodetic frame (issue 15), or None
+    geodetic: Any = None  # bridge.gps.config.GeodeticConfig: nodes with a geodetic frame, or None
 
     def analog(self, node: int) -> AnalogConfig:
         return dict(self.node_analog).get(node, self.default_analog)

@@ -74,7 +74,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help="one node: write every ADC conversion here, for firmware/sim/fil_harness")  # fmt: skip
     p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
     p.add_argument("--seed", type=int, default=0)
-    gps.add_arguments(p)  # --gps...: a GPS receiver's NMEA (device_sim/gps.py, issue 15)
+    gps.add_arguments(p)  # --gps...: a GPS receiver's NMEA (device_sim/gps.py)
     p.add_argument("--start-time", type=float, help="epoch of the first frame (fast runs: 1700000000)")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--realtime", dest="realtime", action="store_true", default=None)

@@ -155,7 +155,7 @@ def sentences(sample: GpsSample, epoch: float) -> bytes:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("GPS receiver (issue 15): NMEA of the first node's truth")
+    g = p.add_argument_group("GPS receiver: NMEA of the first node's truth")
     g.add_argument("--gps", type=float, metavar="HZ", help="fixes per second, 1-10 (default: no GPS)")
     g.add_argument("--gps-cep", type=float, default=2.5, metavar="M", help="horizontal CEP of the white noise")
     g.add_argument("--gps-bias-walk", type=float, default=0.5, metavar="M", help="bias random walk, m per sqrt(min)")

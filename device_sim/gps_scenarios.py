@@ -1,13 +1,13 @@
-"""Scenarios for GPS work (issue 15): a stop-and-go walk in the horizontal plane, and a tunnel.
+"""Scenarios for GPS work: a stop-and-go walk in the horizontal plane, and a tunnel.
 
 The walk: legs of 3-8 m (1.2-1.6 m/s on average, minimum-jerk, so each starts and stops
 smoothly; peaks 1.9 times that) in random horizontal directions, with pauses of 1-4 s
 between, after the leading rest. Legs are short on purpose: an accelerometer cannot tell
 cruising from resting, and a long leg's slow middle (acceleration near zero for a third of a
 second) is taken for a rest by the rest detector, whose zero-velocity update then stops the
-estimate dead (measured: 10-170 m of error within a minute on 4-12 m legs at 0.8-1.2 m/s). The board is carried without turning (a cart, a trolley): its
-attitude stays level and its heading fixed, as the bridge's estimator assumes (it does not
-track rotation).
+estimate dead, and the error grows by metres a leg. The board is carried without turning (a
+cart, a trolley): its attitude stays level and its heading fixed, as the bridge's estimator
+assumes (it does not track rotation).
 
 The tunnel is the same walk with GPS lost for 10, 30 and 60 s (`TUNNEL_OUTAGES`, board time),
 with GPS back in between: `accelbridge sim --gps 5 --scenario tunnel` applies them unless

@@ -1,9 +1,9 @@
 """The live service: sources -> dispatcher -> MQTT, in one asyncio TaskGroup.
 
-    source:<name>   one task per configured source (sources.py): open, pump, reopen with backoff
-    dispatch        drains the bounded input buffer into the per-node pipelines (dispatch.py)
+    source:<name>   one task per configured source (bridge/sources/): open, pump, reopen with backoff
+    dispatch        drains the bounded input buffer into the per-node pipelines (core/dispatch.py)
     housekeeping    node offline timeouts, STATUS requests for nodes that never sent one, stats
-    mqtt            the broker connection (mqtt.py), outside the inner group so that it can
+    mqtt            the broker connection (sinks/mqtt.py), outside the inner group so that it can
                     deliver the final `offline` states after the sources have closed
 
 `Service.run(stop)` returns once `stop` is set: sources and buses are closed, every node's
@@ -143,7 +143,7 @@ class Service:
         self._status_asked: dict[int, float] = {}
         self._sends: set[asyncio.Task[None]] = set()
         self._uart_names = {s.name for s in self.sources if not isinstance(s, CanSource)}
-        self.geodetic: Any = None  # bridge.gps.sink.GeodeticSink: nodes with a geodetic frame (issue 15)
+        self.geodetic: Any = None  # bridge.gps.sink.GeodeticSink: nodes with a geodetic frame
         if config.geodetic is not None:
             from ..gps.sink import attach
 

@@ -1,4 +1,4 @@
-"""`python -m bridge.evaluation.gps`: issue 15's targets, measured on the simulator.
+"""`python -m bridge.evaluation.gps`: the GPS targets, measured on the simulator.
 
 Every run simulates a board on the stop-and-go walk (device_sim/gps_scenarios.py) at 100 Hz,
 sends every frame through the CAN encoder and decoder, and feeds a real Dispatcher (the
@@ -15,7 +15,7 @@ against the simulator's truth.
   heading   the heading not configured, a random true heading per seed: the learned heading's
             error, its reported sigma, and the travel when it was learned (>= 20 m).
 
-Prints Markdown tables (docs/accuracy.md, "GPS (issue 15)").
+Prints Markdown tables (docs/accuracy.md, "GPS").
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""A floating-point replica of the seed paper's Simulink Kalman experiment (issue 14, "the
+"""A floating-point replica of the seed paper's Simulink Kalman experiment ("the
 paper's table"): no sensor model, no ADC, no quantisation, no calibration.
 
 Truth: 1 Hz sinusoids of 1 g amplitude on x, y and z from rest (paper_sine_xyz without its lead

@@ -1,5 +1,5 @@
 """Real stance phases as rests: load the gait recordings, label them from the gyroscope, score
-an accelerometer-only rest detector against the labels (issue 14).
+an accelerometer-only rest detector against the labels.
 
 The recordings (../shared/data/xio-gait-tracking/, see ../shared/data/README.md) come from a
 foot-mounted NGIMU at 400 Hz: time (s), gyroscope (deg/s), accelerometer (g). Our board has no

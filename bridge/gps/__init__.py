@@ -1,4 +1,4 @@
-"""GPS interoperation (issue 15): a geodetic frame per node, NMEA 0183 out, GPS fixes in.
+"""GPS interoperation: a geodetic frame per node, NMEA 0183 out, GPS fixes in.
 
     frames    geodetic (WGS84) <-> ECEF <-> local ENU (pymap3d), board -> ENU rotation, covariances
     nmea      GGA, RMC, VTG, GST and ZDA sentences from a geodetic estimate
@@ -7,7 +7,7 @@
     fixes     GPS fixes in (NMEA, gpsd JSON, MQTT geodetic) -> local metres + sd in the node's frame
     heading   the board's heading from a sequence of fixes against the integrated track
     config    the `[nodes.N.geodetic]` tables, parsed once into frozen dataclasses
-    evaluate  `python -m bridge.evaluation.gps`: issue 15's targets on the simulator
+    evaluate  `python -m bridge.evaluation.gps`: the GPS targets on the simulator
 
 Nothing here is imported by the bridge unless a node has a geodetic frame.
 """

@@ -11,7 +11,7 @@ node         NodePipeline: lifecycle, timing from seq, gaps, reboots, calibratio
              frames, and the estimator
 estimate     the Estimate record (EstimateKind) and its JSON payload
 six_position the six-position fit (`accelbridge calibrate`)
-zupt         the rest detector for real pauses (issue 14; offline so far)
+zupt         the rest detector for real pauses (live through zupt_estimator, `rest_detector = "zupt"`)
 """
 
 from .estimate import Estimate, EstimateKind

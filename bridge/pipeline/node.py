@@ -31,8 +31,8 @@ positions enter the filter as position measurements.
 Every refused input is counted in PipelineCounters; nothing here raises on remote input (and
 bridge/core/dispatch.py guards against a bug that would).
 
-The estimator itself (units, filter, rest detection, ZUPTs, bias, rewind, smoother) is one
-class of one source, estimator.Estimator: node.py computes its FilterParams once (from the config,
+The estimator itself (units, filter, rest detection, ZUPTs, bias, rewind, smoother) is
+estimator.Estimator, or zupt_estimator.ZuptEstimator for `rest_detector = "zupt"`: node.py computes its FilterParams once (from the config,
 the period and oversample, the calibration) whenever it starts or retimes one, and calls it per
 sample (`step_raw`, or `step_position` with the board's rest flag). setup.py compiles estimator.py
 with Cython; where it could not, the same file runs interpreted (`COMPILED` says which), and
@@ -93,7 +93,7 @@ PERIOD_MIN_US: Final = 100
 PERIOD_MAX_US: Final = 10_000_000
 #: The rest window in samples is rest_window_s / period, at most this: 0.5 s at 100 us (the
 #: default window, 0.25 s, fits). Each sample of it is held up to three times (the detector's
-#: ring, the rewind window, the bias queue): 10 s at 100 us held 38 MB per node (issue 12).
+#: ring, the rewind window, the bias queue), so an unbounded window costs memory per node.
 REST_WINDOW_MAX_SAMPLES: Final = 5000
 #: A node's `unsupported` warning is logged at most once per this (s); its state carries the reason.
 UNSUPPORTED_LOG_INTERVAL_S: Final = 60.0
@@ -105,7 +105,7 @@ RECOVERY_S: Final = 1.0
 RECOVERY_SAMPLES: Final = 10
 #: A filter restarted after a divergence does not know where the node is (a long gap, a blow-up):
 #: position and velocity variance start at this (m^2, (m/s)^2; a std of 10 km), so a fix passes the
-#: gate and nothing published claims what it cannot know. (1 m^2 was claimed before: issue 12.)
+#: gate and nothing published claims what it cannot know.
 #: Without a rest, velocity variance this large re-diverges the position (DIVERGED_VAR) after
 #: sqrt(1e12 / 1e8) = 100 s of motion, and the state keeps saying so.
 LOST_VAR: Final = 1e8
@@ -165,8 +165,7 @@ class FixResult:
 
 #: Smoothing work per filter step: backward-pass steps or smoothed estimates. The service's
 #: dispatch loop looks at its clock every 64 frames, and 64 of one node's calls must stay well
-#: under 50 ms where the estimator runs interpreted too: at 32 they took 80 to 132 ms in the
-#: (numpy) Python path of before issue 13 (8 to 12 ms compiled), at 8 see docs/decisions.md. A
+#: under 50 ms where the estimator runs interpreted too (docs/decisions.md has the figures). A
 #: segment of N steps is out 2N/8 samples after it ended (`benchmarks/smoother.py` measures both).
 SMOOTH_STEPS_PER_CALL: Final = 8
 MB: Final = 1_000_000

@@ -1,4 +1,4 @@
-"""Rest detection for real pauses, and zero-velocity updates gated by the filter (issue 14).
+"""Rest detection for real pauses, and zero-velocity updates gated by the filter.
 
 Theory of operation. Without a gyroscope a tilt cannot be told from an acceleration while the
 board moves, so the gravity direction left by the last rest is stale after every hand-held
@@ -99,7 +99,7 @@ class ZuptConfig:
     # a velocity error of this x the segment's length is plausible at the next rest
     gravity_sd_mps2: float = 0.002
     zupt_sd_mps: float = 0.002
-    # The published std (issue 14's "honest std"; docs/accuracy.md). The estimate runs with the
+    # The published std (an honest one; docs/accuracy.md). The estimate runs with the
     # caller's qc (the pipeline's 10: a hand's tremor needs the gain); the published covariance
     # is a second filter's over the same measurements and decisions with `qc_std` (the samples
     # measure the acceleration, so the jerk only covers its change within a period: qc = 10
@@ -696,8 +696,8 @@ class ZuptTracker:
         # two hypotheses: the board tilted during the segment (re-level, with the tilt bounded by
         # what a hand does), or it did not (gravity as the last rest left it)
         # The velocity variance the gate uses: white measurement noise integrated over the
-        # segment (R dt T per axis). The filter's own P_vv, with qc = 10, is ~10x larger than
-        # its real error on these scenarios (the published std problem of issue 14) and would
+        # segment (R dt T per axis). The filter's own P_vv, with qc = 10, is several times
+        # larger than its real error on these scenarios (as the published std was) and would
         # let a slow move's 0.1 m/s pass as zero; the smaller of the two is used.
         v_var = np.minimum(kf.p[:, V, V], self.r * period_s * (k - seg_start + 1) * period_s)
         d2_tilt, _ = gate_distance(kf.x[:, V], v_var, dg, seg_len * period_s, share_s, cfg)

@@ -1,4 +1,4 @@
-"""The live form of issue 14's detector: zupt.ZuptTracker behind estimator.Estimator's interface.
+"""The live form of the zupt rest detector: zupt.ZuptTracker behind estimator.Estimator's interface.
 
 `[pipeline] rest_detector = "zupt"` (hand-held) or `"zupt-foot"` (foot-mounted: zupt.FOOT) makes
 a raw-mode node run this instead of estimator.py's moving-window detector (position mode always runs estimator.py: the board decides its rests).

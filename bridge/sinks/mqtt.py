@@ -436,7 +436,7 @@ class MqttSink:
     async def _receiver(self, client: MqttClient) -> None:
         prefix = self.base.split("/")
         async for message in client.messages():
-            try:  # a handler's bug on one remote message must not cost the session (issue 12)
+            try:  # a handler's bug on one remote message must not cost the session
                 self._received(message, prefix)
             except Exception:
                 self.counters["handler_errors"] += 1

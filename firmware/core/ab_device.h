@@ -1,8 +1,8 @@
 /* The board's logic without its hardware: the seed algorithm done right (rest calibration,
  * dead band, trapezoid-like integration after Freescale AN3397, movement-end check) and the
  * protocol state machine (commands, STATUS, sample frames). avr/main.c wires it to the ADC,
- * Timer1, the USART and the CAN controller; host/test_core.c runs it on the host against
- * device_sim/firmware.py, which it must match bit for bit.
+ * Timer1, the USART and the CAN controller; tests/firmware/test_core.py runs it on the host
+ * (through host/ab_probe.c) against device_sim/firmware.py, which it must match bit for bit.
  *
  * Integer semantics, as in device_sim: averaged counts are sum / n (floor, sums are never
  * negative), the rest reference is (sum of 1024 conversions) >> 10, halving is a floor

@@ -2,7 +2,8 @@
  * identifiers, UART framing (COBS + CRC-16/CCITT-FALSE) and an incremental UART decoder.
  *
  * No I/O and no AVR headers: the same file builds for the AT90CAN128, the simavr target and
- * the host unit tests (firmware/host/test_core.c), which check it against protocol/vectors.json.
+ * the host tests (tests/firmware/test_core.py, through firmware/host/ab_probe.c), which check
+ * it against protocol/vectors.json.
  * Multi-byte fields are little-endian, written byte by byte, so the host's endianness does not
  * matter.
  */
