@@ -6,6 +6,13 @@ BridgeError
  +-- SourceError     a source (bus, port, file) failed; the service reopens it with backoff
  +-- CommandRefused  (bridge/core/commands.py) a remote command or fix was not taken: counted, logged
  +-- ServiceError    a task of the running service failed: it shut down; the CLI prints one line, exits 1
+ +-- MqttError       (bridge/sinks/mqtt_client.py) the broker connection failed or was lost: the
+      |                 sink reconnects; `status` turns it into a UsageError
+      +-- ConnectRefused   the broker refused CONNECT
+           +-- ProtocolRefused   ...because of the protocol version (names mqtt.protocol)
+
+Protocol and simulator errors (protocol.errors, device_sim.errors) are their own packages'.
+Private control-flow exceptions (the service's _Stop) are not errors and stay outside.
 """
 
 

@@ -25,7 +25,7 @@ What a 3.1.1 broker cannot say: a refused publish is acknowledged like a deliver
 sink's self-subscription canary counts them instead); QoS 2's PUBREC reason code is ignored by
 paho 2.x, and QoS 0 has no acknowledgement at all.
 
-Errors (all MqttError):
+Errors (all MqttError, a BridgeError):
     MqttError             the connection failed or was lost; the caller reconnects
      +-- ConnectRefused   the broker answered CONNECT with a refusal (reason in the text)
           +-- ProtocolRefused   ...because of the protocol version: names mqtt.protocol
@@ -52,7 +52,7 @@ from paho.mqtt.subscribeoptions import SubscribeOptions
 
 from ..buffer import DropOldest
 from ..config import MqttConfig
-from ..errors import ConfigError
+from ..errors import BridgeError, ConfigError
 
 log = logging.getLogger("accelbridge.mqtt")
 
@@ -76,7 +76,7 @@ class Protocol(enum.Enum):
         return MQTTProtocolVersion.MQTTv5 if self is Protocol.V5 else MQTTProtocolVersion.MQTTv311
 
 
-class MqttError(Exception):
+class MqttError(BridgeError):
     """The connection could not be made or was lost (the text says why, in one line)."""
 
 
