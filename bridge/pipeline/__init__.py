@@ -1,12 +1,13 @@
 """Per-node pipeline: protocol messages in, estimates out. No I/O except the calibration store.
 
 units        counts -> g -> m/s^2 (the analog chain), on-board integrator units -> metres
-calibration  rest calibration (zero-g, gravity, noise -> R) and its per-node store
+calibration  rest calibration (zero-g, gravity, noise -> R; MeanWander, its motion test) and its
+             per-node store
 params       FilterParams: what the estimator is told, computed once per node and period
 estimator    the estimator: filter, rest detector, ZUPTs, bias, rewind, smoother (Cython
              pure-Python mode: compiled by setup.py, or run interpreted)
 kalman       the model's reference: per-axis Kalman filter and RTS (filterpy holds it, zupt.py uses it)
-rest         the start-up calibration's motion test; RestDetector (estimator.py's) for offline use
+rest         RestDetector (estimator.py's) for offline use
 node         NodePipeline: lifecycle, timing from seq, gaps, reboots, calibration, position-mode
              frames, and the estimator
 estimate     the Estimate record (EstimateKind) and its JSON payload

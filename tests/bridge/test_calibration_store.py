@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import pathlib
 
+import numpy as np
 import pytest
 
 from bridge.pipeline.calibration import Calibration, CalibrationStore
@@ -35,3 +36,20 @@ def test_a_corrupt_file_is_logged_and_counted(tmp_path: pathlib.Path, caplog: py
     assert any(str(path) in r.getMessage() for r in caplog.records)
     fresh.save(5, CAL)  # the next save replaces it
     assert CalibrationStore(tmp_path).load(5) == CAL
+
+
+def test_mean_wander_tells_noise_at_rest_from_a_slow_move() -> None:
+    """The calibration's motion test lives with the calibration (node.py's rest.py import is a re-export)."""
+    from bridge.pipeline import rest
+    from bridge.pipeline.calibration import MeanWander
+
+    assert rest.MeanWander is MeanWander
+    rng = np.random.default_rng(7)
+    n = 800
+    noise = rng.normal(0.0, 1.0, (n, 3))
+    still, moving = MeanWander(n, 1e-6), MeanWander(n, 1e-6)
+    for k in range(n):
+        still.add(noise[k])
+        moving.add(noise[k] + np.array([3.0 * k / n, 0.0, 0.0]))  # a drift of 3 sd over the window
+    assert not still.moving()
+    assert moving.moving()
