@@ -46,7 +46,7 @@ fuzz: $(STAMP)
 soak: $(STAMP)
 	$(BIN)/python tools/soak.py --minutes $${SOAK_MINUTES:-10}
 
-# each tools/mutants/*.patch breaks one thing a strengthened test must catch (issue 16)
+# each tools/mutants/*.patch breaks one thing a strengthened test must catch
 mutants: $(STAMP)
 	bash tools/ensure_mosquitto.sh
 	PYTHON=$(BIN)/python bash tools/mutants/run.sh

@@ -1,4 +1,4 @@
-"""Old against new `make bench`, alternating, in one session: the "not slower" check of issues 13 and 14.
+"""Old against new `make bench`, alternating, in one session: the "not slower" check of a change.
 
     python tools/bench_ab.py OLD [NEW] [--rounds 5] [--dir DIR]
     python tools/bench_ab.py --summarise DIR

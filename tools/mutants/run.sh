@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Mutation check for the strengthened tests (issue 16): each tools/mutants/*.patch breaks the
+# Mutation check for the strengthened tests: each tools/mutants/*.patch breaks the
 # product (or the build) in one way that a named test must catch. For each patch: apply it with
 # `git apply`, run the test named on its `# test:` line, expect that test to FAIL, revert.
 # A mutant the test does not kill is reported as SURVIVED and the script exits 1. Each test is
