@@ -49,9 +49,16 @@ DOTTED = re.compile(rf"(?<![\w./-])((?:{'|'.join(PACKAGES)})(?:\.[A-Za-z_][A-Za-
 
 
 def _files() -> list[str]:
-    """The repository's files: git's list where there is one (so build output is not content)."""
+    """The repository's files: git's list where there is one, new files included (so build
+    output and environments, which git ignores, are not content)."""
     try:
-        listed = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True)
+        listed = subprocess.run(
+            ["git", "ls-files", "--cached", "--others", "--exclude-standard"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         return sorted(f for f in listed.stdout.splitlines() if (REPO / f).is_file())
     except (OSError, subprocess.CalledProcessError):
         pass
@@ -86,7 +93,13 @@ def _resolves(token: str, files: list[str] = FILES, dirs: set[str] = DIRS, here:
     if token.split("/")[0] in TOP_DIRS:
         near = [f"{here}/{token}"] if here else []
         return any(fnmatch.fnmatchcase(f, t) for t in [token, *near] for f in everything)
-    if "/" in token and (spec := importlib.util.find_spec(token.split("/")[0])) and spec.submodule_search_locations:
+    top = token.split("/")[0]
+    if (
+        "/" in token
+        and top.isidentifier()
+        and (spec := importlib.util.find_spec(top))
+        and spec.submodule_search_locations
+    ):
         # a dependency's source (can/io/asc.py): where its package is installed
         return any(any(pathlib.Path(p).parent.glob(token)) for p in spec.submodule_search_locations)
     return any(fnmatch.fnmatchcase(f, token) or fnmatch.fnmatchcase(f, "*/" + token) for f in everything)
