@@ -19,12 +19,12 @@ T = TypeVar("T")
 class DropOldest(Generic[T]):
     """An asyncio buffer: put without waiting, get in batches."""
 
-    def __init__(self, maxlen: int) -> None:
+    def __init__(self, maxlen: int, *, ready: asyncio.Event | None = None) -> None:
         if maxlen < 1:
             raise ValueError("maxlen must be >= 1")
         self.maxlen = maxlen
         self._items: deque[T] = deque()
-        self._ready = asyncio.Event()
+        self._ready = ready if ready is not None else asyncio.Event()  # (Lanes: one event for all its lanes)
         self.dropped = 0
         self.high_water = 0
 
@@ -67,6 +67,78 @@ class DropOldest(Generic[T]):
 
     async def get_batch(self, max_items: int) -> list[T]:
         while not self._items:
+            self._ready.clear()
+            await self._ready.wait()
+        return self.take(max_items)
+
+
+class Lanes(Generic[T]):
+    """One DropOldest per producer (a source, a kind of message), read fairly as one buffer.
+
+    A batch takes at most `chunk` items from each non-empty lane in turn, starting one lane
+    further on each time, so an item waits behind at most one chunk of every other lane however
+    much those hold: a producer that floods fills and drops from its own lane only. `key` names
+    the lane an item came from, for `push_front`.
+    """
+
+    def __init__(self, maxlen: int, *, key: Callable[[T], str], chunk: int = 64) -> None:
+        if chunk < 1:
+            raise ValueError("chunk must be >= 1")
+        self.maxlen, self.chunk, self._key = maxlen, chunk, key
+        self._ready = asyncio.Event()
+        self._lanes: dict[str, DropOldest[T]] = {}
+        self._start = 0
+
+    def lane(self, name: str) -> DropOldest[T]:
+        """The producer's own buffer (made on first use)."""
+        lane = self._lanes.get(name)
+        if lane is None:
+            lane = self._lanes[name] = DropOldest(self.maxlen, ready=self._ready)
+        return lane
+
+    def lanes(self) -> dict[str, DropOldest[T]]:
+        return dict(self._lanes)
+
+    def __len__(self) -> int:
+        return sum(len(lane) for lane in self._lanes.values())
+
+    @property
+    def dropped(self) -> int:
+        return sum(lane.dropped for lane in self._lanes.values())
+
+    @property
+    def high_water(self) -> int:
+        return max((lane.high_water for lane in self._lanes.values()), default=0)
+
+    def put(self, item: T) -> None:
+        self.lane(self._key(item)).put(item)
+
+    def put_many(self, items: Iterable[T]) -> None:
+        for item in items:
+            self.put(item)
+
+    def push_front(self, items: list[T]) -> None:
+        """Give back items taken but not handled, each to the front of its own lane, in order."""
+        by_lane: dict[str, list[T]] = {}
+        for item in items:
+            by_lane.setdefault(self._key(item), []).append(item)
+        for name, some in by_lane.items():
+            self.lane(name).push_front(some)
+
+    def take(self, max_items: int) -> list[T]:
+        lanes = [lane for lane in self._lanes.values() if len(lane)]
+        out: list[T] = []
+        if lanes:
+            self._start = (self._start + 1) % len(lanes)
+            lanes = lanes[self._start :] + lanes[: self._start]
+        while lanes and len(out) < max_items:
+            for lane in lanes:
+                out.extend(lane.take(min(self.chunk, max_items - len(out))))
+            lanes = [lane for lane in lanes if len(lane)]
+        return out
+
+    async def get_batch(self, max_items: int) -> list[T]:
+        while not any(len(lane) for lane in self._lanes.values()):
             self._ready.clear()
             await self._ready.wait()
         return self.take(max_items)

@@ -59,6 +59,8 @@ class Snapshot:
     record: Mapping[str, Any] | None  # the recorder, when recording
     geodetic: Mapping[str, Any] | None  # the GPS chapter, when configured
     nodes: Mapping[int, NodeView]
+    loop: Mapping[str, Any] = field(default_factory=dict)  # the event loop's lag (bridge/core/lag.py)
+    loop_lag: HistogramView | None = None  # its histogram: Prometheus only
 
     def as_dict(self) -> dict[str, Any]:
         """The `<base>/bridge/stats` payload (keys in this order; `geodetic` only when configured)."""
@@ -68,6 +70,7 @@ class Snapshot:
             "frames": dict(self.frames),
             "errors": dict(self.errors),
             "service": dict(self.service),
+            "loop": dict(self.loop),
             "mqtt": None if self.mqtt is None else dict(self.mqtt),
             "persist": dict(self.persist),
             "record": None if self.record is None else dict(self.record),

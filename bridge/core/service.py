@@ -1,10 +1,20 @@
 """The live service: sources -> dispatcher -> MQTT, in one asyncio TaskGroup.
 
     source:<name>   one task per configured source (sources.py): open, pump, reopen with backoff
-    dispatch        drains the bounded input buffer into the per-node pipelines (dispatch.py)
+    dispatch        drains the input buffers (one per source, read in turn) into the per-node
+                    pipelines (dispatch.py)
+    smoothed        hands smoothed estimates to the sink a few at a time (SMOOTHED_AHEAD_MAX), so
+                    that a segment's burst never queues ahead of the live positions
+    loop_lag        measures how late the event loop runs (lag.py); the offline timeouts are
+                    measured on a clock that leaves out the time the loop was held
     housekeeping    node offline timeouts, STATUS requests for nodes that never sent one, stats
     mqtt            the broker connection (mqtt.py), outside the inner group so that it can
                     deliver the final `offline` states after the sources have closed
+
+A node belongs to the first source it is heard on. Frames for it from another source (two boards
+left at one node id) are not fed to its pipeline: they are counted per source, logged once, and
+the node's state lists them under `claimed_by`; another source takes the node over only once
+the node has gone offline on its own (a board moved to another link).
 
 `Service.run(stop)` returns once `stop` is set: sources and buses are closed, every node's
 retained state says offline, and `<base>/bridge/state` says offline.
@@ -27,24 +37,33 @@ import orjson
 
 from protocol import Command, FrameError, Opcode, Position, RawSample, Status, Velocity
 
-from ..buffer import DropOldest
+from ..buffer import DropOldest, Lanes
 from ..config import Config
 from ..errors import ServiceError, UsageError
 from ..pipeline import Estimate
 from ..pipeline.calibration import Calibration, CalibrationStore
+from ..pipeline.estimate import EstimateKind
 from ..sinks.mqtt import MqttSink
 from ..sinks.recorder import Recorder
 from ..sources import Item, Source, make_source
 from ..sources.can import CanSource
 from ..stats import HistogramView, NodeView, Snapshot, SourceView
-from .commands import CommandGate, CommandRefused, HostCommand, parse_fix
+from .commands import CommandGate, CommandRefused, HostCommand, parse_command, parse_fix
 from .dispatch import Dispatcher
+from .lag import LoopLag
 
 log = logging.getLogger("accelbridge.service")
 
-#: decoded frames between the sources and the pipelines; when the pipelines cannot keep up the
-#: oldest go (counted) so that what is published stays live: about 2 s at 16 kHz
+#: decoded frames between each source and the pipelines; when the pipelines cannot keep up the
+#: oldest go (counted, per source) so that what is published stays live: about 2 s at 16 kHz.
+#: Each source has its own, read in turn INPUT_CHUNK at a time: a source that floods delays
+#: another source's frames by at most one chunk (bridge/buffer.py, Lanes).
 INPUT_BUFFER: Final = 32_768
+INPUT_CHUNK: Final = 64
+#: smoothed estimates handed to the sink while its queue holds fewer than this many messages:
+#: a live position waits behind at most this many of a segment's burst
+SMOOTHED_AHEAD_MAX: Final = 64
+SMOOTHED_POLL_S: Final = 0.005
 DISPATCH_BATCH: Final = 4096
 DISPATCH_SLICE_S: Final = 0.002  # at most this long in the pipelines before the loop runs other tasks (the sender)
 HOUSEKEEPING_S: Final = 0.5
@@ -58,6 +77,10 @@ FINAL_PUBLISH_TIMEOUT_S: Final = 3.0
 
 EstimateListener = Callable[[Estimate], None]
 DEVICE_MESSAGES: Final = (Status, RawSample, Position, Velocity)  # what a node sends (built once, not per frame)
+
+
+def _source_of(item: Item) -> str:
+    return item[0]
 
 
 class _Stop(Exception):
@@ -107,8 +130,9 @@ async def _publish_once(sink: MqttSink, final: dict[str, bytes]) -> bool:
 class Service:
     def __init__(self, config: Config, *, store: CalibrationStore | None = None) -> None:
         self.config = config
-        self.input: DropOldest[Item] = DropOldest(INPUT_BUFFER)
-        self.sources: list[Source] = [make_source(s, self.input) for s in config.sources]
+        self.input: Lanes[Item] = Lanes(INPUT_BUFFER, key=_source_of, chunk=INPUT_CHUNK)
+        self.sources: list[Source] = [make_source(s, self.input.lane(s.name)) for s in config.sources]
+        self.lag = LoopLag()
         self.dispatcher = Dispatcher(config, store=store)
         self.gate = CommandGate(config.commands)
         self.counters: Counter[str] = Counter()
@@ -116,7 +140,8 @@ class Service:
         self.mqtt: MqttSink | None = None
         if config.mqtt.enabled:
             self.mqtt = MqttSink(config.mqtt, commands_enabled=config.commands.enabled, on_command=self.on_command,
-                                 fixes_enabled=config.commands.fixes, on_fix=self.on_fix)  # fmt: skip
+                                 fixes_enabled=config.commands.fixes, on_fix=self.on_fix,
+                                 admit_command=self.admit_command)  # fmt: skip
         self.store = self.dispatcher.store
         problem = self.store.check_writable()
         if problem is not None:
@@ -134,11 +159,15 @@ class Service:
                     source.listeners.append(self.recorder)
             self.store.load_listeners.append(self._on_load)
             self.recorder.on_open.append(self._calibrations_in_force)
-        self.node_source: dict[int, Source] = {}
-        self.node_seen: dict[int, float] = {}  # loop time of the last frame
+        self.node_source: dict[int, Source] = {}  # the source that owns the node (the module docstring)
+        self.node_claims: dict[int, Counter[str]] = {}  # node -> frames from other sources, by source
+        self.node_seen: dict[int, float] = {}  # service time (lag.py) of the last frame
+        #: smoothed estimates not yet handed to the sink (the `smoothed` task)
+        self.smoothed: DropOldest[Estimate] = DropOldest(config.mqtt.buffer_size)
         self.node_online: dict[int, bool] = {}
         self._status_asked: dict[int, float] = {}
         self._sends: set[asyncio.Task[None]] = set()
+        self._smoothed_ready = asyncio.Event()
         self._uart_names = {s.name for s in self.sources if not isinstance(s, CanSource)}
         self.geodetic: Any = None  # bridge.gps.sink.GeodeticSink: nodes with a geodetic frame (issue 15)
         if config.geodetic is not None:
@@ -171,6 +200,9 @@ class Service:
                 for source in self.sources:
                     tg.create_task(_guard(f"source:{source.name}", source.run()), name=f"source:{source.name}")
                 tg.create_task(_guard("dispatch", self._dispatch()), name="dispatch")
+                tg.create_task(_guard("loop_lag", self.lag.run()), name="loop_lag")
+                if self.mqtt is not None:
+                    tg.create_task(_guard("smoothed", self._smoothed(self.mqtt)), name="smoothed")
                 tg.create_task(_guard("housekeeping", self._housekeeping()), name="housekeeping")
                 if self.geodetic is not None:
                     tg.create_task(_guard("geodetic", self.geodetic.run()), name="geodetic")
@@ -198,7 +230,9 @@ class Service:
         for node in self.dispatcher.pipelines:  # every node's final state says offline: so do the stats
             self.node_online[node] = False
         if self.mqtt is not None and mqtt_task is not None:
-            final = {f"{self.mqtt.base}/{n}/state": orjson.dumps(p.describe(online=False))
+            for est in self.smoothed.take(len(self.smoothed)):  # what the drain delivers
+                self.mqtt.publish_estimate(est)
+            final = {f"{self.mqtt.base}/{n}/state": orjson.dumps(self._describe(n, p, online=False))
                      for n, p in self.dispatcher.pipelines.items()}  # fmt: skip
             delivered = False
             if not mqtt_task.done():
@@ -219,9 +253,11 @@ class Service:
         mqtt, listeners, recorder = self.mqtt, self.listeners, self.recorder
         node_t, node_same = self._node_t, self._node_same
         clock = time.perf_counter
+        smoothed, wake_smoothed = self.smoothed, self._smoothed_ready
+        node_source, node_seen = self.node_source, self.node_seen
         while True:
             batch = await self.input.get_batch(DISPATCH_BATCH)
-            now = loop.time()
+            now = self.lag.service_time(loop.time())
             deadline = clock() + DISPATCH_SLICE_S
             for i, (name, t, event) in enumerate(batch):
                 if i % 64 == 63 and clock() > deadline:  # a time slice, then the sender's turn
@@ -229,10 +265,10 @@ class Service:
                     break
                 if isinstance(event, DEVICE_MESSAGES):
                     node = event.node
-                    self.node_seen[node] = now
-                    source = self.node_source.get(node)
-                    if source is None or source.name != name:
-                        self.node_source[node] = self._source(name)
+                    source = node_source.get(node)
+                    if (source is None or source.name != name) and not self._claim(node, name):
+                        continue
+                    node_seen[node] = now
                     if recorder is not None:
                         if name in self._uart_names:
                             recorder.record_message(t, event, name)
@@ -244,7 +280,11 @@ class Service:
                     self.counters[f"frame_error_{name}"] += 1
                 for est in feed(t, event):
                     if mqtt is not None:
-                        mqtt.publish_estimate(est)
+                        if est.kind == EstimateKind.SMOOTHED:
+                            smoothed.put(est)
+                            wake_smoothed.set()
+                        else:
+                            mqtt.publish_estimate(est)
                     for listener in listeners:
                         listener(est)
             self._publish_states()
@@ -252,6 +292,53 @@ class Service:
 
     def _source(self, name: str) -> Source:
         return next(s for s in self.sources if s.name == name)
+
+    def _claim(self, node: int, name: str) -> bool:
+        """A frame for `node` from source `name`, which does not own it: True when `name` takes
+        the node (it had no owner, or the owner's node went offline), else counted and dropped."""
+        owner = self.node_source.get(node)
+        if owner is None or self.node_online.get(node) is False:
+            if owner is not None:
+                log.info("node %d: now on source %s (it went offline on %s)", node, name, owner.name)
+            self.node_source[node] = self._source(name)
+            self.node_claims.pop(node, None)
+            return True
+        claims = self.node_claims.setdefault(node, Counter())
+        if not claims[name]:
+            log.warning("node %d: frames from source %s too, but the node is on %s (two boards with one "
+                        "node id?): they are dropped and counted (node state: claimed_by)", node, name, owner.name)  # fmt: skip
+            pipe = self.dispatcher.pipelines.get(node)
+            if pipe is not None:
+                pipe.changed = True  # the state says so
+        claims[name] += 1
+        self.counters["node_claims_refused"] += 1
+        return False
+
+    def _describe(self, node: int, pipe: Any, online: bool | None = None) -> dict[str, Any]:
+        """The node's state topic: the pipeline's description, the source that owns the node and
+        the other sources that sent frames for it (with how many)."""
+        out: dict[str, Any] = pipe.describe() if online is None else pipe.describe(online=online)
+        source = self.node_source.get(node)
+        if source is not None:
+            out["source"] = source.name
+        claims = self.node_claims.get(node)
+        if claims:
+            out["claimed_by"] = dict(claims)
+        return out
+
+    async def _smoothed(self, mqtt: MqttSink) -> None:
+        """Smoothed estimates to the sink while its queue is short (SMOOTHED_AHEAD_MAX)."""
+        while True:
+            if not len(self.smoothed):
+                self._smoothed_ready.clear()
+                await self._smoothed_ready.wait()
+            room = SMOOTHED_AHEAD_MAX - len(mqtt.queue)
+            if room <= 0:
+                await asyncio.sleep(SMOOTHED_POLL_S)
+                continue
+            for est in self.smoothed.take(room):
+                mqtt.publish_estimate(est)
+            await asyncio.sleep(0)
 
     def _publish_states(self) -> None:
         for node, pipe in self.dispatcher.pipelines.items():
@@ -262,7 +349,7 @@ class Service:
             if pipe.changed and self.node_online.get(node):
                 pipe.changed = False
                 if self.mqtt is not None:
-                    self.mqtt.node_state(node, pipe.describe())
+                    self.mqtt.node_state(node, self._describe(node, pipe))
 
     async def _housekeeping(self) -> None:
         loop = asyncio.get_running_loop()
@@ -278,13 +365,14 @@ class Service:
                 gc.collect()  # what is garbage now is collected, not frozen
                 gc.freeze()
             now = loop.time()
+            silent_at = self.lag.service_time(now)  # a silence the loop's own stalls are not part of
             timeout = self.config.pipeline.node_timeout_s
             for node, pipe in self.dispatcher.pipelines.items():
-                if self.node_online.get(node) and now - self.node_seen.get(node, now) > timeout:
+                if self.node_online.get(node) and silent_at - self.node_seen.get(node, silent_at) > timeout:
                     self.node_online[node] = False
                     log.warning("node %d: offline (nothing for %.1f s)", node, timeout)
                     if self.mqtt is not None:
-                        self.mqtt.node_state(node, pipe.describe(online=False))
+                        self.mqtt.node_state(node, self._describe(node, pipe, online=False))
                 if pipe.status is None and now - self._status_asked.get(node, -1e9) > STATUS_REQUEST_S:
                     self._status_asked[node] = now
                     self._send(Command(node, Opcode.REQUEST_STATUS, 0), self.node_source.get(node), "status_request")
@@ -295,10 +383,26 @@ class Service:
 
     # --- commands ------------------------------------------------------------------------------
 
-    def on_command(self, node_text: str, name: str, payload: bytes, retained: bool) -> None:
-        """An MQTT command message; refused ones are logged and counted, never forwarded."""
+    def admit_command(self, node_text: str, name: str, payload: bytes, retained: bool) -> bool:
+        """An MQTT command message as it arrives, before it waits in the incoming queue: the gate
+        (enabled, retained, allowlist, parse, rate limit). A refused one is counted and logged
+        here and never queued, so no flood of refused commands can push a good one out."""
         try:
-            cmd = self.gate.check(node_text, name, payload, retained)
+            self.gate.check(node_text, name, payload, retained)
+            return True
+        except CommandRefused as refused:
+            self._command_refused(node_text, name, refused)
+            return False
+
+    def _command_refused(self, node_text: str, name: str, refused: CommandRefused) -> None:
+        self.counters[f"commands_refused_{refused.counter}"] += 1
+        self.gate.refused(f"command {node_text[:8]}/{name[:32]}", refused)
+
+    def on_command(self, node_text: str, name: str, payload: bytes, retained: bool) -> None:
+        """An admitted command (admit_command), its turn come: forwarded, or refused (logged and
+        counted) when its node has not been seen."""
+        try:
+            cmd = parse_command(node_text, name, payload)  # admitted: parses as it did at the gate
             if isinstance(cmd, HostCommand):
                 pipe = self.dispatcher.pipelines.get(cmd.node)
                 if pipe is None:
@@ -320,8 +424,7 @@ class Service:
             self._meta("command", cmd.node, name=name, applied=False)  # acts on the device: in the frames
             self.gate.forwarded(cmd, ", ".join(s.name for s in targets) or "no connected source")
         except CommandRefused as refused:
-            self.counters[f"commands_refused_{refused.counter}"] += 1
-            self.gate.refused(f"command {node_text[:8]}/{name[:32]}", refused)
+            self._command_refused(node_text, name, refused)
 
     def on_fix(self, node_text: str, payload: bytes, retained: bool) -> None:
         """An external position fix; refused ones are logged and counted, never enter a filter."""
@@ -394,7 +497,7 @@ class Service:
         pipelines = sorted(self.dispatcher.pipelines.items())
         return Snapshot(
             input={"buffered": len(self.input), "dropped": self.input.dropped, "high_water": self.input.high_water},
-            sources={s.name: SourceView(s.connected, dict(s.counters)) for s in self.sources},
+            sources={s.name: self._source_view(s) for s in self.sources},
             frames=dict(self.dispatcher.frames),
             frames_by_node=dict(self.dispatcher.node_frames),
             errors=dict(self.dispatcher.errors),
@@ -404,8 +507,14 @@ class Service:
             persist=self.store.stats(),  # calibration saves: errors, pending retries
             record=self.recorder.stats() if self.recorder is not None else None,
             geodetic=self.geodetic.stats() if self.geodetic is not None else None,
+            loop=self.lag.stats(),
+            loop_lag=HistogramView(tuple(self.lag.histogram.cumulative()), self.lag.histogram.sum),
             nodes={n: NodeView(bool(self.node_online.get(n)), str(p.state), asdict(p.counters)) for n, p in pipelines},
         )
+
+    def _source_view(self, source: Source) -> SourceView:
+        """The source's counters and its own input buffer's drops (a flood costs only its own frames)."""
+        return SourceView(source.connected, {**source.counters, "input_dropped": self.input.lane(source.name).dropped})
 
     def stats(self) -> dict[str, Any]:
         """The `<base>/bridge/stats` payload: the snapshot, serialised."""

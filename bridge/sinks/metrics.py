@@ -62,6 +62,10 @@ class SnapshotCollector:
         yield src_counts
         yield _gauge("input_queue_depth", "Decoded frames waiting for the pipelines", snap.input["buffered"])
         yield _counter("input_dropped", "Frames dropped from the full input queue", snap.input["dropped"])
+        if snap.loop_lag is not None:
+            lag = HistogramMetricFamily(PREFIX + "loop_lag_seconds", "How much later than asked the loop ran a timer")
+            lag.add_metric([], list(snap.loop_lag.buckets), sum_value=snap.loop_lag.total)
+            yield lag
         yield from _mqtt(snap)
 
 

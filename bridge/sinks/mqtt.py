@@ -103,6 +103,7 @@ class Histogram:
 
 
 CommandHandler = Callable[[str, str, bytes, bool], None]
+CommandAdmit = Callable[[str, str, bytes, bool], bool]
 FixHandler = Callable[[str, bytes, bool], None]
 
 
@@ -139,13 +140,14 @@ class _Decimator:
 class MqttSink:
     def __init__(self, config: MqttConfig, *, commands_enabled: bool = False,
                  on_command: CommandHandler | None = None, fixes_enabled: bool = False,
-                 on_fix: FixHandler | None = None) -> None:  # fmt: skip
+                 on_fix: FixHandler | None = None, admit_command: CommandAdmit | None = None) -> None:  # fmt: skip
         self.config = config
         self.base = config.base_topic
         self.commands_enabled = commands_enabled
         self.on_command = on_command
         self.fixes_enabled = fixes_enabled
         self.on_fix = on_fix
+        self.admit_command = admit_command  # at arrival, before the queue (MqttClient.admit)
         self.protocol = Protocol(config.protocol)
         self.queue: DropOldest[Outgoing] = DropOldest(config.buffer_size)
         self.counters: Counter[str] = Counter()
@@ -216,6 +218,8 @@ class MqttSink:
         client = self._client
         if client is not None and client.incoming.dropped:
             out["incoming_dropped"] = client.incoming.dropped
+        if client is not None and client.incoming_refused:
+            out["incoming_refused"] = client.incoming_refused  # refused on arrival, never queued
         if self.refused_by_topic:
             out["refused_by_topic"] = dict(self.refused_by_topic)
         if self.subscriptions_refused:
@@ -310,7 +314,7 @@ class MqttSink:
         settings = client_settings(self.config, will=will, max_inflight=MAX_INFLIGHT)
         while True:
             try:
-                async with MqttClient(settings, on_ack=self._on_ack) as client:
+                async with MqttClient(settings, on_ack=self._on_ack, admit=self._admit) as client:
                     self._client = client
                     self.connected = True
                     self.counters["connects"] += 1
@@ -443,19 +447,41 @@ class MqttSink:
                 if self.counters["handler_errors"] == 1:  # the first with its traceback, then counted only
                     log.exception("mqtt: error handling %s (counted as handler_errors)", message.topic[:128])
 
+    def _admit(self, message: Message) -> str | None:
+        """As a message arrives: the incoming queue it waits in, commands and fixes apart (a flood
+        of one never pushes the other out), or None when it is refused before queueing."""
+        try:
+            parts = message.topic.split("/")
+            depth = self.base.count("/") + 1
+            if len(parts) == depth + 2 and parts[-1] == "fix":
+                self.counters["fixes_received"] += 1
+                return "fixes" if self.fixes_enabled and self.on_fix is not None else None
+            if len(parts) == depth + 3 and parts[-2] == "cmd":
+                self.counters["commands_received"] += 1
+                if not self.commands_enabled or self.on_command is None:
+                    return None
+                if self.admit_command is not None and not self.admit_command(parts[-3], parts[-1], message.payload,
+                                                                             message.retain):  # fmt: skip
+                    return None
+                return "commands"
+            return "other"  # the canary's copies
+        except Exception:  # as in _receiver: a bug on one remote message must not cost the session
+            self.counters["handler_errors"] += 1
+            if self.counters["handler_errors"] == 1:
+                log.exception("mqtt: error admitting %s (counted as handler_errors)", message.topic[:128])
+            return None
+
     def _received(self, message: Message, prefix: list[str]) -> None:
         if message.topic == self.canary_topic:
             self._canary_back()
             return
         parts = message.topic.split("/")
         if len(parts) == len(prefix) + 2 and parts[-1] == "fix":
-            self.counters["fixes_received"] += 1
             if self.on_fix is not None and self.fixes_enabled:
                 self.on_fix(parts[-2], message.payload, message.retain)
             return
         if len(parts) != len(prefix) + 3 or parts[-2] != "cmd":
             return
-        self.counters["commands_received"] += 1
         if self.on_command is not None and self.commands_enabled:
             self.on_command(parts[-3], parts[-1], message.payload, message.retain)
 

@@ -16,8 +16,11 @@ reason code, and its SUBACK result needs its private paho client to read in cont
     is called when the broker acknowledges it, with the MQTT 5 reason name when the broker
     refused it (`"Not authorized"`), else None. Up to `max_inflight` are pipelined.
   - `subscribe()` returns one `Granted` per filter, refused ones with the reason.
-  - incoming messages wait in a bounded queue (`incoming_queue`; the oldest is dropped and
-    counted when it is full), read with `async for message in client.messages()`.
+  - incoming messages wait in bounded queues (`incoming_queue` each; the oldest is dropped and
+    counted when one is full), read in turn with `async for message in client.messages()`.
+    `admit(message)`, called as each arrives, names its queue (the sink keeps commands and
+    fixes apart) or refuses it (None): what is refused is never queued, so a flood of messages
+    that would be refused cannot push out one that would not.
   - MQTT 5 CONNECT carries Maximum Packet Size, so the broker never sends a bigger packet (it
     drops it for this client); MQTT 3.1.1 has no such field and paho reads any packet whole,
     so there the broker's own `max_packet_size` is the only bound.
@@ -50,7 +53,7 @@ from paho.mqtt.properties import Properties
 from paho.mqtt.reasoncodes import ReasonCode
 from paho.mqtt.subscribeoptions import SubscribeOptions
 
-from ..buffer import DropOldest
+from ..buffer import Lanes
 from ..config import MqttConfig
 from ..errors import ConfigError
 
@@ -65,6 +68,9 @@ _VERSION_REFUSED: Final = frozenset({1, 0x84})
 
 #: (mid, refusal reason or None): a publish acknowledged by the broker
 AckHandler = Callable[[int, str | None], None]
+#: the incoming queue a message waits in, or None: refused, never queued
+Admit = Callable[["Message"], str | None]
+INCOMING_LANE: Final = "messages"  # without `admit`: one queue
 
 
 class Protocol(enum.Enum):
@@ -164,6 +170,10 @@ class Granted:
         return self.qos is None
 
 
+def _default_lane(message: Message) -> str:
+    return INCOMING_LANE
+
+
 def _reason(rc: ReasonCode | int) -> str:
     return str(rc) if isinstance(rc, ReasonCode) else paho.error_string(rc)
 
@@ -171,10 +181,13 @@ def _reason(rc: ReasonCode | int) -> str:
 class MqttClient:
     """One connection: `async with MqttClient(settings) as client:` connects (raising MqttError)."""
 
-    def __init__(self, settings: ClientSettings, *, on_ack: AckHandler | None = None) -> None:
+    def __init__(self, settings: ClientSettings, *, on_ack: AckHandler | None = None,
+                 admit: Admit | None = None) -> None:  # fmt: skip
         self.settings = settings
         self.on_ack = on_ack
-        self.incoming: DropOldest[Message] = DropOldest(settings.incoming_queue)
+        self.admit = admit
+        self.incoming: Lanes[Message] = Lanes(settings.incoming_queue, key=_default_lane)
+        self.incoming_refused = 0  # refused by `admit`, never queued
         self._loop: asyncio.AbstractEventLoop | None = None
         self._connected: asyncio.Future[None] | None = None
         self._lost: asyncio.Future[None] | None = None
@@ -427,7 +440,12 @@ class MqttClient:
             fut.set_result(codes)
 
     def _on_message(self, client: paho.Client, userdata: Any, m: paho.MQTTMessage) -> None:
-        self.incoming.put(Message(m.topic, bytes(m.payload), bool(m.retain), m.qos))
+        message = Message(m.topic, bytes(m.payload), bool(m.retain), m.qos)
+        lane = INCOMING_LANE if self.admit is None else self.admit(message)
+        if lane is None:
+            self.incoming_refused += 1
+            return
+        self.incoming.lane(lane).put(message)
 
     def _in_loop(self, fn: Callable[..., None], *args: Any) -> None:
         """Run fn in the loop's thread: now if this is it, else soon (paho's connect thread)."""

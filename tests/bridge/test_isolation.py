@@ -1,0 +1,296 @@
+"""One part must not stall or push out the rest: one node id on two sources, a flooding source, a
+slow pipeline step, a burst of smoothed estimates. The real Service and Dispatcher in-process, fed
+through each source's own input buffer (what the source task writes to); the dispatcher is a
+subclass of the real one where a test injects a slow step or a burst."""
+
+# ruff: noqa: SLF001  the tests run the service's own tasks (_dispatch, _housekeeping...) one by one
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import Awaitable, Callable, Coroutine
+from typing import Any
+
+import aiomqtt
+import paho.mqtt.client as paho
+import pytest
+
+from bridge import config as config_mod
+from bridge.core import service as service_mod
+from bridge.core.dispatch import Dispatcher
+from bridge.core.service import Service
+from bridge.pipeline import Estimate
+from bridge.pipeline.estimate import EstimateKind
+from protocol import FrameError, Message, RawSample
+from tests.support import PrivateBroker, until
+
+NODE_TIMEOUT_S = 2.0  # the smallest the config takes
+
+
+def _config(sources: tuple[str, ...] = ("a", "b"), mqtt: bool = False, **pipeline: Any) -> config_mod.Config:
+    return config_mod.parse({
+        "mqtt": {"enabled": mqtt, "publish_rate_hz": 100_000.0, "state_interval_s": 1000.0},
+        "pipeline": {"node_timeout_s": NODE_TIMEOUT_S, **pipeline},
+        "sources": [{"name": n, "type": "uart", "port": "socket://127.0.0.1:9"} for n in sources],
+    })  # fmt: skip
+
+
+def _put(service: Service, source: str, events: list[Message], t: float = 0.0) -> None:
+    """What the source task does with the frames it decoded."""
+    out = next(s for s in service.sources if s.name == source).out
+    out.put_many((source, t, e) for e in events)
+
+
+class _Recording(Dispatcher):
+    """The real dispatcher, remembering the order it was fed in."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.order: list[Message | FrameError] = []
+
+    def feed(self, t: float, event: Message | FrameError) -> list[Estimate]:
+        self.order.append(event)
+        return super().feed(t, event)
+
+
+@contextlib.asynccontextmanager
+async def _running(*coros: Coroutine[Any, Any, None]):  # type: ignore[no-untyped-def]
+    tasks = [asyncio.create_task(c) for c in coros]
+    try:
+        yield tasks
+    finally:
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+
+def _samples(node: int, n: int, start: int = 0) -> list[Message]:
+    return [RawSample(node, (start + i) & 0xFFFF, 0, 0, 4096) for i in range(n)]
+
+
+async def until_async(condition: Callable[[], Awaitable[bool]], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not await condition():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"not within {timeout:.0f} s: {what}")
+        await asyncio.sleep(0.1)
+
+
+# --- one node id on two sources --------------------------------------------------------------
+
+
+async def test_a_node_id_on_a_second_source_is_refused_counted_logged_once_and_shown(
+        caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
+    service = Service(_config())
+    service.dispatcher = _Recording(service.config, store=service.store)
+    with caplog.at_level(logging.WARNING, "accelbridge"):
+        async with _running(service._dispatch()):
+            _put(service, "a", _samples(5, 50))
+            await until(lambda: len(service.dispatcher.order) == 50, 10, "a's frames fed")
+            for i in range(3):  # the second board: its own seq, interleaved with the first's
+                _put(service, "b", _samples(5, 40, start=30_000 + 40 * i))
+                _put(service, "a", _samples(5, 10, start=50 + 10 * i))
+            await until(lambda: not len(service.input), 10, "everything dispatched")
+    fed = service.dispatcher.order
+    assert len(fed) == 80 and all(e.seq < 30_000 for e in fed if isinstance(e, RawSample))  # only a's
+    assert service.node_source[5].name == "a"
+    assert service.counters["node_claims_refused"] == 120
+    state = service._describe(5, service.dispatcher.pipelines[5])
+    assert state["source"] == "a" and state["claimed_by"] == {"b": 120}
+    lines = [r for r in caplog.records if "node 5" in r.getMessage() and "source b" in r.getMessage()]
+    assert len(lines) == 1, [r.getMessage() for r in caplog.records]
+
+
+async def test_a_node_that_went_offline_may_come_back_on_another_source() -> None:
+    service = Service(_config())
+    async with _running(service._dispatch()):
+        _put(service, "a", _samples(5, 20))
+        await until(lambda: not len(service.input), 10, "a's frames dispatched")
+        service.node_online[5] = False  # what housekeeping sets after node_timeout_s of silence
+        _put(service, "b", _samples(5, 20, start=100))
+        await until(lambda: not len(service.input), 10, "b's frames dispatched")
+    assert service.node_source[5].name == "b"
+    assert "claimed_by" not in service._describe(5, service.dispatcher.pipelines[5])
+
+
+# --- per-source fairness -----------------------------------------------------------------------
+
+
+async def test_a_flooding_source_delays_another_sources_frames_by_one_chunk_at_most() -> None:
+    service = Service(_config(("flood", "quiet")))
+    service.dispatcher = _Recording(service.config, store=service.store)
+    flood = [e for i in range(2_000) for e in _samples(2 + i % 8, 1, start=i)]  # valid frames, ids 2-9
+    _put(service, "flood", flood * 5)
+    _put(service, "quiet", _samples(1, 3))
+    async with _running(service._dispatch()):
+        await until(lambda: not len(service.input), 30, "everything dispatched")
+    nodes = [getattr(e, "node", None) for e in service.dispatcher.order]
+    first = nodes.index(1)
+    assert first <= service_mod.INPUT_CHUNK, first  # (one shared queue: behind all 10,000)
+    assert len(nodes) == 10_003
+
+
+# --- a slow step ---------------------------------------------------------------------------------
+
+SLOW_NODE = 9
+SLOW_S = NODE_TIMEOUT_S + 1.5  # longer than the offline timeout
+BURST = 3_000
+
+
+class _SlowStep(Dispatcher):
+    """The real dispatcher, except that one frame of SLOW_NODE holds the loop for SLOW_S (as a long
+    smoother call did) and returns a segment's worth of smoothed estimates at once."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.armed = False
+        self.done = False
+
+    def feed(self, t: float, event: Message | FrameError) -> list[Estimate]:
+        if self.armed and isinstance(event, RawSample) and event.node == SLOW_NODE:
+            self.armed = False
+            time.sleep(SLOW_S)  # the injected fault: the loop is held (not a wait in the test)
+            self.done = True
+            return [_estimate(SLOW_NODE, i, EstimateKind.SMOOTHED) for i in range(BURST)]
+        out = super().feed(t, event)
+        if isinstance(event, RawSample) and event.node != SLOW_NODE:
+            out.append(_estimate(event.node, event.seq, EstimateKind.FILTERED))
+        return out
+
+
+def _estimate(node: int, seq: int, kind: EstimateKind) -> Estimate:
+    z = (0.0, 0.0, 0.0)
+    return Estimate(node, 1000.0 + seq * 0.01, seq, kind.value, z, z, z, (1.0, 1.0, 1.0), False)
+
+
+async def _stream(service: Service, nodes: range, stop: asyncio.Event) -> None:
+    """Three live boards at 100 Hz, through their source's buffer, until `stop`."""
+    seq = 0
+    while not stop.is_set():
+        for node in nodes:
+            _put(service, "a", _samples(node, 1, start=seq))
+        seq += 1
+        await asyncio.sleep(0.01)
+
+
+async def test_a_slow_step_neither_takes_the_other_nodes_offline_nor_queues_smoothed_ahead_of_live(
+        caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
+    service = Service(_config(("a",), mqtt=True))
+    slow = service.dispatcher = _SlowStep(service.config, store=service.store)
+    assert service.mqtt is not None
+    queue = service.mqtt.queue
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    with caplog.at_level(logging.WARNING, "accelbridge.service"):
+        async with _running(service._dispatch(), service._housekeeping(), service.lag.run(),
+                            service._smoothed(service.mqtt), _stream(service, range(1, 4), stop)):  # fmt: skip
+            await until(lambda: all(service.node_online.get(n) for n in range(1, 4)), 20, "nodes 1-3 online")
+            queue.take(len(queue))
+            slow.armed = True
+            _put(service, "a", _samples(SLOW_NODE, 1))
+            await until(lambda: slow.done, 20, "the slow step")
+            after = loop.time()
+            # the live positions queued after the burst: behind at most SMOOTHED_AHEAD_MAX smoothed ones
+            await until(lambda: sum(t.endswith("/position") for t, _, _ in queue._items) >= 30, 20, "live again")
+            topics = [t for t, _, _ in queue.take(len(queue))]
+            assert sum(t.endswith("/smoothed") for t in topics) <= service_mod.SMOOTHED_AHEAD_MAX
+            assert "accelbridge/1/position" in topics
+            smoothed = 0
+
+            def drained() -> bool:  # a sender taking what is queued: every smoothed one arrives
+                nonlocal smoothed
+                smoothed += sum(t.endswith("/smoothed") for t, _, _ in queue.take(len(queue)))
+                return smoothed >= BURST - service_mod.SMOOTHED_AHEAD_MAX
+
+            await until(drained, 20, "the smoothed estimates delivered")
+            await until(lambda: loop.time() > after + 2 * service_mod.HOUSEKEEPING_S, 20, "two housekeeping rounds")
+            offline = [r.getMessage() for r in caplog.records if "offline" in r.getMessage()]
+            assert offline == [], offline  # the loop was held, the boards were not silent
+            assert service.lag.max_s >= SLOW_S * 0.9
+            stats = service.stats()["loop"]
+            assert stats["max_ms"] >= SLOW_S * 900 and stats["held_s"] >= SLOW_S * 0.9
+            stop.set()  # now the boards are silent: the detector still works
+            await until(lambda: not any(service.node_online.get(n) for n in range(1, 4)), 30, "nodes 1-3 offline")
+
+
+# --- commands and fixes in, under a flood -------------------------------------------------------
+
+JUNK = 3_000
+
+
+def _publish_flood(port: int, messages: list[tuple[str, bytes]]) -> None:
+    """Another client: QoS 0 (never held back by the broker's in-flight window), then one QoS 1
+    message whose PUBACK means the broker has routed everything before it."""
+    client = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id="flood", protocol=paho.MQTTv5)
+    client.connect("127.0.0.1", port)
+    client.loop_start()
+    try:
+        for topic, payload in messages:
+            client.publish(topic, payload, qos=0)
+        client.publish("elsewhere/done", b"1", qos=1).wait_for_publish(30)
+    finally:
+        client.loop_stop()
+        client.disconnect()
+
+
+async def test_a_flood_of_refused_commands_and_of_fixes_never_pushes_out_a_stop(
+        broker: PrivateBroker, caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
+    service = Service(config_mod.parse({
+        "mqtt": {"url": broker.url, "incoming_queue": 16, "state_interval_s": 1000.0},
+        "commands": {"enabled": True, "fixes": True, "allow": ["stop"]},
+        "sources": [{"name": "a", "type": "uart", "port": "socket://127.0.0.1:9"}],
+    }))  # fmt: skip
+    sink = service.mqtt
+    assert sink is not None
+    fix = b'{"position": [0, 0, 0], "sd": 1}'
+    flood = [("accelbridge/0/cmd/stop", b"0")]  # the operator's, first
+    flood += [(f"accelbridge/{1 + i % 100}/cmd/launch", b"0") for i in range(JUNK)]  # not in commands.allow
+    flood += [("accelbridge/7/fix", fix)] * JUNK  # fixes for a node never seen
+    with caplog.at_level(logging.INFO, "accelbridge.commands"):
+        async with _running(sink.run()):
+            # subscribed when a probe comes back refused
+            async def probe() -> bool:
+                async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+                    await client.publish("accelbridge/1/cmd/probe", b"0", qos=1)
+                return service.counters["commands_refused_not_allowed"] > 0
+
+            await until_async(probe, 20, "the bridge subscribed")
+            refused = service.counters["commands_refused_not_allowed"]
+            # the loop is held while the flood arrives (a busy bridge): it reaches the bridge at once
+            _publish_flood(broker.port, flood)
+            client = sink._client
+            assert client is not None
+
+            def through() -> bool:
+                return sink.counters["commands_received"] + client.incoming.dropped >= refused + 1 + JUNK
+
+            await until(through, 30, "the flood read")
+            await until(lambda: service.counters["fixes_refused_unknown_node"] + client.incoming.dropped >= JUNK, 30,
+                        "the fixes handled")  # fmt: skip
+
+            # A bridge busy publishing has hundreds of messages in flight, and paho's loop_read then
+            # reads that many packets in one callback, faster than the receiver takes them: the
+            # same burst, handed to the client's paho callback in one go as loop_read does.
+            def handled() -> int:  # every message of the burst is handled, refused or dropped
+                c = service.counters
+                return (c["commands_refused_not_allowed"] + c["fixes_refused_unknown_node"] + len(forwarded(caplog))
+                        + client.incoming.dropped)  # fmt: skip
+
+            before, refused = handled(), service.counters["commands_refused_not_allowed"]
+            for topic, payload in flood:
+                message = paho.MQTTMessage(topic=topic.encode())
+                message.payload = payload
+                client._on_message(client._paho, None, message)
+            await until(lambda: handled() >= before + len(flood), 30, "the burst handled")
+    assert len(forwarded(caplog)) == 2, sink.stats()  # once each time
+    assert service.counters["commands_refused_not_allowed"] == refused + JUNK  # refused, counted, never queued
+    assert client.incoming.lane("commands").dropped == 0
+
+
+def forwarded(caplog: pytest.LogCaptureFixture) -> list[str]:
+    return [r.getMessage() for r in caplog.records if "command stop 0 for node 0 forwarded" in r.getMessage()]
