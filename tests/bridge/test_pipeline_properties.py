@@ -49,7 +49,22 @@ from protocol.messages import OVERSAMPLE_MAX, OVERSAMPLE_MIN
 from tests.support import REPO
 
 SCHEMA = json.loads((REPO / "bridge" / "estimate.schema.json").read_text())
-VALIDATOR = jsonschema.Draft202012Validator(SCHEMA)
+
+
+def _inline(node: Any, defs: dict[str, Any]) -> Any:
+    """The schema with each `$ref` into `$defs` replaced by what it names: the same keywords, a
+    third faster to check (jsonschema resolves a `$ref` on every use; this test checks thousands)."""
+    if isinstance(node, dict):
+        if "$ref" in node:
+            return {**_inline(defs[node["$ref"].removeprefix("#/$defs/")], defs),
+                    **{k: v for k, v in node.items() if k != "$ref"}}  # fmt: skip
+        return {k: _inline(v, defs) for k, v in node.items() if k != "$defs"}
+    if isinstance(node, list):
+        return [_inline(v, defs) for v in node]
+    return node
+
+
+VALIDATOR = jsonschema.Draft202012Validator(_inline(SCHEMA, SCHEMA["$defs"]))
 NODES = (3, 40, 127)
 U16, U32, I32 = 0xFFFF, 0xFFFFFFFF, 1 << 31
 #: short windows so that generated runs of a few dozen samples calibrate, rest, move and smooth
@@ -242,12 +257,13 @@ def _config(**pipeline: Any) -> config_mod.Config:
     return config_mod.parse({"pipeline": {**PIPELINE, **pipeline}})
 
 
-def _check_estimate(e: Any) -> None:
+def _check_estimate(e: Any, schema: bool = True) -> None:
     for key in ("position", "velocity", "acceleration", "std"):
         vec = getattr(e, key)
         assert len(vec) == 3 and all(math.isfinite(v) for v in vec), (key, e)
     assert math.isfinite(e.t), e
-    VALIDATOR.validate(orjson.loads(e.to_json()))
+    if schema:
+        VALIDATOR.validate(orjson.loads(e.to_json()))
 
 
 def _check_bounded(pipe: NodePipeline) -> None:
@@ -272,7 +288,21 @@ def _check_bounded(pipe: NodePipeline) -> None:
             assert len(est._rest._buf) == 3 * window  # noqa: SLF001  bounded internals are the property tested
 
 
-def _run(traffic: Traffic, kernel: bool, cfg: config_mod.Config | None = None) -> tuple[list[Any], Dispatcher]:
+#: what a fix's result may say (node.py, FixResult); only those three leave the filter as it was
+FIX_REASONS = ("", "not_running", "out_of_bounds", "innovation", "diverged")
+FIX_LEAVES_THE_FILTER = ("not_running", "out_of_bounds", "innovation")
+
+
+def _same_state(a: tuple[np.ndarray, np.ndarray] | None, b: tuple[np.ndarray, np.ndarray] | None) -> bool:
+    if a is None or b is None:
+        return a is b
+    return all(np.array_equal(x, y, equal_nan=True) for x, y in zip(a, b, strict=True))
+
+
+def _run(traffic: Traffic, kernel: bool, cfg: config_mod.Config | None = None,
+         schema: bool = True) -> tuple[list[Any], Dispatcher]:  # fmt: skip
+    """The traffic through a dispatcher; `schema`: also validate every estimate against the
+    schema (the compiled run's estimates are compared with the Python run's instead, by _same)."""
     disp = Dispatcher(cfg or _config(), store=CalibrationStore(None), kernel=kernel)
     out: list[Any] = []
     actions = list(traffic.actions)
@@ -286,15 +316,20 @@ def _run(traffic: Traffic, kernel: bool, cfg: config_mod.Config | None = None) -
                 if op[0] in ("fix", "fix_near"):
                     state = pipe.filter_state()
                     position = np.array(op[2]) + (state[0][:, 0] if op[0] == "fix_near" and state is not None else 0.0)
+                    counted, before = (pipe.counters.fixes, pipe.counters.fixes_refused), pipe.filter_state()
                     result = pipe.apply_fix(position, np.full(3, op[3]))
-                    assert isinstance(bool(result), bool) and isinstance(result.reason, str)
+                    assert result.reason in FIX_REASONS and bool(result) is (result.reason == ""), result
+                    assert (pipe.counters.fixes, pipe.counters.fixes_refused) == (
+                        (counted[0] + 1, counted[1]) if result else (counted[0], counted[1] + 1))  # fmt: skip
+                    if result.reason in FIX_LEAVES_THE_FILTER:
+                        assert _same_state(before, pipe.filter_state()), result
                 else:
                     pipe.recalibrate()
             if msg is None:
                 break
             estimates = disp.feed(t, msg)
             for e in estimates:
-                _check_estimate(e)
+                _check_estimate(e, schema)
             out += estimates
             _check_bounded(disp.pipelines[msg.node])
     assert "internal" not in disp.errors
@@ -305,6 +340,9 @@ def _same(fast: list[Any], slow: list[Any]) -> None:
     assert len(fast) == len(slow)
     for a, b in zip(fast, slow, strict=True):
         assert (a.node, a.seq, a.kind, a.stationary, a.t) == (b.node, b.seq, b.kind, b.stationary, b.t)
+        # the same types too, so that what validated for one (the schema) holds for the other
+        assert [type(getattr(a, f)) for f in a.__slots__] == [type(getattr(b, f)) for f in b.__slots__], (a, b)
+        assert all(type(x) is float for f in ("position", "velocity", "acceleration", "std") for x in getattr(a, f))
         for va, vb in zip(
             (a.position, a.velocity, a.acceleration, a.std),
             (b.position, b.velocity, b.acceleration, b.std),
@@ -353,7 +391,7 @@ def test_generated_traffic_through_the_dispatcher(op_list: list[tuple[Any, ...]]
     event(f"smoothed {any(e.kind == 'smoothed' for e in slow)}")
     if not KERNEL_AVAILABLE:
         return
-    fast, disp_fast = _run(traffic, kernel=True)
+    fast, disp_fast = _run(traffic, kernel=True, schema=False)  # the same estimates as the validated ones
     for node, pipe in disp_slow.pipelines.items():
         assert disp_fast.pipelines[node].counters == pipe.counters
         assert disp_fast.pipelines[node].state == pipe.state
