@@ -121,8 +121,9 @@ async def test_a_node_that_went_offline_may_come_back_on_another_source() -> Non
 # --- per-source fairness -----------------------------------------------------------------------
 
 
-async def test_a_flooding_source_delays_another_sources_frames_by_one_chunk_at_most() -> None:
-    service = Service(_config(("flood", "quiet")))
+@pytest.mark.parametrize("order", [("flood", "quiet"), ("quiet", "flood")])
+async def test_a_flooding_source_delays_another_sources_frames_by_one_chunk_at_most(order: tuple[str, str]) -> None:
+    service = Service(_config(order))
     service.dispatcher = _Recording(service.config, store=service.store)
     flood = [e for i in range(2_000) for e in _samples(2 + i % 8, 1, start=i)]  # valid frames, ids 2-9
     _put(service, "flood", flood * 5)
