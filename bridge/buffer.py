@@ -88,6 +88,7 @@ class Lanes(Generic[T]):
         self._ready = asyncio.Event()
         self._lanes: dict[str, DropOldest[T]] = {}
         self._start = 0
+        self._runs: list[tuple[DropOldest[T], int]] = []  # the last take: (lane, items from it), in order
 
     def lane(self, name: str) -> DropOldest[T]:
         """The producer's own buffer (made on first use)."""
@@ -118,7 +119,19 @@ class Lanes(Generic[T]):
             self.put(item)
 
     def push_front(self, items: list[T]) -> None:
-        """Give back items taken but not handled, each to the front of its own lane, in order."""
+        """Give back items taken but not handled, each to the front of its own lane, in order.
+        The tail of the last take (what a consumer gives back when its time slice ends) goes
+        back run by run, without looking at each item: the dispatcher does this every 2 ms."""
+        runs, self._runs = self._runs, []
+        if len(items) <= sum(n for _, n in runs):
+            end = len(items)
+            for lane, n in reversed(runs):
+                if end == 0:
+                    break
+                k = min(n, end)
+                lane.push_front(items[end - k : end])
+                end -= k
+            return
         by_lane: dict[str, list[T]] = {}
         for item in items:
             by_lane.setdefault(self._key(item), []).append(item)
@@ -131,10 +144,15 @@ class Lanes(Generic[T]):
         if lanes:
             self._start = (self._start + 1) % len(lanes)
             lanes = lanes[self._start :] + lanes[: self._start]
+        runs: list[tuple[DropOldest[T], int]] = []
         while lanes and len(out) < max_items:
             for lane in lanes:
-                out.extend(lane.take(min(self.chunk, max_items - len(out))))
+                some = lane.take(min(self.chunk, max_items - len(out)))
+                if some:
+                    out.extend(some)
+                    runs.append((lane, len(some)))
             lanes = [lane for lane in lanes if len(lane)]
+        self._runs = runs
         return out
 
     async def get_batch(self, max_items: int) -> list[T]:

@@ -501,7 +501,7 @@ class Service:
             frames=dict(self.dispatcher.frames),
             frames_by_node=dict(self.dispatcher.node_frames),
             errors=dict(self.dispatcher.errors),
-            service=dict(self.counters),
+            service={**self.counters, **self._smoothed_counts()},
             mqtt=mqtt.stats() if mqtt is not None else None,
             mqtt_histograms=histograms,
             persist=self.store.stats(),  # calibration saves: errors, pending retries
@@ -511,6 +511,13 @@ class Service:
             loop_lag=HistogramView(tuple(self.lag.histogram.cumulative()), self.lag.histogram.sum),
             nodes={n: NodeView(bool(self.node_online.get(n)), str(p.state), asdict(p.counters)) for n, p in pipelines},
         )
+
+    def _smoothed_counts(self) -> dict[str, int]:
+        """Smoothed estimates waiting for the sink, and those dropped waiting (a sink that stays busy)."""
+        out = {"smoothed_waiting": len(self.smoothed)} if len(self.smoothed) else {}
+        if self.smoothed.dropped:
+            out["smoothed_dropped"] = self.smoothed.dropped
+        return out
 
     def _source_view(self, source: Source) -> SourceView:
         """The source's counters and its own input buffer's drops (a flood costs only its own frames)."""
