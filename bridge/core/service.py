@@ -162,7 +162,7 @@ class Service:
         self.node_source: dict[int, Source] = {}  # the source that owns the node (the module docstring)
         self.node_claims: dict[int, Counter[str]] = {}  # node -> frames from other sources, by source
         self.node_seen: dict[int, float] = {}  # service time (lag.py) of the last frame
-        #: smoothed estimates not yet handed to the sink (the `smoothed` task)
+        #: smoothed estimates not yet handed to the sink (the `smoothed` task); never dropped here
         self.smoothed: DropOldest[Estimate] = DropOldest(config.mqtt.buffer_size)
         self.node_online: dict[int, bool] = {}
         self._status_asked: dict[int, float] = {}
@@ -260,7 +260,9 @@ class Service:
             now = self.lag.service_time(loop.time())
             deadline = clock() + DISPATCH_SLICE_S
             for i, (name, t, event) in enumerate(batch):
-                if i % 64 == 63 and clock() > deadline:  # a time slice, then the sender's turn
+                # a time slice, then the sender's turn; looked at every 8 frames, because one frame
+                # may cost a calibration save (127 nodes calibrating at once held the loop 1.3 s)
+                if i & 7 == 7 and clock() > deadline:
                     self.input.push_front(batch[i:])
                     break
                 if isinstance(event, DEVICE_MESSAGES):
@@ -281,6 +283,8 @@ class Service:
                 for est in feed(t, event):
                     if mqtt is not None:
                         if est.kind == EstimateKind.SMOOTHED:
+                            if len(smoothed) >= smoothed.maxlen:  # the sink's queue drops and counts, not this
+                                mqtt.publish_estimate(smoothed.take(1)[0])
                             smoothed.put(est)
                             wake_smoothed.set()
                         else:
@@ -513,11 +517,9 @@ class Service:
         )
 
     def _smoothed_counts(self) -> dict[str, int]:
-        """Smoothed estimates waiting for the sink, and those dropped waiting (a sink that stays busy)."""
-        out = {"smoothed_waiting": len(self.smoothed)} if len(self.smoothed) else {}
-        if self.smoothed.dropped:
-            out["smoothed_dropped"] = self.smoothed.dropped
-        return out
+        """Smoothed estimates waiting for the sink (more than mqtt.buffer_size go to the sink's
+        queue anyway, where the oldest are dropped and counted)."""
+        return {"smoothed_waiting": len(self.smoothed)} if len(self.smoothed) else {}
 
     def _source_view(self, source: Source) -> SourceView:
         """The source's counters and its own input buffer's drops (a flood costs only its own frames)."""
