@@ -40,7 +40,7 @@ from protocol import Command, FrameError, Opcode, Position, RawSample, Status, V
 from ..buffer import DropOldest, Lanes
 from ..config import Config
 from ..errors import ServiceError, UsageError
-from ..pipeline import Estimate
+from ..pipeline import Estimate, NodePipeline
 from ..pipeline.calibration import Calibration, CalibrationStore
 from ..pipeline.estimate import EstimateKind
 from ..sinks.mqtt import MqttSink
@@ -318,10 +318,10 @@ class Service:
         self.counters["node_claims_refused"] += 1
         return False
 
-    def _describe(self, node: int, pipe: Any, online: bool | None = None) -> dict[str, Any]:
+    def _describe(self, node: int, pipe: NodePipeline, online: bool | None = None) -> dict[str, Any]:
         """The node's state topic: the pipeline's description, the source that owns the node and
         the other sources that sent frames for it (with how many)."""
-        out: dict[str, Any] = pipe.describe() if online is None else pipe.describe(online=online)
+        out = pipe.describe() if online is None else pipe.describe(online=online)
         source = self.node_source.get(node)
         if source is not None:
             out["source"] = source.name
