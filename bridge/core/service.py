@@ -374,6 +374,7 @@ class Service:
             for node, pipe in self.dispatcher.pipelines.items():
                 if self.node_online.get(node) and silent_at - self.node_seen.get(node, silent_at) > timeout:
                     self.node_online[node] = False
+                    del self.node_seen[node]  # online again on its next frame, not on the next batch
                     log.warning("node %d: offline (nothing for %.1f s)", node, timeout)
                     if self.mqtt is not None:
                         self.mqtt.node_state(node, self._describe(node, pipe, online=False))

@@ -295,3 +295,27 @@ async def test_a_flood_of_refused_commands_and_of_fixes_never_pushes_out_a_stop(
 
 def forwarded(caplog: pytest.LogCaptureFixture) -> list[str]:
     return [r.getMessage() for r in caplog.records if "command stop 0 for node 0 forwarded" in r.getMessage()]
+
+
+async def test_a_node_gone_silent_stays_offline_while_the_others_stream(caplog: pytest.LogCaptureFixture) -> None:
+    service = Service(_config(("a",)))
+    stop_all, stop_two = asyncio.Event(), asyncio.Event()
+    loop = asyncio.get_running_loop()
+    with caplog.at_level(logging.WARNING, "accelbridge.service"):
+        async with _running(service._dispatch(), service._housekeeping(), service.lag.run(),
+                            _stream(service, range(1, 2), stop_all), _stream(service, range(2, 3), stop_two)):  # fmt: skip
+            await until(lambda: service.node_online.get(1) and service.node_online.get(2), 20, "nodes 1-2 online")
+            stop_two.set()
+            await until(lambda: service.node_online.get(2) is False, 30, "node 2 offline")
+            after = loop.time()
+            flips = []
+
+            def watched() -> bool:  # node 1's frames keep the dispatcher busy: node 2 must not come back
+                flips.append(service.node_online.get(2))
+                return loop.time() > after + 4 * service_mod.HOUSEKEEPING_S
+
+            await until(watched, 20, "four housekeeping rounds")
+    assert not any(flips), flips
+    offline = [r.getMessage() for r in caplog.records if "node 2: offline" in r.getMessage()]
+    assert len(offline) == 1, offline
+    assert service.node_online.get(1)
