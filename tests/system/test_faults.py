@@ -282,9 +282,10 @@ async def test_overload_keeps_queues_bounded(tmp_path: pathlib.Path, broker: Pri
     finals = await _retained_states(broker.port, len(nodes))
     produced = sum(s["counters"]["estimates"] for s in finals.values())
     samples = sum(s["counters"]["samples"] for s in finals.values())
-    # one estimate per sample after each node's 1 s (1000-sample) calibration; how many samples got
+    # one estimate per sample from the one that completes each node's 1 s (1000-sample) calibration
+    # (the filter runs over the held samples, publishing none of them late); how many samples got
     # through the input queue on this machine is its own business (input.dropped counts the rest)
-    assert produced == samples - len(nodes) * 1000 > 0, (produced, samples)
+    assert produced == samples - len(nodes) * 999 > 0, (produced, samples)
     assert samples + stats["input"]["dropped"] >= stats["frames"]["RawSample"] > 0
     # every estimate queued is published, dropped (counted) or still buffered at exit: nothing
     # else may go missing, however fast this machine's link to the broker happens to be
