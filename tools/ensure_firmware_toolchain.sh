@@ -7,5 +7,5 @@ if command -v avr-gcc >/dev/null 2>&1 && [ -f /usr/lib/avr/include/avr/io.h ] &&
 fi
 echo "installing the AVR toolchain and simavr (Debian packages)" >&2
 packages="gcc-avr binutils-avr avr-libc simavr libsimavr-dev"
-if [ "$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq $packages >/dev/null
-else sudo apt-get update -qq && sudo apt-get install -y -qq $packages >/dev/null; fi
+if [ "$(id -u)" = 0 ]; then apt-get -o DPkg::Lock::Timeout=600 update -qq && apt-get -o DPkg::Lock::Timeout=600 install -y -qq $packages >/dev/null
+else sudo apt-get -o DPkg::Lock::Timeout=600 update -qq && sudo apt-get -o DPkg::Lock::Timeout=600 install -y -qq $packages >/dev/null; fi

@@ -8,8 +8,8 @@ if command -v gpsd >/dev/null 2>&1 || [ -x /usr/sbin/gpsd ]; then
 fi
 echo "installing gpsd and gpsd-clients (Debian packages)" >&2
 install() {
-  if [ "$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq gpsd gpsd-clients >/dev/null
-  else sudo apt-get update -qq && sudo apt-get install -y -qq gpsd gpsd-clients >/dev/null; fi
+  if [ "$(id -u)" = 0 ]; then apt-get -o DPkg::Lock::Timeout=600 update -qq && apt-get -o DPkg::Lock::Timeout=600 install -y -qq gpsd gpsd-clients >/dev/null
+  else sudo apt-get -o DPkg::Lock::Timeout=600 update -qq && sudo apt-get -o DPkg::Lock::Timeout=600 install -y -qq gpsd gpsd-clients >/dev/null; fi
 }
 if ! install; then
   if [ -n "${CI:-}" ]; then echo "gpsd: apt-get failed (required under CI)" >&2; exit 1; fi
