@@ -501,10 +501,10 @@ def can_interface_problem(interface: str) -> str | None:
     return f"unknown python-can interface {interface!r} (known: {known})"
 
 
-def _geodetic(nodes: dict[str, Any]) -> Any:
+def _geodetic(nodes: dict[str, Any], base_dir: pathlib.Path) -> Any:
     from .gps.config import parse as parse_geodetic  # imported here: bridge.gps imports this module
 
-    return parse_geodetic(nodes)
+    return parse_geodetic(nodes, base_dir)
 
 
 def _integers_problem(value: Any, path: str) -> None:
@@ -594,7 +594,7 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> C
         log_format=log_format,
         metrics_port=metrics_port,
         smoother_total_mb=smoother_total_mb,
-        geodetic=_geodetic(nodes.data),
+        geodetic=_geodetic(nodes.data, base_dir),
     )
     root.done()
     return cfg

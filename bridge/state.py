@@ -74,8 +74,8 @@ def settle(cfg: C, say: Callable[[str], None], *, move: bool = True) -> C:
     """The config with the state directory the bridge will use, after moving a pre-0.3 one.
 
     A non-empty `.accelbridge-state` beside the config file (the old default) is moved to the
-    new default when that holds nothing yet; when the new one holds state too, or the move
-    fails, the old one is used where it is. Either way `say` gets one line. With move=False
+    new default when that holds nothing yet; when the new one holds state too, the old one is a
+    link, or the move fails, the old one is used where it is. Either way `say` gets one line. With move=False
     (`run --check`) nothing is moved and the line says what `run` would do."""
     legacy = cfg.legacy_state_dir
     if legacy is None or legacy == cfg.state_dir or not _holds_state(legacy):
@@ -83,6 +83,9 @@ def settle(cfg: C, say: Callable[[str], None], *, move: bool = True) -> C:
     hint = "set bridge.state_dir to choose"
     if _holds_state(cfg.state_dir):
         say(f"state: using {legacy} (the default before 0.3) as it is: {cfg.state_dir} holds state too; {hint}")
+        return _replace(cfg, legacy)
+    if legacy.is_symlink():  # the user's own link: moved, a relative one would name nothing
+        say(f"state: using {legacy} (the default before 0.3) as it is: it is a link; {hint}")
         return _replace(cfg, legacy)
     if not move:
         say(f"state: run will move {legacy} (the default before 0.3) to {cfg.state_dir}")

@@ -25,6 +25,7 @@ Parsed once by bridge/config.py (one call); ConfigError names the key like every
 from __future__ import annotations
 
 import math
+import pathlib
 import urllib.parse
 from dataclasses import dataclass
 from typing import Any, Final
@@ -103,8 +104,16 @@ def _origin_sd(v: float) -> str | None:
     return None if 0 < v <= MAX_ORIGIN_SD_M else f"must be > 0 and <= {MAX_ORIGIN_SD_M:g}"
 
 
-def _node(node: int, table: Table, default: dict[str, Any]) -> NodeGeodetic:
+def _no_nul(v: str) -> str | None:
+    return "must not contain NUL" if "\0" in v else None
+
+
+def _node(node: int, table: Table, default: dict[str, Any], base_dir: pathlib.Path) -> NodeGeodetic:
     merged = Table({**default, **table.data}, table.path)
+
+    def path(name: str) -> str | None:  # relative to the config file's directory, as every path key
+        value = merged.get(name, str, "", _no_nul)
+        return str(base_dir / value) if value else None
 
     def latlon(limit: float) -> Any:
         return lambda v: None if -limit <= v <= limit else f"must be within +-{limit:g} degrees"
@@ -115,7 +124,7 @@ def _node(node: int, table: Table, default: dict[str, Any]) -> NodeGeodetic:
         raise ConfigError(f"{merged.key('lat' if math.isnan(lat) else 'lon')}: missing (the origin, WGS84 degrees)")
     heading = merged.get("heading_deg", float, None)
     tcp_text = merged.get("tcp", str, DEFAULT_TCP)
-    fixes_text = merged.get("fixes", str, "")
+    fixes_text = merged.get("fixes", str, "", _no_nul)
     cfg = NodeGeodetic(
         node=node,
         lat_deg=lat,
@@ -126,8 +135,8 @@ def _node(node: int, table: Table, default: dict[str, Any]) -> NodeGeodetic:
             "rate_hz", float, 1.0, lambda v: None if 0 < v <= MAX_RATE_HZ else f"must be > 0 and <= {MAX_RATE_HZ:g}"
         ),
         tcp=_hostport(tcp_text, merged.key("tcp")) if tcp_text else None,
-        pty=merged.get("pty", str, "") or None,
-        serial=merged.get("serial", str, "") or None,
+        pty=path("pty"),
+        serial=path("serial"),
         fixes=_fix_source(fixes_text, merged.key("fixes")) if fixes_text else None,
         fix_sd_m=merged.get("fix_sd_m", float, 5.0, lambda v: None if v > 0 else "must be > 0"),
         origin_sd_m=merged.get("origin_sd_m", float, 3.0, _origin_sd),
@@ -136,8 +145,9 @@ def _node(node: int, table: Table, default: dict[str, Any]) -> NodeGeodetic:
     return cfg
 
 
-def parse(nodes: dict[str, Any]) -> GeodeticConfig | None:
-    """The `geodetic` tables of the raw `[nodes]` table (node keys already checked by the caller)."""
+def parse(nodes: dict[str, Any], base_dir: pathlib.Path = pathlib.Path(".")) -> GeodeticConfig | None:
+    """The `geodetic` tables of the raw `[nodes]` table (node keys already checked by the caller);
+    relative pty and serial paths are taken from `base_dir`, the config file's directory."""
     default = nodes.get("default", {}).get("geodetic", {}) if isinstance(nodes.get("default"), dict) else {}
     if not isinstance(default, dict):
         raise ConfigError("nodes.default.geodetic: must be a table")
@@ -145,7 +155,7 @@ def parse(nodes: dict[str, Any]) -> GeodeticConfig | None:
     for key, raw in nodes.items():
         node = node_from_text(key)
         if node is not None and isinstance(raw, dict) and "geodetic" in raw:
-            out.append(_node(node, Table(raw["geodetic"], f"nodes.{key}.geodetic"), default))
+            out.append(_node(node, Table(raw["geodetic"], f"nodes.{key}.geodetic"), default, base_dir))
     out.sort(key=lambda n: n.node)
     ports: dict[tuple[str, int], int] = {}
     for n in out:

@@ -100,6 +100,36 @@ def test_an_old_dir_that_cannot_move_is_used_where_it_is(tmp_path: pathlib.Path)
     assert (cfg.legacy_state_dir / "node-1.rest.json").is_file()  # type: ignore[operator]
 
 
+@pytest.mark.parametrize("other_fs", [False, True])
+def test_an_old_dir_that_is_a_link_is_used_where_it_is(tmp_path: pathlib.Path, other_fs: bool) -> None:
+    """A link the user made (relative, as `ln -s ../cal .accelbridge-state` makes) would name
+    nothing once moved: it is used where it is, and nothing it points at moves or is lost."""
+    cfg = _legacy(tmp_path)
+    legacy = cfg.legacy_state_dir
+    assert legacy is not None
+    (tmp_path / "cal").mkdir()
+    (legacy / "node-1.rest.json").rename(tmp_path / "cal" / "node-1.rest.json")
+    legacy.rmdir()
+    legacy.symlink_to(pathlib.Path("..") / "cal")
+    if other_fs:  # shutil.move copies a link across file systems as the same (relative) text
+        shm = pathlib.Path("/dev/shm")
+        if not shm.is_dir():
+            pytest.skip("no /dev/shm")
+        cfg = config_mod.Config(**{**{f: getattr(cfg, f) for f in cfg.__dataclass_fields__},
+                                    "state_dir": shm / f"accelbridge-test-{os.getpid()}" / "state"})  # fmt: skip
+    try:
+        lines: list[str] = []
+        settled = settle(cfg, lines.append)
+        assert json.loads((settled.state_dir / "node-1.rest.json").read_text()) == CAL
+        assert settled.state_dir == legacy and legacy.is_symlink()
+        assert len(lines) == 1 and "is a link" in lines[0] and "set bridge.state_dir to choose" in lines[0]
+    finally:
+        if other_fs:
+            import shutil
+
+            shutil.rmtree(cfg.state_dir.parent, ignore_errors=True)
+
+
 def test_run_says_where_state_is_and_moves_the_old_one(tmp_path: pathlib.Path) -> None:
     etc = tmp_path / "etc"
     (etc / ".accelbridge-state").mkdir(parents=True)

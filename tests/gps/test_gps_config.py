@@ -67,3 +67,29 @@ def test_user_mistakes_exit_2_in_one_line(tmp_path: pathlib.Path) -> None:
     r = subprocess.run([sys.executable, "-m", "bridge.evaluation.gps", "--seeds", "0"], capture_output=True, text=True,
                        cwd=REPO, timeout=60)  # fmt: skip
     assert r.returncode == 2 and r.stderr.count("\n") == 1
+
+
+def test_output_paths_are_relative_to_the_config_file(tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """pty and serial paths resolve against the config file's directory, as every other path does;
+    absolute ones stay as they are."""
+    here = tmp_path / "etc"
+    here.mkdir()
+    (here / "bridge.toml").write_text('[nodes.3.geodetic]\nlat = 0\nlon = 0\npty = "gps0"\nserial = "ttyS9"\n'
+                                      '[nodes.4.geodetic]\nlat = 0\nlon = 0\ntcp = ""\npty = "/run/gps4"\n')  # fmt: skip
+    monkeypatch.chdir(tmp_path)
+    cfg = config_mod.load(pathlib.Path("etc") / "bridge.toml")
+    assert cfg.geodetic is not None
+    n3, n4 = cfg.geodetic.node(3), cfg.geodetic.node(4)
+    assert n3 is not None and n4 is not None
+    assert (n3.pty, n3.serial, n4.pty) == (str(here.resolve() / "gps0"), str(here.resolve() / "ttyS9"), "/run/gps4")
+
+
+@pytest.mark.parametrize("key,value", [("pty", "gps\\u0000"), ("serial", "/dev/tty\\u0000S0"),
+                                       ("fixes", "nmea:/dev/tty\\u0000S0")])  # fmt: skip
+def test_a_path_with_nul_is_refused_in_one_line(tmp_path: pathlib.Path, key: str, value: str) -> None:
+    bad = write_config(tmp_path / "bad.toml", f'[bridge]\nstate_dir = "state"\n[mqtt]\nenabled = false\n'
+                                              f'[nodes.3.geodetic]\nlat = 0\nlon = 0\ntcp = ""\n{key} = "{value}"\n'
+                                              + uart_source("socket://127.0.0.1:9"))  # fmt: skip
+    r = cli("run", "--config", str(bad), "--check")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert f"nodes.3.geodetic.{key}: must not contain NUL" in r.stderr
