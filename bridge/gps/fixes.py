@@ -185,7 +185,9 @@ class GpsdFixParser:
     gpsd 3.22 reports an epoch's TPV before its GST (older versions and other receivers the
     other way round), so a TPV that needs the GST's sigmas (no epx/epy) is held until the GST
     of its time arrives, the TPV of another epoch does, or GST_WAIT_S has passed (`flush`):
-    then it goes with eph. `gpsd_sigmas_{epx,gst,eph}` count which accuracy each fix carried."""
+    then it goes with eph. `gpsd_sigmas_{epx,gst,eph}` count which accuracy each fix carried.
+    An epoch gives one fix: a TPV of the time of one given or held already (gpsd may report a
+    cycle twice) is counted as `gpsd_repeated_epoch`, the held one giving way to one with epx/epy."""
 
     def __init__(self, *, gst_wait_s: float = GST_WAIT_S) -> None:
         self.counters: Counter[str] = Counter()
@@ -193,6 +195,7 @@ class GpsdFixParser:
         self._gst: tuple[str, tuple[float, float, float]] | None = None
         #: a TPV waiting for its GST: (time, its fix, its eph sigmas or None, deadline on the caller's clock)
         self._pending: tuple[str, GpsFix, tuple[float, float, float] | None, float] | None = None
+        self._given: object = None  # the time of the latest fix given: a repeat of it is not applied twice
 
     @property
     def deadline(self) -> float | None:
@@ -207,8 +210,9 @@ class GpsdFixParser:
 
     def _release(self) -> list[GpsFix]:
         assert self._pending is not None
-        _, fix, eph, _ = self._pending
+        when, fix, eph, _ = self._pending
         self._pending = None
+        self._given = when or None
         if eph is None:  # neither epx/epy, nor eph, nor its GST
             self.counters["gpsd_unusable"] += 1
             return []
@@ -247,9 +251,12 @@ class GpsdFixParser:
                 self._gst = (when, (float(sds[0]), float(sds[1]), float(sds[2])))
                 if self._pending is not None and self._pending[0] == when:
                     fix = self._pending[1]
-                    self._pending = None
+                    self._pending, self._given = None, when
                     self.counters["gpsd_sigmas_gst"] += 1
                     out.append(GpsFix(fix.lat_deg, fix.lon_deg, fix.alt_m, self._gst[1]))
+            return out
+        if isinstance(when, str) and when == self._given:
+            self.counters["gpsd_repeated_epoch"] += 1
             return out
         return out + self._on_tpv(obj, now)
 
@@ -266,20 +273,27 @@ class GpsdFixParser:
         if not _finite(alt) and _finite(obj.get("alt")):
             alt = obj["alt"] + (obj["geoidSep"] if _finite(obj.get("geoidSep")) else 0.0)
         height = float(alt) if _finite(alt) and obj["mode"] >= 3 else None
+        when = obj.get("time")
+        deadline = now + self.gst_wait_s
+        if self._pending is not None:  # held with this time (feed released any other): this one replaces it
+            deadline = self._pending[3]  # and waits no longer for the GST than the first did
+            self._pending = None
+            self.counters["gpsd_repeated_epoch"] += 1
         epx, epy, epv = obj.get("epx"), obj.get("epy"), obj.get("epv")
         if _finite(epx, epy) and epx > 0 and epy > 0:
             self.counters["gpsd_sigmas_epx"] += 1
+            self._given = when
             sd = (epx / 2, epy / 2, epv / 2 if _finite(epv) and epv > 0 else max(epx, epy))
             return [GpsFix(float(lat), float(lon), height, sd)]
-        when = obj.get("time")
         if self._gst is not None and self._gst[0] == when:  # its GST came first
             self.counters["gpsd_sigmas_gst"] += 1
+            self._given = when
             return [GpsFix(float(lat), float(lon), height, self._gst[1])]
         fix = GpsFix(float(lat), float(lon), height, (math.nan, math.nan, math.nan))  # sigmas to come
         if not isinstance(when, str):  # no time to pair a GST with
             self._pending = ("", fix, self._eph(obj), now)
             return self._release()
-        self._pending = (when, fix, self._eph(obj), now + self.gst_wait_s)
+        self._pending = (when, fix, self._eph(obj), deadline)
         return []
 
 

@@ -118,6 +118,30 @@ def test_gpsd_pairs_a_tpv_with_its_epochs_gst_whichever_comes_first(order: str) 
     assert p.counters["gpsd_sigmas_eph"] == 2 and p.deadline is None
 
 
+@pytest.mark.parametrize("reports", [
+    ["tpv", "tpv", "gst", "tpv"],  # the same epoch's TPV repeated, before and after its GST
+    ["gst", "tpv", "tpv"],
+    ["tpv", "tpv_epx"],  # a TPV then one with epx/epy, same time: the better one, once
+    ["tpv_epx", "tpv_epx"],
+])  # fmt: skip
+def test_gpsd_gives_one_fix_per_epoch(reports: list[str]) -> None:
+    """A repeated TPV of an epoch already given (gpsd reports again on a later sentence of the
+    same cycle, or a peer repeats) is counted, not applied again: the filter would take one
+    measurement as two and halve its variance."""
+    t = "2026-12-20T06:00:00.000Z"
+    make = {"tpv": lambda: _tpv(t), "tpv_epx": lambda: _tpv(t, epx=2.0, epy=2.0), "gst": lambda: _gst(t)}
+    p = GpsdFixParser()
+    fixes = []
+    for k, r in enumerate(reports):
+        fixes += p.feed(make[r](), now=k * 0.01)
+        fixes += p.flush(k * 0.01)
+    fixes += p.flush(10.0)
+    fixes += p.feed(_tpv("2026-12-20T06:00:01.000Z", epx=2.0, epy=2.0), now=11.0)  # the next epoch still passes
+    assert len(fixes) == 2, [f.sd_enu for f in fixes]
+    assert fixes[0].sd_enu == ((1.0, 1.0, 2.0) if "tpv_epx" in reports else (1.1, 1.3, 2.5))
+    assert p.counters["gpsd_repeated_epoch"] == len([r for r in reports if r != "gst"]) - 1
+
+
 def test_mqtt_geodetic_fix() -> None:
     fix = parse_mqtt_fix(b'{"lat": 51.5, "lon": -0.1, "alt": 45.0, "h_acc": 2.0, "v_acc": 3.0}')
     assert fix is not None and fix.sd_enu == pytest.approx((math.sqrt(2), math.sqrt(2), 3.0))
