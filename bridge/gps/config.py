@@ -38,6 +38,9 @@ from ..tables import Table
 DEFAULT_TCP: Final = "127.0.0.1:10110"  # the registered NMEA-0183 port
 MAX_RATE_HZ: Final = 100.0
 MAX_ORIGIN_SD_M: Final = 1e4  # the filter's bound on a fix's sd (pipeline.node.FIX_SD_MAX_M)
+#: a serial fix source's baud rate: sources[].baudrate's range (pyserial overflows on a longer one)
+BAUD_MIN: Final = 50
+BAUD_MAX: Final = 12_000_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,8 +97,8 @@ def _fix_source(text: str, key: str) -> FixSource:
         return FixSource("nmea_tcp", host=host, port=port)
     if kind == "nmea" and rest.startswith("/"):
         path, _, baud = rest.partition("@")
-        if baud and not (baud.isdigit() and int(baud) > 0):
-            raise ConfigError(f"{key}: baud rate must be a positive integer")
+        if baud and not (baud.isascii() and baud.isdigit() and BAUD_MIN <= int(baud) <= BAUD_MAX):
+            raise ConfigError(f"{key}: baud rate must be {BAUD_MIN}..{BAUD_MAX}")
         return FixSource("nmea_serial", path=path, baudrate=int(baud or 9600))
     raise ConfigError(f"{key}: must be nmea:tcp://host:port, nmea:/dev/PATH[@baud] or gpsd:host:port")
 

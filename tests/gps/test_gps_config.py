@@ -45,6 +45,10 @@ def test_defaults_and_inheritance() -> None:
     ({"3": {"geodetic": {"lat": 0, "lon": 0, "origin_sd_m": 1e5}}}, "nodes.3.geodetic.origin_sd_m: must be > 0"),
     ({"3": {"geodetic": {"lat": 0, "lon": 0}}, "4": {"geodetic": {"lat": 0, "lon": 0}}}, "one NMEA port per node"),
     ({"3": {"geodetic": 5}}, "nodes.3.geodetic: must be a table"),
+    ({"3": {"geodetic": {"lat": 0, "lon": 0, "fixes": "nmea:/dev/ttyS0@99999999999999999999999"}}},
+     "nodes.3.geodetic.fixes: baud rate must be 50..12000000"),  # pyserial's OverflowError ended the task
+    ({"3": {"geodetic": {"lat": 0, "lon": 0, "fixes": "nmea:/dev/ttyS0@20"}}},
+     "nodes.3.geodetic.fixes: baud rate must be 50..12000000"),
 ])  # fmt: skip
 def test_bad_values_name_the_key(table: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message.replace("+", r"\+")):
