@@ -117,8 +117,9 @@ FIX_SD_MAX_M: Final = 1e4
 #: ... and so is one whose innovation's Mahalanobis distance^2 against the filter's covariance plus
 #: the fix's own exceeds the chi-square quantile 0.9999 on 3 degrees of freedom (scipy.stats.chi2.ppf).
 FIX_GATE_CHI2: Final = 21.107513466160444
-#: ... unless the refused fixes agree with each other (their innovations within FIX_GATE_CHI2 of
-#: the newest's, against both fixes' variances and the filter's) for FIX_REANCHOR_S of the filter's
+#: ... unless the refused fixes agree with each other (each innovation within FIX_GATE_CHI2 of the
+#: next newer one's, against both fixes' variances and the filter's: a path the board cannot feel,
+#: as a slow move under its rest threshold, agrees as well as a fixed offset) for FIX_REANCHOR_S of the filter's
 #: time and at least FIX_REANCHOR_AFTER fixes: then the filter, not the fixes, is taken to be wrong
 #: (an over-confident covariance after dead reckoning, an origin that was not where the node was),
 #: its position variance grows by the innovation squared and the fix is applied. A burst of
@@ -790,14 +791,14 @@ class NodePipeline:
     def _agreeing(
         self, innovation: np.ndarray, r: np.ndarray, p_pp: np.ndarray
     ) -> list[tuple[float, np.ndarray, np.ndarray]]:
-        """The refused fixes up to this one that agree with it, oldest first. Their clock is the
+        """The refused fixes up to this one that agree, each with the next, oldest first. Their clock is the
         board's (samples on this timeline times the period): live and replay alike, and a new
         timeline (its clock starts again) forgets the old one's."""
         now = self._k * self.period_s
         keep: list[tuple[float, np.ndarray, np.ndarray]] = [(now, innovation, r)]
         for t, e, v in reversed(self._fix_streak):
-            d = e - innovation
-            if t > now or not float(np.sum(d * d / (v + r + p_pp))) <= FIX_GATE_CHI2:
+            d = e - keep[-1][1]  # against the next newer one: a source tracing a path agrees, as one staying put
+            if t > now or not float(np.sum(d * d / (v + keep[-1][2] + p_pp))) <= FIX_GATE_CHI2:
                 break
             keep.append((t, e, v))
         self._fix_streak = keep[FIX_STREAK_MAX - 1 :: -1] if len(keep) > FIX_STREAK_MAX else keep[::-1]

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -23,11 +24,13 @@ from protocol import Mode, RawSample, Status, StatusFlag
 REST = (8 * 512, 8 * 512, 8 * 717)
 ORIGIN = (47.3769, 8.5417, 408.0)
 GLITCH_ENU = np.array([28.0, 28.5, 0.0])  # 40 m
+RTK_SD = np.array([0.02, 0.02, 0.04])
 
 
-def _run(rate_hz: float, glitch: tuple[float, float], seconds: float = 30.0, seed: int = 1
-         ) -> tuple[list[dict], list[tuple[float, str]]]:  # fmt: skip
-    """A node at rest at the origin, fixes from t = 1.5 s; those in [glitch) are 40 m off."""
+def _run(rate_hz: float, glitch: tuple[float, float], seconds: float = 30.0, seed: int = 1,
+         rtk: Callable[[float], np.ndarray] | None = None) -> tuple[list[dict], list[tuple[float, str]]]:  # fmt: skip
+    """A node at rest at the origin, fixes from t = 1.5 s; those in [glitch) are 40 m off. With
+    `rtk`, every fix is instead at rtk(t) (ENU, m) within RTK_SD, and says so."""
     cfg = config_mod.parse({"nodes": {"7": {"geodetic": {"lat": ORIGIN[0], "lon": ORIGIN[1], "height": ORIGIN[2],
                                                          "heading_deg": 0.0, "rate_hz": 10, "tcp": ""}}}})  # fmt: skip
     pipe = NodePipeline(7, config=cfg.pipeline, analog=cfg.analog(7), store=CalibrationStore(None))
@@ -49,7 +52,10 @@ def _run(rate_hz: float, glitch: tuple[float, float], seconds: float = 30.0, see
         if s >= 150:
             for fix in receiver.until(s * 0.01):
                 lat, lon, alt = fix.lat_deg, fix.lon_deg, fix.alt_m
-                if glitch[0] <= fix.t < glitch[1]:
+                if rtk is not None:
+                    lat, lon, alt = origin.to_geodetic(rtk(fix.t) + rng.normal(0.0, 1.0, 3) * RTK_SD)
+                    sd = tuple(RTK_SD)
+                elif glitch[0] <= fix.t < glitch[1]:
                     lat, lon, alt = origin.to_geodetic(origin.to_enu(lat, lon, alt) + GLITCH_ENU)
                     sd = (2.0, 2.5, 4.0)  # what a receiver claims while multipath fools it
                 else:
@@ -86,3 +92,15 @@ def test_a_source_that_keeps_saying_the_same_thing_is_believed() -> None:
     assert all(o == "applied" for t, o in outcomes if t > refused[-1])
     last = geo[-1]
     assert math.hypot(last["enu"][0] - GLITCH_ENU[0], last["enu"][1] - GLITCH_ENU[1]) <= 2 * last["h_acc"], last
+
+
+def test_a_slow_true_move_the_board_cannot_feel_is_followed() -> None:
+    """RTK-grade fixes (2 cm) of a node moving at 0.2 m/s from t = 20 s, too gently for its
+    accelerometer (the board rests, as far as it can tell): the fixes are refused at first, then
+    agree as a path and re-anchor it, however far the node has gone since the first refusal."""
+    speed = 0.2
+    geo, outcomes = _run(5.0, (0.0, 0.0), seconds=45.0, rtk=lambda t: np.array([speed * max(t - 20.0, 0.0), 0.0, 0.0]))
+    assert "refused_innovation" in {o for t, o in outcomes if t >= 20.0}  # the filter was sure it rested
+    last = geo[-1]
+    error = math.hypot(last["enu"][0] - speed * (last["t"] - 20.0), last["enu"][1])
+    assert error <= 1.0, (last, error)  # before: never re-anchored, 5 m behind with h_acc 3 cm
