@@ -22,10 +22,11 @@ TRANSIENT_ERRNOS: Final = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EIO})
 def write_problem(directory: pathlib.Path) -> OSError | None:
     """The error creating a file in `directory` would raise, or None."""
     probe = directory
-    while not probe.exists() and probe != probe.parent:
+    while not os.path.lexists(probe) and probe != probe.parent:  # a link to nothing exists: mkdir fails on it
         probe = probe.parent
-    if not probe.is_dir():
-        return NotADirectoryError(errno.ENOTDIR, f"{probe} is not a directory")
+    if not probe.is_dir():  # (a dangling link or a loop is no directory either)
+        what = "a link to no directory" if probe.is_symlink() else "not a directory"
+        return NotADirectoryError(errno.ENOTDIR, f"{probe} is {what}")
     try:
         if probe == directory:
             fd, tmp = tempfile.mkstemp(prefix=".accelbridge-check.", dir=probe)

@@ -498,6 +498,21 @@ def test_unwritable_state_dir_is_a_warning(tmp_path: pathlib.Path) -> None:
         f"{tmp_path}/blocker is not a directory; calibrations will not survive a restart"]  # fmt: skip
 
 
+@pytest.mark.parametrize("link", ["dangling", "loop"])
+def test_a_state_dir_that_is_a_link_to_nothing_is_a_warning(tmp_path: pathlib.Path, link: str,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    """A link to an unmounted disk, or a loop: no directory can be made there, though its parent
+    is writable (every calibration would fail to save, and --check said nothing)."""
+    (tmp_path / "state").symlink_to(tmp_path / ("mnt/usb/state" if link == "dangling" else "state"))
+    path = tmp_path / "bridge.toml"
+    path.write_text(f'[bridge]\nstate_dir = "state/cal"\n{NO_BROKER}{VIRTUAL}')
+    result = in_process(capsys, "run", "--config", str(path), "--check")
+    assert result.returncode == 0 and "ok" in result.stdout, result
+    assert result.stderr.strip().splitlines() == [
+        f"accelbridge run: warning: bridge.state_dir: cannot write in {tmp_path}/state/cal: "
+        f"{tmp_path}/state is a link to no directory; calibrations will not survive a restart"]  # fmt: skip
+
+
 def test_check_leaves_nothing_behind(tmp_path: pathlib.Path) -> None:
     path = tmp_path / "bridge.toml"
     path.write_text(f'[bridge]\nstate_dir = "a/state"\n[record]\npath = "b/rec/x.log"\n{NO_BROKER}{VIRTUAL}')
