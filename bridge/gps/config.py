@@ -4,8 +4,8 @@ A node has a geodetic frame when its own table `[nodes.N.geodetic]` exists (it m
 and take everything from `[nodes.default.geodetic]`, the bridge-wide defaults):
 
     lat, lon        origin, WGS84 degrees (required, here or in the default table)
-    height          origin's ellipsoidal height, metres (default 0)
-    heading_deg     the board's x axis, degrees clockwise from true north; absent: learned from GPS
+    height          origin's ellipsoidal height, metres (default 0; -10000..100000)
+    heading_deg     the board's x axis, degrees clockwise from true north (-360..360); absent: learned from GPS
     rate_hz         geodetic JSON and NMEA epochs per second (default 1, at most 100)
     tcp             NMEA TCP server "host:port" (default "127.0.0.1:10110"; "" for none).
                     One port per node: a port may serve one node only (docs/decisions.md)
@@ -14,7 +14,7 @@ and take everything from `[nodes.default.geodetic]`, the bridge-wide defaults):
     fixes           GPS fixes in: "nmea:tcp://host:port", "nmea:/dev/ttyX" (a serial port or
                     pty, optionally "@baud"), "gpsd:host:port"; default none. MQTT fixes on
                     `<base>/<node>/fix` follow `commands.fixes` like the local-metres form.
-    fix_sd_m        1-sigma horizontal error assumed for an NMEA fix without GST (default 5)
+    fix_sd_m        1-sigma horizontal error assumed for an NMEA fix without GST (default 5; at most 1e4)
     origin_sd_m     1-sigma error of lat/lon per axis, metres (default 3: read off a map; a
                     surveyed point is better); height's is twice that. Published in h_acc/v_acc
                     until a GPS fix is applied, which it lets correct the origin
@@ -41,6 +41,9 @@ MAX_ORIGIN_SD_M: Final = 1e4  # the filter's bound on a fix's sd (pipeline.node.
 #: a serial fix source's baud rate: sources[].baudrate's range (pyserial overflows on a longer one)
 BAUD_MIN: Final = 50
 BAUD_MAX: Final = 12_000_000
+#: the origin's ellipsoidal height, m: below the deepest geoid low to well above any aircraft
+HEIGHT_MIN_M: Final = -10_000.0
+HEIGHT_MAX_M: Final = 100_000.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,14 +128,19 @@ def _node(node: int, table: Table, default: dict[str, Any], base_dir: pathlib.Pa
     lon = merged.get("lon", float, math.nan, latlon(180.0))
     if math.isnan(lat) or math.isnan(lon):
         raise ConfigError(f"{merged.key('lat' if math.isnan(lat) else 'lon')}: missing (the origin, WGS84 degrees)")
-    heading = merged.get("heading_deg", float, None)
+    heading = merged.get("heading_deg", float, None, lambda v: None if -360 <= v <= 360 else "must be -360..360")
     tcp_text = merged.get("tcp", str, DEFAULT_TCP)
     fixes_text = merged.get("fixes", str, "", _no_nul)
     cfg = NodeGeodetic(
         node=node,
         lat_deg=lat,
         lon_deg=lon,
-        height_m=merged.get("height", float, 0.0),
+        height_m=merged.get(
+            "height",
+            float,
+            0.0,
+            lambda v: None if HEIGHT_MIN_M <= v <= HEIGHT_MAX_M else f"must be {HEIGHT_MIN_M:g}..{HEIGHT_MAX_M:g}",
+        ),
         heading_deg=None if heading is None else heading % 360.0,
         rate_hz=merged.get(
             "rate_hz", float, 1.0, lambda v: None if 0 < v <= MAX_RATE_HZ else f"must be > 0 and <= {MAX_RATE_HZ:g}"
@@ -141,7 +149,7 @@ def _node(node: int, table: Table, default: dict[str, Any], base_dir: pathlib.Pa
         pty=path("pty"),
         serial=path("serial"),
         fixes=_fix_source(fixes_text, merged.key("fixes")) if fixes_text else None,
-        fix_sd_m=merged.get("fix_sd_m", float, 5.0, lambda v: None if v > 0 else "must be > 0"),
+        fix_sd_m=merged.get("fix_sd_m", float, 5.0, _origin_sd),  # the same bound: the filter's on a fix's sd
         origin_sd_m=merged.get("origin_sd_m", float, 3.0, _origin_sd),
     )
     merged.done()

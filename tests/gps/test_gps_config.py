@@ -45,6 +45,11 @@ def test_defaults_and_inheritance() -> None:
     ({"3": {"geodetic": {"lat": 0, "lon": 0, "origin_sd_m": 1e5}}}, "nodes.3.geodetic.origin_sd_m: must be > 0"),
     ({"3": {"geodetic": {"lat": 0, "lon": 0}}, "4": {"geodetic": {"lat": 0, "lon": 0}}}, "one NMEA port per node"),
     ({"3": {"geodetic": 5}}, "nodes.3.geodetic: must be a table"),
+    # every numeric key has a range: an origin 1e308 m up made NaN coordinates (NMEA out raised on
+    # them), a heading of 1e300 degrees is 0 after `% 360`, a 1e300 m fix_sd_m refuses every fix
+    ({"3": {"geodetic": {"lat": 0, "lon": 0, "height": 1e308}}}, "nodes.3.geodetic.height: must be -10000..100000"),
+    ({"3": {"geodetic": {"lat": 0, "lon": 0, "heading_deg": 1e300}}}, "nodes.3.geodetic.heading_deg: must be -360..360"),
+    ({"3": {"geodetic": {"lat": 0, "lon": 0, "fix_sd_m": 1e300}}}, "nodes.3.geodetic.fix_sd_m: must be > 0 and <= 10000"),
     ({"3": {"geodetic": {"lat": 0, "lon": 0, "fixes": "nmea:/dev/ttyS0@99999999999999999999999"}}},
      "nodes.3.geodetic.fixes: baud rate must be 50..12000000"),  # pyserial's OverflowError ended the task
     ({"3": {"geodetic": {"lat": 0, "lon": 0, "fixes": "nmea:/dev/ttyS0@20"}}},
