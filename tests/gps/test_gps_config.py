@@ -45,6 +45,15 @@ def test_defaults_and_inheritance() -> None:
     ({"3": {"geodetic": {"lat": 0, "lon": 0, "origin_sd_m": 1e5}}}, "nodes.3.geodetic.origin_sd_m: must be > 0"),
     ({"3": {"geodetic": {"lat": 0, "lon": 0}}, "4": {"geodetic": {"lat": 0, "lon": 0}}}, "one NMEA port per node"),
     ({"3": {"geodetic": 5}}, "nodes.3.geodetic: must be a table"),
+    # every numeric key has a range: an origin 1e308 m up made NaN coordinates (NMEA out raised on
+    # them), a heading of 1e300 degrees is 0 after `% 360`, a 1e300 m fix_sd_m refuses every fix
+    ({"3": {"geodetic": {"lat": 0, "lon": 0, "height": 1e308}}}, "nodes.3.geodetic.height: must be -10000..100000"),
+    ({"3": {"geodetic": {"lat": 0, "lon": 0, "heading_deg": 1e300}}}, "nodes.3.geodetic.heading_deg: must be -360..360"),
+    ({"3": {"geodetic": {"lat": 0, "lon": 0, "fix_sd_m": 1e300}}}, "nodes.3.geodetic.fix_sd_m: must be > 0 and <= 10000"),
+    ({"3": {"geodetic": {"lat": 0, "lon": 0, "fixes": "nmea:/dev/ttyS0@99999999999999999999999"}}},
+     "nodes.3.geodetic.fixes: baud rate must be 50..12000000"),  # pyserial's OverflowError ended the task
+    ({"3": {"geodetic": {"lat": 0, "lon": 0, "fixes": "nmea:/dev/ttyS0@20"}}},
+     "nodes.3.geodetic.fixes: baud rate must be 50..12000000"),
 ])  # fmt: skip
 def test_bad_values_name_the_key(table: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message.replace("+", r"\+")):
@@ -67,3 +76,29 @@ def test_user_mistakes_exit_2_in_one_line(tmp_path: pathlib.Path) -> None:
     r = subprocess.run([sys.executable, "-m", "bridge.evaluation.gps", "--seeds", "0"], capture_output=True, text=True,
                        cwd=REPO, timeout=60)  # fmt: skip
     assert r.returncode == 2 and r.stderr.count("\n") == 1
+
+
+def test_output_paths_are_relative_to_the_config_file(tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """pty and serial paths resolve against the config file's directory, as every other path does;
+    absolute ones stay as they are."""
+    here = tmp_path / "etc"
+    here.mkdir()
+    (here / "bridge.toml").write_text('[nodes.3.geodetic]\nlat = 0\nlon = 0\npty = "gps0"\nserial = "ttyS9"\n'
+                                      '[nodes.4.geodetic]\nlat = 0\nlon = 0\ntcp = ""\npty = "/run/gps4"\n')  # fmt: skip
+    monkeypatch.chdir(tmp_path)
+    cfg = config_mod.load(pathlib.Path("etc") / "bridge.toml")
+    assert cfg.geodetic is not None
+    n3, n4 = cfg.geodetic.node(3), cfg.geodetic.node(4)
+    assert n3 is not None and n4 is not None
+    assert (n3.pty, n3.serial, n4.pty) == (str(here.resolve() / "gps0"), str(here.resolve() / "ttyS9"), "/run/gps4")
+
+
+@pytest.mark.parametrize("key,value", [("pty", "gps\\u0000"), ("serial", "/dev/tty\\u0000S0"),
+                                       ("fixes", "nmea:/dev/tty\\u0000S0")])  # fmt: skip
+def test_a_path_with_nul_is_refused_in_one_line(tmp_path: pathlib.Path, key: str, value: str) -> None:
+    bad = write_config(tmp_path / "bad.toml", f'[bridge]\nstate_dir = "state"\n[mqtt]\nenabled = false\n'
+                                              f'[nodes.3.geodetic]\nlat = 0\nlon = 0\ntcp = ""\n{key} = "{value}"\n'
+                                              + uart_source("socket://127.0.0.1:9"))  # fmt: skip
+    r = cli("run", "--config", str(bad), "--check")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert f"nodes.3.geodetic.{key}: must not contain NUL" in r.stderr
