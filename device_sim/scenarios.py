@@ -62,6 +62,53 @@ class Scenario:
         r0 = self.rotations(np.zeros(1))[0]
         return (pos - p0) @ r0.T, vel @ r0.T, acc @ r0.T
 
+    def rests(self) -> list[tuple[float, float]]:
+        """The true rests: [start, end) seconds, ascending, where the board neither moves nor
+        turns (a hand's tremor aside: it averages out and carries no displacement); the last
+        one may end at infinity. Raises ValueError for a trajectory whose rests are not known
+        in closed form (a CSV)."""
+        rests = [(0.0, math.inf)]
+        parts = self.trajectory.parts if isinstance(self.trajectory, Sum) else (self.trajectory,)
+        for part in parts:
+            if isinstance(part, Piecewise):
+                still = np.all(part.coeffs[:, 1:] == 0, axis=(1, 2))
+                ends = [*part.starts[1:], math.inf]
+                mine = [(float(a), float(b)) for a, b, s in zip(part.starts, ends, still, strict=True) if s]
+            elif isinstance(part, SineFromRest):
+                mine = [(0.0, part.t0)]
+            elif isinstance(part, Tremor):
+                continue
+            else:
+                raise ValueError(f"{self.name}: its rests are not known in closed form")
+            rests = _intersect(rests, _merge(mine))
+        for a, b in _turns(self.attitude):
+            rests = _intersect(rests, [(-math.inf, a), (b, math.inf)])
+        return [(a, b) for a, b in rests if b > a]
+
+
+def _merge(intervals: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Ascending intervals with the touching ones joined (a rest followed by a rest)."""
+    out: list[tuple[float, float]] = []
+    for a, b in intervals:
+        if out and a <= out[-1][1]:
+            out[-1] = (out[-1][0], max(b, out[-1][1]))
+        else:
+            out.append((a, b))
+    return out
+
+
+def _intersect(xs: list[tuple[float, float]], ys: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    return [(max(a, c), min(b, d)) for a, b in xs for c, d in ys if min(b, d) > max(a, c)]
+
+
+def _turns(attitude: Callable[[np.ndarray], np.ndarray] | None) -> list[tuple[float, float]]:
+    """Where an attitude schedule turns the board ([start, end) seconds); none for a fixed one."""
+    if isinstance(attitude, AttitudeSchedule):
+        return [(float(a), float(a) + attitude.turn_s) for a in attitude.turn_starts]
+    if isinstance(attitude, TiltSchedule):
+        return [(float(a), float(a + d)) for a, d in zip(attitude.starts, attitude.durations, strict=True)]
+    return []
+
 
 # --- piecewise quintic polynomials ---------------------------------------------------------
 

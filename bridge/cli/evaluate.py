@@ -48,6 +48,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "Python filter over the same samples (methods zupt-filtered, zupt-smoothed)",
     )
     p.add_argument(
+        "--oracle-rests",
+        action="store_true",
+        help="also run bridge/pipeline/zupt.py's tracker told the simulator's true rests and the true "
+        "gravity at each (methods oracle-filtered, oracle-smoothed: the floor of any rest detector), "
+        "and show every method against it",
+    )
+    p.add_argument(
         "--realdata",
         type=pathlib.Path,
         nargs="?",
@@ -124,6 +131,11 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"unknown scenario {exc.args[0]!r} (see accelbridge sim --list)") from None
     except ValueError as exc:
         raise UsageError(f"scenario {args.scenario}: {exc}") from None
+    if args.oracle_rests:
+        try:
+            scenarios.get(args.scenario, seed=0, duration_s=args.duration).rests()
+        except ValueError as exc:
+            raise UsageError(f"--oracle-rests: {exc}") from None
     sensor = sensor_config(args.profile, args.set)
     if args.out is not None and args.out.suffix not in (".md", ".csv"):
         raise UsageError("--out must end in .md or .csv")
@@ -135,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
         task = progress.add_task("evaluate", total=len(cases))
         for rate, seed in cases:
             runs.append(run_case(args.scenario, sensor, rate, seed, args.duration, args.oversample, cfg,
-                                 args.calibration, args.temp_ramp, args.detector))  # fmt: skip
+                                 args.calibration, args.temp_ramp, args.detector, args.oracle_rests))  # fmt: skip
             progress.advance(task)
     rows = summarise(runs)
     profile_text = args.profile + "".join(f", {item}" for item in args.set)

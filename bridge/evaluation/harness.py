@@ -15,6 +15,9 @@ then through:
   (e) floor     the white-noise floor: double integration of the measured per-sample noise s_a
                 gives s_a * T^1.5 * sqrt(dt/3) per axis after T seconds of motion; the mean 3-D
                 norm of three such axes is 2*sqrt(2/pi) (about 1.60) times that
+  (f) oracle    with `--oracle-rests`: bridge/pipeline/zupt.py's tracker told the simulator's true
+                rests and the true gravity at each (bridge/evaluation/oracle.py), the floor of
+                any rest detector in front of that tracker; every method is also shown against it
 
 Printed per rate: mean and spread (sd over seeds) of the final 3-D error and of the RMS 3-D
 error over the run (metres). `--out` writes the table as Markdown or CSV, `--plot DIR` PNG
@@ -45,12 +48,20 @@ from ..pipeline.kalman import A, AxisKalman
 from ..pipeline.six_position import FaceCollector
 from ..pipeline.units import G0, counts_to_mps2, integrator_to_m, mean_counts
 from ..pipeline.zupt_estimator import zupt_config
+from . import oracle
 
 DEFAULT_RATES: Final = (1, 5, 10, 25, 50, 100, 500, 1000)
 CALIBRATIONS: Final = ("rest", "six-position", "truth")
 METHODS: Final = ("firmware", "paper-kf", "filtered", "smoothed", "floor", "floor+cal")
 #: with `--detector new`: the same filter with bridge/pipeline/zupt.py's detector, gate and re-levelling
 NEW_METHODS: Final = ("zupt-filtered", "zupt-smoothed")
+#: with `--oracle-rests`: zupt.py's tracker told the true rests and gravity (bridge/evaluation/oracle.py)
+ORACLE_METHODS: Final = ("oracle-filtered", "oracle-smoothed")
+#: the oracle's targets: a mean within this factor of the oracle's; no seed beyond the larger of
+#: SEED_FACTOR x its own oracle and its oracle + SEED_MARGIN_M
+MEAN_FACTOR: Final = 1.5
+SEED_FACTOR: Final = 3.0
+SEED_MARGIN_M: Final = 0.005
 DETECTORS: Final = ("today", "new")
 PAPER_NOISE_G: Final = 0.166
 PAPER_TABLE: Final = {1: 98.3, 5: 44.9, 10: 20.6, 25: 26.5, 50: 21.9, 100: 29.4, 500: 25.4, 1000: 26.5}
@@ -73,6 +84,10 @@ class Run:
     path_m: float | None
     stds: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # method -> (N, 3) published std
     onset_delays_s: list[float] = dataclasses.field(default_factory=list)  # new detector: rest ends after onsets
+    #: with the oracle: the true rests it was told and the rests its tracker kept ([start, end) sample
+    #: indices from the first filtered sample; the first is the calibration's, the last may be open)
+    oracle_told: list[tuple[int, int]] = dataclasses.field(default_factory=list)
+    oracle_found: list[tuple[int, int]] = dataclasses.field(default_factory=list)
 
     def coverage(self, method: str) -> tuple[float, float]:
         """(share of samples and axes with |error| <= 2 std, median of |error| / std)."""
@@ -145,7 +160,7 @@ def evaluation_dispatcher(cfg: config_mod.Config, node: int, *, preset: Calibrat
 
 def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, seed: int, duration: float | None,
              oversample: int, cfg: config_mod.Config, calibration: str = "rest",
-             temp_ramp: float = 0.0, detector: str = "today") -> Run:  # fmt: skip
+             temp_ramp: float = 0.0, detector: str = "today", oracle_rests: bool = False) -> Run:  # fmt: skip
     sc = scenarios.get(scenario_name, seed=seed, duration_s=duration)
     dur = duration if duration is not None else sc.duration_s
     period_us = round(1e6 / rate)
@@ -217,11 +232,25 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
         "filtered": np.array([std["filtered"][s] for s in keep]),
         "smoothed": np.array([std["smoothed"].get(s, std["filtered"][s]) for s in keep]),
     }
+    samples, f = _specific_forces(pipe.calibration, raws, keep, n)
     if detector == "new":
-        est_new, std_new, rest_flags = _new_detector(pipe.calibration, raws, keep, n, period, cfg)
+        est_new, std_new, rest_flags = _new_detector(pipe.calibration, samples, f, keep, n, period, cfg)
         by_method.update(est_new)
         stds.update(std_new)
         onsets = _onset_delays(sc, np.array([t_of[s] for s in keep]), rest_flags)
+    told: list[tuple[int, int]] = []
+    found: list[tuple[int, int]] = []
+    if oracle_rests:
+        reading = oracle.GravityReading(raw_board.device, pipe.calibration, (25.0, temp_ramp))
+        tr, table = oracle.track(f, np.array([t_of[m.seq] for m in samples]), sc, period, gravity_at=reading,
+                                 noise_var=pipe.calibration.noise_var_for(n), qc=cfg.pipeline.qc,
+                                 config=zupt_config(cfg.pipeline.zupt_sd_mps,
+                                                    fitted=pipe.calibration.matrix() is not None))  # fmt: skip
+        index = {m.seq: i for i, m in enumerate(samples)}
+        rows = [index[s] for s in keep]
+        by_method.update({"oracle-filtered": tr.filtered[rows], "oracle-smoothed": tr.smoothed[rows]})
+        stds.update({"oracle-filtered": tr.std_filtered[rows], "oracle-smoothed": tr.std_smoothed[rows]})
+        told, found = list(table.spans), list(tr.rests)
     times = np.array([t_of[s] for s in keep])
     s_a = float(np.sqrt(np.mean(pipe.calibration.noise_var_for(n))))
     moving = max(0.0, times[-1] - scenarios.REST_S)
@@ -241,6 +270,8 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
         getattr(sc, "path_length_m", None),
         stds,
         onsets if detector == "new" else [],
+        told,
+        found,
     )
 
 
@@ -272,14 +303,21 @@ def _onset_delays(sc: scenarios.Scenario, t: np.ndarray, rest: np.ndarray) -> li
 Arrays = dict[str, np.ndarray]
 
 
-def _new_detector(cal: Calibration, raws: list[RawSample], keep: list[int], n: int, period: float,
-                  cfg: config_mod.Config) -> tuple[Arrays, Arrays, np.ndarray]:  # fmt: skip
-    """zupt.track over the same calibrated samples the pipeline filtered (from its first one)."""
-    zero, cpg, gravity = cal.arrays()
-    first = keep[0]
-    samples = [m for m in raws if m.seq >= first]
+def _specific_forces(cal: Calibration, raws: list[RawSample], keep: list[int],
+                     n: int) -> tuple[list[RawSample], np.ndarray]:  # fmt: skip
+    """The samples the pipeline filtered (from its first one) and their calibrated specific
+    force, gravity included (N, 3)."""
+    zero, cpg, _ = cal.arrays()
+    samples = [m for m in raws if m.seq >= keep[0]]
     f = np.array([counts_to_mps2(mean_counts((m.x, m.y, m.z), n), zero, cpg, np.zeros(3), cal.matrix())
-                  for m in samples])  # fmt: skip
+                  for m in samples]).reshape(-1, 3)  # fmt: skip
+    return samples, f
+
+
+def _new_detector(cal: Calibration, samples: list[RawSample], f: np.ndarray, keep: list[int], n: int,
+                  period: float, cfg: config_mod.Config) -> tuple[Arrays, Arrays, np.ndarray]:  # fmt: skip
+    """zupt.track over the same calibrated samples the pipeline filtered."""
+    _, _, gravity = cal.arrays()
     tr = zupt.track(f, period, noise_var=cal.noise_var_for(n), gravity=gravity * G0, qc=cfg.pipeline.qc,
                     config=zupt_config(cfg.pipeline.zupt_sd_mps, fitted=cal.matrix() is not None))  # fmt: skip
     index = {m.seq: i for i, m in enumerate(samples)}
@@ -292,7 +330,13 @@ def _new_detector(cal: Calibration, raws: list[RawSample], keep: list[int], n: i
 
 
 def _methods(runs: list[Run]) -> tuple[str, ...]:
-    return METHODS + tuple(m for m in NEW_METHODS if m in runs[0].estimates)
+    return METHODS + tuple(m for m in NEW_METHODS + ORACLE_METHODS if m in runs[0].estimates)
+
+
+def oracle_of(method: str) -> str:
+    """The oracle's output a method is held against: filtered against filtered (causal), the
+    rest against the smoothed."""
+    return "oracle-filtered" if method.endswith("filtered") else "oracle-smoothed"
 
 
 def summarise(runs: list[Run]) -> list[dict[str, Any]]:
@@ -305,6 +349,12 @@ def summarise(runs: list[Run]) -> list[dict[str, Any]]:
             finals = np.array([r.final(m) for r in mine])
             row[f"{m}_final"] = float(finals.mean())
             row[f"{m}_final_sd"] = float(finals.std())
+            row[f"{m}_final_max"] = float(finals.max())
+            if "oracle-smoothed" in mine[0].estimates and not m.startswith("floor"):
+                ref = np.array([r.final(oracle_of(m)) for r in mine])
+                row[f"{m}_over_oracle"] = float(finals.mean() / max(ref.mean(), 1e-12))
+                bound = np.maximum(SEED_FACTOR * ref, ref + SEED_MARGIN_M)
+                row[f"{m}_worst_over_bound"] = float(np.max(finals / bound))
             if not m.startswith("floor"):
                 row[f"{m}_rms"] = float(np.mean([r.rms(m) for r in mine]))
             if m in mine[0].stds:  # uncertainty: pooled over seeds, samples and axes
@@ -326,7 +376,7 @@ def summarise(runs: list[Run]) -> list[dict[str, Any]]:
 
 
 def markdown(rows: list[dict[str, Any]], title: str) -> str:
-    methods = tuple(m for m in METHODS + NEW_METHODS if f"{m}_final" in rows[0])
+    methods = tuple(m for m in METHODS + NEW_METHODS + ORACLE_METHODS if f"{m}_final" in rows[0])
     head = ["rate (Hz)"] + [f"{m} final (m)" for m in methods] + ["paper's table (m)"]
     lines = [f"{title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -358,6 +408,8 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
     for r in rows:
         lines.append(f"| {r['rate_hz']:g} | " + " | ".join(
             f"{100 * r[f'{m}_cover2sd']:.1f} % / {r[f'{m}_median_err_over_std']:.2f}" for m in cov) + " |")  # fmt: skip
+    if "oracle-smoothed_final" in rows[0]:
+        lines += _oracle_lines(rows, est)
     if "onsets" in rows[0]:
         lines += [
             "",
@@ -370,6 +422,24 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
             lines.append(f"| {r['rate_hz']:g} | {r['onsets']} | {1e3 * r['onset_delay_median_s']:.0f} | "
                          f"{1e3 * r['onset_delay_p90_s']:.0f} | {100 * r['onset_within_20ms']:.0f} % |")  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def _oracle_lines(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:
+    lines = [
+        "",
+        "Against the oracle (the same tracker told the true rests and gravity at each): final error, "
+        f"mean and worst seed; the mean over the oracle's (target <= {MEAN_FACTOR:g}) and the worst "
+        f"seed over max({SEED_FACTOR:g} x its own oracle, its oracle + {1e3 * SEED_MARGIN_M:g} mm) (target <= 1):",
+        "",
+        "| rate (Hz) | method | final mean (m) | worst seed (m) | mean / oracle's | worst seed / bound |",
+        "|---|---|---|---|---|---|",
+    ]
+    order = [m for m in ORACLE_METHODS if m in methods] + [m for m in methods if m not in ORACLE_METHODS]
+    for r in rows:
+        for m in order:
+            lines.append(f"| {r['rate_hz']:g} | {m} | {r[f'{m}_final']:.3g} | {r[f'{m}_final_max']:.3g} | "
+                         f"{r[f'{m}_over_oracle']:.2f} | {r[f'{m}_worst_over_bound']:.2f} |")  # fmt: skip
+    return lines
 
 
 def plot(runs: list[Run], directory: pathlib.Path, title: str) -> list[pathlib.Path]:

@@ -495,11 +495,14 @@ class ZuptTracker:
 
     def __init__(self, *, period_s: float, noise_var: np.ndarray, gravity: np.ndarray, qc: float,
                  config: ZuptConfig | None = None, pos_var: float = 0.0, accel_var: np.ndarray | None = None,
-                 history_steps: int = 1 << 62, marks: bool = False) -> None:  # fmt: skip
+                 history_steps: int = 1 << 62, marks: bool = False,
+                 detector: ZuptDetector | None = None) -> None:  # fmt: skip
         cfg = config or ZuptConfig()
         self.cfg = cfg
         self.period_s = period_s
-        self.det = ZuptDetector(period_s=period_s, noise_var=noise_var, gravity=gravity, config=cfg)
+        # `detector`: a rest policy other than the statistic's (the evaluation's oracle, which
+        # answers from the simulator's true rests), built on the same period, noise and gravity
+        self.det = detector or ZuptDetector(period_s=period_s, noise_var=noise_var, gravity=gravity, config=cfg)
         self.r = np.asarray(noise_var, float).copy()
         self.zupt_r = np.full(3, cfg.zupt_sd_mps**2)
         a_var = self.r if accel_var is None else accel_var
@@ -776,15 +779,17 @@ class Track:
 
 
 def track(f: np.ndarray, period_s: float, *, noise_var: np.ndarray, gravity: np.ndarray, qc: float,
-          config: ZuptConfig | None = None) -> Track:  # fmt: skip
+          config: ZuptConfig | None = None, detector: ZuptDetector | None = None) -> Track:  # fmt: skip
     """ZuptTracker over specific forces `f` (N, 3, m/s^2), offline.
 
     The trace starts right after the calibration rest (at rest, gravity known). `filtered` is
     the live output (causal); `smoothed` the last pass that covered each sample (the filtered
-    value where none did), as a consumer of the smoothed topic ends up with.
+    value where none did), as a consumer of the smoothed topic ends up with. `detector`
+    replaces the tracker's rest decisions (ZuptTracker).
     """
     n = len(f)
-    tr = ZuptTracker(period_s=period_s, noise_var=noise_var, gravity=gravity, qc=qc, config=config, marks=True)
+    tr = ZuptTracker(period_s=period_s, noise_var=noise_var, gravity=gravity, qc=qc, config=config, marks=True,
+                     detector=detector)  # fmt: skip
     out_f, out_s, sd_f, sd_s = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
     smoothed_done = np.zeros(n, bool)
     rest = np.zeros(n, bool)
