@@ -4,8 +4,10 @@ The tracker (ZuptTracker: ZUPTs at rest, re-levelling, the re-run of each segmen
 interpolated over it, the segment smoother) runs over the same calibrated samples as the
 estimators it is compared with, but its rest decisions come from a table instead of its
 detector: the simulator's true rests (device_sim.scenarios.Scenario.rests), and at each rest the
-true gravity. It is the floor any rest detector in front of that tracker can reach on a
-scenario: what is left is the filter's, the calibration's and the interpolation over a move's.
+true gravity. It is that tracker with every rest decision right: what is left is the
+filter's, the calibration's and the re-levelling's (gravity interpolated over a tilted move).
+Where the re-levelling is what limits, a detector's wrong decisions can land below it by luck;
+elsewhere it is the floor of any rest detector in front of that tracker.
 
 The override lives in one place, `TableDetector`, a ZuptDetector whose decisions are read from
 a `RestTable`; the tracker is the one the pipeline runs, unchanged, with its gate off (every
@@ -53,12 +55,13 @@ class RestTable:
 def rest_table(sc: scenarios.Scenario, t: np.ndarray, period_s: float, gravity_at: GravityReading) -> RestTable:
     """The scenario's true rests over samples at times `t` (seconds, ascending, sample 0 inside
     the leading rest), each sample's period wholly inside; the rests that hold no such sample
-    drop out."""
+    drop out. The leading rest has no move before it: it holds every sample up to its end (with
+    a preset calibration the first sample's period starts at t = 0)."""
     half = period_s / 2
     spans: list[tuple[int, int]] = []
     grav: list[np.ndarray] = []
     for a, b in sc.rests():
-        first = int(np.searchsorted(t, a + half, side="left"))
+        first = 0 if a <= 0.0 else int(np.searchsorted(t, a + half, side="left"))
         end = int(np.searchsorted(t, b - half, side="right"))
         if end > first:
             spans.append((first, end))

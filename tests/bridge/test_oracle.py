@@ -55,6 +55,14 @@ def test_the_oracle_keeps_exactly_the_true_rests() -> None:
         assert hi == math.inf or -0.005 < run.t[end] - hi <= 0.005
 
 
+def test_the_oracle_with_a_preset_calibration_starts_in_the_leading_rest() -> None:
+    """--calibration truth: no calibration second, the first sample is the run's first."""
+    cfg = config_mod.parse({})
+    run = run_case("stop_and_go", "noise-only", 100, 0, 8.0, 8, cfg, "truth", oracle_rests=True)
+    assert run.oracle_told[0][0] == 0 and run.t[0] < 0.01
+    assert run.oracle_found == run.oracle_told and len(run.oracle_told) >= 2
+
+
 def test_the_oracle_ends_closer_than_the_detector() -> None:
     """Handheld, 4 mg tremor, a tilt per move: the detector's wrong decisions cost it; measured
     over these three seeds (20 s, 100 Hz, rest calibration) the oracle's mean final error is
