@@ -16,8 +16,8 @@ then through:
                 gives s_a * T^1.5 * sqrt(dt/3) per axis after T seconds of motion; the mean 3-D
                 norm of three such axes is 2*sqrt(2/pi) (about 1.60) times that
   (f) oracle    with `--oracle-rests`: bridge/pipeline/zupt.py's tracker told the simulator's true
-                rests and the true gravity at each (bridge/evaluation/oracle.py), the floor of
-                any rest detector in front of that tracker; every method is also shown against it
+                rests and the true gravity at each (bridge/evaluation/oracle.py): that tracker
+                with every rest decision right; every method is also shown against it
 
 Printed per rate: mean and spread (sd over seeds) of the final 3-D error and of the RMS 3-D
 error over the run (metres). `--out` writes the table as Markdown or CSV, `--plot DIR` PNG
