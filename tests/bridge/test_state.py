@@ -12,7 +12,7 @@ import pytest
 from bridge import config as config_mod
 from bridge.cli.demo import EXAMPLE_CONFIG
 from bridge.state import demo_state_dir, settle, user_state_dir
-from tests.support import REPO, cli
+from tests.support import REPO, cli, unavailable
 
 CAL = {"zero_g_counts": [512.0, 512.0, 512.0], "counts_per_g": [204.8, 204.8, 204.8]}
 MINIMAL = '[mqtt]\nenabled = false\n[[sources]]\ntype = "can"\ninterface = "virtual"\nchannel = "state-test"\n'
@@ -114,7 +114,7 @@ def test_an_old_dir_that_is_a_link_is_used_where_it_is(tmp_path: pathlib.Path, o
     if other_fs:  # shutil.move copies a link across file systems as the same (relative) text
         shm = pathlib.Path("/dev/shm")
         if not shm.is_dir():
-            pytest.skip("no /dev/shm")
+            unavailable("no /dev/shm")
         cfg = config_mod.Config(**{**{f: getattr(cfg, f) for f in cfg.__dataclass_fields__},
                                     "state_dir": shm / f"accelbridge-test-{os.getpid()}" / "state"})  # fmt: skip
     try:
