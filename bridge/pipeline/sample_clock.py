@@ -17,7 +17,10 @@ single late frame (a stalled reader, a backlog) never moves it.
 - disagreement: a block whose earliest arrival is off the fitted line by more than `tolerance`
   (CLOCK_TOLERANCE_PERIODS periods or CLOCK_TOLERANCE_S, whichever is larger: far more than a
   transport's jitter, far less than an outage) starts the line again at the arrivals
-  (`resync`): the board paused its sampling, or its seq skipped. The arrival clock wins.
+  (`resync`) once the next block is off by the same to within CLOCK_AGREE_S: the board paused
+  its sampling, or its seq skipped. The arrival clock wins. A backlog draining after a stall is
+  late too, but by less each block (by more than CLOCK_AGREE_S unless its link is over 99 %
+  full): it is left out, as one bogus block is.
 - wraps: when the arrival clock saw more than half a seq wrap since the last sample, `outage`
   says what happened: seq's delta plus the whole wraps nearest to the arrival clock's count, when
   the two then agree within `tolerance` (WRAPS: the count is exact); else the arrival clock's
@@ -51,6 +54,10 @@ CLOCK_PPM_MAX: Final = 100_000.0
 CLOCK_DEADBAND_S: Final = 0.002
 #: ... and further off they reach it over this many blocks.
 CLOCK_STEER_BLOCKS: Final = 4
+#: Two blocks off the line are the board's time moving only if their offsets agree to within
+#: this (a block's earliest arrival is that steady); a backlog drains its offset by 0.25 s x
+#: (1 - 1 / drain rate) a block: 42 ms at 1.2x real time, 2 ms at 1.008x.
+CLOCK_AGREE_S: Final = 0.002
 #: A steering segment's period stays within this factor of nominal (stamps always increase).
 _STEER_MAX: Final = 0.5
 
@@ -149,9 +156,10 @@ class SampleClock:
             off = y - self._line(kb)
             if self._w > 0 and abs(off) > self.tolerance:
                 # one block off the line may be one bogus early time: the fit leaves it out; two in
-                # a row that agree are the board's time moving (a pause, a skipped seq): resync
+                # a row that agree are the board's time moving (a pause, a skipped seq): resync.
+                # A draining backlog's offsets shrink block by block: they do not agree
                 last, self._off = self._off, off
-                if last is None or abs(off - last) > self.tolerance:
+                if last is None or abs(off - last) > CLOCK_AGREE_S:
                     self._steer(k, s_k, nominal)
                     return
                 self._counters.resyncs += 1

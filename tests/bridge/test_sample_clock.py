@@ -151,6 +151,26 @@ def test_a_stalled_host_or_a_bogus_time_moves_no_sample_time() -> None:
     assert board.pipe.counters.gaps == 0
 
 
+@pytest.mark.parametrize("period_us", [1000, 10_000])
+def test_a_backlog_that_drains_slowly_moves_no_sample_time(period_us: int) -> None:
+    """A link stalled for 2 s whose backlog then drains at 1.2x real time (a link at 80 % of its
+    capacity): the arrivals are late by an offset that shrinks 42 ms a block, so two blocks
+    nearly agree, but the board's time never moved: nothing is re-anchored (before: 8 resyncs,
+    times 1.9 s off and going backwards). The backlog's last blocks, late by less than the
+    tolerance, enter the fit (12 ms at 1 kHz)."""
+    board = Board(period_us)
+    board.send(range(board.samples(5.0)))
+    release = board.true_time(board.samples(7.0))
+    queued = board.samples(5.0)
+    for j, i in enumerate(range(queued, board.samples(20.0))):
+        arrival = release + j * board.period_s / 1.2
+        if arrival <= board.true_time(i):  # the backlog has drained
+            board.send(range(i, board.samples(25.0)))
+            break
+        board.send(range(i, i + 1), arrival_s=arrival)
+    assert board.worst < TIME_OK_S and board.pipe.counters.resyncs == 0, board.worst
+
+
 def test_a_reboot_during_an_outage_is_still_a_reboot() -> None:
     """Seq starts again at 0 after 70 s (the BOOTED STATUS was lost): whole wraps cannot explain it."""
     board = Board(1000)
