@@ -13,8 +13,9 @@
 
 A node belongs to the first source it is heard on. Frames for it from another source (two boards
 left at one node id) are not fed to its pipeline: they are counted per source, logged once, and
-the node's state lists them under `claimed_by`; another source takes the node over only once
-the node has gone offline on its own (a board moved to another link).
+the node's state lists them under `claimed_by`; another source takes the node over once the
+node has gone offline, or at once when the owner's link is down and none of its frames wait to
+be read (a board moved to another link: the old link cannot be carrying it).
 
 `Service.run(stop)` returns once `stop` is set: sources and buses are closed, every node's
 retained state says offline, and `<base>/bridge/state` says offline.
@@ -304,11 +305,17 @@ class Service:
 
     def _claim(self, node: int, name: str) -> bool:
         """A frame for `node` from source `name`, which does not own it: True when `name` takes
-        the node (it had no owner, or the owner's node went offline), else counted and dropped."""
+        the node (it had no owner, the owner's node went offline, or the owner's link is down with
+        none of its frames left to read: a board moved to another link), else counted and dropped."""
         owner = self.node_source.get(node)
-        if owner is None or self.node_online.get(node) is False:
+        gone = owner is not None and not owner.connected and not len(self.input.lane(owner.name))
+        if owner is None or gone or self.node_online.get(node) is False:
             if owner is not None:
-                log.info("node %d: now on source %s (it went offline on %s)", node, name, owner.name)
+                why = "its link is down" if gone else "it went offline"
+                log.info("node %d: now on source %s (%s on %s)", node, name, why, owner.name)
+                pipe = self.dispatcher.pipelines.get(node)
+                if pipe is not None:
+                    pipe.changed = True  # the state names the new source
             self.node_source[node] = self._source(name)
             self.node_claims.pop(node, None)
             return True

@@ -25,6 +25,7 @@ from bridge.core.service import Service
 from bridge.pipeline import Estimate
 from bridge.pipeline.estimate import EstimateKind
 from protocol import FrameError, Message, RawSample
+from protocol.uart import encode_uart
 from tests.support import PrivateBroker, until
 
 NODE_TIMEOUT_S = 2.0  # the smallest the config takes
@@ -88,6 +89,7 @@ async def test_a_node_id_on_a_second_source_is_refused_counted_logged_once_and_s
         caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
     service = Service(_config())
     service.dispatcher = _Recording(service.config, store=service.store)
+    service.sources[0].connected = True  # what its run() sets: a's link is up while b claims the node
     with caplog.at_level(logging.WARNING, "accelbridge"):
         async with _running(service._dispatch()):
             _put(service, "a", _samples(5, 50))
@@ -116,6 +118,45 @@ async def test_a_node_that_went_offline_may_come_back_on_another_source() -> Non
         await until(lambda: not len(service.input), 10, "b's frames dispatched")
     assert service.node_source[5].name == "b"
     assert "claimed_by" not in service._describe(5, service.dispatcher.pipelines[5])
+
+
+async def test_a_board_moved_to_another_link_is_handed_over_at_once_in_one_line(
+        caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
+    """Two real UART sources over TCP: the board on a, a's link closed (unplugged), then the board
+    on b. b takes the node on its first frame (a cannot be carrying it), not node_timeout_s later
+    with b's frames dropped in between; one line says so, none calls it two boards."""
+    writers: dict[str, asyncio.StreamWriter] = {}
+
+    def serve(name: str) -> Callable[[asyncio.StreamReader, asyncio.StreamWriter], Awaitable[None]]:
+        async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            writers[name] = writer
+
+        return handle
+
+    servers = {n: await asyncio.start_server(serve(n), "127.0.0.1", 0) for n in ("a", "b")}
+    cfg = config_mod.parse({
+        "mqtt": {"enabled": False},
+        "pipeline": {"node_timeout_s": NODE_TIMEOUT_S},
+        "sources": [{"name": n, "type": "uart", "port": f"socket://127.0.0.1:{s.sockets[0].getsockname()[1]}"}
+                    for n, s in servers.items()],
+    })  # fmt: skip
+    service = Service(cfg)
+    fed = service.dispatcher.node_frames
+    with caplog.at_level(logging.INFO, "accelbridge.service"):
+        async with _running(service._dispatch(), *(s.run() for s in service.sources)):
+            await until(lambda: len(writers) == 2, 20, "both links connected")
+            writers["a"].write(b"".join(encode_uart(m) for m in _samples(5, 50)))
+            await until(lambda: fed["RawSample", 5] == 50, 20, "a's frames fed")
+            servers["a"].close()  # unplugged: a's link closes and cannot reopen
+            writers["a"].close()
+            await until(lambda: not service.sources[0].connected, 20, "a disconnected")
+            writers["b"].write(b"".join(encode_uart(m) for m in _samples(5, 50, start=50)))
+            await until(lambda: fed["RawSample", 5] == 100, 20, "b's frames fed to node 5")
+    for server in servers.values():
+        server.close()
+    assert service.node_source[5].name == "b" and not service.counters["node_claims_refused"]
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("node 5")]
+    assert len(lines) == 1 and "source b" in lines[0], lines
 
 
 # --- per-source fairness -----------------------------------------------------------------------
