@@ -27,7 +27,8 @@ reason code, and its SUBACK result needs its private paho client to read in cont
   - why a connection ended is told apart: the broker's DISCONNECT reason (MQTT 5; "Session taken
     over" when another client connected with this client id), the broker closing the socket
     without one, or no answer within keepalive_s. Only the broker closing the socket on an MQTT 5
-    CONNECT reads as "does not speak MQTT 5"; a CONNACK slower than keepalive_s is a slow broker.
+    CONNECT reads as "does not speak MQTT 5". The CONNACK is awaited CONNECT_TIMEOUT_S whatever
+    keepalive_s is (paho's keepalive runs from the CONNACK on, or it would cut a slow broker).
 What a 3.1.1 broker cannot say: a refused publish is acknowledged like a delivered one (the
 sink's self-subscription canary counts them instead); QoS 2's PUBREC reason code is ignored by
 paho 2.x, and QoS 0 has no acknowledgement at all.
@@ -291,6 +292,9 @@ class MqttClient:
         if refused is not None:
             self._close()
             raise refused
+        # keepalive from CONNACK on: before it, paho's keepalive would cut a broker slower than
+        # keepalive_s to answer (CONNECT_TIMEOUT_S bounds that wait)
+        self._misc = loop.create_task(self._misc_loop(), name="mqtt:misc")
         return self  # (no TCP_NODELAY: with it every PUBREL/PUBACK is a segment of its own, and the
         # QoS 2 overload test lost input to the extra CPU; aiomqtt, used before, did not set it either)
 
@@ -509,7 +513,6 @@ class MqttClient:
         assert self._loop is not None
         self._fd = fd
         self._loop.add_reader(fd, self._readable)
-        self._misc = self._loop.create_task(self._misc_loop(), name="mqtt:misc")
         if self._paho.want_write():
             self._loop.add_writer(fd, self._writable)
 

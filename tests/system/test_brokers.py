@@ -388,7 +388,36 @@ async def test_a_connack_slower_than_keepalive_is_not_called_a_protocol_refusal(
             async with MqttClient(client_settings(_cfg(port, keepalive_s=1))):
                 pass
     assert not isinstance(caught.value, ProtocolRefused), caught.value
-    assert "keepalive_s" in str(caught.value) and "3.1.1" not in str(caught.value), caught.value
+    assert "CONNACK" in str(caught.value) and "3.1.1" not in str(caught.value), caught.value
+
+
+@pytest.mark.parametrize("protocol", ["5", "3.1.1"])
+async def test_a_connack_slower_than_keepalive_then_a_working_broker(tmp_path: pathlib.Path, protocol: str) -> None:
+    """Mosquitto behind a proxy that holds its CONNACK 2 s, with keepalive_s = 1: paho's keepalive
+    used to cut every attempt before the CONNACK came (no session, ever, though CONNECT_TIMEOUT_S
+    allows 10 s). The client waits for it, then keeps the session alive as usual."""
+
+    async def pipe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, hold: float) -> None:
+        with contextlib.suppress(ConnectionError):
+            while data := await reader.read(65536):
+                await asyncio.sleep(hold)
+                hold = 0.0
+                writer.write(data)
+                await writer.drain()
+        writer.close()
+
+    with _mosquitto(tmp_path) as port:
+
+        async def proxy(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            up_reader, up_writer = await asyncio.open_connection("127.0.0.1", port)
+            await asyncio.gather(pipe(reader, up_writer, 0.0), pipe(up_reader, writer, 2.0))
+
+        server = await asyncio.start_server(proxy, "127.0.0.1", 0)
+        async with server:
+            cfg = _cfg(server.sockets[0].getsockname()[1], keepalive_s=1, protocol=protocol)
+            async with MqttClient(client_settings(cfg)) as client:
+                await asyncio.sleep(2.5)  # (two keepalive periods of the session: pings answered)
+                assert await client.publish("accelbridge/slow", b"1") is None
 
 
 async def test_a_protocol_refusal_is_logged_once(caplog: pytest.LogCaptureFixture) -> None:
