@@ -75,10 +75,10 @@ async def _listen(client: MqttClient, cfg: config_mod.MqttConfig, filters: list[
     with contextlib.suppress(TimeoutError):
         async with asyncio.timeout(wait):
             async for m in client.messages():
-                _take(out, cfg.base_topic, m.topic, m.payload)
+                _take(out, cfg.base_topic, m.topic, m.payload, m.retain)
 
 
-def _take(out: dict[str, Any], base: str, topic: str, payload: bytes) -> None:
+def _take(out: dict[str, Any], base: str, topic: str, payload: bytes, retained: bool = False) -> None:
     leaf = topic[len(base) + 1 :] if topic.startswith(base + "/") else ""
     if leaf == "bridge/state":
         out["bridge"] = payload.decode(errors="replace")
@@ -90,8 +90,10 @@ def _take(out: dict[str, Any], base: str, topic: str, payload: bytes) -> None:
             return _unreadable(out, topic, "not JSON")
         out["stats"] = stats
         instance = _dict(_dict(stats).get("mqtt")).get("instance")
-        if isinstance(instance, str) and instance not in out["instances"] and len(out["instances"]) < MAX_UNREADABLE:
-            out["instances"].append(instance)
+        # a running bridge's stats are live; a retained one is as old as whoever retained it
+        known = out["instances"]
+        if not retained and isinstance(instance, str) and instance not in known and len(known) < MAX_UNREADABLE:
+            known.append(instance)
     elif leaf.endswith("/state") and leaf.count("/") == 1:
         if node_from_text(leaf.split("/")[0]) is None:
             return _unreadable(out, topic, "the topic is not a node id")

@@ -26,7 +26,7 @@ without an `availability_topic` (an older bridge) use `<base>/bridge/state`.
 
 One bridge per base topic: two bridges under one base overwrite each other's retained states.
 Each bridge's stats carry a random `instance` id, and the sink listens to `<base>/bridge/stats`:
-stats from another instance are counted (`base_topic_clash`), logged once and listed in its
+live (not retained) stats from another instance are counted (`base_topic_clash`), logged once and listed in its
 stats (`base_topic_shared_with`). Bridges that share a base topic by design would each publish
 under a topic of their own (their own availability_topic), which this does not listen to.
 
@@ -577,7 +577,8 @@ class MqttSink:
             self._canary_back()
             return
         if message.topic == self.stats_topic:
-            self._other_bridge(message.payload)
+            if not message.retain:  # (a retained stats is as old as whoever retained it: no running bridge)
+                self._other_bridge(message.payload)
             return
         parts = message.topic.split("/")
         if len(parts) == len(prefix) + 2 and parts[-1] == "fix":

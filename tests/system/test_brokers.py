@@ -249,6 +249,26 @@ async def test_one_bridge_alone_reports_no_clash(tmp_path: pathlib.Path) -> None
     assert sink.clashes == {"unknown"}
 
 
+async def test_a_retained_stats_is_no_running_bridge(tmp_path: pathlib.Path) -> None:
+    """A bridge/stats retained on the broker (by a tool, a test, a stale persistence file) with a
+    forged instance: a lone bridge warned of a clash on every connect and listed it for good, and
+    `status` called it a running bridge. Only live stats are another bridge."""
+    with _mosquitto(tmp_path) as port:
+        async with aiomqtt.Client("127.0.0.1", port) as client:
+            forged = json.dumps({"mqtt": {"instance": "deadbeef"}}).encode()
+            await client.publish("accelbridge/bridge/stats", forged, qos=1, retain=True)
+            await client.publish("accelbridge/bridge/state", b"offline", qos=1, retain=True)
+        cfg = write_config(tmp_path / "b.toml", f'[mqtt]\nurl = "mqtt://127.0.0.1:{port}"\n')
+        status = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--json", "--wait", "1")
+        sink = MqttSink(_cfg(port, client_id="alone"))
+        async with _running(sink):
+            await until(lambda: sink.connected, 10, "connected")
+            sink.publish(sink.stats_topic, b"{}")  # a live stranger after the retained one: it arrives last
+            await until(lambda: sink.counters["base_topic_clash"] >= 1, 10, "the live stranger's stats counted")
+    assert sink.clashes == {"unknown"}, sink.clashes
+    assert status.returncode == 0 and json.loads(status.stdout)["instances"] == [], status.stdout
+
+
 # --- availability after kill -9 -------------------------------------------------------------------------
 
 
