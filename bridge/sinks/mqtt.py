@@ -22,7 +22,10 @@ library): a node is available only while its own state says `"online": true` AND
 state its `availability_topic` names (`<base>/bridge/state`) says `online`. Only the bridge
 state has a last will, so after a crash (kill -9, power) the node states still say online
 and the bridge state says offline: the node is not available. Subscribers that read states
-without an `availability_topic` (an older bridge) use `<base>/bridge/state`.
+without an `availability_topic` (an older bridge) use `<base>/bridge/state`. The restarted
+bridge says `online` again, so on every connect it reads the retained node states back and
+republishes as offline each one that says online, names its bridge state and was not written
+by this process (counted in `stale_states`): a node comes back only when it is heard again.
 
 One bridge per base topic: two bridges under one base overwrite each other's retained states.
 Each bridge's stats carry a random `instance` id, and the sink listens to `<base>/bridge/stats`:
@@ -72,6 +75,8 @@ from collections.abc import Callable
 from typing import Any, Final
 
 import orjson
+
+from protocol import node_from_text
 
 from ..backoff import Backoff
 from ..buffer import DropOldest
@@ -335,6 +340,23 @@ class MqttSink:
                             "mqtt.base_topic_clash)", other, self.instance, self.base)  # fmt: skip
             self.clashes.add(other)
 
+    def _left_online(self, topic: str, node: str, payload: bytes) -> None:
+        """A retained node state this process has not published: left by a bridge that died (its
+        will covers only bridge/state, which is online again now). Still saying online, it would
+        make the node available until it is heard again, or for good: republished offline."""
+        if topic in self._states or node_from_text(node) is None:
+            return
+        try:
+            state = orjson.loads(payload)
+        except orjson.JSONDecodeError:
+            return
+        if not isinstance(state, dict) or state.get("online") is not True:
+            return
+        if state.get("availability_topic", self.state_topic) != self.state_topic:
+            return  # another bridge's node on this base topic (its own bridge state): not ours to say
+        self.counters["stale_states"] += 1
+        self.set_retained(topic, orjson.dumps({**state, "online": False, "state": "offline"}))
+
     def _on_ack(self, mid: int, refusal: str | None) -> None:
         item = self._inflight.pop(mid, None)
         if item is None:
@@ -373,8 +395,10 @@ class MqttSink:
             return
         self.counters["canary_back"] += 1
 
-    async def _subscribe(self, client: MqttClient, filters: list[tuple[str, int]]) -> bool:
-        granted = await client.subscribe(filters, retain_as_published=True)
+    async def _subscribe(
+        self, client: MqttClient, filters: list[tuple[str, int]], retain_as_published: bool = True
+    ) -> bool:
+        granted = await client.subscribe(filters, retain_as_published=retain_as_published)
         ok = True
         for g in granted:
             if g.refused:
@@ -478,6 +502,9 @@ class MqttSink:
             filters.append((f"{self.base}/+/fix", 1))
         if filters:
             await self._subscribe(client, filters)
+        # the node states left online by a bridge that died: without retain-as-published, only
+        # the broker's retained copies come with the retain flag
+        await self._subscribe(client, [(f"{self.base}/+/state", 1)], retain_as_published=False)
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self._sender(client), name="mqtt:send")
             tg.create_task(self._receiver(client), name="mqtt:receive")
@@ -581,6 +608,10 @@ class MqttSink:
                 self._other_bridge(message.payload)
             return
         parts = message.topic.split("/")
+        if len(parts) == len(prefix) + 2 and parts[-1] == "state":
+            if message.retain:
+                self._left_online(message.topic, parts[-2], message.payload)
+            return
         if len(parts) == len(prefix) + 2 and parts[-1] == "fix":
             self.counters["fixes_received"] += 1
             if self.on_fix is not None and self.fixes_enabled:

@@ -314,6 +314,36 @@ async def test_after_kill_9_no_node_is_available(tmp_path: pathlib.Path) -> None
     assert "not available although their own state says online" in table.stdout
 
 
+async def test_a_restarted_bridge_does_not_revive_the_nodes_it_has_not_heard(tmp_path: pathlib.Path) -> None:
+    """kill -9 leaves nodes 23 and 24 retained as online; the bridge restarts and hears 23 only
+    (24 was unplugged meanwhile). Its new `online` bridge state made 24 available again, for
+    good: the restarted bridge republishes a state it did not write and that still says online
+    as offline. Another bridge's node (its own availability_topic) is left alone."""
+    with _mosquitto(tmp_path) as port:
+        dead = MqttSink(_cfg(port))  # (only to build the payloads the killed bridge left)
+        left = {n: dead.node_state_payload({"node": n, "online": True, "state": "running"}) for n in (23, 24)}
+        other = json.dumps({"node": 25, "online": True, "availability_topic": "elsewhere/bridge/state"}).encode()
+        async with aiomqtt.Client("127.0.0.1", port) as client:
+            for n, payload in left.items():
+                await client.publish(f"accelbridge/{n}/state", payload, qos=1, retain=True)
+            await client.publish("accelbridge/25/state", other, qos=1, retain=True)
+            await client.publish("elsewhere/bridge/state", b"online", qos=1, retain=True)
+            await client.publish("accelbridge/bridge/state", b"offline", qos=1, retain=True)  # the will
+            restarted = MqttSink(_cfg(port))
+            restarted.node_state(23, {"node": 23, "online": True, "state": "running"})
+            await client.subscribe("accelbridge/24/state", qos=1)
+            async with _running(restarted):
+                await until(lambda: restarted.connected, 10, "the restarted bridge connected")
+                async with asyncio.timeout(20):
+                    async for m in client.messages:
+                        if json.loads(m.payload)["online"] is False:  # type: ignore[arg-type]
+                            break
+                cfg = write_config(tmp_path / "b.toml", f'[mqtt]\nurl = "mqtt://127.0.0.1:{port}"\n')
+                status = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--json", "--wait", "1")
+    assert json.loads(status.stdout)["available"] == {"23": True, "24": False, "25": True}, status.stdout
+    assert restarted.counters["stale_states"] == 1, restarted.counters
+
+
 # --- `accelbridge status` against hostile states -------------------------------------------------------
 
 HOSTILE: dict[str, bytes] = {
