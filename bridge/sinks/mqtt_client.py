@@ -129,8 +129,24 @@ class PacketTooLarge(MqttError):
 def publish_size(topic: str, payload: bytes, qos: int, protocol: Protocol) -> int:
     """The bytes of the PUBLISH packet paho writes (what a broker's Maximum Packet Size counts)."""
     remaining = 2 + len(topic.encode()) + len(payload) + (2 if qos else 0) + (1 if protocol is Protocol.V5 else 0)
-    length_bytes = 1 + (remaining >= 128) + (remaining >= 16_384) + (remaining >= 2_097_152)
-    return 1 + length_bytes + remaining
+    return _packet_size(remaining)
+
+
+def connect_size(s: ClientSettings) -> int:
+    """The bytes of the CONNECT packet paho writes for these settings (MQTT 5: Maximum Packet Size
+    its only property)."""
+    v5 = s.protocol is Protocol.V5
+    remaining = 10 + 2 + len(s.client_id.encode()) + (6 if v5 else 0)  # (protocol name, level, flags, keepalive)
+    if s.will is not None:
+        remaining += 2 + len(s.will.topic.encode()) + 2 + len(s.will.payload) + (1 if v5 else 0)
+    if s.username is not None:
+        remaining += 2 + len(s.username.encode()) + (2 + len(s.password.encode()) if s.password is not None else 0)
+    return _packet_size(remaining)
+
+
+def _packet_size(remaining: int) -> int:
+    """A packet's whole size from its remaining length (fixed header byte, 1-4 length bytes)."""
+    return 1 + 1 + (remaining >= 128) + (remaining >= 16_384) + (remaining >= 2_097_152) + remaining
 
 
 @dataclass(frozen=True, slots=True)
@@ -282,12 +298,14 @@ class MqttClient:
             self._close()
             if not isinstance(lost, ClosedByBroker):  # (our keepalive ran out: a slow broker, not a refusal)
                 raise MqttError(f"no CONNACK: {lost} (a slow broker, not a protocol problem)") from None
+            # (Mosquitto closes on a CONNECT bigger than its max_packet_size too, and says so only in its log)
+            size = f"a broker whose max_packet_size is below this CONNECT's {connect_size(s)} bytes closes too"
             if s.protocol is Protocol.V5:
                 # paho reports no reason: the broker closed the connection on an MQTT 5 CONNECT
                 raise ProtocolRefused(f"{s.url} closed the connection before acknowledging an MQTT 5 CONNECT "
                                       f'(mqtt.protocol = "5"; set mqtt.protocol = "3.1.1" if the broker '
-                                      f"speaks only 3.1.1)")  # fmt: skip
-            raise MqttError(f"{s.url} closed the connection before acknowledging CONNECT")
+                                      f"speaks only 3.1.1; {size}: its log says which)")  # fmt: skip
+            raise MqttError(f"{s.url} closed the connection before acknowledging CONNECT ({size})")
         refused = self._connected.exception()
         if refused is not None:
             self._close()

@@ -23,7 +23,7 @@ import pytest
 
 from bridge import config as config_mod
 from bridge.sinks.mqtt import SHORT_SESSIONS_WARN, TAKEOVER_BACKOFF_INITIAL_S, MqttSink
-from bridge.sinks.mqtt_client import MqttClient, MqttError, ProtocolRefused, client_settings
+from bridge.sinks.mqtt_client import MqttClient, MqttError, ProtocolRefused, Will, client_settings, connect_size
 from tests.support import MOSQUITTO, ROOT_USER, Proc, cli, free_port, uart_source, until, wait_port, write_config
 
 NOWHERE = uart_source("socket://127.0.0.1:9")  # a source that never connects: the bridge runs on
@@ -468,6 +468,28 @@ async def test_a_connack_slower_than_keepalive_then_a_working_broker(tmp_path: p
             async with MqttClient(client_settings(cfg)) as client:
                 await asyncio.sleep(2.5)  # (two keepalive periods of the session: pings answered)
                 assert await client.publish("accelbridge/slow", b"1") is None
+
+
+@pytest.mark.parametrize("protocol", ["5", "3.1.1"])
+async def test_a_broker_max_packet_size_below_the_connect_is_named(tmp_path: pathlib.Path, protocol: str) -> None:
+    """Mosquitto with a max_packet_size below the bridge's CONNECT (its will, its client id)
+    closes without a CONNACK: the advice was only "set mqtt.protocol = 3.1.1", which fails the
+    same way. The message names the CONNECT's size (the spec's: Mosquitto 2.0 leaves the length
+    byte out of its count, so it closes at two bytes below it and takes it whole)."""
+    will = Will("accelbridge/bridge/state", b"offline")
+    size = connect_size(client_settings(_cfg(1, protocol=protocol, username="u", password="pw"), will=will))
+    for limit in (size - 2, size):
+        (tmp_path / str(limit)).mkdir()
+        with _mosquitto(tmp_path / str(limit), f"max_packet_size {limit}\n") as port:
+            settings = client_settings(_cfg(port, protocol=protocol, username="u", password="pw"), will=will)
+            if limit < size:
+                with pytest.raises(MqttError) as caught:
+                    async with MqttClient(settings):
+                        pass
+                assert f"max_packet_size is below this CONNECT's {size} bytes" in str(caught.value), caught.value
+            else:
+                async with MqttClient(settings) as client:
+                    assert await client.publish("x", b"", qos=0) is None
 
 
 async def test_a_protocol_refusal_is_logged_once(caplog: pytest.LogCaptureFixture) -> None:
