@@ -330,7 +330,8 @@ class MqttSink:
             instance = None
         if instance == self.instance:
             return
-        other = instance[:16] if isinstance(instance, str) else "unknown"
+        # (ascii: remote text reaches the log and stats without an escape code or a line break)
+        other = ascii(instance[:16])[1:-1] if isinstance(instance, str) else "unknown"
         self.counters["base_topic_clash"] += 1
         if other not in self.clashes and len(self.clashes) < MAX_CLASHES:
             if not self.clashes:

@@ -269,6 +269,23 @@ async def test_a_retained_stats_is_no_running_bridge(tmp_path: pathlib.Path) -> 
     assert status.returncode == 0 and json.loads(status.stdout)["instances"] == [], status.stdout
 
 
+async def test_another_bridges_instance_reaches_the_log_without_escape_codes(
+    tmp_path: pathlib.Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The instance id in another bridge's stats is remote text: an ANSI escape or a line break
+    in it must not reach the operator's terminal or forge a log line."""
+    caplog.set_level(logging.INFO, "accelbridge.mqtt")
+    with _mosquitto(tmp_path) as port:
+        sink = MqttSink(_cfg(port, client_id="alone"))
+        async with _running(sink):
+            await until(lambda: sink.connected, 10, "connected")
+            sink.publish(sink.stats_topic, json.dumps({"mqtt": {"instance": "\x1b[2J\nERROR x"}}).encode())
+            await until(lambda: sink.counters["base_topic_clash"] >= 1, 10, "the stranger's stats counted")
+    line = next(r.getMessage() for r in caplog.records if "another bridge" in r.getMessage())
+    assert "\x1b" not in line and "\n" not in line and "\\x1b[2J\\nERROR x" in line, repr(line)
+    assert sink.clashes == {"\\x1b[2J\\nERROR x"}, sink.clashes
+
+
 # --- availability after kill -9 -------------------------------------------------------------------------
 
 
