@@ -55,8 +55,8 @@ async def collect(cfg: config_mod.MqttConfig, wait: float) -> dict[str, Any]:
             await _listen(client, cfg, [(f"{base}/+/state", 1), (f"{base}/bridge/stats", 0)], wait, out)
             # bridge states a node names outside <base>/+/state: their retained values come at once
             extra = sorted({t for t in map(_availability_topic, out["nodes"].values()) if t} - {f"{base}/bridge/state"})
-            if extra:
-                await _listen(client, cfg, [(t, 1) for t in extra], min(wait, 1.0), out)
+            if extra:  # (named by remote states: one the broker refuses is noted, not fatal)
+                await _listen(client, cfg, [(t, 1) for t in extra], min(wait, 1.0), out, refusable=True)
     except ProtocolRefused as exc:
         raise UsageError(f"mqtt.protocol: {exc}") from None
     except MqttError as exc:
@@ -66,10 +66,12 @@ async def collect(cfg: config_mod.MqttConfig, wait: float) -> dict[str, Any]:
 
 
 async def _listen(client: MqttClient, cfg: config_mod.MqttConfig, filters: list[tuple[str, int]], wait: float,
-                  out: dict[str, Any]) -> None:  # fmt: skip
+                  out: dict[str, Any], refusable: bool = False) -> None:  # fmt: skip
     granted = await client.subscribe(filters)
     refused = [g for g in granted if g.refused]
-    if refused:
+    if refused and refusable:
+        out["availability_refused"] = {g.topic: g.reason for g in refused}
+    elif refused:
         raise UsageError(f"the broker at {cfg.url} refused the subscription to {clean(refused[0].topic)}: "
                          f"{clean(refused[0].reason)}")  # fmt: skip
     with contextlib.suppress(TimeoutError):
@@ -182,6 +184,9 @@ def notes(result: dict[str, Any], base: str) -> list[str]:
         out.append(f"a running bridge (instance {clean(instances[0])}) publishes stats under {clean(base)} while "
                    f"{clean(base)}/bridge/state says {clean(result.get('bridge') or 'nothing')}: another bridge on "
                    f"this base topic wrote that state")  # fmt: skip
+    for topic, reason in _dict(result.get("availability_refused")).items():
+        out.append(f"the broker refused the subscription to {clean(topic, 120)} ({clean(reason)}), a bridge "
+                   f"state a node names: its nodes are not available")  # fmt: skip
     stale = [n for n, st in result["nodes"].items() if st.get("online") is True and not result["available"].get(n)]
     if stale:
         out.append(f"not available although their own state says online (their bridge's state is not online): "

@@ -246,6 +246,26 @@ async def test_bridge_against_a_3_1_1_only_broker(tmp_path: pathlib.Path) -> Non
         assert "Traceback" not in run.stderr
 
 
+@needs_nats
+async def test_status_survives_an_availability_topic_the_broker_refuses(tmp_path: pathlib.Path) -> None:
+    """A node state names as its availability_topic one the status user may not subscribe to:
+    nats-server refuses it in its SUBACK, and `status` exited 2 for every node. It notes the
+    refusal; that node is not available, the others are shown as usual."""
+    with _nats(tmp_path) as port:
+        async with aiomqtt.Client("127.0.0.1", port, username="bridge", password="pw",
+                                  protocol=aiomqtt.ProtocolVersion.V311) as client:  # fmt: skip
+            hostile = {"online": True, "availability_topic": "accelbridge/9/cmd/x"}  # (denied: cmd topics)
+            await client.publish("accelbridge/5/state", json.dumps(hostile).encode(), qos=1, retain=True)
+            await client.publish("accelbridge/6/state", b'{"online": true}', qos=1, retain=True)
+            await client.publish("accelbridge/bridge/state", b"online", qos=1, retain=True)
+        cfg = _bridge_cfg(tmp_path, port, "", 'username = "bridge"\npassword = "pw"\nprotocol = "3.1.1"\n')
+        table = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--wait", "2")
+        as_json = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--json", "--wait", "2")
+    assert table.returncode == 0, table.stderr
+    assert "refused the subscription to accelbridge/9/cmd/x" in table.stdout, table.stdout
+    assert json.loads(as_json.stdout)["available"] == {"5": False, "6": True}, as_json.stdout
+
+
 async def test_canary_is_quiet_when_nothing_is_refused(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
     sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", "32", "--realtime", "--duration", "30",
                stderr=tmp_path / "sim.err")  # fmt: skip
