@@ -19,6 +19,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import math
 import pathlib
 import sys
 import time
@@ -87,7 +88,7 @@ def _take(out: dict[str, Any], base: str, topic: str, payload: bytes, retained: 
         out["availability"][topic] = out["bridge"]
     elif leaf == "bridge/stats":
         try:
-            stats = json.loads(payload)
+            stats = _loads(payload)
         except (ValueError, RecursionError):  # (RecursionError: nested deeper than the parser goes)
             return _unreadable(out, topic, "not JSON")
         out["stats"] = stats
@@ -100,7 +101,7 @@ def _take(out: dict[str, Any], base: str, topic: str, payload: bytes, retained: 
         if node_from_text(leaf.split("/")[0]) is None:
             return _unreadable(out, topic, "the topic is not a node id")
         try:
-            state = json.loads(payload)
+            state = _loads(payload)
         except (ValueError, RecursionError):
             return _unreadable(out, topic, "not JSON")
         if not isinstance(state, dict):
@@ -108,6 +109,23 @@ def _take(out: dict[str, Any], base: str, topic: str, payload: bytes, retained: 
         out["nodes"][leaf.split("/")[0]] = state
     else:  # a bridge state a node named elsewhere
         out["availability"][topic] = payload.decode(errors="replace")
+
+
+def _loads(payload: bytes) -> Any:
+    """JSON as the bridge writes it (orjson: no NaN, no infinity), so that `--json` prints JSON
+    that strict parsers read: NaN, Infinity or 1e400 is a ValueError like any other non-JSON."""
+    return json.loads(payload, parse_constant=_not_json, parse_float=_finite)
+
+
+def _not_json(text: str) -> Any:
+    raise ValueError(f"{text} is not JSON")
+
+
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{text} is out of range")
+    return value
 
 
 def _unreadable(out: dict[str, Any], topic: str, why: str) -> None:

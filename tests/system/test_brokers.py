@@ -408,6 +408,25 @@ async def test_status_refuses_hostile_states_and_renders_no_remote_markup(tmp_pa
     assert as_json.returncode == 0 and json.loads(as_json.stdout)["unreadable"] == 7
 
 
+async def test_status_json_is_strict_json(tmp_path: pathlib.Path) -> None:
+    """NaN, -Infinity and 1e400 in a retained state (no bridge writes them: orjson writes null)
+    came out of `status --json` as NaN/Infinity, which strict JSON parsers (jq, JSON.parse) refuse."""
+    with _mosquitto(tmp_path) as port:
+        async with aiomqtt.Client("127.0.0.1", port) as client:
+            for node, payload in ((10, b'{"online": true, "x": NaN}'), (11, b'{"online": true, "y": 1e400}'),
+                                  (12, b'{"online": true, "z": 1.5}')):  # fmt: skip
+                await client.publish(f"accelbridge/{node}/state", payload, qos=1, retain=True)
+            await client.publish("accelbridge/bridge/stats", b'{"mqtt": {"refused": -Infinity}}', qos=1, retain=True)
+        cfg = write_config(tmp_path / "b.toml", f'[mqtt]\nurl = "mqtt://127.0.0.1:{port}"\n')
+        as_json = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--json", "--wait", "1")
+
+    def strict(text: str) -> None:
+        raise ValueError(text)
+
+    result = json.loads(as_json.stdout, parse_constant=strict)
+    assert set(result["nodes"]) == {"12"} and result["unreadable"] == 3, result
+
+
 # --- what a broker's CONNACK says, and what it does not ------------------------------------------------
 
 
