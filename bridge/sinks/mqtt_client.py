@@ -339,6 +339,11 @@ class MqttClient:
         self._detach(self._fd)
         with contextlib.suppress(Exception):
             self._paho.disconnect()
+        # disconnect() only queues a DISCONNECT, which nothing writes once detached: a broker that
+        # never sent CONNACK kept the socket until the garbage collector found this client
+        sock = self._paho.socket()
+        if sock is not None:
+            sock.close()
         self._fail(MqttError("connection closed"))
 
     def _fail(self, exc: MqttError) -> None:
@@ -522,7 +527,8 @@ class MqttClient:
         if threading.get_ident() == self._loop_thread:
             fn(*args)
         else:
-            self._loop.call_soon_threadsafe(fn, *args)
+            with contextlib.suppress(RuntimeError):  # (the loop closed: nothing left to watch or unwatch)
+                self._loop.call_soon_threadsafe(fn, *args)
 
     def _on_socket_open(self, client: paho.Client, userdata: Any, sock: Any) -> None:
         self._in_loop(self._attach, sock.fileno())

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import os
@@ -493,8 +494,10 @@ async def test_a_connack_slower_than_keepalive_then_a_working_broker(tmp_path: p
         writer.close()
 
     with _mosquitto(tmp_path) as port:
+        proxies: list[asyncio.Task[Any]] = []
 
         async def proxy(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            proxies.append(asyncio.current_task())  # type: ignore[arg-type]
             up_reader, up_writer = await asyncio.open_connection("127.0.0.1", port)
             await asyncio.gather(pipe(reader, up_writer, 0.0), pipe(up_reader, writer, 2.0))
 
@@ -504,6 +507,31 @@ async def test_a_connack_slower_than_keepalive_then_a_working_broker(tmp_path: p
             async with MqttClient(client_settings(cfg)) as client:
                 await asyncio.sleep(2.5)  # (two keepalive periods of the session: pings answered)
                 assert await client.publish("accelbridge/slow", b"1") is None
+            await asyncio.wait(proxies)  # (both ends closed: the proxy is done)
+
+
+async def test_a_connect_given_up_closes_its_socket() -> None:
+    """A broker that accepts TCP and never sends CONNACK: the attempt ends after CONNECT_TIMEOUT_S
+    and its socket is closed then (paho's disconnect() only queues a DISCONNECT, which nothing
+    wrote: the socket stayed open until the garbage collector found the client)."""
+    closed: asyncio.Queue[bool] = asyncio.Queue()
+
+    async def silent(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await reader.read(1024)  # the CONNECT
+        await closed.put(await reader.read(1024) == b"")
+        writer.close()
+
+    server = await asyncio.start_server(silent, "127.0.0.1", 0)
+    async with server:
+        gc.disable()  # (what collecting the client would close is not the client closing it)
+        try:
+            with pytest.raises(MqttError, match="no CONNACK"):
+                async with MqttClient(client_settings(_cfg(server.sockets[0].getsockname()[1]))):
+                    pass
+            async with asyncio.timeout(10):
+                assert await closed.get() is True
+        finally:
+            gc.enable()
 
 
 @pytest.mark.parametrize("protocol", ["5", "3.1.1"])
