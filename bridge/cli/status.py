@@ -19,6 +19,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import math
 import pathlib
 import sys
 import time
@@ -55,8 +56,8 @@ async def collect(cfg: config_mod.MqttConfig, wait: float) -> dict[str, Any]:
             await _listen(client, cfg, [(f"{base}/+/state", 1), (f"{base}/bridge/stats", 0)], wait, out)
             # bridge states a node names outside <base>/+/state: their retained values come at once
             extra = sorted({t for t in map(_availability_topic, out["nodes"].values()) if t} - {f"{base}/bridge/state"})
-            if extra:
-                await _listen(client, cfg, [(t, 1) for t in extra], min(wait, 1.0), out)
+            if extra:  # (named by remote states: one the broker refuses is noted, not fatal)
+                await _listen(client, cfg, [(t, 1) for t in extra], min(wait, 1.0), out, refusable=True)
     except ProtocolRefused as exc:
         raise UsageError(f"mqtt.protocol: {exc}") from None
     except MqttError as exc:
@@ -66,37 +67,41 @@ async def collect(cfg: config_mod.MqttConfig, wait: float) -> dict[str, Any]:
 
 
 async def _listen(client: MqttClient, cfg: config_mod.MqttConfig, filters: list[tuple[str, int]], wait: float,
-                  out: dict[str, Any]) -> None:  # fmt: skip
+                  out: dict[str, Any], refusable: bool = False) -> None:  # fmt: skip
     granted = await client.subscribe(filters)
     refused = [g for g in granted if g.refused]
-    if refused:
+    if refused and refusable:
+        out["availability_refused"] = {g.topic: g.reason for g in refused}
+    elif refused:
         raise UsageError(f"the broker at {cfg.url} refused the subscription to {clean(refused[0].topic)}: "
                          f"{clean(refused[0].reason)}")  # fmt: skip
     with contextlib.suppress(TimeoutError):
         async with asyncio.timeout(wait):
             async for m in client.messages():
-                _take(out, cfg.base_topic, m.topic, m.payload)
+                _take(out, cfg.base_topic, m.topic, m.payload, m.retain)
 
 
-def _take(out: dict[str, Any], base: str, topic: str, payload: bytes) -> None:
+def _take(out: dict[str, Any], base: str, topic: str, payload: bytes, retained: bool = False) -> None:
     leaf = topic[len(base) + 1 :] if topic.startswith(base + "/") else ""
     if leaf == "bridge/state":
         out["bridge"] = payload.decode(errors="replace")
         out["availability"][topic] = out["bridge"]
     elif leaf == "bridge/stats":
         try:
-            stats = json.loads(payload)
+            stats = _loads(payload)
         except (ValueError, RecursionError):  # (RecursionError: nested deeper than the parser goes)
             return _unreadable(out, topic, "not JSON")
         out["stats"] = stats
         instance = _dict(_dict(stats).get("mqtt")).get("instance")
-        if isinstance(instance, str) and instance not in out["instances"] and len(out["instances"]) < MAX_UNREADABLE:
-            out["instances"].append(instance)
+        # a running bridge's stats are live; a retained one is as old as whoever retained it
+        known = out["instances"]
+        if not retained and isinstance(instance, str) and instance not in known and len(known) < MAX_UNREADABLE:
+            known.append(instance)
     elif leaf.endswith("/state") and leaf.count("/") == 1:
         if node_from_text(leaf.split("/")[0]) is None:
             return _unreadable(out, topic, "the topic is not a node id")
         try:
-            state = json.loads(payload)
+            state = _loads(payload)
         except (ValueError, RecursionError):
             return _unreadable(out, topic, "not JSON")
         if not isinstance(state, dict):
@@ -104,6 +109,23 @@ def _take(out: dict[str, Any], base: str, topic: str, payload: bytes) -> None:
         out["nodes"][leaf.split("/")[0]] = state
     else:  # a bridge state a node named elsewhere
         out["availability"][topic] = payload.decode(errors="replace")
+
+
+def _loads(payload: bytes) -> Any:
+    """JSON as the bridge writes it (orjson: no NaN, no infinity), so that `--json` prints JSON
+    that strict parsers read: NaN, Infinity or 1e400 is a ValueError like any other non-JSON."""
+    return json.loads(payload, parse_constant=_not_json, parse_float=_finite)
+
+
+def _not_json(text: str) -> Any:
+    raise ValueError(f"{text} is not JSON")
+
+
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{text} is out of range")
+    return value
 
 
 def _unreadable(out: dict[str, Any], topic: str, why: str) -> None:
@@ -180,6 +202,9 @@ def notes(result: dict[str, Any], base: str) -> list[str]:
         out.append(f"a running bridge (instance {clean(instances[0])}) publishes stats under {clean(base)} while "
                    f"{clean(base)}/bridge/state says {clean(result.get('bridge') or 'nothing')}: another bridge on "
                    f"this base topic wrote that state")  # fmt: skip
+    for topic, reason in _dict(result.get("availability_refused")).items():
+        out.append(f"the broker refused the subscription to {clean(topic, 120)} ({clean(reason)}), a bridge "
+                   f"state a node names: its nodes are not available")  # fmt: skip
     stale = [n for n, st in result["nodes"].items() if st.get("online") is True and not result["available"].get(n)]
     if stale:
         out.append(f"not available although their own state says online (their bridge's state is not online): "

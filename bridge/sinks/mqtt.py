@@ -22,11 +22,14 @@ library): a node is available only while its own state says `"online": true` AND
 state its `availability_topic` names (`<base>/bridge/state`) says `online`. Only the bridge
 state has a last will, so after a crash (kill -9, power) the node states still say online
 and the bridge state says offline: the node is not available. Subscribers that read states
-without an `availability_topic` (an older bridge) use `<base>/bridge/state`.
+without an `availability_topic` (an older bridge) use `<base>/bridge/state`. The restarted
+bridge says `online` again, so on every connect it reads the retained node states back and
+republishes as offline each one that says online, names its bridge state and was not written
+by this process (counted in `stale_states`): a node comes back only when it is heard again.
 
 One bridge per base topic: two bridges under one base overwrite each other's retained states.
 Each bridge's stats carry a random `instance` id, and the sink listens to `<base>/bridge/stats`:
-stats from another instance are counted (`base_topic_clash`), logged once and listed in its
+live (not retained) stats from another instance are counted (`base_topic_clash`), logged once and listed in its
 stats (`base_topic_shared_with`). Bridges that share a base topic by design would each publish
 under a topic of their own (their own availability_topic), which this does not listen to.
 
@@ -72,6 +75,8 @@ from collections.abc import Callable
 from typing import Any, Final
 
 import orjson
+
+from protocol import node_from_text
 
 from ..backoff import Backoff
 from ..buffer import DropOldest
@@ -329,7 +334,8 @@ class MqttSink:
             instance = None
         if instance == self.instance:
             return
-        other = instance[:16] if isinstance(instance, str) else "unknown"
+        # (ascii: remote text reaches the log and stats without an escape code or a line break)
+        other = ascii(instance[:16])[1:-1] if isinstance(instance, str) else "unknown"
         self.counters["base_topic_clash"] += 1
         if other not in self.clashes and len(self.clashes) < MAX_CLASHES:
             if not self.clashes:
@@ -338,6 +344,23 @@ class MqttSink:
                             "availability can be trusted; give each bridge its own mqtt.base_topic (counted in "
                             "mqtt.base_topic_clash)", other, self.instance, self.base)  # fmt: skip
             self.clashes.add(other)
+
+    def _left_online(self, topic: str, node: str, payload: bytes) -> None:
+        """A retained node state this process has not published: left by a bridge that died (its
+        will covers only bridge/state, which is online again now). Still saying online, it would
+        make the node available until it is heard again, or for good: republished offline."""
+        if topic in self._states or node_from_text(node) is None:
+            return
+        try:
+            state = orjson.loads(payload)
+        except orjson.JSONDecodeError:
+            return
+        if not isinstance(state, dict) or state.get("online") is not True:
+            return
+        if state.get("availability_topic", self.state_topic) != self.state_topic:
+            return  # another bridge's node on this base topic (its own bridge state): not ours to say
+        self.counters["stale_states"] += 1
+        self.set_retained(topic, orjson.dumps({**state, "online": False, "state": "offline"}))
 
     def _on_ack(self, mid: int, refusal: str | None) -> None:
         item = self._inflight.pop(mid, None)
@@ -377,8 +400,10 @@ class MqttSink:
             return
         self.counters["canary_back"] += 1
 
-    async def _subscribe(self, client: MqttClient, filters: list[tuple[str, int]]) -> bool:
-        granted = await client.subscribe(filters, retain_as_published=True)
+    async def _subscribe(
+        self, client: MqttClient, filters: list[tuple[str, int]], retain_as_published: bool = True
+    ) -> bool:
+        granted = await client.subscribe(filters, retain_as_published=retain_as_published)
         ok = True
         for g in granted:
             if g.refused:
@@ -482,6 +507,9 @@ class MqttSink:
             filters.append((f"{self.base}/+/fix", 1))
         if filters:
             await self._subscribe(client, filters)
+        # the node states left online by a bridge that died: without retain-as-published, only
+        # the broker's retained copies come with the retain flag
+        await self._subscribe(client, [(f"{self.base}/+/state", 1)], retain_as_published=False)
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self._sender(client), name="mqtt:send")
             tg.create_task(self._receiver(client), name="mqtt:receive")
@@ -605,9 +633,14 @@ class MqttSink:
             self._canary_back()
             return
         if message.topic == self.stats_topic:
-            self._other_bridge(message.payload)
+            if not message.retain:  # (a retained stats is as old as whoever retained it: no running bridge)
+                self._other_bridge(message.payload)
             return
         parts = message.topic.split("/")
+        if len(parts) == len(prefix) + 2 and parts[-1] == "state":
+            if message.retain:
+                self._left_online(message.topic, parts[-2], message.payload)
+            return
         if len(parts) == len(prefix) + 2 and parts[-1] == "fix":
             if self.on_fix is not None and self.fixes_enabled:
                 self.on_fix(parts[-2], message.payload, message.retain)

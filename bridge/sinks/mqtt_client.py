@@ -30,7 +30,8 @@ reason code, and its SUBACK result needs its private paho client to read in cont
   - why a connection ended is told apart: the broker's DISCONNECT reason (MQTT 5; "Session taken
     over" when another client connected with this client id), the broker closing the socket
     without one, or no answer within keepalive_s. Only the broker closing the socket on an MQTT 5
-    CONNECT reads as "does not speak MQTT 5"; a CONNACK slower than keepalive_s is a slow broker.
+    CONNECT reads as "does not speak MQTT 5". The CONNACK is awaited CONNECT_TIMEOUT_S whatever
+    keepalive_s is (paho's keepalive runs from the CONNACK on, or it would cut a slow broker).
 What a 3.1.1 broker cannot say: a refused publish is acknowledged like a delivered one (the
 sink's self-subscription canary counts them instead); QoS 2's PUBREC reason code is ignored by
 paho 2.x, and QoS 0 has no acknowledgement at all.
@@ -134,8 +135,24 @@ class PacketTooLarge(MqttError):
 def publish_size(topic: str, payload: bytes, qos: int, protocol: Protocol) -> int:
     """The bytes of the PUBLISH packet paho writes (what a broker's Maximum Packet Size counts)."""
     remaining = 2 + len(topic.encode()) + len(payload) + (2 if qos else 0) + (1 if protocol is Protocol.V5 else 0)
-    length_bytes = 1 + (remaining >= 128) + (remaining >= 16_384) + (remaining >= 2_097_152)
-    return 1 + length_bytes + remaining
+    return _packet_size(remaining)
+
+
+def connect_size(s: ClientSettings) -> int:
+    """The bytes of the CONNECT packet paho writes for these settings (MQTT 5: Maximum Packet Size
+    its only property)."""
+    v5 = s.protocol is Protocol.V5
+    remaining = 10 + 2 + len(s.client_id.encode()) + (6 if v5 else 0)  # (protocol name, level, flags, keepalive)
+    if s.will is not None:
+        remaining += 2 + len(s.will.topic.encode()) + 2 + len(s.will.payload) + (1 if v5 else 0)
+    if s.username is not None:
+        remaining += 2 + len(s.username.encode()) + (2 + len(s.password.encode()) if s.password is not None else 0)
+    return _packet_size(remaining)
+
+
+def _packet_size(remaining: int) -> int:
+    """A packet's whole size from its remaining length (fixed header byte, 1-4 length bytes)."""
+    return 1 + 1 + (remaining >= 128) + (remaining >= 16_384) + (remaining >= 2_097_152) + remaining
 
 
 @dataclass(frozen=True, slots=True)
@@ -294,16 +311,21 @@ class MqttClient:
             self._close()
             if not isinstance(lost, ClosedByBroker):  # (our keepalive ran out: a slow broker, not a refusal)
                 raise MqttError(f"no CONNACK: {lost} (a slow broker, not a protocol problem)") from None
+            # (Mosquitto closes on a CONNECT bigger than its max_packet_size too, and says so only in its log)
+            size = f"a broker whose max_packet_size is below this CONNECT's {connect_size(s)} bytes closes too"
             if s.protocol is Protocol.V5:
                 # paho reports no reason: the broker closed the connection on an MQTT 5 CONNECT
                 raise ProtocolRefused(f"{s.url} closed the connection before acknowledging an MQTT 5 CONNECT "
                                       f'(mqtt.protocol = "5"; set mqtt.protocol = "3.1.1" if the broker '
-                                      f"speaks only 3.1.1)")  # fmt: skip
-            raise MqttError(f"{s.url} closed the connection before acknowledging CONNECT")
+                                      f"speaks only 3.1.1; {size}: its log says which)")  # fmt: skip
+            raise MqttError(f"{s.url} closed the connection before acknowledging CONNECT ({size})")
         refused = self._connected.exception()
         if refused is not None:
             self._close()
             raise refused
+        # keepalive from CONNACK on: before it, paho's keepalive would cut a broker slower than
+        # keepalive_s to answer (CONNECT_TIMEOUT_S bounds that wait)
+        self._misc = loop.create_task(self._misc_loop(), name="mqtt:misc")
         return self  # (no TCP_NODELAY: with it every PUBREL/PUBACK is a segment of its own, and the
         # QoS 2 overload test lost input to the extra CPU; aiomqtt, used before, did not set it either)
 
@@ -330,6 +352,11 @@ class MqttClient:
         self._detach(self._fd)
         with contextlib.suppress(Exception):
             self._paho.disconnect()
+        # disconnect() only queues a DISCONNECT, which nothing writes once detached: a broker that
+        # never sent CONNACK kept the socket until the garbage collector found this client
+        sock = self._paho.socket()
+        if sock is not None:
+            sock.close()
         self._fail(MqttError("connection closed"))
 
     def _fail(self, exc: MqttError) -> None:
@@ -518,7 +545,8 @@ class MqttClient:
         if threading.get_ident() == self._loop_thread:
             fn(*args)
         else:
-            self._loop.call_soon_threadsafe(fn, *args)
+            with contextlib.suppress(RuntimeError):  # (the loop closed: nothing left to watch or unwatch)
+                self._loop.call_soon_threadsafe(fn, *args)
 
     def _on_socket_open(self, client: paho.Client, userdata: Any, sock: Any) -> None:
         self._in_loop(self._attach, sock.fileno())
@@ -527,7 +555,6 @@ class MqttClient:
         assert self._loop is not None
         self._fd = fd
         self._loop.add_reader(fd, self._readable)
-        self._misc = self._loop.create_task(self._misc_loop(), name="mqtt:misc")
         if self._paho.want_write():
             self._loop.add_writer(fd, self._writable)
 

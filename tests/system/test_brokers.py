@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import os
@@ -23,7 +24,7 @@ import pytest
 
 from bridge import config as config_mod
 from bridge.sinks.mqtt import SHORT_SESSIONS_WARN, TAKEOVER_BACKOFF_INITIAL_S, MqttSink
-from bridge.sinks.mqtt_client import MqttClient, MqttError, ProtocolRefused, client_settings
+from bridge.sinks.mqtt_client import MqttClient, MqttError, ProtocolRefused, Will, client_settings, connect_size
 from tests.support import MOSQUITTO, ROOT_USER, Proc, cli, free_port, uart_source, until, wait_port, write_config
 
 NOWHERE = uart_source("socket://127.0.0.1:9")  # a source that never connects: the bridge runs on
@@ -249,6 +250,43 @@ async def test_one_bridge_alone_reports_no_clash(tmp_path: pathlib.Path) -> None
     assert sink.clashes == {"unknown"}
 
 
+async def test_a_retained_stats_is_no_running_bridge(tmp_path: pathlib.Path) -> None:
+    """A bridge/stats retained on the broker (by a tool, a test, a stale persistence file) with a
+    forged instance: a lone bridge warned of a clash on every connect and listed it for good, and
+    `status` called it a running bridge. Only live stats are another bridge."""
+    with _mosquitto(tmp_path) as port:
+        async with aiomqtt.Client("127.0.0.1", port) as client:
+            forged = json.dumps({"mqtt": {"instance": "deadbeef"}}).encode()
+            await client.publish("accelbridge/bridge/stats", forged, qos=1, retain=True)
+            await client.publish("accelbridge/bridge/state", b"offline", qos=1, retain=True)
+        cfg = write_config(tmp_path / "b.toml", f'[mqtt]\nurl = "mqtt://127.0.0.1:{port}"\n')
+        status = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--json", "--wait", "1")
+        sink = MqttSink(_cfg(port, client_id="alone"))
+        async with _running(sink):
+            await until(lambda: sink.connected, 10, "connected")
+            sink.publish(sink.stats_topic, b"{}")  # a live stranger after the retained one: it arrives last
+            await until(lambda: sink.counters["base_topic_clash"] >= 1, 10, "the live stranger's stats counted")
+    assert sink.clashes == {"unknown"}, sink.clashes
+    assert status.returncode == 0 and json.loads(status.stdout)["instances"] == [], status.stdout
+
+
+async def test_another_bridges_instance_reaches_the_log_without_escape_codes(
+    tmp_path: pathlib.Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The instance id in another bridge's stats is remote text: an ANSI escape or a line break
+    in it must not reach the operator's terminal or forge a log line."""
+    caplog.set_level(logging.INFO, "accelbridge.mqtt")
+    with _mosquitto(tmp_path) as port:
+        sink = MqttSink(_cfg(port, client_id="alone"))
+        async with _running(sink):
+            await until(lambda: sink.connected, 10, "connected")
+            sink.publish(sink.stats_topic, json.dumps({"mqtt": {"instance": "\x1b[2J\nERROR x"}}).encode())
+            await until(lambda: sink.counters["base_topic_clash"] >= 1, 10, "the stranger's stats counted")
+    line = next(r.getMessage() for r in caplog.records if "another bridge" in r.getMessage())
+    assert "\x1b" not in line and "\n" not in line and "\\x1b[2J\\nERROR x" in line, repr(line)
+    assert sink.clashes == {"\\x1b[2J\\nERROR x"}, sink.clashes
+
+
 # --- availability after kill -9 -------------------------------------------------------------------------
 
 
@@ -292,6 +330,36 @@ async def test_after_kill_9_no_node_is_available(tmp_path: pathlib.Path) -> None
     row = next(x for x in table.stdout.splitlines() if x.strip("│ ").startswith("23 "))
     assert re.search(r"│\s+no\s+│", row) and "yes" not in row, table.stdout
     assert "not available although their own state says online" in table.stdout
+
+
+async def test_a_restarted_bridge_does_not_revive_the_nodes_it_has_not_heard(tmp_path: pathlib.Path) -> None:
+    """kill -9 leaves nodes 23 and 24 retained as online; the bridge restarts and hears 23 only
+    (24 was unplugged meanwhile). Its new `online` bridge state made 24 available again, for
+    good: the restarted bridge republishes a state it did not write and that still says online
+    as offline. Another bridge's node (its own availability_topic) is left alone."""
+    with _mosquitto(tmp_path) as port:
+        dead = MqttSink(_cfg(port))  # (only to build the payloads the killed bridge left)
+        left = {n: dead.node_state_payload({"node": n, "online": True, "state": "running"}) for n in (23, 24)}
+        other = json.dumps({"node": 25, "online": True, "availability_topic": "elsewhere/bridge/state"}).encode()
+        async with aiomqtt.Client("127.0.0.1", port) as client:
+            for n, payload in left.items():
+                await client.publish(f"accelbridge/{n}/state", payload, qos=1, retain=True)
+            await client.publish("accelbridge/25/state", other, qos=1, retain=True)
+            await client.publish("elsewhere/bridge/state", b"online", qos=1, retain=True)
+            await client.publish("accelbridge/bridge/state", b"offline", qos=1, retain=True)  # the will
+            restarted = MqttSink(_cfg(port))
+            restarted.node_state(23, {"node": 23, "online": True, "state": "running"})
+            await client.subscribe("accelbridge/24/state", qos=1)
+            async with _running(restarted):
+                await until(lambda: restarted.connected, 10, "the restarted bridge connected")
+                async with asyncio.timeout(20):
+                    async for m in client.messages:
+                        if json.loads(m.payload)["online"] is False:  # type: ignore[arg-type]
+                            break
+                cfg = write_config(tmp_path / "b.toml", f'[mqtt]\nurl = "mqtt://127.0.0.1:{port}"\n')
+                status = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--json", "--wait", "1")
+    assert json.loads(status.stdout)["available"] == {"23": True, "24": False, "25": True}, status.stdout
+    assert restarted.counters["stale_states"] == 1, restarted.counters
 
 
 # --- `accelbridge status` against hostile states -------------------------------------------------------
@@ -341,6 +409,25 @@ async def test_status_refuses_hostile_states_and_renders_no_remote_markup(tmp_pa
     assert as_json.returncode == 0 and json.loads(as_json.stdout)["unreadable"] == 7
 
 
+async def test_status_json_is_strict_json(tmp_path: pathlib.Path) -> None:
+    """NaN, -Infinity and 1e400 in a retained state (no bridge writes them: orjson writes null)
+    came out of `status --json` as NaN/Infinity, which strict JSON parsers (jq, JSON.parse) refuse."""
+    with _mosquitto(tmp_path) as port:
+        async with aiomqtt.Client("127.0.0.1", port) as client:
+            for node, payload in ((10, b'{"online": true, "x": NaN}'), (11, b'{"online": true, "y": 1e400}'),
+                                  (12, b'{"online": true, "z": 1.5}')):  # fmt: skip
+                await client.publish(f"accelbridge/{node}/state", payload, qos=1, retain=True)
+            await client.publish("accelbridge/bridge/stats", b'{"mqtt": {"refused": -Infinity}}', qos=1, retain=True)
+        cfg = write_config(tmp_path / "b.toml", f'[mqtt]\nurl = "mqtt://127.0.0.1:{port}"\n')
+        as_json = await asyncio.to_thread(cli, "status", "--config", str(cfg), "--json", "--wait", "1")
+
+    def strict(text: str) -> None:
+        raise ValueError(text)
+
+    result = json.loads(as_json.stdout, parse_constant=strict)
+    assert set(result["nodes"]) == {"12"} and result["unreadable"] == 3, result
+
+
 # --- what a broker's CONNACK says, and what it does not ------------------------------------------------
 
 
@@ -388,7 +475,85 @@ async def test_a_connack_slower_than_keepalive_is_not_called_a_protocol_refusal(
             async with MqttClient(client_settings(_cfg(port, keepalive_s=1))):
                 pass
     assert not isinstance(caught.value, ProtocolRefused), caught.value
-    assert "keepalive_s" in str(caught.value) and "3.1.1" not in str(caught.value), caught.value
+    assert "CONNACK" in str(caught.value) and "3.1.1" not in str(caught.value), caught.value
+
+
+@pytest.mark.parametrize("protocol", ["5", "3.1.1"])
+async def test_a_connack_slower_than_keepalive_then_a_working_broker(tmp_path: pathlib.Path, protocol: str) -> None:
+    """Mosquitto behind a proxy that holds its CONNACK 2 s, with keepalive_s = 1: paho's keepalive
+    used to cut every attempt before the CONNACK came (no session, ever, though CONNECT_TIMEOUT_S
+    allows 10 s). The client waits for it, then keeps the session alive as usual."""
+
+    async def pipe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, hold: float) -> None:
+        with contextlib.suppress(ConnectionError):
+            while data := await reader.read(65536):
+                await asyncio.sleep(hold)
+                hold = 0.0
+                writer.write(data)
+                await writer.drain()
+        writer.close()
+
+    with _mosquitto(tmp_path) as port:
+        proxies: list[asyncio.Task[Any]] = []
+
+        async def proxy(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            proxies.append(asyncio.current_task())  # type: ignore[arg-type]
+            up_reader, up_writer = await asyncio.open_connection("127.0.0.1", port)
+            await asyncio.gather(pipe(reader, up_writer, 0.0), pipe(up_reader, writer, 2.0))
+
+        server = await asyncio.start_server(proxy, "127.0.0.1", 0)
+        async with server:
+            cfg = _cfg(server.sockets[0].getsockname()[1], keepalive_s=1, protocol=protocol)
+            async with MqttClient(client_settings(cfg)) as client:
+                await asyncio.sleep(2.5)  # (two keepalive periods of the session: pings answered)
+                assert await client.publish("accelbridge/slow", b"1") is None
+            await asyncio.wait(proxies)  # (both ends closed: the proxy is done)
+
+
+async def test_a_connect_given_up_closes_its_socket() -> None:
+    """A broker that accepts TCP and never sends CONNACK: the attempt ends after CONNECT_TIMEOUT_S
+    and its socket is closed then (paho's disconnect() only queues a DISCONNECT, which nothing
+    wrote: the socket stayed open until the garbage collector found the client)."""
+    closed: asyncio.Queue[bool] = asyncio.Queue()
+
+    async def silent(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await reader.read(1024)  # the CONNECT
+        await closed.put(await reader.read(1024) == b"")
+        writer.close()
+
+    server = await asyncio.start_server(silent, "127.0.0.1", 0)
+    async with server:
+        gc.disable()  # (what collecting the client would close is not the client closing it)
+        try:
+            with pytest.raises(MqttError, match="no CONNACK"):
+                async with MqttClient(client_settings(_cfg(server.sockets[0].getsockname()[1]))):
+                    pass
+            async with asyncio.timeout(10):
+                assert await closed.get() is True
+        finally:
+            gc.enable()
+
+
+@pytest.mark.parametrize("protocol", ["5", "3.1.1"])
+async def test_a_broker_max_packet_size_below_the_connect_is_named(tmp_path: pathlib.Path, protocol: str) -> None:
+    """Mosquitto with a max_packet_size below the bridge's CONNECT (its will, its client id)
+    closes without a CONNACK: the advice was only "set mqtt.protocol = 3.1.1", which fails the
+    same way. The message names the CONNECT's size (the spec's: Mosquitto 2.0 leaves the length
+    byte out of its count, so it closes at two bytes below it and takes it whole)."""
+    will = Will("accelbridge/bridge/state", b"offline")
+    size = connect_size(client_settings(_cfg(1, protocol=protocol, username="u", password="pw"), will=will))
+    for limit in (size - 2, size):
+        (tmp_path / str(limit)).mkdir()
+        with _mosquitto(tmp_path / str(limit), f"max_packet_size {limit}\n") as port:
+            settings = client_settings(_cfg(port, protocol=protocol, username="u", password="pw"), will=will)
+            if limit < size:
+                with pytest.raises(MqttError) as caught:
+                    async with MqttClient(settings):
+                        pass
+                assert f"max_packet_size is below this CONNECT's {size} bytes" in str(caught.value), caught.value
+            else:
+                async with MqttClient(settings) as client:
+                    assert await client.publish("x", b"", qos=0) is None
 
 
 async def test_a_protocol_refusal_is_logged_once(caplog: pytest.LogCaptureFixture) -> None:
