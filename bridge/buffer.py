@@ -27,6 +27,7 @@ class DropOldest(Generic[T]):
         self._ready = ready if ready is not None else asyncio.Event()  # (Lanes: one event for all its lanes)
         self.dropped = 0
         self.high_water = 0
+        self._room: asyncio.Event | None = None  # made by the first wait_room
 
     def __len__(self) -> int:
         return len(self._items)
@@ -63,7 +64,23 @@ class DropOldest(Generic[T]):
         out = [q.popleft() for _ in range(n)]
         if not q:
             self._ready.clear()
+        if self._room is not None and len(q) <= self.maxlen // 4:
+            self._room.set()
         return out
+
+    def half_full(self) -> bool:
+        return len(self._items) >= self.maxlen // 2
+
+    async def wait_room(self) -> None:
+        """Until at most a quarter full. For a producer that can stop reading while `half_full`
+        instead of having its oldest dropped (a TCP link then pushes back on the sender): the
+        other half takes what one more read decodes, and from a quarter it reads in large
+        steps again, not a read for every frame taken."""
+        if self._room is None:
+            self._room = asyncio.Event()
+        while len(self._items) > self.maxlen // 4:
+            self._room.clear()
+            await self._room.wait()
 
     async def get_batch(self, max_items: int) -> list[T]:
         while not self._items:

@@ -54,6 +54,7 @@ class Source(abc.ABC):
         self.counters: Counter[str] = Counter()
         self.connected = False
         self.last_rx = 0.0  # loop time
+        self.paused = False  # not reading: its input buffer is half full (_wait_room)
         self.last_error = ""  # why the link last failed, until it connects again
         self._repeats = 0  # failures with that same reason not logged since the last line
         self._said_at = 0.0
@@ -102,11 +103,27 @@ class Source(abc.ABC):
             delay = backoff.next_delay()
             await asyncio.sleep(delay)
 
+    async def _wait_room(self) -> None:
+        """Stop reading while this source's own input buffer is half full: what is not read waits in
+        the transport and the kernel (both bounded) and a TCP sender is slowed, where reading on
+        would cost the loop the decoding of frames that are then dropped. Counted (`paused`,
+        `paused_ms`); the silence watchdog does not count the pause as silence."""
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        self.counters["paused"] += 1
+        self.paused = True
+        try:
+            await self.out.wait_room()
+        finally:
+            self.paused = False
+            self.last_rx = max(self.last_rx, loop.time())
+            self.counters["paused_ms"] += round((loop.time() - start) * 1000)
+
     async def _watch_silence(self) -> None:
         loop = asyncio.get_running_loop()
         while True:
             await asyncio.sleep(1.0)
-            if loop.time() - self.last_rx > SILENCE_S:
+            if not self.paused and loop.time() - self.last_rx > SILENCE_S:
                 raise SourceError(f"nothing received for {SILENCE_S:.0f} s")
 
     @abc.abstractmethod

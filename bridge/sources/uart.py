@@ -47,6 +47,8 @@ class UartSource(Source):
         name = self.name
         try:
             while True:
+                if self.out.half_full():
+                    await self._wait_room()
                 read = asyncio.ensure_future(self._reader.read(UART_READ))
                 done, _ = await asyncio.wait({read, watchdog}, return_when=asyncio.FIRST_COMPLETED)
                 if watchdog in done:

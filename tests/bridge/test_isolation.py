@@ -24,7 +24,8 @@ from bridge.core.dispatch import Dispatcher
 from bridge.core.service import Service
 from bridge.pipeline import Estimate
 from bridge.pipeline.estimate import EstimateKind
-from protocol import FrameError, Message, RawSample
+from bridge.sources import base as sources_base
+from protocol import FrameError, Message, Mode, RawSample, Status, StatusFlag, encode_uart
 from tests.support import PrivateBroker, until
 
 NODE_TIMEOUT_S = 2.0  # the smallest the config takes
@@ -134,6 +135,74 @@ async def test_a_flooding_source_delays_another_sources_frames_by_one_chunk_at_m
     first = nodes.index(1)
     assert first <= service_mod.INPUT_CHUNK, first  # (one shared queue: behind all 10,000)
     assert len(nodes) == 10_003
+
+
+QUIET_SAMPLES = 200
+SILENCE_S = 1.0  # a flood not read for longer must not be taken for a link gone silent
+
+
+def _quiet(dispatcher: _Recording) -> list[RawSample]:
+    return [e for e in dispatcher.order if isinstance(e, RawSample) and e.node == 1]
+
+
+async def test_a_flooding_source_over_tcp_is_not_read_while_its_buffer_is_half_full(
+        monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    """Real sockets and the real UART source: the flood's sender is held by TCP, the source reads
+    nothing more, drops nothing and is not taken for silent, and the quiet source's frames are all
+    delivered."""
+    monkeypatch.setattr(service_mod, "INPUT_BUFFER", 2_048)
+    monkeypatch.setattr(sources_base, "SILENCE_S", SILENCE_S)
+    flood_bytes = b"".join(encode_uart(e) for e in (e for i in range(512) for e in _samples(2 + i % 8, 1, start=i)))
+    senders: list[asyncio.StreamWriter] = []
+
+    async def flood(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        senders.append(writer)
+        with contextlib.suppress(OSError):
+            while True:
+                writer.write(flood_bytes)
+                await writer.drain()
+
+    async def quiet(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        writer.write(b"".join(encode_uart(e) for e in _samples(1, QUIET_SAMPLES)))
+        with contextlib.suppress(OSError):
+            while True:  # a STATUS now and then, as a board sends: the link is not silent
+                writer.write(encode_uart(Status(1, 1, Mode.RAW, 8, StatusFlag(0x0B), 1000)))
+                await writer.drain()
+                await asyncio.sleep(SILENCE_S / 10)
+
+    servers = [await asyncio.start_server(handler, "127.0.0.1", 0) for handler in (flood, quiet)]
+    ports = [s.sockets[0].getsockname()[1] for s in servers]
+    service = Service(config_mod.parse({
+        "mqtt": {"enabled": False},
+        "pipeline": {"node_timeout_s": NODE_TIMEOUT_S},
+        "sources": [{"name": n, "type": "uart", "port": f"socket://127.0.0.1:{p}"} for n, p in zip(("flood", "quiet"), ports, strict=True)],
+    }))  # fmt: skip
+    service.dispatcher = _Recording(service.config, store=service.store)
+    source, other = service.sources
+    lane, quiet_lane = source.out, other.out
+    try:
+        async with _running(source.run(), other.run()):
+            await until(
+                lambda: len(lane) >= lane.maxlen // 2 and len(quiet_lane) >= QUIET_SAMPLES, 30, "both buffers filled"
+            )
+            read = source.counters["bytes"]
+            await until(lambda: senders[0].transport.get_write_buffer_size() > 0, 30, "the flood's sender held")
+            loop = asyncio.get_running_loop()
+            await until(lambda: loop.time() - source.last_rx > 3 * SILENCE_S + 1, 30, "silence watchdog rounds")
+            assert len(quiet_lane) > QUIET_SAMPLES  # its STATUS lines: the quiet source is still read
+            assert source.counters["bytes"] == read  # (read, decoded and dropped before)
+            assert lane.dropped == 0 and quiet_lane.dropped == 0
+            assert source.counters["paused"] == 1
+
+            async with _running(service._dispatch()):  # the buffer drains: the flood is read again
+                await until(lambda: source.counters["bytes"] > read, 30, "the flood read again")
+                await until(lambda: len(_quiet(service.dispatcher)) >= QUIET_SAMPLES, 30, "the quiet frames fed")
+            assert lane.dropped == 0 and source.counters["connects"] == 1  # a pause is not a silence
+    finally:
+        for server in servers:
+            server.close()
+    fed = _quiet(service.dispatcher)
+    assert [e.seq for e in fed] == list(range(QUIET_SAMPLES))
 
 
 # --- a slow step ---------------------------------------------------------------------------------
