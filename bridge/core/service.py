@@ -64,7 +64,9 @@ INPUT_CHUNK: Final = 64
 #: a live position waits behind at most this many of a segment's burst
 SMOOTHED_AHEAD_MAX: Final = 64
 SMOOTHED_POLL_S: Final = 0.005
-DISPATCH_BATCH: Final = 4096
+#: frames taken per batch: a few slices' worth, since what a slice does not handle goes back to
+#: the buffer (a batch of 4096 under a backlog moved about 25 frames in and out per frame handled)
+DISPATCH_BATCH: Final = 512
 DISPATCH_SLICE_S: Final = 0.002  # at most this long in the pipelines before the loop runs other tasks (the sender)
 HOUSEKEEPING_S: Final = 0.5
 #: After this long the start-up objects (modules, buses, clients) are moved out of the garbage
