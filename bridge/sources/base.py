@@ -122,7 +122,11 @@ class Source(abc.ABC):
     async def _watch_silence(self) -> None:
         loop = asyncio.get_running_loop()
         while True:
+            asleep = loop.time()
             await asyncio.sleep(1.0)
+            # woken later than asked: the loop was held (a slow step, the process stopped), and what
+            # the link sent meanwhile waits unread in the kernel: that is not the link's silence
+            self.last_rx += max(0.0, loop.time() - asleep - 1.0)
             if not self.paused and loop.time() - self.last_rx > SILENCE_S:
                 raise SourceError(f"nothing received for {SILENCE_S:.0f} s")
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import socket
+import threading
 import time
 from collections.abc import Awaitable, Callable, Coroutine
 from typing import Any
@@ -429,3 +431,42 @@ async def test_a_node_gone_silent_stays_offline_while_the_others_stream(caplog: 
     offline = [r.getMessage() for r in caplog.records if "node 2: offline" in r.getMessage()]
     assert len(offline) == 1, offline
     assert service.node_online.get(1)
+
+
+def _streaming_board(listener: socket.socket, stop: threading.Event) -> None:
+    """A board on a TCP serial link, in its own thread: a frame every 5 ms whatever the loop does."""
+    conn, _ = listener.accept()
+    with conn:
+        seq = 0
+        while not stop.is_set():
+            conn.sendall(encode_uart(RawSample(5, seq & 0xFFFF, 0, 0, 4096)))
+            seq += 1
+            time.sleep(0.005)
+
+
+async def test_a_loop_held_past_the_silence_watchdog_keeps_a_streaming_link() -> None:
+    listener = socket.create_server(("127.0.0.1", 0))
+    stop = threading.Event()
+    board = threading.Thread(target=_streaming_board, args=(listener, stop), daemon=True)
+    board.start()
+    cfg = config_mod.parse({
+        "mqtt": {"enabled": False},
+        "sources": [{"name": "a", "type": "uart", "port": f"socket://127.0.0.1:{listener.getsockname()[1]}"}],
+    })  # fmt: skip
+    service = Service(cfg)
+    source, fed = service.sources[0], service.dispatcher.node_frames
+    tasks = [asyncio.create_task(c) for c in (service._dispatch(), service.lag.run(), source.run())]
+    try:
+        await until(lambda: fed["RawSample", 5] > 20, 20, "the board's frames fed")
+        time.sleep(sources_base.SILENCE_S + 1)  # the loop held (a slow step; the process stopped): the board streams on
+        held_at = fed["RawSample", 5]
+        await until(lambda: fed["RawSample", 5] > held_at + 200, 20, "frames after the hold")
+    finally:
+        stop.set()
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        listener.close()
+    assert source.counters["failures"] == 0 and source.counters["connects"] == 1, dict(source.counters)
