@@ -636,22 +636,26 @@ class Estimator:
 
     def _learn_bias(self, z0: float, z1: float, z2: float) -> None:
         """At rest the true acceleration is zero: what remains is bias. Samples are committed one
-        rest window late, so that the onset of a move (still called rest) never teaches it."""
+        rest window late, so that the onset of a move (still called rest) never teaches it, and
+        against the bias at their commit: measured against the bias they were taken with, each
+        would teach again what the window since has taught: a delayed feedback that overshoots,
+        and swings wider each window once the gain times the window passes pi/2 (5 kHz up with
+        the defaults)."""
         cap = self._window + 1
-        pend = self._pend
+        pend, bias = self._pend, self._bias
         o = ((self._pend_head + self._pend_len) % cap) * 3
-        pend[o] = z0
-        pend[o + 1] = z1
-        pend[o + 2] = z2
+        pend[o] = z0 + bias[0]  # the sample without the bias it was taken with
+        pend[o + 1] = z1 + bias[1]
+        pend[o + 2] = z2 + bias[2]
         self._pend_len += 1
         if self._pend_len > self._window:
             o = self._pend_head * 3
             self._pend_head = (self._pend_head + 1) % cap
             self._pend_len -= 1
-            bias, bias_var, r = self._bias, self._bias_var, self._r
+            bias_var, r = self._bias_var, self._r
             for i in range(3):
                 gain = bias_var[i] / (bias_var[i] + r[i])
-                bias[i] += gain * pend[o + i]
+                bias[i] += gain * (pend[o + i] - bias[i])
                 bias_var[i] *= 1 - gain
 
     # --- the smoother ----------------------------------------------------------------------

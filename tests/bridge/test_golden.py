@@ -1,7 +1,9 @@
 """Replay output before and after issue 13 (one estimator, one source): the estimates of
 tests/bridge/golden_trace.py's trace, recorded by the code before it (the C kernel in raw mode,
 node.py's numpy filter in position mode; `python -m tests.bridge.golden_trace OUT` at commit
-34ade34), against today's estimator, compiled and interpreted. Discrete fields and times the
+34ade34; re-recorded when the bias learner came to commit a rest sample against the bias at its
+commit, docs/decisions.md "Pipeline: the bias learner at high rates": raw nodes' positions moved up
+to 11 mm, discrete fields, times and counters the same), against today's estimator, compiled and interpreted. Discrete fields and times the
 same (times to TIME_EQUAL_S); numbers within 1e-9 relative (the position-mode filter then was numpy's matmul order,
 now the written-out one: 1e-13 apart); the counters the same."""
 

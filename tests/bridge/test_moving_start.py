@@ -26,7 +26,7 @@ from device_sim import scenarios
 from device_sim.board import SimBoard, Timing
 from device_sim.sensor import profile
 from protocol import Mode, RawSample, Status, StatusFlag, encode_can
-from tests.support import KERNELS
+from tests.support import KERNELS, needs_kernel
 
 NODE: Final = 9
 DURATION_S: Final = 40.0
@@ -35,14 +35,16 @@ DURATION_S: Final = 40.0
 JOINS: Final = (0, 63, 161, 300, 363, 739, 1000, 1587, 1932, 2622)
 
 
-def _shuttle(distance_m: float = 0.3, move_s: float = 2.0, rest_s: float = 1.5) -> scenarios.Scenario:
+def _shuttle(
+    distance_m: float = 0.3, move_s: float = 2.0, rest_s: float = 1.5, duration_s: float = DURATION_S
+) -> scenarios.Scenario:
     b = scenarios.PiecewiseBuilder().rest(scenarios.REST_S)
     sign = 1.0
-    while b.t + move_s + rest_s <= DURATION_S:
+    while b.t + move_s + rest_s <= duration_s:
         b.move(b.p + np.array([sign * distance_m, 0.0, 0.0]), move_s).rest(rest_s)
         sign = -sign
-    b.rest(DURATION_S - b.t + 1.0)
-    return scenarios.Scenario("shuttle", "0.3 m there and back, 1.5 s rests", DURATION_S + 1.0, b.build())
+    b.rest(duration_s - b.t + 1.0)
+    return scenarios.Scenario("shuttle", "0.3 m there and back, 1.5 s rests", duration_s + 1.0, b.build())
 
 
 _CASE: dict[str, Any] = {}
@@ -203,3 +205,38 @@ def test_replay_of_a_log_cut_at_peak_velocity(tmp_path: pathlib.Path) -> None:
     clean, _ = _join(0, False)
     error = float(np.linalg.norm(np.array(last["position"]) - (truth[last["seq"]] - truth[300])))
     assert error <= 0.02 + 2 * clean, error  # (before: 9 m)
+
+
+def _clean_start_at_10khz(seed: int, start_velocity_sd_mps: float) -> float:
+    """The final error of a clean start (at rest) of 9 s of the shuttle at 10 kHz: a rest, a move
+    there and one back (their sensitivity errors cancel), a rest; the datasheet sensor."""
+    board = SimBoard(node=NODE, scenario=_shuttle(duration_s=9.0), sensor=profile("datasheet"),
+                     timing=Timing(100, 8), seed=seed)  # fmt: skip
+    frames = [(1.7e9 + t, m) for t, m in board.advance(9.0)]
+    truth = [np.array(row.position) for row in board.truth]  # one per sample, in order (seq wraps at 6.6 s)
+    disp = Dispatcher(config_mod.parse({"pipeline": {"start_velocity_sd_mps": start_velocity_sd_mps}}),
+                      store=CalibrationStore(None), kernel=True)  # fmt: skip
+    i = -1
+    last: tuple[Any, np.ndarray] | None = None
+    for t, m in frames:
+        i += isinstance(m, RawSample)
+        for e in disp.feed(t, m):
+            if e.kind == "filtered":
+                assert e.seq == m.seq  # (a filtered estimate is the sample just fed)
+                last = (e, truth[i])
+    assert last is not None
+    return float(np.linalg.norm(np.array(last[0].position) - (last[1] - truth[0])))
+
+
+@needs_kernel
+def test_a_clean_start_at_10khz_ends_where_the_start_taken_as_at_rest_does() -> None:
+    """At 10 kHz the bias learner commits a rest sample 2500 samples (a rest window) after it was
+    taken: measured against the bias of then, it overshot by the whole window's learning and the
+    bias grew from one rest to the next, from wherever the start left it (both starts; the held
+    run's left it further out). Final errors before: 36, 358, 458 mm held and 0.6, 2.5, 358 mm
+    with `start_velocity_sd_mps = 0`; after 0.2 to 0.4 mm both."""
+    for seed in (2, 3, 4):
+        old_start = _clean_start_at_10khz(seed, 0.0)
+        held = _clean_start_at_10khz(seed, 10.0)
+        assert old_start < 0.005, (seed, old_start)
+        assert held <= max(2 * old_start, old_start + 0.005), (seed, held, old_start)
