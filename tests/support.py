@@ -80,11 +80,12 @@ def wait_port(port: int, timeout: float = 10.0) -> None:
 class PrivateBroker:
     """A Mosquitto of our own on a free loopback port; can be stopped and started again."""
 
-    def __init__(self, workdir: pathlib.Path, persistent: bool = False) -> None:
+    def __init__(self, workdir: pathlib.Path, persistent: bool = False, *, extra: str = "") -> None:
+        """`extra`: more lines of mosquitto.conf (a max_packet_size, an acl_file)."""
         self.port = free_port()
         self.conf = workdir / "mosquitto.conf"
         keep = f"persistence true\npersistence_location {workdir}/\n" if persistent else "persistence false\n"
-        self.conf.write_text(f"listener {self.port} 127.0.0.1\nallow_anonymous true\n{keep}{ROOT_USER}")
+        self.conf.write_text(f"listener {self.port} 127.0.0.1\nallow_anonymous true\n{keep}{extra}{ROOT_USER}")
         self.log = workdir / "mosquitto.log"
         self.proc: subprocess.Popen[bytes] | None = None
 
@@ -102,6 +103,17 @@ class PrivateBroker:
     @property
     def url(self) -> str:
         return f"mqtt://127.0.0.1:{self.port}"
+
+
+@contextlib.contextmanager
+def private_mosquitto(workdir: pathlib.Path, extra: str = "") -> Iterator[int]:
+    """A PrivateBroker (with `extra` config lines) that runs for the block; yields its port."""
+    broker = PrivateBroker(workdir, extra=extra)
+    try:  # stop() also ends a Mosquitto that started but never listened
+        broker.start()
+        yield broker.port
+    finally:
+        broker.stop()
 
 
 def cli(*args: str, **kwargs: Any) -> subprocess.CompletedProcess[str]:

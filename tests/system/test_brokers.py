@@ -15,8 +15,7 @@ import os
 import pathlib
 import re
 import signal
-import subprocess
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator
 from typing import Any
 
 import aiomqtt
@@ -25,28 +24,13 @@ import pytest
 from bridge import config as config_mod
 from bridge.sinks.mqtt import SHORT_SESSIONS_WARN, TAKEOVER_BACKOFF_INITIAL_S, MqttSink
 from bridge.sinks.mqtt_client import MqttClient, MqttError, ProtocolRefused, Will, client_settings, connect_size
-from tests.support import MOSQUITTO, ROOT_USER, Proc, cli, free_port, uart_source, until, wait_port, write_config
+from tests.support import Proc, cli, private_mosquitto, uart_source, until, write_config
 
 NOWHERE = uart_source("socket://127.0.0.1:9")  # a source that never connects: the bridge runs on
 
 
 def _cfg(port: int, **keys: Any) -> config_mod.MqttConfig:
     return config_mod.parse({"mqtt": {"url": f"mqtt://127.0.0.1:{port}", **keys}}).mqtt
-
-
-@contextlib.contextmanager
-def _mosquitto(tmp: pathlib.Path, extra: str = "") -> Iterator[int]:
-    port = free_port()
-    conf = tmp / "mosquitto.conf"
-    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n{extra}{ROOT_USER}")
-    with (tmp / "mosquitto.log").open("ab") as log:
-        proc = subprocess.Popen([MOSQUITTO, "-c", str(conf)], stdout=log, stderr=log)
-    try:
-        wait_port(port)
-        yield port
-    finally:
-        proc.terminate()
-        proc.wait(10)
 
 
 @contextlib.asynccontextmanager
@@ -185,7 +169,7 @@ async def test_sessions_the_broker_keeps_closing_back_off_and_name_the_client_id
     connect reset the backoff. Short sessions do not reset it, three in a row are named and
     waited out like a takeover."""
     caplog.set_level(logging.INFO, "accelbridge.mqtt")
-    with _mosquitto(tmp_path) as port:
+    with private_mosquitto(tmp_path) as port:
         a, b = MqttSink(_cfg(port, client_id="twin")), MqttSink(_cfg(port, client_id="twin"))
         async with _running(a), _running(b):
             await until(lambda: max(a.counters["closed_by_broker"], b.counters["closed_by_broker"])
@@ -206,7 +190,7 @@ async def test_sessions_the_broker_keeps_closing_back_off_and_name_the_client_id
 async def test_two_bridges_on_one_base_topic_are_detected(tmp_path: pathlib.Path) -> None:
     """Each says so once in its log; `status` names both instances. The second runs MQTT 3.1.1,
     which returns a client's own messages to it (so its own stats must not count)."""
-    with _mosquitto(tmp_path) as port:
+    with private_mosquitto(tmp_path) as port:
         procs, codes = [], []
         for name, protocol in (("a", "5"), ("b", "3.1.1")):
             cfg = write_config(tmp_path / f"{name}.toml", f'[bridge]\nstate_dir = "state-{name}"\n[mqtt]\n'
@@ -235,7 +219,7 @@ async def test_two_bridges_on_one_base_topic_are_detected(tmp_path: pathlib.Path
 
 async def test_one_bridge_alone_reports_no_clash(tmp_path: pathlib.Path) -> None:
     """Its own stats come back to it (no-local is not asked for): they are not another bridge."""
-    with _mosquitto(tmp_path) as port:
+    with private_mosquitto(tmp_path) as port:
         sink = MqttSink(_cfg(port, client_id="alone"))
         async with _running(sink):
             await until(lambda: sink.connected, 10, "connected")
@@ -254,7 +238,7 @@ async def test_a_retained_stats_is_no_running_bridge(tmp_path: pathlib.Path) -> 
     """A bridge/stats retained on the broker (by a tool, a test, a stale persistence file) with a
     forged instance: a lone bridge warned of a clash on every connect and listed it for good, and
     `status` called it a running bridge. Only live stats are another bridge."""
-    with _mosquitto(tmp_path) as port:
+    with private_mosquitto(tmp_path) as port:
         async with aiomqtt.Client("127.0.0.1", port) as client:
             forged = json.dumps({"mqtt": {"instance": "deadbeef"}}).encode()
             await client.publish("accelbridge/bridge/stats", forged, qos=1, retain=True)
@@ -276,7 +260,7 @@ async def test_another_bridges_instance_reaches_the_log_without_escape_codes(
     """The instance id in another bridge's stats is remote text: an ANSI escape or a line break
     in it must not reach the operator's terminal or forge a log line."""
     caplog.set_level(logging.INFO, "accelbridge.mqtt")
-    with _mosquitto(tmp_path) as port:
+    with private_mosquitto(tmp_path) as port:
         sink = MqttSink(_cfg(port, client_id="alone"))
         async with _running(sink):
             await until(lambda: sink.connected, 10, "connected")
@@ -295,7 +279,7 @@ async def test_after_kill_9_no_node_is_available(tmp_path: pathlib.Path) -> None
     state names the bridge state it depends on, and `status` applies the rule: not available."""
     sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", "23", "--realtime", "--duration", "60",
                stderr=tmp_path / "sim.err")  # fmt: skip
-    with _mosquitto(tmp_path) as port:
+    with private_mosquitto(tmp_path) as port:
         ready = sim.event("ready")
         cfg = write_config(tmp_path / "bridge.toml", f'[bridge]\nstate_dir = "state"\n[mqtt]\n'
                            f'url = "mqtt://127.0.0.1:{port}"\n{uart_source(ready["url"])}')  # fmt: skip
@@ -337,7 +321,7 @@ async def test_a_restarted_bridge_does_not_revive_the_nodes_it_has_not_heard(tmp
     (24 was unplugged meanwhile). Its new `online` bridge state made 24 available again, for
     good: the restarted bridge republishes a state it did not write and that still says online
     as offline. Another bridge's node (its own availability_topic) is left alone."""
-    with _mosquitto(tmp_path) as port:
+    with private_mosquitto(tmp_path) as port:
         dead = MqttSink(_cfg(port))  # (only to build the payloads the killed bridge left)
         left = {n: dead.node_state_payload({"node": n, "online": True, "state": "running"}) for n in (23, 24)}
         other = json.dumps({"node": 25, "online": True, "availability_topic": "elsewhere/bridge/state"}).encode()
@@ -380,7 +364,7 @@ HOSTILE: dict[str, bytes] = {
 
 
 async def test_status_refuses_hostile_states_and_renders_no_remote_markup(tmp_path: pathlib.Path) -> None:
-    with _mosquitto(tmp_path) as port:
+    with private_mosquitto(tmp_path) as port:
         async with aiomqtt.Client("127.0.0.1", port) as client:
             for node, payload in HOSTILE.items():
                 await client.publish(f"accelbridge/{node}/state", payload, qos=1, retain=True)
@@ -412,7 +396,7 @@ async def test_status_refuses_hostile_states_and_renders_no_remote_markup(tmp_pa
 async def test_status_json_is_strict_json(tmp_path: pathlib.Path) -> None:
     """NaN, -Infinity and 1e400 in a retained state (no bridge writes them: orjson writes null)
     came out of `status --json` as NaN/Infinity, which strict JSON parsers (jq, JSON.parse) refuse."""
-    with _mosquitto(tmp_path) as port:
+    with private_mosquitto(tmp_path) as port:
         async with aiomqtt.Client("127.0.0.1", port) as client:
             for node, payload in ((10, b'{"online": true, "x": NaN}'), (11, b'{"online": true, "y": 1e400}'),
                                   (12, b'{"online": true, "z": 1.5}')):  # fmt: skip
@@ -435,7 +419,7 @@ async def test_broker_max_packet_size_drops_the_oversized_state_only(tmp_path: p
     """Mosquitto with max_packet_size 700 (said in its CONNACK): a node state bigger than that used
     to cost the connection on every connect (it is re-sent first). It is dropped and counted; the
     estimates and the small state behind it go out on the one connection."""
-    with _mosquitto(tmp_path, "max_packet_size 700\n") as port:
+    with private_mosquitto(tmp_path, "max_packet_size 700\n") as port:
         sink = MqttSink(_cfg(port))
         sink.node_state(1, {"node": 1, "online": True, "state": "running", "padding": "x" * 800})
         sink.node_state(2, {"node": 2, "online": True, "state": "running"})
@@ -493,7 +477,7 @@ async def test_a_connack_slower_than_keepalive_then_a_working_broker(tmp_path: p
                 await writer.drain()
         writer.close()
 
-    with _mosquitto(tmp_path) as port:
+    with private_mosquitto(tmp_path) as port:
         proxies: list[asyncio.Task[Any]] = []
 
         async def proxy(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -544,7 +528,7 @@ async def test_a_broker_max_packet_size_below_the_connect_is_named(tmp_path: pat
     size = connect_size(client_settings(_cfg(1, protocol=protocol, username="u", password="pw"), will=will))
     for limit in (size - 2, size):
         (tmp_path / str(limit)).mkdir()
-        with _mosquitto(tmp_path / str(limit), f"max_packet_size {limit}\n") as port:
+        with private_mosquitto(tmp_path / str(limit), f"max_packet_size {limit}\n") as port:
             settings = client_settings(_cfg(port, protocol=protocol, username="u", password="pw"), will=will)
             if limit < size:
                 with pytest.raises(MqttError) as caught:

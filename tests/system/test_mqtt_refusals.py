@@ -21,13 +21,12 @@ from bridge import config as config_mod
 from bridge.sinks.mqtt import CANARY_TIMEOUT_S
 from bridge.sinks.mqtt_client import MqttClient, ProtocolRefused, client_settings
 from tests.support import (
-    MOSQUITTO,
-    ROOT_USER,
     PrivateBroker,
     Proc,
     cli,
     free_port,
     needs,
+    private_mosquitto,
     stats_until,
     uart_source,
     wait_port,
@@ -42,20 +41,9 @@ ACL = "topic read accelbridge/#\ntopic readwrite accelbridge/bridge/#\n"
 
 @contextlib.contextmanager
 def _acl_broker(tmp: pathlib.Path) -> Iterator[int]:
-    port = free_port()
     (tmp / "acl").write_text(ACL)
-    conf = tmp / "acl.conf"
-    conf.write_text(
-        f"listener {port} 127.0.0.1\nallow_anonymous true\nacl_file {tmp / 'acl'}\npersistence false\n{ROOT_USER}"
-    )
-    with (tmp / "mosquitto.log").open("wb") as log:
-        proc = subprocess.Popen([MOSQUITTO, "-c", str(conf)], stdout=log, stderr=log)
-    try:
-        wait_port(port)
+    with private_mosquitto(tmp, f"acl_file {tmp / 'acl'}\n") as port:
         yield port
-    finally:
-        proc.terminate()
-        proc.wait(10)
 
 
 @contextlib.contextmanager

@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import json
 import pathlib
+import subprocess
 import time
 
 from device_sim.transports import socketcand_frame
@@ -88,15 +89,20 @@ def test_calibrate_says_when_nothing_arrives(tmp_path: pathlib.Path) -> None:
     assert "timed out" in result.stderr.splitlines()[-1] and "nothing received" in result.stderr.splitlines()[-1]
 
 
-def test_calibrate_names_the_nodes_it_hears_when_not_its_own(tmp_path: pathlib.Path) -> None:
-    sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", "7", "--node", "9", "--realtime",
-               "--duration", "60", stderr=tmp_path / "sim.err")  # fmt: skip
+def _calibrate_node_3(tmp_path: pathlib.Path, *sim_args: str) -> subprocess.CompletedProcess[str]:
+    """`calibrate --node 3` against a live simulator whose boards `sim_args` choose."""
+    sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", *sim_args, "--realtime", "--duration", "60",
+               stderr=tmp_path / "sim.err")  # fmt: skip
     try:
         ready = sim.event("ready")
-        result = cli("calibrate", "--config", str(_calibrate_cfg(tmp_path, ready["url"])), "--node", "3",
-                     "--timeout", "8")  # fmt: skip
+        return cli("calibrate", "--config", str(_calibrate_cfg(tmp_path, ready["url"])), "--node", "3",
+                   "--timeout", "8")  # fmt: skip
     finally:
         sim.stop()
+
+
+def test_calibrate_names_the_nodes_it_hears_when_not_its_own(tmp_path: pathlib.Path) -> None:
+    result = _calibrate_node_3(tmp_path, "--node", "7", "--node", "9")
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     assert "no frames from node 3; heard from node(s) 7, 9 (is --node right?)" in result.stderr, result.stderr
 
@@ -143,14 +149,7 @@ def test_sim_says_when_its_run_ends(tmp_path: pathlib.Path) -> None:
 
 
 def test_calibrate_says_when_the_node_is_not_in_raw_mode(tmp_path: pathlib.Path) -> None:
-    sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", "3", "--mode", "position",
-               "--realtime", "--duration", "60", stderr=tmp_path / "sim.err")  # fmt: skip
-    try:
-        ready = sim.event("ready")
-        result = cli("calibrate", "--config", str(_calibrate_cfg(tmp_path, ready["url"])), "--node", "3",
-                     "--timeout", "8")  # fmt: skip
-    finally:
-        sim.stop()
+    result = _calibrate_node_3(tmp_path, "--node", "3", "--mode", "position")
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     assert "node 3 is in position mode: calibration reads raw samples" in result.stderr, result.stderr
 
