@@ -135,12 +135,13 @@ class Lanes(Generic[T]):
         for item in items:
             self.put(item)
 
-    def push_front(self, items: list[T]) -> None:
+    def push_front(self, items: list[T], *, tail: bool = True) -> None:
         """Give back items taken but not handled, each to the front of its own lane, in order.
         The tail of the last take (what a consumer gives back when its time slice ends) goes
-        back run by run, without looking at each item: the dispatcher does this every 2 ms."""
+        back run by run, without looking at each item: the dispatcher does this every 2 ms.
+        Items from several takes (`tail=False`: a sender's unacknowledged ones) go by `key`."""
         runs, self._runs = self._runs, []
-        if len(items) <= sum(n for _, n in runs):
+        if tail and len(items) <= sum(n for _, n in runs):
             end = len(items)
             for lane, n in reversed(runs):
                 if end == 0:
