@@ -80,7 +80,7 @@ def _inject(kind: str, cfg: config_mod.Config) -> Service:
 
     service.listeners.append(count)
     if kind == "source":
-        service.sources = [_ClosingFails(s.config, service.input) for s in service.sources]
+        service.sources = [_ClosingFails(s.config, service.input.lane(s.config.name)) for s in service.sources]
     if kind == "mqtt":
         assert service.mqtt is not None
         mqtt = _SinkDies(cfg.mqtt, commands_enabled=False)
