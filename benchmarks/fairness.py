@@ -8,8 +8,8 @@ as fast as the link takes them (in a process of its own, so that it costs this p
 A subscriber (paho's thread) stamps each `accelbridge/1/position` on receipt; the latency is the
 receipt time minus the estimate's `t`, less its smallest value in the run (the board's clock and
 this host's differ by a constant), over the last two thirds of the run (after the calibration).
-Prints one JSON line: p50/p99 in ms, the bridge's `input`, `loop` and `mqtt` stats and the flood
-source's counters (`paused`, `paused_ms`: how often and how long it was not read). `--repo` runs the
+Prints one JSON line: p50/p99 in ms, the bridge's `input` and `loop` stats and the flood source's
+counters (`paused`, `paused_ms`: how often and how long it was not read). `--repo` runs the
 bridge from another checkout (an older commit) for a comparison.
 """
 
@@ -101,7 +101,7 @@ def run(flood: bool, seconds: float, repo: pathlib.Path) -> dict[str, Any]:
     last = stats[-1] if stats else {}
     return {"flood": flood, "repo": str(repo), "positions": len(ms), "p50_ms": round(float(np.percentile(ms, 50)), 1),
             "p99_ms": round(float(np.percentile(ms, 99)), 1), "input": last.get("input"),
-            "loop": last.get("loop"), "flood_source": last.get("sources", {}).get("flood"), "mqtt": last.get("mqtt")}  # fmt: skip
+            "loop": last.get("loop"), "flood_source": last.get("sources", {}).get("flood")}  # fmt: skip
 
 
 def main() -> None:

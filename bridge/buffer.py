@@ -135,13 +135,12 @@ class Lanes(Generic[T]):
         for item in items:
             self.put(item)
 
-    def push_front(self, items: list[T], *, tail: bool = True) -> None:
+    def push_front(self, items: list[T]) -> None:
         """Give back items taken but not handled, each to the front of its own lane, in order.
         The tail of the last take (what a consumer gives back when its time slice ends) goes
-        back run by run, without looking at each item: the dispatcher does this every 2 ms.
-        Items from several takes (`tail=False`: a sender's unacknowledged ones) go by `key`."""
+        back run by run, without looking at each item: the dispatcher does this every 2 ms."""
         runs, self._runs = self._runs, []
-        if tail and len(items) <= sum(n for _, n in runs):
+        if len(items) <= sum(n for _, n in runs):
             end = len(items)
             for lane, n in reversed(runs):
                 if end == 0:

@@ -296,7 +296,7 @@ class Service:
                             smoothed.put(est)
                             wake_smoothed.set()
                         else:
-                            mqtt.publish_estimate(est, name)
+                            mqtt.publish_estimate(est)
                     for listener in listeners:
                         listener(est)
             self._publish_states()

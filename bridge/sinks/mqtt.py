@@ -10,11 +10,9 @@ Topics under the base (default `accelbridge`):
     <base>/<node>/smoothed     smoothed estimates of a motion segment once it ends in a rest
     <base>/<node>/cmd/<name>   commands in (never retained; only when commands.enabled)
 
-Delivery: estimates wait in a bounded buffer (mqtt.buffer_size) per source, and one for the
-bridge's own messages, each dropping its oldest first and counting it (`dropped`,
-`dropped_by_source`), so a broker outage costs at most what the counter says; after a reconnect
-the buffer is delivered at the configured QoS. A send takes LANE_CHUNK messages from each
-source's buffer in turn: a flooding source's estimates never queue ahead of a quiet one's. Node states are kept apart, latest per topic, and
+Delivery: estimates wait in a bounded buffer (mqtt.buffer_size) that drops the oldest first
+and counts it, so a broker outage costs at most what the counter says; after a reconnect the
+buffer is delivered at the configured QoS. Node states are kept apart, latest per topic, and
 republished on every connect, so a retained state is never lost to overload. The client is
 built inside the running loop on each connection attempt, and the reconnect waits with capped,
 jittered backoff.
@@ -81,7 +79,7 @@ import orjson
 from protocol import node_from_text
 
 from ..backoff import Backoff
-from ..buffer import Lanes
+from ..buffer import DropOldest
 from ..config import MqttConfig
 from ..pipeline import Estimate, EstimateKind
 from .mqtt_client import (
@@ -111,8 +109,6 @@ STABLE_SESSION_S: Final = 30.0  # a session this long resets the reconnect backo
 SHORT_SESSIONS_WARN: Final = 3  # sessions in a row the broker closed before STABLE_SESSION_S: logged once
 TAKEOVER_BACKOFF_INITIAL_S: Final = 30.0  # after "Session taken over": the other client keeps it this long...
 TAKEOVER_BACKOFF_MAX_S: Final = 300.0  # ...doubling on every takeover up to this
-LANE_CHUNK: Final = 16  # messages a send takes from one source's queue before the next source's turn
-BRIDGE_LANE: Final = ""  # the queue of what no source produced (bridge/stats)
 MAX_CLASHES: Final = 16  # other instances remembered on the base topic (then only counted)
 ONLINE: Final = b"online"
 OFFLINE: Final = b"offline"
@@ -209,10 +205,7 @@ class MqttSink:
         self.on_fix = on_fix
         self.admit_command = admit_command  # at arrival, before the queue (MqttClient.admit)
         self.protocol = Protocol(config.protocol)
-        # one queue per source, sent round-robin: a flooding source's estimates wait (and are
-        # dropped) in its own, never ahead of a quiet source's
-        self._topic_lane: dict[str, str] = {}
-        self.queue: Lanes[Outgoing] = Lanes(config.buffer_size, key=self._lane_of, chunk=LANE_CHUNK)
+        self.queue: DropOldest[Outgoing] = DropOldest(config.buffer_size)
         self.counters: Counter[str] = Counter()
         self.connected = False
         self._states: dict[str, bytes] = {}  # retained topics: republished on every connect
@@ -239,12 +232,7 @@ class MqttSink:
 
     # --- what the service calls ----------------------------------------------------------------
 
-    def _lane_of(self, item: Outgoing) -> str:
-        return self._topic_lane.get(item[0], BRIDGE_LANE)
-
-    def publish_estimate(self, est: Estimate, source: str | None = None) -> None:
-        """Queued in `source`'s queue; without one (a smoothed segment), in that of the source
-        the node's last estimate came from."""
+    def publish_estimate(self, est: Estimate) -> None:
         key = (est.node, est.kind)
         dec = self._decimators.get(key)
         if dec is None:
@@ -259,16 +247,12 @@ class MqttSink:
                 self.canary_topic = f"{self.base}/{est.node}/position"
                 self._wake.set()
         leaf = "position" if est.kind == EstimateKind.FILTERED else "smoothed"
-        topic = f"{self.base}/{est.node}/{leaf}"
-        if source is not None:
-            self._topic_lane[f"{self.base}/{est.node}/position"] = source
-            self._topic_lane[f"{self.base}/{est.node}/smoothed"] = source
-        self.queue.lane(self._topic_lane.get(topic, BRIDGE_LANE)).put((topic, est.to_json(), time.monotonic()))
+        self.queue.put((f"{self.base}/{est.node}/{leaf}", est.to_json(), time.monotonic()))
         self._wake.set()
 
     def publish(self, topic: str, payload: bytes) -> None:
         """Anything else not retained (bridge/stats): queued like an estimate."""
-        self.queue.lane(BRIDGE_LANE).put((topic, payload, time.monotonic()))
+        self.queue.put((topic, payload, time.monotonic()))
         self._wake.set()
 
     def set_retained(self, topic: str, payload: bytes) -> None:
@@ -293,9 +277,6 @@ class MqttSink:
         out: dict[str, Any] = {**self.counters, "buffered": len(self.queue), "dropped": self.queue.dropped,
                                "connected": int(self.connected), "protocol": self.protocol.value,
                                "instance": self.instance}  # fmt: skip
-        by_source = {name or "bridge": lane.dropped for name, lane in self.queue.lanes().items() if lane.dropped}
-        if by_source:
-            out["dropped_by_source"] = by_source
         if self.clashes:
             out["base_topic_shared_with"] = sorted(self.clashes)
         if not self.connected and self.retry_in_s:
@@ -610,7 +591,7 @@ class MqttSink:
                 await asyncio.sleep(0)  # paho writes when the loop runs its socket callbacks
         finally:
             if inflight:  # delivered after the reconnect, still bounded (QoS 1 may repeat them)
-                self.queue.push_front(list(inflight.values()), tail=False)
+                self.queue.push_front(list(inflight.values()))
                 inflight.clear()
 
     async def _receiver(self, client: MqttClient) -> None:

@@ -309,8 +309,7 @@ async def test_a_slow_step_neither_takes_the_other_nodes_offline_nor_queues_smoo
             await until(lambda: slow.done, 20, "the slow step")
             after = loop.time()
             # the live positions queued after the burst: behind at most SMOOTHED_AHEAD_MAX smoothed ones
-            waiting = lambda: [t for lane in queue.lanes().values() for t, _, _ in lane._items]  # noqa: E731
-            await until(lambda: sum(t.endswith("/position") for t in waiting()) >= 30, 20, "live again")
+            await until(lambda: sum(t.endswith("/position") for t, _, _ in queue._items) >= 30, 20, "live again")
             topics = [t for t, _, _ in queue.take(len(queue))]
             assert sum(t.endswith("/smoothed") for t in topics) <= service_mod.SMOOTHED_AHEAD_MAX
             assert "accelbridge/1/position" in topics

@@ -94,34 +94,3 @@ def test_canary_counts_a_copy_that_beats_its_own_puback(monkeypatch: pytest.Monk
     now[0] += 60.0
     sink._canary_check()  # noqa: SLF001
     assert sink.counters["canary_missing"] == 1
-
-
-def _estimate(node: int, k: int) -> Estimate:
-    return Estimate(node, T0 + k * 0.01, k, "filtered", ZERO, ZERO, ZERO, ZERO, False)
-
-
-def test_a_quiet_sources_estimate_is_sent_before_a_flooding_sources_backlog() -> None:
-    sink = MqttSink(config_mod.parse({"mqtt": {"publish_rate_hz": 100.0}}).mqtt)
-    for k in range(50):  # the flood's backlog: 50 of each of 100 nodes, all queued first
-        for node in range(2, 102):
-            sink.publish_estimate(_estimate(node, k), "flood")
-    sink.publish_estimate(_estimate(1, 0), "quiet")
-    first_send = sink.queue.take(256)  # what the sender hands the client at its next turn
-    assert "accelbridge/1/position" in [topic for topic, _, _ in first_send]
-    assert len(sink.queue) == 50 * 100 + 1 - 256  # the backlog waits, nothing lost
-
-
-def test_a_flooding_source_drops_from_its_own_queue_and_is_counted_apart() -> None:
-    sink = MqttSink(config_mod.parse({"mqtt": {"publish_rate_hz": 100.0, "buffer_size": 100}}).mqtt)
-    for k in range(10):
-        sink.publish_estimate(_estimate(1, k), "quiet")
-    for k in range(30):
-        for node in range(2, 12):
-            sink.publish_estimate(_estimate(node, k), "flood")
-    sink.publish("accelbridge/bridge/stats", b"{}")
-    sent = [topic for topic, _, _ in sink.queue.take(len(sink.queue))]
-    assert sent.count("accelbridge/1/position") == 10  # none of the quiet source's dropped
-    assert "accelbridge/bridge/stats" in sent
-    stats = sink.stats()
-    assert stats["dropped"] == 30 * 10 - 100
-    assert stats["dropped_by_source"] == {"flood": 30 * 10 - 100}
