@@ -85,7 +85,9 @@ def _assert_equal(live: list[dict[str, Any]], replayed: dict[int, dict[str, Any]
     assert len(live) >= minimum
     for e in live:
         again = dict(replayed[e["seq"]])
-        assert abs(again.pop("t") - e["t"]) <= 2e-6  # the formats keep microseconds (.blf: nanoseconds)
+        # the formats keep microseconds (.blf: nanoseconds); the sample clock fits its line to those
+        # rounded arrival times, which stretches the rounding over a block (as test_record.py)
+        assert abs(again.pop("t") - e["t"]) <= 20e-6
         assert again == {k: v for k, v in e.items() if k != "t"}, e["seq"]  # the rest bit for bit
 
 
