@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import pathlib
+import signal
 import subprocess
 import sys
 
@@ -14,7 +15,14 @@ import pytest
 from tests.support import REPO, PrivateBroker, free_port, wait_port, write_config
 
 
+def _enough(seen: list[tuple[str, bytes]]) -> bool:
+    nodes = {json.loads(p)["node"] for t, p in seen if t.endswith("/position")}
+    positions = sum(1 for t, _ in seen if t.endswith("/position"))
+    return nodes == {1, 2} and positions > 300 and ("accelbridge/bridge/state", b"online") in seen
+
+
 async def _watch(port: int, seconds: float) -> list[tuple[str, bytes]]:
+    """What the demo publishes, until `_check` could pass (or `seconds`, a generous cap)."""
     seen: list[tuple[str, bytes]] = []
     async with aiomqtt.Client("127.0.0.1", port) as client:
         await client.subscribe("accelbridge/#", qos=1)
@@ -22,6 +30,8 @@ async def _watch(port: int, seconds: float) -> list[tuple[str, bytes]]:
             async with asyncio.timeout(seconds):
                 async for m in client.messages:
                     seen.append((m.topic.value, bytes(m.payload)))  # type: ignore[arg-type]
+                    if m.topic.value.endswith("/position") and len(seen) % 50 == 0 and _enough(seen):
+                        break
         except TimeoutError:
             pass
     return seen
@@ -51,10 +61,13 @@ async def test_demo_streams_positions(tmp_path: pathlib.Path, embedded: bool) ->
     cfg = write_config(
         tmp_path / "demo.toml", f'[bridge]\nstate_dir = "state"\n[mqtt]\nurl = "mqtt://127.0.0.1:{port}"\n'
     )
-    proc = _demo(cfg, 9.0, tmp_path / "demo.err")
+    # a long --duration: the test ends the demo with Ctrl-C once it has seen enough, so that a
+    # slow machine gets more time rather than a failure (test_package runs the installed demo with --duration)
+    proc = _demo(cfg, 120.0, tmp_path / "demo.err")
     try:
         await asyncio.to_thread(wait_port, port, 20.0)
-        seen = await _watch(port, 6.0)
+        seen = await _watch(port, 40.0)
+        proc.send_signal(signal.SIGINT)
         out, _ = await asyncio.to_thread(proc.communicate, timeout=40)
     finally:
         if proc.poll() is None:
