@@ -188,6 +188,8 @@ def run(args: argparse.Namespace) -> int:
             runs.append(run_case(args.scenario, sensor, rate, seed, args.duration, args.oversample, cfg,
                                  args.calibration, args.temp_ramp, also, args.oracle_rests, args.preset))  # fmt: skip
             progress.advance(task)
+    for note in (r.oracle_note for r in runs if r.oracle_note):
+        print(f"evaluate: {note}", file=sys.stderr)
     rows = summarise(runs)
     profile_text = args.profile + "".join(f", {item}" for item in args.set)
     title = (

@@ -92,6 +92,8 @@ class Run:
     #: indices from the first filtered sample; the first is the calibration's, the last may be open)
     oracle_told: list[tuple[int, int]] = dataclasses.field(default_factory=list)
     oracle_found: list[tuple[int, int]] = dataclasses.field(default_factory=list)
+    #: with the oracle: why this run has none (its oracle columns are NaN), or ""
+    oracle_note: str = ""
 
     def coverage(self, method: str) -> tuple[float, float]:
         """(share of samples and axes with |error| <= 2 std, median of |error| / std)."""
@@ -243,16 +245,26 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
             onsets = _onset_delays(sc, np.array([t_of[s] for s in keep]), flags)
     told: list[tuple[int, int]] = []
     found: list[tuple[int, int]] = []
+    oracle_note = ""
     if oracle_rests:
         reading = oracle.GravityReading(raw_board.device, pipe.calibration, (25.0, temp_ramp))
-        tr, table = oracle.track(f, np.array([t_of[m.seq] for m in samples]), sc, period, gravity_at=reading,
-                                 noise_var=pipe.calibration.noise_var_for(n), qc=cfg.pipeline.qc,
-                                 config=_oracle_policy(cfg, pipe.calibration.matrix() is not None))  # fmt: skip
-        index = {m.seq: i for i, m in enumerate(samples)}
-        rows = [index[s] for s in keep]
-        by_method.update({"oracle-filtered": tr.filtered[rows], "oracle-smoothed": tr.smoothed[rows]})
-        stds.update({"oracle-filtered": tr.std_filtered[rows], "oracle-smoothed": tr.std_smoothed[rows]})
-        told, found = list(table.spans), list(tr.rests)
+        try:
+            tr, table = oracle.track(f, np.array([t_of[m.seq] for m in samples]), sc, period, gravity_at=reading,
+                                     noise_var=pipe.calibration.noise_var_for(n), qc=cfg.pipeline.qc,
+                                     config=_oracle_policy(cfg, pipe.calibration.matrix() is not None))  # fmt: skip
+        except oracle.NoLeadingRest:
+            # no floor to hold the run against: its oracle columns are NaN (shown as "nan")
+            oracle_note = (f"{rate:g} Hz, seed {seed}: no oracle: the first filtered sample (t = "
+                           f"{t_of[keep[0]]:.2f} s) is past the lead rest, which the calibration took")  # fmt: skip
+            blank = np.full((len(keep), 3), np.nan)
+            by_method.update({"oracle-filtered": blank, "oracle-smoothed": blank})
+            stds.update({"oracle-filtered": blank, "oracle-smoothed": blank})
+        else:
+            index = {m.seq: i for i, m in enumerate(samples)}
+            rows = [index[s] for s in keep]
+            by_method.update({"oracle-filtered": tr.filtered[rows], "oracle-smoothed": tr.smoothed[rows]})
+            stds.update({"oracle-filtered": tr.std_filtered[rows], "oracle-smoothed": tr.std_smoothed[rows]})
+            told, found = list(table.spans), list(tr.rests)
     times = np.array([t_of[s] for s in keep])
     s_a = float(np.sqrt(np.mean(pipe.calibration.noise_var_for(n))))
     moving = max(0.0, times[-1] - scenarios.REST_S)
@@ -274,6 +286,7 @@ def run_case(scenario_name: str, sensor_name: str | SensorConfig, rate: float, s
         onsets,
         told,
         found,
+        oracle_note,
     )
 
 
@@ -382,7 +395,7 @@ def summarise(runs: list[Run]) -> list[dict[str, Any]]:
             if m in mine[0].stds:  # uncertainty: pooled over seeds, samples and axes
                 err = np.concatenate([np.abs(r.estimates[m] - r.truth).ravel() for r in mine])
                 std = np.concatenate([np.maximum(r.stds[m], 1e-12).ravel() for r in mine])
-                row[f"{m}_cover2sd"] = float(np.mean(err <= 2 * std))
+                row[f"{m}_cover2sd"] = float(np.mean(err <= 2 * std)) if not np.isnan(std).any() else float("nan")
                 row[f"{m}_median_err_over_std"] = float(np.median(err / std))
         if mine[0].path_m:
             row["path_m"] = float(np.mean([r.path_m for r in mine]))

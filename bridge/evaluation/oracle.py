@@ -35,6 +35,11 @@ from ..pipeline.policy import ZuptConfig
 from ..pipeline.units import G0, counts_to_mps2
 
 
+class NoLeadingRest(ValueError):
+    """The filtered samples start inside a move (a rest calibration at a low rate can take the
+    whole lead rest): the tracker starts at rest, so there is no oracle for the run."""
+
+
 @dataclasses.dataclass(frozen=True)
 class RestTable:
     """True rests in sample indices: `spans[i]` = [first, end) of rest i, `gravity[i]` its
@@ -46,7 +51,7 @@ class RestTable:
     def __post_init__(self) -> None:
         ends = [0] + [b for _, b in self.spans]
         if not self.spans or self.spans[0][0] != 0:
-            raise ValueError("the first rest must hold the first sample (the tracker starts at rest)")
+            raise NoLeadingRest("the first filtered sample is not at rest (the tracker starts at rest)")
         if any(a < e or b <= a for (a, b), e in zip(self.spans, ends, strict=False)):
             raise ValueError("rests must be ascending, non-empty and apart")
         if self.gravity.shape != (len(self.spans), 3):

@@ -98,3 +98,20 @@ def test_oracle_rests_on_a_scenario_without_known_rests_exits_2(tmp_path: pathli
     assert cli_main(["evaluate", "--scenario", str(path), "--oracle-rests", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "--oracle-rests" in err and "closed form" in err and "Traceback" not in err
+
+
+def test_a_run_that_starts_past_the_lead_rest_has_no_oracle(tmp_path: pathlib.Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    """The paper's command at 10 Hz with a rest calibration: the calibration takes the whole lead
+    rest, so the tracker cannot start at rest. That run's oracle columns are NaN, with a note;
+    the other rates keep theirs (this raised out of evaluate before)."""
+    table = tmp_path / "o.csv"
+    args = ["evaluate", "--rates", "10,100", "--seeds", "1", "--calibration", "rest", "--oracle-rests",
+            "--no-progress", "--out", str(table)]  # fmt: skip
+    assert cli_main(args) == 0
+    err = capsys.readouterr().err
+    assert "10 Hz, seed 0: no oracle" in err and "Traceback" not in err and "100 Hz, seed 0" not in err
+    rows = {row["rate_hz"]: row for row in csv.DictReader(table.open())}
+    assert math.isnan(float(rows["10.0"]["oracle-smoothed_final"]))
+    assert math.isnan(float(rows["10.0"]["oracle-smoothed_cover2sd"]))
+    assert float(rows["100.0"]["oracle-smoothed_final"]) > 0 and float(rows["100.0"]["smoothed_final"]) > 0
