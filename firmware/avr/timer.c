@@ -74,8 +74,11 @@ ISR(TIMER1_COMPA_vect)
 {
     if (ticks < 255)
         ticks++;
+    /* SPEC.md: a STATUS at least once a second. The heartbeat is due on the last tick before a
+     * second would have passed since the previous one (every 18 ticks of the seed's 53920 us:
+     * 0.971 s), not the first tick after it (which was every 1.0245 s). */
     since_heartbeat_us += tick_us;
-    if (since_heartbeat_us >= HEARTBEAT_US) {
+    if (since_heartbeat_us + tick_us > HEARTBEAT_US) {
         since_heartbeat_us = 0;
         heartbeat = 1;
     }

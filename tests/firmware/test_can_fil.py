@@ -128,9 +128,15 @@ def test_can_frames_equal_device_sim(firmware: pathlib.Path, tmp_path: pathlib.P
     status_got = [f for f in got if f[0] >> 7 == MsgType.STATUS]
     status_want = [f for f in want if f[0] >> 7 == MsgType.STATUS]
     assert status_got[0] == status_want[0]  # the boot STATUS, bit for bit
-    # the heartbeats carry device_sim's bytes too; their cadence differs (the firmware's comes
-    # every 19 ticks of 53920 us, device_sim's once a second), so only their contents are compared
+    # the heartbeats carry device_sim's bytes too; their cadence differs (the firmware's comes on
+    # the last tick within a second, every 18 ticks of 53920 us; device_sim's once a second of its
+    # time), so their contents are compared, and the firmware's gaps against SPEC.md's bound
     assert set(status_got) == set(status_want)
+    status_id = f"{MsgType.STATUS << 7 | NODE:x}"
+    sent = [float(t) for t, d, ident, *_ in _trace_lines(tmp_path) if d == "tx" and ident.lower() == status_id]
+    gaps = np.diff(sent)
+    assert len(gaps) >= 10 and gaps.max() <= 1.0, gaps  # "at least once a second"
+    assert gaps.min() > 0.9, gaps  # and not much more often (no command is sent in this run)
     boot = decode_can(*status_got[0])
     assert isinstance(boot, Status) and boot.node == NODE and boot.flags & StatusFlag.BOOTED
     assert len({f[1] for f in data_want}) > 50  # the scenario moved the values: equality is not trivial
