@@ -7,6 +7,7 @@ params       FilterParams: what the estimator is told, computed once per node an
 estimator    the estimator: filter, rest detectors (the moving window; the rest policy), ZUPTs, bias, rewind, smoother (Cython
              pure-Python mode: compiled by setup.py, or run interpreted)
 kalman       the model's reference: per-axis Kalman filter and RTS (filterpy holds it, zupt.py uses it)
+model        the model's state layout (P, V, A) and divergence limit, shared with the reference
 rest         RestDetector (estimator.py's) for offline use
 node         NodePipeline: lifecycle, timing from seq, gaps, reboots, calibration, position-mode
              frames, and the estimator

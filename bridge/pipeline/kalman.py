@@ -20,13 +20,12 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Final
 
 import numpy as np
 
-P, V, A = 0, 1, 2
-#: Any posterior variance above this (m^2, (m/s)^2, (m/s^2)^2) means the filter has diverged.
-DIVERGED_VAR: Final = 1e12
+from .model import A, DIVERGED_VAR, P, V
+
+__all__ = ["A", "DIVERGED_VAR", "P", "V", "AxisKalman", "Step", "process_noise", "rts", "rts_backward", "transition"]
 
 
 @lru_cache(maxsize=64)

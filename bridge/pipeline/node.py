@@ -92,7 +92,7 @@ from .calibration import (
 )
 from .estimate import Estimate, EstimateKind
 from .estimator import MOTION_STEP_BYTES, STEP_BYTES
-from .kalman import P, V
+from .model import P, V
 from .params import FilterParams
 from .policy import policy_for
 from .sample_clock import Outage, SampleClock
