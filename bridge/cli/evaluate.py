@@ -68,7 +68,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument(
         "--oracle-rests",
         action="store_true",
-        help="also run the rest policy's offline reference (bridge/pipeline/zupt.py) told the simulator's true rests and the true "
+        help="also run the rest policy's offline reference (bridge/evaluation/zupt.py) told the simulator's true rests and the true "
         "gravity at each (methods oracle-filtered, oracle-smoothed: the floor of any rest detector), "
         "and show every method against it",
     )

@@ -15,7 +15,7 @@ then through:
   (e) floor     the white-noise floor: double integration of the measured per-sample noise s_a
                 gives s_a * T^1.5 * sqrt(dt/3) per axis after T seconds of motion; the mean 3-D
                 norm of three such axes is 2*sqrt(2/pi) (about 1.60) times that
-  (f) oracle    with `--oracle-rests`: the rest policy's offline reference (bridge/pipeline/zupt.py's
+  (f) oracle    with `--oracle-rests`: the rest policy's offline reference (bridge/evaluation/zupt.py's
                 tracker) told the simulator's true rests and the true gravity at each
                 (bridge/evaluation/oracle.py): every rest decision right; every method is also
                 shown against it

@@ -38,7 +38,8 @@ from protocol import Mode, RawSample, Status, StatusFlag, decode_can, encode_can
 from protocol.messages import PROTOCOL_VERSION
 
 from .. import config as config_mod
-from ..pipeline import EstimateKind, zupt
+from ..pipeline import EstimateKind
+from . import zupt
 from ..pipeline.node import NodePipeline
 from ..pipeline.policy import FOOT, ZuptConfig
 from ..pipeline.units import G0

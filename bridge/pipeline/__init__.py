@@ -14,7 +14,6 @@ node         NodePipeline: lifecycle, timing from seq, gaps, reboots, calibratio
 estimate     the Estimate record (EstimateKind) and its JSON payload
 six_position the six-position fit (`accelbridge calibrate`)
 policy       the rest policy's settings (ZuptConfig) and the presets
-zupt         the rest policy's offline reference (zupt.track, over kalman.py's numpy filter)
 """
 
 from __future__ import annotations

@@ -16,7 +16,8 @@ import pytest
 from bridge import config as config_mod
 from bridge.errors import ConfigError
 from bridge.evaluation import harness
-from bridge.pipeline import EstimateKind, zupt
+from bridge.evaluation import zupt
+from bridge.pipeline import EstimateKind
 from bridge.pipeline.estimator import MotionEstimator
 from bridge.pipeline.policy import zupt_config
 from bridge.pipeline.units import G0, counts_to_mps2, mean_counts

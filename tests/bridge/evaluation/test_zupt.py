@@ -1,4 +1,4 @@
-"""The issue-14 rest detector (bridge/pipeline/zupt.py) and the scenarios built to test it."""
+"""The rest policy's offline reference (bridge/evaluation/zupt.py) and the scenarios built to test it."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from bridge.pipeline import zupt
+from bridge.evaluation import zupt
 from bridge.pipeline.rest import RestDetector
 from device_sim import scenarios
 from device_sim.sensor import G0

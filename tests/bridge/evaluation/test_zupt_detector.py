@@ -1,4 +1,4 @@
-"""ZuptDetector's per-sample path (bridge/pipeline/zupt.py): what a port into the live estimator
+"""ZuptDetector's per-sample path (bridge/evaluation/zupt.py): what a port into the live estimator
 must keep equal. Running window sums against direct numpy sums, the rotation invariance of the
 statistic, fixed memory, the median level, and the backdated start and rewound end."""
 
@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from bridge.pipeline import zupt
+from bridge.evaluation import zupt
 
 PERIOD_S = 0.01
 NOISE_MPS2 = 0.0085
