@@ -48,7 +48,7 @@ from ..core.dispatch import Dispatcher
 from ..errors import UsageError
 from ..pipeline import EstimateKind, NodePipeline
 from ..pipeline.calibration import Calibration, CalibrationStore
-from ..pipeline.kalman import A, AxisKalman
+from .kalman import A, AxisKalman
 from ..pipeline.policy import policy_for
 from ..pipeline.six_position import FaceCollector
 from ..pipeline.units import G0, counts_to_mps2, integrator_to_m, mean_counts

@@ -24,7 +24,7 @@ from typing import Final
 
 import numpy as np
 
-from ..pipeline.kalman import A, AxisKalman, P
+from .kalman import A, AxisKalman, P
 from ..pipeline.units import G0
 
 DURATION_S: Final = 10.0

@@ -46,7 +46,7 @@ from typing import Final
 
 import numpy as np
 
-from ..pipeline.kalman import A, AxisKalman, P, Step, V, rts
+from .kalman import A, AxisKalman, P, Step, V, rts
 from ..pipeline.policy import LEVEL_BINS, LEVEL_LOG2_LO, LEVEL_LOG2_SPAN, ZuptConfig
 
 

@@ -10,7 +10,7 @@ from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter, rts_smoother
 from scipy.linalg import block_diag
 
-from bridge.pipeline.kalman import A, AxisKalman, P, V, process_noise, rts
+from bridge.evaluation.kalman import A, AxisKalman, P, V, process_noise, rts
 
 
 def _filterpy_9(qc: float, accel_var: np.ndarray) -> KalmanFilter:

@@ -16,7 +16,7 @@ from bridge.core.dispatch import Dispatcher
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import Calibration
 from bridge.pipeline.estimator import STEP_BYTES
-from bridge.pipeline.kalman import P, Step, V, rts, transition
+from bridge.evaluation.kalman import P, Step, V, rts, transition
 from bridge.pipeline.node import SMOOTH_STEPS_PER_CALL
 from protocol import Mode, RawSample, Status, StatusFlag
 from tests.support import needs_kernel
@@ -71,9 +71,9 @@ def _job_steps(job: Any) -> tuple[list[Step], list[int]]:
 
 
 def _smoother_bytes() -> int:
-    """What node.py and kalman.py hold (the kernel's allocations count on node.py's call)."""
-    snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(True, "*/pipeline/node.py"),
-                                                      tracemalloc.Filter(True, "*/pipeline/kalman.py")])  # fmt: skip
+    """What node.py holds (the estimator's allocations count on node.py's call; the pipeline
+    no longer runs kalman.py's numpy filter)."""
+    snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(True, "*/pipeline/node.py")])
     return sum(st.size for st in snap.statistics("filename"))
 
 
