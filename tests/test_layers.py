@@ -42,6 +42,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
 )
 #: the only bridge layers that may import device_sim
 SIM_USERS = ("bridge.evaluation", "bridge.cli")
+#: the numpy references that the estimator is held to; the pipeline runs the estimator alone
+REFERENCE_MODELS = ("bridge.evaluation.kalman", "bridge.evaluation.zupt")
 
 
 def _module_name(path: pathlib.Path) -> str:
@@ -114,6 +116,15 @@ def test_bridge_module_imports_only_its_layer_or_lower(path: pathlib.Path) -> No
     assert not above, f"{me} (layer {rank}) imports from a higher layer: {above}"
     if "device_sim" in {m.split(".")[0] for m in _imported(path)}:
         assert me.startswith(SIM_USERS), f"{me} imports the simulator (only {SIM_USERS} may)"
+
+
+@pytest.mark.parametrize("path", _modules("bridge/pipeline"), ids=_ids)
+def test_the_pipeline_never_imports_the_reference_models(path: pathlib.Path) -> None:
+    """The layer rule forbids it already (evaluation sits above the pipeline); this says why,
+    and fails by name if a reference moves back below the evaluation."""
+    assert all(_exists(m) and _layer(m) == _layer("bridge.evaluation") for m in REFERENCE_MODELS)
+    found = sorted(m for m in _imported(path) if m.startswith(REFERENCE_MODELS))
+    assert not found, f"{_ids(path)} imports the numpy reference {found}: the pipeline runs estimator.py"
 
 
 def _graph() -> dict[str, set[str]]:
