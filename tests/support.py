@@ -16,7 +16,7 @@ import subprocess
 import sys
 import time
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any, Final, NoReturn
 
 import aiomqtt
@@ -273,6 +273,23 @@ class Collector:
 
     def estimates(self, leaf: str = "position") -> list[dict[str, Any]]:
         return [json.loads(p) for t, p, _ in self.messages if t.endswith("/" + leaf)]
+
+
+@contextlib.asynccontextmanager
+async def bridge_run(config: pathlib.Path, broker_port: int, err: pathlib.Path, *,
+                     linger_s: float = 0.0) -> AsyncIterator[tuple[Proc, Collector]]:  # fmt: skip
+    """A collector subscribed on the broker at `broker_port`, then `accelbridge run --config
+    config` with its stderr in `err`. On the way out the bridge is stopped (SIGTERM, unless the
+    test stopped it already: `code = bridge.stop(signal.SIGINT)`, then `clean_exit(code, err)`),
+    the collector is given `linger_s` for what is still in flight, then cancelled."""
+    collector, sub = await Collector.started(broker_port)
+    bridge = Proc("run", "--config", str(config), stderr=err)
+    try:
+        yield bridge, collector
+    finally:
+        bridge.stop()
+        await asyncio.sleep(linger_s)
+        sub.cancel()
 
 
 def clean_exit(code: int, err_file: pathlib.Path) -> dict[str, Any]:

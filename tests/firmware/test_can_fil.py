@@ -8,9 +8,7 @@ filters, broadcasts, and a burst larger than the free MObs."""
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
-import json
 import pathlib
 import signal
 import subprocess
@@ -20,7 +18,6 @@ from typing import Any
 
 import aiomqtt
 import can
-import numpy as np
 import pytest
 
 from protocol import (
@@ -34,9 +31,9 @@ from protocol import (
     decode_can,
     encode_can,
 )
-from tests.support import Collector, PrivateBroker, Proc, bridge_config, read_truth, socketcand_source
+from tests.support import PrivateBroker, Proc, bridge_config, bridge_run, clean_exit, socketcand_source
 
-from .test_fil import NODE, SEED_PERIOD_US, _eeprom, _messages, _trace
+from .support import NODE, SEED_PERIOD_US, assert_tracked, eeprom, harness_command, messages, sim_trace, states, within
 
 CHANNEL = "can0"
 pytestmark = pytest.mark.slow
@@ -45,9 +42,8 @@ Frame = tuple[int, bytes]
 
 
 def _harness(build: pathlib.Path, tmp: pathlib.Path, mode: str, *extra: str) -> Proc:
-    args = [str(build / "host" / "fil_harness"), "--elf", str(build / "at90can128" / "accelbridge.elf"),
-            "--adc", str(tmp / "trace.adc"), "--no-pty", "--can-port", "0", "--can-channel", CHANNEL,
-            "--can-trace", str(tmp / "can.trace"), "--eeprom", str(_eeprom(tmp, mode)), *extra]  # fmt: skip
+    args = harness_command(build, tmp, "--no-pty", "--can-port", "0", "--can-channel", CHANNEL, "--can-trace",
+                           str(tmp / "can.trace"), "--eeprom", str(eeprom(tmp, mode)), *extra)  # fmt: skip
     return Proc(*args, stderr=tmp / "harness.err", command=True)
 
 
@@ -76,7 +72,7 @@ def _counters(harness: Proc) -> dict[str, Any]:
 
 def _expected_frames(tmp: pathlib.Path) -> list[Frame]:
     """device_sim's messages for the same conversions, as CAN frames."""
-    want = _messages((tmp / "expected.bin").read_bytes())
+    want = messages((tmp / "expected.bin").read_bytes())
     return [(i, bytes(d)) for i, d in (encode_can(m) for m in want)]
 
 
@@ -103,7 +99,7 @@ def _capture(harness: Proc, bus: can.BusABC) -> list[Frame]:
 
 @pytest.mark.parametrize("mode", ["raw", "position"])
 def test_can_frames_equal_device_sim(firmware: pathlib.Path, tmp_path: pathlib.Path, mode: str) -> None:
-    samples = _trace(tmp_path, mode, 12.0)
+    samples = sim_trace(tmp_path, mode, 12.0)
     harness = _harness(firmware, tmp_path, mode, "--wait-can-client", "--after-s", "0.2")
     try:
         ready = harness.event("ready")
@@ -136,19 +132,6 @@ def test_can_frames_equal_device_sim(firmware: pathlib.Path, tmp_path: pathlib.P
     assert len({f[1] for f in data_want}) > 50  # the scenario moved the values: equality is not trivial
 
 
-def _states(collector: Collector) -> list[dict[str, Any]]:
-    return [json.loads(p) for p in collector.topic(f"accelbridge/{NODE}/state")]
-
-
-async def _until(check: Callable[[], bool], timeout_s: float = 30.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if check():
-            return True
-        await asyncio.sleep(0.1)
-    return False
-
-
 def _answered(trace: list[list[str]], opcode: int, within_s: float = 0.005) -> list[bool]:
     """Per command with `opcode` that a MOb took: whether a STATUS followed within `within_s`
     simulated seconds (a heartbeat STATUS is due only once a second)."""
@@ -170,51 +153,34 @@ def _answered(trace: list[list[str]], opcode: int, within_s: float = 0.005) -> l
 
 async def test_bridge_tracks_the_firmware_over_can(firmware: pathlib.Path, tmp_path: pathlib.Path,
                                                    broker: PrivateBroker) -> None:  # fmt: skip
-    samples = _trace(tmp_path, "raw", 20.0)
+    samples = sim_trace(tmp_path, "raw", 20.0)
     harness = _harness(firmware, tmp_path, "raw", "--wait-can-client")
     try:
         ready = harness.event("ready")
         extra = '[commands]\nenabled = true\nallow = ["set_period", "set_mode", "request_status"]\n'
         cfg = bridge_config(tmp_path / "bridge.toml", broker.url, socketcand_source(ready["can_port"], CHANNEL),
                             mqtt="state_interval_s = 0.5\n", tables=extra)  # fmt: skip
-        collector = Collector()
-        subscribed = asyncio.Event()
-        sub = asyncio.create_task(collector.run(broker.port, subscribed))
-        await asyncio.wait_for(subscribed.wait(), 10)
-        bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
-        try:
-            tracked = await _until(
+        async with bridge_run(cfg, broker.port, tmp_path / "bridge.err", linger_s=0.3) as (bridge, collector):
+            tracked = await within(
                 lambda: any(e["node"] == NODE and e["seq"] >= samples - 1 for e in collector.estimates()), 60
             )
             async with aiomqtt.Client("127.0.0.1", broker.port) as client:
                 await client.publish(f"accelbridge/{NODE}/cmd/set_period", b"100000", qos=1)
-                period = await _until(lambda: any(s.get("period_us") == 100000 for s in _states(collector)))
+                period = await within(lambda: any(s.get("period_us") == 100000 for s in states(collector)))
                 await client.publish(f"accelbridge/{NODE}/cmd/request_status", b"0", qos=1)
                 await client.publish(f"accelbridge/{NODE}/cmd/set_mode", b"position", qos=1)
-                mode = await _until(lambda: any(s.get("mode") == "position" for s in _states(collector)))
+                mode = await within(lambda: any(s.get("mode") == "position" for s in states(collector)))
             counters = _counters(harness)  # with the bridge still on the bus to acknowledge
             code = bridge.stop(signal.SIGINT)
-        finally:
-            bridge.stop()
-        await asyncio.sleep(0.3)
-        sub.cancel()
     finally:
         harness.stop()
-    err = (tmp_path / "bridge.err").read_text()
-    assert code == 0 and "Traceback" not in err, err[-3000:]
+    clean_exit(code, tmp_path / "bridge.err")
     assert tracked, "the bridge never saw the last sample over CAN"
     assert period, "set_period did not reach the firmware"
-    assert mode, ("set_mode did not reach the firmware", _states(collector)[-3:])
+    assert mode, ("set_mode did not reach the firmware", states(collector)[-3:])
     assert _answered(_trace_lines(tmp_path), Opcode.REQUEST_STATUS) == [True]
     assert counters["rx_lost"] == 0 and counters["tx_unacked"] == 0 and counters["bad_lines"] == 0
-
-    truth = read_truth(tmp_path / "truth.csv")
-    mine = [e for e in collector.estimates() if e["node"] == NODE and e["seq"] < samples]
-    assert len(mine) >= samples - 40, (len(mine), samples)
-    errors = [np.linalg.norm(np.subtract(e["position"], truth[NODE, e["seq"]])) for e in mine]
-    rms = float(np.sqrt(np.mean(np.square(errors))))
-    assert rms < 0.25, rms
-    assert max(np.linalg.norm(truth[NODE, e["seq"]]) for e in mine) > 0.3  # the scenario moved
+    assert_tracked(collector, tmp_path, samples)
 
 
 class Node:
@@ -241,7 +207,7 @@ class Node:
 
 
 def test_mob_filters_broadcasts_and_a_burst(firmware: pathlib.Path, tmp_path: pathlib.Path) -> None:
-    _trace(tmp_path, "raw", 3.0)
+    sim_trace(tmp_path, "raw", 3.0)
     harness = _harness(firmware, tmp_path, "raw", "--wait-can-client")
     try:
         node = Node(harness.event("ready")["can_port"])
@@ -294,7 +260,6 @@ def test_mob_filters_broadcasts_and_a_burst(firmware: pathlib.Path, tmp_path: pa
     assert [t[4] for t in other] == ["filtered"]
     broadcast = [t for t in trace if t[1] == "rx" and int(t[2], 16) == MsgType.COMMAND << 7]
     assert [t[4] for t in broadcast] == ["mob1"]
-    lost = after["rx_lost"] - before["rx_lost"]
     # some of the burst is lost or finds no MOb armed, and is counted: how much depends on how
     # the harness spreads the frames it reads over simulated time (18-20 lost under load, 11-13
     # on a quiet machine, where the firmware reads its MObs between frames until CALIBRATE holds
@@ -315,7 +280,7 @@ def test_mob_filters_broadcasts_and_a_burst(firmware: pathlib.Path, tmp_path: pa
 def test_alone_on_the_bus_and_on_a_bus_of_another_rate(firmware: pathlib.Path, tmp_path: pathlib.Path) -> None:
     """Two faults a first board meets: no other node acknowledges (the error counter climbs to
     error passive, the UART carries on), and a bus at another bit rate (nothing passes)."""
-    _trace(tmp_path, "raw", 3.0)
+    sim_trace(tmp_path, "raw", 3.0)
     alone = _harness(firmware, tmp_path, "raw", "--tee", str(tmp_path / "uart.bin"), "--after-s", "0.3")
     try:
         alone.event("ready")
@@ -324,7 +289,7 @@ def test_alone_on_the_bus_and_on_a_bus_of_another_rate(firmware: pathlib.Path, t
     finally:
         alone.stop()
     assert counters["tx_sent"] == 0 and counters["tx_unacked"] > 0 and counters["tec"] == 128, counters
-    uart = _messages((tmp_path / "uart.bin").read_bytes()[:-20])  # the tail may be a torn frame
+    uart = messages((tmp_path / "uart.bin").read_bytes()[:-20])  # the tail may be a torn frame
     assert sum(isinstance(m, RawSample) for m in uart) > 50
 
     other = _harness(firmware, tmp_path, "raw", "--wait-can-client", "--can-bitrate", "250000")
@@ -348,10 +313,9 @@ def test_alone_on_the_bus_and_on_a_bus_of_another_rate(firmware: pathlib.Path, t
 def test_canit_interrupt_in_the_harness(firmware: pathlib.Path, tmp_path: pathlib.Path) -> None:
     """The CANIT vector, which the firmware leaves off: firmware/sim/canit_echo.c answers every
     frame from its interrupt handler, with the identifier plus one and CANSIT2 in byte 7."""
-    _trace(tmp_path, "raw", 1.0)
-    args = [str(firmware / "host" / "fil_harness"), "--elf", str(firmware / "test" / "canit_echo.elf"),
-            "--adc", str(tmp_path / "trace.adc"), "--no-pty", "--can-port", "0", "--can-channel", CHANNEL,
-            "--wait-can-client"]  # fmt: skip
+    sim_trace(tmp_path, "raw", 1.0)
+    args = harness_command(firmware, tmp_path, "--no-pty", "--can-port", "0", "--can-channel", CHANNEL,
+                           "--wait-can-client", elf="test/canit_echo.elf")  # fmt: skip
     harness = Proc(*args, stderr=tmp_path / "harness.err", command=True)
     echoes: list[can.Message] = []
     try:

@@ -5,80 +5,45 @@ the harness's pty must track the scenario's truth and reach the firmware with co
 
 from __future__ import annotations
 
-import asyncio
 import json
 import pathlib
 import signal
 import subprocess
-import sys
-import time
-from collections.abc import Callable
 
 import aiomqtt
-import numpy as np
 import pytest
 
-from protocol import (
-    Command,
-    FrameError,
-    Message,
-    Opcode,
-    Position,
-    RawSample,
-    Status,
-    StatusFlag,
-    UartDecoder,
-    Velocity,
-    encode_uart,
+from protocol import Command, Message, Opcode, Position, RawSample, Status, StatusFlag, Velocity
+from tests.support import PrivateBroker, Proc, bridge_config, bridge_run, clean_exit, uart_source
+
+from .support import (
+    NODE,
+    SEED_PERIOD_US,
+    Link,
+    assert_tracked,
+    eeprom,
+    harness_command,
+    messages,
+    sim_trace,
+    states,
+    within,
 )
-from tests.support import Collector, PrivateBroker, Proc, bridge_config, cli, read_truth, uart_source
 
-from .conftest import FIRMWARE
-
-NODE = 5
-SEED_PERIOD_US = 53920
 pytestmark = pytest.mark.slow
-
-
-def _trace(tmp: pathlib.Path, mode: str, duration_s: float, scenario: str = "stop_and_go") -> int:
-    """device_sim's run of one board at the seed timing: its ADC trace, its UART frames, truth."""
-    done = cli("sim", "--transport", "file", "--out", str(tmp / "expected.bin"), "--adc-trace", str(tmp / "trace.adc"),
-               "--timing", "seed", "--node", str(NODE), "--mode", mode, "--scenario", scenario, "--seed", "4",
-               "--duration", str(duration_s), "--truth", str(tmp / "truth.csv"))  # fmt: skip
-    assert done.returncode == 0, done.stderr
-    return int(json.loads(done.stdout.splitlines()[-1])["samples"][str(NODE)])
-
-
-def _eeprom(tmp: pathlib.Path, mode: str) -> pathlib.Path:
-    out = tmp / f"eeprom-{mode}.bin"
-    subprocess.run([sys.executable, str(FIRMWARE / "tools" / "eeprom.py"), "--node", str(NODE), "--mode", mode,
-                    "--out", str(out)], check=True)  # fmt: skip
-    return out
-
-
-def _harness(build: pathlib.Path, tmp: pathlib.Path, *extra: str) -> list[str]:
-    return [str(build / "host" / "fil_harness"), "--elf", str(build / "at90can128" / "accelbridge.elf"),
-            "--adc", str(tmp / "trace.adc"), *extra]  # fmt: skip
-
-
-def _messages(data: bytes) -> list[Message]:
-    events = UartDecoder().feed(data)
-    assert not [e for e in events if isinstance(e, FrameError)]
-    return [e for e in events if not isinstance(e, FrameError)]
 
 
 def _run_offline(build: pathlib.Path, tmp: pathlib.Path, mode: str) -> tuple[list[Message], list[Message]]:
     """(firmware's messages, device_sim's messages) for the same conversions."""
-    args = _harness(build, tmp, "--no-pty", "--tee", str(tmp / "firmware.bin"), "--after-s", "0.2",
-                    "--eeprom", str(_eeprom(tmp, mode)))  # fmt: skip
+    args = harness_command(build, tmp, "--no-pty", "--tee", str(tmp / "firmware.bin"), "--after-s", "0.2",
+                    "--eeprom", str(eeprom(tmp, mode)))  # fmt: skip
     done = subprocess.run(args, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout.splitlines()[-1])["state"] == "stopped"
-    return _messages((tmp / "firmware.bin").read_bytes()), _messages((tmp / "expected.bin").read_bytes())
+    return messages((tmp / "firmware.bin").read_bytes()), messages((tmp / "expected.bin").read_bytes())
 
 
 def test_raw_sums_equal_device_sim(firmware: pathlib.Path, tmp_path: pathlib.Path) -> None:
-    samples = _trace(tmp_path, "raw", 12.0)
+    samples = sim_trace(tmp_path, "raw", 12.0)
     got, want = _run_offline(firmware, tmp_path, "raw")
     raw_got = [m for m in got if isinstance(m, RawSample)]
     raw_want = [m for m in want if isinstance(m, RawSample)]
@@ -93,7 +58,7 @@ def test_raw_sums_equal_device_sim(firmware: pathlib.Path, tmp_path: pathlib.Pat
 
 
 def test_position_values_equal_device_sim(firmware: pathlib.Path, tmp_path: pathlib.Path) -> None:
-    samples = _trace(tmp_path, "position", 12.0)
+    samples = sim_trace(tmp_path, "position", 12.0)
     got, want = _run_offline(firmware, tmp_path, "position")
     kinds = (Position, Velocity)
     int_got = [m for m in got if isinstance(m, kinds)]
@@ -106,82 +71,33 @@ def test_position_values_equal_device_sim(firmware: pathlib.Path, tmp_path: path
 
 async def test_bridge_tracks_the_firmware_over_a_pty(firmware: pathlib.Path, tmp_path: pathlib.Path,
                                                      broker: PrivateBroker) -> None:  # fmt: skip
-    samples = _trace(tmp_path, "raw", 20.0)
-    harness = Proc(*_harness(firmware, tmp_path, "--wait-client", "--eeprom", str(_eeprom(tmp_path, "raw"))),
+    samples = sim_trace(tmp_path, "raw", 20.0)
+    harness = Proc(*harness_command(firmware, tmp_path, "--wait-client", "--eeprom", str(eeprom(tmp_path, "raw"))),
                    stderr=tmp_path / "harness.err", command=True)  # fmt: skip
     try:
         ready = harness.event("ready")
         extra = '[commands]\nenabled = true\nallow = ["set_period", "request_status"]\n'
         cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["device"]), mqtt="state_interval_s = 0.5\n",
                             tables=extra)  # fmt: skip
-        collector = Collector()
-        subscribed = asyncio.Event()
-        sub = asyncio.create_task(collector.run(broker.port, subscribed))
-        await asyncio.wait_for(subscribed.wait(), 10)
-        bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
-        try:
-            for _ in range(600):  # the trace plays much faster than real time
-                if any(e["node"] == NODE and e["seq"] >= samples - 1 for e in collector.estimates()):
-                    break
-                await asyncio.sleep(0.1)
+        async with bridge_run(cfg, broker.port, tmp_path / "bridge.err", linger_s=0.3) as (bridge, collector):
+            # the trace plays much faster than real time
+            await within(lambda: any(e["node"] == NODE and e["seq"] >= samples - 1 for e in collector.estimates()), 60)
             async with aiomqtt.Client("127.0.0.1", broker.port) as client:
                 await client.publish(f"accelbridge/{NODE}/cmd/set_period", b"100000", qos=1)
-            for _ in range(100):
-                states = [json.loads(p) for p in collector.topic(f"accelbridge/{NODE}/state")]
-                if any(s.get("period_us") == 100000 for s in states):
-                    break
-                await asyncio.sleep(0.1)
+            period = await within(lambda: any(s.get("period_us") == 100000 for s in states(collector)), 10)
             code = bridge.stop(signal.SIGINT)
-        finally:
-            bridge.stop()
-        await asyncio.sleep(0.3)
-        sub.cancel()
     finally:
         harness.stop()
-    err = (tmp_path / "bridge.err").read_text()
-    assert code == 0 and "Traceback" not in err, err[-3000:]
-    stats = json.loads(err.strip().splitlines()[-1])
+    stats = clean_exit(code, tmp_path / "bridge.err")
     assert stats["errors"] == {}
-
-    truth = read_truth(tmp_path / "truth.csv")
-    mine = [e for e in collector.estimates() if e["node"] == NODE and e["seq"] < samples]
-    assert len(mine) >= samples - 40, (len(mine), samples)  # all but the start-up rest's first second
-    errors = [np.linalg.norm(np.subtract(e["position"], truth[NODE, e["seq"]])) for e in mine]
-    rms = float(np.sqrt(np.mean(np.square(errors))))
-    assert rms < 0.25, rms
-    assert max(np.linalg.norm(truth[NODE, e["seq"]]) for e in mine) > 0.3  # the scenario moved
-    states = [json.loads(p) for p in collector.topic(f"accelbridge/{NODE}/state")]
-    assert any(s.get("period_us") == 100000 for s in states), "set_period did not reach the firmware"
-
-
-class Link:
-    """The test's end of the harness's pty: pyserial, as a host program would open it."""
-
-    def __init__(self, device: str) -> None:
-        import serial
-
-        self.port = serial.Serial(device, 38400, timeout=0.2)
-        self.decoder = UartDecoder()
-        self.seen: list[Message] = []
-
-    def send(self, msg: Message) -> None:
-        self.port.write(encode_uart(msg))
-
-    def status(self, want: Callable[[Status], bool] = lambda s: True, timeout_s: float = 20.0) -> Status:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            for event in self.decoder.feed(self.port.read(4096)):
-                assert not isinstance(event, FrameError), event
-                self.seen.append(event)
-                if isinstance(event, Status) and want(event):
-                    return event
-        raise TimeoutError("no such STATUS")
+    assert_tracked(collector, tmp_path, samples)
+    assert period, "set_period did not reach the firmware"
 
 
 def test_commands_eeprom_and_period_limits_in_the_firmware(firmware: pathlib.Path, tmp_path: pathlib.Path) -> None:
-    _trace(tmp_path, "raw", 3.0)
+    sim_trace(tmp_path, "raw", 3.0)
     saved = tmp_path / "saved.bin"
-    args = _harness(firmware, tmp_path, "--eeprom", str(_eeprom(tmp_path, "raw")), "--eeprom-out", str(saved))
+    args = harness_command(firmware, tmp_path, "--eeprom", str(eeprom(tmp_path, "raw")), "--eeprom-out", str(saved))
     harness = Proc(*args, stderr=tmp_path / "harness.err", command=True)
     try:
         link = Link(harness.event("ready")["device"])
@@ -208,7 +124,9 @@ def test_commands_eeprom_and_period_limits_in_the_firmware(firmware: pathlib.Pat
     assert config[:3] == b"AB\x01" and config[3] == NODE and config[5] == 16
     assert int.from_bytes(config[6:10], "little") == 1_000_000
     # a reboot with that EEPROM comes up with the saved configuration
-    harness = Proc(*_harness(firmware, tmp_path, "--eeprom", str(saved)), stderr=tmp_path / "h2.err", command=True)
+    harness = Proc(
+        *harness_command(firmware, tmp_path, "--eeprom", str(saved)), stderr=tmp_path / "h2.err", command=True
+    )
     try:
         boot = Link(harness.event("ready")["device"]).status(lambda s: bool(s.flags & StatusFlag.BOOTED))
         assert (boot.oversample, boot.period_us, boot.node) == (16, 1_000_000, NODE)

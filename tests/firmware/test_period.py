@@ -12,7 +12,7 @@ import pytest
 from protocol import Command, Opcode
 from tests.support import Proc
 
-from .test_fil import NODE, SEED_PERIOD_US, Link, _eeprom, _harness, _trace
+from .support import NODE, SEED_PERIOD_US, Link, eeprom, harness_command, sim_trace
 
 #: conversions per sample -> the shortest period (us) STATUS reports after SET_PERIOD 1000, as
 #: realised by the firmware in simavr at 4 MHz (a burst plus 1/16 of it plus 200 us, in Timer1 steps)
@@ -22,8 +22,8 @@ SHORTEST_US = {64: 21418, 16: 5505}
 @pytest.mark.parametrize("oversample", sorted(SHORTEST_US))
 def test_shortest_period_the_firmware_realises(firmware: pathlib.Path, tmp_path: pathlib.Path,
                                                oversample: int) -> None:  # fmt: skip
-    _trace(tmp_path, "raw", 3.0)
-    harness = Proc(*_harness(firmware, tmp_path, "--eeprom", str(_eeprom(tmp_path, "raw"))),
+    sim_trace(tmp_path, "raw", 3.0)
+    harness = Proc(*harness_command(firmware, tmp_path, "--eeprom", str(eeprom(tmp_path, "raw"))),
                    stderr=tmp_path / "harness.err", command=True)  # fmt: skip
     try:
         link = Link(harness.event("ready")["device"])
