@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import pathlib
 import signal
@@ -18,6 +19,7 @@ from tests.support import (
     PrivateBroker,
     Proc,
     bridge_config,
+    bridge_run,
     clean_exit,
     free_port,
     read_truth,
@@ -54,14 +56,12 @@ async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path
                   f'fixes = "{source}"\n')  # fmt: skip
         cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["url"]), tables=tables,
                             mqtt="state_interval_s = 0.5")  # fmt: skip
-        collector, sub = await Collector.started(broker.port)
-        bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
-        # the bridge retries its fix source (backoff) until the receiver, or gpsd, is there
-        if via != "pty":
-            assert (await asyncio.to_thread(sim.event, "gps_ready"))["gps_port"] == gps_port
-        async with gpsd(tmp_path, gps_port, port=gpsd_port) if via == "gpsd" else _nothing(gps_port):
+        async with bridge_run(cfg, broker.port, tmp_path / "bridge.err") as (bridge, collector):
+            # the bridge retries its fix source (backoff) until the receiver, or gpsd, is there
+            if via != "pty":
+                assert (await asyncio.to_thread(sim.event, "gps_ready"))["gps_port"] == gps_port
             tpvs: list[dict] = []
-            try:
+            async with gpsd(tmp_path, gps_port, port=gpsd_port) if via == "gpsd" else contextlib.nullcontext():
                 # conditions, not counts of time: 15 fixes applied (the bridge's stats say so) and
                 # 15 epochs published while they were used
                 await until(lambda: _applied(collector) >= 15 and _gps_epochs(collector) >= 15, 40, "15 fixes used")
@@ -74,9 +74,6 @@ async def test_gps_fixes_from_a_receiver_enter_the_filter(tmp_path: pathlib.Path
                     await until(lambda: all(round(tpv_epoch(t), 2) in _epochs(collector) for t in tpvs), 20,
                                 "the geodetic epochs of gpsd's reports")  # fmt: skip
                 code = bridge.stop(signal.SIGINT)
-            finally:
-                bridge.stop()
-                sub.cancel()
     finally:
         sim.stop()
     stats = clean_exit(code, tmp_path / "bridge.err")["geodetic"]["3"]
@@ -109,14 +106,3 @@ def _epochs(collector: Collector) -> set[float]:
 def _applied(collector: Collector) -> int:
     stats = collector.topic("accelbridge/bridge/stats")
     return int(json.loads(stats[-1]).get("geodetic", {}).get("3", {}).get("gps_fix_applied", 0)) if stats else 0
-
-
-class _nothing:
-    def __init__(self, port: int) -> None:
-        self.port = port
-
-    async def __aenter__(self) -> int:
-        return self.port
-
-    async def __aexit__(self, *exc: object) -> None:
-        return None

@@ -16,10 +16,10 @@ from bridge.gps import nmea
 from tests.bridge.gps.gpsd import STATUS_DR, gpsd, need_gpsd, tpv_epoch, tpv_reports
 from tests.support import (
     REPO,
-    Collector,
     PrivateBroker,
     Proc,
     bridge_config,
+    bridge_run,
     clean_exit,
     free_port,
     uart_source,
@@ -41,16 +41,11 @@ async def test_gpsd_reads_the_bridge_nmea(tmp_path: pathlib.Path, broker: Privat
         geodetic = (f"[nodes.3.geodetic]\nlat = {LAT}\nlon = {LON}\nheight = {HEIGHT}\nheading_deg = 70.0\n"
                     f'rate_hz = 5.0\ntcp = "127.0.0.1:{nmea_port}"\n')  # fmt: skip
         cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["url"]), tables=geodetic)
-        collector, sub = await Collector.started(broker.port)
-        bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
-        try:
+        async with bridge_run(cfg, broker.port, tmp_path / "bridge.err") as (bridge, collector):
             await asyncio.to_thread(wait_port, nmea_port)
             async with gpsd(tmp_path, nmea_port) as gpsd_port:
                 tpvs = await tpv_reports(gpsd_port, 25)
             code = bridge.stop(signal.SIGINT)
-        finally:
-            bridge.stop()
-            sub.cancel()
     finally:
         sim.stop()
     clean_exit(code, tmp_path / "bridge.err")

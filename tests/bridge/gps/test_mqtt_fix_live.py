@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bridge.gps import frames
-from tests.support import Collector, PrivateBroker, Proc, bridge_config, clean_exit, uart_source
+from tests.support import PrivateBroker, Proc, bridge_config, bridge_run, clean_exit, uart_source
 
 ORIGIN = (46.0, 7.0, 1500.0)
 
@@ -28,12 +28,10 @@ async def test_mqtt_geodetic_fixes_enter_the_filter(tmp_path: pathlib.Path, brok
                   f"[nodes.3.geodetic]\nlat = {ORIGIN[0]}\nlon = {ORIGIN[1]}\nheight = {ORIGIN[2]}\n"
                   f'heading_deg = 0.0\nrate_hz = 5.0\ntcp = ""\n')  # fmt: skip
         cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["url"]), tables=tables)
-        collector, sub = await Collector.started(broker.port)
-        bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
         target = np.array([0.0, 2.0, 0.0])  # 2 m north of the origin
         lat, lon, alt = frames.Origin(*ORIGIN).to_geodetic(target)
         good = json.dumps({"lat": lat, "lon": lon, "alt": alt, "h_acc": 1e-4, "v_acc": 1e-4}).encode()
-        try:
+        async with bridge_run(cfg, broker.port, tmp_path / "bridge.err") as (bridge, collector):
             async with aiomqtt.Client("127.0.0.1", broker.port) as client:
                 async with asyncio.timeout(30):
                     while not any(json.loads(p)["fix"] == "rest" for p in collector.topic("accelbridge/3/geodetic")):
@@ -48,9 +46,6 @@ async def test_mqtt_geodetic_fixes_enter_the_filter(tmp_path: pathlib.Path, brok
                             break
                         await asyncio.sleep(0.2)
             code = bridge.stop(signal.SIGINT)
-        finally:
-            bridge.stop()
-            sub.cancel()
     finally:
         sim.stop()
     stats = clean_exit(code, tmp_path / "bridge.err")
