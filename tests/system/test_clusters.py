@@ -74,6 +74,18 @@ class Broker:
 
 
 @contextlib.contextmanager
+def _running(brokers: list[Broker]) -> Iterator[None]:
+    """Each broker started; on the way out each one stopped (those that started)."""
+    try:
+        for b in brokers:
+            b.start()
+        yield
+    finally:
+        for b in brokers:
+            b.stop()
+
+
+@contextlib.contextmanager
 def nats_cluster(tmp: pathlib.Path, size: int = 3) -> Iterator[list[Broker]]:
     ports = [(free_port(), free_port(), free_port()) for _ in range(size)]  # client, route, mqtt
     brokers = []
@@ -87,13 +99,8 @@ cluster {{ name: accelbridge, listen: 127.0.0.1:{ports[i][1]}, routes: [{routes}
 mqtt {{ listen: 127.0.0.1:{mqtt}, stream_replicas: 3, consumer_replicas: 3 }}
 """)
         brokers.append(Broker([NATS, "-c", str(conf)], tmp / f"nats{i}.log", mqtt))
-    try:
-        for b in brokers:
-            b.start()
+    with _running(brokers):
         yield brokers
-    finally:
-        for b in brokers:
-            b.stop()
 
 
 @contextlib.contextmanager
@@ -107,13 +114,8 @@ def mosquitto_pair(tmp: pathlib.Path) -> Iterator[list[Broker]]:
                                     "cleansession true\nrestart_timeout 1\n")  # fmt: skip
         conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n{ROOT_USER}{bridge}")
         brokers.append(Broker([MOSQUITTO, "-c", str(conf)], tmp / f"mosquitto{i}.log", port))
-    try:
-        for b in brokers:
-            b.start()
+    with _running(brokers):
         yield brokers
-    finally:
-        for b in brokers:
-            b.stop()
 
 
 async def _connectable(port: int, deadline: float) -> None:
