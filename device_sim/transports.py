@@ -181,14 +181,14 @@ class _Pty:
                 os.close(fd)
 
 
-class UartPty(Link):
-    kind = "uart-pty"
+class _PtyLink(Link):
+    """A link on a pty of its own: the device path to open, a non-blocking writer on the master;
+    a subclass reads what the host writes (`_read`) and frames what it sends (`_write`)."""
 
     def __init__(self) -> None:
         super().__init__()
         self._pty: _Pty | None = None
         self._writer: _FdWriter | None = None
-        self._decoder = UartDecoder()
 
     async def start(self) -> dict[str, Any]:
         self._pty = _Pty()
@@ -197,19 +197,19 @@ class UartPty(Link):
         return {"device": self._pty.path}
 
     def _on_readable(self) -> None:
+        raise NotImplementedError
+
+    def _read(self) -> bytes:
+        """What the host wrote, b"" when nothing is there or the pty is gone."""
         assert self._pty is not None
         try:
-            data = os.read(self._pty.master, 4096)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:
-            return
-        for event in self._decoder.feed(data):
-            self._deliver(event)
+            return os.read(self._pty.master, 4096)
+        except OSError:  # BlockingIOError and InterruptedError included
+            return b""
 
-    async def send(self, frames: list[Frame]) -> None:
+    async def _write(self, chunks: Iterable[bytes]) -> None:
         assert self._writer is not None
-        self._writer.write_frames((encode_uart(m) for _, m in frames), self.lossless)
+        self._writer.write_frames(chunks, self.lossless)
         if self.lossless:
             await self._writer.empty.wait()
 
@@ -221,32 +221,35 @@ class UartPty(Link):
             self._pty.close()
 
 
-class SlcanPty(Link):
+class UartPty(_PtyLink):
+    kind = "uart-pty"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._decoder = UartDecoder()
+
+    def _on_readable(self) -> None:
+        for event in self._decoder.feed(self._read()):
+            self._deliver(event)
+
+    async def send(self, frames: list[Frame]) -> None:
+        await self._write(encode_uart(m) for _, m in frames)
+
+
+class SlcanPty(_PtyLink):
     """An SLCAN adapter on a pty: `t<id><dlc><data>\\r` frames, O/C/S/V commands answered."""
 
     kind = "slcan"
 
     def __init__(self) -> None:
         super().__init__()
-        self._pty: _Pty | None = None
-        self._writer: _FdWriter | None = None
         self._line = bytearray()
         self.open = False
 
-    async def start(self) -> dict[str, Any]:
-        self._pty = _Pty()
-        self._writer = _FdWriter(self._pty.master, self.counters)
-        asyncio.get_running_loop().add_reader(self._pty.master, self._on_readable)
-        return {"device": self._pty.path}
-
     def _on_readable(self) -> None:
-        assert self._pty is not None and self._writer is not None
-        try:
-            data = os.read(self._pty.master, 4096)
-        except OSError:
-            return
+        assert self._writer is not None
         replies = []
-        for byte in data:
+        for byte in self._read():
             if byte in (0x0D, 0x07):
                 replies.append(self._command(self._line.decode("ascii", "replace")))
                 self._line.clear()
@@ -281,7 +284,6 @@ class SlcanPty(Link):
         return b"\r"
 
     async def send(self, frames: list[Frame]) -> None:
-        assert self._writer is not None
         if not self.open:
             self.counters["tx_channel_closed"] += len(frames)
             return
@@ -289,16 +291,7 @@ class SlcanPty(Link):
         for _, msg in frames:
             arbitration_id, data = encode_can(msg)
             out.append(f"t{arbitration_id:03X}{len(data)}{data.hex().upper()}\r".encode())
-        self._writer.write_frames(out, self.lossless)
-        if self.lossless:
-            await self._writer.empty.wait()
-
-    async def close(self) -> None:
-        if self._pty is not None:
-            asyncio.get_running_loop().remove_reader(self._pty.master)
-            if self._writer is not None:
-                self._writer.close()
-            self._pty.close()
+        await self._write(out)
 
 
 # --- TCP servers ---------------------------------------------------------------------------
