@@ -13,7 +13,7 @@ import aiomqtt
 import pytest
 
 from bridge.core.commands import LOG_BURST
-from tests.support import PrivateBroker, Proc, stats_until, uart_source, write_config
+from tests.support import PrivateBroker, Proc, bridge_config, stats_until, uart_source
 
 NODE = 41
 FLOOD = 2000
@@ -37,22 +37,10 @@ async def test_commands_refused_limited_and_logged_in_bounds(tmp_path: pathlib.P
     sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", str(NODE), "--realtime", "--duration", "40",
                stderr=tmp_path / "sim.err")  # fmt: skip
     ready = sim.event("ready")
-    cfg = write_config(
-        tmp_path / "bridge.toml",
-        f"""
-[bridge]
-state_dir = "state"
-[mqtt]
-url = "{broker.url}"
-state_interval_s = 0.5
-incoming_queue = 8192
-[commands]
-enabled = true
-allow = ["request_status", "stop", "start", "set_period"]
-rate_per_s = 0.01
-burst = 2
-{uart_source(ready["url"])}""",
-    )
+    commands = ('[commands]\nenabled = true\nallow = ["request_status", "stop", "start", "set_period"]\n'
+                "rate_per_s = 0.01\nburst = 2\n")  # fmt: skip
+    cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["url"]),
+                        mqtt="state_interval_s = 0.5\nincoming_queue = 8192", tables=commands)  # fmt: skip
     bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
     topic = f"accelbridge/{NODE}/cmd"
     try:

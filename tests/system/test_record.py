@@ -9,28 +9,15 @@ import signal
 
 import aiomqtt
 
-from tests.support import PrivateBroker, Proc, cli, write_config
+from tests.support import PrivateBroker, Proc, bridge_config, cli, uart_source
 
 
 async def test_recorded_log_replays_to_the_live_estimates(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
     sim = Proc("sim", "--transport", "uart-tcp", "--wait-client", "--node", "31", "--realtime", "--duration", "6",
                stderr=tmp_path / "sim.err")  # fmt: skip
     ready = sim.event("ready")
-    cfg = write_config(
-        tmp_path / "bridge.toml",
-        f"""
-[bridge]
-state_dir = "state"
-[mqtt]
-url = "{broker.url}"
-[record]
-path = "rec/bridge.log"
-max_seconds = 3.0
-[[sources]]
-type = "uart"
-port = "{ready["url"]}"
-""",
-    )
+    cfg = bridge_config(tmp_path / "bridge.toml", broker.url, uart_source(ready["url"]),
+                        tables='[record]\npath = "rec/bridge.log"\nmax_seconds = 3.0\n')  # fmt: skip
     live: list[dict] = []
     async with aiomqtt.Client("127.0.0.1", broker.port) as client:
         await client.subscribe("accelbridge/31/position", qos=1)
