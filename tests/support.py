@@ -26,6 +26,8 @@ import pytest
 from bridge.pipeline.node import KERNEL_AVAILABLE
 
 MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+#: nats-server: an MQTT 3.1.1-only broker (the refusals' and the clusters' tests)
+NATS = shutil.which("nats-server") or "/usr/sbin/nats-server"
 REPO = pathlib.Path(__file__).resolve().parent.parent
 # run as root, Mosquitto drops to user "mosquitto", which cannot read the test's private files
 ROOT_USER = "user root\n" if os.geteuid() == 0 else ""
@@ -48,6 +50,8 @@ def needs(available: bool, reason: str) -> pytest.MarkDecorator:
     """A marker: skip where not `available`, except under CI, where the test runs and fails."""
     return pytest.mark.skipif(not available and not CI, reason=reason)
 
+
+needs_nats = needs(pathlib.Path(NATS).exists(), "nats-server is not installed (tools/ensure_nats.sh installs it)")
 
 #: For tests that need the compiled estimator: skipped where it was not built, except under CI.
 needs_kernel = pytest.mark.skipif(not KERNEL_AVAILABLE and not CI,

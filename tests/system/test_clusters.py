@@ -12,7 +12,6 @@ import collections
 import contextlib
 import json
 import pathlib
-import shutil
 import subprocess
 import time
 from collections.abc import Iterator
@@ -22,19 +21,18 @@ import pytest
 
 from tests.support import (
     MOSQUITTO,
+    NATS,
     ROOT_USER,
     Proc,
     bridge_config,
     free_port,
-    needs,
+    needs_nats,
     socketcand_source,
     until,
     until_metrics,
 )
 from tests.system.test_scaling import _final_stats  # SIGINT until it stops, then its stats
 
-NATS = shutil.which("nats-server") or "/usr/sbin/nats-server"
-needs_nats = needs(pathlib.Path(NATS).exists(), "nats-server is not installed (tools/ensure_nats.sh installs it)")
 HALVES = {"a": (1, 2), "b": (3, 4)}
 #: positions published per node per second: the boards sample at 100 Hz, every DECIMATION-th is
 #: published (at 100 Hz per node, a NATS node on a loaded 2-core machine kept its QoS 1 stores

@@ -8,7 +8,6 @@ import asyncio
 import contextlib
 import json
 import pathlib
-import shutil
 import signal
 import subprocess
 from collections.abc import Iterator
@@ -21,11 +20,12 @@ from bridge import config as config_mod
 from bridge.sinks.mqtt import CANARY_TIMEOUT_S
 from bridge.sinks.mqtt_client import MqttClient, ProtocolRefused, client_settings
 from tests.support import (
+    NATS,
     PrivateBroker,
     Proc,
     cli,
     free_port,
-    needs,
+    needs_nats,
     private_mosquitto,
     stats_until,
     uart_source,
@@ -33,8 +33,6 @@ from tests.support import (
     write_config,
 )
 
-NATS = shutil.which("nats-server") or "/usr/sbin/nats-server"
-needs_nats = needs(pathlib.Path(NATS).exists(), "nats-server is not installed (tools/ensure_nats.sh installs it)")
 #: anonymous clients may read everything of accelbridge's but publish only under accelbridge/bridge/
 ACL = "topic read accelbridge/#\ntopic readwrite accelbridge/bridge/#\n"
 
