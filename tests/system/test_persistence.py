@@ -22,7 +22,16 @@ from typing import Any
 import can
 import pytest
 
-from tests.support import Collector, PrivateBroker, Proc, bridge_config, socketcand_source, uart_source, unavailable
+from tests.support import (
+    Collector,
+    PrivateBroker,
+    Proc,
+    bridge_config,
+    bridge_run,
+    socketcand_source,
+    uart_source,
+    unavailable,
+)
 
 NODE = 9
 RUN_OF = 300  # consecutive samples published while the disk fails
@@ -87,23 +96,15 @@ def _sim(tmp: pathlib.Path, link: str) -> tuple[Proc, str]:
 async def _session(tmp: pathlib.Path, broker: PrivateBroker, link: str, tables: str, bridge_dir: str,
                    body: Callable[[Collector, Proc], Any]) -> Collector:  # fmt: skip
     sim, source = _sim(tmp, link)
-    collector = Collector()
-    subscribed = asyncio.Event()
-    sub = asyncio.create_task(collector.run(broker.port, subscribed))
     try:
-        await asyncio.wait_for(subscribed.wait(), 10)
         cfg = bridge_config(tmp / "bridge.toml", broker.url, source, tables=tables,
                             mqtt="state_interval_s = 0.5\npublish_rate_hz = 1000.0\n")  # fmt: skip
         cfg.write_text(cfg.read_text().replace('state_dir = "state"', f'state_dir = "{bridge_dir}"'))
-        bridge = Proc("run", "--config", str(cfg), stderr=tmp / "bridge.err")
-        try:
+        async with bridge_run(cfg, broker.port, tmp / "bridge.err") as (bridge, collector):
             await body(collector, bridge)
             assert bridge.stop(signal.SIGINT) == 0, (tmp / "bridge.err").read_text()[-2000:]
-        finally:
-            bridge.stop()
     finally:
         sim.stop()
-        sub.cancel()
     return collector
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from bridge.pipeline.calibration import Calibration, CalibrationStore
-from tests.support import Collector, PrivateBroker, Proc, bridge_config, cli, uart_source
+from tests.support import Collector, PrivateBroker, Proc, bridge_config, bridge_run, cli, uart_source
 
 NODE = 31
 LOSS_BOUND_S = 1.0  # bridge/sinks/recorder.py FLUSH_S (0.2 s) plus a housekeeping tick (0.5 s), with margin
@@ -50,13 +50,9 @@ async def _live(tmp: pathlib.Path, broker: PrivateBroker, suffix: str, *, count:
                 fix_after: int | None = None) -> list[dict[str, Any]]:  # fmt: skip
     """A live run recording `suffix`; the first `count` published estimates (a fix sent after `fix_after`)."""
     sim, ready = _sim(tmp, 30)
-    collector, subscribed = Collector(), asyncio.Event()
-    sub = asyncio.create_task(collector.run(broker.port, subscribed))
     try:
-        await asyncio.wait_for(subscribed.wait(), 10)
-        bridge = Proc("run", "--config", str(_config(tmp, broker, ready["url"], suffix, extra)),
-                      stderr=tmp / "bridge.err")  # fmt: skip
-        try:
+        cfg = _config(tmp, broker, ready["url"], suffix, extra)
+        async with bridge_run(cfg, broker.port, tmp / "bridge.err") as (bridge, collector):
             if fix_after is not None:
                 await _until(lambda: len(_positions(collector)) >= fix_after, bridge)
                 async with aiomqtt.Client("127.0.0.1", broker.port) as client:
@@ -66,11 +62,8 @@ async def _live(tmp: pathlib.Path, broker: PrivateBroker, suffix: str, *, count:
                     await client.publish(f"accelbridge/{NODE}/fix", json.dumps(fix), qos=1)
             await _until(lambda: len(_positions(collector)) >= count, bridge)
             assert bridge.stop(signal.SIGINT) == 0, (tmp / "bridge.err").read_text()[-2000:]
-        finally:
-            bridge.stop()
     finally:
         sim.stop()
-        sub.cancel()
     return _positions(collector)[:count]
 
 
