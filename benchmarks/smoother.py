@@ -1,4 +1,4 @@
-"""The smoother's memory and its longest single call (issue 12 item 3).
+"""The smoother's memory and its longest single call.
 
     .venv/bin/python benchmarks/smoother.py [--samples N] [--period-us P] [--kernel|--python] [--preset NAME]
 

@@ -1,4 +1,4 @@
-"""`sim --wait-client` over socketcand starts once a client has finished the handshake (issue 12, item 14).
+"""`sim --wait-client` over socketcand starts once a client has finished the handshake.
 
 A TCP connection alone (here one that never says `open`) does not start the run: the client that
 does open the bus with python-can's own socketcand interface, in this process while the simulator

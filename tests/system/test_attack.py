@@ -1,4 +1,4 @@
-"""The bridge attacked from outside (issue 12): a board stand-in written from protocol/SPEC.md alone.
+"""The bridge attacked from outside: a board stand-in written from protocol/SPEC.md alone.
 
 Frames are built here by hand from the spec's byte layouts (COBS, CRC-16/CCITT-FALSE, the payload
 tables), not with protocol/'s encoder, and written into a real pty that a real `accelbridge run`

@@ -1,4 +1,4 @@
-"""Live behaviour no system test reached before (issue 16): fixes and host commands over MQTT, a
+"""Live behaviour no other system test reaches: fixes and host commands over MQTT, a
 mode change mid-stream, POSITION mode end to end, the /smoothed topic, a protocol version the
 bridge does not speak. Real simulator processes, a private Mosquitto, a real subscriber."""
 
@@ -75,7 +75,7 @@ async def _session(tmp: pathlib.Path, broker: PrivateBroker, *sim_args: str, dur
             done = await asyncio.to_thread(sim.event, "done", duration + 30)
             # SIGINT only once the bridge has closed the link the board dropped and is retrying: a
             # SIGINT that meets the close is swallowed (asyncio.wait_for in sources.py, Python
-            # 3.11) and the bridge never exits; reported in issue 16's notes, not this test's subject
+            # 3.11) and the bridge never exits; not this test's subject
             log = tmp / "bridge.err"
             await until(lambda: log.read_text().count("source uart0:") >= 3, 10, "the bridge retrying the link")
             code = bridge.stop(signal.SIGINT)

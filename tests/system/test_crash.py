@@ -1,5 +1,5 @@
 """A task of the running service fails: every retained state says offline afterwards, and the
-process exits 1 with one line (issue 12, 1b). Faults are injected by subclassing the real parts."""
+process exits 1 with one line. Faults are injected by subclassing the real parts."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""A full or read-only disk under the state directory or the recording (issue 12, item 2): failures
+"""A full or read-only disk under the state directory or the recording: failures
 are counted and retried, and estimation and publishing go on at the full rate.
 
 The disk is a real one: a 256 kB tmpfs mounted for the test (root only; skipped elsewhere), filled

@@ -1,4 +1,4 @@
-"""Recording, every format (issue 12, items 7, 8, 9, 14): a recording replays to the live estimates
+"""Recording, every format: a recording replays to the live estimates
 (calibration and fixes included, through the sidecar), a restart never overwrites, a `kill -9`
 loses at most the flush bound, and .asc keeps absolute times."""
 

@@ -36,7 +36,7 @@ def _rms_of_zero(estimates: list[dict], truth: dict) -> float:
     return float(np.sqrt(np.mean([np.sum(np.square(truth[e["node"], e["seq"]])) for e in estimates])))
 
 
-#: RMS position error (m) of the replayed raw-mode estimates, seed 3, 20 s, as measured (issue 16):
+#: RMS position error (m) of the replayed raw-mode estimates, seed 3, 20 s, as measured:
 #: the bound is twice this. The estimator that always answers zero scores 0.44-0.86 m on these.
 #: Measured with the test's own commands (sim --transport file ... --seed 3; replay), printing _rms.
 RAW_RMS_M = {("filtered", 5): 0.058, ("filtered", 6): 0.028, ("smoothed", 5): 0.048, ("smoothed", 6): 0.020}
@@ -151,6 +151,6 @@ def test_candump_fast_path_reads_like_python_can(tmp_path: pathlib.Path) -> None
     assert len(ours) == 10 and sum(not hasattr(e, "kind") for _, e in ours) >= 4  # messages and refusals both
     log.write_text(CANDUMP_LINES + "(1700000000.010000) vcan0 18G#00 R\n" + CANDUMP_LINES)
     read = list(read_frames(log))
-    # a bad line is skipped (issue 12: a torn line must not end the file), the rest still read
+    # a bad line is skipped (a torn line must not end the file), the rest still read
     assert len(read) == 21 and isinstance(read[10][1], LogSkip) and "line 12" in read[10][1].reason
     assert [r for i, r in enumerate(read) if i != 10] == ours + ours

@@ -1,4 +1,5 @@
-"""Rest detection on real stance phases (../shared/data/xio-gait-tracking), scored as issue 14 says."""
+"""Rest detection on real stance phases (../shared/data/xio-gait-tracking), scored by stances
+found, false rest and delays (bridge/evaluation/stance.py)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """The input and the record of tests/bridge/pipeline/test_golden.py: one trace through the Dispatcher that
-touches every branch of the estimator, and its estimates as written by the code before issue 13.
+touches every branch of the estimator, and its estimates as written by the code before the one estimator.
 
 The trace: node 1 raw at 100 Hz (stop and go, lost frames, a provoked divergence, an external
 fix), node 2 raw at 200 Hz with a six-position fit on record (the full-matrix conversion), a

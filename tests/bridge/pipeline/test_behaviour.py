@@ -1,4 +1,4 @@
-"""Pipeline behaviour no other test reached (issue 16): position-mode assembly with a frame lost,
+"""Pipeline behaviour no other test reaches: position-mode assembly with a frame lost,
 a protocol version the bridge does not speak, a start in motion with a stored calibration, and a
 mode change in the middle of a stream. Frames come from the simulated board (device_sim)."""
 

@@ -1,4 +1,4 @@
-"""Replay output before and after issue 13 (one estimator, one source): the estimates of
+"""Replay output before and after the one estimator (one source): the estimates of
 tests/bridge/pipeline/golden_trace.py's trace, recorded by the code before it (the C kernel in raw mode,
 node.py's numpy filter in position mode; `python -m tests.bridge.pipeline.golden_trace OUT` at commit
 34ade34; re-recorded when the bias learner came to commit a rest sample against the bias at its

@@ -1,4 +1,4 @@
-"""Hostile but valid input to one node's pipeline (issue 12): other triggers of the classes the
+"""Hostile but valid input to one node's pipeline: other triggers of the classes the
 field trial found. The cross-process counterparts, over a real pty, are tests/system/test_attack.py."""
 
 from __future__ import annotations

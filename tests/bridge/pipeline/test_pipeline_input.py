@@ -1,4 +1,4 @@
-"""Issue 12, pipeline input: valid but unexpected frames, absurd fixes, a calibration taken while
+"""Pipeline input: valid but unexpected frames, absurd fixes, a calibration taken while
 moving, non-finite arrival times, extreme periods, and settings changes of a running node.
 
 Each test drives the real Dispatcher (both estimator implementations) or `accelbridge replay`

@@ -1,4 +1,4 @@
-"""Properties of the per-node pipelines over generated protocol traffic (issue 12).
+"""Properties of the per-node pipelines over generated protocol traffic.
 
 Hypothesis writes sequences of valid protocol messages for one to three nodes: STATUS in every
 mode, with oversample and period across their whole legal range, any flags (BOOTED among

@@ -1,4 +1,4 @@
-"""The smoother's memory and its slices (issue 12 item 3): the history is bounded in bytes per node
+"""The smoother's memory and its slices: the history is bounded in bytes per node
 and bridge-wide, a segment longer than it is smoothed over its newest part and counted, and the
 RTS pass goes out a slice per filter step instead of all at once."""
 
@@ -191,7 +191,7 @@ def test_the_end_of_an_input_drains_the_passes_under_way(kernel: bool) -> None:
 @pytest.mark.parametrize("kernel", PATHS)
 def test_a_new_period_keeps_the_passes_under_way(kernel: bool) -> None:
     """A STATUS with a new period (same mode: the filter goes on, retimed) after a segment ended:
-    its smoothed estimates still go out. (Before issue 13 the compiled path dropped them.)"""
+    its smoothed estimates still go out (a compiled path once dropped them)."""
     disp = _dispatcher(kernel, 1000)
     pipe = disp.pipelines[1]
     seq = 0

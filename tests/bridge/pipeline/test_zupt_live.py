@@ -1,4 +1,4 @@
-"""`[pipeline] rest_detector = "zupt"`: issue 14's detector in the live pipeline
+"""`[pipeline] rest_detector = "zupt"`: the rest policy's detector in the live pipeline
 (estimator.MotionEstimator, the compiled port of zupt.ZuptTracker).
 
 The live node, fed the simulator's frames through the CAN codec and the Dispatcher, must give
@@ -148,7 +148,7 @@ def test_a_divergence_restarts_the_zupt_estimator() -> None:
 
 @pytest.mark.parametrize("calibration", ["six-position", "rest"])
 def test_the_new_detector_s_std_describes_its_error_on_stop_and_go(calibration: str) -> None:
-    """Issue 14's honest std on a short case of evaluate's own (2 seeds, 30 s, 100 Hz). Before:
+    """The std describes the error, on a short case of evaluate's own (2 seeds, 30 s, 100 Hz). Before:
     with a six-position fit the median |error|/std was 0.10 (the pipeline's qc = 10: the std ten
     times the error); with the rest calibration alone and qc = 0.01 but no sensitivity term,
     2.07 with 49 % covered (a nominal sensitivity's error is a share of each displacement)."""

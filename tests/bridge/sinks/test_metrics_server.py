@@ -1,4 +1,4 @@
-"""The metrics endpoint answers many concurrent scrapers (issue 12, item 13), and holds bounded
+"""The metrics endpoint answers many concurrent scrapers, and holds bounded
 threads, each for a bounded time, against scrapers that never finish their request."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Unreadable input files (issue 12, item 13): `decode` and `replay` never give a traceback.
+"""Unreadable input files: `decode` and `replay` never give a traceback.
 
 A file with some junk lines is read with them skipped and counted; a file in which nothing reads
 as a frame is not a log (one line, exit 2); a truncated binary or text log yields what it holds."""
