@@ -1,8 +1,9 @@
 """Pointers that resolve, and no history in the code (beside test_layers.py, read from the source).
 
 Two checks over the repository's own text:
-- no `issue N` reference in protocol/, bridge/, device_sim/ or the firmware's C sources: the why
-  stays in the comment, the history goes to docs/decisions/ and CHANGELOG.md;
+- no `issue N` reference in protocol/, bridge/, device_sim/ (their config files included), the
+  tests, benchmarks and tools, pyproject.toml or the firmware's C sources: the why stays in the
+  comment, the history goes to docs/decisions/ and CHANGELOG.md;
 - every repository path named in code, in the docs (README.md, docs/; not docs/journal/ nor
   CHANGELOG.md, which record paths that were removed) and in config comments exists. A path is a
   token that starts with a top-level directory of the repo (`tests/bridge/`, `docs/x.md`), or
@@ -161,8 +162,10 @@ def _code() -> list[str]:
     return [
         f
         for f in FILES
-        if (f.split("/")[0] in PACKAGES and f.endswith(".py"))
+        if (f.split("/")[0] in PACKAGES and f.endswith((".py", ".pxd", ".toml")))
+        or (f.split("/")[0] in ("tests", "benchmarks", "tools") and f.endswith((".py", ".sh")))
         or (f.startswith("firmware/") and f.endswith((".c", ".h")))
+        or f == "pyproject.toml"
     ]
 
 
@@ -175,7 +178,7 @@ def _pointer_sources() -> list[str]:
     return sorted((set(code) | set(docs) | set(config)) - {"tests/test_pointers.py", "CHANGELOG.md"})
 
 
-@pytest.mark.parametrize("rel", _code())
+@pytest.mark.parametrize("rel", [f for f in _code() if f != "tests/test_pointers.py"])  # its own examples
 def test_no_issue_reference_in_code(rel: str) -> None:
     found = issue_refs((REPO / rel).read_text())
     assert not found, f"{rel} names {found}: say why in the comment, put the history in docs/journal/"
