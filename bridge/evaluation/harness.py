@@ -48,11 +48,11 @@ from ..core.dispatch import Dispatcher
 from ..errors import UsageError
 from ..pipeline import EstimateKind, NodePipeline
 from ..pipeline.calibration import Calibration, CalibrationStore
-from .kalman import A, AxisKalman
 from ..pipeline.policy import policy_for
 from ..pipeline.six_position import FaceCollector
 from ..pipeline.units import G0, counts_to_mps2, integrator_to_m, mean_counts
 from . import oracle
+from .kalman import A, AxisKalman
 
 DEFAULT_RATES: Final = (1, 5, 10, 25, 50, 100, 500, 1000)
 CALIBRATIONS: Final = ("rest", "six-position", "truth")

@@ -25,9 +25,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..pipeline.model import A, DIVERGED_VAR, P, V
+from ..pipeline.model import DIVERGED_VAR, A, P, V
 
-__all__ = ["A", "DIVERGED_VAR", "P", "V", "AxisKalman", "Step", "process_noise", "rts", "rts_backward", "transition"]
+__all__ = ["DIVERGED_VAR", "A", "AxisKalman", "P", "Step", "V", "process_noise", "rts", "rts_backward", "transition"]
 
 
 @lru_cache(maxsize=64)

@@ -29,10 +29,10 @@ import numpy as np
 from device_sim import scenarios
 from device_sim.sensor import ADC_CODES, Device
 
-from . import zupt
 from ..pipeline.calibration import Calibration
 from ..pipeline.policy import ZuptConfig
 from ..pipeline.units import G0, counts_to_mps2
+from . import zupt
 
 
 @dataclasses.dataclass(frozen=True)

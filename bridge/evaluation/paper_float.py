@@ -24,8 +24,8 @@ from typing import Final
 
 import numpy as np
 
-from .kalman import A, AxisKalman, P
 from ..pipeline.units import G0
+from .kalman import A, AxisKalman, P
 
 DURATION_S: Final = 10.0
 FREQ_HZ: Final = 1.0

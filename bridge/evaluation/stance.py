@@ -39,10 +39,10 @@ from protocol.messages import PROTOCOL_VERSION
 
 from .. import config as config_mod
 from ..pipeline import EstimateKind
-from . import zupt
 from ..pipeline.node import NodePipeline
 from ..pipeline.policy import FOOT, ZuptConfig
 from ..pipeline.units import G0
+from . import zupt
 
 RATE_HZ: Final = 400.0
 GYRO_REST_DPS: Final = 30.0

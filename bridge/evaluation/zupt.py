@@ -46,8 +46,8 @@ from typing import Final
 
 import numpy as np
 
-from .kalman import A, AxisKalman, P, Step, V, rts
 from ..pipeline.policy import LEVEL_BINS, LEVEL_LOG2_LO, LEVEL_LOG2_SPAN, ZuptConfig
+from .kalman import A, AxisKalman, P, Step, V, rts
 
 
 class Event(enum.Enum):

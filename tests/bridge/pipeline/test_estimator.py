@@ -10,8 +10,8 @@ import dataclasses
 
 import numpy as np
 
-from bridge.pipeline.estimator import Estimator
 from bridge.evaluation.kalman import A, AxisKalman, P, V, rts
+from bridge.pipeline.estimator import Estimator
 from bridge.pipeline.params import FilterParams
 from bridge.pipeline.units import counts_to_mps2, mean_counts
 

@@ -13,10 +13,10 @@ import pytest
 
 from bridge import config as config_mod
 from bridge.core.dispatch import Dispatcher
+from bridge.evaluation.kalman import P, Step, V, rts, transition
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import Calibration
 from bridge.pipeline.estimator import STEP_BYTES
-from bridge.evaluation.kalman import P, Step, V, rts, transition
 from bridge.pipeline.node import SMOOTH_STEPS_PER_CALL
 from protocol import Mode, RawSample, Status, StatusFlag
 from tests.support import needs_kernel

@@ -15,8 +15,7 @@ import pytest
 
 from bridge import config as config_mod
 from bridge.errors import ConfigError
-from bridge.evaluation import harness
-from bridge.evaluation import zupt
+from bridge.evaluation import harness, zupt
 from bridge.pipeline import EstimateKind
 from bridge.pipeline.estimator import MotionEstimator
 from bridge.pipeline.policy import zupt_config
