@@ -15,7 +15,7 @@ against the simulator's truth.
   heading   the heading not configured, a random true heading per seed: the learned heading's
             error, its reported sigma, and the travel when it was learned (>= 20 m).
 
-Prints Markdown tables (docs/accuracy.md, "GPS").
+Prints Markdown tables (docs/accuracy.md, "Other measurements").
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ BOOTED and seq back at 0, or seq jumping far back) starts the node again: new ti
 filter, a new rest calibration. A changed period or oversample keeps the calibration and the filter's estimate
 and goes on from the next sample (a new anchor); a changed mode starts a new origin but keeps
 the calibration. Raw nodes first rest-calibrate (calibration.py), waiting for a rest if they
-move (docs/decisions/pipeline.md, "Pipeline input"); position-mode nodes integrate on board, and their
+move (docs/decisions/pipeline.md, "A start in motion"); position-mode nodes integrate on board, and their
 positions enter the filter as position measurements.
 
 Every refused input is counted in PipelineCounters; nothing here raises on remote input (and

@@ -84,7 +84,7 @@ class ZuptConfig:
 #: Settings for a foot-mounted board (`rest_detector = "zupt-foot"`): a stance carries 15-45 mg
 #: of sway and impact ringing (measured on ../shared/data's gait recordings), far above a hand's
 #: tremor, and without a gyroscope a rotating foot's velocity means nothing, so no gate. Chosen
-#: on those two recordings (docs/accuracy.md, "Real stance phases"): not an independent test.
+#: on those two recordings (docs/accuracy.md, "Real recordings"): not an independent test.
 FOOT: Final = ZuptConfig(tremor_mg=18.0, vector_sd=10.0, long_floor_mps2=0.25, exit_factor=4.0, min_rest_s=0.1,
                          max_spread=30.0, gate=False)  # fmt: skip
 
