@@ -196,6 +196,41 @@ def test_every_path_named_exists(rel: str) -> None:
     assert not dead, f"{rel} names what is not in the repository: {dead}"
 
 
+#: a Markdown file followed by the title of one of its sections: `docs/x.md, "Title"`
+SECTION = re.compile(r'((?:\.\./shared/)?[\w./-]+\.md)`?,\s+"([^"]+)"')
+#: named sections that are gone, in files another branch owns; each must still be dead (the
+#: test below fails once it is fixed, so that the entry goes)
+KNOWN_DEAD_SECTIONS = {("bridge/pipeline/estimator.py", "docs/decisions.md", "The zupt detector")}
+
+
+def dead_sections(text: str, root: pathlib.Path = REPO) -> list[tuple[str, str]]:
+    """(file, title) for each `file.md, "Title"` in `text` whose file has no heading that starts
+    with the title (white space folded)."""
+    dead = []
+    for m in SECTION.finditer(text):
+        target, title = m.group(1), " ".join(m.group(2).split())
+        path = root / target
+        if not path.is_file():
+            continue  # the path check above reports it
+        headings = [
+            " ".join(line.lstrip("#").split()) for line in path.read_text().splitlines() if line.startswith("#")
+        ]
+        if not any(h.startswith(title) for h in headings):
+            dead.append((target, title))
+    return dead
+
+
+@pytest.mark.parametrize("rel", _pointer_sources())
+def test_every_section_named_exists(rel: str) -> None:
+    dead = [d for d in dead_sections((REPO / rel).read_text()) if (rel, *d) not in KNOWN_DEAD_SECTIONS]
+    assert not dead, f"{rel} names sections that are not there: {dead}"
+
+
+def test_the_known_dead_sections_are_still_dead() -> None:
+    for rel, target, title in KNOWN_DEAD_SECTIONS:
+        assert (target, title) in dead_sections((REPO / rel).read_text()), f"fixed: drop {rel} from KNOWN_DEAD_SECTIONS"
+
+
 # The checks themselves, on small strings against a small tree, so that they can fail.
 TREE = ["bridge/pipeline/node.py", "docs/decisions.md", "tests/test_layers.py", "protocol/SPEC.md"]
 TREE_DIRS = {"bridge", "bridge/pipeline", "docs", "tests", "protocol"}
@@ -230,6 +265,13 @@ def test_dotted_check_catches_a_module_that_moved() -> None:
     ]
     # a key or a variable of the same spelling is not a pointer
     assert dead_pointers("bridge.state_dir, bridge.proc.pid", TREE, TREE_DIRS) == []
+
+
+def test_section_check_catches_a_section_that_moved(tmp_path: pathlib.Path) -> None:
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs/a.md").write_text("# A\n\n## Smoother memory is bounded\n")
+    text = 'see docs/a.md, "Smoother memory" and `docs/a.md`, "Pipeline\n  input"; docs/none.md, "X"'
+    assert dead_sections(text, tmp_path) == [("docs/a.md", "Pipeline input")]
 
 
 def test_issue_check_catches_a_reference() -> None:
