@@ -304,6 +304,22 @@ def clean_exit(code: int, err_file: pathlib.Path) -> dict[str, Any]:
     return stats
 
 
+def interrupt(proc: Proc) -> int:
+    """SIGINT, again every 2 s until it exits (a signal that finds the loop's wakeup pipe full can
+    be lost: "Exception ignored when trying to write to the signal wakeup fd"); its exit code."""
+    for _ in range(10):
+        proc.proc.send_signal(signal.SIGINT)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.proc.wait(2.0)
+            break
+    return proc.stop(signal.SIGINT)
+
+
+def final_stats(proc: Proc, err: pathlib.Path) -> dict[str, Any]:
+    """A bridge interrupted, its clean exit asserted; its final stats line."""
+    return clean_exit(interrupt(proc), err)
+
+
 async def stats_until(port: int, ok: Callable[[dict[str, Any]], bool], timeout: float = 30.0) -> dict[str, Any]:
     """bridge/stats as the bridge publishes them on the broker at `port`, until ok(stats) holds."""
     async with aiomqtt.Client("127.0.0.1", port) as client:

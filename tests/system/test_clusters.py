@@ -25,13 +25,13 @@ from tests.support import (
     ROOT_USER,
     Proc,
     bridge_config,
+    final_stats,
     free_port,
     needs_nats,
     socketcand_source,
     until,
     until_metrics,
 )
-from tests.system.test_scaling import _final_stats  # SIGINT until it stops, then its stats
 
 HALVES = {"a": (1, 2), "b": (3, 4)}
 #: positions published per node per second: the boards sample at 100 Hz, every DECIMATION-th is
@@ -196,7 +196,7 @@ async def _failover_run(tmp: pathlib.Path, brokers: list[Broker], sub_on: Broker
             return first + (sent[node] - first) // DECIMATION * DECIMATION
 
         await until(lambda: all((n, last(n)) in sub.got for n in sent), 40, "every node's last estimate")
-        stats = {bid: _final_stats(p, tmp / f"{bid}.err")["mqtt"] for bid, p in procs.items()}
+        stats = {bid: final_stats(p, tmp / f"{bid}.err")["mqtt"] for bid, p in procs.items()}
     finally:
         for p in procs.values():
             p.stop()

@@ -10,13 +10,21 @@ import json
 import os
 import pathlib
 import signal
-import subprocess
 from typing import Any
 
 import aiomqtt
 import pytest
 
-from tests.support import PrivateBroker, Proc, bridge_config, free_port, socketcand_source, until, until_metrics
+from tests.support import (
+    PrivateBroker,
+    Proc,
+    bridge_config,
+    free_port,
+    interrupt,
+    socketcand_source,
+    until,
+    until_metrics,
+)
 
 NODE = 7
 
@@ -87,12 +95,7 @@ async def _run_with_fault(tmp: pathlib.Path, fault: str) -> tuple[set[int], int,
         done = await asyncio.to_thread(sim.event, "done", 40)
         last = done["samples"][str(NODE)] - 1
         await until(lambda: last in subs[1].seqs, 20, "the last estimate delivered")
-        for _ in range(10):  # (a SIGINT may be lost: tests/system/test_scaling.py _final_stats)
-            bridge.proc.send_signal(signal.SIGINT)
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                bridge.proc.wait(2.0)
-                break
-        assert bridge.stop(signal.SIGINT) == 0
+        assert interrupt(bridge) == 0
         if fault == "sigstop":  # what the frozen broker took is on its way to its subscriber now
             text = (tmp / "bridge.err").read_text().strip().splitlines()[-1]
             mqtt = json.loads(text)["mqtt"]

@@ -6,17 +6,24 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import contextlib
 import json
 import pathlib
 import signal
-import subprocess
 from typing import Any
 
 import aiomqtt
 import pytest
 
-from tests.support import Collector, PrivateBroker, Proc, bridge_config, free_port, socketcand_source, until
+from tests.support import (
+    Collector,
+    PrivateBroker,
+    Proc,
+    bridge_config,
+    final_stats,
+    free_port,
+    socketcand_source,
+    until,
+)
 
 NODES = (1, 2, 3, 4)
 
@@ -35,21 +42,6 @@ def _bridge_cfg(tmp: pathlib.Path, broker: PrivateBroker, ready: dict[str, Any],
 def _sim(tmp: pathlib.Path, duration: float) -> Proc:
     return Proc("sim", "--transport", "socketcand", "--port", str(free_port()), "--wait-client", "--realtime", "--duration",
                 str(duration), *[a for n in NODES for a in ("--node", str(n))], stderr=tmp / "sim.err")  # fmt: skip
-
-
-def _final_stats(proc: Proc, err: pathlib.Path) -> dict[str, Any]:
-    """SIGINT, again every 2 s: a signal that finds the loop's wakeup pipe full (the bus thread's
-    wake-ups) is lost ("Exception ignored when trying to write to the signal wakeup fd")."""
-    for _ in range(10):
-        proc.proc.send_signal(signal.SIGINT)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.proc.wait(2.0)
-            break
-    code = proc.stop(signal.SIGINT)
-    text = err.read_text()
-    assert code == 0 and "Traceback" not in text, text[-3000:]
-    stats: dict[str, Any] = json.loads(text.strip().splitlines()[-1])
-    return stats
 
 
 def _duplicates(collector: Collector) -> tuple[dict[int, int], int]:
@@ -86,7 +78,7 @@ async def test_two_bridges_on_one_bus_publish_every_node_once(tmp_path: pathlib.
                            stderr=tmp_path / f"{bid}.err") for bid, nodes in halves.items()}  # fmt: skip
         try:
             done = await asyncio.to_thread(sim.event, "done", 40)
-            stats = {bid: _final_stats(p, tmp_path / f"{bid}.err") for bid, p in procs.items()}
+            stats = {bid: final_stats(p, tmp_path / f"{bid}.err") for bid, p in procs.items()}
         finally:
             for p in procs.values():
                 p.stop()
@@ -144,7 +136,7 @@ async def test_a_killed_bridge_s_claims_lapse_with_its_will(tmp_path: pathlib.Pa
                 ]
 
             await until(lambda: all(len(after_kill(n)) > 100 for n in NODES), 20, "the other bridge publishing")
-            stats = _final_stats(procs[other], tmp_path / f"{other}.err")
+            stats = final_stats(procs[other], tmp_path / f"{other}.err")
         finally:
             for p in procs.values():
                 p.stop()
@@ -176,7 +168,7 @@ async def test_a_bridge_id_used_by_two_processes_is_reported(tmp_path: pathlib.P
                           stderr=tmp_path / "second.err")  # fmt: skip
             await until(lambda: "another process claims nodes as bridge same" in (tmp_path / "second.err").read_text(),
                         20, "the reuse logged")  # fmt: skip
-            stats = _final_stats(second, tmp_path / "second.err")
+            stats = final_stats(second, tmp_path / "second.err")
         finally:
             first.stop()
             if second is not None:
@@ -209,7 +201,7 @@ async def test_a_late_earlier_claim_stops_the_bridge_and_its_duplicates_are_coun
                 await client.publish("accelbridge/1/owner", json.dumps(claim).encode(), qos=1, retain=True)
             await until(lambda: "bridge 0 claimed it first" in (tmp_path / "a.err").read_text(), 10, "a lost node 1")
             await asyncio.sleep(1.0)  # (nothing more of node 1 must come)
-            stats = _final_stats(proc, tmp_path / "a.err")
+            stats = final_stats(proc, tmp_path / "a.err")
         finally:
             proc.stop()
     finally:
