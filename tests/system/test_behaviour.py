@@ -25,6 +25,7 @@ from tests.support import (
     PrivateBroker,
     Proc,
     bridge_config,
+    clean_exit,
     read_truth,
     stream_server,
     uart_source,
@@ -253,14 +254,13 @@ async def test_unsupported_protocol_version_publishes_no_estimate(tmp_path: path
     await asyncio.wait_for(subscribed.wait(), 10)
     bridge = Proc("run", "--config", str(cfg), "--duration", "4", stderr=tmp_path / "bridge.err")
     try:
-        assert await asyncio.to_thread(bridge.wait, 30) == 0
+        code = await asyncio.to_thread(bridge.wait, 30)
     finally:
         bridge.stop()
         server.close()
     await until(lambda: collector.topic("accelbridge/bridge/state")[-1:] == [b"offline"], 10, "offline")
     await _cancel(sub)
-    err = (tmp_path / "bridge.err").read_text()
-    assert "Traceback" not in err
+    clean_exit(code, tmp_path / "bridge.err")
     states = [json.loads(p) for p in collector.topic(f"accelbridge/{NODE}/state")]
     assert any(x["state"] == "unsupported" for x in states) and states[-1]["version"] == PROTOCOL_VERSION + 1
     assert states[-1]["counters"]["unsupported"] == 300 and states[-1]["counters"]["samples"] == 0

@@ -20,6 +20,7 @@ from tests.support import (
     PrivateBroker,
     Proc,
     bridge_config,
+    clean_exit,
     cli,
     free_port,
     socketcand_source,
@@ -156,13 +157,11 @@ async def test_corrupt_uart_stream_is_counted_and_resynced(tmp_path: pathlib.Pat
     cfg = _cfg(tmp_path, broker.port, uart_source(f"socket://127.0.0.1:{port}"))
     bridge = Proc("run", "--config", str(cfg), "--duration", "6", stderr=tmp_path / "bridge.err")
     try:
-        assert await asyncio.to_thread(bridge.wait, 30) == 0
+        code = await asyncio.to_thread(bridge.wait, 30)
     finally:
         bridge.stop()
         server.close()
-    err = (tmp_path / "bridge.err").read_text()
-    assert "Traceback" not in err
-    stats = json.loads(err.strip().splitlines()[-1])
+    stats = clean_exit(code, tmp_path / "bridge.err")
     async with aiomqtt.Client("127.0.0.1", broker.port) as client:  # the retained state left at exit
         await client.subscribe("accelbridge/11/state", qos=1)
         async with asyncio.timeout(10):
