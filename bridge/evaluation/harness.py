@@ -15,7 +15,7 @@ then through:
   (e) floor     the white-noise floor: double integration of the measured per-sample noise s_a
                 gives s_a * T^1.5 * sqrt(dt/3) per axis after T seconds of motion; the mean 3-D
                 norm of three such axes is 2*sqrt(2/pi) (about 1.60) times that
-  (f) oracle    with `--oracle-rests`: the rest policy's offline reference (bridge/pipeline/zupt.py's
+  (f) oracle    with `--oracle-rests`: the rest policy's offline reference (bridge/evaluation/zupt.py's
                 tracker) told the simulator's true rests and the true gravity at each
                 (bridge/evaluation/oracle.py): every rest decision right; every method is also
                 shown against it
@@ -48,11 +48,11 @@ from ..core.dispatch import Dispatcher
 from ..errors import UsageError
 from ..pipeline import EstimateKind, NodePipeline
 from ..pipeline.calibration import Calibration, CalibrationStore
-from ..pipeline.kalman import A, AxisKalman
 from ..pipeline.policy import policy_for
 from ..pipeline.six_position import FaceCollector
 from ..pipeline.units import G0, counts_to_mps2, integrator_to_m, mean_counts
 from . import oracle
+from .kalman import A, AxisKalman
 
 DEFAULT_RATES: Final = (1, 5, 10, 25, 50, 100, 500, 1000)
 CALIBRATIONS: Final = ("rest", "six-position", "truth")

@@ -1,4 +1,4 @@
-"""Live behaviour no system test reached before (issue 16): fixes and host commands over MQTT, a
+"""Live behaviour no other system test reaches: fixes and host commands over MQTT, a
 mode change mid-stream, POSITION mode end to end, the /smoothed topic, a protocol version the
 bridge does not speak. Real simulator processes, a private Mosquitto, a real subscriber."""
 
@@ -25,6 +25,7 @@ from tests.support import (
     PrivateBroker,
     Proc,
     bridge_config,
+    clean_exit,
     read_truth,
     stream_server,
     uart_source,
@@ -75,7 +76,7 @@ async def _session(tmp: pathlib.Path, broker: PrivateBroker, *sim_args: str, dur
             done = await asyncio.to_thread(sim.event, "done", duration + 30)
             # SIGINT only once the bridge has closed the link the board dropped and is retrying: a
             # SIGINT that meets the close is swallowed (asyncio.wait_for in sources.py, Python
-            # 3.11) and the bridge never exits; reported in issue 16's notes, not this test's subject
+            # 3.11) and the bridge never exits; not this test's subject
             log = tmp / "bridge.err"
             await until(lambda: log.read_text().count("source uart0:") >= 3, 10, "the bridge retrying the link")
             code = bridge.stop(signal.SIGINT)
@@ -253,14 +254,13 @@ async def test_unsupported_protocol_version_publishes_no_estimate(tmp_path: path
     await asyncio.wait_for(subscribed.wait(), 10)
     bridge = Proc("run", "--config", str(cfg), "--duration", "4", stderr=tmp_path / "bridge.err")
     try:
-        assert await asyncio.to_thread(bridge.wait, 30) == 0
+        code = await asyncio.to_thread(bridge.wait, 30)
     finally:
         bridge.stop()
         server.close()
     await until(lambda: collector.topic("accelbridge/bridge/state")[-1:] == [b"offline"], 10, "offline")
     await _cancel(sub)
-    err = (tmp_path / "bridge.err").read_text()
-    assert "Traceback" not in err
+    clean_exit(code, tmp_path / "bridge.err")
     states = [json.loads(p) for p in collector.topic(f"accelbridge/{NODE}/state")]
     assert any(x["state"] == "unsupported" for x in states) and states[-1]["version"] == PROTOCOL_VERSION + 1
     assert states[-1]["counters"]["unsupported"] == 300 and states[-1]["counters"]["samples"] == 0

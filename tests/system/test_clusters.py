@@ -12,7 +12,6 @@ import collections
 import contextlib
 import json
 import pathlib
-import shutil
 import subprocess
 import time
 from collections.abc import Iterator
@@ -22,19 +21,18 @@ import pytest
 
 from tests.support import (
     MOSQUITTO,
+    NATS,
     ROOT_USER,
     Proc,
     bridge_config,
+    final_stats,
     free_port,
-    needs,
+    needs_nats,
     socketcand_source,
     until,
     until_metrics,
 )
-from tests.system.test_scaling import _final_stats  # SIGINT until it stops, then its stats
 
-NATS = shutil.which("nats-server") or "/usr/sbin/nats-server"
-needs_nats = needs(pathlib.Path(NATS).exists(), "nats-server is not installed (tools/ensure_nats.sh installs it)")
 HALVES = {"a": (1, 2), "b": (3, 4)}
 #: positions published per node per second: the boards sample at 100 Hz, every DECIMATION-th is
 #: published (at 100 Hz per node, a NATS node on a loaded 2-core machine kept its QoS 1 stores
@@ -74,6 +72,18 @@ class Broker:
 
 
 @contextlib.contextmanager
+def _running(brokers: list[Broker]) -> Iterator[None]:
+    """Each broker started; on the way out each one stopped (those that started)."""
+    try:
+        for b in brokers:
+            b.start()
+        yield
+    finally:
+        for b in brokers:
+            b.stop()
+
+
+@contextlib.contextmanager
 def nats_cluster(tmp: pathlib.Path, size: int = 3) -> Iterator[list[Broker]]:
     ports = [(free_port(), free_port(), free_port()) for _ in range(size)]  # client, route, mqtt
     brokers = []
@@ -87,13 +97,8 @@ cluster {{ name: accelbridge, listen: 127.0.0.1:{ports[i][1]}, routes: [{routes}
 mqtt {{ listen: 127.0.0.1:{mqtt}, stream_replicas: 3, consumer_replicas: 3 }}
 """)
         brokers.append(Broker([NATS, "-c", str(conf)], tmp / f"nats{i}.log", mqtt))
-    try:
-        for b in brokers:
-            b.start()
+    with _running(brokers):
         yield brokers
-    finally:
-        for b in brokers:
-            b.stop()
 
 
 @contextlib.contextmanager
@@ -107,13 +112,8 @@ def mosquitto_pair(tmp: pathlib.Path) -> Iterator[list[Broker]]:
                                     "cleansession true\nrestart_timeout 1\n")  # fmt: skip
         conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n{ROOT_USER}{bridge}")
         brokers.append(Broker([MOSQUITTO, "-c", str(conf)], tmp / f"mosquitto{i}.log", port))
-    try:
-        for b in brokers:
-            b.start()
+    with _running(brokers):
         yield brokers
-    finally:
-        for b in brokers:
-            b.stop()
 
 
 async def _connectable(port: int, deadline: float) -> None:
@@ -196,7 +196,7 @@ async def _failover_run(tmp: pathlib.Path, brokers: list[Broker], sub_on: Broker
             return first + (sent[node] - first) // DECIMATION * DECIMATION
 
         await until(lambda: all((n, last(n)) in sub.got for n in sent), 40, "every node's last estimate")
-        stats = {bid: _final_stats(p, tmp / f"{bid}.err")["mqtt"] for bid, p in procs.items()}
+        stats = {bid: final_stats(p, tmp / f"{bid}.err")["mqtt"] for bid, p in procs.items()}
     finally:
         for p in procs.values():
             p.stop()
