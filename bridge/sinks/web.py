@@ -15,8 +15,18 @@ Every request's Host header must name this server (the bound address, localhost 
 with its own name and is refused (`web_refused_host`). A WebSocket upgrade that carries an
 Origin must come from this server's own origin (`web_refused_origin`); browsers always send one,
 so no other site's page can read the feed. At most `web.max_clients` feeds at once
-(`web_refused_full`). Messages from the page are small JSON objects (MESSAGE_MAX bytes);
-anything else is counted (`web_bad_messages`) and the connection closed.
+(`web_refused_full`).
+
+Every connection must deliver its request's head (the request line and headers) within
+`head_deadline_s` of connecting, whatever it sends meanwhile (a client sending a byte a minute
+gains nothing), and each later request's head within twice that of the last answer (aiohttp's
+keep-alive timer); else it is cut (`web_heads_timed_out`). At most MAX_PENDING_HEADS connections
+wait for their head at once: past that the oldest is cut (`web_heads_evicted`), so half-sent
+requests cannot hold every file descriptor. aiohttp has no such deadline on a connection's first
+request in every version this package allows, hence ours, at the transport.
+
+Messages from the page are small JSON objects (MESSAGE_MAX bytes); anything else is counted
+(`web_bad_messages`) and the connection closed.
 
 The page is read-only. With `commands.enabled` the bridge makes a token at start and logs the
 page's URL with it; a command from the page must carry it (`web_commands_refused_token`) and
@@ -54,6 +64,11 @@ CLIENT_QUEUE: Final = 8  # frames waiting per client; the oldest go first (count
 SEND_DEADLINE_S: Final = 5.0  # one frame's write; a client slower than this is cut off
 HEARTBEAT_S: Final = 5.0  # WebSocket ping period; no pong within half of it: cut off
 MESSAGE_MAX: Final = 4096  # bytes of one message from the page
+#: a connection's request head must arrive within this of connecting (or of the last answer)
+HEAD_DEADLINE_S: Final = 10.0
+#: connections waiting for their request head at once; past this the oldest is cut
+MAX_PENDING_HEADS: Final = 256
+LISTEN_BACKLOG: Final = 1024
 #: the socket's send buffer for a feed: what a client that stops reading can hold up in the kernel
 #: before its writes block (and then its deadline runs)
 SEND_BUFFER: Final = 65536
@@ -106,8 +121,12 @@ class WebSink:
     cancelled, `close()` stops serving. `counters` is the service's own Counter (its stats)."""
 
     def __init__(self, config: WebConfig, *, counters: Counter[str], states: States, commands_enabled: bool,
-                 admit: CommandHook | None = None, on_command: CommandHook | None = None) -> None:  # fmt: skip
+                 admit: CommandHook | None = None, on_command: CommandHook | None = None,
+                 head_deadline_s: float = HEAD_DEADLINE_S) -> None:  # fmt: skip
+        if not head_deadline_s > 0:
+            raise ValueError(f"head_deadline_s must be positive, not {head_deadline_s!r}")
         self.config = config
+        self.head_deadline_s = head_deadline_s
         self.counters = counters
         self.states = states
         self.truth: Truth | None = None  # the demo's simulator truth, by (node, seq)
@@ -118,6 +137,10 @@ class WebSink:
         self._dirty: set[int] = set()
         self._clients: set[_Client] = set()
         self._runner: Any = None
+        self._server: asyncio.Server | None = None
+        #: connections still without their first request's head, oldest first, with their deadline
+        self._pending: dict[Any, asyncio.TimerHandle] = {}
+        self._evicted: set[Any] = set()  # cut at the loop's next turn unless their head comes first
         self.port = config.port
         self._hosts: frozenset[str] = frozenset()
         self._assets: dict[str, tuple[bytes, str]] = {}
@@ -151,17 +174,21 @@ class WebSink:
         app.router.add_get("/style.css", self._asset)
         app.router.add_get("/feed", self._feed)
         app.router.add_get("/stats.json", self._stats)
-        runner = web.AppRunner(app, access_log=None, handle_signals=False)
+        # keepalive_timeout: a kept-alive connection's next request head within twice the deadline
+        # of the last answer (aiohttp's keep-alive timer; newer aiohttp also starts it at connect:
+        # twice, so that ours, counted, cuts a first head first)
+        runner = web.AppRunner(app, access_log=None, handle_signals=False, keepalive_timeout=2 * self.head_deadline_s)
         await runner.setup()
-        site = web.TCPSite(runner, self.config.host, self.config.port, backlog=1024, reuse_address=True)
-        try:
-            await site.start()
-        except OSError as exc:
-            await runner.cleanup()
-            raise UsageError(f"web.port {self.config.port} on {self.config.host}: {exc.strerror or exc}") from None
         self._runner = runner
-        if runner.addresses:  # the bound port (port 0: one the kernel chose)
-            self.port = int(runner.addresses[0][1])
+        try:  # our own listener (not web.TCPSite): each connection's head deadline starts at connect
+            self._server = await asyncio.get_running_loop().create_server(
+                self._protocol, self.config.host, self.config.port, backlog=LISTEN_BACKLOG, reuse_address=True
+            )
+        except OSError as exc:
+            await self.close()
+            raise UsageError(f"web.port {self.config.port} on {self.config.host}: {exc.strerror or exc}") from None
+        if self._server.sockets:  # the bound port (port 0: one the kernel chose)
+            self.port = int(self._server.sockets[0].getsockname()[1])
         self._hosts = allowed_hosts(self.config, self.port)
         log.info("web page on %s", self.url)
         if self.token is not None:
@@ -186,10 +213,50 @@ class WebSink:
                 self._broadcast(frame)
 
     async def close(self) -> None:
+        server, self._server = self._server, None
+        if server is not None:
+            server.close()  # no new connections; runner.cleanup() closes those there are
+        for handle in self._pending.values():
+            handle.cancel()
+        self._pending.clear()
+        self._evicted.clear()
         if self._runner is not None:
             runner, self._runner = self._runner, None
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(runner.cleanup(), 5.0)
+
+    # --- connections ------------------------------------------------------------------------------
+
+    def _protocol(self) -> Any:
+        """aiohttp's protocol for a new connection, with its head deadline (and room for it)."""
+        proto = self._runner.server()
+        loop = asyncio.get_running_loop()
+        while len(self._pending) >= MAX_PENDING_HEADS:
+            oldest = next(iter(self._pending))
+            self._pending.pop(oldest).cancel()
+            self._evicted.add(oldest)
+            # call_soon: one accepted in this same turn of the loop gets its transport first
+            loop.call_soon(self._evict, oldest)
+        self._pending[proto] = loop.call_later(self.head_deadline_s, self._cut, proto, "web_heads_timed_out")
+        return proto
+
+    def _cut(self, proto: Any, counter: str) -> None:
+        self._pending.pop(proto, None)
+        transport = proto.transport  # None: closed already (aiohttp's BaseProtocol clears it)
+        if transport is not None:
+            transport.abort()
+            self.counters[counter] += 1
+
+    def _evict(self, proto: Any) -> None:
+        if proto in self._evicted:
+            self._evicted.discard(proto)
+            self._cut(proto, "web_heads_evicted")
+
+    def _head_arrived(self, request: Any) -> None:
+        self._evicted.discard(request.protocol)
+        handle = self._pending.pop(request.protocol, None)
+        if handle is not None:
+            handle.cancel()
 
     # --- frames -----------------------------------------------------------------------------------
 
@@ -230,6 +297,7 @@ class WebSink:
     def _host_check(self, web: Any) -> Any:
         @web.middleware  # type: ignore[untyped-decorator]
         async def check(request: Any, handler: Any) -> Any:
+            self._head_arrived(request)
             host = (request.headers.get("Host") or "").lower()
             if host not in self._hosts:
                 self.counters["web_refused_host"] += 1
