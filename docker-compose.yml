@@ -1,7 +1,8 @@
 # mosquitto + two simulated boards (one over socketcand, one over UART-over-TCP) + the bridge.
 #   docker compose up --build
 #   mosquitto_sub -h 127.0.0.1 -t 'accelbridge/#' -v
-# Only the broker's port is published, and only on the host's loopback.
+#   the live page: http://127.0.0.1:8080/
+# Only the broker's and the page's ports are published, and only on the host's loopback.
 services:
   mosquitto:
     image: eclipse-mosquitto:2
@@ -25,6 +26,8 @@ services:
     build: .
     command: ["run", "--config", "/app/config/bridge.compose.toml"]
     depends_on: [mosquitto, sim-can, sim-uart]
+    ports:
+      - "127.0.0.1:8080:8080"  # the live page ([web] in config/bridge.compose.toml)
     volumes:
       - bridge-state:/state
     restart: unless-stopped

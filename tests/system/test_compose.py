@@ -1,10 +1,13 @@
 """docker-compose.yml cannot run here (no Docker): check that it parses, that every command it
-runs is a valid `accelbridge` command line, and that the files it relies on exist and validate."""
+runs is a valid `accelbridge` command line, that the files it relies on exist and validate, and
+that the image installs the extras those commands and configurations need."""
 
 from __future__ import annotations
 
 import pathlib
 import re
+import shlex
+import tomllib
 
 import pytest
 import yaml
@@ -51,3 +54,68 @@ def test_only_loopback_is_published() -> None:
     for svc in COMPOSE["services"].values():
         for port in svc.get("ports", []):
             assert str(port).startswith("127.0.0.1:"), port
+
+
+PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())
+
+
+def _pip(verb: str) -> list[str]:
+    """The requirement arguments of the Dockerfile's `pip <verb>` (its RUN lines, continuations joined)."""
+    text = (REPO / "Dockerfile").read_text().replace("\\\n", " ")
+    found = []
+    for line in text.splitlines():
+        if line.startswith("RUN "):
+            for command in line[4:].split("&&"):
+                words = shlex.split(command)
+                at = next((i for i in range(len(words) - 1) if words[i] == "pip" and words[i + 1] == verb), None)
+                if at is not None:
+                    skip_next = False
+                    for word in words[at + 2 :]:
+                        if skip_next:
+                            skip_next = False
+                        elif word in ("--wheel-dir", "--find-links", "-w", "-f"):
+                            skip_next = True
+                        elif not word.startswith("-"):
+                            found.append(word)
+    return found
+
+
+def _extras(requirement: str) -> set[str]:
+    m = re.fullmatch(r"[^\[]*\[([^\]]*)\]", requirement)
+    return {x.strip() for x in m.group(1).split(",")} if m else set()
+
+
+def _needed(argv: list[str]) -> set[str]:
+    """The extras a compose service's command needs: the demo's live page, or what its config turns on."""
+    args = build_parser().parse_args(argv)
+    need: set[str] = set()
+    if args.command == "demo" and not args.no_web:
+        need.add("web")
+    if getattr(args, "config", None) is not None:
+        cfg = config_mod.load(REPO / pathlib.Path(str(args.config)).relative_to("/app"))
+        if cfg.web.enabled:
+            need.add("web")
+        if cfg.foxglove.enabled or cfg.mcap is not None:
+            need.add("foxglove")
+    return need
+
+
+def test_the_image_installs_the_extras_its_services_need() -> None:
+    built, installed = _pip("wheel"), _pip("install")
+    assert len(built) == 1 and len(installed) == 1, (built, installed)
+    assert built[0].startswith("."), built  # the project, from the build stage's copy
+    assert installed[0].split("[")[0] == PYPROJECT["project"]["name"], installed
+    extras = _extras(installed[0])
+    assert _extras(built[0]) == extras  # the wheels of every dependency the install takes are built
+    assert extras <= set(PYPROJECT["project"]["optional-dependencies"]), extras
+    needed = set().union(*(_needed(svc["command"]) for svc in BUILT.values()))
+    assert "web" in needed  # bridge.compose.toml turns the live page on
+    assert needed <= extras, f"the image lacks {needed - extras}"
+    assert "--no-index" in (REPO / "Dockerfile").read_text()  # the runtime stage installs what was built
+
+
+def test_the_page_is_published_on_loopback_where_the_config_serves_it() -> None:
+    args = build_parser().parse_args(BUILT["bridge"]["command"])
+    cfg = config_mod.load(REPO / pathlib.Path(str(args.config)).relative_to("/app"))
+    assert cfg.web.enabled and cfg.web.host == "0.0.0.0"  # inside the container, for the port mapping
+    assert f"127.0.0.1:{cfg.web.port}:{cfg.web.port}" in BUILT["bridge"].get("ports", [])
