@@ -21,8 +21,8 @@ Every connection must deliver its request's head (the request line and headers) 
 `head_deadline_s` of connecting, whatever it sends meanwhile (a client sending a byte a minute
 gains nothing), and each later request's head within twice that of the last answer (aiohttp's
 keep-alive timer); else it is cut (`web_heads_timed_out`). At most MAX_PENDING_HEADS connections
-wait for their head at once: past that the oldest is cut (`web_heads_evicted`), so half-sent
-requests cannot hold every file descriptor. aiohttp has no such deadline on a connection's first
+wait for their head at once: past that the oldest is cut (`web_heads_evicted`) once it has waited
+EVICT_AFTER_S, so half-sent requests cannot hold every file descriptor. aiohttp has no such deadline on a connection's first
 request in every version this package allows, hence ours, at the transport.
 
 Messages from the page are small JSON objects (MESSAGE_MAX bytes); anything else is counted
@@ -66,8 +66,10 @@ HEARTBEAT_S: Final = 5.0  # WebSocket ping period; no pong within half of it: cu
 MESSAGE_MAX: Final = 4096  # bytes of one message from the page
 #: a connection's request head must arrive within this of connecting (or of the last answer)
 HEAD_DEADLINE_S: Final = 10.0
-#: connections waiting for their request head at once; past this the oldest is cut
-MAX_PENDING_HEADS: Final = 256
+#: connections waiting for their request head at once; past this the oldest is cut, if it has
+#: waited EVICT_AFTER_S (a burst of real clients, whose heads are on their way, is not cut)
+MAX_PENDING_HEADS: Final = 1024
+EVICT_AFTER_S: Final = 1.0
 LISTEN_BACKLOG: Final = 1024
 #: the socket's send buffer for a feed: what a client that stops reading can hold up in the kernel
 #: before its writes block (and then its deadline runs)
@@ -139,7 +141,7 @@ class WebSink:
         self._runner: Any = None
         self._server: asyncio.Server | None = None
         #: connections still without their first request's head, oldest first, with their deadline
-        self._pending: dict[Any, asyncio.TimerHandle] = {}
+        self._pending: dict[Any, tuple[float, asyncio.TimerHandle]] = {}
         self._evicted: set[Any] = set()  # cut at the loop's next turn unless their head comes first
         self.port = config.port
         self._hosts: frozenset[str] = frozenset()
@@ -216,7 +218,7 @@ class WebSink:
         server, self._server = self._server, None
         if server is not None:
             server.close()  # no new connections; runner.cleanup() closes those there are
-        for handle in self._pending.values():
+        for _, handle in self._pending.values():
             handle.cancel()
         self._pending.clear()
         self._evicted.clear()
@@ -231,13 +233,17 @@ class WebSink:
         """aiohttp's protocol for a new connection, with its head deadline (and room for it)."""
         proto = self._runner.server()
         loop = asyncio.get_running_loop()
+        now = loop.time()
         while len(self._pending) >= MAX_PENDING_HEADS:
-            oldest = next(iter(self._pending))
-            self._pending.pop(oldest).cancel()
+            oldest, (since, handle) = next(iter(self._pending.items()))
+            if now - since < EVICT_AFTER_S:
+                break
+            del self._pending[oldest]
+            handle.cancel()
             self._evicted.add(oldest)
             # call_soon: one accepted in this same turn of the loop gets its transport first
             loop.call_soon(self._evict, oldest)
-        self._pending[proto] = loop.call_later(self.head_deadline_s, self._cut, proto, "web_heads_timed_out")
+        self._pending[proto] = (now, loop.call_later(self.head_deadline_s, self._cut, proto, "web_heads_timed_out"))
         return proto
 
     def _cut(self, proto: Any, counter: str) -> None:
@@ -254,9 +260,9 @@ class WebSink:
 
     def _head_arrived(self, request: Any) -> None:
         self._evicted.discard(request.protocol)
-        handle = self._pending.pop(request.protocol, None)
-        if handle is not None:
-            handle.cancel()
+        pending = self._pending.pop(request.protocol, None)
+        if pending is not None:
+            pending[1].cancel()
 
     # --- frames -----------------------------------------------------------------------------------
 

@@ -131,6 +131,7 @@ async def test_half_sent_requests_past_the_bound_cut_the_oldest(sink: WebSink, m
 
     sink.head_deadline_s = WAIT_S * 2  # only the bound cuts here
     monkeypatch.setattr(web, "MAX_PENDING_HEADS", 4)
+    monkeypatch.setattr(web, "EVICT_AFTER_S", 0.0)
     conns = []
     try:
         for _ in range(6):
@@ -147,6 +148,22 @@ async def test_half_sent_requests_past_the_bound_cut_the_oldest(sink: WebSink, m
         assert all(not r.at_eof() for r, _ in conns[2:])  # the newer ones still wait
         assert (await _get(sink.port)).startswith(b"HTTP/1.1 200")  # a whole request gets in
         assert sink.counters["web_heads_evicted"] == 3  # (and took the place of the oldest left)
+    finally:
+        for _, writer in conns:
+            writer.close()
+
+
+async def test_a_burst_of_fresh_connections_is_not_cut_by_the_bound(
+    sink: WebSink, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    sink.head_deadline_s = WAIT_S * 2
+    monkeypatch.setattr(web, "MAX_PENDING_HEADS", 4)
+    monkeypatch.setattr(web, "EVICT_AFTER_S", WAIT_S * 2)  # none has waited that long
+    conns = [await asyncio.open_connection("127.0.0.1", sink.port) for _ in range(8)]
+    try:
+        answers = await asyncio.gather(*(_get(sink.port) for _ in range(8)))
+        assert all(a.startswith(b"HTTP/1.1 200") for a in answers)
+        assert sink.counters["web_heads_evicted"] == 0
     finally:
         for _, writer in conns:
             writer.close()
