@@ -440,7 +440,7 @@ def main() -> int:
         sections.append(("7. Where the time goes: replay under cProfile", replay_prof))
         print(table(pipe_prof), flush=True)
         if not args.skip_web:
-            sections.append(("8. The live page: frame time with 64 nodes (p95 requestAnimationFrame interval, 10 s, headless Chromium --disable-gpu; target p95 < 33 ms)",
+            sections.append(("8. The live page: frame time with 64 nodes (p95 requestAnimationFrame interval, 10 s, headless Chromium --disable-gpu; target p95 < 33 ms) and a frame's CPU (renderer main thread from a trace; all of Chromium from /proc)",
                              [_web_page()]))  # fmt: skip
             print(table(sections[-1][1]), flush=True)
     cpu = next((line.split(":", 1)[1].strip() for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines()
