@@ -8,8 +8,9 @@
 //   pass over at most TRACE_POINTS points, on a copy of the static layer (plot frames) made once;
 // - a card is drawn only when it changed, is on screen, and was last drawn PLOT_MS ago; at most
 //   DRAWS_PER_FRAME cards a frame, least recently drawn first, so the work spreads over frames;
-// - text is written only when it differs, into boxes of fixed size (`contain: strict` in
-//   style.css), so a new figure lays out its own box and nothing else; the layout is never read;
+// - text is written only when it differs; the figures of each estimate go into a box of fixed
+//   size (`contain: strict` in style.css), so a new figure lays out that box and nothing else;
+//   the layout is never read;
 // - cards off screen are skipped by the browser (`content-visibility: auto`) and by this script.
 "use strict";
 const WINDOW_S = 30;          // height and speed plots, and the top view's trace
@@ -78,15 +79,18 @@ function card(id) {
   const h = el("h2", {}, `node ${id}`);
   const st = el("span", { class: "state", "data-state": "" }, "?");
   h.append(st);
-  const dl = el("dl");
+  // the figures that change with every estimate in a box of fixed size; the states (at most once
+  // a second, and only when they differ) below it, free to grow
+  const fast = el("dl", { class: "fast" }), slow = el("dl", { class: "slow" });
   const fields = {};
   for (const name of ["position", "std (1σ)", "speed", "calibration", "link", "counters"]) {
+    const dl = ["calibration", "link", "counters"].includes(name) ? slow : fast;
     dl.append(el("dt", {}, name));
     fields[name] = el("dd", {}, "-");
     dl.append(fields[name]);
   }
   const canvas = el("canvas", { width: String(W * DPR), height: String(H * DPR) });
-  sec.append(h, dl, canvas);
+  sec.append(h, fast, slow, canvas);
   if (commands && token) {
     const box = el("div", { class: "cmd" });
     for (const name of ["stop", "start", "recalibrate"]) {
