@@ -6,8 +6,9 @@ node (moving in circles, a rest every few seconds). Two figures, because the mac
   is wall-clock time and so also measures every other process this machine runs;
 - what a frame costs in CPU, which does not depend on the load: the renderer main thread's CPU
   time per frame from a Chromium trace (thread time, p50 and p95 over `--trace-seconds`; tracing
-  slows the page a little, so this phase is apart from the first), and every Chromium process's
-  CPU time (/proc) divided by the frames drawn in the first phase.
+  slows the page a little, so this phase is apart from the first), every Chromium thread's CPU
+  share in the traced span, and every Chromium process's CPU time (/proc) divided by the frames
+  drawn in the first phase.
 
     .venv/bin/python -m benchmarks.web_page [--nodes 64] [--seconds 10] [--trace-seconds 5]
         [--assets DIR]   # another copy of bridge/sinks/web_page/ (an A/B of the page alone)
@@ -41,6 +42,8 @@ TRACE_CATEGORIES = ["toplevel", "devtools.timeline"]
 PHASES = {"script": ("FunctionCall", "EvaluateScript", "v8.callFunction", "TimerFire"),
           "style": ("UpdateLayoutTree",), "layout": ("Layout",), "paint": ("Paint", "PaintImage"),
           "layerize": ("Layerize", "PrePaint")}  # fmt: skip
+#: a thread's top-level task, on Chromium's own threads and on its thread pools
+TOP_LEVEL = ("ThreadControllerImpl::RunTask", "ThreadPool_RunTask")
 
 
 async def _feed(sink: WebSink, nodes: int, stop: asyncio.Event) -> None:
@@ -120,7 +123,12 @@ def frame_costs(trace: dict[str, Any]) -> dict[str, Any]:
     for name, kinds in PHASES.items():
         ms = sum(e.get("tdur", 0) for e in on_main if e["name"] in kinds and span[0] <= e["ts"] < span[1]) / 1000.0
         phases[f"{name}_ms_per_frame"] = round(ms / len(per_frame), 2)
+    # every thread's top-level tasks in the same span: what all of Chromium asked of the CPU, which
+    # beside a low frame rate says the frames waited for the scheduler rather than for work
+    busy_us = sum(e.get("tdur", 0) for e in events if e.get("ph") == "X" and e["name"] in TOP_LEVEL
+                  and span[0] <= e["ts"] < span[1])  # fmt: skip
     return {"traced_frames": len(per_frame), "traced_fps": round(len(per_frame) / ((span[1] - span[0]) / 1e6), 1),
+            "traced_chromium_cpu_pct": round(100 * busy_us / (span[1] - span[0])),
             "main_cpu_p50_ms": round(float(np.percentile(per_frame, 50)), 2),
             "main_cpu_p95_ms": round(float(np.percentile(per_frame, 95)), 2), **phases}  # fmt: skip
 

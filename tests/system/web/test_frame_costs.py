@@ -33,6 +33,7 @@ def test_cpu_per_frame_is_the_thread_time_of_the_tasks_between_two_frames() -> N
     assert costs["main_cpu_p95_ms"] == pytest.approx(3.95)
     assert costs["layout_ms_per_frame"] == pytest.approx(0.25)
     assert costs["traced_fps"] == pytest.approx(60.0, abs=0.1)
+    assert costs["traced_chromium_cpu_pct"] == round(100 * (1000 + 2000 + 4000 + 9000) / 33_333)  # every thread
 
 
 def test_a_trace_without_the_page_gives_nothing() -> None:
