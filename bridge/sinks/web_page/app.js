@@ -199,7 +199,7 @@ function connect() {
 }
 
 // the ring's indices, oldest first, within the window ending at the latest estimate
-function window_(n) {
+function inWindow(n) {
   const t1 = n.latest.t, out = [];
   for (let k = 0; k < n.count; k++) {
     const i = (n.head + TRACE_POINTS - n.count + k) % TRACE_POINTS;
@@ -226,7 +226,7 @@ function draw(n) {
   g.drawImage(staticLayer, 0, 0);
   g.setTransform(DPR, 0, 0, DPR, 0, 0);
   if (!e) return;
-  const idx = window_(n);
+  const idx = inWindow(n);
   g.lineWidth = 1;
   g.font = "10px sans-serif";
   // top view: a square scale that holds the trace, the truth and the 2-sigma ring
@@ -236,7 +236,7 @@ function draw(n) {
     const x = n.x[i], y = n.y[i], z = n.z[i], tx = n.tx[i], ty = n.ty[i], tz = n.tz[i];
     if (x < x0) x0 = x; if (x > x1) x1 = x; if (y < y0) y0 = y; if (y > y1) y1 = y;
     if (z < z0) z0 = z; if (z > z1) z1 = z; if (n.v[i] > v1) v1 = n.v[i];
-    if (tx === tx) { if (tx < x0) x0 = tx; if (tx > x1) x1 = tx; if (ty < y0) y0 = ty; if (ty > y1) y1 = ty; if (tz < z0) z0 = tz; if (tz > z1) z1 = tz; }
+    if (!Number.isNaN(tx)) { if (tx < x0) x0 = tx; if (tx > x1) x1 = tx; if (ty < y0) y0 = ty; if (ty > y1) y1 = ty; if (tz < z0) z0 = tz; if (tz > z1) z1 = tz; }
   }
   const span = Math.max(0.2, x1 - x0, y1 - y0) * 1.15, s = TOP_H / span;
   const cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
