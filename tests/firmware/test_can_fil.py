@@ -18,6 +18,7 @@ from typing import Any
 
 import aiomqtt
 import can
+import numpy as np
 import pytest
 
 from protocol import (
