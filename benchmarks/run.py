@@ -259,7 +259,10 @@ def _rss_mb(pid: int) -> float:
     return 0.0
 
 
-async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path) -> dict[str, Any]:
+async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path, *, reader: str = "",
+               event_loop: str = "") -> dict[str, Any]:  # fmt: skip
+    """`reader` and `event_loop`: the socketcand source's `options.reader` and `bridge.event_loop`
+    (the defaults when empty; benchmarks/links.py compares them)."""
 
     from tests.support import PrivateBroker, Proc, bridge_config, free_port, socketcand_source
 
@@ -278,7 +281,8 @@ async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path) ->
                "--realtime", stderr=tmp / "sim.err")  # fmt: skip
     ready = sim.event("ready")
     cfg = bridge_config(tmp / f"bridge-{nodes}-{period_us}.toml", broker.url,
-                        socketcand_source(ready["port"], ready["channel"]))  # fmt: skip
+                        socketcand_source(ready["port"], ready["channel"], reader=reader),
+                        bridge=f'event_loop = "{event_loop}"\n' if event_loop else "")  # fmt: skip
     # mosquitto_sub (C) subscribes and stamps each message on arrival: the latency is then the
     # bridge's and the broker's, not also a Python subscriber's
     received = tmp / "received.txt"

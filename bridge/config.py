@@ -331,6 +331,12 @@ class HomeAssistantConfig:
     rate_hz: float = 1.0  # the entities' state topic (<base>/<node>/ha): at most this often per node
 
 
+EVENT_LOOPS: Final = ("auto", "asyncio", "uvloop")
+#: `options.reader` of a socketcand source: on the event loop (bridge/sources/socketcand_loop.py),
+#: or python-can's Notifier thread on bridge/sources/socketcand.py's bus
+SOCKETCAND_READERS: Final = ("loop", "notifier")
+
+
 @dataclass(frozen=True, slots=True)
 class SourceConfig:
     type: str  # "can" or "uart"
@@ -396,6 +402,9 @@ class Config:
     log_format: str = "text"
     metrics_port: int | None = None
     smoother_total_mb: float = 256.0  # all nodes' smoother histories, MB, 1 to 65536 (decisions/pipeline.md)
+    #: the event loop `run` serves on: uvloop where installed (auto), or the one named
+    #: (docs/decisions/loop-native-links.md)
+    event_loop: str = "auto"
     geodetic: GeodeticConfig | None = None  # nodes with a geodetic frame (bridge/geodetic_config.py), or None
     web: WebConfig = WebConfig()
     foxglove: FoxgloveConfig = FoxgloveConfig()
@@ -690,6 +699,10 @@ def _source(t: Table, index: int, names: set[str], base_dir: pathlib.Path) -> So
             raise ConfigError(f"{t.key('interface')}: udp_multicast is not supported (it leaves the host)")
         if interface is not None and (problem := can_interface_problem(interface)) is not None:
             raise ConfigError(f"{t.key('interface')}: {problem}")
+        if "reader" in options and (interface != "socketcand" or options["reader"] not in SOCKETCAND_READERS):
+            raise ConfigError(f"{t.key('options')}.reader: "
+                              + (f"must be one of {', '.join(map(repr, SOCKETCAND_READERS))} (got {options['reader']!r})"
+                                 if interface == "socketcand" else "only for interface = \"socketcand\""))  # fmt: skip
         t.done()
         if nodes and "can_filters" in options:
             raise ConfigError(f"{t.key('options')}.can_filters: nodes sets the filters; give one or the other")
@@ -815,6 +828,8 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path("."), *,
     smoother_total_mb = bridge.get(
         "smoother_total_mb", float, Config().smoother_total_mb, _in("bridge.smoother_total_mb")
     )
+    event_loop = bridge.get("event_loop", str, Config().event_loop,
+                            lambda v: None if v in EVENT_LOOPS else "must be auto, asyncio or uvloop")  # fmt: skip
     bridge.done()
 
     sources_raw = root.get("sources", list, [])
@@ -871,6 +886,7 @@ def parse(data: dict[str, Any], base_dir: pathlib.Path = pathlib.Path("."), *,
         log_format=log_format,
         metrics_port=metrics_port,
         smoother_total_mb=smoother_total_mb,
+        event_loop=event_loop,
         geodetic=parse_geodetic(nodes.data, base_dir),
         web=_web(root.sub("web")),
         foxglove=_foxglove(root.sub("foxglove")),

@@ -183,11 +183,13 @@ def write_config(path: pathlib.Path, text: str) -> pathlib.Path:
     return path
 
 
-def socketcand_source(port: int, channel: str = "vcan0", name: str = "") -> str:
-    """A [[sources]] table for python-can's socketcand client, pointed at a simulator's server."""
+def socketcand_source(port: int, channel: str = "vcan0", name: str = "", reader: str = "") -> str:
+    """A [[sources]] table for a socketcand client, pointed at a simulator's server: the one on the
+    event loop, or with `reader = "notifier"` socketcand.py's python-can bus in python-can's Notifier."""
     named = f'name = "{name}"\n' if name else ""
+    read = f', reader = "{reader}"' if reader else ""
     return (f'[[sources]]\n{named}type = "can"\ninterface = "socketcand"\nchannel = "{channel}"\n'
-            f'options = {{ host = "127.0.0.1", port = {port} }}\n')  # fmt: skip
+            f'options = {{ host = "127.0.0.1", port = {port}{read} }}\n')  # fmt: skip
 
 
 def uart_source(port: str, name: str = "") -> str:

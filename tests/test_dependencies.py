@@ -105,7 +105,7 @@ def test_evaluate_plot_without_matplotlib_names_the_extra(tmp_path: pathlib.Path
     assert done.stdout == "" and not (tmp_path / "figs").exists()
 
 
-@pytest.mark.parametrize("module", ["filterpy", "scipy", "cantools", "matplotlib", "aiohttp", "foxglove"])
+@pytest.mark.parametrize("module", ["filterpy", "scipy", "cantools", "matplotlib", "aiohttp", "foxglove", "uvloop"])
 def test_the_service_starts_without_the_extras(module: str) -> None:
     """The commands a service runs import none of them (each blocked in turn)."""
     code = (f"import sys; sys.modules[{module!r}] = None\n"

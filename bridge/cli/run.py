@@ -11,6 +11,7 @@ import logging
 import pathlib
 import sys
 import time
+from collections.abc import Callable
 from typing import Final
 
 import aiomqtt
@@ -135,6 +136,21 @@ def _options_problem(interface: str, options: tuple[tuple[str, object], ...]) ->
     return None
 
 
+def loop_factory(event_loop: str) -> Callable[[], asyncio.AbstractEventLoop] | None:
+    """`bridge.event_loop`: uvloop's loop when it is named or (auto) installed; None for asyncio's.
+    A UsageError when it is named and not installed."""
+    if event_loop == "asyncio":
+        return None
+    try:
+        import uvloop
+    except ImportError:
+        if event_loop == "uvloop":
+            raise UsageError("bridge.event_loop: uvloop is not installed (pip install 'accelbridge[uvloop]')") from None
+        return None
+    factory: Callable[[], asyncio.AbstractEventLoop] = uvloop.new_event_loop
+    return factory
+
+
 def preflight(cfg: Config, path: pathlib.Path) -> list[str]:
     """Every check `run` makes before it opens a source or connects; `run --check` runs exactly
     these. Raises UsageError for what would stop the service; returns warnings for what would
@@ -160,6 +176,7 @@ def preflight(cfg: Config, path: pathlib.Path) -> list[str]:
             raise ConfigError(f"sources[{i}].interface: {problem}")
         if (problem := _options_problem(str(interface), source.options)) is not None:
             raise ConfigError(f"sources[{i}].options.{problem}")
+    loop_factory(cfg.event_loop)  # a named loop that is not installed: refused here, not at start
     if cfg.record is not None:
         if (why := _unwritable(cfg.record.path.parent)) is not None:
             raise ConfigError(f"record.path: cannot write in {cfg.record.path.parent}: {why}")
@@ -203,7 +220,10 @@ def run(args: argparse.Namespace) -> int:
             raise
         raise UsageError(f"record.path: cannot open {cfg.record.path}: {exc.strerror or exc}") from exc
     started = time.monotonic()
-    asyncio.run(serve(service, args.duration))
+    factory = loop_factory(cfg.event_loop)
+    log.info("event loop: %s", "uvloop" if factory is not None else "asyncio")
+    with asyncio.Runner(loop_factory=factory) as runner:
+        runner.run(serve(service, args.duration))
     stats = service.stats()
     stats["seconds"] = round(time.monotonic() - started, 3)
     # one write, so that a line another thread logs meanwhile cannot land between the JSON and its

@@ -2,7 +2,8 @@
 
     base      Source: one long-running run() per link, decoded events into the service's buffer,
               reopened with backoff (the theory of operation is there)
-    can       CanSource: any python-can interface
+    can       CanSource: any python-can interface, read by python-can's Notifier thread
+    socketcand_loop  SocketcandSource: `interface = "socketcand"` read on the event loop (the default)
     uart      UartSource: a serial port or a socket:// URL, COBS + CRC framing
     logfiles  recorded CAN logs and UART captures, read for replay and decode
 
@@ -30,6 +31,10 @@ def source_class(kind: str) -> type[Source]:
 
 
 def make_source(config: SourceConfig, out: DropOldest[Item]) -> Source:
+    if config.type == "can" and config.interface == "socketcand" and dict(config.options).get("reader") != "notifier":
+        from .socketcand_loop import SocketcandSource
+
+        return SocketcandSource(config, out)
     return source_class(config.type)(config, out)
 
 

@@ -1,8 +1,9 @@
 """A python-can bus as a source (any interface python-can has; bridge/sources/base.py says how
 sources run). Reception goes through python-can's Notifier in its thread mode (see base.py).
 
-`interface = "socketcand"` opens bridge/sources/socketcand.py's client instead of python-can's
-(that module says why). A bus opens in a thread of its own; while one is still opening (a driver
+`interface = "socketcand"` is read on the event loop by bridge/sources/socketcand_loop.py (a
+subclass of this one); with `options.reader = "notifier"` it opens bridge/sources/socketcand.py's
+bus instead of python-can's (that module says why) and is read here. A bus opens in a thread of its own; while one is still opening (a driver
 that blocks past the open timeout) no second is started, so a retrying source holds at most one
 opening thread and whatever it opened. Counts kept on the far side of the thread boundary (the
 Notifier's buffer drops, `thread_dropped`; socketcand's skipped lines, `malformed_lines`) are
@@ -45,6 +46,7 @@ class CanSource(Source):
 
     def bus_kwargs(self) -> dict[str, Any]:
         kwargs: dict[str, Any] = dict(self.config.options)
+        kwargs.pop("reader", None)  # ours (socketcand_loop.py), not the interface's
         for key in ("interface", "channel", "bitrate"):
             value = getattr(self.config, key)
             if value is not None:

@@ -1,9 +1,13 @@
 """The CAN source against socketcand peers it does not control, over real loopback TCP: a server
-that sends lines that are not frames, and servers that accept a connection and never answer.
+that sends lines that are not frames, servers that accept a connection and never answer, one
+that hangs up.
 
-The source runs in this process (its `run()` in the test's loop, python-can's Notifier in its
-thread) so that the threads and descriptors it holds can be counted; the peers are small asyncio
-servers speaking socketcand's ASCII protocol, hostile where the test says so.
+Each test runs over both readers of `interface = "socketcand"` (the `reader` fixture): the
+client on the event loop (bridge/sources/socketcand_loop.py, the default) and socketcand.py's
+python-can bus read by python-can's Notifier thread (`options.reader = "notifier"`). The source
+runs in this process (its `run()` in the test's loop) so that the threads and descriptors it
+holds can be counted; the peers are small asyncio servers speaking socketcand's ASCII protocol,
+hostile where the test says so.
 """
 
 from __future__ import annotations
@@ -22,11 +26,13 @@ import pytest
 from bridge.backoff import Backoff
 from bridge.buffer import DropOldest
 from bridge.config import SourceConfig
-from bridge.sources import Item, base, socketcand
+from bridge.errors import SourceError
+from bridge.sources import Item, base, make_source, socketcand
 from bridge.sources import can as can_source
 from bridge.sources.can import CanSource
+from bridge.sources.socketcand_loop import SocketcandSource
 from device_sim.transports import socketcand_frame
-from protocol import FrameError, Mode, RawSample, Status, StatusFlag, encode_can
+from protocol import Command, FrameError, Mode, Opcode, RawSample, Status, StatusFlag, encode_can
 from tests.support import until
 
 Session = Callable[[asyncio.StreamReader, asyncio.StreamWriter], Awaitable[None]]
@@ -67,16 +73,24 @@ async def handshake(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) 
     await writer.drain()
 
 
-def source(port: int, out: DropOldest[Item]) -> CanSource:
+@pytest.fixture(params=["loop", "notifier"])
+def reader(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
+
+
+def source(port: int, out: DropOldest[Item], reader: str = "loop") -> CanSource:
     config = SourceConfig(type="can", name="hostile", interface="socketcand", channel="vcan0",
-                          options=(("host", "127.0.0.1"), ("port", port)))  # fmt: skip
-    return CanSource(config, out)
+                          options=(("host", "127.0.0.1"), ("port", port), ("reader", reader)))  # fmt: skip
+    src = make_source(config, out)
+    assert isinstance(src, CanSource) and isinstance(src, SocketcandSource) == (reader == "loop")
+    return src
 
 
 def line(msg: Status | RawSample, t: float = 1.0) -> str:
     return socketcand_frame(t, *encode_can(msg))
 
 
+COMMAND = Command(node=5, opcode=Opcode.SET_PERIOD, arg=2000)
 STATUS = Status(node=5, version=1, mode=Mode.RAW, oversample=1, flags=StatusFlag.STREAMING, period_us=10000)
 #: lines a socketcand peer might send that are not frames, each to be skipped and counted once
 NOT_FRAMES = [
@@ -96,7 +110,7 @@ NOT_FRAMES = [
 ]
 
 
-async def test_lines_that_are_not_frames_are_skipped_and_counted() -> None:
+async def test_lines_that_are_not_frames_are_skipped_and_counted(reader: str) -> None:
     """Every valid frame around them arrives, on one connection: nothing reopens."""
     samples = [RawSample(node=5, seq=i, x=512 + i, y=512, z=612) for i in range(60)]
     good = [line(STATUS)] + [line(s, 1.0 + i / 100) for i, s in enumerate(samples)]
@@ -120,7 +134,7 @@ async def test_lines_that_are_not_frames_are_skipped_and_counted() -> None:
 
     out: DropOldest[Item] = DropOldest(10_000)
     async with server(session) as port:
-        src = source(port, out)
+        src = source(port, out, reader)
         task = asyncio.create_task(src.run())
         try:
             await until(lambda: len(out) >= 2 * len(good) or src.counters["failures"] > 0, 30,
@@ -179,9 +193,12 @@ async def _babble(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) ->
 
 @pytest.mark.parametrize("session", [_silent, _hi_only, _no_rawmode, _babble],
                          ids=["silent", "hi-only", "no-rawmode", "babbles"])  # fmt: skip
-async def test_a_peer_that_never_answers_holds_nothing(monkeypatch: pytest.MonkeyPatch, session: Session) -> None:
-    """Retrying against it, the source holds at most one opening thread and one socket; once it
-    stops, every thread and descriptor it took is given back, while the peer is still there."""
+async def test_a_peer_that_never_answers_holds_nothing(
+    monkeypatch: pytest.MonkeyPatch, session: Session, reader: str
+) -> None:
+    """Retrying against it, the source holds at most one socket (and python-can's path one opening
+    thread; the loop's none); once it stops, every thread and descriptor it took is given back,
+    while the peer is still there."""
     # short deadlines so that several retries fit in the test; the source's open timeout stays
     # longer than the bus's own deadline, as in the shipped constants
     monkeypatch.setattr(socketcand, "OPEN_DEADLINE_S", 0.3)
@@ -190,7 +207,7 @@ async def test_a_peer_that_never_answers_holds_nothing(monkeypatch: pytest.Monke
     await asyncio.to_thread(lambda: None)  # asyncio's executor thread (the source closes in it) exists
     async with server(session) as port:
         threads, fds = _threads(), _fds()
-        src = source(port, DropOldest(16))
+        src = source(port, DropOldest(16), reader)
         task = asyncio.create_task(src.run())
         most_threads = most_fds = 0
         try:
@@ -203,7 +220,7 @@ async def test_a_peer_that_never_answers_holds_nothing(monkeypatch: pytest.Monke
         assert src.counters["connects"] == 0
         # one opening thread; its socket and the peer's end of it (and one more of each while the
         # peer has yet to see the last close)
-        assert most_threads <= 1, most_threads
+        assert most_threads <= (1 if reader == "notifier" else 0), most_threads
         assert most_fds <= 4, most_fds
         deadline = time.monotonic() + 20
         while (_threads() > threads or _fds() > fds) and time.monotonic() < deadline:
@@ -250,7 +267,7 @@ async def test_drops_between_the_notifier_thread_and_the_loop_are_counted(monkey
     burst = "".join(line(RawSample(node=5, seq=i, x=1, y=2, z=3), 1.0 + i / 1000) for i in range(sent))
     peer = _ThreadServer(burst.encode())
     out: DropOldest[Item] = DropOldest(10_000)
-    src = source(peer.port, out)
+    src = source(peer.port, out, "notifier")
     task = asyncio.create_task(src.run())
     try:
         await until(lambda: src.connected, 20, "connected")
@@ -273,7 +290,7 @@ async def test_drops_between_the_notifier_thread_and_the_loop_are_counted(monkey
 
 
 async def test_a_link_failing_the_same_way_is_logged_once_then_with_a_count(
-    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, reader: str
 ) -> None:
     """Nothing listening (a simulator that has ended): the first refusal is a warning, the
     retries are counted and said again once every FAILURE_REPEAT_S, not on every retry."""
@@ -281,7 +298,7 @@ async def test_a_link_failing_the_same_way_is_logged_once_then_with_a_count(
     listener = socket.create_server(("127.0.0.1", 0))
     port = listener.getsockname()[1]
     listener.close()  # nothing listens there now
-    src = source(port, DropOldest(16))
+    src = source(port, DropOldest(16), reader)
     caplog.set_level(logging.WARNING, logger="accelbridge.source")
     task = asyncio.create_task(src.run())
     try:
@@ -299,7 +316,7 @@ async def test_a_link_failing_the_same_way_is_logged_once_then_with_a_count(
     assert "more times since the last line" in again, again
 
 
-async def test_frames_in_the_same_segment_as_the_last_reply_are_not_held() -> None:
+async def test_frames_in_the_same_segment_as_the_last_reply_are_not_held(reader: str) -> None:
     """A server that streams right after `< ok >` (no pause): the first frames come in the
     handshake's last read and are delivered without waiting for more data."""
 
@@ -314,7 +331,7 @@ async def test_frames_in_the_same_segment_as_the_last_reply_are_not_held() -> No
 
     out: DropOldest[Item] = DropOldest(16)
     async with server(session) as port:
-        src = source(port, out)
+        src = source(port, out, reader)
         task = asyncio.create_task(src.run())
         try:
             await until(lambda: len(out) > 0 or src.counters["failures"] > 0, 20, "the STATUS")
@@ -325,7 +342,7 @@ async def test_frames_in_the_same_segment_as_the_last_reply_are_not_held() -> No
 
 
 async def test_malformed_lines_are_warned_of_once_per_source(
-    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, reader: str
 ) -> None:
     """A peer that sends a line that is not a frame and hangs up, on every connection: the
     warning says further ones are counted, so it is not said again on each reconnection."""
@@ -339,7 +356,7 @@ async def test_malformed_lines_are_warned_of_once_per_source(
     caplog.set_level(logging.WARNING, logger="accelbridge.source")
     out: DropOldest[Item] = DropOldest(100)
     async with server(session) as port:
-        src = source(port, out)
+        src = source(port, out, reader)
         task = asyncio.create_task(src.run())
         try:
             await until(lambda: src.counters["malformed_lines"] >= 4, 30, "four connections' lines counted")
@@ -348,3 +365,117 @@ async def test_malformed_lines_are_warned_of_once_per_source(
             await asyncio.gather(task, return_exceptions=True)
     warned = [r.getMessage() for r in caplog.records if "not a frame" in r.getMessage()]
     assert len(warned) == 1, warned
+
+
+async def test_a_server_that_hangs_up_is_noticed_at_once(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, reader: str
+) -> None:
+    """The server closes after a frame: the source reopens on the close itself, not after the
+    silence watchdog's SILENCE_S (made longer than the test here), and gets the frame again."""
+    monkeypatch.setattr(base, "SILENCE_S", 600.0)
+    monkeypatch.setattr(base, "Backoff", lambda: Backoff(initial_s=0.02, max_s=0.04))
+    caplog.set_level(logging.WARNING, logger="accelbridge.source")
+
+    async def session(reader_: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await handshake(reader_, writer)
+        writer.write(line(STATUS).encode())
+        await writer.drain()
+
+    out: DropOldest[Item] = DropOldest(100)
+    async with server(session) as port:
+        src = source(port, out, reader)
+        task = asyncio.create_task(src.run())
+        try:
+            await until(lambda: src.counters["connects"] >= 3, 30, "three connections")
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+    assert src.counters["failures"] >= 2, dict(src.counters)
+    assert "closed the connection" in caplog.text, caplog.text
+    assert [e for _, _, e in out.take(2)] == [STATUS, STATUS]
+
+
+async def test_a_server_that_goes_mute_after_the_handshake_is_reopened(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, reader: str
+) -> None:
+    """Connected, then nothing, the connection still open: the silence watchdog fails the link and
+    the source reopens, each time on a fresh socket (the old one closed)."""
+    monkeypatch.setattr(base, "SILENCE_S", 0.3)
+    monkeypatch.setattr(base, "Backoff", lambda: Backoff(initial_s=0.02, max_s=0.04))
+    caplog.set_level(logging.WARNING, logger="accelbridge.source")
+    closed = 0
+
+    async def session(reader_: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        nonlocal closed
+        await handshake(reader_, writer)
+        await reader_.read()  # until the source hangs up
+        closed += 1
+
+    async with server(session) as port:
+        src = source(port, DropOldest(16), reader)
+        task = asyncio.create_task(src.run())
+        try:
+            await until(lambda: closed >= 2, 30, "two connections closed by the source")
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+    assert src.counters["connects"] >= 2 and src.counters["failures"] >= 1, dict(src.counters)
+    assert "nothing received" in caplog.text
+
+
+async def test_a_command_reaches_the_server_as_a_send_line(reader: str) -> None:
+    got: asyncio.Queue[bytes] = asyncio.Queue()
+
+    async def session(reader_: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await handshake(reader_, writer)
+        writer.write(line(STATUS).encode())
+        await writer.drain()
+        while True:
+            await got.put(await reader_.readuntil(b">"))
+
+    out: DropOldest[Item] = DropOldest(16)
+    async with server(session) as port:
+        src = source(port, out, reader)
+        with pytest.raises(SourceError, match="not connected"):
+            await src.send(COMMAND)
+        task = asyncio.create_task(src.run())
+        try:
+            await until(lambda: len(out) > 0, 20, "connected, the STATUS in")
+            await src.send(COMMAND)
+            async with asyncio.timeout(20):
+                sent = await got.get()
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+    arbitration_id, data = encode_can(COMMAND)
+    assert sent.decode() == f"< send {arbitration_id:03X} {len(data):X} {' '.join(f'{b:02X}' for b in data)} >"
+
+
+async def test_a_flood_pauses_reading_and_drops_nothing() -> None:
+    """The loop's reader against a server faster than the consumer: while its lane is half full it
+    stops reading (TCP pushes back), so every frame arrives, in order, none dropped."""
+    sent = 60_000
+    frames = [RawSample(node=5, seq=i % 65536, x=i % 1000, y=2, z=3) for i in range(sent)]
+    burst = "".join(line(f, 1.0 + i / 1e5) for i, f in enumerate(frames)).encode()
+
+    async def session(reader_: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await handshake(reader_, writer)
+        writer.write(burst)
+        await writer.drain()
+        await reader_.read()
+
+    out: DropOldest[Item] = DropOldest(20_000)  # half of it, plus the frames of one read, fits
+    got: list[object] = []
+    async with server(session) as port:
+        src = source(port, out, "loop")
+        task = asyncio.create_task(src.run())
+        try:
+            while len(got) < sent and src.counters["failures"] == 0:
+                got += [e for _, _, e in out.take(500)]
+                await asyncio.sleep(0.002)
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+    assert out.dropped == 0 and src.counters["failures"] == 0, dict(src.counters)
+    assert src.counters["paused"] >= 1, dict(src.counters)
+    assert got == frames
