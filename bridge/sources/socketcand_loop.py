@@ -29,7 +29,7 @@ import asyncio
 import contextlib
 import os
 import socket
-from typing import Any
+from typing import Any, cast
 
 from protocol import Command, decode_can, encode_can
 
@@ -53,8 +53,7 @@ class _Link(asyncio.Protocol):
         self._drained: asyncio.Future[None] | None = None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
-        self.transport = transport
+        self.transport = cast(asyncio.Transport, transport)  # (uvloop's is not a subclass of asyncio's)
 
     def data_received(self, data: bytes) -> None:
         if self.on_read is not None:

@@ -41,6 +41,7 @@ ROWS: list[tuple[str, dict, str]] = [
     ("bridge.state_dir", {"bridge": {"state_dir": "a\0b"}}, "bridge.state_dir: must not contain NUL"),
     ("bridge.log_level", {"bridge": {"log_level": "loud"}}, "bridge.log_level: must be debug, info, warning or error"),
     ("bridge.log_format", {"bridge": {"log_format": "xml"}}, "bridge.log_format: must be text or json"),
+    ("bridge.event_loop", {"bridge": {"event_loop": "trio"}}, "bridge.event_loop: must be auto, asyncio or uvloop"),
     ("bridge.metrics_port", {"bridge": {"metrics_port": 0}}, "bridge.metrics_port: must be 1..65535 (got 0)"),
     ("bridge.metrics_port", {"bridge": {"metrics_port": 65536}}, "bridge.metrics_port: must be 1..65535 (got 65536)"),
     ("bridge.metrics_port", {"bridge": {"metrics_port": True}}, "bridge.metrics_port: must be int (got bool)"),
@@ -277,6 +278,16 @@ ROWS: list[tuple[str, dict, str]] = [
     ("sources[].options", _can(options="fast"), "sources[0].options: must be dict (got str)"),
     ("sources[].options", _can(options={"channel": "y"}), "sources[0].options.channel: set channel beside options"),
     ("sources[].options", _can(options={"bitrate": 1}), "sources[0].options.bitrate: set bitrate beside options"),
+    (
+        "sources[].options",
+        _can(options={"reader": "loop"}),
+        'sources[0].options.reader: only for interface = "socketcand"',
+    ),
+    (
+        "sources[].options",
+        _can(interface="socketcand", options={"reader": "thread"}),
+        "sources[0].options.reader: must be one of 'loop', 'notifier' (got 'thread')",
+    ),
     (
         "sources[].port",
         {"sources": [{"type": "uart"}]},
