@@ -248,7 +248,7 @@ class LineReader:
 
 #: a standard frame line as a socketcand server writes it, data in one word: the fast path
 _FAST_LINE: Final = re.compile(r"< frame ([0-7][0-9A-F]{2}) ([0-9]+\.[0-9]+) ((?:[0-9A-F]{2}){0,8}) >")
-_FAST_FIXED: Final = len("< frame   >")  # the characters of such a line outside its three groups
+_FAST_FIXED: Final = len("< frame    >")  # the characters of such a line outside its three groups
 _HEX: Final = re.compile(r"[0-9A-Fa-f]+")
 _TIME: Final = re.compile(r"[0-9]+(\.[0-9]+)?")  # secs.usecs
 #: a line that is understood and carries no frame (a server's `< echo >` or `< ok >`)

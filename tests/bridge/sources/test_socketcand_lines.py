@@ -61,6 +61,21 @@ def test_a_read_of_well_formed_lines_and_a_torn_tail() -> None:
     assert reader.text == ""
 
 
+def test_a_read_of_server_lines_takes_the_fast_path() -> None:
+    """What a socketcand server sends is read by the one expression: the line-by-line scan sees
+    only the torn tail."""
+    scanned: list[str] = []
+
+    class Watched(LineReader):
+        def _scan(self, buf: str) -> list[Frame]:
+            scanned.append(buf)
+            return super()._scan(buf)
+
+    reader = Watched()
+    frames = reader.feed(b"< frame 181 1.000000 0300F401FE016C02 >< frame 7FF 2.5 00 >< frame 18")
+    assert len(frames) == 2 and scanned == ["< frame 18"]
+
+
 def test_one_byte_at_a_time() -> None:
     stream = "".join(GOOD + BAD[:5]).encode()
     whole = _run(LineReader(), [stream])
