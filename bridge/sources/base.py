@@ -5,8 +5,10 @@ events into the service's bounded input buffer, and when the link fails closes i
 it with capped, jittered backoff. One failing source never stalls another: each has its own
 task, and nothing here blocks the event loop (bus construction and sends run in threads).
 
-CAN reception goes through python-can's Notifier, in its thread mode, with a listener that
-hands frames to the loop in batches (buffer.ThreadFeeder): python-can's loop mode calls the
+A socketcand link is read on the event loop (socketcand_loop.py: one TCP read is one batch into
+the lane, no thread), and so is a UART (uart.py, asyncio streams). Other CAN reception goes
+through python-can's Notifier, in its thread mode, with a listener that hands frames to the
+loop in batches (buffer.ThreadFeeder): python-can's loop mode calls the
 listener once per frame through `call_soon_threadsafe`, and on fd-backed buses (slcan) it reads
 in the loop, where an unplugged adapter raises in every callback. Thread mode plus `on_error`
 lets the source see a failure and reopen. A silence watchdog reopens a link from which nothing

@@ -12,6 +12,7 @@ from typing import Any
 import aiomqtt
 import jsonschema
 import numpy as np
+import pytest
 
 from tests.support import (
     REPO,
@@ -29,19 +30,21 @@ SCHEMA = json.loads((REPO / "bridge" / "estimate.schema.json").read_text())
 NODES = (3, 4)
 
 
-def _config(tmp: pathlib.Path, broker: PrivateBroker, source: str, extra: str = "") -> pathlib.Path:
-    return bridge_config(tmp / "bridge.toml", broker.url, source, mqtt="state_interval_s = 0.5\n" + extra)
+def _config(tmp: pathlib.Path, broker: PrivateBroker, source: str, extra: str = "", bridge: str = "") -> pathlib.Path:
+    return bridge_config(
+        tmp / "bridge.toml", broker.url, source, mqtt="state_interval_s = 0.5\n" + extra, bridge=bridge
+    )
 
 
 async def _bridge_session(tmp: pathlib.Path, broker: PrivateBroker, sim_args: list[str], source_for: Any,
                           duration: float = 9.0, extra: str = "", during: Any = None,
-                          before: Any = None) -> tuple[Collector, dict, dict]:  # fmt: skip
+                          before: Any = None, bridge_keys: str = "") -> tuple[Collector, dict, dict]:  # fmt: skip
     truth_path = tmp / "truth.csv"
     sim = Proc("sim", *sim_args, "--realtime", "--duration", str(duration), "--truth", str(truth_path),
                *[a for n in NODES for a in ("--node", str(n))], stderr=tmp / "sim.err")  # fmt: skip
     try:
         ready = sim.event("ready")
-        cfg = _config(tmp, broker, source_for(ready), extra)
+        cfg = _config(tmp, broker, source_for(ready), extra, bridge_keys)
         collector = Collector()
         subscribed = asyncio.Event()
         sub = asyncio.create_task(collector.run(broker.port, subscribed))
@@ -63,7 +66,7 @@ async def _bridge_session(tmp: pathlib.Path, broker: PrivateBroker, sim_args: li
         err = (tmp / "bridge.err").read_text()
         assert "Traceback" not in err, err[-3000:]
         stats = json.loads(err.strip().splitlines()[-1])
-        return collector, done, {"stats": stats, "truth": read_truth(truth_path)}
+        return collector, done, {"stats": stats, "truth": read_truth(truth_path), "log": err}
     finally:
         sim.stop()
 
@@ -108,12 +111,20 @@ def _check_states(collector: Collector) -> None:
         assert node_states[-1]["online"] is False  # the final state on a clean shutdown
 
 
-async def test_bridge_over_socketcand(tmp_path: pathlib.Path, broker: PrivateBroker) -> None:
+@pytest.mark.parametrize(("reader", "event_loop"), [("", "asyncio"), ("notifier", "asyncio"), ("", "uvloop")],
+                         ids=["loop-reader", "notifier-reader", "loop-reader-on-uvloop"])  # fmt: skip
+async def test_bridge_over_socketcand(tmp_path: pathlib.Path, broker: PrivateBroker, reader: str,
+                                      event_loop: str) -> None:  # fmt: skip
+    """The socketcand source's readers (the default on the event loop, python-can's Notifier), and
+    the default reader on uvloop's event loop."""
     port = free_port()
-    source = lambda ready: socketcand_source(ready["port"], ready["channel"])  # noqa: E731
+    source = lambda ready: socketcand_source(ready["port"], ready["channel"], reader=reader)  # noqa: E731
     collector, done, info = await _bridge_session(
-        tmp_path, broker, ["--transport", "socketcand", "--port", str(port), "--wait-client"], source
-    )
+        tmp_path, broker, ["--transport", "socketcand", "--port", str(port), "--wait-client"], source,
+        bridge_keys=f'event_loop = "{event_loop}"\n',
+    )  # fmt: skip
+    assert f"event loop: {event_loop}" in info["log"]
+    assert ("read on the event loop" in info["log"]) == (reader != "notifier")
     _check_tracking(collector, info["truth"], done["samples"])
     _check_states(collector)
     assert info["stats"]["errors"] == {}
