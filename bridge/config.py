@@ -402,9 +402,9 @@ class Config:
     log_format: str = "text"
     metrics_port: int | None = None
     smoother_total_mb: float = 256.0  # all nodes' smoother histories, MB, 1 to 65536 (decisions/pipeline.md)
-    #: the event loop `run` serves on: uvloop where installed (auto), or the one named
-    #: (docs/decisions/loop-native-links.md)
-    event_loop: str = "auto"
+    #: the event loop `run` serves on: asyncio's, uvloop's, or uvloop's where installed (auto)
+    #: (docs/decisions/loop-native-links.md says why asyncio's is the default)
+    event_loop: str = "asyncio"
     geodetic: GeodeticConfig | None = None  # nodes with a geodetic frame (bridge/geodetic_config.py), or None
     web: WebConfig = WebConfig()
     foxglove: FoxgloveConfig = FoxgloveConfig()
