@@ -6,6 +6,7 @@ docs/decisions/loop-native-links.md.
 
     python -m benchmarks.links [--boards 16] [--rate-hz 1000] [--seconds 12] [--rounds 3]
     python -m benchmarks.links --link-only [--frames 200000] [--rounds 3]
+    python -m benchmarks.links --slcan [--rounds 3]
 
 Variants: `notifier` (socketcand.py's python-can bus in python-can's Notifier thread, the reader
 before the loop one), `loop` (socketcand_loop.py), each on asyncio's loop and, where uvloop is
@@ -17,6 +18,10 @@ the 100 Hz slots delivered, and the drops (input/mqtt); then the median per vari
 pre-rendered stream of `--frames` frames as fast as TCP takes it, the source reads and decodes it
 into its lane, a task empties the lane; CPU seconds (every thread of the process) and wall
 seconds per million frames, from the first frame to the last in the lane.
+
+`--slcan`: python-can's slcan interface (which has no loop-native reader here) on the simulator's
+pty, 8 boards at 1 kHz as fast as the simulator goes (`sim --fast`), `bus.recv` in this thread for
+8 s: frames/s and CPU per frame.
 """
 
 from __future__ import annotations
@@ -127,6 +132,33 @@ def link_only(frames: int, rounds: int) -> None:
               f"{statistics.median(w for _, w in rows):.2f} |")  # fmt: skip
 
 
+def slcan_python_can(rounds: int) -> None:
+    import can
+
+    from tests.support import Proc
+
+    for i in range(rounds):
+        with tempfile.TemporaryDirectory() as tmp:
+            sim = Proc("sim", "--transport", "slcan", *[a for n in range(1, 9) for a in ("--node", str(n))],
+                       "--period-us", "1000", "--fast", "--duration", "600",
+                       stderr=pathlib.Path(tmp) / "sim.err")  # fmt: skip
+            try:
+                bus = can.Bus(interface="slcan", channel=sim.event("ready")["device"], bitrate=500000)
+                try:
+                    for _ in range(200):  # opened, streaming
+                        bus.recv(0.5)
+                    n, cpu0, wall0 = 0, time.process_time(), time.monotonic()
+                    while time.monotonic() - wall0 < 8:
+                        n += bus.recv(0.5) is not None
+                    cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+                finally:
+                    bus.shutdown()
+            finally:
+                sim.stop()
+        print(f"round {i + 1} python-can slcan: {n / wall:,.0f} frames/s, {cpu * 1e6 / max(n, 1):.0f} us CPU per "
+              f"frame, {cpu / wall:.2f} of a core", flush=True)  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--boards", type=int, default=16)
@@ -136,7 +168,11 @@ def main() -> None:
     ap.add_argument("--variants", default="", help="comma-separated reader/loop pairs (default: every one)")
     ap.add_argument("--link-only", action="store_true", help="the source alone, in this process")
     ap.add_argument("--frames", type=int, default=200_000)
+    ap.add_argument("--slcan", action="store_true", help="python-can's slcan reader on the simulator's pty")
     a = ap.parse_args()
+    if a.slcan:
+        slcan_python_can(a.rounds)
+        return
     if a.link_only:
         link_only(a.frames, a.rounds)
         return
