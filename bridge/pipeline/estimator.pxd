@@ -223,3 +223,140 @@ cdef class Filter:
     cpdef void record(self, double[::1] h, Py_ssize_t o)
 
     cpdef void anchor(self, double[::1] h, Py_ssize_t o)
+
+
+# --- the rest policy's classes ---
+cdef Py_ssize_t _EV_NONE, _EV_CANDIDATE, _EV_END, _STATE, _FS
+cdef double _DEG, _RAD
+
+
+cdef class _Pass:
+    cdef public double[::1] kb, pb
+    cdef public Py_ssize_t n, first, seg_start, j0, k, e
+    cdef public bint final
+
+
+# Tracker and MotionEstimator keep a __dict__: an attribute the .py adds and this file does not
+# declare still works (untyped, at Python speed) until it is declared here.
+cdef class Tracker:
+    cdef dict __dict__
+    cdef public object node, timeline, cfg, speeds, passes
+    cdef public double period_s, zupt_r
+    cdef public bint smoothing, has_anchor, brisk, has_undo
+    cdef public Detector det
+    cdef public Filter kf, pub
+    cdef public double[::1] r, g_seg, seg_state, seg_anchor
+    cdef public Py_ssize_t history_steps, k, rest_start, seg_start, accepted_at, smooth_steps
+    cdef public Py_ssize_t accepted, refused, retracted, truncated
+    cdef public list tilts_deg
+    cdef Py_ssize_t _fcap, _base, _sv_cap, _sv_head, _sv_len, _u_seg_start
+    cdef double[::1] _f, _saved, _u_state, _u_anchor, _u_g, _path, _sb, _sc, _sg
+    cdef bint _u_has_anchor, _u_brisk
+
+    cdef void _save(self, double[::1] buf, Py_ssize_t o)
+
+    cdef void _load(self, double[::1] buf, Py_ssize_t o)
+
+    cdef void _save_anchor(self)
+
+    @cython.locals(cap=Py_ssize_t)
+    cdef void _push_saved(self)
+
+    @cython.locals(k=Py_ssize_t, cap=Py_ssize_t, grown=double[::1], j=Py_ssize_t, o=Py_ssize_t, f=double[::1])
+    cdef void _hold(self, double f0, double f1, double f2, double t, double seq, bint tagged)
+
+    cdef Py_ssize_t _fo(self, Py_ssize_t j) noexcept
+
+    cpdef Py_ssize_t held(self)
+
+    @cython.locals(r=double[::1], zr=double, kf=Filter, pub=Filter)
+    cdef void _filter(self, double a0, double a1, double a2, bint zupt)
+
+    @cython.locals(f=double[::1], o=Py_ssize_t, g=double[::1], x=double[::1])
+    cdef void _moving_step(self, Py_ssize_t j)
+
+    @cython.locals(ps=_Pass)
+    cdef list _release(self)
+
+    @cython.locals(n=Py_ssize_t, ps=_Pass)
+    cpdef Py_ssize_t pending(self)
+
+    @cython.locals(ps=_Pass, m=Py_ssize_t, i=Py_ssize_t, kb=double[::1], pb=double[::1], o=Py_ssize_t,
+                   j=Py_ssize_t, kb_t=double)
+    cdef void _advance(self, list out, Py_ssize_t budget)
+
+    @cython.locals(out=list)
+    cpdef list rebase(self)
+
+    @cython.locals(out=list)
+    cpdef list drain(self)
+
+    cpdef list skip(self, double dt)
+
+    cpdef bint diverged(self)
+
+    @cython.locals(v0=double, v1=double, v2=double)
+    cdef object _emit(self, double[::1] x, Py_ssize_t xo, double[::1] p, Py_ssize_t po, double t, long long seq,
+                      str kind, bint stationary)
+
+    @cython.locals(k=Py_ssize_t, keep_from=Py_ssize_t, self_kf=Filter)
+    cpdef void step(self, double f0, double f1, double f2, double t, long long seq, bint tagged, list out)
+
+    @cython.locals(det=Detector, event=Py_ssize_t, count=Py_ssize_t, back=Py_ssize_t, first_moving=Py_ssize_t,
+                   j=Py_ssize_t, g=double[::1])
+    cdef void _decide(self, Py_ssize_t k, double f0, double f1, double f2)
+
+    @cython.locals(det=Detector, j=Py_ssize_t)
+    cdef void _retract(self, Py_ssize_t k, Py_ssize_t count)
+
+    @cython.locals(x=double[::1], total=double, a=Py_ssize_t, dg=double, v=double, model=double, var=double)
+    cdef double _gate(self, double[::1] v_var, double dg0, double dg1, double dg2, double seg_s, double share_s)
+
+    @cython.locals(det=Detector, kf=Filter, period_s=double, seg_start=Py_ssize_t, g_seg=double[::1], lost=bint,
+                   full_count=Py_ssize_t, j0=Py_ssize_t, m=double[::1], dg0=double, dg1=double, dg2=double,
+                   seg_len=Py_ssize_t, moving=Py_ssize_t, total=Py_ssize_t, path=double[::1], speeds=double[::1],
+                   acc=double, i=Py_ssize_t, last=double, share=double, share_s=double, v_var=double[::1],
+                   n_seg=Py_ssize_t, a=Py_ssize_t, pv=double, rv=double, seg_s=double, d2_tilt=double,
+                   d2_level=double, tilt_deg=double, tilt_max=double, t2=double, dg_norm=double, tilt_ok=bint,
+                   level_ok=bint, still=bint)
+    cdef void _candidate(self, Py_ssize_t k, Py_ssize_t count)
+
+    @cython.locals(det=Detector, kf=Filter, pub=Filter, period_s=double, seg_start=Py_ssize_t, g_seg=double[::1],
+                   g_new=double[::1], relevel=bint, g_to=double[::1], dot=double, cos_tilt=double,
+                   n_steps=Py_ssize_t, kb=double[::1], pb=double[::1], s=Py_ssize_t, f=double[::1],
+                   path=double[::1], j=Py_ssize_t, w=double, o=Py_ssize_t, seg_len=Py_ssize_t, seg_s=double,
+                   u=double[::1], a=Py_ssize_t, e=double, corr=double, first=Py_ssize_t, i=Py_ssize_t, q=Py_ssize_t)
+    cdef void _accept(self, Py_ssize_t k, Py_ssize_t j0, Py_ssize_t count, bint tilt_ok, bint level_ok, double d2_tilt,
+                      double d2_level, bint lost, Py_ssize_t moving)
+
+
+cdef class MotionEstimator:
+    cdef dict __dict__
+    cdef public object node, counters, params
+    cdef public Tracker tracker
+    cdef public bint report_changed
+    cdef object _timeline, _cfg
+    cdef list _held
+    cdef double[::1] _m, _zero, _cpg, _last
+    cdef bint _has_m, _have_prev, _have_last
+    cdef Py_ssize_t _oversample, _truncated_seen, _reported_a, _reported_r
+    cdef double _period_s
+    cdef long long _k_prev
+
+    cdef Tracker _tr(self)
+
+    cpdef object step_raw(self, long long k, long long seq, double t, double sx, double sy, double sz)
+
+    @cython.locals(n=double, zero=double[::1], cpg=double[::1], m=double[::1], d0=double, d1=double, d2=double,
+                   g0=double, g1=double, g2=double, f0=double, f1=double, f2=double, tr=Tracker, start=Py_ssize_t,
+                   period=double, missing=cython.longlong, fill=cython.longlong, last=double[::1], i=cython.longlong)
+    cdef bint _raw(self, long long k, long long seq, double t, double sx, double sy, double sz, list out) except -1
+
+    @cython.locals(n=Py_ssize_t, i=Py_ssize_t, k=cython.longlong, period=double)
+    cpdef tuple step_raw_many(self, double anchor, const long long[:] ks, const long long[:] seqs,
+                              const long long[:] xs, const long long[:] ys, const long long[:] zs)
+
+    @cython.locals(pub=Filter, dt=double, h=double, q00=double, x=double[::1], p=double[::1], total=double,
+                   a=Py_ssize_t, b=Py_ssize_t, c=Py_ssize_t, pred=double, row0=double, row1=double, row2=double,
+                   p_pp=double, d=double)
+    cpdef double position_chi2(self, long long k, double px, double py, double pz, double r)

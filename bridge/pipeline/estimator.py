@@ -1478,11 +1478,16 @@ class Tracker:
     def _filter(self, a0: float, a1: float, a2: float, zupt: bool) -> None:
         r = self.r
         zr = self.zupt_r
-        for kf in (self.kf, self.pub):
-            kf.predict(self.period_s)
-            kf.update(2, a0, a1, a2, r[0], r[1], r[2])
-            if zupt:
-                kf.update(1, 0.0, 0.0, 0.0, zr, zr, zr)
+        kf = self.kf
+        kf.predict(self.period_s)
+        kf.update(2, a0, a1, a2, r[0], r[1], r[2])
+        if zupt:
+            kf.update(1, 0.0, 0.0, 0.0, zr, zr, zr)
+        pub = self.pub
+        pub.predict(self.period_s)
+        pub.update(2, a0, a1, a2, r[0], r[1], r[2])
+        if zupt:
+            pub.update(1, 0.0, 0.0, 0.0, zr, zr, zr)
 
     def _moving_step(self, j: int) -> None:
         f, o, g = self._f, self._fo(j), self.g_seg
@@ -1687,9 +1692,10 @@ class Tracker:
         if len(self._path) < moving:
             self._path = _zeros(2 * moving)
         path = self._path
+        speeds = self.speeds
         acc = 0.0
         for i in range(moving):
-            acc += self.speeds[i]
+            acc += speeds[i]
             path[i] = acc
         if moving > 0:
             last = path[moving - 1]
