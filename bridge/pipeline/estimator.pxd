@@ -227,13 +227,35 @@ cdef class Filter:
 
 # --- the rest policy's classes ---
 cdef Py_ssize_t _EV_NONE, _EV_CANDIDATE, _EV_END, _STATE, _FS
+cdef Py_ssize_t _QS, _Q_PUSH, _Q_INPUT, _Q_ZUPT, _Q_TAGGED, _Q_STATIONARY
 cdef double _DEG, _RAD
+
+cdef object _room(Py_ssize_t n)
+
+cdef void _save_pair(Filter kf, Filter pub, double[::1] buf, Py_ssize_t o)
+
+cdef void _load_pair(Filter kf, Filter pub, double[::1] buf, Py_ssize_t o)
+
+cdef void _filter_pair(Filter kf, Filter pub, double period_s, double[::1] r, double zr, double a0, double a1,
+                       double a2, bint zupt)
 
 
 cdef class _Pass:
     cdef public double[::1] kb, pb
     cdef public Py_ssize_t n, first, seg_start, j0, k, e
     cdef public bint final
+
+
+cdef class _Rerun:
+    cdef public Filter kf, pub
+    cdef public Py_ssize_t j, seg_start, j0, end, moving, s, first, base, qcap, nq, iq, q_k
+    cdef public double[::1] g_from, g_to, g_new, path, kb, pb, q
+    cdef public bint inflated, keep
+
+    cpdef Py_ssize_t left(self)
+
+    @cython.locals(grown=double[::1], o=Py_ssize_t, q=double[::1])
+    cdef void put(self, Py_ssize_t k, Py_ssize_t flags, double a0, double a1, double a2)
 
 
 # Tracker and MotionEstimator keep a __dict__: an attribute the .py adds and this file does not
@@ -252,6 +274,10 @@ cdef class Tracker:
     cdef Py_ssize_t _fcap, _base, _sv_cap, _sv_head, _sv_len, _u_seg_start
     cdef double[::1] _f, _saved, _u_state, _u_anchor, _u_g, _path, _sb, _sc, _sg
     cdef bint _u_has_anchor, _u_brisk
+    cdef public _Rerun rerun
+    cdef public Py_ssize_t rerun_steps
+    cdef double[::1] _u_live
+    cdef list _late
 
     cdef void _save(self, double[::1] buf, Py_ssize_t o)
 
@@ -259,8 +285,11 @@ cdef class Tracker:
 
     cdef void _save_anchor(self)
 
-    @cython.locals(cap=Py_ssize_t)
+    @cython.locals(rr=_Rerun)
     cdef void _push_saved(self)
+
+    @cython.locals(cap=Py_ssize_t)
+    cdef void _push_state(self, Filter kf, Filter pub)
 
     @cython.locals(k=Py_ssize_t, cap=Py_ssize_t, grown=double[::1], j=Py_ssize_t, o=Py_ssize_t, f=double[::1])
     cdef void _hold(self, double f0, double f1, double f2, double t, double seq, bint tagged)
@@ -269,13 +298,13 @@ cdef class Tracker:
 
     cpdef Py_ssize_t held(self)
 
-    @cython.locals(r=double[::1], zr=double, kf=Filter, pub=Filter)
+    @cython.locals(rr=_Rerun)
     cdef void _filter(self, double a0, double a1, double a2, bint zupt)
 
     @cython.locals(f=double[::1], o=Py_ssize_t, g=double[::1], x=double[::1])
     cdef void _moving_step(self, Py_ssize_t j)
 
-    @cython.locals(ps=_Pass)
+    @cython.locals(ps=_Pass, out=list)
     cdef list _release(self)
 
     @cython.locals(n=Py_ssize_t, ps=_Pass)
@@ -291,6 +320,7 @@ cdef class Tracker:
     @cython.locals(out=list)
     cpdef list drain(self)
 
+    @cython.locals(out=list)
     cpdef list skip(self, double dt)
 
     cpdef bint diverged(self)
@@ -321,14 +351,36 @@ cdef class Tracker:
                    level_ok=bint, still=bint)
     cdef void _candidate(self, Py_ssize_t k, Py_ssize_t count)
 
-    @cython.locals(det=Detector, kf=Filter, pub=Filter, period_s=double, seg_start=Py_ssize_t, g_seg=double[::1],
-                   g_new=double[::1], relevel=bint, g_to=double[::1], dot=double, cos_tilt=double,
-                   n_steps=Py_ssize_t, kb=double[::1], pb=double[::1], s=Py_ssize_t, f=double[::1],
-                   path=double[::1], j=Py_ssize_t, w=double, o=Py_ssize_t, seg_len=Py_ssize_t, seg_s=double,
-                   u=double[::1], a=Py_ssize_t, e=double, corr=double, first=Py_ssize_t, i=Py_ssize_t, q=Py_ssize_t)
+    @cython.locals(det=Detector, seg_start=Py_ssize_t, g_seg=double[::1], g_new=double[::1], relevel=bint,
+                   g_to=double[::1], dot=double, cos_tilt=double)
     cdef void _accept(self, Py_ssize_t k, Py_ssize_t j0, Py_ssize_t count, bint tilt_ok, bint level_ok, double d2_tilt,
                       double d2_level, bint lost, Py_ssize_t moving)
 
+
+    @cython.locals(out=list)
+    cpdef list settle(self)
+
+    @cython.locals(seg_start=Py_ssize_t, rr=_Rerun, n_steps=Py_ssize_t, kb=double[::1], pb=double[::1], i=Py_ssize_t)
+    cdef void _rerun_start(self, Py_ssize_t j0, Py_ssize_t k, Py_ssize_t moving, double[::1] g_to, double[::1] g_new)
+
+    @cython.locals(j=Py_ssize_t, o=Py_ssize_t, kb=double[::1], f=double[::1], q=Py_ssize_t)
+    cdef void _rerun_mark(self, _Rerun rr, Py_ssize_t i)
+
+    @cython.locals(rr=_Rerun, q=double[::1], o=Py_ssize_t, flags=cython.longlong)
+    cdef void _rerun_hold(self, Py_ssize_t k, double t, long long seq, bint tagged, bint stationary)
+
+    @cython.locals(rr=_Rerun, left=Py_ssize_t, calls=Py_ssize_t, share=Py_ssize_t)
+    cdef Py_ssize_t _rerun_budget(self, Py_ssize_t k)
+
+    @cython.locals(rr=_Rerun, kf=Filter, pub=Filter, period_s=double, r=double[::1], zr=double, g_seg=double[::1],
+                   g_to=double[::1], path=double[::1], seg_start=Py_ssize_t, f=double[::1], j=Py_ssize_t, w=double,
+                   o=Py_ssize_t, seg_len=Py_ssize_t, seg_s=double, u=double[::1], a=Py_ssize_t, e=double,
+                   corr=double, g=double[::1], q=double[::1], flags=cython.longlong)
+    cdef void _rerun_advance(self, list out, Py_ssize_t budget)
+
+    @cython.locals(rr=_Rerun, i=Py_ssize_t, n=Py_ssize_t, j=Py_ssize_t, q=double[::1], o=Py_ssize_t,
+                   flags=cython.longlong)
+    cdef void _rerun_retract(self, Py_ssize_t k)
 
 cdef class MotionEstimator:
     cdef dict __dict__

@@ -1361,6 +1361,109 @@ class _Pass:
         self.final = False
 
 
+def _room(n: int) -> Any:
+    """Room for n doubles: where compiled, not zeroed (np.empty: a long segment's re-run steps
+    are mapped page by page as the slices write them, not zeroed in the accepting call), zeros
+    where interpreted (the reads of unwritten room would then differ, and test_kernel see it)."""
+    if cython.compiled:
+        return np.empty(n)
+    return _zeros(n)
+
+
+def _save_pair(kf: Filter, pub: Filter, buf: Any, o: int) -> None:
+    """Both filters' x and P into a State at offset o."""
+    _copy(buf, o, kf.x, 0, 9)
+    _copy(buf, o + 9, kf.p, 0, 27)
+    _copy(buf, o + 36, pub.x, 0, 9)
+    _copy(buf, o + 45, pub.p, 0, 27)
+
+
+def _load_pair(kf: Filter, pub: Filter, buf: Any, o: int) -> None:
+    _copy(kf.x, 0, buf, o, 9)
+    _copy(kf.p, 0, buf, o + 9, 27)
+    _copy(pub.x, 0, buf, o + 36, 9)
+    _copy(pub.p, 0, buf, o + 45, 27)
+
+
+def _filter_pair(kf: Filter, pub: Filter, period_s: float, r: Any, zr: float, a0: float, a1: float, a2: float,
+                 zupt: bool) -> None:  # fmt: skip
+    """One sample through both filters: predict, the acceleration, and at rest a ZUPT."""
+    kf.predict(period_s)
+    kf.update(2, a0, a1, a2, r[0], r[1], r[2])
+    if zupt:
+        kf.update(1, 0.0, 0.0, 0.0, zr, zr, zr)
+    pub.predict(period_s)
+    pub.update(2, a0, a1, a2, r[0], r[1], r[2])
+    if zupt:
+        pub.update(1, 0.0, 0.0, 0.0, zr, zr, zr)
+
+
+#: what the live path did to its filters while a re-run caught up, one entry per operation, for
+#: the re-run to do in turn: the filter input (3), flags (_Q_*), t, seq, the sample
+_QS = 7
+_Q_PUSH = 1  # the state went to the END rewind's ring
+_Q_INPUT = 2  # the sample was filtered (a gap's fill and a real sample alike)
+_Q_ZUPT = 4  # ...with a ZUPT
+_Q_TAGGED = 8  # its causal estimate goes out once the re-run has reached it
+_Q_STATIONARY = 16
+
+
+class _Rerun:
+    """An accepted rest's re-run of its segment, on a copy of both filters, in slices
+    (Tracker._rerun_advance): the segment's moving samples with gravity interpolated from the
+    last rest's to this one's, the interpolation's error into P, the rest's samples with ZUPTs,
+    then the samples the live path took since (`q`, the same filter inputs), until the copy has
+    caught up and becomes the live pair. The same operations in the same order as the one call
+    that did it all: the state it switches to is the same, bit for bit."""
+
+    def __init__(self, kf: Filter, pub: Filter, seg_start: int, j0: int, end: int, moving: int) -> None:
+        self.kf = kf
+        self.pub = pub
+        self.j = seg_start  # the next sample of the segment to re-run
+        self.seg_start = seg_start
+        self.j0 = j0  # the rest's first sample
+        self.end = end  # the accepting sample
+        self.moving = moving
+        self.g_from = _zeros(3)
+        self.g_to = _zeros(3)
+        self.g_new = _zeros(3)
+        self.path = _zeros(0)
+        self.inflated = False
+        self.keep = False  # the steps are kept for the smoothed pass (kb, pb)
+        self.kb = _zeros(0)
+        self.pb = _zeros(0)
+        self.s = 0  # the next step of kb and pb
+        self.first = 0  # the sample of step 0
+        self.base = 0  # the oldest sample held at the acceptance: steps before it carry none
+        self.q = _zeros(8 * _QS)
+        self.qcap = 8
+        self.nq = 0
+        self.iq = 0  # the next entry of q to replay
+        self.q_k = -1  # the sample of q's last entry
+
+    def left(self) -> int:
+        """Steps still to run (filter steps and queued entries)."""
+        return self.end + 1 - self.j + self.nq - self.iq
+
+    def put(self, k: int, flags: int, a0: float, a1: float, a2: float) -> None:
+        if self.nq == self.qcap:
+            grown = _zeros(2 * self.qcap * _QS)
+            _copy(grown, 0, self.q, 0, self.nq * _QS)
+            self.q = grown
+            self.qcap = 2 * self.qcap
+        o = self.nq * _QS
+        q = self.q
+        q[o] = a0
+        q[o + 1] = a1
+        q[o + 2] = a2
+        q[o + 3] = float(flags)
+        q[o + 4] = 0.0
+        q[o + 5] = 0.0
+        q[o + 6] = float(k)
+        self.nq += 1
+        self.q_k = k
+
+
 class Tracker:
     """zupt.ZuptTracker on this module's filters (its docstring is the theory): the detector,
     the gate, re-levelling, ZUPTs, END's rewind, retraction and the segment smoother, over the
@@ -1368,11 +1471,17 @@ class Tracker:
 
     `step` returns Estimates directly: the causal one of the sample (when it carries a tag: a
     gap's fill does not), and the smoothed pass of an accepted rest once it can no longer be
-    retracted, `smooth_steps` backward steps (of both filters) or estimates a call (`_Pass`)."""
+    retracted, `smooth_steps` backward steps (of both filters) or estimates a call (`_Pass`).
+
+    An accepted rest re-runs its segment on a copy of the filters (`_Rerun`), at least
+    `rerun_steps` steps a call and enough to have caught up before the rest can no longer be
+    retracted (`_rerun_budget`); meanwhile the live filters stand where the acceptance found them
+    and the causal estimates of the samples since wait, to go out as the copy reaches each one
+    (docs/decisions/bounded-rerun.md)."""
 
     def __init__(self, *, node: int, period_s: float, noise_var: Sequence[float], gravity: Sequence[float], qc: float,
                  cfg: ZuptConfig, pos_var: float, accel_var: Sequence[float], history_steps: int, smoothing: bool,
-                 smooth_steps: int = 1 << 62) -> None:  # fmt: skip
+                 smooth_steps: int = 1 << 62, rerun_steps: int = 1 << 62) -> None:  # fmt: skip
         self.node = node
         self.timeline = 0  # the node's timeline id, stamped on every estimate (MotionEstimator sets it)
         self.cfg = cfg
@@ -1414,6 +1523,10 @@ class Tracker:
         self.accepted_at = 0
         self.passes: deque[_Pass] = deque()
         self.smooth_steps = smooth_steps
+        self.rerun: _Rerun | None = None  # an acceptance's re-run under way
+        self.rerun_steps = rerun_steps if rerun_steps > 1 else 1
+        self._u_live = _zeros(_STATE)  # the live state the acceptance found: a retraction goes on from it
+        self._late: list[Estimate] = []  # a retraction's causal estimates of the samples the re-run held
         self.tilts_deg: list[float] = []
         self.accepted = 0
         self.refused = 0
@@ -1426,27 +1539,28 @@ class Tracker:
 
     # --- states ----------------------------------------------------------------------------
     def _save(self, buf: Any, o: int) -> None:
-        _copy(buf, o, self.kf.x, 0, 9)
-        _copy(buf, o + 9, self.kf.p, 0, 27)
-        _copy(buf, o + 36, self.pub.x, 0, 9)
-        _copy(buf, o + 45, self.pub.p, 0, 27)
+        _save_pair(self.kf, self.pub, buf, o)
 
     def _load(self, buf: Any, o: int) -> None:
-        _copy(self.kf.x, 0, buf, o, 9)
-        _copy(self.kf.p, 0, buf, o + 9, 27)
-        _copy(self.pub.x, 0, buf, o + 36, 9)
-        _copy(self.pub.p, 0, buf, o + 45, 27)
+        _load_pair(self.kf, self.pub, buf, o)
 
     def _save_anchor(self) -> None:
         self._save(self.seg_anchor, 0)
         self.has_anchor = True
 
     def _push_saved(self) -> None:
+        rr = self.rerun
+        if rr is not None:  # the live filters wait for the re-run: it pushes its own state in turn
+            rr.put(self.k, _Q_PUSH, 0.0, 0.0, 0.0)
+            return
+        self._push_state(self.kf, self.pub)
+
+    def _push_state(self, kf: Filter, pub: Filter) -> None:
         cap = self._sv_cap
         if self._sv_len == cap:
             self._sv_head = (self._sv_head + 1) % cap
             self._sv_len -= 1
-        self._save(self._saved, ((self._sv_head + self._sv_len) % cap) * _STATE)
+        _save_pair(kf, pub, self._saved, ((self._sv_head + self._sv_len) % cap) * _STATE)
         self._sv_len += 1
 
     # --- held samples ----------------------------------------------------------------------
@@ -1476,18 +1590,11 @@ class Tracker:
 
     # --- the filters -----------------------------------------------------------------------
     def _filter(self, a0: float, a1: float, a2: float, zupt: bool) -> None:
-        r = self.r
-        zr = self.zupt_r
-        kf = self.kf
-        kf.predict(self.period_s)
-        kf.update(2, a0, a1, a2, r[0], r[1], r[2])
-        if zupt:
-            kf.update(1, 0.0, 0.0, 0.0, zr, zr, zr)
-        pub = self.pub
-        pub.predict(self.period_s)
-        pub.update(2, a0, a1, a2, r[0], r[1], r[2])
-        if zupt:
-            pub.update(1, 0.0, 0.0, 0.0, zr, zr, zr)
+        rr = self.rerun
+        if rr is not None:  # the live filters wait for the re-run: it takes this sample in turn
+            rr.put(self.k, _Q_INPUT | (_Q_ZUPT if zupt else 0), a0, a1, a2)
+            return
+        _filter_pair(self.kf, self.pub, self.period_s, self.r, self.zupt_r, a0, a1, a2, zupt)
 
     def _moving_step(self, j: int) -> None:
         f, o, g = self._f, self._fo(j), self.g_seg
@@ -1496,11 +1603,13 @@ class Tracker:
         self.speeds.append(_norm3(x[1], x[4], x[7]))
 
     def _release(self) -> list[Estimate]:
-        """The last acceptance is final: its pass may go out (in slices, `_advance`)."""
+        """The last acceptance is final: its re-run is done (`settle`: a no-op unless the state is
+        needed sooner than its slices planned) and its pass may go out (in slices, `_advance`)."""
+        out = self.settle()
         if self.passes:
             self.passes[len(self.passes) - 1].final = True
         self.has_undo = False
-        return []
+        return out
 
     def pending(self) -> int:
         """Smoothed estimates of accepted rests not out yet."""
@@ -1546,15 +1655,15 @@ class Tracker:
         return out
 
     def drain(self) -> list[Estimate]:
-        self._release()
-        out: list[Estimate] = []
+        out = self._release()
         self._advance(out, 1 << 62)
         return out
 
     def skip(self, dt: float) -> list[Estimate]:
+        out = self.settle()
         self.kf.predict(dt)
         self.pub.predict(dt)
-        return self.rebase()
+        return out + self.rebase()
 
     def diverged(self) -> bool:
         return self.kf.diverged() or self.pub.diverged()
@@ -1578,7 +1687,13 @@ class Tracker:
         if self.has_undo and k - self.accepted_at >= self.det.retract_n:
             out += self._release()  # the rest has lasted: its acceptance is final
         self._decide(k, f0, f1, f2)
-        if tagged:
+        if self._late:  # a retraction's estimates of the samples its re-run held
+            out += self._late
+            self._late = []
+        if self.rerun is not None:  # this sample's estimate waits for the re-run to reach it
+            self._rerun_hold(k, t, seq, tagged, self.det.at_rest)
+            self._rerun_advance(out, self._rerun_budget(k))
+        elif tagged:
             self_kf = self.kf
             out.append(self._emit(self_kf.x, 0, self.pub.p, 0, t, seq, _FILTERED, self.det.at_rest))
         if self.det.at_rest and not self.has_undo:
@@ -1646,11 +1761,8 @@ class Tracker:
         _copy(self.seg_anchor, 0, self._u_anchor, 0, _STATE)
         self.has_anchor = self._u_has_anchor
         _copy(self.g_seg, 0, self._u_g, 0, 3)
-        self._load(self.seg_state, 0)
-        self.speeds = array("d")
         self.brisk = self._u_brisk
-        for j in range(self.seg_start, k + 1):  # from the segment's start: its state is the start's
-            self._moving_step(j)
+        self._rerun_retract(k)
         self._sv_len = 0
 
     def _gate(self, v_var: Any, dg0: float, dg1: float, dg2: float, seg_s: float, share_s: float) -> float:
@@ -1736,8 +1848,9 @@ class Tracker:
     def _accept(self, k: int, j0: int, count: int, tilt_ok: bool, level_ok: bool, d2_tilt: float, d2_level: float,
                 lost: bool, moving: int) -> None:  # fmt: skip
         """Re-run the segment with gravity interpolated from the last rest's to this one's,
-        the rest from j0 with ZUPTs; smooth the segment (published once final)."""
-        det, kf, pub, cfg, period_s = self.det, self.kf, self.pub, self.cfg, self.period_s
+        the rest from j0 with ZUPTs (in slices: `_rerun_start`); smooth the segment (published
+        once final)."""
+        det, cfg = self.det, self.cfg
         seg_start = self.seg_start
         g_seg = self.g_seg
         self.has_undo = True
@@ -1758,59 +1871,187 @@ class Tracker:
         if len(self.tilts_deg) > 8:
             del self.tilts_deg[0]
         self.accepted += 1
-        self._load(self.seg_state, 0)
-        n_steps = (1 if self.has_anchor else 0) + moving + 1
-        kb = _zeros(n_steps * _SD)  # exactly the segment: MOTION_STEP_BYTES counts it
-        pb = _zeros(n_steps * _SD)
-        s = 0
-        if self.has_anchor:
-            _copy(kb, _XPOST, self.seg_anchor, 0, 9)
-            _copy(kb, _PPOST, self.seg_anchor, 9, 27)
-            _copy(pb, _XPOST, self.seg_anchor, 36, 9)
-            _copy(pb, _PPOST, self.seg_anchor, 45, 27)
-            s = 1
-        f, path = self._f, self._path
-        for j in range(seg_start, j0):
-            w = path[j - seg_start]
-            o = self._fo(j)
-            self._filter(f[o] - (g_seg[0] + w * (g_to[0] - g_seg[0])), f[o + 1] - (g_seg[1] + w * (g_to[1] - g_seg[1])),
-                         f[o + 2] - (g_seg[2] + w * (g_to[2] - g_seg[2])), False)  # fmt: skip
-            kf.record(kb, s * _SD)
-            pub.record(pb, s * _SD)
-            s += 1
-        # the interpolation's own error, into the position covariance (honest std after a tilt)
-        seg_len = moving if moving > 1 else 1
-        seg_s = seg_len * period_s
-        u = self.seg_state
-        for a in range(3):
-            e = (abs(g_to[a] - g_seg[a]) * (cfg.relevel_model * seg_s + cfg.relevel_lag_s) * seg_s / 2) ** 2
-            kf.p[9 * a] += e
-            corr = (cfg.correction_share * abs(kf.x[3 * a + 1]) * seg_s) ** 2
-            pub.p[9 * a] += e + corr
-            pub.p[9 * a] += (cfg.scale_sd * (kf.x[3 * a] - u[3 * a])) ** 2
-        self._sv_len = 0
-        for j in range(j0, k + 1):
-            self._push_saved()
-            o = self._fo(j)
-            self._filter(f[o] - g_new[0], f[o + 1] - g_new[1], f[o + 2] - g_new[2], True)
-            if j == j0:
-                kf.record(kb, s * _SD)
-                pub.record(pb, s * _SD)
-                s += 1
-        if s > 1 and self.smoothing:
-            first = seg_start - (1 if self.has_anchor else 0)
-            for i in range(s):  # each step's sample: published (not a gap's fill, still held), t, seq
-                j = first + i
-                o = i * _SD
-                kb[o + _ST] = 0.0
-                if j >= 0 and j >= self._base:
-                    q = self._fo(j)
-                    kb[o + _ST] = f[q + 5]
-                    kb[o + _T] = f[q + 3]
-                    kb[o + _SEQ] = f[q + 4]
-            self.passes.append(_Pass(kb, pb, s, first, seg_start, j0))
+        self._rerun_start(j0, k, moving, g_to, g_new)
         self.rest_start = j0
         _copy(self.g_seg, 0, g_new, 0, 3)
+
+    # --- an acceptance's re-run, in slices -------------------------------------------------
+    def settle(self) -> list[Estimate]:
+        """Finish a re-run under way now, where the state is needed before its slices would have
+        caught up (a fix, a state read or set from outside, a gap predicted across, a truncation,
+        the end of the input): the causal estimates it held."""
+        out: list[Estimate] = []
+        if self.rerun is not None:
+            self._rerun_advance(out, 1 << 62)
+        return out
+
+    def _rerun_start(self, j0: int, k: int, moving: int, g_to: Any, g_new: Any) -> None:
+        """The accepted rest's re-run (`_Rerun`) from the segment's start state; the live filters
+        keep the state the acceptance found (a retraction goes on from it: `_u_live`)."""
+        self._save(self._u_live, 0)
+        seg_start = self.seg_start
+        rr = _Rerun(Filter(self.kf.qc), Filter(self.pub.qc), seg_start, j0, k, moving)
+        _load_pair(rr.kf, rr.pub, self.seg_state, 0)
+        _copy(rr.g_from, 0, self.g_seg, 0, 3)
+        _copy(rr.g_to, 0, g_to, 0, 3)
+        _copy(rr.g_new, 0, g_new, 0, 3)
+        rr.path = self._path
+        rr.base = self._base
+        rr.first = seg_start - (1 if self.has_anchor else 0)
+        rr.keep = self.smoothing
+        if rr.keep:
+            n_steps = (1 if self.has_anchor else 0) + moving + 1
+            rr.kb = _room(n_steps * _SD)  # exactly the segment: MOTION_STEP_BYTES counts it
+            rr.pb = _room(n_steps * _SD)
+            if self.has_anchor:
+                kb, pb = rr.kb, rr.pb
+                for i in range(_SD):
+                    kb[i] = 0.0
+                    pb[i] = 0.0
+                _copy(kb, _XPOST, self.seg_anchor, 0, 9)
+                _copy(kb, _PPOST, self.seg_anchor, 9, 27)
+                _copy(pb, _XPOST, self.seg_anchor, 36, 9)
+                _copy(pb, _PPOST, self.seg_anchor, 45, 27)
+                self._rerun_mark(rr, 0)  # now: the sample before the segment may be let go next
+                rr.s = 1
+        self._sv_len = 0
+        self.rerun = rr
+
+    def _rerun_mark(self, rr: _Rerun, i: int) -> None:
+        """Step i's sample: published (not a gap's fill, held at the acceptance), t, seq."""
+        j = rr.first + i
+        o = i * _SD
+        kb = rr.kb
+        kb[o + _ST] = 0.0
+        kb[o + _T] = 0.0
+        kb[o + _SEQ] = 0.0
+        if j >= 0 and j >= rr.base:
+            f = self._f
+            q = self._fo(j)
+            kb[o + _ST] = f[q + 5]
+            kb[o + _T] = f[q + 3]
+            kb[o + _SEQ] = f[q + 4]
+
+    def _rerun_hold(self, k: int, t: float, seq: int, tagged: bool, stationary: bool) -> None:
+        """Sample k's causal estimate waits for the re-run (its last entry, or one of its own for
+        the accepting sample, which the segment's re-run filters)."""
+        if not tagged:
+            return
+        rr = self.rerun
+        if rr is None:
+            return
+        if rr.nq == 0 or rr.q_k != k:
+            rr.put(k, 0, 0.0, 0.0, 0.0)
+        q = rr.q
+        o = (rr.nq - 1) * _QS
+        flags = cython.cast(cython.longlong, q[o + 3])
+        q[o + 3] = float(flags | _Q_TAGGED | (_Q_STATIONARY if stationary else 0))
+        q[o + 4] = t
+        q[o + 5] = float(seq)
+
+    def _rerun_budget(self, k: int) -> int:
+        """Steps for this call: at least rerun_steps, and enough that the re-run has caught up by
+        the last call before the rest is final (the END of a final rest needs the true state)."""
+        rr = self.rerun
+        if rr is None:
+            return 0
+        left = rr.left()
+        calls = self.accepted_at + self.det.retract_n - k  # this one included
+        if calls <= 1:
+            return left
+        share = (left + calls - 1) // calls
+        return share if share > self.rerun_steps else self.rerun_steps
+
+    def _rerun_advance(self, out: list[Estimate], budget: int) -> None:
+        """`budget` steps of the re-run; once it has caught up, its filters are the live ones."""
+        rr = self.rerun
+        if rr is None:
+            return
+        kf, pub, period_s, r, zr = rr.kf, rr.pub, self.period_s, self.r, self.zupt_r
+        g_seg, g_to, path, seg_start, f = rr.g_from, rr.g_to, rr.path, rr.seg_start, self._f
+        while budget > 0 and rr.j < rr.j0:  # the moving samples, gravity interpolated along the path
+            j = rr.j
+            w = path[j - seg_start]
+            o = self._fo(j)
+            _filter_pair(kf, pub, period_s, r, zr, f[o] - (g_seg[0] + w * (g_to[0] - g_seg[0])),
+                         f[o + 1] - (g_seg[1] + w * (g_to[1] - g_seg[1])), f[o + 2] - (g_seg[2] + w * (g_to[2] - g_seg[2])),
+                         False)  # fmt: skip
+            if rr.keep:
+                kf.record(rr.kb, rr.s * _SD)
+                pub.record(rr.pb, rr.s * _SD)
+                self._rerun_mark(rr, rr.s)
+                rr.s += 1
+            rr.j += 1
+            budget -= 1
+        if rr.j == rr.j0 and not rr.inflated:
+            # the interpolation's own error, into the position covariance (honest std after a tilt)
+            cfg = self.cfg
+            seg_len = rr.moving if rr.moving > 1 else 1
+            seg_s = seg_len * period_s
+            u = self.seg_state
+            for a in range(3):
+                e = (abs(g_to[a] - g_seg[a]) * (cfg.relevel_model * seg_s + cfg.relevel_lag_s) * seg_s / 2) ** 2
+                kf.p[9 * a] += e
+                corr = (cfg.correction_share * abs(kf.x[3 * a + 1]) * seg_s) ** 2
+                pub.p[9 * a] += e + corr
+                pub.p[9 * a] += (cfg.scale_sd * (kf.x[3 * a] - u[3 * a])) ** 2
+            rr.inflated = True
+        g = rr.g_new
+        while budget > 0 and rr.inflated and rr.j <= rr.end:  # the rest, with ZUPTs
+            j = rr.j
+            self._push_state(kf, pub)
+            o = self._fo(j)
+            _filter_pair(kf, pub, period_s, r, zr, f[o] - g[0], f[o + 1] - g[1], f[o + 2] - g[2], True)
+            if j == rr.j0 and rr.keep:
+                kf.record(rr.kb, rr.s * _SD)
+                pub.record(rr.pb, rr.s * _SD)
+                self._rerun_mark(rr, rr.s)
+                rr.s += 1
+                if rr.s > 1:
+                    self.passes.append(_Pass(rr.kb, rr.pb, rr.s, rr.first, seg_start, rr.j0))
+            rr.j += 1
+            budget -= 1
+        while budget > 0 and rr.j > rr.end and rr.iq < rr.nq:  # what the live path took since
+            q = rr.q
+            o = rr.iq * _QS
+            flags = cython.cast(cython.longlong, q[o + 3])
+            if flags & _Q_PUSH:
+                self._push_state(kf, pub)
+            if flags & _Q_INPUT:
+                _filter_pair(kf, pub, period_s, r, zr, q[o], q[o + 1], q[o + 2], (flags & _Q_ZUPT) != 0)
+            if flags & _Q_TAGGED:
+                out.append(self._emit(kf.x, 0, pub.p, 0, q[o + 4], cython.cast(cython.longlong, q[o + 5]), _FILTERED,
+                                      (flags & _Q_STATIONARY) != 0))  # fmt: skip
+            rr.iq += 1
+            budget -= 1
+        if rr.j > rr.end and rr.iq == rr.nq:  # caught up: the copy is the live pair
+            self.kf = kf
+            self.pub = pub
+            self.rerun = None
+
+    def _rerun_retract(self, k: int) -> None:
+        """A retraction's re-run: the segment as motion, to sample k. To the acceptance that is
+        the live state the acceptance found (the same steps from the same start state), so it goes
+        on from there, bit for bit the re-run from the segment's start (its speeds are those held).
+        A re-run under way is dropped; the causal estimates it still held go out from this one,
+        each with the flag it had (`_late`)."""
+        rr = self.rerun
+        self.rerun = None
+        self._load(self._u_live, 0)
+        i = rr.iq if rr is not None else 0
+        n = rr.nq if rr is not None else 0
+        for j in range(self.accepted_at, k + 1):
+            if j > self.accepted_at:
+                self._moving_step(j)
+            while rr is not None and i < n and rr.q[i * _QS + 6] <= j:
+                q = rr.q
+                o = i * _QS
+                flags = cython.cast(cython.longlong, q[o + 3])
+                if flags & _Q_TAGGED:
+                    self._late.append(self._emit(self.kf.x, 0, self.pub.p, 0, q[o + 4],
+                                                 cython.cast(cython.longlong, q[o + 5]), _FILTERED,
+                                                 (flags & _Q_STATIONARY) != 0))  # fmt: skip
+                i += 1
 
 
 class MotionEstimator:
@@ -1883,7 +2124,7 @@ class MotionEstimator:
             gravity = array("d", old.det.grav if old.det.at_rest else old.g_seg)
         tr = Tracker(node=self.node, period_s=p.period_s, noise_var=p.r, gravity=gravity, qc=p.qc, cfg=self._cfg,
                      pos_var=pos_var, accel_var=accel_var, history_steps=p.history_steps,
-                     smoothing=p.smoothing, smooth_steps=p.smooth_steps)  # fmt: skip
+                     smoothing=p.smoothing, smooth_steps=p.smooth_steps, rerun_steps=p.rerun_steps)  # fmt: skip
         if old is not None:
             tr.det.level = old.det.level
             tr.det.g = old.det.g
@@ -2006,7 +2247,9 @@ class MotionEstimator:
     def position_chi2(self, k: int, px: float, py: float, pz: float, r: float) -> float:
         """The Mahalanobis distance^2 of a position from the published filter's prediction to
         timeline index k."""
-        pub = self._tr().pub
+        tr = self._tr()
+        self._held += tr.settle()  # the true state, not the one a re-run under way will replace
+        pub = tr.pub
         dt = (k - self._k_prev) * self._period_s if self._have_prev else 0.0
         h = dt * dt / 2
         q00 = pub.qc * (dt * dt * dt * dt * dt / 20)
@@ -2029,6 +2272,7 @@ class MotionEstimator:
         """An external position measurement; True when the filter diverged. The segment
         re-bases after it."""
         tr = self._tr()
+        self._held += tr.settle()
         z0, z1, z2 = float(position[0]), float(position[1]), float(position[2])
         r0, r1, r2 = float(var[0]), float(var[1]), float(var[2])
         tr.kf.update(0, z0, z1, z2, r0, r1, r2)
@@ -2040,6 +2284,7 @@ class MotionEstimator:
         """Copies of x (3 axes, 3 states), the published P (3, 3, 3), and a zero bias and bias
         variance."""
         tr = self._tr()
+        self._held += tr.settle()
         x = np.array([tr.kf.x[i] for i in range(9)]).reshape(3, 3)
         p = np.array([tr.pub.p[i] for i in range(27)]).reshape(3, 3, 3)
         return x, p, np.zeros(3), np.zeros(3)
@@ -2054,6 +2299,7 @@ class MotionEstimator:
         if xs.shape != (9,) or ps.shape != (27,):
             raise ValueError("x must be 9 and p 27 values")
         tr = self._tr()
+        self._held += tr.settle()
         own = [tr.kf.p[i] + (float(ps[i]) - tr.pub.p[i]) for i in range(27)]
         ok = all(isfinite(v) for v in own) and own[0] >= 0 and own[4] >= 0 and own[8] >= 0
         for a in range(1, 3):

@@ -11,9 +11,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Final
 
 from ..config import PipelineConfig
 from .policy import ZuptConfig
+
+#: The rest policy's re-run of an accepted rest's segment: at least this many filter steps per
+#: later sample (more where it must catch up before the rest is final: estimator.Tracker). A
+#: step of both filters costs about 0.3 us compiled (docs/decisions/bounded-rerun.md).
+RERUN_STEPS_PER_CALL: Final = 256
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,6 +43,7 @@ class FilterParams:
     g_per_count: tuple[float, ...] | None = None  # 9 values, row-major: a six-position fit's inverse
     preset: str = "still"  # the preset's name (config.PRESETS), reported in the node's state
     policy: ZuptConfig | None = None  # the rest policy's settings: estimator.MotionEstimator runs it (node.py chooses)
+    rerun_steps: int = RERUN_STEPS_PER_CALL  # the rest policy's re-run work per filter step, at least
 
     @staticmethod
     def rest_bounds(cfg: PipelineConfig, accel_var: tuple[float, float, float], window: int) -> tuple[float, float]:
