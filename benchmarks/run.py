@@ -11,6 +11,9 @@ Sections (none of this is a timed test; the test suite checks correctness, this 
               same with bridge/pipeline/estimator.py run interpreted instead of compiled, and
               the naive baseline in the same run: a filterpy 9-state KalmanFilter predict + update
               per sample and json.dumps per estimate, same model and noise settings
+2b. the limit the compiled estimator alone on the pipeline section's samples of one node,
+              decoded beforehand into int64 arrays and run by `step_raw_many` in one call (no
+              Python per sample but the Estimates it returns), beside the pipeline's own cost
 3. scaling    cost per sample from 100 Hz to 10 kHz per node
 4. replay     samples/s over a candump log, against python-can's LogReader + the naive filter
 5. e2e        a simulated log played in real time (`sim --play`, socketcand) -> `accelbridge run`
@@ -186,6 +189,39 @@ def bench_pipeline(samples: int) -> tuple[list[dict[str, Any]], list[dict[str, A
         scaling.append({"rate per node": f"{1e6 / period_us:,.0f} Hz", "nodes": 1, "samples": n,
                         "us/sample": f"{t / n * 1e6:.1f}", "estimates/sample": f"{n_est / n:.2f}"})  # fmt: skip
     return rows, scaling
+
+
+# --- 2b. the limit: the estimator alone -------------------------------------------------------
+
+
+def bench_estimator_alone(samples: int) -> list[dict[str, Any]]:
+    """The compiled estimator alone on pre-decoded arrays: what the whole pipeline is held
+    against. The node's own FilterParams (its calibration and preset, from a pipeline run over the
+    same frames), a fresh estimator, one `step_raw_many` over every sample; best of three."""
+    frames = frames_for(1, samples)
+    raws = [m for _, m in frames if isinstance(m, RawSample)]
+    n = len(raws)
+    cols = [np.arange(n, dtype=np.int64)]
+    cols += [np.array([getattr(m, a) for m in raws], dtype=np.int64) for a in ("seq", "x", "y", "z")]
+    rows = []
+    for preset in ("still", "handheld"):
+        t_pipe, _, disp = run_pipeline(frames, preset=preset)
+        pipe = disp.pipelines[1]
+        node_est: Any = pipe._est  # noqa: SLF001  its params and class: the node's own
+        assert node_est is not None
+        best, n_est = float("inf"), 0
+        for _ in range(3):
+            est = type(node_est)(node_est.params, node=1, counters=type(pipe.counters)())
+            t0 = time.perf_counter()
+            out, taken = est.step_raw_many(EPOCH, *cols)
+            best = min(best, time.perf_counter() - t0)
+            assert taken == n
+            n_est = len(out)
+        rows.append({"preset": preset, "compiled": pipe.estimator_module.COMPILED, "samples": n,
+                     "estimator alone us/sample": f"{best / n * 1e6:.2f}", "estimator alone samples/s": f"{n / best:,.0f}",
+                     "pipeline us/sample": f"{t_pipe / n * 1e6:.1f}", "pipeline / alone": f"{t_pipe / best:.1f}x",
+                     "estimates": n_est})  # fmt: skip
+    return rows
 
 
 # --- 4. replay -----------------------------------------------------------------------------------
@@ -422,6 +458,9 @@ def main() -> int:
         pipe, scaling = bench_pipeline(int(60_000 * scale))
         sections.append(("2. Pipeline (one core, full estimator, JSON per estimate)", pipe))
         print(table(pipe), flush=True)
+        sections.append(("2b. The limit: the compiled estimator alone on pre-decoded arrays (one node, step_raw_many, no JSON)",
+                         bench_estimator_alone(int(60_000 * scale))))  # fmt: skip
+        print(table(sections[-1][1]), flush=True)
         sections.append(("3. Scaling with the rate per node", scaling))
         print(table(scaling), flush=True)
         sections.append(("4. Replay", bench_replay(int(1_000_000 * scale), tmp)))

@@ -3,12 +3,12 @@
     .venv/bin/python benchmarks/smoother.py [--samples N] [--period-us P] [--kernel|--python] [--preset NAME]
 
 Feeds one node a long continuous motion (a preset calibration, so no rest is needed first),
-then a rest that ends the segment. Prints the traced memory (tracemalloc) after the motion,
-the bytes held per stored step, and the longest single `Dispatcher.feed` call, which is how
-long the event loop is blocked by this node (the stall the issue measured): in wall time (on a
-shared machine, preemption adds milliseconds to any call) and in this thread's CPU time, also
-summed over 64 calls in a row (what the service's dispatch loop runs between two looks at its
-clock).
+then a rest that ends the segment. Prints the longest single `Dispatcher.feed` call on a line of
+its own, which is how long the event loop is blocked by this node (the stall the issue
+measured): in wall time (on a shared machine, preemption adds milliseconds to any call) and in
+this thread's CPU time, also summed over 64 calls in a row (what the service's dispatch loop
+runs between two looks at its clock); then all figures, with the traced memory (tracemalloc)
+after the motion and the bytes held per stored step.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], tr
     if trace:
         tracemalloc.start()
     base = tracemalloc.get_traced_memory()[0]
-    worst_s, calls, smoothed = 0.0, 0, 0
+    worst_s, calls, smoothed, worst_at = 0.0, 0, 0, 0
     window: deque[float] = deque(maxlen=64)  # the service's dispatch loop checks its 2 ms slice every 64 frames
     worst_64_s = worst_cpu_s = 0.0
     seq = 0
@@ -74,6 +74,8 @@ def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], tr
         dt, cpu = time.perf_counter() - t0, time.thread_time() - c0
         calls += 1
         smoothed += sum(1 for e in out if e.kind == "smoothed")
+        if cpu > worst_cpu_s:
+            worst_at = calls  # the call (1: the rest's first sample) whose CPU time was the longest
         worst_s, worst_cpu_s = max(worst_s, dt), max(worst_cpu_s, cpu)
         window.append(cpu)
         worst_64_s = max(worst_64_s, sum(window))
@@ -86,6 +88,7 @@ def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], tr
             "bytes_per_step": round(smoother / max(1, history)),
             "peak_during_rest_MB": round(peak / 1e6, 2), "smoothed": smoothed,
             "longest_feed_ms": round(worst_s * 1e3, 1), "longest_feed_cpu_ms": round(worst_cpu_s * 1e3, 2),
+            "longest_feed_cpu_at": worst_at,
             "longest_64_feeds_cpu_ms": round(worst_64_s * 1e3, 1), "counters": pipe.counters}  # fmt: skip
 
 
@@ -127,7 +130,12 @@ def main() -> int:
         return 0
     pipeline = {k: float(v) for k, v in (s.split("=", 1) for s in args.set)}
     pipeline.setdefault("max_segment_s", 3600.0)  # only the budget caps it (the range's top)
-    print(run(args.samples, args.period_us, not args.python, pipeline, trace=not args.no_trace, preset=args.preset))
+    result = run(args.samples, args.period_us, not args.python, pipeline, trace=not args.no_trace, preset=args.preset)
+    print(
+        f"longest call: {result['longest_feed_ms']} ms ({result['longest_feed_cpu_ms']} ms CPU, the rest's call "
+        f"{result['longest_feed_cpu_at']}); 64 calls in a row: {result['longest_64_feeds_cpu_ms']} ms CPU"
+    )
+    print(result)
     return 0
 
 
