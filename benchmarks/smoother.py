@@ -43,7 +43,7 @@ def resting(seq: int) -> RawSample:
 
 
 def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], trace: bool = True,
-        preset: str | None = None) -> dict[str, Any]:  # fmt: skip
+        preset: str | None = None, rerun_steps: int | None = None) -> dict[str, Any]:  # fmt: skip
     cfg = config_mod.parse({"pipeline": pipeline, "estimator": {} if preset is None else {"preset": preset}})
     disp = Dispatcher(cfg, kernel=kernel)
     disp.add_pipeline(
@@ -51,6 +51,8 @@ def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], tr
     )  # calibrated from the start: no rest calibration
     period_s = period_us * 1e-6
     disp.feed(0.0, Status(1, 1, Mode.RAW, OVERSAMPLE, StatusFlag.STREAMING | StatusFlag.CALIBRATED, period_us))
+    if rerun_steps is not None:  # the rest policy's re-run slice (a huge one: the whole re-run in one call)
+        disp.pipelines[1]._est.tracker.rerun_steps = rerun_steps  # type: ignore[union-attr]  # noqa: SLF001
     if trace:
         tracemalloc.start()
     base = tracemalloc.get_traced_memory()[0]
@@ -124,13 +126,15 @@ def main() -> int:
         "--no-trace", action="store_true", help="time without tracemalloc (its hooks slow every allocation)"
     )
     ap.add_argument("--steady", action="store_true", help="one resting node's memory instead (all but the smoother)")
+    ap.add_argument("--rerun-steps", type=int, help="the rest policy's re-run steps per call, at least (default 256)")
     args = ap.parse_args()
     if args.steady:
         print(steady(args.period_us, not args.python, args.samples))
         return 0
     pipeline = {k: float(v) for k, v in (s.split("=", 1) for s in args.set)}
     pipeline.setdefault("max_segment_s", 3600.0)  # only the budget caps it (the range's top)
-    result = run(args.samples, args.period_us, not args.python, pipeline, trace=not args.no_trace, preset=args.preset)
+    result = run(args.samples, args.period_us, not args.python, pipeline, trace=not args.no_trace, preset=args.preset,
+                 rerun_steps=args.rerun_steps)  # fmt: skip
     print(
         f"longest call: {result['longest_feed_ms']} ms ({result['longest_feed_cpu_ms']} ms CPU, the rest's call "
         f"{result['longest_feed_cpu_at']}); 64 calls in a row: {result['longest_64_feeds_cpu_ms']} ms CPU"

@@ -18,7 +18,7 @@ from .policy import ZuptConfig
 
 #: The rest policy's re-run of an accepted rest's segment: at least this many filter steps per
 #: later sample (more where it must catch up before the rest is final: estimator.Tracker). A
-#: step of both filters costs about 0.3 us compiled (docs/decisions/bounded-rerun.md).
+#: step of both filters costs about 0.45 us compiled (docs/decisions/bounded-rerun.md).
 RERUN_STEPS_PER_CALL: Final = 256
 
 
