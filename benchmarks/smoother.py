@@ -3,12 +3,12 @@
     .venv/bin/python benchmarks/smoother.py [--samples N] [--period-us P] [--kernel|--python] [--preset NAME]
 
 Feeds one node a long continuous motion (a preset calibration, so no rest is needed first),
-then a rest that ends the segment. Prints the traced memory (tracemalloc) after the motion,
-the bytes held per stored step, and the longest single `Dispatcher.feed` call, which is how
-long the event loop is blocked by this node (the stall the issue measured): in wall time (on a
-shared machine, preemption adds milliseconds to any call) and in this thread's CPU time, also
-summed over 64 calls in a row (what the service's dispatch loop runs between two looks at its
-clock).
+then a rest that ends the segment. Prints the longest single `Dispatcher.feed` call on a line of
+its own, which is how long the event loop is blocked by this node (the stall the issue
+measured): in wall time (on a shared machine, preemption adds milliseconds to any call) and in
+this thread's CPU time, also summed over 64 calls in a row (what the service's dispatch loop
+runs between two looks at its clock); then all figures, with the traced memory (tracemalloc)
+after the motion and the bytes held per stored step.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def resting(seq: int) -> RawSample:
 
 
 def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], trace: bool = True,
-        preset: str | None = None) -> dict[str, Any]:  # fmt: skip
+        preset: str | None = None, rerun_steps: int | None = None) -> dict[str, Any]:  # fmt: skip
     cfg = config_mod.parse({"pipeline": pipeline, "estimator": {} if preset is None else {"preset": preset}})
     disp = Dispatcher(cfg, kernel=kernel)
     disp.add_pipeline(
@@ -51,10 +51,12 @@ def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], tr
     )  # calibrated from the start: no rest calibration
     period_s = period_us * 1e-6
     disp.feed(0.0, Status(1, 1, Mode.RAW, OVERSAMPLE, StatusFlag.STREAMING | StatusFlag.CALIBRATED, period_us))
+    if rerun_steps is not None:  # the rest policy's re-run slice (a huge one: the whole re-run in one call)
+        disp.pipelines[1]._est.tracker.rerun_steps = rerun_steps  # type: ignore[union-attr]  # noqa: SLF001
     if trace:
         tracemalloc.start()
     base = tracemalloc.get_traced_memory()[0]
-    worst_s, calls, smoothed = 0.0, 0, 0
+    worst_s, calls, smoothed, worst_at = 0.0, 0, 0, 0
     window: deque[float] = deque(maxlen=64)  # the service's dispatch loop checks its 2 ms slice every 64 frames
     worst_64_s = worst_cpu_s = 0.0
     seq = 0
@@ -74,6 +76,8 @@ def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], tr
         dt, cpu = time.perf_counter() - t0, time.thread_time() - c0
         calls += 1
         smoothed += sum(1 for e in out if e.kind == "smoothed")
+        if cpu > worst_cpu_s:
+            worst_at = calls  # the call (1: the rest's first sample) whose CPU time was the longest
         worst_s, worst_cpu_s = max(worst_s, dt), max(worst_cpu_s, cpu)
         window.append(cpu)
         worst_64_s = max(worst_64_s, sum(window))
@@ -86,6 +90,7 @@ def run(samples: int, period_us: int, kernel: bool, pipeline: dict[str, Any], tr
             "bytes_per_step": round(smoother / max(1, history)),
             "peak_during_rest_MB": round(peak / 1e6, 2), "smoothed": smoothed,
             "longest_feed_ms": round(worst_s * 1e3, 1), "longest_feed_cpu_ms": round(worst_cpu_s * 1e3, 2),
+            "longest_feed_cpu_at": worst_at,
             "longest_64_feeds_cpu_ms": round(worst_64_s * 1e3, 1), "counters": pipe.counters}  # fmt: skip
 
 
@@ -121,13 +126,20 @@ def main() -> int:
         "--no-trace", action="store_true", help="time without tracemalloc (its hooks slow every allocation)"
     )
     ap.add_argument("--steady", action="store_true", help="one resting node's memory instead (all but the smoother)")
+    ap.add_argument("--rerun-steps", type=int, help="the rest policy's re-run steps per call, at least (default 256)")
     args = ap.parse_args()
     if args.steady:
         print(steady(args.period_us, not args.python, args.samples))
         return 0
     pipeline = {k: float(v) for k, v in (s.split("=", 1) for s in args.set)}
     pipeline.setdefault("max_segment_s", 3600.0)  # only the budget caps it (the range's top)
-    print(run(args.samples, args.period_us, not args.python, pipeline, trace=not args.no_trace, preset=args.preset))
+    result = run(args.samples, args.period_us, not args.python, pipeline, trace=not args.no_trace, preset=args.preset,
+                 rerun_steps=args.rerun_steps)  # fmt: skip
+    print(
+        f"longest call: {result['longest_feed_ms']} ms ({result['longest_feed_cpu_ms']} ms CPU, the rest's call "
+        f"{result['longest_feed_cpu_at']}); 64 calls in a row: {result['longest_64_feeds_cpu_ms']} ms CPU"
+    )
+    print(result)
     return 0
 
 
