@@ -209,46 +209,58 @@ class MeanWander:
     white noise leaves the block means a spread of var/block, where motion (slow next to a block)
     leaves much more. Moving: on some axis var(block means) * block > WANDER_RATIO * var, which
     white noise passes with a probability of about 6e-4 (chi-square, 7 degrees of freedom, 3 axes).
+
+    Blocks are cut by the sample's place in the window (`index`, the board's sample count since
+    the window began), not by the samples received: a window with frames lost keeps its blocks
+    where they were in time, and the spread is each block's mean weighted by its samples (the
+    same figure as above when every block is full). It decides on MIN_BLOCKS blocks of two samples
+    or more; fewer (a window mostly lost) decide nothing.
     """
 
     BLOCKS = 8
+    MIN_BLOCKS = 3
     WANDER_RATIO = 4.0
 
     def __init__(self, samples: int, var_floor: float) -> None:
         self.block = samples // self.BLOCKS
         self.var_floor = var_floor  # quantisation: an ideal, noiseless device still has this
-        self._block_sum = np.zeros(3)
-        self._in_block = 0
-        self._means: list[np.ndarray] = []
+        self._block_sum = np.zeros((self.BLOCKS, 3))
+        self._block_n = np.zeros(self.BLOCKS)
         self._sum = np.zeros(3)
         self._sq = np.zeros(3)
         self._n = 0
 
-    def add(self, x: np.ndarray) -> None:
+    def add(self, x: np.ndarray, index: int | None = None) -> None:
+        """One sample; `index` is its place in the window (default: the samples added before it)."""
+        i = self._n if index is None else index
         self._sum += x
         self._sq += x * x
         self._n += 1
-        if self.block < 2 or len(self._means) >= self.BLOCKS:
+        if self.block < 2 or not 0 <= i < self.BLOCKS * self.block:
             return
-        self._block_sum += x
-        self._in_block += 1
-        if self._in_block == self.block:
-            self._means.append(self._block_sum / self.block)
-            self._block_sum = np.zeros(3)
-            self._in_block = 0
+        b = i // self.block
+        self._block_sum[b] += x
+        self._block_n[b] += 1
+
+    def _blocks(self) -> np.ndarray:
+        return np.flatnonzero(self._block_n >= 2)
 
     @property
     def decides(self) -> bool:
         """The window had enough samples for its blocks (else `moving` is true whatever it held)."""
-        return len(self._means) >= self.BLOCKS and self._n >= 2
+        return len(self._blocks()) >= self.MIN_BLOCKS and self._n >= 2
 
     def moving(self) -> bool:
         """True when the block means wander; with too few samples for blocks, always true."""
-        if len(self._means) < self.BLOCKS or self._n < 2:
+        if not self.decides:
             return True
+        used = self._blocks()
+        n = self._block_n[used][:, None]
+        means = self._block_sum[used] / n
         mean = self._sum / self._n
         var = np.maximum(self._sq / self._n - mean * mean, self.var_floor)
-        spread = np.var(np.stack(self._means), axis=0, ddof=1) * self.block
+        centre = (means * n).sum(axis=0) / n.sum()
+        spread = (n * (means - centre) ** 2).sum(axis=0) / (len(used) - 1)
         return bool(np.any(spread > self.WANDER_RATIO * var))
 
 

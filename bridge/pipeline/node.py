@@ -139,6 +139,10 @@ class NodeEstimator(Protocol):
 #: runs them, smoothing included: 13 to 34 ms compiled, 0.6 s interpreted (docs/decisions/pipeline.md).
 HOLD_MAX_SAMPLES: Final = 2048
 _HELD: Final = 6  # doubles a held sample
+#: A start-up calibration window (calibration_s of the board's time, by seq) is a rest only if at
+#: least this share of its samples arrived and they fill MeanWander.MIN_BLOCKS of its blocks: a
+#: quarter second of a smooth move passes the rest bounds (docs/decisions/scaling-round2.md).
+CALIBRATION_COVER_MIN: Final = 0.5
 #: Position-mode frames of one seq are held until all six arrive or this many newer seqs show up.
 ASSEMBLY_DEPTH: Final = 4
 #: Supported sample periods. Below 100 us the rest window alone would hold thousands of steps;
@@ -263,6 +267,7 @@ class PipelineCounters:
     wrong_mode: int = 0  # samples of a kind the node's mode does not send
     bad_time: int = 0  # non-finite or absurd arrival times where an anchor was needed
     calibration_moving: int = 0  # start-up calibration windows refused because the node moved
+    calibration_sparse: int = 0  # start-up calibration windows refused because most of their frames were lost
     fixes_reanchored: int = 0  # fixes applied after refused ones agreed for FIX_REANCHOR_S (the filter was wrong)
     internal_errors: int = 0  # bugs caught by the dispatcher's last-resort guard (node restarted)
     jumps: int = 0  # position-mode positions the filter could not have predicted: restarted at the board's
@@ -368,7 +373,13 @@ class NodePipeline:
         self._accumulator: RestAccumulator | None = None
         self._wander: MeanWander | None = None
         self._moving_samples = 0  # samples of calibration windows refused for motion
+        #: k of the first calibration sample of this timeline (the deadline runs from it) and of the
+        #: current window's: both count board time (the seq), so lost frames neither stretch a window
+        #: past calibration_s nor the deadline past calibration_deadline_s
+        self._calibrating_k0: int | None = None
+        self._window_k0: int | None = None
         self._moving_logged = False
+        self._sparse_logged = False
         self._held = array("d")  # the start-up calibration's samples (HOLD_MAX_SAMPLES, _HELD)
         self.start_kind: StartKind | None = None
         #: the filter has seen a rest since it started (before, its velocity is unknown)
@@ -410,6 +421,7 @@ class NodePipeline:
     def _start_accumulator(self) -> None:
         needed = max(2, math.ceil(self.config.calibration_s / self.period_s))
         self._accumulator = RestAccumulator(needed, self.period_s)
+        self._window_k0 = None
         oversample = 1 if self.status is None else self.status.oversample
         self._wander = MeanWander(needed, 1.0 / (12 * oversample))
 
@@ -698,13 +710,21 @@ class NodePipeline:
         if t_sample is None:
             return []
         self.counters.samples += 1
-        if self._accumulator is not None:
+        accumulator = self._accumulator
+        if accumulator is not None:
             counts = mean_counts((msg.x, msg.y, msg.z), n)
+            k = self._k
+            if self._window_k0 is None:
+                self._window_k0 = k
+                if self._calibrating_k0 is None:
+                    self._calibrating_k0 = k
             if self._wander is not None:
-                self._wander.add(counts)
+                self._wander.add(counts, k - self._window_k0)
             if self._holds():
                 self._hold(msg.seq, t_sample, msg.x, msg.y, msg.z)
-            if self._accumulator.add(counts):
+            accumulator.add(counts)
+            # a window is calibration_s of the board's time, however many of its frames were lost
+            if k - self._window_k0 + 1 >= accumulator.needed and accumulator.count >= 2:
                 return self._finish_calibration()
             return []
         if self.calibration is None:
@@ -736,7 +756,12 @@ class NodePipeline:
         against = None if stored is None or self._override_stored else contradiction(fresh, stored)
         # the block means of a rest stay put (a move's tail at one end of the window moves them)
         wanders = self._wander is not None and self._wander.decides and self._wander.moving()
-        if fresh.at_rest and not wanders and against is None:
+        # a window whose frames were mostly lost says too little to be a rest: a smooth move's
+        # quarter second looks like one (CALIBRATION_COVER_MIN)
+        sparse = accumulator.count < CALIBRATION_COVER_MIN * accumulator.needed or not (
+            self._wander is not None and self._wander.decides
+        )
+        if fresh.at_rest and not wanders and against is None and not sparse:
             self.calibration = fresh
             self.start_kind = StartKind.REST
             self.store.save(self.node, fresh)
@@ -748,18 +773,27 @@ class NodePipeline:
                             self.node, against)  # fmt: skip
             self.calibration = Calibration(**{**asdict(stored), "source": "stored"})
             self.start_kind = StartKind.MOVING
-        elif (self._wander is not None and not self._wander.moving()
+        elif (not sparse and self._wander is not None and not self._wander.moving()
               and accumulator.spread_ratio(n) <= SPREAD_RATIO_MAX and axes_agree(fresh.noise_var_mps2)):  # fmt: skip
             self.calibration = fresh  # not a rest by calibration.py's bounds, but steady: a noisy sensor
             self.start_kind = StartKind.REST
         else:
-            # moving, nothing stored: wait for a rest, one window after another, until the deadline
-            self.counters.calibration_moving += 1
-            self._moving_samples += accumulator.count
+            # moving (or too few frames), nothing stored: wait for a rest, window after window, until the deadline
             deadline = self.config.calibration_deadline_s
             noise = float(np.sqrt(np.max(fresh.noise_var_mps2)))
-            if self._moving_samples * self.period_s < deadline:
-                if not self._moving_logged:
+            if sparse:
+                self.counters.calibration_sparse += 1
+            else:
+                self.counters.calibration_moving += 1
+                self._moving_samples += accumulator.count
+            waited = 0 if self._calibrating_k0 is None else self._k - self._calibrating_k0 + 1
+            if waited * self.period_s < deadline:  # board time: lost frames do not stretch the deadline
+                if sparse and not self._sparse_logged:
+                    self._sparse_logged = True
+                    log.warning("node %d: %d of the %d frames of its start-up calibration window arrived: too few "
+                                "to tell a rest; waiting for a fuller window, at most %g s", self.node,
+                                accumulator.count, accumulator.needed, deadline)  # fmt: skip
+                elif not sparse and not self._moving_logged:
                     self._moving_logged = True
                     log.warning("node %d: moving during its start-up calibration (noise %.3g m/s^2): waiting for "
                                 "a rest, at most %g s", self.node, noise, deadline)  # fmt: skip
