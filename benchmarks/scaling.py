@@ -79,6 +79,8 @@ async def run(boards: int, rate_hz: float, seconds: float) -> dict[str, Any]:
                     pass
             p.stop()
             stats[bid] = json.loads((tmp / f"{bid}.err").read_text().strip().splitlines()[-1])
+        sim.stop(signal.SIGINT)
+        done = sim.event("done", timeout=10.0)
     finally:
         for p in procs.values():
             p.stop()
@@ -93,7 +95,9 @@ async def run(boards: int, rate_hz: float, seconds: float) -> dict[str, Any]:
         out["bridges"][bid] = {"boards": len(halves[bid]), "cpu": round(cpu[bid], 3), "frames": frames,
                                "published": s["mqtt"].get("published", 0), "dropped": s["mqtt"]["dropped"],
                                "input_dropped": s["input"]["dropped"],
-                               "owned": s["mqtt"]["claims"].get("owned", 0)}  # fmt: skip
+                               "owned": s["mqtt"]["claims"].get("owned", 0),
+                               "states": dict(collections.Counter(v["state"] for v in s["nodes"].values()))}  # fmt: skip
+    out["sim"] = {"frames": sum(done["frames"].values()), "seconds": done["seconds"], **done["counters"]}
     return out
 
 
