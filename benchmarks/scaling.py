@@ -62,7 +62,7 @@ async def run(boards: int, rate_hz: float, seconds: float) -> dict[str, Any]:
             procs[bid] = Proc("run", "--config", str(cfg), stderr=tmp / f"{bid}.err")
         await asyncio.sleep(5.0)  # started, calibrated, claimed
         assert broker.proc is not None
-        pids = {**{bid: p.proc.pid for bid, p in procs.items()}, "mosquitto": broker.proc.pid}
+        pids = {**{bid: p.proc.pid for bid, p in procs.items()}, "mosquitto": broker.proc.pid, "sim": sim.proc.pid}
         cpu0, n0, w0 = {k: _cpu_s(p) for k, p in pids.items()}, sum(got.values()), time.monotonic()
         await asyncio.sleep(seconds)
         wall = time.monotonic() - w0
@@ -96,8 +96,9 @@ async def run(boards: int, rate_hz: float, seconds: float) -> dict[str, Any]:
                                "published": s["mqtt"].get("published", 0), "dropped": s["mqtt"]["dropped"],
                                "input_dropped": s["input"]["dropped"],
                                "owned": s["mqtt"]["claims"].get("owned", 0),
-                               "states": dict(collections.Counter(v["state"] for v in s["nodes"].values()))}  # fmt: skip
-    out["sim"] = {"frames": sum(done["frames"].values()), "seconds": done["seconds"], **done["counters"]}
+                               "states": dict(collections.Counter(v["pipeline_state"] for v in s["nodes"].values()))}  # fmt: skip
+    out["sim"] = {"cpu": round(cpu["sim"], 3), "frames": sum(done["frames"].values()), "seconds": done["seconds"],
+                  "behind_s": done.get("behind_s"), **done["counters"]}  # fmt: skip
     return out
 
 

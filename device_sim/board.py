@@ -44,6 +44,22 @@ class Timing:
         return min(SEED_TRIPLE_S, self.period_us * 1e-6 / self.oversample)
 
 
+_P3 = tuple[float, float, float]
+_Truth = tuple[float, _P3, _P3, _P3]  # t, position, velocity, acceleration
+
+
+@dataclass(slots=True)
+class _Chunk:
+    """CHUNK_SAMPLES samples simulated at once: per sample the three sums (Python ints), whether
+    a conversion clipped, the truth instant, the codes; the truth itself only once asked for."""
+
+    sums: list[list[int]]
+    saturated: list[bool]
+    t_truth: np.ndarray
+    codes: np.ndarray
+    truth: list[_Truth] | None = None
+
+
 @dataclass(frozen=True, slots=True)
 class TruthRow:
     node: int
@@ -68,6 +84,7 @@ class SimBoard:
         streaming: bool = True,
         temperature: tuple[float, float] = (25.0, 0.0),  # start degC, ramp degC per minute
         record_adc: bool = False,
+        keep_truth: bool = True,
     ) -> None:
         self.node = node
         self.scenario = scenario
@@ -80,6 +97,10 @@ class SimBoard:
         self.device = Device.draw(sensor, rng_device)
         self.firmware = Firmware(oversample=timing.oversample, listing_compatible=listing_compatible)
         self.truth: list[TruthRow] = []
+        #: false: no truth rows at all (the runner without a truth file): their trajectory and rows
+        #: cost more than a sample's simulation
+        self.keep_truth = keep_truth
+        self.samples_sent = 0
         # record_adc: every conversion code the firmware summed, (triples, 3) arrays in order
         # (calibrations and sent samples only), for firmware-in-the-loop traces (adc_trace.py)
         self.adc_codes: list[np.ndarray] | None = [] if record_adc else None
@@ -91,7 +112,7 @@ class SimBoard:
         self._next_window = 0.0  # start of the next sample's conversions
         self._next_status = 0.0
         self._pending: list[tuple[float, Message]] = []
-        self._chunk: tuple[np.ndarray, np.ndarray, list[TruthRow], np.ndarray] | None = None
+        self._chunk: _Chunk | None = None
         self._chunk_pos = 0
         self._calibrate(at_s=-CALIBRATION_CONVERSIONS * self.timing.triple_s)
         self._queue_status(0.0)
@@ -131,13 +152,16 @@ class SimBoard:
         sums = codes.sum(axis=1)
         saturated = np.any((codes == 0) | (codes == ADC_MAX), axis=(1, 2))
         t_truth = times.reshape(CHUNK_SAMPLES, -1).mean(axis=1)
-        p, v, a = self.scenario.truth(t_truth)
-        rows = [
-            TruthRow(self.node, 0, float(t_truth[i]), tuple(p[i]), tuple(v[i]), tuple(a[i]))
-            for i in range(CHUNK_SAMPLES)
-        ]
-        self._chunk = (sums, saturated, rows, codes)
+        self._chunk = _Chunk(sums.tolist(), saturated.tolist(), t_truth, codes)
         self._chunk_pos = 0
+
+    def _truth_rows(self, chunk: _Chunk) -> list[_Truth]:
+        """The chunk's truth (t, p, v, a) per sample, made when first asked for."""
+        if chunk.truth is None:
+            p, v, a = self.scenario.truth(chunk.t_truth)
+            chunk.truth = [(t, (px, py, pz), (vx, vy, vz), (ax, ay, az)) for t, (px, py, pz), (vx, vy, vz), (ax, ay, az)
+                           in zip(chunk.t_truth.tolist(), p.tolist(), v.tolist(), a.tolist(), strict=True)]  # fmt: skip
+        return chunk.truth
 
     # --- the firmware's main loop ----------------------------------------------------------
 
@@ -171,21 +195,25 @@ class SimBoard:
     def _sample(self) -> list[Message]:
         if self._chunk is None or self._chunk_pos >= CHUNK_SAMPLES:
             self._simulate_chunk()
-        assert self._chunk is not None
-        sums, saturated, rows, codes = self._chunk
+        chunk = self._chunk
+        assert chunk is not None
         i = self._chunk_pos
         if self.adc_codes is not None:
-            self.adc_codes.append(codes[i])
+            self.adc_codes.append(chunk.codes[i])
         self._chunk_pos += 1
         self._next_window += self.timing.period_us * 1e-6
-        s = [int(x) for x in sums[i]]
-        self._saturated |= bool(saturated[i])
+        s: list[int] = chunk.sums[i]
+        if chunk.saturated[i]:
+            self._saturated = True
         seq = self._seq
-        self._seq = (self._seq + 1) & 0xFFFF
-        row = rows[i]
-        self.truth.append(TruthRow(self.node, seq, row.t, row.position, row.velocity, row.acceleration))
+        self._seq = (seq + 1) & 0xFFFF
+        self.samples_sent += 1
+        if self.keep_truth:
+            t, p, v, a = self._truth_rows(chunk)[i]
+            self.truth.append(TruthRow(self.node, seq, t, p, v, a))
         if self.mode is Mode.RAW:
-            self.firmware.acceleration(s)  # keeps the listing's accumulator going in raw mode too
+            if self.firmware.listing_compatible:  # (the listing's accumulator runs in raw mode too; else no state)
+                self.firmware.acceleration(s)
             return [RawSample(self.node, seq, *s)]
         step = self.firmware.step(s)
         msgs: list[Message] = []

@@ -211,7 +211,7 @@ async def _wait_client(args: argparse.Namespace, link: Link, stop: asyncio.Event
 
 
 def _emit_done(result: RunResult, link: Link) -> None:
-    _emit({"event": "done", "seconds": round(result.sim_seconds, 6),
+    _emit({"event": "done", "seconds": round(result.sim_seconds, 6), "behind_s": round(result.behind_s, 3),
            "frames": {str(k): v for k, v in sorted(result.frames.items())},
            "samples": {str(k): v for k, v in sorted(result.samples.items())},
            "commands": result.commands, "counters": dict(link.counters)})  # fmt: skip

@@ -26,6 +26,10 @@ from .transports import Link
 
 REALTIME_TICK_S: Final = 0.002
 FAST_STEP_S: Final = 0.05  # simulated seconds per batch when running as fast as possible
+#: In real time, at most this much board time is simulated per batch: a simulator slower than real
+#: time falls behind (`behind_s`) in batches this size, between which the event loop serves its
+#: clients (handshakes, commands), instead of in one batch that grows until it blocks for seconds.
+REALTIME_STEP_MAX_S: Final = 0.05
 DEFAULT_EPOCH: Final = 1_700_000_000.0  # fast runs are stamped from here: reproducible files
 
 TRUTH_COLUMNS: Final = ("node", "seq", "sample", "t", "px", "py", "pz", "vx", "vy", "vz", "ax", "ay", "az")
@@ -69,6 +73,7 @@ class RunResult:
     samples: Counter[int] = field(default_factory=Counter)
     commands: int = 0
     sim_seconds: float = 0.0
+    behind_s: float = 0.0  # real time: the most the board time lagged the wall clock
 
 
 async def run_boards(
@@ -87,10 +92,17 @@ async def run_boards(
     if epoch is None:
         epoch = time.time() if realtime else DEFAULT_EPOCH
     result = RunResult()
+    for board in boards:
+        board.keep_truth = truth is not None  # rows nobody writes are not made
     base = loop.time()
     sim_t = 0.0
     while sim_t < duration_s and not (stop is not None and stop.is_set()):
-        sim_t = min(duration_s, loop.time() - base if realtime else sim_t + FAST_STEP_S)
+        if realtime:
+            wall = loop.time() - base
+            sim_t = min(duration_s, wall, sim_t + REALTIME_STEP_MAX_S)
+            result.behind_s = max(result.behind_s, wall - sim_t)
+        else:
+            sim_t = min(duration_s, sim_t + FAST_STEP_S)
         while not link.commands.empty():
             cmd = link.commands.get_nowait()
             result.commands += 1
@@ -98,18 +110,19 @@ async def run_boards(
                 board.handle(cmd, sim_t)
         frames: list[tuple[float, Any]] = []
         for board in boards:
-            before = len(board.truth)
+            before = board.samples_sent
             out = board.advance(sim_t)
             frames += out
             result.frames[board.node] += len(out)
-            result.samples[board.node] += len(board.truth) - before
+            result.samples[board.node] += board.samples_sent - before
             if truth is not None:
-                truth.write(board.truth[before:], epoch)
+                truth.write(board.truth, epoch)
             board.truth.clear()  # the runner owns truth rows from here: memory stays flat
         frames.sort(key=lambda item: item[0])
         if frames:
             await link.send([(epoch + t, m) for t, m in frames])
-        await asyncio.sleep(REALTIME_TICK_S if realtime else 0)
+        behind = realtime and loop.time() - base > sim_t + REALTIME_TICK_S
+        await asyncio.sleep(REALTIME_TICK_S if realtime and not behind else 0)
     result.sim_seconds = sim_t
     return result
 

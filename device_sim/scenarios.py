@@ -50,9 +50,12 @@ class Scenario:
 
     def specific_force(self, t: np.ndarray) -> np.ndarray:
         """What an ideal accelerometer on the board reads, board frame, m/s^2, (N, 3)."""
-        _, _, acc = self.trajectory(t)
-        f_world = acc + np.array([0.0, 0.0, G0])
-        f_board: np.ndarray = np.einsum("nij,nj->ni", self.rotations(t), f_world)
+        # a Piecewise (most scenarios) evaluates its acceleration alone: the simulator's hot path
+        acc = self.trajectory.acceleration(t) if isinstance(self.trajectory, Piecewise) else self.trajectory(t)[2]
+        f_world: np.ndarray = acc + np.array([0.0, 0.0, G0])
+        if self.attitude is None:  # (the identity: the product would return f_world unchanged)
+            return f_world
+        f_board: np.ndarray = np.einsum("nij,nj->ni", self.attitude(t), f_world)
         return f_board
 
     def truth(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -139,6 +142,15 @@ class Piecewise:
         vel = c[:, 1] + tau * (2 * c[:, 2] + tau * (3 * c[:, 3] + tau * (4 * c[:, 4] + tau * 5 * c[:, 5])))
         acc = 2 * c[:, 2] + tau * (6 * c[:, 3] + tau * (12 * c[:, 4] + tau * 20 * c[:, 5]))
         return pos, vel, acc
+
+    def acceleration(self, t: np.ndarray) -> np.ndarray:
+        """The third of __call__'s results alone (the same arithmetic, so the same values)."""
+        t = np.asarray(t, dtype=float)
+        idx = np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.starts) - 1)
+        tau = (t - self.starts[idx])[:, None]
+        c = self.coeffs[idx]
+        acc: np.ndarray = 2 * c[:, 2] + tau * (6 * c[:, 3] + tau * (12 * c[:, 4] + tau * 20 * c[:, 5]))
+        return acc
 
 
 class PiecewiseBuilder:
