@@ -171,7 +171,10 @@ class Service:
             self.homeassistant = HomeAssistant(config.homeassistant, base=self.mqtt.base,
                                                set_retained=self.mqtt.set_retained,
                                                clear_retained=self.mqtt.clear_retained, publish=self.mqtt.publish,
-                                               geodetic_nodes=frozenset(n.node for n in geodetic))  # fmt: skip
+                                               geodetic_nodes=frozenset(n.node for n in geodetic),
+                                               bridge_state=self.mqtt.state_topic,
+                                               owns=None if self.mqtt.claims is None else self.mqtt.claims.owned,
+                                               forget=self.mqtt.forget_retained)  # fmt: skip
             self.mqtt.homeassistant = self.homeassistant
             self.listeners.append(self.homeassistant.on_estimate)
         self.store = self.dispatcher.store

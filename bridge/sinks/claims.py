@@ -100,10 +100,11 @@ class _Mine:
 class Claims:
     def __init__(self, *, base: str, bridge_id: str, instance: str, state_topic: str,
                  retain: Callable[[str, bytes], None], forget: Callable[[str], None],
-                 on_owned: Callable[[int], None], settle_s: float = CLAIM_SETTLE_S,
+                 on_owned: Callable[[int], None], on_lost: Callable[[int], None] | None = None,
+                 settle_s: float = CLAIM_SETTLE_S,
                  clock: Callable[[], float] = time.time, monotonic: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
         self.base, self.bridge_id, self.instance, self.state_topic = base, bridge_id, instance, state_topic
-        self.retain, self.forget, self.on_owned = retain, forget, on_owned
+        self.retain, self.forget, self.on_owned, self.on_lost = retain, forget, on_owned, on_lost
         self.settle_s = settle_s
         self.clock, self.monotonic = clock, monotonic
         self.counters: Counter[str] = Counter()
@@ -254,6 +255,8 @@ class Claims:
             duplicates = len(published) - bisect.bisect_left(published, winner.since)
             self.counters["claim_duplicates"] += duplicates
         self.mine[node] = _Mine(mine.claim if mine is not None else winner, Held.LOST)
+        if was_owned and self.on_lost is not None:
+            self.on_lost(node)
         log.warning("mqtt: node %d: bridge %s claimed it first (%s): not published by this bridge%s", node,
                     winner.bridge, f"since {winner.since:.3f}",
                     f" ({duplicates} estimates published by both, counted in mqtt.claims.claim_duplicates)"

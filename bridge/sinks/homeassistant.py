@@ -15,7 +15,15 @@ node only: stable across hosts and restarts, and another bridge (another base to
 the same. unique_id `<bridge>_<node>_<key>`, device identifier `<bridge>_<node>`.
 
 Availability, as every subscriber reads it (bridge/sinks/mqtt.py): the bridge state AND the
-node's own state (`"online": true`), availability_mode "all".
+node's own state (`"online": true`), availability_mode "all". The bridge state is the one with the
+bridge's last will: `<base>/bridge/state`, or with claims `<base>/bridge/<id>/state`.
+
+With claims (bridge/sinks/claims.py) several bridges share a base topic, so their configs share
+topics too: a bridge announces a node only once it owns it (`owns`), publishes its summaries only
+while it does, and when it loses the claim stops republishing the node's configs and clears each
+whose retained copy, as last read back, names its own bridge state (the winner's, when it has
+announced, is left alone; a clear of ours that lands on the winner's config is read back by the
+winner, which announces it again).
 
 Removal: with `nodes` set, only those nodes are announced, and a retained config under this
 bridge's `<bridge>` level for any other node, naming this bridge's state topic, is cleared (an
@@ -79,12 +87,20 @@ class HomeAssistant:
 
     def __init__(self, config: HomeAssistantConfig, *, base: str, set_retained: Callable[[str, bytes], None],
                  clear_retained: Callable[[str], None], publish: Callable[[str, bytes], None],
-                 geodetic_nodes: frozenset[int] = frozenset()) -> None:  # fmt: skip
+                 geodetic_nodes: frozenset[int] = frozenset(), bridge_state: str | None = None,
+                 owns: Callable[[int], bool] | None = None, forget: Callable[[str], None] | None = None) -> None:  # fmt: skip
         self.config = config
         self.base = base
         self.slug = bridge_slug(base)
-        self.bridge_state = f"{base}/bridge/state"
+        #: the bridge state with the last will (the sink's state_topic)
+        self.bridge_state = bridge_state or f"{base}/bridge/state"
         self._set_retained, self._clear, self._publish = set_retained, clear_retained, publish
+        #: with claims: whether this bridge owns a node now, and how a retained topic stops being
+        #: republished (the sink's); None: every wanted node is this bridge's
+        self._owns, self._forget = owns, forget
+        self._versions: dict[int, int | None] = {}  # node -> its STATUS version as last heard (owned or not)
+        self._seen: dict[str, str | None] = {}  # config topic -> the bridge state its retained copy names
+        self.withdrawn = 0
         self.geodetic_nodes = geodetic_nodes
         self.period_s = 1.0 / config.rate_hz
         self.announced: dict[int, int | None] = {}  # node -> the STATUS version announced with
@@ -154,12 +170,33 @@ class HomeAssistant:
         return not self.config.nodes or node in self.config.nodes
 
     def announce(self, node: int, version: int | None) -> None:
-        """The node's configs, retained (the sink republishes them on every connect)."""
+        """The node's configs, retained (the sink republishes them on every connect); with claims,
+        once the node is this bridge's (`owned`)."""
+        self._versions[node] = version
         if not self.wanted(node) or (node in self.announced and self.announced[node] == version):
+            return
+        if self._owns is not None and not self._owns(node):
             return
         self.announced[node] = version
         for topic, payload in self.configs(node, version).items():
             self._set_retained(topic, orjson.dumps(payload))
+
+    def owned(self, node: int) -> None:
+        """The claims made `node` this bridge's: announced now, with the version last heard."""
+        self.announce(node, self._versions.get(node))
+
+    def lost(self, node: int) -> None:
+        """Another bridge's claim on `node` won: withdraw this bridge's configs (module docstring)."""
+        if node not in self.announced:  # (not wanted here, or never owned long enough to announce)
+            return
+        del self.announced[node]
+        for topic in self.configs(node, None):
+            if self._forget is not None:
+                self._forget(topic)
+            if self._seen.get(topic, self.bridge_state) == self.bridge_state:
+                self._clear(topic)
+                self.withdrawn += 1
+        self._last_t.pop(node, None)
 
     # --- what the service and the sink call --------------------------------------------------------
 
@@ -174,6 +211,8 @@ class HomeAssistant:
     def on_estimate(self, est: Estimate) -> None:
         """An estimate listener: every `period_s` of sample time per node, the summary the sensors read."""
         if est.kind != EstimateKind.FILTERED or not self.wanted(est.node):
+            return
+        if self._owns is not None and not self._owns(est.node):
             return
         last = self._last_t.get(est.node)
         if last is not None and 0.0 <= est.t - last < self.period_s:
@@ -191,19 +230,37 @@ class HomeAssistant:
         """A config under this bridge's level, read back (retained on connect, or our own echo):
         cleared when its node is not wanted and it names this bridge's state topic."""
         parts = topic.split("/")
-        if not payload or len(parts) < 5 or parts[-3] != self.slug:
+        if len(parts) < 5 or parts[-3] != self.slug:
             return
         node_text = parts[-2].split("_", 1)[0]
-        if not node_text.isdigit() or self.wanted(int(node_text)):
+        if not node_text.isdigit():
+            return
+        node = int(node_text)
+        if not payload:
+            self._seen[topic] = None
+            if node in self.announced and (self._owns is None or self._owns(node)):
+                # (claims: a loser's clear landed after our config: ours again)
+                self._reannounce(node, topic)
             return
         try:
             data = orjson.loads(payload)
             topics = [a.get("topic") for a in data.get("availability", ())]
         except (orjson.JSONDecodeError, AttributeError, TypeError):
             return
+        self._seen[topic] = topics[0] if topics and isinstance(topics[0], str) else None
+        if self.wanted(node):
+            return
         if self.bridge_state in topics:
             self.removed += 1
             self._clear(topic)
 
+    def _reannounce(self, node: int, topic: str) -> None:
+        payload = self.configs(node, self.announced[node]).get(topic)
+        if payload is not None:
+            self._set_retained(topic, orjson.dumps(payload))
+
     def stats(self) -> dict[str, int]:
-        return {"announced": len(self.announced), "removed": self.removed}
+        out = {"announced": len(self.announced), "removed": self.removed}
+        if self._owns is not None:  # (with claims only)
+            out["withdrawn"] = self.withdrawn
+        return out

@@ -821,11 +821,11 @@ class MqttSink:
     def _start_claims(self) -> None:
         self.state_topic = f"{self.base}/bridge/{self.config.bridge_id}/state"
         self.claims = Claims(base=self.base, bridge_id=self.config.bridge_id, instance=self.instance,
-                             state_topic=self.state_topic, retain=self.set_retained, forget=self._forget,
-                             on_owned=self._on_owned)  # fmt: skip
+                             state_topic=self.state_topic, retain=self.set_retained, forget=self.forget_retained,
+                             on_owned=self._on_owned, on_lost=self._on_lost)  # fmt: skip
 
-    def _forget(self, topic: str) -> None:
-        """A retained topic no longer this bridge's to republish (a claim it lost)."""
+    def forget_retained(self, topic: str) -> None:
+        """A retained topic no longer this bridge's to republish (a claim it lost, its discovery configs)."""
         self._states.pop(topic, None)
         self._dirty.pop(topic, None)
 
@@ -833,6 +833,13 @@ class MqttSink:
         held = self._held_states.pop(node, None)
         if held is not None:
             self.set_retained(f"{self.base}/{node}/state", held)
+        if self.homeassistant is not None:
+            self.homeassistant.owned(node)
+
+    def _on_lost(self, node: int) -> None:
+        """Another bridge's claim on a node this bridge owned won: its discovery configs go."""
+        if self.homeassistant is not None:
+            self.homeassistant.lost(node)
 
     def _ours(self, final: dict[str, bytes]) -> dict[str, bytes]:
         """The final node states to publish: with claims, only those of nodes this bridge owns."""

@@ -142,3 +142,45 @@ def test_config_section() -> None:
         config_mod.parse({"homeassistant": {"nodes": [0]}})
     with pytest.raises(ConfigError, match=r"homeassistant\.rate_hz"):
         config_mod.parse({"homeassistant": {"rate_hz": 100}})
+
+
+def test_with_claims_a_node_is_announced_once_owned_and_withdrawn_when_lost() -> None:
+    """Claims: the configs wait for the claim; a lost claim clears those whose retained copy names
+    this bridge, leaves the winner's, and a clear of ours read back after we won announces again."""
+    rec, owned, forgotten = Recorder(), set(), []
+    cfg = HomeAssistantConfig(enabled=True)
+    ha = HomeAssistant(cfg, base="accelbridge", set_retained=rec.retained.__setitem__, clear_retained=rec.cleared.append,
+                       publish=lambda t, p: rec.published.append((t, p)), bridge_state="accelbridge/bridge/a/state",
+                       owns=owned.__contains__, forget=forgotten.append)  # fmt: skip
+    ha.node_state(3, {"version": 1})
+    ha.node_state(4, {"version": 1})
+    assert rec.retained == {} and ha.stats()["announced"] == 0  # not ours yet
+    z = (0.0, 0.0, 0.0)
+    ha.on_estimate(Estimate(3, 1000.0, 1, "filtered", z, z, z, (0.1,) * 3, False, 7))
+    assert rec.published == []  # no summary of a node not ours
+    owned |= {3, 4}
+    ha.owned(3)
+    ha.owned(4)
+    assert len(rec.retained) == 14 and ha.stats()["announced"] == 2
+    for topic, payload in rec.retained.items():  # read back: ours, naming our own bridge state
+        assert orjson.loads(payload)["availability"][0]["topic"] == "accelbridge/bridge/a/state"
+        ha.on_config(topic, payload)
+    winner = {
+        **orjson.loads(next(iter(rec.retained.values()))),
+        "availability": [{"topic": "accelbridge/bridge/b/state"}],
+    }
+    node4 = [t for t in rec.retained if "/4_" in t]
+    ha.on_config(node4[0], orjson.dumps(winner))  # b announced one of node 4's before we lost it
+    owned -= {3, 4}
+    ha.lost(3)
+    ha.lost(4)
+    assert sorted(forgotten) == sorted(rec.retained)  # none of them republished on a reconnect
+    assert sorted(rec.cleared) == sorted(set(rec.retained) - {node4[0]})  # b's config is left alone
+    assert ha.stats() == {"announced": 0, "removed": 0, "withdrawn": 13}
+    owned.add(3)
+    ha.owned(3)
+    rec.cleared.clear()
+    topic = next(t for t in rec.retained if "/3_" in t)
+    del rec.retained[topic]
+    ha.on_config(topic, b"")  # a loser's clear that landed after our config
+    assert topic in rec.retained
