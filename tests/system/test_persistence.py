@@ -14,6 +14,7 @@ import errno
 import itertools
 import json
 import pathlib
+import re
 import signal
 import subprocess
 from collections.abc import Callable, Iterator
@@ -25,6 +26,7 @@ import pytest
 from tests.support import Collector, PrivateBroker, Proc, bridge_config, socketcand_source, uart_source, unavailable
 
 NODE = 9
+CANDUMP_LINE = re.compile(rb"^\(\d+\.\d+\) \S+ [0-9A-F]+#[0-9A-F]*( R)?$")
 RUN_OF = 300  # consecutive samples published while the disk fails
 DEADLINE_S = 40.0
 
@@ -189,3 +191,43 @@ async def test_unwritable_record_path_is_a_usage_error(tmp_path: pathlib.Path) -
     assert result.returncode == 2, result.stderr
     assert "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines()[-1].startswith("accelbridge run: error: record.path")
+
+
+async def test_a_disk_that_fills_mid_recording_keeps_what_was_flushed(tmp_path: pathlib.Path,
+                                                                      broker: PrivateBroker) -> None:  # fmt: skip
+    """The disk fills while a file is being written: the write that fails closes it, what reached
+    the disk before stays readable, the frames after are dropped and counted, estimates go on."""
+    with small_disk(tmp_path / "disk") as disk:
+        seen: dict[str, Any] = {}
+
+        async def body(collector: Collector, bridge: Proc) -> None:
+            def recording() -> bool:
+                return any((s.get("record") or {}).get("frames", 0) >= 200 for s in stats(collector))
+
+            await until("recording", recording, bridge)
+            fill(disk)
+            at = len(collector.messages)
+
+            def dropping() -> bool:
+                last = stats(collector)[-1]["record"]
+                return last.get("errors", 0) >= 1 and last.get("dropped", 0) >= 100
+
+            await until("dropped frames, counted", dropping, bridge)
+            await until("estimates after the fill", lambda: longest_run(_seqs_after(collector, at)) >= RUN_OF, bridge)
+            seen.update(stats(collector)[-1]["record"])
+
+        await _session(tmp_path, broker, "can", f'[record]\npath = "{disk}/rec/bridge.log"\n', "state", body)
+        files = sorted((disk / "rec").glob("*.log"))
+        readable, cut = 0, 0
+        for path in files:
+            lines = path.read_bytes().split(b"\n")
+            whole = [line for line in lines[:-1] if line]
+            cut += bool(lines[-1])  # a last line the full disk cut short
+            for line in whole:
+                assert CANDUMP_LINE.match(line), line  # candump: (time) channel id#data
+            readable += len(whole)
+    assert len(files) == 1, files  # (no new file while the disk stays full)
+    assert seen["writing"] == 0 and seen["files"] == 1
+    # what the recorder had written when the disk filled, less what was still in the file's buffer
+    assert 200 <= readable <= seen["frames"], (readable, seen)
+    assert cut <= 1  # at most the line being written when the disk filled
