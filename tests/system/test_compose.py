@@ -51,3 +51,83 @@ def test_only_loopback_is_published() -> None:
     for svc in COMPOSE["services"].values():
         for port in svc.get("ports", []):
             assert str(port).startswith("127.0.0.1:"), port
+
+
+# --- the image, read statically (no Docker here): what each stage does, against what uses it ---
+
+
+def _stages() -> list[list[str]]:
+    """The Dockerfile's stages, each as its instruction lines (continuations joined)."""
+    text = re.sub(r"\\\n\s*", " ", (REPO / "Dockerfile").read_text())
+    stages: list[list[str]] = []
+    for line in text.splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        if line.startswith("FROM "):
+            stages.append([])
+        stages[-1].append(line)
+    return stages
+
+
+def _instr(stage: list[str], name: str) -> list[str]:
+    return [line[len(name) + 1 :].strip() for line in stage if line.startswith(name + " ")]
+
+
+def test_the_image_runs_the_console_script_of_the_wheel_it_built() -> None:
+    import json
+    import tomllib
+
+    build, runtime = _stages()
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    assert build[0].split()[-1] == "build"  # FROM ... AS build
+    # the build stage makes the wheel with the compiled estimator required; the runtime installs it
+    assert any("CI=1" in r and "pip wheel" in r and "/wheels" in r for r in _instr(build, "RUN")), build
+    assert any(c.startswith("--from=build /wheels") for c in _instr(runtime, "COPY")), runtime
+    assert any("pip install" in r and "/wheels/*.whl" in r for r in _instr(runtime, "RUN")), runtime
+    (entry,) = _instr(runtime, "ENTRYPOINT")
+    assert json.loads(entry) == ["accelbridge"] and "accelbridge" in project["scripts"]
+    (cmd,) = _instr(runtime, "CMD")
+    with pytest.raises(SystemExit) as shown:  # the default command: --help, exit 0
+        build_parser().parse_args(json.loads(cmd))
+    assert shown.value.code == 0
+    # the base image's Python is one the project supports
+    minimum = project["requires-python"].removeprefix(">=")
+    for stage in (build, runtime):
+        version = re.search(r"python:(\d+\.\d+)", stage[0])
+        assert version is not None and tuple(map(int, version[1].split("."))) >= tuple(map(int, minimum.split(".")))
+
+
+def test_the_compose_config_is_where_the_image_puts_it_and_its_state_dir_is_the_volume() -> None:
+    _, runtime = _stages()
+    (workdir,) = _instr(runtime, "WORKDIR")
+    argv = COMPOSE["services"]["bridge"]["command"]
+    path = pathlib.PurePosixPath(argv[argv.index("--config") + 1])
+    copied = {pathlib.PurePosixPath(workdir) / c.split()[-1] / pathlib.PurePosixPath(c.split()[0]).name
+              for c in _instr(runtime, "COPY") if not c.startswith("--from=")}  # fmt: skip
+    assert path in copied, (path, copied)
+    cfg = config_mod.load(REPO / path.relative_to(workdir))
+    state = str(cfg.state_dir)
+    mounts = {v.split(":")[1] for v in COMPOSE["services"]["bridge"].get("volumes", [])}
+    assert state in mounts, (state, mounts)  # calibrations outlive the container
+    # ... and the image's user can write there: made and given to it before USER
+    (user,) = _instr(runtime, "USER")
+    run = " ".join(_instr(runtime, "RUN"))
+    assert f"mkdir -p {state}" in run and f"chown {user} {state}" in run, run
+    assert runtime.index(f"USER {user}") > max(i for i, line in enumerate(runtime) if line.startswith("RUN "))
+
+
+def test_each_simulator_listens_where_the_bridge_connects() -> None:
+    cfg = config_mod.load(REPO / "config" / "bridge.compose.toml")
+    wanted: dict[str, int] = {}
+    for s in cfg.sources:
+        if s.type == "can":
+            opts = dict(s.options or {})
+            wanted[str(opts["host"])] = int(opts["port"])
+        else:
+            host, port = re.fullmatch(r"socket://([^:]+):(\d+)", s.port or "").groups()  # type: ignore[union-attr]
+            wanted[host] = int(port)
+    for name, port in wanted.items():
+        args = build_parser().parse_args(COMPOSE["services"][name]["command"])
+        assert args.port == port, (name, args.port, port)
+        assert args.host == "0.0.0.0", name  # another container connects: loopback alone would refuse it
