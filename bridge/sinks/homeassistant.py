@@ -238,7 +238,7 @@ class HomeAssistant:
         node = int(node_text)
         if not payload:
             self._seen[topic] = None
-            if node in self.announced and (self._owns is None or self._owns(node)):
+            if node in self.announced and self._owns is not None and self._owns(node):
                 # (claims: a loser's clear landed after our config: ours again)
                 self._reannounce(node, topic)
             return
