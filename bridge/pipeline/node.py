@@ -758,8 +758,9 @@ class NodePipeline:
         wanders = self._wander is not None and self._wander.decides and self._wander.moving()
         # a window whose frames were mostly lost says too little to be a rest: a smooth move's
         # quarter second looks like one (CALIBRATION_COVER_MIN)
-        sparse = accumulator.count < CALIBRATION_COVER_MIN * accumulator.needed or not (
-            self._wander is not None and self._wander.decides
+        wander = self._wander
+        sparse = accumulator.count < CALIBRATION_COVER_MIN * accumulator.needed or (
+            wander is not None and wander.block >= 2 and not wander.decides  # (a window too short for blocks: never)
         )
         if fresh.at_rest and not wanders and against is None and not sparse:
             self.calibration = fresh

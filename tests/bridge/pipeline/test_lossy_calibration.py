@@ -67,3 +67,16 @@ def test_without_loss_the_window_is_the_same() -> None:
     cal = pipe.calibration
     assert cal is not None and cal.source == "rest"
     assert left == pytest.approx(JOIN_S + (pipe.counters.calibration_moving + 1) * 1.0, abs=0.002)
+
+
+def test_a_window_too_short_for_blocks_still_calibrates() -> None:
+    """10 Hz: a 1 s window holds 10 samples, too few for MeanWander's blocks; that is no loss, so
+    it is no sparse window either: the rest calibrates in its first second."""
+    board = SimBoard(node=NODE, scenario=scenarios.get("still", duration_s=5.0), sensor=profile("datasheet"),
+                     timing=Timing(100_000, 8), mode=Mode.RAW)  # fmt: skip
+    pipe = NodePipeline(NODE, config=PipelineConfig(), analog=AnalogConfig())
+    for t, msg in board.advance(3.0):
+        pipe.on_message(msg, EPOCH + t)
+    cal = pipe.calibration
+    assert pipe.state is NodeState.RUNNING and cal is not None and cal.source == "rest"
+    assert pipe.counters.calibration_sparse == 0 and pipe.counters.calibrations == 1
