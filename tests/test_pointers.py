@@ -1,8 +1,9 @@
 """Pointers that resolve, and no history in the code (beside test_layers.py, read from the source).
 
 Two checks over the repository's own text:
-- no `issue N` reference in protocol/, bridge/, device_sim/ or the firmware's C sources: the why
-  stays in the comment, the history goes to docs/decisions/ and CHANGELOG.md;
+- no `issue N` reference in protocol/, bridge/, device_sim/ (their config files included), the
+  tests, benchmarks and tools, pyproject.toml or the firmware's C sources: the why stays in the
+  comment, the history goes to docs/decisions/ and CHANGELOG.md;
 - every repository path named in code, in the docs (README.md, docs/; not docs/journal/ nor
   CHANGELOG.md, which record paths that were removed) and in config comments exists. A path is a
   token that starts with a top-level directory of the repo (`tests/bridge/`, `docs/x.md`), or
@@ -161,8 +162,10 @@ def _code() -> list[str]:
     return [
         f
         for f in FILES
-        if (f.split("/")[0] in PACKAGES and f.endswith(".py"))
+        if (f.split("/")[0] in PACKAGES and f.endswith((".py", ".pxd", ".toml")))
+        or (f.split("/")[0] in ("tests", "benchmarks", "tools") and f.endswith((".py", ".sh")))
         or (f.startswith("firmware/") and f.endswith((".c", ".h")))
+        or f == "pyproject.toml"
     ]
 
 
@@ -175,7 +178,7 @@ def _pointer_sources() -> list[str]:
     return sorted((set(code) | set(docs) | set(config)) - {"tests/test_pointers.py", "CHANGELOG.md"})
 
 
-@pytest.mark.parametrize("rel", _code())
+@pytest.mark.parametrize("rel", [f for f in _code() if f != "tests/test_pointers.py"])  # its own examples
 def test_no_issue_reference_in_code(rel: str) -> None:
     found = issue_refs((REPO / rel).read_text())
     assert not found, f"{rel} names {found}: say why in the comment, put the history in docs/journal/"
@@ -191,6 +194,41 @@ def test_every_path_named_exists(rel: str) -> None:
     if rel.startswith("tests/"):
         dead = [d for d in dead if "/" in d]
     assert not dead, f"{rel} names what is not in the repository: {dead}"
+
+
+#: a Markdown file followed by the title of one of its sections: `docs/x.md, "Title"`
+SECTION = re.compile(r'((?:\.\./shared/)?[\w./-]+\.md)`?,\s+"([^"]+)"')
+#: named sections that are gone, in files another branch owns; each must still be dead (the
+#: test below fails once it is fixed, so that the entry goes)
+KNOWN_DEAD_SECTIONS = {("bridge/pipeline/estimator.py", "docs/decisions.md", "The zupt detector")}
+
+
+def dead_sections(text: str, root: pathlib.Path = REPO) -> list[tuple[str, str]]:
+    """(file, title) for each `file.md, "Title"` in `text` whose file has no heading that starts
+    with the title (white space folded)."""
+    dead = []
+    for m in SECTION.finditer(text):
+        target, title = m.group(1), " ".join(m.group(2).split())
+        path = root / target
+        if not path.is_file():
+            continue  # the path check above reports it
+        headings = [
+            " ".join(line.lstrip("#").split()) for line in path.read_text().splitlines() if line.startswith("#")
+        ]
+        if not any(h.startswith(title) for h in headings):
+            dead.append((target, title))
+    return dead
+
+
+@pytest.mark.parametrize("rel", _pointer_sources())
+def test_every_section_named_exists(rel: str) -> None:
+    dead = [d for d in dead_sections((REPO / rel).read_text()) if (rel, *d) not in KNOWN_DEAD_SECTIONS]
+    assert not dead, f"{rel} names sections that are not there: {dead}"
+
+
+def test_the_known_dead_sections_are_still_dead() -> None:
+    for rel, target, title in KNOWN_DEAD_SECTIONS:
+        assert (target, title) in dead_sections((REPO / rel).read_text()), f"fixed: drop {rel} from KNOWN_DEAD_SECTIONS"
 
 
 # The checks themselves, on small strings against a small tree, so that they can fail.
@@ -227,6 +265,13 @@ def test_dotted_check_catches_a_module_that_moved() -> None:
     ]
     # a key or a variable of the same spelling is not a pointer
     assert dead_pointers("bridge.state_dir, bridge.proc.pid", TREE, TREE_DIRS) == []
+
+
+def test_section_check_catches_a_section_that_moved(tmp_path: pathlib.Path) -> None:
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs/a.md").write_text("# A\n\n## Smoother memory is bounded\n")
+    text = 'see docs/a.md, "Smoother memory" and `docs/a.md`, "Pipeline\n  input"; docs/none.md, "X"'
+    assert dead_sections(text, tmp_path) == [("docs/a.md", "Pipeline input")]
 
 
 def test_issue_check_catches_a_reference() -> None:

@@ -68,7 +68,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument(
         "--oracle-rests",
         action="store_true",
-        help="also run the rest policy's offline reference (bridge/pipeline/zupt.py) told the simulator's true rests and the true "
+        help="also run the rest policy's offline reference (bridge/evaluation/zupt.py) told the simulator's true rests and the true "
         "gravity at each (methods oracle-filtered, oracle-smoothed: the floor of any rest detector), "
         "and show every method against it",
     )
@@ -188,6 +188,8 @@ def run(args: argparse.Namespace) -> int:
             runs.append(run_case(args.scenario, sensor, rate, seed, args.duration, args.oversample, cfg,
                                  args.calibration, args.temp_ramp, also, args.oracle_rests, args.preset))  # fmt: skip
             progress.advance(task)
+    for note in (r.oracle_note for r in runs if r.oracle_note):
+        print(f"evaluate: {note}", file=sys.stderr)
     rows = summarise(runs)
     profile_text = args.profile + "".join(f", {item}" for item in args.set)
     title = (

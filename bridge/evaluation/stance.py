@@ -38,10 +38,11 @@ from protocol import Mode, RawSample, Status, StatusFlag, decode_can, encode_can
 from protocol.messages import PROTOCOL_VERSION
 
 from .. import config as config_mod
-from ..pipeline import EstimateKind, zupt
+from ..pipeline import EstimateKind
 from ..pipeline.node import NodePipeline
 from ..pipeline.policy import FOOT, ZuptConfig
 from ..pipeline.units import G0
+from . import zupt
 
 RATE_HZ: Final = 400.0
 GYRO_REST_DPS: Final = 30.0
