@@ -14,8 +14,16 @@ from typing import Any
 import aiomqtt
 import orjson
 
-from tests.support import Collector, PrivateBroker, Proc, bridge_config, free_port, socketcand_source, until
-from tests.system.test_scaling import _final_stats
+from tests.support import (
+    Collector,
+    PrivateBroker,
+    Proc,
+    bridge_config,
+    final_stats,
+    free_port,
+    socketcand_source,
+    until,
+)
 
 NODES = (1, 2)
 
@@ -99,7 +107,7 @@ async def test_only_the_owner_announces_and_a_lost_claim_withdraws(tmp_path: pat
         marker = len(collector.messages)
         await asyncio.sleep(1.5)  # rate_hz 5: a summary of the node would come within 0.2 s
         assert not [t for t, _, _ in collector.messages[marker:] if t == f"accelbridge/{node}/ha"]
-        stats = {bid: _final_stats(p, tmp_path / f"{bid}.err") for bid, p in procs.items()}
+        stats = {bid: final_stats(p, tmp_path / f"{bid}.err") for bid, p in procs.items()}
     finally:
         for p in procs.values():
             p.stop()
