@@ -42,9 +42,9 @@ class _Progress:
         self._progress.start()
         self._n = 0
 
-    def tick(self) -> None:
-        self._n += 1
-        if self._n % self.EVERY == 0:
+    def advance(self, frames: int) -> None:
+        before, self._n = self._n, self._n + frames
+        if self._n // self.EVERY != before // self.EVERY:
             # frames are small and even in size: count them against a size estimate
             self._progress.update(self._task, completed=min(99.0, self._n * 24 * 100 / self._size))
 

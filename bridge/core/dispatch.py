@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
+from collections.abc import Sequence
 from typing import Final
 
 from protocol import Command, FrameError, Message, RawSample
@@ -69,7 +70,7 @@ class Dispatcher:
                 self.node_frames["RawSample", node] += 1
                 pipe = self.pipelines.get(node)
                 if pipe is not None:
-                    out = pipe.on_raw_fast(event, t)
+                    out = pipe.on_raw_values(event.seq, event.x, event.y, event.z, t)
                     if out is not None:
                         return out
                     return pipe.on_message(event, t)
@@ -85,6 +86,36 @@ class Dispatcher:
         except Exception as exc:  # a bug in one node's pipeline must not stop the others: see the docstring
             self._internal_error(event, exc)
             return []
+
+    def feed_samples(self, t: Sequence[float], node: Sequence[int], seq: Sequence[int], x: Sequence[int],
+                     y: Sequence[int], z: Sequence[int]) -> list[Estimate]:  # fmt: skip
+        """`feed` of each RAW_SAMPLE (given by its fields, in arrival order), the estimates of all
+        of them in order: a RawSample is built only for a sample the node's fast path declines."""
+        for nd, count in Counter(node).items():  # every frame is counted, as feed counts it
+            self.node_frames["RawSample", nd] += count
+        out: list[Estimate] = []
+        fast = {nd: pipe.on_raw_values for nd, pipe in self.pipelines.items()}
+        i, n = 0, len(t)
+        while i < n:
+            try:
+                for i in range(i, n):  # noqa: B020  (it resumes after the frame the except took)
+                    nd = node[i]
+                    step = fast.get(nd)
+                    got = None if step is None else step(seq[i], x[i], y[i], z[i], t[i])
+                    if got is None:
+                        got = self.feed(t[i], RawSample(nd, seq[i], x[i], y[i], z[i]))
+                        self.node_frames["RawSample", nd] -= 1  # (feed counted it again)
+                        pipe = self.pipelines.get(nd)  # (feed made it, or remade it after an error)
+                        if pipe is not None:
+                            fast[nd] = pipe.on_raw_values
+                    if got:
+                        out += got
+                i = n
+            except Exception as exc:  # as feed's guard: a bug in one node's pipeline must not stop the others
+                self._internal_error(RawSample(node[i], seq[i], x[i], y[i], z[i]), exc)
+                fast = {nd: pipe.on_raw_values for nd, pipe in self.pipelines.items()}
+                i += 1
+        return out
 
     def _internal_error(self, event: Message | FrameError, exc: Exception) -> None:
         node = getattr(event, "node", None)

@@ -29,7 +29,9 @@ from protocol import Position, RawSample, Status, Velocity
 from .. import config as config_mod
 from ..errors import UsageError
 from ..pipeline.calibration import Calibration, CalibrationStore, FixedStore, ReadOnlyStore, calibration_from_dict
+from ..pipeline.estimate import write_json_lines
 from ..sinks.recorder import sidecar_path
+from ..sources.candump import Skip
 from ..sources.logfiles import Frames
 from .dispatch import Dispatcher
 
@@ -39,9 +41,9 @@ DEVICE_MESSAGES = (Status, RawSample, Position, Velocity)
 
 
 class Progress(Protocol):
-    """Told of every frame read, and of the end (the command's progress bar)."""
+    """Told of the frames read, as they are, and of the end (the command's progress bar)."""
 
-    def tick(self) -> None: ...
+    def advance(self, frames: int) -> None: ...
 
     def close(self) -> None: ...
 
@@ -159,32 +161,35 @@ def replay(path: pathlib.Path, cfg: config_mod.Config, out: IO[bytes], fmt: str 
     written = 0
     bar = progress
     frames = Frames(path, fmt)
-    for t, event in frames:
-        t = 0.0 if t is None else t
-        pending = actions.get(event.node) if actions and isinstance(event, DEVICE_MESSAGES) else None
-        while pending and t > pending[0]["after_t"] + MATCH_TOLERANCE_S:  # its frame is not in the file
-            _apply(dispatcher, pending.popleft())
-            late += 1
-        estimates = dispatcher.feed(t, event)
-        if estimates:
-            out.write(b"".join(e.to_json() + b"\n" for e in estimates))
-            written += len(estimates)
-        if sink is not None and isinstance(event, DEVICE_MESSAGES):
-            _to_sink(sink, t, event, estimates, dispatcher, sink_states)
-        if pending is not None:
-            node = event.node  # type: ignore[union-attr]
-            if node_t.get(node) == t:
-                node_same[node] += 1
-            else:
-                node_t[node], node_same[node] = t, 1
-            while pending and abs(t - pending[0]["after_t"]) <= MATCH_TOLERANCE_S and \
-                    node_same[node] >= pending[0]["after_n"]:  # fmt: skip
+    if sink is None and not actions:
+        written = _feed_blocks(frames, dispatcher, out, bar)
+    else:  # frame by frame: the sink and the sidecar's actions are told of or matched to each one
+        for t, event in frames:
+            t = 0.0 if t is None else t
+            pending = actions.get(event.node) if actions and isinstance(event, DEVICE_MESSAGES) else None
+            while pending and t > pending[0]["after_t"] + MATCH_TOLERANCE_S:  # its frame is not in the file
                 _apply(dispatcher, pending.popleft())
-                applied += 1
-        if bar is not None:
-            bar.tick()
+                late += 1
+            estimates = dispatcher.feed(t, event)
+            if estimates:
+                write_json_lines(out, estimates)
+                written += len(estimates)
+            if sink is not None and isinstance(event, DEVICE_MESSAGES):
+                _to_sink(sink, t, event, estimates, dispatcher, sink_states)
+            if pending is not None:
+                node = event.node  # type: ignore[union-attr]
+                if node_t.get(node) == t:
+                    node_same[node] += 1
+                else:
+                    node_t[node], node_same[node] = t, 1
+                while pending and abs(t - pending[0]["after_t"]) <= MATCH_TOLERANCE_S and \
+                        node_same[node] >= pending[0]["after_n"]:  # fmt: skip
+                    _apply(dispatcher, pending.popleft())
+                    applied += 1
+            if bar is not None:
+                bar.advance(1)
     estimates = dispatcher.drain()  # smoothing passes the log ended during (node.py: they run in slices)
-    out.write(b"".join(e.to_json() + b"\n" for e in estimates))
+    write_json_lines(out, estimates)
     written += len(estimates)
     if bar is not None:
         bar.close()
@@ -205,6 +210,32 @@ def replay(path: pathlib.Path, cfg: config_mod.Config, out: IO[bytes], fmt: str 
     if frames.stop is not None:
         summary["stopped_early"] = frames.stop.reason
     return summary
+
+
+def _feed_blocks(frames: Frames, dispatcher: Dispatcher, out: IO[bytes], bar: Progress | None) -> int:
+    """Every frame to the dispatcher a block at a time, its estimates written at once; how many.
+    A block's RAW_SAMPLEs between its other events go in as runs (Dispatcher.feed_samples)."""
+    written = 0
+    for block in frames.blocks():
+        estimates: list[Any] = []
+        t, others, end = block.t, block.others, len(block)
+        start = 0
+        for at in [*sorted(others), end]:
+            if at > start:  # a run of RAW_SAMPLEs (never a time of None: only a Skip has none)
+                run = slice(start, at)
+                estimates += dispatcher.feed_samples(t[run], block.node[run], block.seq[run], block.x[run],  # type: ignore[arg-type]
+                                                     block.y[run], block.z[run])  # fmt: skip
+            if at < end:
+                event = others[at]
+                if not isinstance(event, Skip):
+                    when = t[at]
+                    estimates += dispatcher.feed(0.0 if when is None else when, event)
+            start = at + 1
+        write_json_lines(out, estimates)
+        written += len(estimates)
+        if bar is not None:
+            bar.advance(end - block.skips)
+    return written
 
 
 def _apply(dispatcher: Dispatcher, action: dict[str, Any]) -> None:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
-from typing import Final
+from typing import IO, Final
 
 import orjson
 
@@ -53,3 +53,18 @@ class Estimate:
         # orjson serialises a slots dataclass itself, in field order, tuples as arrays (the
         # schema is bridge/estimate.schema.json), at a third of the cost of building a dict first
         return orjson.dumps(self)
+
+
+#: Estimates serialised per orjson call by to_json_lines: its output (about 0.5 MB) stays in the
+#: cache; one call over a whole block's estimates costs half as much again per estimate.
+JSON_LINES_BATCH: Final = 2048
+
+
+def write_json_lines(out: IO[bytes], estimates: list[Estimate]) -> None:
+    """Each estimate's to_json and a newline to `out`, in one orjson call per JSON_LINES_BATCH:
+    the array's objects split at `},{`, which in an estimate's JSON only ever stands between two
+    of them (no nested object, no string but `kind`'s two values)."""
+    for i in range(0, len(estimates), JSON_LINES_BATCH):
+        text = orjson.dumps(estimates[i : i + JSON_LINES_BATCH]).replace(b"},{", b"}\n{")
+        out.write(memoryview(text)[1:-1])
+        out.write(b"\n")

@@ -647,29 +647,33 @@ class NodePipeline:
         """The common case, or None: the node is running and `msg` is the next sample in
         sequence with sums in range, arriving within half a seq wrap of its time and inside its
         clock's block. Anything else goes through on_message."""
+        return self.on_raw_values(msg.seq, msg.x, msg.y, msg.z, t)
+
+    def on_raw_values(self, seq: int, x: int, y: int, z: int, t: float) -> list[Estimate] | None:
+        """on_raw_fast of a RAW_SAMPLE given by its fields (a bulk reader builds no RawSample
+        for the samples this takes: Dispatcher.feed_samples)."""
         est, tracker, clock = self._est, self._seq, self._clock
         last = tracker.last
-        if est is None or last is None or msg.seq != (last + 1) & 0xFFFF or self.state is not _RUNNING:
+        if est is None or last is None or seq != (last + 1) & 0xFFFF or self.state is not _RUNNING:
             return None
         k = self._k + 1
         if clock is None or k >= clock.block_end:  # (a clock whenever seq has a last) the block closes
             return None
         limit = self._sum_limit
-        x, y, z = msg.x, msg.y, msg.z
         if x > limit or y > limit or z > limit:
             return None
         t_sample = clock.seg_t + (k - clock.seg_k) * clock.seg_p  # SampleClock.stamp, inlined
         e = t - t_sample
         if e > clock.late_s:  # an outage hid seq wraps: _reconcile
             return None
-        tracker.last = msg.seq  # SeqTracker.observe's NEXT branch, inlined
+        tracker.last = seq  # SeqTracker.observe's NEXT branch, inlined
         self._k = k
         if e < clock.emin and t >= -ARRIVAL_MAX_S:  # SampleClock.observe, inlined (NaN: false)
             clock.emin, clock.emin_k = e, k
         self.counters.samples += 1
         if x == 0 or y == 0 or z == 0 or x == limit or y == limit or z == limit:
             self.counters.saturated += 1  # (as _on_raw)
-        return self._step_raw(est, msg.seq, t_sample, x, y, z)
+        return self._step_raw(est, seq, t_sample, x, y, z)
 
     def _step_raw(self, est: NodeEstimator, seq: int, t_sample: float, x: int, y: int, z: int) -> list[Estimate]:
         out = est.step_raw(self._k, seq, t_sample, x, y, z)

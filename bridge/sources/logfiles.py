@@ -17,14 +17,17 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Final
 
-from protocol import FrameError, Message, UartDecoder, decode_can, decode_can_message
+from protocol import FrameError, Message, RawSample, UartDecoder, decode_can, decode_can_message
 from protocol.messages import ErrorKind
 
 from ..errors import UsageError
+from .candump import Block, Skip, read_blocks
+from .candump import one_line as _one_line
 
 FORMATS: Final = ("auto", "candump", "asc", "blf", "csv", "uart")
 _SUFFIX_FORMAT: Final = {".log": "candump", ".asc": "asc", ".blf": "blf", ".csv": "csv", ".bin": "uart"}
 UART_CHUNK: Final = 4096  # read size for captures; the decoder takes any chunking
+BLOCK_FRAMES: Final = 4096  # Frames.blocks: frames per block of the formats read one by one
 
 Event = Message | FrameError
 
@@ -47,6 +50,7 @@ class LogSkip:
 NOT_A_LOG_LINES: Final = 16
 
 Read = tuple[float | None, Event | LogStop | LogSkip]
+_STANDIN: Final = RawSample(1, 0, 0, 0, 0)  # a RAW_SAMPLE of a block, for _NotALog (it only counts frames)
 
 
 def resolve_format(path: pathlib.Path, fmt: str) -> str:
@@ -82,11 +86,6 @@ def _can_reader(path: pathlib.Path, fmt: str):  # type: ignore[no-untyped-def]
         raise UsageError(f"{path}: not a readable {fmt} log: {_one_line(exc)}") from None
 
 
-def _one_line(exc: BaseException) -> str:
-    text = str(exc) or type(exc).__name__
-    return f"{type(exc).__name__}: {text.splitlines()[0][:200]}"
-
-
 def _lines(path: pathlib.Path, header: int = 0) -> Iterator[tuple[int, str | None]]:
     """(line number, text) of each non-empty line; text None for a line that is not ASCII."""
     with path.open("rb") as fh:
@@ -103,32 +102,12 @@ def _lines(path: pathlib.Path, header: int = 0) -> Iterator[tuple[int, str | Non
 
 
 def _candump(path: pathlib.Path) -> Iterator[Read]:
-    """candump -L lines. The common line (an 11-bit data frame) is parsed here, three times as
-    fast as python-can's CanutilsLogReader; any other line (extended, remote, FD, error frames)
-    goes through that reader, so both read every line alike (tests/bridge/core/test_replay.py).
-    A line neither reads is skipped (a LogSkip), like a torn last line after a crash."""
-    import io
-
-    import can
-
-    for number, line in _lines(path):
-        if line is None:
-            yield None, LogSkip(f"line {number}: not text")
-            continue
-        parts = line.split()
-        try:
-            if 3 <= len(parts) <= 4:
-                can_id, sep, data = parts[2].partition("#")
-                if sep and len(can_id) <= 3 and data[:1] not in ("#", "r", "R") and len(data) % 2 == 0:
-                    yield float(parts[0][1:-1]), decode_can(int(can_id, 16), bytes.fromhex(data))
-                    continue
-            msgs = list(can.CanutilsLogReader(io.StringIO(line)))
-            if not msgs:
-                raise ValueError("not a candump line")
-            for msg in msgs:
-                yield msg.timestamp, decode_can_message(msg)
-        except Exception as exc:  # a corrupt line: report it, read on
-            yield None, LogSkip(f"line {number}: {_one_line(exc)}")
+    """candump -L lines, read in blocks by candump.py (numpy over the common lines, python-can's
+    CanutilsLogReader for every other one: both read every line alike). A line neither reads is
+    skipped (a LogSkip), like a torn last line after a crash."""
+    for block in read_blocks(path):
+        for t, event in block.items():
+            yield t, LogSkip(event.reason) if isinstance(event, Skip) else event
 
 
 def _csv(path: pathlib.Path) -> Iterator[Read]:
@@ -185,24 +164,43 @@ def _uart(path: pathlib.Path) -> Iterator[Read]:
         yield None, FrameError(ErrorKind.LENGTH, f"{decoder.buffered} bytes after the last delimiter")
 
 
-def read_frames(path: pathlib.Path, fmt: str = "auto") -> Iterator[Read]:
-    """Every frame in the file, decoded; LogSkip for a skipped line, a final LogStop if the file is
-    corrupt past some point. A file in which nothing reads (no frame, only junk) raises UsageError."""
+class _NotALog:
+    """The rule that tells a file that is not a log at all: its first NOT_A_LOG_LINES items are
+    all unreadable with no frame among them, or it ends (or stops) before any frame."""
+
+    def __init__(self, path: pathlib.Path, fmt: str) -> None:
+        self.path, self.fmt = path, fmt
+        self.frames = self.junk = 0
+
+    def see(self, event: Event | LogStop | LogSkip | Skip) -> None:
+        if isinstance(event, (LogSkip, LogStop, Skip)) or (self.fmt == "uart" and isinstance(event, FrameError)):
+            self.junk += 1
+            if not self.frames and (self.junk >= NOT_A_LOG_LINES or isinstance(event, LogStop)):
+                raise UsageError(f"{self.path}: not a {self.fmt} file: {_what(event)}")
+        else:
+            self.frames += 1
+
+    def end(self) -> None:
+        if self.junk and not self.frames:
+            raise UsageError(f"{self.path}: not a {self.fmt} file: nothing in it reads as a frame")
+
+
+def _reader(path: pathlib.Path, fmt: str) -> tuple[str, Iterator[Read]]:
     fmt = resolve_format(path, fmt)
     _check_readable(path)
     readers = {"uart": _uart, "candump": _candump, "csv": _csv, "asc": _asc}
-    inner = readers[fmt](path) if fmt in readers else _python_can(path, fmt)
-    frames = junk = 0
+    return fmt, readers[fmt](path) if fmt in readers else _python_can(path, fmt)
+
+
+def read_frames(path: pathlib.Path, fmt: str = "auto") -> Iterator[Read]:
+    """Every frame in the file, decoded; LogSkip for a skipped line, a final LogStop if the file is
+    corrupt past some point. A file in which nothing reads (no frame, only junk) raises UsageError."""
+    fmt, inner = _reader(path, fmt)
+    rule = _NotALog(path, fmt)
     for t, event in inner:
-        if isinstance(event, (LogSkip, LogStop)) or (fmt == "uart" and isinstance(event, FrameError)):
-            junk += 1
-            if not frames and (junk >= NOT_A_LOG_LINES or isinstance(event, LogStop)):
-                raise UsageError(f"{path}: not a {fmt} file: {_what(event)}")
-        else:
-            frames += 1
+        rule.see(event)
         yield t, event
-    if junk and not frames:
-        raise UsageError(f"{path}: not a {fmt} file: nothing in it reads as a frame")
+    rule.end()
 
 
 @dataclass
@@ -226,9 +224,35 @@ class Frames:
                 continue
             yield t, event
 
+    def blocks(self) -> Iterator[Block]:
+        """The same frames a block at a time (candump.Block: RAW_SAMPLEs as fields, no object
+        each); a block's Skips are counted in `skipped` and stay in it (the caller passes them)."""
+        fmt = resolve_format(self.path, self.fmt)
+        if fmt != "candump":
+            items: list[tuple[float | None, Event | Skip]] = []
+            for t, event in self:
+                items.append((t, event))
+                if len(items) == BLOCK_FRAMES:
+                    yield Block.of_items(items)
+                    items = []
+            if items:
+                yield Block.of_items(items)
+            return
+        _check_readable(self.path)
+        rule = _NotALog(self.path, fmt)
+        for block in read_blocks(self.path):
+            if not rule.frames:  # until the first frame, item by item: is it a log at all?
+                for i in range(len(block)):
+                    rule.see(_STANDIN if block.raw[i] else block.others[i])
+                    if rule.frames:
+                        break
+            self.skipped += block.skips
+            yield block
+        rule.end()
 
-def _what(event: Message | FrameError | LogSkip | LogStop) -> str:
-    if isinstance(event, (LogSkip, LogStop)):
+
+def _what(event: Message | FrameError | LogSkip | LogStop | Skip) -> str:
+    if isinstance(event, (LogSkip, LogStop, Skip)):
         return event.reason
     if isinstance(event, FrameError):
         return f"{event.kind.value}: {event.detail}"
