@@ -227,6 +227,7 @@ def bench_replay(samples: int, tmp: pathlib.Path) -> list[dict[str, Any]]:
              "LogReader alone": f"{len(frames) / t_parse:,.0f} frames/s",
              "naive (LogReader + filterpy)": f"{len(inputs) / t_naive:,.0f} samples/s",
              "speed-up": f"{(t_naive / len(inputs)) / (t_replay / raw):.2f}x",
+             "against LogReader alone": f"{t_parse / t_replay:.2f}x (replay's whole process / LogReader iterating)",
              "generating the log": f"{t_gen:.0f} s", "_n": n}]  # fmt: skip
 
 
