@@ -29,7 +29,7 @@ from protocol import Position, RawSample, Status, Velocity
 from .. import config as config_mod
 from ..errors import UsageError
 from ..pipeline.calibration import Calibration, CalibrationStore, FixedStore, ReadOnlyStore, calibration_from_dict
-from ..pipeline.estimate import write_json_lines
+from ..pipeline.estimate import JSON_LINES_BATCH, write_json_lines
 from ..sinks.recorder import sidecar_path
 from ..sources.candump import Skip
 from ..sources.logfiles import Frames
@@ -231,6 +231,10 @@ def _feed_blocks(frames: Frames, dispatcher: Dispatcher, out: IO[bytes], bar: Pr
                     when = t[at]
                     estimates += dispatcher.feed(0.0 if when is None else when, event)
             start = at + 1
+            if len(estimates) >= JSON_LINES_BATCH:  # written as they come: a block's would hold 20 MB
+                write_json_lines(out, estimates)
+                written += len(estimates)
+                estimates = []
         write_json_lines(out, estimates)
         written += len(estimates)
         if bar is not None:

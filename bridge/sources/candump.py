@@ -40,8 +40,9 @@ import numpy as np
 from protocol import FrameError, Message, MsgType, RawSample, decode_can, decode_can_message
 from protocol.messages import NODE_MIN
 
-#: Bytes read at a time (cut at the last newline): bounds the memory of a read, not the file.
-BLOCK_BYTES: Final = 1 << 22
+#: Bytes read at a time (cut at the last newline): about 21,000 frames, whose estimates (some
+#: 700 bytes of objects each) a replay holds until they are written.
+BLOCK_BYTES: Final = 1 << 20
 #: Templates tried per line length before the rest of that length goes to python-can.
 TEMPLATES_PER_LENGTH: Final = 4
 #: The strict line: (digits.digits) channel III#DD.. [rRtT], an optional CR before the newline.
