@@ -104,7 +104,7 @@ def run(flood: bool, seconds: float, repo: pathlib.Path) -> dict[str, Any]:
     p50, p99 = (round(float(np.percentile(ms, q)), 1) if len(ms) else None for q in (50, 99))
     return {"flood": flood, "repo": str(repo), "positions": len(ms), "p50_ms": p50, "p99_ms": p99, "input": last.get("input"),
             "loop": last.get("loop"), "flood_source": last.get("sources", {}).get("flood"),
-            "mqtt_buffered": (last.get("mqtt") or {}).get("buffered")}  # fmt: skip
+            "mqtt_buffered": (last.get("mqtt") or {}).get("buffered"), "service": last.get("service")}  # fmt: skip
 
 
 def main() -> None:

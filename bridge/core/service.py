@@ -61,12 +61,15 @@ from .acks import Acks
 from .commands import CommandGate, CommandRefused, HostCommand, LogLimiter, parse_command, parse_fix
 from .dispatch import Dispatcher
 from .lag import LoopLag
+from .worktime import WorkClock
 
 if TYPE_CHECKING:
     from ..gps.sink import GeodeticSink
 
 log = logging.getLogger("accelbridge.service")
-_clock = time.perf_counter  # the dispatcher's (a test replaces it to count time in frames)
+#: the dispatcher's clock; None: the loop thread's CPU time outside the collector (worktime.py).
+#: A test puts a fake one here that counts time in frames.
+_clock: Callable[[], float] | None = None
 
 #: decoded frames between each source and the pipelines; when the pipelines cannot keep up the
 #: oldest go (counted, per source) so that what is published stays live: about 2 s at 16 kHz.
@@ -84,8 +87,12 @@ DISPATCH_QUANTUM_S: Final = 0.0005
 DISPATCH_STEP: Final = 8
 DISPATCH_DEBT_S: Final = 0.05
 HOUSEKEEPING_S: Final = 0.5
-#: After this long the start-up objects (modules, buses, clients) are moved out of the garbage
-#: collector's sight (gc.freeze): its full collections then scan only what the stream creates.
+#: The start-up objects are moved out of the garbage collector's sight (gc.freeze) in two steps:
+#: what exists before the sources open (modules, config, servers: about 40,000 objects) as
+#: `Service.run` starts, where the full collection before it holds no frame; what the first
+#: seconds made (buses, clients) after this long, when that collection scans only those. Full
+#: collections then scan only what the stream creates. Done only after this long, the first
+#: step's objects made each full collection hold the loop 150 to 300 ms with a flood running.
 #: It shortens the pauses that set the p99 latency at 16 boards x 1 kHz (`make bench`, section 5:
 #: the bridge's own p99 split is in its stats, mqtt.sample_to_queue_ms).
 GC_FREEZE_AFTER_S: Final = 5.0
@@ -102,6 +109,23 @@ def _source_of(item: Item) -> str:
 
 class _Stop(Exception):
     pass
+
+
+_freezers: set[int] = set()  # running services that froze the heap (the CLI runs one; a test several)
+
+
+def _freeze_start_up(service: Service) -> None:
+    gc.collect()  # what is garbage now is collected, not frozen
+    gc.freeze()
+    _freezers.add(id(service))
+
+
+def _unfreeze(service: Service) -> None:
+    """The last service to stop gives the frozen objects back to the collector (a process that
+    goes on, such as a test run, would otherwise never collect them once they are garbage)."""
+    _freezers.discard(id(service))
+    if not _freezers:
+        gc.unfreeze()
 
 
 async def _guard(name: str, coro: Coroutine[Any, Any, None]) -> None:
@@ -259,6 +283,7 @@ class Service:
                 await self.geodetic.start()  # the NMEA servers bind before anything runs
             except OSError as exc:
                 raise UsageError(str(exc)) from None
+        _freeze_start_up(self)  # (GC_FREEZE_AFTER_S): before any source is open
         mqtt_task = asyncio.create_task(_guard("mqtt", self.mqtt.run()), name="mqtt") if self.mqtt is not None else None
         failures: list[BaseException] = []
         try:
@@ -288,6 +313,7 @@ class Service:
                 await self.web.close()
             if self.foxglove is not None:
                 self.foxglove.close()
+            _unfreeze(self)
         if failures:
             first = failures[0]
             if isinstance(first, ServiceError):
@@ -325,13 +351,20 @@ class Service:
         frames gets DISPATCH_QUANTUM_S of pipeline time (and at most INPUT_CHUNK frames); time a
         lane overran (one frame may cost a calibration save) is owed and paid back out of its next
         quanta, up to DISPATCH_DEBT_S, so a flooding source gets its share of each round and no
-        more, whatever its frames cost. After each round the loop runs its other tasks (the
+        more, whatever its frames cost. Time is counted on a WorkClock: a lane is not charged for
+        a deschedule of the process or an old-generation collection that fell in its turn (a
+        quiet source would sit out rounds for them). Rounds a lane sits out are counted
+        (`dispatch_owed_<source>`). After each round the loop runs its other tasks (the
         sources' reads, the sender)."""
+        work = WorkClock()
+        with work:
+            await self._rounds(_clock or work)
+
+    async def _rounds(self, clock: Callable[[], float]) -> None:
         loop = asyncio.get_running_loop()
         feed = self.dispatcher.feed
         mqtt, listeners, recorder = self.mqtt, self.listeners, self.recorder
         node_t, node_same = self._node_t, self._node_same
-        clock = _clock
         smoothed, wake_smoothed = self.smoothed, self._smoothed_ready
         node_source, node_seen = self.node_source, self.node_seen
         raw_sink = self.foxglove.on_raw if self.foxglove is not None else None
@@ -345,6 +378,7 @@ class Service:
                 credit = DISPATCH_QUANTUM_S - owed.get(lane_name, 0.0)
                 if credit <= 0.0:  # this round pays back what the lane overran before
                     owed[lane_name] = -credit
+                    self.counters[f"dispatch_owed_{lane_name}"] += 1
                     continue
                 start = clock()
                 taken, spent = 0, 0.0
@@ -489,7 +523,7 @@ class Service:
                 self.recorder.tick()
             if freeze_at and loop.time() >= freeze_at:
                 freeze_at = 0.0
-                gc.collect()  # what is garbage now is collected, not frozen
+                gc.collect()  # (what the first seconds made: the rest is frozen since run began)
                 gc.freeze()
             now = loop.time()
             silent_at = self.lag.service_time(now)  # a silence the loop's own stalls are not part of
