@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import socket
 import threading
@@ -239,6 +240,60 @@ async def test_a_flood_gets_its_share_of_each_dispatcher_round_whatever_its_fram
     assert len(dispatcher.put_in) == 200 and len(dispatcher.order) == 2_000 + 200
 
 
+QUIET_BURST = 3 * service_mod.DISPATCH_STEP  # a turn stopped after its first step leaves frames behind
+INTERRUPTIONS = 8
+
+
+class _Interrupted(_Recording):
+    """The real dispatcher on its real clock. Each flood frame fed puts a burst of quiet frames
+    into the quiet lane when it is empty, noting the round; the first frame of each burst is
+    interrupted by what is not its own work: the process descheduled (a sleep: the wall clock
+    runs, the thread's CPU clock does not) or a full collection of a heap that holds a lot."""
+
+    def __init__(self, service: Service) -> None:
+        super().__init__(service.config, store=service.store)
+        self.service, self.bursts = service, 0
+        self.put_in: list[int] = []
+        self.fed_in: list[int] = []
+
+    def feed(self, t: float, event: Message | FrameError) -> list[Estimate]:
+        if getattr(event, "node", None) == 1:
+            assert isinstance(event, RawSample)
+            self.fed_in.append(self.service.rounds)
+            if event.seq % QUIET_BURST == 0:
+                if event.seq // QUIET_BURST % 2:
+                    time.sleep(0.02)  # the injected fault (not a wait in the test)
+                else:
+                    gc.collect()
+        elif self.bursts < INTERRUPTIONS and not len(self.service.input.lane("quiet")):
+            self.put_in += [self.service.rounds] * QUIET_BURST
+            _put(self.service, "quiet", _samples(1, QUIET_BURST, start=self.bursts * QUIET_BURST))
+            self.bursts += 1
+        return super().feed(t, event)
+
+
+async def test_a_source_is_not_charged_for_a_deschedule_or_a_collection_that_fell_in_its_turn() -> None:
+    """The dispatcher counts a lane's turn on the loop thread's CPU clock, less the collections
+    of the older generations. On the wall clock each interruption in a quiet frame's step was
+    owed (up to DISPATCH_DEBT_S, 50 ms), and the quiet lane sat out rounds for it while the
+    flood was served: its frames waited 40 to 100 rounds. Counted on the dispatcher's rounds."""
+    service = Service(_config(("flood", "quiet")))
+    dispatcher = _Interrupted(service)
+    service.dispatcher = dispatcher
+    for node in range(1, 10):  # made now: a pipeline's first frame costs its construction
+        dispatcher.pipeline(node)
+    ballast = [[i] for i in range(300_000)]  # what a full collection has to scan: some ms of it
+    _put(service, "flood", [e for i in range(4_000) for e in _samples(2 + i % 8, 1, start=i)])
+    async with _running(service._dispatch()):
+        await until(lambda: not len(service.input), 30, "everything dispatched")
+    del ballast
+    lag = [fed - put for put, fed in zip(dispatcher.put_in, dispatcher.fed_in, strict=True)]
+    assert max(lag) <= 1, lag
+    assert not service.counters["dispatch_owed_quiet"], dict(service.counters)
+    # (last: fewer bursts are put when the quiet lane sits out rounds, since it is seldom empty)
+    assert dispatcher.bursts == INTERRUPTIONS, dispatcher.bursts
+
+
 QUIET_SAMPLES = 200
 SILENCE_S = 1.0  # a flood not read for longer must not be taken for a link gone silent
 
@@ -388,6 +443,36 @@ async def test_a_slow_step_neither_takes_the_other_nodes_offline_nor_queues_smoo
             assert stats["max_ms"] >= SLOW_S * 900 and stats["held_s"] >= SLOW_S * 0.9
             stop.set()  # now the boards are silent: the detector still works
             await until(lambda: not any(service.node_online.get(n) for n in range(1, 4)), 30, "nodes 1-3 offline")
+
+
+async def test_the_start_up_heap_is_out_of_the_collectors_sight_before_any_source_opens(
+        monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    """Every full collection scans what is not frozen. What exists before the sources open (here a
+    test run's whole heap; in a bridge the modules, about 40,000 objects) is frozen as the service
+    starts, not GC_FREEZE_AFTER_S later: a collection of it held the loop 150 to 300 ms while a
+    flood streamed. The last service to stop gives it back to the collector."""
+    service = Service(_config(("a",)))
+    source = service.sources[0]
+    seen: list[tuple[int, int]] = []  # (frozen, not frozen) as the source first opens
+
+    async def _open() -> None:
+        seen.append((gc.get_freeze_count(), len(gc.get_objects())))
+        raise OSError("no board here")
+
+    monkeypatch.setattr(source, "_open", _open)
+    gc.unfreeze()  # as a bridge's process starts (a test that ran _housekeeping alone froze it)
+    gc.collect()
+    before = len(gc.get_objects())
+    stop = asyncio.Event()
+    run = asyncio.create_task(service.run(stop))
+    try:
+        await until(lambda: bool(seen), 20, "the source opened")
+    finally:
+        stop.set()
+        await run
+    frozen, young = seen[0]
+    assert frozen >= before * 0.9 and young < before / 10, (frozen, young, before)
+    assert gc.get_freeze_count() == 0
 
 
 # --- commands and fixes in, under a flood -------------------------------------------------------
