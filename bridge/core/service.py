@@ -351,16 +351,19 @@ class Service:
         frames gets DISPATCH_QUANTUM_S of pipeline time (and at most INPUT_CHUNK frames); time a
         lane overran (one frame may cost a calibration save) is owed and paid back out of its next
         quanta, up to DISPATCH_DEBT_S, so a flooding source gets its share of each round and no
-        more, whatever its frames cost. Time is counted on a WorkClock: a lane is not charged for
-        a deschedule of the process or an old-generation collection that fell in its turn (a
-        quiet source would sit out rounds for them). Rounds a lane sits out are counted
-        (`dispatch_owed_<source>`). After each round the loop runs its other tasks (the
-        sources' reads, the sender)."""
+        more, whatever its frames cost. A turn ends when its credit is spent on either of two
+        clocks. On the wall clock, so that under any load of the host the loop's other tasks (the
+        sources' reads, the sender) get the loop back within about a quantum. On a WorkClock
+        (this thread's CPU time outside the old-generation collections) for what is owed: a
+        lane is charged only for its frames' own work, never for a deschedule of the process or
+        a collection that fell in its turn (a quiet source sat out up to 100 rounds for those).
+        Rounds a lane sits out are counted (`dispatch_owed_<source>`). After each round the loop
+        runs its other tasks."""
         work = WorkClock()
         with work:
-            await self._rounds(_clock or work)
+            await self._rounds(_clock or work, _clock or time.perf_counter)
 
-    async def _rounds(self, clock: Callable[[], float]) -> None:
+    async def _rounds(self, clock: Callable[[], float], wall: Callable[[], float]) -> None:
         loop = asyncio.get_running_loop()
         feed = self.dispatcher.feed
         mqtt, listeners, recorder = self.mqtt, self.listeners, self.recorder
@@ -380,10 +383,10 @@ class Service:
                     owed[lane_name] = -credit
                     self.counters[f"dispatch_owed_{lane_name}"] += 1
                     continue
-                start = clock()
+                start, wall_start = clock(), wall()
                 taken, spent = 0, 0.0
                 # looked at every 8 frames, because one frame may cost a calibration save
-                while taken < INPUT_CHUNK and spent < credit:
+                while taken < INPUT_CHUNK and spent < credit and wall() - wall_start < credit:
                     some = lane.take(DISPATCH_STEP)
                     if not some:
                         break

@@ -273,10 +273,10 @@ class _Interrupted(_Recording):
 
 
 async def test_a_source_is_not_charged_for_a_deschedule_or_a_collection_that_fell_in_its_turn() -> None:
-    """The dispatcher counts a lane's turn on the loop thread's CPU clock, less the collections
-    of the older generations. On the wall clock each interruption in a quiet frame's step was
-    owed (up to DISPATCH_DEBT_S, 50 ms), and the quiet lane sat out rounds for it while the
-    flood was served: its frames waited 40 to 100 rounds. Counted on the dispatcher's rounds."""
+    """What a lane owes is counted on the loop thread's CPU clock, less the collections of the
+    older generations. On the wall clock each interruption in a quiet frame's step was owed (up
+    to DISPATCH_DEBT_S, 50 ms), and the quiet lane sat out rounds for it while the flood was
+    served: its frames waited 102 rounds. Counted on the dispatcher's rounds."""
     service = Service(_config(("flood", "quiet")))
     dispatcher = _Interrupted(service)
     service.dispatcher = dispatcher
@@ -287,9 +287,11 @@ async def test_a_source_is_not_charged_for_a_deschedule_or_a_collection_that_fel
     async with _running(service._dispatch()):
         await until(lambda: not len(service.input), 30, "everything dispatched")
     del ballast
+    assert not service.counters["dispatch_owed_quiet"], dict(service.counters)  # no round sat out
+    # the round it was put in, the interrupted turn (it ends on the wall clock, owing nothing),
+    # the next, and one more should the host cut that one short too
     lag = [fed - put for put, fed in zip(dispatcher.put_in, dispatcher.fed_in, strict=True)]
-    assert max(lag) <= 1, lag
-    assert not service.counters["dispatch_owed_quiet"], dict(service.counters)
+    assert max(lag) <= 3, lag
     # (last: fewer bursts are put when the quiet lane sits out rounds, since it is seldom empty)
     assert dispatcher.bursts == INTERRUPTIONS, dispatcher.bursts
 
