@@ -1,0 +1,54 @@
+"""Summarises what tools/loopstalls/sitecustomize.py wrote: `show.py <dir> [--stalls MS]`.
+
+For the bridge's file (the process whose argv has `run`): the histogram of the iterations' work,
+the handles that took the most time in all, each stall above `--stalls` ms (seconds from the
+first stall, its work, its handle count, the collections in it, its three biggest handles), and
+the quantiles of node 1's probes over the last two thirds of the run (the benchmark's window).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+import numpy as np
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("dir", type=pathlib.Path)
+    p.add_argument("--stalls", type=float, default=120.0)
+    args = p.parse_args()
+    for path in sorted(args.dir.glob("stalls-*.json")):
+        d = json.loads(path.read_text())
+        if "run" not in d["argv"]:
+            continue
+        print(path.name, "iterations by work (upper bound ms: count):",
+              {0.5 * 2**b: n for b, n in d["work_hist_0.5ms_x2^b"]})  # fmt: skip
+        counts = dict(d["count"])
+        for name, total in d["total_s"][:10]:
+            print(f"  {total:7.2f} s {counts.get(name, '')!s:>8}  {name[:80]}")
+        t0 = d["stalls"][0]["t"] if d["stalls"] else 0.0
+        for s in d["stalls"]:
+            if s["work_ms"] >= args.stalls:
+                big = [(n[:40], round(ms)) for n, ms in s["big_by_name"][:3]]
+                print(
+                    f"  stall at +{s['t'] - t0:.2f} s: {s['work_ms']} ms, {s['handles']} handles, gc {s['gc']}, {big}"
+                )
+    for path in sorted(args.dir.glob("probes-*.json")):
+        d = json.loads(path.read_text())
+        if not d["paho"]:
+            continue
+        times = [t for t, _ in d["paho"]]
+        cut = min(times) + (max(times) - min(times)) / 3
+        for key in ("lane", "paho"):
+            ms = np.array([x for t, x in d[key] if t >= cut]) * 1e3
+            if key == "paho":
+                ms -= ms.min()
+            q = np.percentile(ms, [50, 90, 99, 100])
+            print(f"{path.name} {key}: {len(ms)} p50 {q[0]:.1f} p90 {q[1]:.1f} p99 {q[2]:.1f} max {q[3]:.1f} ms")
+
+
+if __name__ == "__main__":
+    main()
