@@ -16,7 +16,7 @@ import subprocess
 import sys
 import time
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any, Final, NoReturn
 
 import aiomqtt
@@ -26,6 +26,8 @@ import pytest
 from bridge.pipeline.node import KERNEL_AVAILABLE
 
 MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+#: nats-server: an MQTT 3.1.1-only broker (the refusals' and the clusters' tests)
+NATS = shutil.which("nats-server") or "/usr/sbin/nats-server"
 REPO = pathlib.Path(__file__).resolve().parent.parent
 # run as root, Mosquitto drops to user "mosquitto", which cannot read the test's private files
 ROOT_USER = "user root\n" if os.geteuid() == 0 else ""
@@ -48,6 +50,8 @@ def needs(available: bool, reason: str) -> pytest.MarkDecorator:
     """A marker: skip where not `available`, except under CI, where the test runs and fails."""
     return pytest.mark.skipif(not available and not CI, reason=reason)
 
+
+needs_nats = needs(pathlib.Path(NATS).exists(), "nats-server is not installed (tools/ensure_nats.sh installs it)")
 
 #: For tests that need the compiled estimator: skipped where it was not built, except under CI.
 needs_kernel = pytest.mark.skipif(not KERNEL_AVAILABLE and not CI,
@@ -275,12 +279,45 @@ class Collector:
         return [json.loads(p) for t, p, _ in self.messages if t.endswith("/" + leaf)]
 
 
+@contextlib.asynccontextmanager
+async def bridge_run(config: pathlib.Path, broker_port: int, err: pathlib.Path, *,
+                     linger_s: float = 0.0) -> AsyncIterator[tuple[Proc, Collector]]:  # fmt: skip
+    """A collector subscribed on the broker at `broker_port`, then `accelbridge run --config
+    config` with its stderr in `err`. On the way out the bridge is stopped (SIGTERM, unless the
+    test stopped it already: `code = bridge.stop(signal.SIGINT)`, then `clean_exit(code, err)`),
+    the collector is given `linger_s` for what is still in flight, then cancelled."""
+    collector, sub = await Collector.started(broker_port)
+    bridge = Proc("run", "--config", str(config), stderr=err)
+    try:
+        yield bridge, collector
+    finally:
+        bridge.stop()
+        await asyncio.sleep(linger_s)
+        sub.cancel()
+
+
 def clean_exit(code: int, err_file: pathlib.Path) -> dict[str, Any]:
     """Assert a bridge run ended with exit 0 and no traceback; its final stats line."""
     err = err_file.read_text()
     assert code == 0 and "Traceback" not in err, err[-3000:]
     stats: dict[str, Any] = json.loads(err.strip().splitlines()[-1])
     return stats
+
+
+def interrupt(proc: Proc) -> int:
+    """SIGINT, again every 2 s until it exits (a signal that finds the loop's wakeup pipe full can
+    be lost: "Exception ignored when trying to write to the signal wakeup fd"); its exit code."""
+    for _ in range(10):
+        proc.proc.send_signal(signal.SIGINT)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.proc.wait(2.0)
+            break
+    return proc.stop(signal.SIGINT)
+
+
+def final_stats(proc: Proc, err: pathlib.Path) -> dict[str, Any]:
+    """A bridge interrupted, its clean exit asserted; its final stats line."""
+    return clean_exit(interrupt(proc), err)
 
 
 async def stats_until(port: int, ok: Callable[[dict[str, Any]], bool], timeout: float = 30.0) -> dict[str, Any]:

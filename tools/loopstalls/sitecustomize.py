@@ -1,7 +1,7 @@
 """Where the event loop's stalls go: a profiler of the loop's iterations, loaded by `site`.
 
-    STALLPROF=<dir> PYTHONPATH=tools/loopstalls .venv/bin/python -m benchmarks.fairness --flood --seconds 25
-    .venv/bin/python tools/loopstalls/show.py <dir>
+    .venv/bin/python tools/loop_stalls.py run <dir> -- .venv/bin/python -m benchmarks.fairness --flood --seconds 25
+    .venv/bin/python tools/loop_stalls.py show <dir>
 
 Every Python process started with these variables (the bridge, the simulator, the benchmark
 itself) writes `<dir>/stalls-<pid>.json` at exit: each loop iteration whose work (from the

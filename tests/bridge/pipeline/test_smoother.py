@@ -1,4 +1,4 @@
-"""The smoother's memory and its slices (issue 12 item 3): the history is bounded in bytes per node
+"""The smoother's memory and its slices: the history is bounded in bytes per node
 and bridge-wide, a segment longer than it is smoothed over its newest part and counted, and the
 RTS pass goes out a slice per filter step instead of all at once."""
 
@@ -13,10 +13,10 @@ import pytest
 
 from bridge import config as config_mod
 from bridge.core.dispatch import Dispatcher
+from bridge.evaluation.kalman import P, Step, V, rts, transition
 from bridge.pipeline import NodePipeline
 from bridge.pipeline.calibration import Calibration
 from bridge.pipeline.estimator import STEP_BYTES
-from bridge.pipeline.kalman import P, Step, V, rts, transition
 from bridge.pipeline.node import SMOOTH_STEPS_PER_CALL
 from protocol import Mode, RawSample, Status, StatusFlag
 from tests.support import needs_kernel
@@ -71,9 +71,9 @@ def _job_steps(job: Any) -> tuple[list[Step], list[int]]:
 
 
 def _smoother_bytes() -> int:
-    """What node.py and kalman.py hold (the kernel's allocations count on node.py's call)."""
-    snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(True, "*/pipeline/node.py"),
-                                                      tracemalloc.Filter(True, "*/pipeline/kalman.py")])  # fmt: skip
+    """What node.py holds (the estimator's allocations count on node.py's call; the pipeline
+    no longer runs kalman.py's numpy filter)."""
+    snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(True, "*/pipeline/node.py")])
     return sum(st.size for st in snap.statistics("filename"))
 
 
@@ -191,7 +191,7 @@ def test_the_end_of_an_input_drains_the_passes_under_way(kernel: bool) -> None:
 @pytest.mark.parametrize("kernel", PATHS)
 def test_a_new_period_keeps_the_passes_under_way(kernel: bool) -> None:
     """A STATUS with a new period (same mode: the filter goes on, retimed) after a segment ended:
-    its smoothed estimates still go out. (Before issue 13 the compiled path dropped them.)"""
+    its smoothed estimates still go out (a compiled path once dropped them)."""
     disp = _dispatcher(kernel, 1000)
     pipe = disp.pipelines[1]
     seq = 0

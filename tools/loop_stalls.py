@@ -1,6 +1,11 @@
-"""Summarises what tools/loopstalls/sitecustomize.py wrote: `show.py <dir> [--stalls MS]`.
+"""Where the event loop's stalls go: run a command under tools/loopstalls/sitecustomize.py, then
+summarise what it wrote.
 
-For the bridge's file (the process whose argv has `run`): the histogram of the iterations' work,
+    .venv/bin/python tools/loop_stalls.py run <dir> -- .venv/bin/python -m benchmarks.fairness --flood --seconds 25
+    .venv/bin/python tools/loop_stalls.py show <dir> [--stalls MS]
+
+`run` sets STALLPROF=<dir> and puts tools/loopstalls first on PYTHONPATH, so that every Python
+process the command starts loads the profiler (see its docstring). `show`, for the bridge's file (the process whose argv has `run`): the histogram of the iterations' work,
 the handles that took the most time in all, each stall above `--stalls` ms (seconds from the
 first stall, its work, its handle count, the collections in it, its three biggest handles), and
 the quantiles of node 1's probes over the last two thirds of the run (the benchmark's window).
@@ -10,16 +15,33 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
+import subprocess
+import sys
 
 import numpy as np
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("dir", type=pathlib.Path)
-    p.add_argument("--stalls", type=float, default=120.0)
+    sub = p.add_subparsers(dest="what", required=True)
+    run = sub.add_parser("run", help="the command after -- with the profiler loaded")
+    run.add_argument("dir", type=pathlib.Path)
+    run.add_argument("command", nargs=argparse.REMAINDER)
+    show = sub.add_parser("show", help="summarise a run's files")
+    show.add_argument("dir", type=pathlib.Path)
+    show.add_argument("--stalls", type=float, default=120.0)
     args = p.parse_args()
+    if args.what == "run":
+        command = args.command[1:] if args.command[:1] == ["--"] else args.command
+        if not command:
+            p.error("run: no command after --")
+        args.dir.mkdir(parents=True, exist_ok=True)
+        here = pathlib.Path(__file__).resolve().parent / "loopstalls"
+        path = os.pathsep.join(filter(None, [str(here), os.environ.get("PYTHONPATH", "")]))
+        env = {**os.environ, "STALLPROF": str(args.dir.resolve()), "PYTHONPATH": path}
+        sys.exit(subprocess.run(command, env=env, check=False).returncode)
     for path in sorted(args.dir.glob("stalls-*.json")):
         d = json.loads(path.read_text())
         if "run" not in d["argv"]:
