@@ -67,8 +67,8 @@ if TYPE_CHECKING:
     from ..gps.sink import GeodeticSink
 
 log = logging.getLogger("accelbridge.service")
-#: the dispatcher's clock; None: the loop thread's CPU time outside the collector (worktime.py).
-#: A test puts a fake one here that counts time in frames.
+#: the dispatcher's clocks; None: a WorkClock (worktime.py) for what a lane owes, the wall clock
+#: for when a turn ends. A test puts a fake one here (both, then) that counts time in frames.
 _clock: Callable[[], float] | None = None
 
 #: decoded frames between each source and the pipelines; when the pipelines cannot keep up the
@@ -91,8 +91,8 @@ HOUSEKEEPING_S: Final = 0.5
 #: what exists before the sources open (modules, config, servers: about 40,000 objects) as
 #: `Service.run` starts, where the full collection before it holds no frame; what the first
 #: seconds made (buses, clients) after this long, when that collection scans only those. Full
-#: collections then scan only what the stream creates. Done only after this long, the first
-#: step's objects made each full collection hold the loop 150 to 300 ms with a flood running.
+#: collections then scan only what the stream creates. Were the first step's objects frozen only
+#: after this long, each full collection before that would scan them: 150 to 300 ms with a flood.
 #: It shortens the pauses that set the p99 latency at 16 boards x 1 kHz (`make bench`, section 5:
 #: the bridge's own p99 split is in its stats, mqtt.sample_to_queue_ms).
 GC_FREEZE_AFTER_S: Final = 5.0
@@ -356,7 +356,8 @@ class Service:
         sources' reads, the sender) get the loop back within about a quantum. On a WorkClock
         (this thread's CPU time outside the old-generation collections) for what is owed: a
         lane is charged only for its frames' own work, never for a deschedule of the process or
-        a collection that fell in its turn (a quiet source sat out up to 100 rounds for those).
+        a collection that fell in its turn (charged 50 ms for one, a quiet source would sit out
+        100 rounds).
         Rounds a lane sits out are counted (`dispatch_owed_<source>`). After each round the loop
         runs its other tasks."""
         work = WorkClock()

@@ -1,4 +1,5 @@
-"""The dispatcher's clock: CPU time of the event loop's thread, less what the collector took.
+"""What an input lane owes the dispatcher is counted on this clock: the loop thread's CPU time,
+less what the collector took.
 
 The dispatcher (service.py, `_dispatch`) charges each input lane the time its frames took, and
 a lane that overran its quantum sits out rounds to pay it back. That time must be the frames'
