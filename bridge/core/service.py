@@ -61,15 +61,12 @@ from .acks import Acks
 from .commands import CommandGate, CommandRefused, HostCommand, LogLimiter, parse_command, parse_fix
 from .dispatch import Dispatcher
 from .lag import LoopLag
-from .worktime import WorkClock
 
 if TYPE_CHECKING:
     from ..gps.sink import GeodeticSink
 
 log = logging.getLogger("accelbridge.service")
-#: the dispatcher's clocks; None: a WorkClock (worktime.py) for what a lane owes, the wall clock
-#: for when a turn ends. A test puts a fake one here (both, then) that counts time in frames.
-_clock: Callable[[], float] | None = None
+_clock = time.perf_counter  # the dispatcher's (a test replaces it to count time in frames)
 
 #: decoded frames between each source and the pipelines; when the pipelines cannot keep up the
 #: oldest go (counted, per source) so that what is published stays live: about 2 s at 16 kHz.
@@ -354,24 +351,15 @@ class Service:
         frames gets DISPATCH_QUANTUM_S of pipeline time (and at most INPUT_CHUNK frames); time a
         lane overran (one frame may cost a calibration save) is owed and paid back out of its next
         quanta, up to DISPATCH_DEBT_S, so a flooding source gets its share of each round and no
-        more, whatever its frames cost. A turn ends when its credit is spent on either of two
-        clocks. On the wall clock, so that under any load of the host the loop's other tasks (the
-        sources' reads, the sender) get the loop back within about a quantum. On a WorkClock
-        (this thread's CPU time outside the old-generation collections) for what is owed: a
-        lane is charged only for its frames' own work, never for a deschedule of the process or
-        a collection that fell in its turn (charged 50 ms for one, a quiet source would sit out
-        100 rounds).
-        Rounds a lane sits out are counted (`dispatch_owed_<source>`). After each round the loop
-        runs its other tasks."""
-        work = WorkClock()
-        with work:
-            await self._rounds(_clock or work, _clock or time.perf_counter)
-
-    async def _rounds(self, clock: Callable[[], float], wall: Callable[[], float]) -> None:
+        more, whatever its frames cost. Rounds a lane sits out are counted
+        (`dispatch_owed_<source>`). After each round the loop runs its other tasks (the sources'
+        reads, the sender). What a lane owes is its turn's wall time: a clock of the thread's CPU
+        time was tried and not kept (docs/decisions/fairness-stalls.md)."""
         loop = asyncio.get_running_loop()
         feed = self.dispatcher.feed
         mqtt, listeners, recorder = self.mqtt, self.listeners, self.recorder
         node_t, node_same = self._node_t, self._node_same
+        clock = _clock
         smoothed, wake_smoothed = self.smoothed, self._smoothed_ready
         node_source, node_seen = self.node_source, self.node_seen
         raw_sink = self.foxglove.on_raw if self.foxglove is not None else None
@@ -387,10 +375,10 @@ class Service:
                     owed[lane_name] = -credit
                     self.counters[f"dispatch_owed_{lane_name}"] += 1
                     continue
-                start, wall_start = clock(), wall()
+                start = clock()
                 taken, spent = 0, 0.0
                 # looked at every 8 frames, because one frame may cost a calibration save
-                while taken < INPUT_CHUNK and spent < credit and wall() - wall_start < credit:
+                while taken < INPUT_CHUNK and spent < credit:
                     some = lane.take(DISPATCH_STEP)
                     if not some:
                         break

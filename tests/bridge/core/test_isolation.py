@@ -240,62 +240,6 @@ async def test_a_flood_gets_its_share_of_each_dispatcher_round_whatever_its_fram
     assert len(dispatcher.put_in) == 200 and len(dispatcher.order) == 2_000 + 200
 
 
-QUIET_BURST = 3 * service_mod.DISPATCH_STEP  # a turn stopped after its first step leaves frames behind
-INTERRUPTIONS = 8
-
-
-class _Interrupted(_Recording):
-    """The real dispatcher on its real clock. Each flood frame fed puts a burst of quiet frames
-    into the quiet lane when it is empty, noting the round; the first frame of each burst is
-    interrupted by what is not its own work: the process descheduled (a sleep: the wall clock
-    runs, the thread's CPU clock does not) or a full collection of a heap that holds a lot."""
-
-    def __init__(self, service: Service) -> None:
-        super().__init__(service.config, store=service.store)
-        self.service, self.bursts = service, 0
-        self.put_in: list[int] = []
-        self.fed_in: list[int] = []
-
-    def feed(self, t: float, event: Message | FrameError) -> list[Estimate]:
-        if getattr(event, "node", None) == 1:
-            assert isinstance(event, RawSample)
-            self.fed_in.append(self.service.rounds)
-            if event.seq % QUIET_BURST == 0:
-                if event.seq // QUIET_BURST % 2:
-                    time.sleep(0.02)  # the injected fault (not a wait in the test)
-                else:
-                    gc.collect()
-        elif self.bursts < INTERRUPTIONS and not len(self.service.input.lane("quiet")):
-            self.put_in += [self.service.rounds] * QUIET_BURST
-            _put(self.service, "quiet", _samples(1, QUIET_BURST, start=self.bursts * QUIET_BURST))
-            self.bursts += 1
-        return super().feed(t, event)
-
-
-async def test_a_source_is_not_charged_for_a_deschedule_or_a_collection_that_fell_in_its_turn() -> None:
-    """What a lane owes is counted on the loop thread's CPU clock, less the collections of the
-    older generations. On the wall clock each interruption in a quiet frame's step was owed (up
-    to DISPATCH_DEBT_S, 50 ms), and the quiet lane sat out rounds for it while the flood was
-    served: its frames waited 102 rounds. Counted on the dispatcher's rounds."""
-    service = Service(_config(("flood", "quiet")))
-    dispatcher = _Interrupted(service)
-    service.dispatcher = dispatcher
-    for node in range(1, 10):  # made now: a pipeline's first frame costs its construction
-        dispatcher.pipeline(node)
-    ballast = [[i] for i in range(300_000)]  # what a full collection has to scan: some ms of it
-    _put(service, "flood", [e for i in range(4_000) for e in _samples(2 + i % 8, 1, start=i)])
-    async with _running(service._dispatch()):
-        await until(lambda: not len(service.input), 30, "everything dispatched")
-    del ballast
-    assert not service.counters["dispatch_owed_quiet"], dict(service.counters)  # no round sat out
-    # the round it was put in, the interrupted turn (it ends on the wall clock, owing nothing),
-    # the next, and one more should the host cut that one short too
-    lag = [fed - put for put, fed in zip(dispatcher.put_in, dispatcher.fed_in, strict=True)]
-    assert max(lag) <= 3, lag
-    # (last: fewer bursts are put when the quiet lane sits out rounds, since it is seldom empty)
-    assert dispatcher.bursts == INTERRUPTIONS, dispatcher.bursts
-
-
 QUIET_SAMPLES = 200
 SILENCE_S = 1.0  # a flood not read for longer must not be taken for a link gone silent
 
