@@ -7,6 +7,8 @@ from __future__ import annotations
 import argparse
 import csv
 import importlib
+import io
+import math
 import pathlib
 import sys
 from typing import Final
@@ -106,7 +108,7 @@ def run_realdata(args: argparse.Namespace) -> int:
             + stance.markdown(stance.evaluate_dir(directory, args.oversample)))  # fmt: skip
     print(text)
     if args.out is not None:
-        args.out.write_text(text)
+        _write(args.out, text)
     return 0
 
 
@@ -125,7 +127,7 @@ def run_paper_float(args: argparse.Namespace) -> int:
     )
     print(text)
     if args.out is not None:
-        args.out.write_text(text)
+        _write(args.out, text)
     return 0
 
 
@@ -145,9 +147,39 @@ def _extras_problem(args: argparse.Namespace) -> str | None:
     return None
 
 
+def _check_arguments(args: argparse.Namespace) -> None:
+    """The numbers and the output places, before any work: a run can take minutes, and a
+    refusal after it (or a clamped value the table then misnames) wastes them."""
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError(f"--duration must be a number of seconds > 0 (got {args.duration:g})")
+    if not 1 <= args.oversample <= 64:
+        raise UsageError(f"--oversample must be 1..64 (got {args.oversample})")
+    if not math.isfinite(args.temp_ramp):
+        raise UsageError("--temp-ramp must be a finite number of degC per minute")
+    if args.out is not None:
+        if args.out.is_dir():
+            raise UsageError(f"--out {args.out}: is a directory")
+        if not args.out.parent.is_dir():
+            raise UsageError(f"--out {args.out}: no directory {args.out.parent}")
+    if args.plot is not None:
+        try:
+            args.plot.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UsageError(f"--plot {args.plot}: {exc.strerror or exc}") from None
+
+
+def _write(path: pathlib.Path, text: str) -> None:
+    try:
+        with path.open("w", newline="") as fh:
+            fh.write(text)
+    except OSError as exc:
+        raise UsageError(f"--out {path}: {exc.strerror or exc}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     if (problem := _extras_problem(args)) is not None:
         raise UsageError(problem)
+    _check_arguments(args)
     if args.realdata is not None:
         return run_realdata(args)
     if args.paper_float:
@@ -201,12 +233,13 @@ def run(args: argparse.Namespace) -> int:
     print(text)
     if args.out is not None:
         if args.out.suffix == ".csv":
-            with args.out.open("w", newline="") as fh:
-                writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-                writer.writeheader()
-                writer.writerows(rows)
+            buf = io.StringIO(newline="")
+            writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+            _write(args.out, buf.getvalue())
         else:
-            args.out.write_text(text)
+            _write(args.out, text)
     if args.plot is not None:
         for path in plot(runs, args.plot, f"{args.scenario} {args.profile}"):
             print(f"wrote {path}", file=sys.stderr)

@@ -51,6 +51,22 @@ def test_bad_arguments_exit_2() -> None:
         assert result.returncode == 2 and "Traceback" not in result.stderr, argv
 
 
+def test_bad_numbers_and_output_places_are_refused_before_any_work(tmp_path: pathlib.Path) -> None:
+    """Each is refused in one line before a case runs (a clamped oversample ran and misnamed the
+    table; an unwritable --out or --plot was a traceback after the whole run)."""
+    (tmp_path / "d.md").mkdir()
+    quick = ["--rates", "100", "--seeds", "1", "--duration", "2", "--scenario", "still", "--no-progress"]
+    for argv, says in ((["--duration", "-1"], "--duration"), (["--duration", "nan"], "--duration"),
+                       (["--oversample", "0"], "--oversample"), (["--oversample", "65"], "--oversample"),
+                       (["--temp-ramp", "nan"], "--temp-ramp"), (["--out", str(tmp_path / "no" / "t.md")], "--out"),
+                       (["--out", str(tmp_path / "d.md")], "--out"), (["--plot", "/proc/no/figs"], "--plot")):  # fmt: skip
+        result = cli("evaluate", *quick, *argv)
+        assert result.returncode == 2, (argv, result.stderr)
+        assert result.stderr.strip().splitlines() == [result.stderr.strip()], argv
+        assert result.stderr.startswith(f"accelbridge evaluate: error: {says}"), (argv, result.stderr)
+        assert result.stdout == "", argv  # no table: nothing ran
+
+
 def test_six_position_calibration_beats_the_rest_alone() -> None:
     """The datasheet device: cross-axis coupling and gain errors are what the 3x3 fit removes."""
     cfg = config_mod.parse({})
