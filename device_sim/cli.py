@@ -12,6 +12,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import math
 import pathlib
 import signal
 import sys
@@ -288,9 +289,24 @@ def _run_play(args: argparse.Namespace) -> int:
         return 130
 
 
+def _check_numbers(args: argparse.Namespace) -> None:
+    """Ports and times argparse takes as any int or float (nan, -3, 99999): refused here in one
+    line rather than as a bind() traceback or a run that silently sends nothing."""
+    for option, port in (("--port", args.port), ("--gps-port", args.gps_port)):
+        if port is not None and not 0 <= port <= 65535:
+            raise UsageError(f"{option} must be 0..65535 (got {port})")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError(f"--duration must be a number of seconds > 0 (got {args.duration:g})")
+    for option, value in (("--temp-start", args.temp_start), ("--temp-ramp", args.temp_ramp),
+                          ("--start-time", args.start_time)):  # fmt: skip
+        if value is not None and not math.isfinite(value):
+            raise UsageError(f"{option} must be a finite number (got {value:g})")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.list:
         return _print_list()
+    _check_numbers(args)
     if args.play is not None:
         return _run_play(args)
     boards = build_boards(args)

@@ -32,3 +32,29 @@ def test_simulator_usage_errors_are_one_line_exit_2() -> None:
     bad = _sim("--oversample", "99")
     assert bad.returncode == 2
     assert bad.stderr.strip().splitlines() == ["device_sim: error: --oversample must be 1..64 (got 99)"]
+
+
+def test_out_of_range_ports_and_times_are_one_line_exit_2() -> None:
+    """argparse takes any int or float: a port past 65535 was a bind() traceback, a negative or
+    nan --duration a run that exited 0 having sent nothing."""
+    for argv, line in (
+        (["--transport", "socketcand", "--port", "99999"], "--port must be 0..65535 (got 99999)"),
+        (["--transport", "uart-tcp", "--port", "-1"], "--port must be 0..65535 (got -1)"),
+        (["--transport", "uart-tcp", "--gps", "1", "--gps-port", "70000"], "--gps-port must be 0..65535 (got 70000)"),
+        (
+            ["--transport", "file", "--out", "x.log", "--duration", "-3"],
+            "--duration must be a number of seconds > 0 (got -3)",
+        ),
+        (
+            ["--transport", "file", "--out", "x.log", "--duration", "nan"],
+            "--duration must be a number of seconds > 0 (got nan)",
+        ),
+        (
+            ["--transport", "file", "--out", "x.log", "--temp-ramp", "nan"],
+            "--temp-ramp must be a finite number (got nan)",
+        ),
+    ):
+        bad = _sim(*argv)
+        assert bad.returncode == 2, (argv, bad.stderr)
+        assert bad.stderr.strip().splitlines() == [f"device_sim: error: {line}"], argv
+        assert bad.stdout == "", argv  # refused before the transport opened
