@@ -78,3 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # `accelbridge decode x.log | head`
         sys.stderr.close()
         return 0
+    except BaseExceptionGroup as group:  # `accelbridge watch --json | head`: the pipe closed in a TaskGroup
+        if group.split(BrokenPipeError)[1] is not None:
+            raise
+        sys.stderr.close()
+        return 0

@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+import json
+import select
+import subprocess
+import sys
+import time
 from importlib.metadata import version
 
-from tests.support import cli
+import paho.mqtt.client as mqtt
+
+from tests.support import REPO, PrivateBroker, cli
 
 
 def test_version_is_the_installed_distributions() -> None:
@@ -18,3 +25,40 @@ def test_unknown_subcommand_is_one_line_exit_2() -> None:
     assert done.returncode == 2
     assert "Traceback" not in done.stderr
     assert len(done.stderr.strip().splitlines()) <= 2  # argparse's usage line and its error
+
+
+def test_watch_into_a_closed_pipe_exits_quietly(broker: PrivateBroker) -> None:
+    """`accelbridge watch --json | head -1`: the pipe closes inside watch's TaskGroup, which
+    wraps the BrokenPipeError in an ExceptionGroup: exit 0 without a traceback, as `decode`."""
+    watch = subprocess.Popen(
+        [sys.executable, "-m", "bridge.cli", "watch", "--url", broker.url, "--json", "--every", "0.01"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO,
+    )  # fmt: skip
+    pub = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2)
+    pub.connect("127.0.0.1", broker.port)
+    pub.loop_start()
+    try:
+        seq, first = 0, ""
+        while watch.poll() is None:  # publish until watch has printed a line and then given up
+            seq += 1
+            est = {"node": 3, "t": 1700000000.0 + seq / 100, "seq": seq, "kind": "filtered",
+                   "position": [0.0, 0.0, 0.0], "velocity": [0.0, 0.0, 0.0], "acceleration": [0.0, 0.0, 0.0],
+                   "std": [0.01, 0.01, 0.01], "stationary": True, "timeline": 1700000000000, "schema": 1}  # fmt: skip
+            pub.publish("accelbridge/3/position", json.dumps(est), qos=1).wait_for_publish(5)
+            if not first and seq % 10 == 0 and select.select([watch.stdout], [], [], 0.05)[0]:
+                assert watch.stdout is not None
+                first = watch.stdout.readline().decode()
+                watch.stdout.close()  # the reader goes away, as head does
+            assert seq < 20000, "watch never printed or never stopped"
+            time.sleep(0.01)
+        assert watch.stderr is not None
+        err = watch.stderr.read().decode()
+    finally:
+        pub.loop_stop()
+        pub.disconnect()
+        if watch.poll() is None:
+            watch.kill()
+        watch.wait(10)
+    assert json.loads(first)["node"] == 3
+    assert "Traceback" not in err, err
+    assert watch.returncode == 0, err
