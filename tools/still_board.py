@@ -80,6 +80,10 @@ def main() -> int:
     p.add_argument("--config", type=pathlib.Path, help="bridge config for the replay")
     p.add_argument("--keep", type=pathlib.Path, help="keep the log and the JSONL in this directory")
     args = p.parse_args()
+    if not args.csv.is_file():  # from a worktree ../shared is not there: one line, not a traceback
+        print(f"still_board: error: --csv {args.csv}: no such file (the recording: ../shared/data/README.md; "
+              "give its path with --csv)", file=sys.stderr)  # fmt: skip
+        return 2
     with tempfile.TemporaryDirectory() as tmp:
         d = args.keep or pathlib.Path(tmp)
         d.mkdir(parents=True, exist_ok=True)
