@@ -58,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"node {args.node[:16]!r} is not a number 0..127") from None
     if not 0 <= node <= 127:
         raise UsageError(f"node {node} is not 0..127 (0: every board)")
+    if args.name not in config_mod.COMMAND_NAMES:  # the bridge would refuse it after a round trip
+        raise UsageError(f"unknown command {args.name[:32]!r} (one of {', '.join(sorted(config_mod.COMMAND_NAMES))})")
     cfg = mqtt_config(args)
     timeout = args.timeout if args.timeout is not None else cfg.commands.ack_timeout_s + COMMAND_MARGIN_S
     if not timeout > 0:

@@ -62,3 +62,13 @@ def test_watch_into_a_closed_pipe_exits_quietly(broker: PrivateBroker) -> None:
     assert json.loads(first)["node"] == 3
     assert "Traceback" not in err, err
     assert watch.returncode == 0, err
+
+
+def test_cmd_refuses_an_unknown_command_name_before_connecting() -> None:
+    """Exit 2 for a bad argument (docs/client.md), not 1 after waiting for the answer of a bridge."""
+    done = cli("cmd", "1", "strat", "--url", "mqtt://127.0.0.1:1")  # no broker there: never reached
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip().splitlines() == [
+        "accelbridge cmd: error: unknown command 'strat' (one of calibrate, recalibrate, request_status, "
+        "reset_integrator, set_mode, set_oversample, set_period, start, stop)"
+    ]
