@@ -27,6 +27,9 @@ from .cmd import mqtt_config
 from .status import clean
 
 REFRESH_HZ: Final = 4.0
+#: the first connection must come within this (then reconnects are quiet): a wrong URL or a broker
+#: that is down is one line and exit 2, as in `status` and `cmd`, not a silent wait
+FIRST_CONNECT_S: Final = 5.0
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -92,14 +95,22 @@ def run(args: argparse.Namespace) -> int:
 
 async def _watch(mqtt: Any, kind: str, as_json: bool, every: float, duration: float | None) -> None:
     view = View(mqtt.base_topic)
+    wait = FIRST_CONNECT_S if duration is None else min(FIRST_CONNECT_S, duration)
     try:
-        async with Client(mqtt=mqtt) as client, asyncio.timeout(duration), asyncio.TaskGroup() as tg:
-            tg.create_task(_states(client, view), name="watch:states")
-            if as_json:
-                tg.create_task(_lines(client, view, kind, every), name="watch:lines")
-            else:
-                tg.create_task(_feed(client, view, kind), name="watch:feed")
-                tg.create_task(_table(view, client), name="watch:table")
+        async with Client(mqtt=mqtt) as client:
+            started = time.monotonic()
+            try:
+                await client.wait_connected(wait)
+            except TimeoutError:
+                raise UsageError(f"cannot reach the broker at {mqtt.url} within {wait:g} s") from None
+            left = None if duration is None else max(0.0, duration - (time.monotonic() - started))
+            async with asyncio.timeout(left), asyncio.TaskGroup() as tg:
+                tg.create_task(_states(client, view), name="watch:states")
+                if as_json:
+                    tg.create_task(_lines(client, view, kind, every), name="watch:lines")
+                else:
+                    tg.create_task(_feed(client, view, kind), name="watch:feed")
+                    tg.create_task(_table(view, client), name="watch:table")
     except ClientError as exc:
         raise UsageError(str(exc)) from None
 

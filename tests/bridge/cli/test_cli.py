@@ -72,3 +72,12 @@ def test_cmd_refuses_an_unknown_command_name_before_connecting() -> None:
         "accelbridge cmd: error: unknown command 'strat' (one of calibrate, recalibrate, request_status, "
         "reset_integrator, set_mode, set_oversample, set_period, start, stop)"
     ]
+
+
+def test_watch_says_when_the_broker_is_never_reached() -> None:
+    """Was silent: no line at all, and exit 0 at --duration (or never, without it)."""
+    done = cli("watch", "--url", "mqtt://127.0.0.1:1", "--json", "--duration", "30", timeout=60)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip().splitlines() == [
+        "accelbridge watch: error: cannot reach the broker at mqtt://127.0.0.1:1 within 5 s"
+    ]
