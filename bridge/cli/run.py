@@ -8,6 +8,7 @@ import importlib
 import inspect
 import json
 import logging
+import os
 import pathlib
 import sys
 import time
@@ -166,6 +167,10 @@ def preflight(cfg: Config, path: pathlib.Path) -> list[str]:
         if cfg.record.path.exists() and not cfg.record.path.is_file():
             raise ConfigError(f"record.path: {cfg.record.path} exists and is not a file")
     warnings = list(cfg.deprecations)
+    for i, source in enumerate(cfg.sources):
+        # not an error: a USB adapter may be plugged in later, and the source retries until it is
+        if source.type == "uart" and source.port and "://" not in source.port and not os.path.exists(source.port):
+            warnings.append(f"sources[{i}].port: {source.port} does not exist (yet): the source retries until it does")
     if (why := _unwritable(cfg.state_dir)) is not None:
         warnings.append(f"bridge.state_dir: cannot write in {cfg.state_dir}: {why}; "
                         "calibrations will not survive a restart")  # fmt: skip

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pathlib
 import select
 import subprocess
 import sys
@@ -81,3 +82,16 @@ def test_watch_says_when_the_broker_is_never_reached() -> None:
     assert done.stderr.strip().splitlines() == [
         "accelbridge watch: error: cannot reach the broker at mqtt://127.0.0.1:1 within 5 s"
     ]
+
+
+def test_check_warns_of_a_uart_device_that_does_not_exist(tmp_path: pathlib.Path) -> None:
+    """A typo in /dev/ttyUSB0 passed `run --check` in silence; it is a warning, not an error (the
+    adapter may be plugged in later), and the config is still ok."""
+    cfg = tmp_path / "bridge.toml"
+    cfg.write_text('[[sources]]\ntype = "uart"\nport = "/dev/ttyUSBX9"\n')
+    done = cli("run", "--config", str(cfg), "--check")
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.strip().splitlines() == [
+        "accelbridge run: warning: sources[0].port: /dev/ttyUSBX9 does not exist (yet): the source retries until it does"
+    ]
+    assert done.stdout.startswith(f"{cfg}: ok")
