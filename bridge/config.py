@@ -187,7 +187,7 @@ log = logging.getLogger("accelbridge.config")
 #: handheld and foot run the rest policy (bridge/pipeline/policy.py), still the moving window
 #: (the [pipeline] rest_* keys) with the learnt bias
 PRESETS: Final = ("handheld", "foot", "still")
-DEFAULT_PRESET: Final = "still"
+DEFAULT_PRESET: Final = "handheld"
 #: pipeline.rest_detector's values, kept as aliases of the presets (with a warning)
 REST_DETECTOR_ALIASES: Final = {"window": "still", "zupt": "handheld", "zupt-foot": "foot"}
 

@@ -153,7 +153,7 @@ cdef class Detector:
     cdef public object cfg
     cdef public double gamma, exit_factor, vector_sd, long_floor, learn_weight, max_level, max_spread
     cdef public Py_ssize_t w, w_long, min_run, retract_n, ring_len, filled, run, rest_len
-    cdef public double sigma2, g, level0, level, sd_short, sd_long, last_stat
+    cdef public double sigma2, g, level0, level, sd_short, sd_long, last_stat, prior_n
     cdef public bint at_rest
     cdef public double[::1] grav
     cdef double[::1] _g0, _ring, _s1, _l1, _c1, _r0, _r1, _rest_sum, _hist
@@ -191,7 +191,7 @@ cdef class Detector:
     cdef void _reset_run(self)
 
     @cython.locals(g=double[::1], m=double[::1], dev_s=double, long_ok=bint, dev_l=double, thr_s=double,
-                   thr_l=double, cap=Py_ssize_t, rs=double[::1], g0=double[::1], k=Py_ssize_t)
+                   thr_l=double, cap=Py_ssize_t, rs=double[::1], g0=double[::1], k=Py_ssize_t, kn=double)
     cdef tuple _at_rest(self, double f0, double f1, double f2, double stat)
 
     @cython.locals(x=double, i=Py_ssize_t)
@@ -201,7 +201,7 @@ cdef class Detector:
     cdef double _median_stat(self)
 
     @cython.locals(s=double[::1], g0=double[::1], i=Py_ssize_t)
-    cpdef void accept(self, Py_ssize_t run)
+    cpdef void accept(self, Py_ssize_t run, double prior_n=*)
 
     @cython.locals(back=Py_ssize_t, n=Py_ssize_t, ring=double[::1], rs=double[::1], i=Py_ssize_t, j=Py_ssize_t,
                    k=Py_ssize_t, g0=double[::1], wt=double, level=double, v=double, top=double, gr=double[::1],

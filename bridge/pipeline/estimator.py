@@ -848,6 +848,8 @@ class Estimator:
 # the offline reference this is held to (tests/bridge/pipeline/test_zupt_live.py).
 
 _EV_NONE = 0
+#: a calibration given (no samples behind it), as rest samples: exact
+_PRIOR_EXACT = 1e15
 _EV_CANDIDATE = 1
 _EV_END = 2
 #: a State: both filters' x (9) and P (27): the estimate's, then the published covariance's
@@ -1061,6 +1063,8 @@ class Detector:
         self._r1 = _zeros(3)
         self.rest_len = self.w_long
         self._rest_sum = _zeros(3)
+        # the start's gravity counts as this many more samples of the rest (accept's prior_n)
+        self.prior_n = 0.0
         self._hist = _zeros(LEVEL_BINS)
         self._stat_n = 0
         self._ds_sum = 0.0
@@ -1243,9 +1247,10 @@ class Detector:
         rs[1] += f1 - g0[1]
         rs[2] += f2 - g0[2]
         k = self.rest_len
-        g[0] = g0[0] + rs[0] / k
-        g[1] = g0[1] + rs[1] / k
-        g[2] = g0[2] + rs[2] / k
+        kn = k + self.prior_n
+        g[0] = g0[0] + rs[0] / kn
+        g[1] = g0[1] + rs[1] / kn
+        g[2] = g0[2] + rs[2] / kn
         self._trail_s = self._trail_s + 1 if dev_s > thr_s / 3 else 0
         self._trail_l = self._trail_l + 1 if dev_l > thr_l / 3 else 0
         self._hist[self._bin(stat)] += 1.0
@@ -1272,7 +1277,10 @@ class Detector:
                 return self.level0 * float(2.0 ** (_LEVEL_LO + (i + 0.5) * _LEVEL_SPAN / _LEVEL_BINS))
         return self.level0
 
-    def accept(self, run: int) -> None:
+    def accept(self, run: int, prior_n: float = 0.0) -> None:
+        """At rest over the last `run` samples; its gravity is their mean, or with `prior_n` > 0
+        (the first rest after a start in motion) that mean and the start's gravity counted as
+        `prior_n` samples (the calibration's own)."""
         if run > self.filled:
             run = self.filled
         if run < 1:
@@ -1281,9 +1289,10 @@ class Detector:
         self.at_rest = True
         self.rest_len = run
         self._rest_sum = s
+        self.prior_n = prior_n
         g0 = self._g0
         for i in range(3):
-            self.grav[i] = g0[i] + s[i] / run
+            self.grav[i] = g0[i] + s[i] / (run + prior_n)
         for i in range(_LEVEL_BINS):
             self._hist[i] = 0.0
         self._stat_n = 0
@@ -1312,7 +1321,7 @@ class Detector:
             k = self.rest_len - back
             g0 = self._g0
             for i in range(3):
-                self.grav[i] = g0[i] + rs[i] / k
+                self.grav[i] = g0[i] + rs[i] / (k + self.prior_n)
         wt = self.learn_weight
         if self._stat_n >= self.w:
             level = self._median_stat()
@@ -1335,6 +1344,7 @@ class Detector:
         self.at_rest = False
         self._reset_run()
         self.rest_len = 0
+        self.prior_n = 0.0
 
 
 def _clamp(v: float, lo: float, hi: float) -> float:
@@ -1372,19 +1382,34 @@ class Tracker:
 
     def __init__(self, *, node: int, period_s: float, noise_var: Sequence[float], gravity: Sequence[float], qc: float,
                  cfg: ZuptConfig, pos_var: float, accel_var: Sequence[float], history_steps: int, smoothing: bool,
-                 smooth_steps: int = 1 << 62) -> None:  # fmt: skip
+                 smooth_steps: int = 1 << 62, vel_var: float = 0.0, prior_n: float = 0.0) -> None:  # fmt: skip
         self.node = node
         self.timeline = 0  # the node's timeline id, stamped on every estimate (MotionEstimator sets it)
         self.cfg = cfg
         self.period_s = period_s
         self.smoothing = smoothing
         self.det = Detector(period_s, noise_var, gravity, cfg)
+        # the shortest rest whose mean measures gravity to cfg.gravity_resolution_mps2
+        white = (float(noise_var[0]) + float(noise_var[1]) + float(noise_var[2])) / 3
+        res = cfg.gravity_resolution_mps2
+        self.rest_n = self.det.min_run
+        if res > 0.0 and white / (res * res) >= self.rest_n:
+            self.rest_n = int(white / (res * res)) + 1
         self.r = array("d", [float(noise_var[0]), float(noise_var[1]), float(noise_var[2])])
         self.zupt_r = cfg.zupt_sd_mps**2
+        # vel_var > 0: the velocity is unknown (a start that may be in motion): the tracker starts
+        # moving with that variance, and its first rest (velocity gate without the cap of
+        # `_candidate`, no gravity_resolution wait) takes the start's gravity as prior_n samples
+        self.vel_unknown = vel_var > 0.0
+        self.prior_n = prior_n
+        v0 = vel_var if self.vel_unknown else pos_var
         self.kf = Filter(qc)
-        self.kf.at_rest(accel_var, pos_var, pos_var)
+        self.kf.at_rest(accel_var, pos_var, v0)
         self.pub = Filter(cfg.qc_std)  # its P is what is published
-        self.pub.at_rest(accel_var, pos_var, pos_var)
+        self.pub.at_rest(accel_var, pos_var, v0)
+        if self.vel_unknown:
+            self.det.at_rest = False
+            self.det.rest_len = 0
         self.history_steps = max(2, history_steps)
         self.k = -1
         self._fcap = 64
@@ -1411,6 +1436,7 @@ class Tracker:
         self._u_has_anchor = False
         self._u_g = _zeros(3)
         self._u_brisk = False
+        self._u_vel_unknown = False
         self.accepted_at = 0
         self.passes: deque[_Pass] = deque()
         self.smooth_steps = smooth_steps
@@ -1644,6 +1670,7 @@ class Tracker:
         self._load(self.seg_state, 0)
         self.speeds = array("d")
         self.brisk = self._u_brisk
+        self.vel_unknown = self._u_vel_unknown
         for j in range(self.seg_start, k + 1):  # from the segment's start: its state is the start's
             self._moving_step(j)
         self._sv_len = 0
@@ -1666,12 +1693,14 @@ class Tracker:
         det, kf, cfg, period_s = self.det, self.kf, self.cfg, self.period_s
         seg_start = self.seg_start
         g_seg = self.g_seg
+        if count < self.rest_n and not self.vel_unknown:
+            return  # too short to measure gravity yet: the run goes on (a first rest: any is better than none)
         lost = (k - seg_start) * period_s > cfg.recover_s and count * period_s >= cfg.recover_run_s
         full_count = count
         if lost:
             count = count if count < det.filled else det.filled
         else:
-            count = count if count < det.min_run else det.min_run
+            count = count if count < self.rest_n else self.rest_n
         if count > k + 1 - seg_start:
             count = k + 1 - seg_start
         j0 = k - count + 1
@@ -1705,7 +1734,7 @@ class Tracker:
         for a in range(3):
             pv = kf.p[9 * a + 4]
             rv = self.r[a] * period_s * n_seg * period_s
-            v_var[a] = pv if pv <= rv else rv
+            v_var[a] = pv if pv <= rv or self.vel_unknown else rv
         seg_s = seg_len * period_s
         d2_tilt = self._gate(v_var, dg0, dg1, dg2, seg_s, share_s)
         d2_level = self._gate(v_var, 0.0, 0.0, 0.0, seg_s, 0.0)
@@ -1741,8 +1770,10 @@ class Tracker:
         self._u_has_anchor = self.has_anchor
         _copy(self._u_g, 0, g_seg, 0, 3)
         self._u_brisk = self.brisk
+        self._u_vel_unknown = self.vel_unknown
         self.accepted_at = k
-        det.accept(count)
+        det.accept(count, self.prior_n if self.vel_unknown else 0.0)
+        self.vel_unknown = False
         g_new = array("d", det.grav)
         relevel = tilt_ok and not (level_ok and d2_level <= d2_tilt)
         g_to = g_new if relevel or lost or not cfg.gate else array("d", g_seg)
@@ -1820,7 +1851,13 @@ class MotionEstimator:
 
     def __init__(self, params: FilterParams, *, node: int, counters: Counters,
                  bias: Sequence[float] = (0.0, 0.0, 0.0), bias_var: Sequence[float] = (0.0, 0.0, 0.0)) -> None:  # fmt: skip
-        del bias, bias_var  # re-levelling at each rest takes the bias out
+        del bias  # re-levelling at each rest takes the bias out
+        # the calibration's gravity, as samples of a rest (bias_var = its noise / its samples;
+        # none: given, exact): the first rest after a start in motion weighs it so
+        bv = float(bias_var[0]) + float(bias_var[1]) + float(bias_var[2])
+        self._prior_n = _PRIOR_EXACT
+        if bv > 0.0:
+            self._prior_n = (float(params.r[0]) + float(params.r[1]) + float(params.r[2])) / bv
         self.node = node
         self._timeline = 0
         self.counters = counters
@@ -1865,7 +1902,7 @@ class MotionEstimator:
         self._period_s = params.period_s
         self._start(0.0, params.r, True)
 
-    def _start(self, pos_var: float, accel_var: Sequence[float], keep_state: bool) -> None:
+    def _start(self, pos_var: float, accel_var: Sequence[float], keep_state: bool, vel_var: float = 0.0) -> None:
         """A new tracker for new params or after a divergence. What the old one learned goes on:
         the gravity in use (re-levelled at the last rest), the learned rest level, the counts of
         the report, and with `keep_state` (a retime: node.py sets the state next) both filters'."""
@@ -1877,7 +1914,8 @@ class MotionEstimator:
             gravity = array("d", old.det.grav if old.det.at_rest else old.g_seg)
         tr = Tracker(node=self.node, period_s=p.period_s, noise_var=p.r, gravity=gravity, qc=p.qc, cfg=self._cfg,
                      pos_var=pos_var, accel_var=accel_var, history_steps=p.history_steps,
-                     smoothing=p.smoothing, smooth_steps=p.smooth_steps)  # fmt: skip
+                     smoothing=p.smoothing, smooth_steps=p.smooth_steps, vel_var=vel_var,
+                     prior_n=self._prior_n)  # fmt: skip
         if old is not None:
             tr.det.level = old.det.level
             tr.det.g = old.det.g
@@ -1902,11 +1940,12 @@ class MotionEstimator:
         self.report_changed = False
 
     def restart(self, pos_var: float, accel_var: Sequence[float] | np.ndarray, vel_var: float | None = None) -> None:
-        """A fresh filter at the origin and at rest (position and velocity variance `pos_var`).
-        `vel_var` is not used: the rest policy starts in the start-up calibration's rest, which
-        node.py takes only from a window that passed the rest tests."""
-        del vel_var
-        self._start(float(pos_var), [float(accel_var[0]), float(accel_var[1]), float(accel_var[2])], False)
+        """A fresh filter at the origin (position variance `pos_var`). With `vel_var` > 0 its
+        velocity is unknown (a start, or a restart, that may be in motion: node.py then runs it
+        from the first sample it held): it starts moving, and its first rest settles the velocity;
+        else it starts in the start-up calibration's rest."""
+        vv = 0.0 if vel_var is None else float(vel_var)
+        self._start(float(pos_var), [float(accel_var[0]), float(accel_var[1]), float(accel_var[2])], False, vv)
 
     def _tr(self) -> Tracker:
         tr = self.tracker

@@ -346,7 +346,7 @@ class NodePipeline:
         budget = smoother_budget_bytes  # else the per-node budget, until the Dispatcher hands out its share
         self._smoother_budget = int(config.smoother_budget_mb * MB) if budget is None else budget
         self._est: NodeEstimator | None = None
-        self._policy = False  # self._est runs the rest policy (MotionEstimator): it starts in the calibration's rest
+        self._policy = False  # self._est runs the rest policy (MotionEstimator)
         self._ppm = 0.0  # the board's clock rate as last measured: a new timeline starts from it
         self._timing_changed_at = -STATUS_SETTLE_SAMPLES  # samples + unsupported at the last timing change
         self._flaps = 0  # timing changes in a row within STATUS_SETTLE_SAMPLES of the one before
@@ -783,9 +783,9 @@ class NodePipeline:
         return self._run_held()
 
     def _holds(self) -> bool:
-        """The filter will start at the first calibration sample (estimator.py's; zupt.py's starts
-        in the calibration's rest), so the samples are held until then."""
-        return self.config.start_velocity_sd_mps > 0 and self.config.preset == "still"
+        """The filter will start at the first calibration sample, its velocity unknown (either
+        preset), so the samples are held until then."""
+        return self.config.start_velocity_sd_mps > 0
 
     def _hold(self, seq: int, t: float, x: int, y: int, z: int) -> None:
         held = self._held
@@ -877,7 +877,7 @@ class NodePipeline:
             self._est.timeline = self.timeline
             self._fast_path_limits()
         self._est.restart(pos_var, self._accel_var(), vel_var)
-        self.velocity_known = vel_var == 0.0 or self._policy  # (the rest policy starts in the calibration's rest)
+        self.velocity_known = vel_var == 0.0
 
     def _fast_path_limits(self) -> None:
         status = self.status

@@ -57,6 +57,11 @@ class ZuptConfig:
     # lets the filter recover after it refused a real rest.
     still_s: float = 0.8
     still_sd: float = 3.0
+    # A rest re-levels gravity to its mean, so it must last until that mean measures gravity to
+    # this (1 sd per axis, from the sensor's white noise): with a noisy sensor a short quiet
+    # stretch (a sine's turning point under 0.17 g of noise) is not taken for a rest, whose
+    # gravity would be off by more than the tilt it corrects (0: min_rest_s alone).
+    gravity_resolution_mps2: float = 0.05
     # the tilt is taken to grow with the distance travelled (a hand turns as it moves), so the
     # re-levelling weight of each sample is the share of the segment's path behind it; the
     # model's error, 1 sd: |dg| x (relevel_model x segment length + relevel_lag_s)
