@@ -117,6 +117,8 @@ RANGES: Final[dict[str, Range]] = {
     "estimator.recover_run_s": Range(0.01, 60),
     "estimator.still_s": Range(0.01, 60),
     "estimator.still_sd": Range(0.1, 1000),
+    "estimator.gravity_resolution_mps2": Range(0, 100),
+    "estimator.rest_memory_s": Range(0.1, 3600),
     "estimator.relevel_model": Range(0, 10),
     "estimator.relevel_lag_s": Range(0, 10),
     "estimator.gravity_sd_mps2": Range(0, 10),
@@ -221,6 +223,8 @@ class EstimatorConfig:
     recover_run_s: float | None = None
     still_s: float | None = None
     still_sd: float | None = None
+    gravity_resolution_mps2: float | None = None
+    rest_memory_s: float | None = None
     relevel_model: float | None = None
     relevel_lag_s: float | None = None
     gravity_sd_mps2: float | None = None

@@ -158,6 +158,7 @@ cdef class Detector:
     cdef public double[::1] grav
     cdef double[::1] _g0, _ring, _s1, _l1, _c1, _r0, _r1, _rest_sum, _hist
     cdef Py_ssize_t _n, _head, _stat_n, _ds_n, _dl_n, _trail_s, _trail_l
+    cdef public Py_ssize_t mem_n
     cdef double _s2, _ds_sum, _dl_sum
 
     cpdef double gamma_in(self) noexcept
@@ -191,7 +192,8 @@ cdef class Detector:
     cdef void _reset_run(self)
 
     @cython.locals(g=double[::1], m=double[::1], dev_s=double, long_ok=bint, dev_l=double, thr_s=double,
-                   thr_l=double, cap=Py_ssize_t, rs=double[::1], g0=double[::1], k=Py_ssize_t, kn=double)
+                   thr_l=double, cap=Py_ssize_t, rs=double[::1], g0=double[::1], k=Py_ssize_t, kn=double,
+                   decay=double)
     cdef tuple _at_rest(self, double f0, double f1, double f2, double stat)
 
     @cython.locals(x=double, i=Py_ssize_t)
@@ -205,7 +207,7 @@ cdef class Detector:
 
     @cython.locals(back=Py_ssize_t, n=Py_ssize_t, ring=double[::1], rs=double[::1], i=Py_ssize_t, j=Py_ssize_t,
                    k=Py_ssize_t, g0=double[::1], wt=double, level=double, v=double, top=double, gr=double[::1],
-                   gn=double, rms=double, floor=double)
+                   gn=double, rms=double, floor=double, kn=double)
     cpdef void end(self, Py_ssize_t count)
 
 

@@ -1045,6 +1045,10 @@ class Detector:
         self.grav = array("d", g0)
         n = max(self.w_long, min(round(cfg.max_back_s / period_s), cfg.max_back_samples))
         self._n = n
+        # a rest longer than this many samples levels to about its last mem_n (a real sensor's
+        # bias drifts: a still board's mean of 100 s sits 2 mg off its last seconds, which the
+        # long exit reads as motion); more than the ring, so that END's rewind stays inside it
+        self.mem_n = max(2 * n, round(cfg.rest_memory_s / period_s))
         self.ring_len = n
         self._ring = _zeros(3 * n)
         self._head = 0
@@ -1243,11 +1247,18 @@ class Detector:
             return _EV_END, min(self.rest_len + 1, self.w_long // 2 + self._trail_l, cap)
         self.rest_len += 1
         rs, g0 = self._rest_sum, self._g0
-        rs[0] += f0 - g0[0]
-        rs[1] += f1 - g0[1]
-        rs[2] += f2 - g0[2]
         k = self.rest_len
-        kn = k + self.prior_n
+        if k > self.mem_n:  # forget: the sum of about the last mem_n samples
+            decay = 1.0 - 1.0 / self.mem_n
+            rs[0] = rs[0] * decay + (f0 - g0[0])
+            rs[1] = rs[1] * decay + (f1 - g0[1])
+            rs[2] = rs[2] * decay + (f2 - g0[2])
+            kn = float(self.mem_n)
+        else:
+            rs[0] += f0 - g0[0]
+            rs[1] += f1 - g0[1]
+            rs[2] += f2 - g0[2]
+            kn = k + self.prior_n
         g[0] = g0[0] + rs[0] / kn
         g[1] = g0[1] + rs[1] / kn
         g[2] = g0[2] + rs[2] / kn
@@ -1319,9 +1330,10 @@ class Detector:
                 rs[1] -= ring[j + 1]
                 rs[2] -= ring[j + 2]
             k = self.rest_len - back
+            kn = k + self.prior_n if self.rest_len <= self.mem_n else float(self.mem_n - back)
             g0 = self._g0
             for i in range(3):
-                self.grav[i] = g0[i] + rs[i] / (k + self.prior_n)
+                self.grav[i] = g0[i] + rs[i] / kn
         wt = self.learn_weight
         if self._stat_n >= self.w:
             level = self._median_stat()

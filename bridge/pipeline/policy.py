@@ -62,6 +62,9 @@ class ZuptConfig:
     # stretch (a sine's turning point under 0.17 g of noise) is not taken for a rest, whose
     # gravity would be off by more than the tilt it corrects (0: min_rest_s alone).
     gravity_resolution_mps2: float = 0.05
+    # a rest longer than this levels to about its last rest_memory_s (an exponential memory):
+    # a real sensor's bias drifts (a still board's: 2 mg over 100 s, beyond the long exit's floor)
+    rest_memory_s: float = 10.0
     # the tilt is taken to grow with the distance travelled (a hand turns as it moves), so the
     # re-levelling weight of each sample is the share of the segment's path behind it; the
     # model's error, 1 sd: |dg| x (relevel_model x segment length + relevel_lag_s)
