@@ -1587,6 +1587,10 @@ class Tracker:
     def skip(self, dt: float) -> list[Estimate]:
         self.kf.predict(dt)
         self.pub.predict(dt)
+        # across a gap the velocity is unknown again: the next rest's gate takes the predicted
+        # variance whole (no start prior: the gravity in use is the last rest's)
+        self.vel_unknown = True
+        self.prior_n = 0.0
         return self.rebase()
 
     def diverged(self) -> bool:
@@ -1972,7 +1976,7 @@ class MotionEstimator:
         the last specific force held, unpublished, for up to GAP_FILL_S; across the rest of a
         longer gap both filters predict (Tracker.skip), so the std grows with it."""
         out: list[Estimate] = []
-        if self._raw(k, seq, t, sx, sy, sz, out):
+        if self._raw(k, seq, float(t), sx, sy, sz, out):  # (a float: a numpy time reaches no estimate)
             return out
         return None
 

@@ -74,7 +74,12 @@ def run(tmp: pathlib.Path, pipeline: dict[str, Any] | None = None, **dispatcher:
     """The trace's estimates (fed, then drained) and the Dispatcher that made them; `pipeline`
     overrides keys of the [pipeline] section (the record is made without)."""
     # the start as the record's code took it: at rest when its calibration ends, velocity known
-    cfg = config_mod.parse({"pipeline": {"max_segment_s": 6.0, "start_velocity_sd_mps": 0.0, **(pipeline or {})}})
+    # the record is the still preset's (its rewinds, bias learning, segment cap); a rest_detector
+    # in `pipeline` chooses the rest policy instead
+    sections: dict[str, Any] = {"pipeline": {"max_segment_s": 6.0, "start_velocity_sd_mps": 0.0, **(pipeline or {})}}
+    if "rest_detector" not in sections["pipeline"]:
+        sections["estimator"] = {"preset": "still"}
+    cfg = config_mod.parse(sections)
     store = CalibrationStore(tmp)
     _six_position(store)
     disp = Dispatcher(cfg, store=store, **dispatcher)

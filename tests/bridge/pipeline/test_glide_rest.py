@@ -40,15 +40,15 @@ def _glide_within_the_oracle_bound(cfg: config_mod.Config) -> None:
         assert run.final(method) <= bound, (method, run.final(method), bound)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the default preset (still) takes the first move's glide for a rest (2.93-3.47 s): "
-    "a rest decision the one estimator's default is to get right",
-)
 def test_the_default_does_not_take_the_glide_for_a_rest() -> None:
+    """The default preset's rest policy (velocity gate, revisable rests) holds this seed."""
     _glide_within_the_oracle_bound(config_mod.parse({}))
 
 
-def test_the_handheld_preset_does_not_take_the_glide_for_a_rest() -> None:
-    """The handheld preset's rest policy (velocity gate, revisable rests) holds this seed."""
-    _glide_within_the_oracle_bound(config_mod.parse({"estimator": {"preset": "handheld"}}))
+@pytest.mark.xfail(
+    strict=True,
+    reason="the still preset takes the first move's glide for a rest (2.93-3.47 s): its rest test "
+    "reads only how still the acceleration is",
+)
+def test_the_still_preset_does_not_take_the_glide_for_a_rest() -> None:
+    _glide_within_the_oracle_bound(config_mod.parse({"estimator": {"preset": "still"}}))

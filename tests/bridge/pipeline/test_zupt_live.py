@@ -62,7 +62,7 @@ def _live(cfg: config_mod.Config, frames: list) -> tuple[dict, dict, dict, list[
 
 @pytest.mark.parametrize(("scenario", "rate", "seed"), [("handheld", 100, 0), ("slow_moves", 250, 1)])
 def test_the_live_node_gives_what_evaluate_measures_offline(scenario: str, rate: float, seed: int) -> None:
-    cfg = _config()
+    cfg = _config(start_velocity_sd_mps=0.0)  # the reference starts in the calibration's rest
     _, _, frames = _frames(scenario, rate, seed, 20.0)
     filtered, smoothed, sd_smoothed, raws, pipe = _live(cfg, frames)
     assert isinstance(pipe._est, MotionEstimator)  # noqa: SLF001  which estimator the key chose
@@ -90,8 +90,8 @@ def test_the_live_node_gives_what_evaluate_measures_offline(scenario: str, rate:
         np.testing.assert_allclose(sd_smoothed[s], tr.std_smoothed[row[s]], rtol=0, atol=1e-9)
 
 
-def test_the_default_key_keeps_the_window_detector_and_a_bad_value_is_one_line() -> None:
-    assert config_mod.Config().pipeline.preset == "still"
+def test_the_default_is_the_rest_policy_and_a_bad_value_is_one_line() -> None:
+    assert config_mod.Config().pipeline.preset == "handheld"
     with pytest.raises(ConfigError, match=r'pipeline.rest_detector.*"window" or "zupt" or "zupt-foot"'):
         config_mod.parse({"pipeline": {"rest_detector": "shoe"}})
 
