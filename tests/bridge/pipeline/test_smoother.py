@@ -39,7 +39,9 @@ def _resting(node: int, seq: int) -> RawSample:
 
 def _dispatcher(kernel: bool, period_us: int, nodes: tuple[int, ...] = (1,), **keys: Any) -> Dispatcher:
     bridge = {k: keys.pop(k) for k in list(keys) if k == "smoother_total_mb"}
-    cfg = config_mod.parse({"bridge": bridge, "pipeline": keys})
+    # the still preset's segment smoother (its jobs, STEP_BYTES); the rest policy's budget and
+    # passes are tests/bridge/pipeline/test_zupt_live.py's
+    cfg = config_mod.parse({"bridge": bridge, "pipeline": keys, "estimator": {"preset": "still"}})
     disp = Dispatcher(cfg, kernel=kernel)
     for node in nodes:  # calibrated from the start (PRESET): no rest calibration
         disp.add_pipeline(NodePipeline(node, config=cfg.pipeline, analog=cfg.analog(node), store=disp.store,
