@@ -66,8 +66,8 @@ def test_the_oracle_with_a_preset_calibration_starts_in_the_leading_rest() -> No
 def test_the_oracle_ends_closer_than_the_detector() -> None:
     """Handheld, 4 mg tremor, a tilt per move: the detector's wrong decisions cost it; measured
     over these three seeds (20 s, 100 Hz, rest calibration) the oracle's mean final error is
-    0.63 x the detector's (144 against 228 mm); the default estimator ends metres off."""
-    cfg = config_mod.parse({})
+    0.63 x the detector's (144 against 228 mm); the still preset ends metres off."""
+    cfg = config_mod.parse({"estimator": {"preset": "still"}})
     runs = [run_case("handheld", "datasheet", 100, seed, 20.0, 8, cfg, "rest", also=("handheld",), oracle_rests=True)
             for seed in range(3)]  # fmt: skip
     oracle = np.mean([r.final("oracle-smoothed") for r in runs])

@@ -216,7 +216,7 @@ def test_a_new_period_keeps_the_passes_under_way(kernel: bool) -> None:
 def test_kernel_truncates_like_the_python_path() -> None:
     """Byte budgets that give both paths the same cap (their steps differ in size), shrunk in the
     middle of a segment: the same estimates to 1e-9, the same counters."""
-    cfg = config_mod.parse({})
+    cfg = config_mod.parse({"estimator": {"preset": "still"}})  # STEP_BYTES: the still preset's steps
     caps = ((STEP_BYTES, 400), (STEP_BYTES, 400))
     outs, pipes = [], []
     for kernel, (step_bytes, cap) in zip((False, True), caps, strict=True):
