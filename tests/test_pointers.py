@@ -198,9 +198,6 @@ def test_every_path_named_exists(rel: str) -> None:
 
 #: a Markdown file followed by the title of one of its sections: `docs/x.md, "Title"`
 SECTION = re.compile(r'((?:\.\./shared/)?[\w./-]+\.md)`?,\s+"([^"]+)"')
-#: named sections that are gone, in files another branch owns; each must still be dead (the
-#: test below fails once it is fixed, so that the entry goes)
-KNOWN_DEAD_SECTIONS = {("bridge/pipeline/estimator.py", "docs/decisions.md", "The zupt detector")}
 
 
 def dead_sections(text: str, root: pathlib.Path = REPO) -> list[tuple[str, str]]:
@@ -222,13 +219,8 @@ def dead_sections(text: str, root: pathlib.Path = REPO) -> list[tuple[str, str]]
 
 @pytest.mark.parametrize("rel", _pointer_sources())
 def test_every_section_named_exists(rel: str) -> None:
-    dead = [d for d in dead_sections((REPO / rel).read_text()) if (rel, *d) not in KNOWN_DEAD_SECTIONS]
+    dead = [d for d in dead_sections((REPO / rel).read_text())]
     assert not dead, f"{rel} names sections that are not there: {dead}"
-
-
-def test_the_known_dead_sections_are_still_dead() -> None:
-    for rel, target, title in KNOWN_DEAD_SECTIONS:
-        assert (target, title) in dead_sections((REPO / rel).read_text()), f"fixed: drop {rel} from KNOWN_DEAD_SECTIONS"
 
 
 # The checks themselves, on small strings against a small tree, so that they can fail.

@@ -10,7 +10,7 @@ with block-diagonal F, Q, R and per-axis measurements it is exactly three indepe
 filters, which is what this runs, vectorised over the axes: x is (3 axes, 3 states), P is
 (3, 3, 3). Measurements pick one state component for all three axes (acceleration from the
 sensor, velocity = 0 at rest, position from a position-mode node or an external fix); each is a
-scalar update per axis, so no matrix is inverted. tests/bridge/pipeline/test_kalman.py holds this to a
+scalar update per axis, so no matrix is inverted. tests/bridge/evaluation/test_kalman.py holds this to a
 plain filterpy KalmanFilter on the same input.
 
 RTS smoothing keeps each step's prior and posterior and runs backwards over a segment.

@@ -6,7 +6,6 @@ calibration  rest calibration (zero-g, gravity, noise -> R; MeanWander, its moti
 params       FilterParams: what the estimator is told, computed once per node and period
 estimator    the estimator: filter, rest detectors (the moving window; the rest policy), ZUPTs, bias, rewind, smoother (Cython
              pure-Python mode: compiled by setup.py, or run interpreted)
-kalman       DIVERGED_VAR for estimator.py (model.py's; the numpy reference is bridge/evaluation/kalman.py)
 model        the model's state layout (P, V, A) and divergence limit, shared with the reference
 rest         RestDetector (estimator.py's) for offline use
 node         NodePipeline: lifecycle, timing from seq, gaps, reboots, calibration, position-mode

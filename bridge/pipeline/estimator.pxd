@@ -273,7 +273,7 @@ cdef class Tracker:
     cdef public Py_ssize_t history_steps, k, rest_start, seg_start, accepted_at, smooth_steps
     cdef public Py_ssize_t accepted, refused, retracted, truncated
     cdef public list tilts_deg
-    cdef Py_ssize_t _fcap, _base, _sv_cap, _sv_head, _sv_len, _u_seg_start
+    cdef Py_ssize_t _fcap, _base, _sv_cap, _sv_max, _sv_head, _sv_len, _u_seg_start
     cdef double[::1] _f, _saved, _u_state, _u_anchor, _u_g, _path, _sb, _sc, _sg
     cdef bint _u_has_anchor, _u_brisk
     cdef public _Rerun rerun
@@ -289,6 +289,7 @@ cdef class Tracker:
 
     @cython.locals(rr=_Rerun)
     cdef void _push_saved(self)
+    cdef void _grow_saved(self)
 
     @cython.locals(cap=Py_ssize_t)
     cdef void _push_state(self, Filter kf, Filter pub)

@@ -20,7 +20,7 @@ position-mode board's position in metres):
    max_segment_s); when a motion segment ends in a rest, the segment goes to a queued RTS job,
    which advances `smooth_steps` steps per later filter step (backward pass, then estimates).
 
-The model is kalman.py's (AxisKalman and rts are its reference: tests/bridge/pipeline/test_kalman.py
+The model is kalman.py's (AxisKalman and rts are its reference: tests/bridge/evaluation/test_kalman.py
 holds them to filterpy, and tests/bridge/pipeline/test_estimator.py this to them); the state is x[axis][state]
 and p[axis][i][j], flat, states p, v, a. Every arithmetic operation is written in one order, so
 that the compiled module (setup.py cythonizes this file, with estimator.pxd giving the C types,
@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING, Any, Final
 import numpy as np
 
 from .estimate import Estimate
-from .kalman import DIVERGED_VAR
+from .model import DIVERGED_VAR
 from .params import FilterParams
 from .policy import LEVEL_BINS, LEVEL_LOG2_LO, LEVEL_LOG2_SPAN, ZuptConfig
 from .units import G0
@@ -854,6 +854,8 @@ _EV_CANDIDATE = 1
 _EV_END = 2
 #: a State: both filters' x (9) and P (27): the estimate's, then the published covariance's
 _STATE = 72
+#: the states END's rewind ring holds at first (it doubles as a rest goes on, to ring_len + 1)
+_SV_START = 64
 #: one held sample: specific force (3), t, seq, tagged (1: a real sample, 0: a gap's fill)
 _FS = 6
 
@@ -1539,7 +1541,10 @@ class Tracker:
         self._base = 0
         self.g_seg = array("d", [float(gravity[0]), float(gravity[1]), float(gravity[2])])
         self.rest_start = 0
-        self._sv_cap = self.det.ring_len + 1
+        # END's rewind ring of filter states, grown as a rest goes on: full (ring_len + 1 states of
+        # 576 B, 1.15 MB at 1 kHz) only once a rest has lasted that long
+        self._sv_max = self.det.ring_len + 1
+        self._sv_cap = min(_SV_START, self._sv_max)
         self._saved = _zeros(self._sv_cap * _STATE)
         self._sv_head = 0
         self._sv_len = 0
@@ -1596,11 +1601,25 @@ class Tracker:
 
     def _push_state(self, kf: Filter, pub: Filter) -> None:
         cap = self._sv_cap
-        if self._sv_len == cap:
+        if self._sv_len == cap and cap < self._sv_max:
+            self._grow_saved()
+            cap = self._sv_cap
+        elif self._sv_len == cap:
             self._sv_head = (self._sv_head + 1) % cap
             self._sv_len -= 1
         _save_pair(kf, pub, self._saved, ((self._sv_head + self._sv_len) % cap) * _STATE)
         self._sv_len += 1
+
+    def _grow_saved(self) -> None:
+        """The rewind ring at twice its size (at most _sv_max), its states in order from 0."""
+        cap = self._sv_cap
+        grown_cap = min(2 * cap, self._sv_max)
+        grown = _zeros(grown_cap * _STATE)
+        for i in range(self._sv_len):
+            _copy(grown, i * _STATE, self._saved, ((self._sv_head + i) % cap) * _STATE, _STATE)
+        self._saved = grown
+        self._sv_cap = grown_cap
+        self._sv_head = 0
 
     # --- held samples ----------------------------------------------------------------------
     def _hold(self, f0: float, f1: float, f2: float, t: float, seq: float, tagged: bool) -> None:
@@ -2106,7 +2125,7 @@ class MotionEstimator:
     """One raw-mode node's estimator with the rest policy (Tracker): the same methods as
     Estimator, so node.py drives either (protocol: NodeEstimator in node.py).
 
-    What differs from Estimator, by design (docs/decisions.md, "The zupt detector"): no bias
+    What differs from Estimator, by design (docs/decisions/one-estimator.md, "One module for raw nodes"): no bias
     learner (each rest re-levels: its mean specific force is the gravity subtracted next, which
     takes a bias out with the tilt); a smoothed pass goes out once its rest can no longer be
     retracted, and a later pass may cover a sample again (it then supersedes); a fix or a state

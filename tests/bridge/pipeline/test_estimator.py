@@ -1,5 +1,5 @@
 """estimator.Estimator against the reference model (kalman.py's AxisKalman and rts, which
-tests/bridge/pipeline/test_kalman.py holds to filterpy): the same filtered and smoothed estimates on a
+tests/bridge/evaluation/test_kalman.py holds to filterpy): the same filtered and smoothed estimates on a
 position-mode segment that ends in a board rest, and the same filter on raw samples (units.py's
 chain, the bias subtracted) when no rest is ever detected. Run on whichever build is installed
 (tests/bridge/pipeline/test_kernel.py holds the other one to it)."""
