@@ -32,10 +32,8 @@ import importlib.util
 import math
 import pathlib
 import re
-import socket
 import statistics
 import tempfile
-import threading
 import time
 from typing import Any
 
@@ -44,6 +42,7 @@ from bridge.config import SourceConfig
 from bridge.sources import Item, make_source
 from device_sim.transports import socketcand_frame
 from protocol import RawSample, encode_can
+from tests.support import ThreadedSocketcandPeer
 
 from .run import _e2e
 
@@ -59,31 +58,8 @@ def _figures(row: dict[str, Any]) -> dict[str, float]:
             "dropped": inp + mqtt}  # fmt: skip
 
 
-class _Server:
-    """The handshake, then `stream` once `go` is set, then open until the client hangs up."""
-
-    def __init__(self, stream: bytes) -> None:
-        self.stream, self.go = stream, threading.Event()
-        self.listener = socket.create_server(("127.0.0.1", 0))
-        self.port = self.listener.getsockname()[1]
-        threading.Thread(target=self._serve, daemon=True).start()
-
-    def _serve(self) -> None:
-        conn, _ = self.listener.accept()
-        with conn:
-            conn.sendall(b"< hi >")
-            for _ in range(2):
-                while b">" not in conn.recv(256):
-                    pass
-                conn.sendall(b"< ok >")
-            self.go.wait(60)
-            conn.sendall(self.stream)
-            conn.recv(1)
-        self.listener.close()
-
-
 async def _link_once(reader: str, stream: bytes, frames: int) -> tuple[float, float]:
-    server = _Server(stream)
+    server = ThreadedSocketcandPeer(stream)
     config = SourceConfig(type="can", name="bench", interface="socketcand", channel="vcan0",
                           options=(("host", "127.0.0.1"), ("port", server.port), ("reader", reader)))  # fmt: skip
     out: DropOldest[Item] = DropOldest(32_768)  # the service's INPUT_BUFFER

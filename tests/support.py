@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from collections.abc import AsyncIterator, Callable, Iterator
@@ -346,3 +347,37 @@ async def stream_server(chunks: list[bytes], gap_s: float = 0.002) -> asyncio.Se
         await asyncio.sleep(30)
 
     return await asyncio.start_server(serve, "127.0.0.1", 0)
+
+
+class ThreadedSocketcandPeer:
+    """A socketcand peer in a thread of its own, so that it writes while the client's event loop
+    is blocked or busy: the handshake (`< hi >`, then `< ok >` to the open and to the rawmode),
+    then `stream` once `go` is set, then open until the client hangs up. One connection; the
+    listener closes after it, or at `close()`."""
+
+    #: how long the peer waits for `go` before it sends anyway (a test that failed first)
+    GO_WAIT_S: Final = 60.0
+
+    def __init__(self, stream: bytes) -> None:
+        self.stream = stream
+        self.go = threading.Event()
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port: int = self.listener.getsockname()[1]
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        conn, _ = self.listener.accept()
+        with conn:
+            conn.sendall(b"< hi >")
+            for _ in range(2):
+                while b">" not in conn.recv(256):
+                    pass
+                conn.sendall(b"< ok >")
+            self.go.wait(self.GO_WAIT_S)
+            conn.sendall(self.stream)
+            conn.recv(1)  # until the client hangs up
+        self.listener.close()
+
+    def close(self) -> None:
+        self.listener.close()

@@ -33,7 +33,7 @@ from bridge.sources.can import CanSource
 from bridge.sources.socketcand_loop import SocketcandSource
 from device_sim.transports import socketcand_frame
 from protocol import Command, FrameError, Mode, Opcode, RawSample, Status, StatusFlag, encode_can
-from tests.support import until
+from tests.support import ThreadedSocketcandPeer, until
 
 Session = Callable[[asyncio.StreamReader, asyncio.StreamWriter], Awaitable[None]]
 
@@ -229,34 +229,6 @@ async def test_a_peer_that_never_answers_holds_nothing(
         assert _fds() <= fds, "a socket is still open"
 
 
-class _ThreadServer:
-    """A socketcand peer in a thread of its own, so that it writes while the loop is blocked: the
-    handshake, then `burst` once `go` is set."""
-
-    def __init__(self, burst: bytes) -> None:
-        self.burst = burst
-        self.go = threading.Event()
-        self.listener = socket.create_server(("127.0.0.1", 0))
-        self.port = self.listener.getsockname()[1]
-        self._thread = threading.Thread(target=self._serve, daemon=True)
-        self._thread.start()
-
-    def _serve(self) -> None:
-        conn, _ = self.listener.accept()
-        with conn:
-            conn.sendall(b"< hi >")
-            for _ in range(2):
-                while b">" not in conn.recv(256):
-                    pass
-                conn.sendall(b"< ok >")
-            self.go.wait(30)
-            conn.sendall(self.burst)
-            conn.recv(1)  # until the client hangs up
-
-    def close(self) -> None:
-        self.listener.close()
-
-
 async def test_drops_between_the_notifier_thread_and_the_loop_are_counted(monkeypatch: pytest.MonkeyPatch) -> None:
     """A loop too busy to drain the Notifier's buffer: what it drops is `thread_dropped`, live
     (while the bus is open, not only when it closes), and with the frames that got through it is
@@ -265,7 +237,7 @@ async def test_drops_between_the_notifier_thread_and_the_loop_are_counted(monkey
     monkeypatch.setattr(can_source, "THREAD_BUFFER", held)
     sent = 300
     burst = "".join(line(RawSample(node=5, seq=i, x=1, y=2, z=3), 1.0 + i / 1000) for i in range(sent))
-    peer = _ThreadServer(burst.encode())
+    peer = ThreadedSocketcandPeer(burst.encode())
     out: DropOldest[Item] = DropOldest(10_000)
     src = source(peer.port, out, "notifier")
     task = asyncio.create_task(src.run())
