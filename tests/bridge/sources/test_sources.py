@@ -86,6 +86,17 @@ def source(port: int, out: DropOldest[Item], reader: str = "loop") -> CanSource:
     return src
 
 
+@contextlib.asynccontextmanager
+async def running(src: CanSource) -> AsyncIterator[None]:
+    """`src.run()` as a task for the length of the block, cancelled and awaited on the way out."""
+    task = asyncio.create_task(src.run())
+    try:
+        yield
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+
 def line(msg: Status | RawSample, t: float = 1.0) -> str:
     return socketcand_frame(t, *encode_can(msg))
 
@@ -135,15 +146,11 @@ async def test_lines_that_are_not_frames_are_skipped_and_counted(reader: str) ->
     out: DropOldest[Item] = DropOldest(10_000)
     async with server(session) as port:
         src = source(port, out, reader)
-        task = asyncio.create_task(src.run())
-        try:
+        async with running(src):
             await until(lambda: len(out) >= 2 * len(good) or src.counters["failures"] > 0, 30,
                         "every frame, or a failure")  # fmt: skip
             await until(lambda: src.counters["malformed_lines"] >= 2 * len(NOT_FRAMES)
                         or src.counters["failures"] > 0, 30, "every line counted")  # fmt: skip
-        finally:
-            task.cancel()
-            await asyncio.gather(task, return_exceptions=True)
     events = [event for _, _, event in out.take(len(out))]
     assert src.counters["failures"] == 0 and src.counters["connects"] == 1, dict(src.counters)
     assert not any(isinstance(e, FrameError) for e in events)
@@ -208,15 +215,11 @@ async def test_a_peer_that_never_answers_holds_nothing(
     async with server(session) as port:
         threads, fds = _threads(), _fds()
         src = source(port, DropOldest(16), reader)
-        task = asyncio.create_task(src.run())
         most_threads = most_fds = 0
-        try:
+        async with running(src):
             while src.counters["failures"] < 6:
                 most_threads, most_fds = max(most_threads, _threads() - threads), max(most_fds, _fds() - fds)
                 await asyncio.sleep(0.02)
-        finally:
-            task.cancel()
-            await asyncio.gather(task, return_exceptions=True)
         assert src.counters["connects"] == 0
         # one opening thread; its socket and the peer's end of it (and one more of each while the
         # peer has yet to see the last close)
@@ -240,21 +243,19 @@ async def test_drops_between_the_notifier_thread_and_the_loop_are_counted(monkey
     peer = ThreadedSocketcandPeer(burst.encode())
     out: DropOldest[Item] = DropOldest(10_000)
     src = source(peer.port, out, "notifier")
-    task = asyncio.create_task(src.run())
     try:
-        await until(lambda: src.connected, 20, "connected")
-        feeder = src._feeder  # noqa: SLF001 (the buffer under test)
-        assert feeder is not None
-        peer.go.set()
-        # this loop does not run until the thread's buffer has overflowed by all but `held`
-        blocked_until = time.monotonic() + 30
-        while feeder.dropped < sent - held and time.monotonic() < blocked_until:
-            time.sleep(0.01)
-        await until(lambda: src.counters["frames"] + src.counters["thread_dropped"] >= sent, 20, "all counted")
-        assert src.connected
+        async with running(src):
+            await until(lambda: src.connected, 20, "connected")
+            feeder = src._feeder  # noqa: SLF001 (the buffer under test)
+            assert feeder is not None
+            peer.go.set()
+            # this loop does not run until the thread's buffer has overflowed by all but `held`
+            blocked_until = time.monotonic() + 30
+            while feeder.dropped < sent - held and time.monotonic() < blocked_until:
+                time.sleep(0.01)
+            await until(lambda: src.counters["frames"] + src.counters["thread_dropped"] >= sent, 20, "all counted")
+            assert src.connected
     finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
         peer.close()
     assert src.counters["thread_dropped"] == sent - held, dict(src.counters)
     assert src.counters["frames"] == held == len(out)
@@ -272,8 +273,7 @@ async def test_a_link_failing_the_same_way_is_logged_once_then_with_a_count(
     listener.close()  # nothing listens there now
     src = source(port, DropOldest(16), reader)
     caplog.set_level(logging.WARNING, logger="accelbridge.source")
-    task = asyncio.create_task(src.run())
-    try:
+    async with running(src):
         await until(lambda: src.counters["failures"] >= 8, 30, "eight failures")
         warned = [r for r in caplog.records if r.name == "accelbridge.source"]
         assert len(warned) == 1, [r.getMessage() for r in warned]
@@ -281,9 +281,6 @@ async def test_a_link_failing_the_same_way_is_logged_once_then_with_a_count(
         monkeypatch.setattr(base, "FAILURE_REPEAT_S", 0.0)  # the next retry is past the repeat interval
         seen = src.counters["failures"]
         await until(lambda: src.counters["failures"] > seen, 30, "one more failure")
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
     again = [r.getMessage() for r in caplog.records if r.name == "accelbridge.source"][1]
     assert "more times since the last line" in again, again
 
@@ -304,12 +301,8 @@ async def test_frames_in_the_same_segment_as_the_last_reply_are_not_held(reader:
     out: DropOldest[Item] = DropOldest(16)
     async with server(session) as port:
         src = source(port, out, reader)
-        task = asyncio.create_task(src.run())
-        try:
+        async with running(src):
             await until(lambda: len(out) > 0 or src.counters["failures"] > 0, 20, "the STATUS")
-        finally:
-            task.cancel()
-            await asyncio.gather(task, return_exceptions=True)
     assert [e for _, _, e in out.take(16)] == [STATUS], dict(src.counters)
 
 
@@ -329,12 +322,8 @@ async def test_malformed_lines_are_warned_of_once_per_source(
     out: DropOldest[Item] = DropOldest(100)
     async with server(session) as port:
         src = source(port, out, reader)
-        task = asyncio.create_task(src.run())
-        try:
+        async with running(src):
             await until(lambda: src.counters["malformed_lines"] >= 4, 30, "four connections' lines counted")
-        finally:
-            task.cancel()
-            await asyncio.gather(task, return_exceptions=True)
     warned = [r.getMessage() for r in caplog.records if "not a frame" in r.getMessage()]
     assert len(warned) == 1, warned
 
@@ -356,12 +345,8 @@ async def test_a_server_that_hangs_up_is_noticed_at_once(
     out: DropOldest[Item] = DropOldest(100)
     async with server(session) as port:
         src = source(port, out, reader)
-        task = asyncio.create_task(src.run())
-        try:
+        async with running(src):
             await until(lambda: src.counters["connects"] >= 3, 30, "three connections")
-        finally:
-            task.cancel()
-            await asyncio.gather(task, return_exceptions=True)
     assert src.counters["failures"] >= 2, dict(src.counters)
     assert "closed the connection" in caplog.text, caplog.text
     assert [e for _, _, e in out.take(2)] == [STATUS, STATUS]
@@ -385,12 +370,8 @@ async def test_a_server_that_goes_mute_after_the_handshake_is_reopened(
 
     async with server(session) as port:
         src = source(port, DropOldest(16), reader)
-        task = asyncio.create_task(src.run())
-        try:
+        async with running(src):
             await until(lambda: closed >= 2, 30, "two connections closed by the source")
-        finally:
-            task.cancel()
-            await asyncio.gather(task, return_exceptions=True)
     assert src.counters["connects"] >= 2 and src.counters["failures"] >= 1, dict(src.counters)
     assert "nothing received" in caplog.text
 
@@ -410,15 +391,11 @@ async def test_a_command_reaches_the_server_as_a_send_line(reader: str) -> None:
         src = source(port, out, reader)
         with pytest.raises(SourceError, match="not connected"):
             await src.send(COMMAND)
-        task = asyncio.create_task(src.run())
-        try:
+        async with running(src):
             await until(lambda: len(out) > 0, 20, "connected, the STATUS in")
             await src.send(COMMAND)
             async with asyncio.timeout(20):
                 sent = await got.get()
-        finally:
-            task.cancel()
-            await asyncio.gather(task, return_exceptions=True)
     arbitration_id, data = encode_can(COMMAND)
     assert sent.decode() == f"< send {arbitration_id:03X} {len(data):X} {' '.join(f'{b:02X}' for b in data)} >"
 
@@ -440,14 +417,10 @@ async def test_a_flood_pauses_reading_and_drops_nothing() -> None:
     got: list[object] = []
     async with server(session) as port:
         src = source(port, out, "loop")
-        task = asyncio.create_task(src.run())
-        try:
+        async with running(src):
             while len(got) < sent and src.counters["failures"] == 0:
                 got += [e for _, _, e in out.take(500)]
                 await asyncio.sleep(0.002)
-        finally:
-            task.cancel()
-            await asyncio.gather(task, return_exceptions=True)
     assert out.dropped == 0 and src.counters["failures"] == 0, dict(src.counters)
     assert src.counters["paused"] >= 1, dict(src.counters)
     assert got == frames
