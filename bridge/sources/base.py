@@ -25,7 +25,8 @@ import abc
 import asyncio
 import logging
 from collections import Counter
-from typing import Final
+from collections.abc import Callable
+from typing import Any, Final
 
 from protocol import Command, FrameError, Message
 
@@ -131,6 +132,32 @@ class Source(abc.ABC):
             self.last_rx += max(0.0, loop.time() - asleep - 1.0)
             if not self.paused and loop.time() - self.last_rx > SILENCE_S:
                 raise SourceError(f"nothing received for {SILENCE_S:.0f} s")
+
+    async def _until_failed(
+        self,
+        failed: asyncio.Future[Any],
+        why: Callable[[Any], str],
+        *,
+        tick: Callable[[], None] | None = None,
+        tick_s: float | None = None,
+    ) -> None:
+        """The pump of a link that reads itself (a protocol's callbacks, python-can's thread): until
+        `failed` settles, raised as SourceError(why(its result)), or the silence watchdog fails the
+        link. `tick` runs after every wake-up, and at least every `tick_s` meanwhile."""
+        watchdog = asyncio.ensure_future(self._watch_silence())
+        try:
+            waiting: set[asyncio.Future[Any]] = {failed, watchdog}
+            done: set[asyncio.Future[Any]] = set()
+            while not done:
+                done, _ = await asyncio.wait(waiting, timeout=tick_s, return_when=asyncio.FIRST_COMPLETED)
+                if tick is not None:
+                    tick()
+            if failed in done:
+                raise SourceError(why(failed.result()))
+            watchdog.result()
+        finally:
+            watchdog.cancel()
+            await asyncio.wait({watchdog})  # its end, not its error; a cancel of ours still raises
 
     @abc.abstractmethod
     async def _open(self) -> None: ...

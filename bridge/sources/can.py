@@ -125,19 +125,9 @@ class CanSource(Source):
 
     async def _pump(self) -> None:
         assert self._failed is not None
-        watchdog = asyncio.ensure_future(self._watch_silence())
-        try:
-            waiting: set[asyncio.Future[Any]] = {self._failed, watchdog}
-            done: set[asyncio.Future[Any]] = set()
-            while not done:  # counts from the far side of the thread also when no frame comes
-                done, _ = await asyncio.wait(waiting, timeout=COUNTERS_S, return_when=asyncio.FIRST_COMPLETED)
-                self._sync_counters(self._bus, self._feeder)
-            if self._failed in done:
-                raise SourceError(f"bus failed: {reason(self._failed.result())}")
-            watchdog.result()
-        finally:
-            watchdog.cancel()
-            await asyncio.wait({watchdog})  # its end, not its error; a cancel of ours still raises
+        # the counters from the far side of the thread are synced also when no frame comes
+        await self._until_failed(self._failed, lambda exc: f"bus failed: {reason(exc)}",
+                                 tick=lambda: self._sync_counters(self._bus, self._feeder), tick_s=COUNTERS_S)  # fmt: skip
 
     async def _close(self) -> None:
         notifier, bus = self._notifier, self._bus

@@ -208,16 +208,7 @@ class SocketcandSource(CanSource):
     async def _pump(self) -> None:
         link = self._link
         assert link is not None
-        watchdog = asyncio.ensure_future(self._watch_silence())
-        try:
-            waiting: set[asyncio.Future[Any]] = {link.lost, watchdog}
-            done, _ = await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
-            if link.lost in done:
-                raise SourceError(f"socketcand: {link.lost.result()}")
-            watchdog.result()
-        finally:
-            watchdog.cancel()
-            await asyncio.wait({watchdog})  # its end, not its error; a cancel of ours still raises
+        await self._until_failed(link.lost, lambda why: f"socketcand: {why}")
 
     async def _close(self) -> None:
         link, self._link = self._link, None
