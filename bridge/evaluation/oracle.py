@@ -29,13 +29,14 @@ import numpy as np
 from device_sim import scenarios
 from device_sim.sensor import ADC_CODES, Device
 
+from ..errors import BridgeError
 from ..pipeline.calibration import Calibration
 from ..pipeline.policy import ZuptConfig
 from ..pipeline.units import G0, counts_to_mps2
 from . import zupt
 
 
-class NoLeadingRest(ValueError):
+class NoLeadingRest(BridgeError):
     """The filtered samples start inside a move (a rest calibration at a low rate can take the
     whole lead rest): the tracker starts at rest, so there is no oracle for the run."""
 
