@@ -655,15 +655,12 @@ class NodePipeline:
         clock.observe(self._k, t)
         return t_sample
 
-    def on_raw_fast(self, msg: RawSample, t: float) -> list[Estimate] | None:
-        """The common case, or None: the node is running and `msg` is the next sample in
-        sequence with sums in range, arriving within half a seq wrap of its time and inside its
-        clock's block. Anything else goes through on_message."""
-        return self.on_raw_values(msg.seq, msg.x, msg.y, msg.z, t)
-
     def on_raw_values(self, seq: int, x: int, y: int, z: int, t: float) -> list[Estimate] | None:
-        """on_raw_fast of a RAW_SAMPLE given by its fields (a bulk reader builds no RawSample
-        for the samples this takes: Dispatcher.feed_samples)."""
+        """The common case of a RAW_SAMPLE given by its fields, or None: the node is running and
+        the sample is the next in sequence with sums in range, arriving within half a seq wrap of
+        its time and inside its clock's block. Anything else goes through on_message. Given by
+        its fields so that a bulk reader builds no RawSample for what this takes
+        (Dispatcher.feed_samples)."""
         est, tracker, clock = self._est, self._seq, self._clock
         last = tracker.last
         if est is None or last is None or seq != (last + 1) & 0xFFFF or self.state is not _RUNNING:
