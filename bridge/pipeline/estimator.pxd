@@ -260,22 +260,20 @@ cdef class _Rerun:
     cdef void put(self, Py_ssize_t k, Py_ssize_t flags, double a0, double a1, double a2)
 
 
-# Tracker and MotionEstimator keep a __dict__: an attribute the .py adds and this file does not
-# declare still works (untyped, at Python speed) until it is declared here.
 cdef class Tracker:
-    cdef dict __dict__
     cdef public object node, timeline, cfg, speeds, passes
-    cdef public double period_s, zupt_r
-    cdef public bint smoothing, has_anchor, brisk, has_undo
+    cdef public double period_s, zupt_r, prior_n
+    cdef public bint smoothing, has_anchor, brisk, has_undo, vel_unknown
     cdef public Detector det
     cdef public Filter kf, pub
     cdef public double[::1] r, g_seg, seg_state, seg_anchor
     cdef public Py_ssize_t history_steps, k, rest_start, seg_start, accepted_at, smooth_steps
     cdef public Py_ssize_t accepted, refused, retracted, truncated
     cdef public list tilts_deg
+    cdef public Py_ssize_t rest_n
     cdef Py_ssize_t _fcap, _base, _sv_cap, _sv_max, _sv_head, _sv_len, _u_seg_start
     cdef double[::1] _f, _saved, _u_state, _u_anchor, _u_g, _path, _sb, _sc, _sg
-    cdef bint _u_has_anchor, _u_brisk
+    cdef bint _u_has_anchor, _u_brisk, _u_vel_unknown
     cdef public _Rerun rerun
     cdef public Py_ssize_t rerun_steps
     cdef double[::1] _u_live
@@ -386,7 +384,6 @@ cdef class Tracker:
     cdef void _rerun_retract(self, Py_ssize_t k)
 
 cdef class MotionEstimator:
-    cdef dict __dict__
     cdef public object node, counters, params
     cdef public Tracker tracker
     cdef public bint report_changed
@@ -395,7 +392,7 @@ cdef class MotionEstimator:
     cdef double[::1] _m, _zero, _cpg, _last
     cdef bint _has_m, _have_prev, _have_last
     cdef Py_ssize_t _oversample, _truncated_seen, _reported_a, _reported_r
-    cdef double _period_s
+    cdef double _period_s, _prior_n
     cdef long long _k_prev
 
     cdef Tracker _tr(self)
