@@ -433,10 +433,11 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def _web_page() -> dict[str, Any]:
+def _web_page() -> list[dict[str, Any]]:
+    """As the machine runs it, and as a desktop does, the browser in the foreground (root only)."""
     from .web_page import measure
 
-    return asyncio.run(measure(64, 10.0))
+    return [asyncio.run(measure(64, 10.0, nice=nice)) for nice in ((0, -10) if os.geteuid() == 0 else (0,))]
 
 
 def main() -> int:
@@ -448,7 +449,7 @@ def main() -> int:
     ap.add_argument("--only-web", action="store_true", help="just section 8, printed (results.md untouched)")
     args = ap.parse_args()
     if args.only_web:
-        print(table([_web_page()]))
+        print(table(_web_page()))
         return 0
     if args.only_e2e:
         with tempfile.TemporaryDirectory(prefix="accelbridge-bench-") as tmp_s:
@@ -484,8 +485,8 @@ def main() -> int:
         sections.append(("7. Where the time goes: replay under cProfile", replay_prof))
         print(table(pipe_prof), flush=True)
         if not args.skip_web:
-            sections.append(("8. The live page: frame time with 64 nodes (p95 requestAnimationFrame interval, 10 s, headless Chromium --disable-gpu; target p95 < 33 ms) and a frame's CPU (renderer main thread from a trace; all of Chromium from /proc)",
-                             [_web_page()]))  # fmt: skip
+            sections.append(("8. The live page: frame time with 64 nodes (p95 requestAnimationFrame interval, 10 s, headless Chromium --disable-gpu; target p95 < 33 ms), at the machine's niceness and in the foreground (browser_nice -10), and a frame's CPU (renderer main thread from a trace; all of Chromium from /proc)",
+                             _web_page()))  # fmt: skip
             print(table(sections[-1][1]), flush=True)
     cpu = next((line.split(":", 1)[1].strip() for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), platform.processor())  # fmt: skip

@@ -12,6 +12,13 @@ node (moving in circles, a rest every few seconds). Two figures, because the mac
 
     .venv/bin/python -m benchmarks.web_page [--nodes 64] [--seconds 10] [--trace-seconds 5]
         [--assets DIR]   # another copy of bridge/sinks/web_page/ (an A/B of the page alone)
+        [--nice N]       # every Chromium thread at this niceness (root for N < 0)
+
+`--nice -10` measures the page as a desktop runs it, the browser in the foreground: on a shared
+machine the other work then waits for the page rather than the page for it. Chromium starts its
+processes in sessions (autogroups) of their own and sets its threads' priorities itself, so each
+thread and each autogroup is reniced once the page has loaded and again after the warm-up. The
+figures say the niceness they ran at (`browser_nice`).
 """
 
 from __future__ import annotations
@@ -70,30 +77,48 @@ def _proc_cpu_s(stat: pathlib.Path) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _descendants() -> list[int]:
+    """Every descendant of this process (the browser, its GPU and renderer processes)."""
+    parent: dict[int, int] = {}
+    for d in pathlib.Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    me, out = os.getpid(), []
+    for pid in parent:
+        p = pid
+        while p in parent and p != me:
+            p = parent[p]
+        if p == me and pid != me:
+            out.append(pid)
+    return out
+
+
+def renice_browser(nice: int) -> None:
+    """Every thread of every Chromium process at `nice`, and each process's autogroup: Chromium
+    starts its children in sessions of their own and sets its threads' priorities itself."""
+    for pid in _descendants():
+        try:
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+            pathlib.Path(f"/proc/{pid}/autogroup").write_text(str(nice))
+        except (OSError, ValueError):  # gone meanwhile
+            continue
+
+
 def _chromium_cpu_s() -> tuple[float, float]:
     """CPU seconds (user + system) of every descendant of this process (the browser, its GPU and
     renderer processes), and of the renderer's main thread alone (the one renderer here)."""
-    procs: dict[int, tuple[int, float, str]] = {}
-    for d in pathlib.Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
+    total, main = 0.0, 0.0
+    for pid in _descendants():
         try:
-            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            procs[int(d.name)] = (ppid, _proc_cpu_s(d / "stat"), (d / "cmdline").read_bytes().decode(errors="replace"))
-        except (OSError, IndexError, ValueError):
+            total += _proc_cpu_s(pathlib.Path(f"/proc/{pid}/stat"))
+            if b"--type=renderer" in pathlib.Path(f"/proc/{pid}/cmdline").read_bytes():
+                main = max(main, _proc_cpu_s(pathlib.Path(f"/proc/{pid}/task/{pid}/stat")))
+        except (OSError, IndexError, ValueError):  # gone meanwhile
             continue
-    me, total, main = os.getpid(), 0.0, 0.0
-    for pid, (_ppid, cpu, cmd) in procs.items():
-        p = pid
-        while p in procs and p != me:
-            p = procs[p][0]
-        if p == me and pid != me:
-            total += cpu
-            if "--type=renderer" in cmd:
-                try:
-                    main = max(main, _proc_cpu_s(pathlib.Path(f"/proc/{pid}/task/{pid}/stat")))
-                except OSError:
-                    pass
     return total, main
 
 
@@ -139,7 +164,7 @@ def _states(nodes: int) -> dict[int, dict[str, Any]]:
 
 
 async def measure(nodes: int = 64, seconds: float = 10.0, trace_seconds: float = 5.0,
-                  assets: pathlib.Path | None = None) -> dict[str, Any]:  # fmt: skip
+                  assets: pathlib.Path | None = None, nice: int = 0) -> dict[str, Any]:  # fmt: skip
     from playwright.async_api import async_playwright
 
     sink = WebSink(WebConfig(enabled=True, port=0), counters=Counter(), states=lambda: _states(nodes),
@@ -158,7 +183,11 @@ async def measure(nodes: int = 64, seconds: float = 10.0, trace_seconds: float =
             await page.goto(sink.url)
             while await page.locator("section.node").count() < nodes:  # (the page's CSP forbids eval)
                 await asyncio.sleep(0.1)
+            if nice:
+                renice_browser(nice)
             await asyncio.sleep(WARMUP_S)
+            if nice:  # and any thread started since
+                renice_browser(nice)
             await page.evaluate("() => { for (const k of ['frames', 'work']) window.accelbridge[k].length = 0; }")
             (cpu0, main0), wall0 = _chromium_cpu_s(), time.monotonic()
             await asyncio.sleep(seconds)
@@ -185,7 +214,8 @@ async def measure(nodes: int = 64, seconds: float = 10.0, trace_seconds: float =
             **costs,
             "main_cpu_ms_per_frame": round(1000 * (main1 - main0) / n, 2),
             "chromium_cpu_ms_per_frame": round(1000 * (cpu1 - cpu0) / n, 2),
-            "chromium_cpu_pct": round(100 * (cpu1 - cpu0) / wall), "load_1min": round(os.getloadavg()[0], 1)}  # fmt: skip
+            "chromium_cpu_pct": round(100 * (cpu1 - cpu0) / wall), "load_1min": round(os.getloadavg()[0], 1),
+            "browser_nice": nice}  # fmt: skip
 
 
 def main() -> int:
@@ -194,6 +224,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--trace-seconds", type=float, default=5.0, help="the traced phase (0: none)")
     ap.add_argument("--assets", type=pathlib.Path, help="serve the page from this directory instead")
+    ap.add_argument("--nice", type=int, default=0, help="every Chromium thread's niceness (-20..19; root below 0)")
     args = ap.parse_args()
     if args.nodes < 1 or args.seconds <= 0 or args.trace_seconds < 0:
         print("web_page: --nodes must be at least 1, --seconds positive, --trace-seconds not negative",
@@ -202,7 +233,13 @@ def main() -> int:
     if args.assets is not None and not all((args.assets / name).is_file() for name, _ in ASSETS.values()):
         print(f"web_page: {args.assets} lacks one of {', '.join(n for n, _ in ASSETS.values())}", file=sys.stderr)
         return 2
-    print(asyncio.run(measure(args.nodes, args.seconds, args.trace_seconds, args.assets)))
+    if not -20 <= args.nice <= 19:
+        print("web_page: --nice must be within -20..19", file=sys.stderr)
+        return 2
+    if args.nice < 0 and os.geteuid() != 0:
+        print(f"web_page: --nice {args.nice} needs root", file=sys.stderr)
+        return 2
+    print(asyncio.run(measure(args.nodes, args.seconds, args.trace_seconds, args.assets, args.nice)))
     return 0
 
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -38,3 +41,31 @@ def test_cpu_per_frame_is_the_thread_time_of_the_tasks_between_two_frames() -> N
 
 def test_a_trace_without_the_page_gives_nothing() -> None:
     assert frame_costs({"traceEvents": []}) == {}
+
+
+CHILD = """
+import os, pathlib, subprocess, sys, threading
+from benchmarks.web_page import renice_browser
+# a stand-in for Chromium: a child in a session (autogroup) of its own, with a second thread
+child = subprocess.Popen([sys.executable, "-c", "import threading, time; threading.Thread(target=time.sleep, args=(60,)).start(); time.sleep(60)"],
+                         start_new_session=True, stdin=subprocess.DEVNULL)
+while len(os.listdir(f"/proc/{child.pid}/task")) < 2:
+    pass
+try:
+    renice_browser(7)
+    tasks = os.listdir(f"/proc/{child.pid}/task")
+    print(sorted({os.getpriority(os.PRIO_PROCESS, int(t)) for t in tasks}), len(tasks), os.getpriority(os.PRIO_PROCESS, 0))
+    print(pathlib.Path(f"/proc/{child.pid}/autogroup").read_text().split()[-1])
+finally:
+    child.kill()
+"""
+
+
+def test_the_foreground_option_renices_every_thread_and_autogroup_of_the_browser_alone() -> None:
+    out = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, timeout=50, check=True,
+                         cwd=Path(__file__).resolve().parents[3]).stdout.split("\n")  # fmt: skip
+    threads, tasks, own = out[0].rsplit(" ", 2)
+    assert (threads, int(tasks)) == ("[7]", 2)  # both threads of the child, not only its main one
+    assert own == "0"  # the benchmark itself keeps its niceness
+    if Path("/proc/self/autogroup").exists():
+        assert out[1] == "7"
