@@ -336,9 +336,10 @@ class HomeAssistantConfig:
 
 
 EVENT_LOOPS: Final = ("auto", "asyncio", "uvloop")
-#: `options.reader` of a socketcand source: on the event loop (bridge/sources/socketcand_loop.py),
-#: or python-can's Notifier thread on bridge/sources/socketcand.py's bus
+#: `options.reader` of a socketcand or slcan source: on the event loop (bridge/sources/socketcand_loop.py,
+#: slcan_loop.py), or python-can's Notifier thread (on bridge/sources/socketcand.py's bus; python-can's slcanBus)
 SOCKETCAND_READERS: Final = ("loop", "notifier")
+READER_INTERFACES: Final = ("socketcand", "slcan")
 
 
 @dataclass(frozen=True, slots=True)
@@ -703,10 +704,11 @@ def _source(t: Table, index: int, names: set[str], base_dir: pathlib.Path) -> So
             raise ConfigError(f"{t.key('interface')}: udp_multicast is not supported (it leaves the host)")
         if interface is not None and (problem := can_interface_problem(interface)) is not None:
             raise ConfigError(f"{t.key('interface')}: {problem}")
-        if "reader" in options and (interface != "socketcand" or options["reader"] not in SOCKETCAND_READERS):
+        if "reader" in options and (interface not in READER_INTERFACES or options["reader"] not in SOCKETCAND_READERS):
             raise ConfigError(f"{t.key('options')}.reader: "
                               + (f"must be one of {', '.join(map(repr, SOCKETCAND_READERS))} (got {options['reader']!r})"
-                                 if interface == "socketcand" else "only for interface = \"socketcand\""))  # fmt: skip
+                                 if interface in READER_INTERFACES
+                                 else "only for interface = \"socketcand\" or \"slcan\""))  # fmt: skip
         t.done()
         if nodes and "can_filters" in options:
             raise ConfigError(f"{t.key('options')}.can_filters: nodes sets the filters; give one or the other")

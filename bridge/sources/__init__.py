@@ -4,6 +4,7 @@
               reopened with backoff (the theory of operation is there)
     can       CanSource: any python-can interface, read by python-can's Notifier thread
     socketcand_loop  SocketcandSource: `interface = "socketcand"` read on the event loop (the default)
+    slcan_loop  SlcanSource: `interface = "slcan"` on a serial device, read on the event loop (the default)
     uart      UartSource: a serial port or a socket:// URL, COBS + CRC framing
     logfiles  recorded CAN logs and UART captures, read for replay and decode
 
@@ -35,6 +36,15 @@ def make_source(config: SourceConfig, out: DropOldest[Item]) -> Source:
         from .socketcand_loop import SocketcandSource
 
         return SocketcandSource(config, out)
+    if (
+        config.type == "can"
+        and config.interface == "slcan"
+        and dict(config.options).get("reader") != "notifier"
+        and "://" not in (config.channel or "")  # a pyserial URL has no file descriptor to watch
+    ):
+        from .slcan_loop import SlcanSource
+
+        return SlcanSource(config, out)
     return source_class(config.type)(config, out)
 
 

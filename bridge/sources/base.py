@@ -6,11 +6,12 @@ it with capped, jittered backoff. One failing source never stalls another: each 
 task, and nothing here blocks the event loop (bus construction and sends run in threads).
 
 A socketcand link is read on the event loop (socketcand_loop.py: one TCP read is one batch into
-the lane, no thread), and so is a UART (uart.py, asyncio streams). Other CAN reception goes
+the lane, no thread), and so are an slcan adapter on a serial device (slcan_loop.py: one read of
+the tty, one batch) and a UART (uart.py, asyncio streams). Other CAN reception goes
 through python-can's Notifier, in its thread mode, with a listener that hands frames to the
 loop in batches (buffer.ThreadFeeder): python-can's loop mode calls the
-listener once per frame through `call_soon_threadsafe`, and on fd-backed buses (slcan) it reads
-in the loop, where an unplugged adapter raises in every callback. Thread mode plus `on_error`
+listener once per frame through `call_soon_threadsafe`, and on fd-backed buses (python-can's
+slcan) it reads in the loop, where an unplugged adapter raises in every callback. Thread mode plus `on_error`
 lets the source see a failure and reopen. A silence watchdog reopens a link from which nothing
 has come for `SILENCE_S` (devices send STATUS at least once a second): a socketcand server may
 stop sending without closing, and a pulled USB adapter may not raise. A link that keeps failing

@@ -3,7 +3,10 @@ sources run). Reception goes through python-can's Notifier in its thread mode (s
 
 `interface = "socketcand"` is read on the event loop by bridge/sources/socketcand_loop.py (a
 subclass of this one); with `options.reader = "notifier"` it opens bridge/sources/socketcand.py's
-bus instead of python-can's (that module says why) and is read here. A bus opens in a thread of its own; while one is still opening (a driver
+bus instead of python-can's (that module says why) and is read here. `interface = "slcan"` on a
+serial device is read on the event loop by bridge/sources/slcan_loop.py (a subclass too); with
+`options.reader = "notifier"`, or a pyserial URL for a channel, python-can's slcanBus is read
+here. A bus opens in a thread of its own; while one is still opening (a driver
 that blocks past the open timeout) no second is started, so a retrying source holds at most one
 opening thread and whatever it opened. Counts kept on the far side of the thread boundary (the
 Notifier's buffer drops, `thread_dropped`; socketcand's skipped lines, `malformed_lines`) are

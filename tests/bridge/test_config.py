@@ -281,7 +281,7 @@ ROWS: list[tuple[str, dict, str]] = [
     (
         "sources[].options",
         _can(options={"reader": "loop"}),
-        'sources[0].options.reader: only for interface = "socketcand"',
+        'sources[0].options.reader: only for interface = "socketcand" or "slcan"',
     ),
     (
         "sources[].options",
