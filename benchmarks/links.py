@@ -19,9 +19,9 @@ pre-rendered stream of `--frames` frames as fast as TCP takes it, the source rea
 into its lane, a task empties the lane; CPU seconds (every thread of the process) and wall
 seconds per million frames, from the first frame to the last in the lane.
 
-`--slcan`: python-can's slcan interface (which has no loop-native reader here) on the simulator's
-pty, 8 boards at 1 kHz as fast as the simulator goes (`sim --fast`), `bus.recv` in this thread for
-8 s: frames/s and CPU per frame.
+`--slcan`: python-can's slcan interface on the simulator's pty, 8 boards at 1 kHz as fast as the
+simulator goes (`sim --fast`), `bus.recv` in this thread for 8 s: frames/s and CPU per frame
+(benchmarks/slcan_rate.py compares it with the loop reader on a pre-rendered stream).
 """
 
 from __future__ import annotations

@@ -43,6 +43,7 @@ SlcanFrame = tuple[int, bytes, bool, bool, int, int]
 _KINDS: Final = {
     ord("t"): (3, False, False, 0),
     ord("T"): (8, True, False, 0),
+    ord("x"): (8, True, False, 0),  # CANDapter's extended frame, which python-can takes too
     ord("r"): (3, False, True, 0),
     ord("R"): (8, True, True, 0),
     ord("d"): (3, False, False, 1),

@@ -37,11 +37,11 @@ FD_SIZES = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 def frame_lines(draw: Any) -> bytes:
     """A frame line as an adapter writes it: any kind, any identifier its digits hold, optionally
     the adapter's timestamp."""
-    kind = draw(st.sampled_from("tttttTrRdDbB"))
+    kind = draw(st.sampled_from("tttttTxrRdDbB"))
     digits = 3 if kind in "trdb" else 8
     can_id = draw(st.integers(0, 16**digits - 1))
     stamp = draw(st.sampled_from(["", "", "1A2F", "ffff"]))
-    if kind in "tT":
+    if kind in "tTx":
         data = draw(st.binary(max_size=8))
         body = f"{len(data)}{data.hex()}"
     elif kind in "rR":
@@ -104,7 +104,8 @@ def _canonical(msg: can.Message, line: bytes) -> bool:
     want, got = sent[0][1:].upper(), line[1:].upper()
     stamped = len(got) == len(want) + 4 and got.startswith(want) and all(c in b"0123456789ABCDEF" for c in got[-4:])
     whole = msg.is_remote_frame or len(msg.data) == msg.dlc  # python-can takes "t0001" as 1 byte long, with none
-    return line[:1] == sent[0][:1] and (got == want or stamped) and whole
+    kind = b"T" if line[:1] == b"x" else line[:1]  # CANDapter's extended frame, written back as T
+    return kind == sent[0][:1] and (got == want or stamped) and whole
 
 
 def _as_frame(msg: can.Message) -> SlcanFrame:
