@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 import logging
 import signal
+import threading
 from collections.abc import AsyncIterator
 
 import pytest
@@ -165,16 +166,20 @@ async def test_a_mute_device_is_reopened(monkeypatch: pytest.MonkeyPatch, caplog
 
 async def test_a_flood_pauses_reading_and_drops_nothing() -> None:
     """A device faster than the consumer: while the lane is half full the loop reader stops reading
-    (the tty's buffer fills and the writer waits), so every frame arrives, in order, none dropped."""
+    (the tty's buffer fills and the writer waits), so every frame arrives, in order, none dropped;
+    and no thread took part."""
     sent = [RawSample(node=5, seq=i % 65536, x=i % 1000, y=2, z=3) for i in range(20_000)]
     out: DropOldest[Item] = DropOldest(2_000)  # half of it, plus one read's frames, fits
     got: list[object] = []
     with peer(b"".join(frame(s) + b"\r" for s in sent)) as (_, device):
         src = source(device, out)
+        threads = most_threads = threading.active_count()
         async with running(src):
             while len(got) < len(sent) and src.counters["failures"] == 0:
                 got += [e for _, _, e in out.take(200)]
                 await asyncio.sleep(0.002)
+                most_threads = max(most_threads, threading.active_count())
+    assert most_threads == threads  # no thread opens or reads the device
     assert out.dropped == 0 and src.counters["failures"] == 0, dict(src.counters)
     assert src.counters["paused"] >= 1, dict(src.counters)
     assert got == sent
