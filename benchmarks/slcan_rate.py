@@ -9,7 +9,8 @@ docs/decisions/slcan-loop.md.
 Variants: `loop` (bridge/sources/slcan_loop.py, the default reader), `notifier` (python-can's
 slcanBus read by python-can's Notifier thread, bridge/sources/can.py: `options.reader =
 "notifier"`), and `python-can` (python-can's slcanBus alone, `bus.recv` in a loop in this thread:
-python-can's reader without the bridge). Per run, from the first frame to the last: frames/s, and
+python-can's reader without the bridge); `loop-uvloop` (asked for with `--variants`) is the loop
+reader on uvloop's loop. Per run, from the first frame to the last: frames/s, and
 the CPU seconds of this process (every thread) per 10^6 frames; then the median per variant.
 `--timestamps`: each line carries the adapter's 4-digit timestamp (`Z1`). The load average is
 printed before and after: the pty writer shares the machine's cores with everything else.
@@ -30,7 +31,7 @@ from bridge.sources.slcan import send_line
 from protocol import RawSample, encode_can
 from tests.slcan_peer import peer
 
-VARIANTS = ("loop", "notifier", "python-can")
+VARIANTS = ("loop", "notifier", "python-can")  # and "loop-uvloop": the loop reader on uvloop's loop
 
 
 def stream(frames: int, timestamps: bool) -> bytes:
@@ -87,7 +88,13 @@ def once(variant: str, data: bytes, frames: int) -> tuple[float, float]:
         if variant == "python-can":
             cpu, wall, n = _python_can_once(device, frames)
         else:
-            cpu, wall, n = asyncio.run(_source_once(variant, device, frames))
+            factory = None
+            if variant.endswith("-uvloop"):
+                import uvloop
+
+                factory, variant = uvloop.new_event_loop, variant.removesuffix("-uvloop")
+            with asyncio.Runner(loop_factory=factory) as runner:
+                cpu, wall, n = runner.run(_source_once(variant, device, frames))
     return n / wall, cpu * 1e6 / n
 
 
