@@ -79,10 +79,13 @@ INPUT_CHUNK: Final = 64
 SMOOTHED_AHEAD_MAX: Final = 64
 SMOOTHED_POLL_S: Final = 0.005
 #: each lane's share of a dispatcher round (Service._dispatch: deficit round robin), taken
-#: DISPATCH_STEP frames at a time; what a lane overran is owed, at most DISPATCH_DEBT_S
+#: DISPATCH_STEP frames at a time; what a lane overran is owed, at most DISPATCH_DEBT_S; what a
+#: lane that emptied left of its quantum is saved, at most DISPATCH_SAVED_S, and pays its next
+#: overrun (a quiet source's own costly frame, a smoothing pass, then costs it no rounds)
 DISPATCH_QUANTUM_S: Final = 0.0005
 DISPATCH_STEP: Final = 8
 DISPATCH_DEBT_S: Final = 0.05
+DISPATCH_SAVED_S: Final = 0.05
 HOUSEKEEPING_S: Final = 0.5
 #: The start-up objects are moved out of the garbage collector's sight (gc.freeze) in two steps:
 #: what exists before the sources open (modules, config, servers: about 40,000 objects) as
@@ -172,7 +175,8 @@ class Service:
         self.sources: list[Source] = [make_source(s, self.input.lane(s.name)) for s in config.sources]
         self.lag = LoopLag()
         self.rounds = 0  # dispatcher rounds (_dispatch): each lane that holds frames gets a turn in each
-        self.owed: dict[str, float] = {}  # per input lane: pipeline time it overran, paid back next rounds
+        #: per input lane: pipeline time saved (> 0) or owed (< 0, what it overran, paid back next rounds)
+        self.balance: dict[str, float] = {}
         self.dispatcher = Dispatcher(config, store=store)
         self.gate = CommandGate(config.commands)
         self.acks = Acks(self._reply, config.commands.ack_timeout_s)  # answers to commands that ask for one
@@ -351,10 +355,14 @@ class Service:
         frames gets DISPATCH_QUANTUM_S of pipeline time (and at most INPUT_CHUNK frames); time a
         lane overran (one frame may cost a calibration save) is owed and paid back out of its next
         quanta, up to DISPATCH_DEBT_S, so a flooding source gets its share of each round and no
-        more, whatever its frames cost. Rounds a lane sits out are counted
-        (`dispatch_owed_<source>`). After each round the loop runs its other tasks (the sources'
-        reads, the sender). What a lane owes is its turn's wall time: a clock of the thread's CPU
-        time was tried and not kept (docs/decisions/fairness-stalls.md)."""
+        more, whatever its frames cost. A lane that empties in its turn saves what it left of its
+        credit, up to DISPATCH_SAVED_S, and its next overrun is paid from that first: a source that
+        uses less than its share is not made to sit out rounds for one costly frame of its own or
+        one deschedule, while a lane that always holds frames (a flood) never saves, so its share
+        is as before. Rounds a lane sits out are counted (`dispatch_owed_<source>`). After each
+        round the loop runs its other tasks (the sources' reads, the sender). A turn is charged
+        its wall time: a clock of the thread's CPU time was tried and not kept
+        (docs/decisions/fairness-stalls.md; the saving: docs/decisions/fairness-round3.md)."""
         loop = asyncio.get_running_loop()
         feed = self.dispatcher.feed
         mqtt, listeners, recorder = self.mqtt, self.listeners, self.recorder
@@ -363,16 +371,17 @@ class Service:
         smoothed, wake_smoothed = self.smoothed, self._smoothed_ready
         node_source, node_seen = self.node_source, self.node_seen
         raw_sink = self.foxglove.on_raw if self.foxglove is not None else None
-        owed = self.owed
+        balance = self.balance
         acks = self.acks
         while True:
             await self.input.wait()
             now = self.lag.service_time(loop.time())
             served = False
             for lane_name, lane in self.input.turns():
-                credit = DISPATCH_QUANTUM_S - owed.get(lane_name, 0.0)
+                before = balance.get(lane_name, 0.0)
+                credit = DISPATCH_QUANTUM_S + before
                 if credit <= 0.0:  # this round pays back what the lane overran before
-                    owed[lane_name] = -credit
+                    balance[lane_name] = credit
                     self.counters[f"dispatch_owed_{lane_name}"] += 1
                     continue
                 start = clock()
@@ -416,9 +425,11 @@ class Service:
                             for listener in listeners:
                                 listener(est)
                     spent = clock() - start
-                # an empty lane owes nothing (a source that comes back starts afresh); unused
-                # credit is not saved up (a quiet source cannot hoard a burst's worth)
-                owed[lane_name] = min(spent - credit, DISPATCH_DEBT_S) if spent > credit and len(lane) else 0.0
+                left = credit - spent
+                if len(lane):  # still holds frames: owes what it overran, saves nothing of this turn
+                    balance[lane_name] = max(-DISPATCH_DEBT_S, min(left, max(before, 0.0)))
+                else:  # used less than its share: owes nothing, keeps what is left (bounded)
+                    balance[lane_name] = min(max(left, 0.0), DISPATCH_SAVED_S)
             self.rounds += 1
             if served:  # (a round of lanes that all pay back debts feeds nothing)
                 self._publish_states()

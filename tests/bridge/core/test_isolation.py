@@ -183,6 +183,7 @@ async def test_a_flooding_source_delays_another_sources_frames_by_one_chunk_at_m
 
 FLOOD_COST_S = 0.001  # one flood frame's pipeline time, on the dispatcher's clock (a fake one)
 QUIET_COST_S = 0.00001
+SMOOTHING_COST_S = 0.02  # one quiet frame that ends a rest: its smoothing pass (13 to 34 ms measured)
 
 
 class _Costly(_Recording):
@@ -190,9 +191,11 @@ class _Costly(_Recording):
     flood frame 100 times a quiet one. Each flood frame fed puts the next quiet frame into the
     quiet lane when it is empty (a board's next sample, arriving mid-round), noting the round."""
 
-    def __init__(self, service: Service, quiet_frames: int) -> None:
+    def __init__(self, service: Service, quiet_frames: int, *, batch: int = 1, costly: int = -1) -> None:
         super().__init__(service.config, store=service.store)
         self.service, self.quiet_left = service, quiet_frames
+        self.batch = batch  # quiet frames put at once (one read's worth)
+        self.costly = costly  # the index of the quiet frame that costs SMOOTHING_COST_S (a smoothing pass)
         self.now = 0.0
         self.flood_s = 0.0
         self.put_in: list[int] = []  # round in which each quiet frame was put
@@ -203,16 +206,17 @@ class _Costly(_Recording):
 
     def feed(self, t: float, event: Message | FrameError) -> list[Estimate]:
         if getattr(event, "node", None) == 1:
-            self.now += QUIET_COST_S
+            self.now += SMOOTHING_COST_S if len(self.fed_in) == self.costly else QUIET_COST_S
             self.fed_in.append(self.service.rounds)
         else:
             self.now += FLOOD_COST_S
             self.flood_s += FLOOD_COST_S
             quiet = self.service.input.lane("quiet")
             if self.quiet_left and not len(quiet):
-                self.quiet_left -= 1
-                self.put_in.append(self.service.rounds)
-                _put(self.service, "quiet", _samples(1, 1, start=len(self.put_in)))
+                n = min(self.batch, self.quiet_left)
+                self.quiet_left -= n
+                _put(self.service, "quiet", _samples(1, n, start=len(self.put_in)))
+                self.put_in += [self.service.rounds] * n
         return super().feed(t, event)
 
 
@@ -238,6 +242,30 @@ async def test_a_flood_gets_its_share_of_each_dispatcher_round_whatever_its_fram
     assert dispatcher.flood_s <= share, (dispatcher.flood_s, service.rounds)
     assert dispatcher.flood_s > 0.5 * share  # a flood alone in its lane gets the rounds the quiet one leaves
     assert len(dispatcher.put_in) == 200 and len(dispatcher.order) == 2_000 + 200
+
+
+async def test_a_quiet_source_sits_out_no_rounds_for_one_costly_frame_of_its_own_under_a_flood(
+        monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    """On the same fake clock: the quiet source's frames come ten at a time (one read), and its
+    600th costs 20 ms (a smoothing pass), 40 quanta. Having used less than its share until then, it
+    pays that from what it saved: none of its frames waits past the next round, and it sits out no
+    round. (With nothing saved, DISPATCH_SAVED_S = 0, the two frames after the costly one's step
+    waited 41 rounds of the flood.) The flood, which never empties its lane, saves nothing: its
+    share is as in the test above."""
+    service = Service(_config(("flood", "quiet")))
+    dispatcher = _Costly(service, quiet_frames=800, batch=10, costly=600)
+    service.dispatcher = dispatcher
+    monkeypatch.setattr(service_mod, "_clock", dispatcher.clock)
+    flood = [e for i in range(2_000) for e in _samples(2 + i % 8, 1, start=i)]
+    _put(service, "flood", flood)
+    async with _running(service._dispatch()):
+        await until(lambda: not len(service.input), 30, "everything dispatched")
+    assert len(dispatcher.put_in) == 800 == len(dispatcher.fed_in), len(dispatcher.put_in)
+    lag = [fed - put for put, fed in zip(dispatcher.put_in, dispatcher.fed_in, strict=True)]
+    assert max(lag) <= 1, (max(lag), lag.index(max(lag)))
+    assert service.counters["dispatch_owed_quiet"] == 0, service.counters
+    share = service.rounds * service_mod.DISPATCH_QUANTUM_S + service_mod.DISPATCH_STEP * FLOOD_COST_S
+    assert dispatcher.flood_s <= share, (dispatcher.flood_s, service.rounds)
 
 
 QUIET_SAMPLES = 200
