@@ -8,7 +8,8 @@ summarise what it wrote.
 process the command starts loads the profiler (see its docstring). `show`, for the bridge's file (the process whose argv has `run`): the histogram of the iterations' work,
 the handles that took the most time in all, each stall above `--stalls` ms (seconds from the
 first stall, its work, its handle count, the collections in it, its three biggest handles), and
-the quantiles of node 1's probes over the last two thirds of the run (the benchmark's window).
+the quantiles of node 1's probes over the last two thirds of the run (the benchmark's window),
+and its latency split by stage (simulator, socket, input lane, pipeline, sink queue).
 """
 
 from __future__ import annotations
@@ -70,6 +71,35 @@ def main() -> None:
                 ms -= ms.min()
             q = np.percentile(ms, [50, 90, 99, 100])
             print(f"{path.name} {key}: {len(ms)} p50 {q[0]:.1f} p90 {q[1]:.1f} p99 {q[2]:.1f} max {q[3]:.1f} ms")
+        if d.get("stages"):
+            _stages(path.name, np.array(d["stages"]), args.dir, d.get("cpu_s"))
+
+
+def _stages(name: str, rows: np.ndarray, where: pathlib.Path, cpu_s: float | None) -> None:
+    """Node 1's latency by stage over the window: the simulator late (its send against board
+    time, less the smallest), the socket (send to read), the input lane, the pipeline, the sink's
+    queue; and which stage the slowest 1 % spent it in."""
+    rows = rows[rows[:, 1].argsort()]
+    board, read, fed, queued, written = rows[len(rows) // 3 :].T
+    named: list[tuple[str, np.ndarray]] = []
+    mid = float(np.median(read))
+    for path in where.glob("sends-*.json"):  # the simulator whose sends span this bridge's reads
+        sends = np.array(json.loads(path.read_text()))
+        if sends[0, 0] <= mid <= sends[-1, 0]:
+            sends = sends[sends[:, 1].argsort()]
+            sent = sends[np.minimum(np.searchsorted(sends[:, 1], board - 1e-9), len(sends) - 1), 0]
+            named += [("simulator", sent - board - (sent - board).min()), ("socket", read - sent)]
+    if not named:
+        named.append(("up to the read", read - board - (read - board).min()))
+    named += [("lane", fed - read), ("pipeline", queued - fed), ("sink queue", written - queued)]
+    total = written - board - (written - board).min()
+    print(f"{name} stages of {len(total)} positions (ms; bridge CPU {cpu_s or 0:.2f} s):")
+    worst = total >= np.percentile(total, 99)
+    for label, ms in [*named, ("total", total)]:
+        q = np.percentile(ms * 1e3, [50, 90, 99])
+        print(
+            f"  {label:15} p50 {q[0]:8.1f} p90 {q[1]:8.1f} p99 {q[2]:8.1f}  (slowest 1 %: {ms[worst].mean() * 1e3:.1f})"
+        )
 
 
 if __name__ == "__main__":

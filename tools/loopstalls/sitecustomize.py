@@ -11,7 +11,9 @@ stack samples of the loop thread taken every 5 ms while it ran. Also each handle
 count over the run, and a histogram of the iterations' work. With the bridge it also writes
 `<dir>/probes-<pid>.json`: for node 1, the wait of each RawSample between its read and its feed
 (the input lane), and board time to paho's write for each `accelbridge/1/position` (less its
-smallest, as the benchmark does). A record, not a maintained tool: it patches asyncio's and the
+smallest, as the benchmark does); and, per published position of node 1, when its sample was
+read, fed, queued in the sink and handed to paho, with the simulator's send times (`sends-<pid>`),
+so that `show` splits its latency into stages; and the bridge's CPU time. A record, not a maintained tool: it patches asyncio's and the
 bridge's internals by name.
 """
 
@@ -158,15 +160,20 @@ if _dir:
     import importlib.machinery
 
     probes = {"lane": [], "queue": [], "paho": [], "qlane": []}
+    # node 1's path, stage by stage: [board t, read, fed, queued in the sink, handed to paho] for
+    # each published position (joined on its t), and the simulator's sends [wall, last board t]
+    stages, sends, fed = {}, [], [None]
 
     def _patch(name, module):
         if name == "bridge.core.dispatch":
             orig_feed = module.Dispatcher.feed
 
             def feed(self, t, event, _o=orig_feed):
-                if getattr(event, "node", None) == 1 and type(event).__name__ == "RawSample":
+                if getattr(event, "node", None) == 1:
                     now = time.time()
-                    probes["lane"].append((now, now - t))
+                    fed[0] = (t, now)
+                    if type(event).__name__ == "RawSample":
+                        probes["lane"].append((now, now - t))
                 return _o(self, t, event)
 
             module.Dispatcher.feed = feed
@@ -177,6 +184,8 @@ if _dir:
                 if est.node == 1:
                     now = time.time()
                     probes["queue"].append((now, now - est.t))
+                    if est.kind == "filtered" and fed[0] is not None:
+                        stages[round(est.t, 6)] = [est.t, *fed[0], now, None]
                 return _o(self, est)
 
             module.MqttSink.publish_estimate = publish_estimate
@@ -186,14 +195,37 @@ if _dir:
             def publish_nowait(self, topic, payload, *a, _o=orig_pn, **k):
                 if topic.endswith("/1/position"):
                     now = time.time()
-                    probes["paho"].append((now, now - json.loads(payload)["t"]))
+                    t = json.loads(payload)["t"]
+                    probes["paho"].append((now, now - t))
+                    row = stages.get(round(t, 6))
+                    if row is not None:
+                        row[4] = now
                 return _o(self, topic, payload, *a, **k)
 
             module.MqttClient.publish_nowait = publish_nowait
+        elif name == "device_sim.transports":
+            orig_send = module.UartTcpServer.send
+
+            async def send(self, frames, _o=orig_send):
+                if frames:
+                    sends.append((time.time(), frames[-1][0]))
+                    if len(sends) % 250 == 0:  # (the benchmark kills the simulator: no atexit)
+                        path = os.path.join(_dir, f"sends-{os.getpid()}.json")
+                        with open(path + ".tmp", "w") as fh:
+                            json.dump(sends, fh)
+                        os.replace(path + ".tmp", path)
+                return await _o(self, frames)
+
+            module.UartTcpServer.send = send
 
     class _Finder(importlib.abc.MetaPathFinder):
         def find_spec(self, fullname, path, target=None):
-            if fullname not in ("bridge.core.dispatch", "bridge.sinks.mqtt", "bridge.sinks.mqtt_client"):
+            if fullname not in (
+                "bridge.core.dispatch",
+                "bridge.sinks.mqtt",
+                "bridge.sinks.mqtt_client",
+                "device_sim.transports",
+            ):
                 return None
             spec = importlib.machinery.PathFinder.find_spec(fullname, path)
             if spec is None or spec.loader is None:
@@ -212,6 +244,8 @@ if _dir:
 
     def _dump_probes():
         if any(probes.values()):
+            probes["stages"] = [row for row in stages.values() if row[4] is not None]
+            probes["cpu_s"] = time.process_time()  # the process's CPU time over the run (its wall: the run's)
             with open(os.path.join(_dir, f"probes-{os.getpid()}.json"), "w") as fh:
                 json.dump(probes, fh)
 
