@@ -16,7 +16,8 @@ Sections (none of this is a timed test; the test suite checks correctness, this 
               Python per sample but the Estimates it returns), beside the pipeline's own cost
 3. scaling    cost per sample from 100 Hz to 10 kHz per node
 4. replay     samples/s over a candump log, against python-can's LogReader + the naive filter
-5. e2e        a simulated log played in real time (`sim --play`, socketcand) -> `accelbridge run`
+5. e2e        simulated boards sent in real time, simulated beforehand (`sim --precompute`,
+              socketcand) -> `accelbridge run`
               -> Mosquitto -> subscriber:
               loss, latency p50/p99 from the sample's timestamp, the bridge's CPU share and RSS
 8. commands   a command's answer: round trip and the bridge's send -> STATUS (benchmarks/commands.py)
@@ -306,17 +307,14 @@ async def _e2e(nodes: int, period_us: int, seconds: float, tmp: pathlib.Path, *,
     broker = PrivateBroker(tmp)
     broker.start()
     port = free_port()
-    # The boards are simulated beforehand and the log played in real time: simulating 16 boards
-    # live costs the simulator most of a core, and on two cores it then lags behind its own
-    # timestamps, which the latency would count against the bridge.
-    log = tmp / "e2e.log"
-    subprocess.run([sys.executable, "-m", "bridge.cli", "sim", "--transport", "file", "--out", str(log),
-                    "--period-us", str(period_us), "--duration", str(seconds + 2),
-                    *[a for n in range(1, nodes + 1) for a in ("--node", str(n))]],
-                   check=True, capture_output=True, cwd=ROOT)  # fmt: skip
-    sim = Proc("sim", "--play", str(log), "--transport", "socketcand", "--port", str(port), "--wait-client",
-               "--realtime", stderr=tmp / "sim.err")  # fmt: skip
-    ready = sim.event("ready")
+    # The boards are simulated beforehand and sent in real time, pre-rendered (`--precompute`):
+    # simulating 16 boards live costs the simulator a third of a core or more, and on two busy
+    # cores it then lags behind its own timestamps, which the latency would count against the
+    # bridge. Sending costs it a few % of a core (benchmarks/sim_rate.py --served).
+    sim = Proc("sim", "--precompute", "--transport", "socketcand", "--port", str(port), "--wait-client",
+               "--realtime", "--period-us", str(period_us), "--duration", str(seconds + 2),
+               *[a for n in range(1, nodes + 1) for a in ("--node", str(n))], stderr=tmp / "sim.err")  # fmt: skip
+    ready = sim.event("ready", 300)
     cfg = bridge_config(tmp / f"bridge-{nodes}-{period_us}.toml", broker.url,
                         socketcand_source(ready["port"], ready["channel"], reader=reader),
                         bridge=f'event_loop = "{event_loop}"\n' if event_loop else "")  # fmt: skip

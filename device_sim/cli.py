@@ -23,7 +23,7 @@ from protocol import Mode
 from . import adc_trace, gps, scenarios
 from .board import SimBoard, Timing
 from .errors import UsageError
-from .runner import RunResult, TruthWriter, load_log, play, run_boards
+from .runner import RunResult, TruthWriter, load_log, play, precompute, run_boards
 from .sensor import PROFILES, SensorConfig, profile
 from .transports import (
     FILE_SUFFIXES,
@@ -47,6 +47,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--list", action="store_true", help="list scenarios and sensor profiles")
     p.add_argument("--play", type=pathlib.Path, metavar="LOG",
                    help="send a recorded CAN log (.log, .asc, .blf) instead of simulating boards")  # fmt: skip
+    p.add_argument("--precompute", action="store_true",
+                   help="simulate the whole run first, then send it in real time (a cheap load: "
+                        "commands are counted, not obeyed)")  # fmt: skip
     p.add_argument("--scenario", default="stop_and_go", help="a name from --list, or a .csv file")
     p.add_argument("--node", type=int, action="append", help="node id 1..127 (repeat for several)")
     p.add_argument("--mode", choices=("raw", "position"), default="raw")
@@ -261,12 +264,13 @@ def _say_end(args: argparse.Namespace, result: RunResult, stop: asyncio.Event) -
     )
 
 
-async def _play(args: argparse.Namespace, frames: list[Any], link: Link) -> int:
-    stop = await _open(args, link, sorted({m.node for _, m in frames}), play=str(args.play))
+async def _play(args: argparse.Namespace, frames: list[Any], link: Link, **extra: Any) -> int:
+    realtime = args.realtime if args.realtime is not None else args.transport != "file"
+    rendered = link.render(frames) if realtime else None  # before "ready": then sending costs little
+    stop = await _open(args, link, sorted({m.node for _, m in frames}), **extra)
     try:
         await _wait_client(args, link, stop)
-        realtime = args.realtime if args.realtime is not None else args.transport != "file"
-        result = await play(frames, link, realtime=realtime, stop=stop)
+        result = await play(frames, link, realtime=realtime, stop=stop, rendered=rendered)
     finally:
         await link.close()
     _emit_done(result, link)
@@ -284,7 +288,27 @@ def _run_play(args: argparse.Namespace) -> int:
     if not frames:
         raise UsageError(f"--play {args.play}: no protocol frames in it ({dict(skipped) or 'empty'})")
     try:
-        return asyncio.run(_play(args, frames, _link(args)))
+        return asyncio.run(_play(args, frames, _link(args), play=str(args.play)))
+    except KeyboardInterrupt:
+        return 130
+
+
+def _run_precompute(args: argparse.Namespace, boards: list[SimBoard]) -> int:
+    """The boards simulated ahead, then sent as `--play` sends a log: a live run's frames for a
+    benchmark, without the simulator's CPU competing with what it measures."""
+    if args.transport == "file" or args.realtime is False:
+        raise UsageError("--precompute sends in real time: not with --transport file or --fast")
+    if args.truth is not None or args.gps is not None or args.adc_trace is not None:
+        raise UsageError("--precompute writes no truth or ADC trace and runs no GPS receiver")
+    duration = args.duration if args.duration is not None else max(b.scenario.duration_s for b in boards)
+    args.realtime = True
+
+    async def main() -> int:
+        frames = await precompute(boards, duration_s=duration)
+        return await _play(args, frames, _link(args), precomputed=len(frames))
+
+    try:
+        return asyncio.run(main())
     except KeyboardInterrupt:
         return 130
 
@@ -308,8 +332,12 @@ def run(args: argparse.Namespace) -> int:
         return _print_list()
     _check_numbers(args)
     if args.play is not None:
+        if args.precompute:
+            raise UsageError("--play sends a recording: --precompute is for simulated boards")
         return _run_play(args)
     boards = build_boards(args)
+    if args.precompute:
+        return _run_precompute(args, boards)
     link = _link(args)
     truth = None
     if args.truth is not None:

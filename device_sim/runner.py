@@ -1,5 +1,6 @@
 """Runs boards over a link: paced in real time or as fast as possible, with truth written beside;
-or plays a recorded log over a link (`play`).
+or plays a recorded log over a link (`play`), or boards simulated beforehand (`precompute`, then
+`play`: the frames a live run sends, for a load that costs the simulator no CPU while it runs).
 
 Truth files (one row per sample sent, in the calibration frame, see scenarios.py):
 - CSV: `node,seq,sample,t,px,py,pz,vx,vy,vz,ax,ay,az` (t in the same epoch seconds as the
@@ -22,7 +23,7 @@ import numpy as np
 from protocol import FrameError, RawSample, decode_can_message
 
 from .board import SimBoard, TruthRow
-from .transports import Link
+from .transports import Frame, Link, Rendered
 
 REALTIME_TICK_S: Final = 0.002
 FAST_STEP_S: Final = 0.05  # simulated seconds per batch when running as fast as possible
@@ -144,11 +145,34 @@ def load_log(path: pathlib.Path) -> tuple[list[tuple[float, Any]], Counter[str]]
     return frames, skipped
 
 
+class _Collected(Link):
+    kind = "memory"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.frames: list[Frame] = []
+
+    async def start(self) -> dict[str, Any]:
+        return {}
+
+    async def send(self, frames: list[Frame]) -> None:
+        self.frames += frames
+
+
+async def precompute(boards: list[SimBoard], *, duration_s: float) -> list[Frame]:
+    """Every frame `boards` send in `duration_s` of board time, simulated as fast as possible
+    (times from 0, in order): the frames of a live run that obeys no command."""
+    link = _Collected()
+    await run_boards(boards, link, duration_s=duration_s, realtime=False, epoch=0.0)
+    return link.frames
+
+
 async def play(frames: list[tuple[float, Any]], link: Link, *, realtime: bool,
-               stop: asyncio.Event | None = None) -> RunResult:  # fmt: skip
+               stop: asyncio.Event | None = None, rendered: Rendered | None = None) -> RunResult:  # fmt: skip
     """Send recorded frames over `link` with their original spacing (realtime) or at once,
     re-stamped from now: what canplayer does for a bus, for any of the simulator's links.
-    Commands that arrive are counted and not obeyed (a recording cannot change)."""
+    Commands that arrive are counted and not obeyed (a recording cannot change). `rendered`
+    (`link.render(frames)`, made beforehand): in real time, each batch is a slice of it."""
     loop = asyncio.get_running_loop()
     link.lossless = not realtime
     result = RunResult()
@@ -159,6 +183,24 @@ async def play(frames: list[tuple[float, Any]], link: Link, *, realtime: bool,
     base = loop.time()
     i = 0
     played_s = 0.0
+    if rendered is not None and realtime:
+        rendered.restamp(epoch)
+        while i < len(frames) and not (stop is not None and stop.is_set()):
+            played_s = loop.time() - base
+            j = rendered.upto(played_s)
+            while not link.commands.empty():
+                link.commands.get_nowait()
+                result.commands += 1
+            if j > i:
+                await link.send_rendered(rendered.span(i, j))
+            i = j
+            result.sim_seconds = played_s
+            await asyncio.sleep(REALTIME_TICK_S)
+        for _, m in frames[:i]:
+            result.frames[m.node] += 1
+            if isinstance(m, RawSample):
+                result.samples[m.node] += 1
+        return result
     while i < len(frames) and not (stop is not None and stop.is_set()):
         played_s = loop.time() - base if realtime else played_s + FAST_STEP_S
         until = t_first + played_s

@@ -30,6 +30,8 @@ from collections import Counter
 from collections.abc import Iterable
 from typing import Any, Final
 
+import numpy as np
+
 from protocol import Command, FrameError, Message, UartDecoder, decode_can, decode_can_message, encode_can, encode_uart
 
 COMMAND_QUEUE: Final = 256
@@ -39,6 +41,44 @@ OUT_BUFFER_MAX: Final = 1 << 16  # bytes held for a slow pty/TCP reader before f
 SOCKETCAND_SETTLE_S: Final = 0.05
 
 Frame = tuple[float, Message]
+STAMP_WIDTH: Final = 17  # "SSSSSSSSSS.UUUUUU": 10-digit seconds, from 2001 to 2286
+
+
+class Rendered:
+    """Frames rendered once, before a real-time run, as the one byte string a link writes, so that
+    sending them costs a slice and a write per batch instead of formatting each frame (`sim
+    --play` and `--precompute`). Each frame's timestamp sits at the same place in it and has the
+    same width, so `restamp` moves every frame to a new epoch in one numpy pass, with the digits
+    that formatting each frame at that epoch gives (`socketcand_frame`'s rounding)."""
+
+    def __init__(self, texts: list[bytes], t_s: np.ndarray, stamp_at: int) -> None:
+        lengths = np.fromiter((len(x) for x in texts), np.int64, len(texts))
+        self.ends = np.cumsum(lengths)
+        self.blob = np.frombuffer(bytearray(b"".join(texts)), np.uint8)  # (writable: a bytearray's)
+        self.t_s = t_s  # each frame's time, seconds from the first frame
+        self._stamp_at = self.ends - lengths + stamp_at
+
+    def restamp(self, epoch: float) -> None:
+        """Every frame at epoch + its time; ValueError where the seconds do not have 10 digits."""
+        t = epoch + self.t_s
+        secs = np.floor(t)
+        if len(t) and not (1e9 <= secs[0] and secs[-1] < 1e10):
+            raise ValueError(f"epoch {epoch} has no 10-digit seconds")
+        usecs = np.minimum(999999, np.rint((t - secs) * 1e6)).astype(np.int64)
+        digits = np.empty((len(t), STAMP_WIDTH), np.uint8)
+        digits[:, :10] = secs.astype(np.int64)[:, None] // 10 ** np.arange(9, -1, -1) % 10 + 48
+        digits[:, 10] = ord(".")
+        digits[:, 11:] = usecs[:, None] // 10 ** np.arange(5, -1, -1) % 10 + 48
+        self.blob[self._stamp_at[:, None] + np.arange(STAMP_WIDTH)] = digits
+
+    def upto(self, t_s: float) -> int:
+        """How many frames are due by `t_s` (seconds from the first frame)."""
+        return int(np.searchsorted(self.t_s, t_s, side="right"))
+
+    def span(self, i: int, j: int) -> memoryview:
+        """Frames i..j-1 as the bytes to write."""
+        start = int(self.ends[i - 1]) if i else 0
+        return self.blob.data[start : int(self.ends[j - 1]) if j else 0]
 
 
 class Link(abc.ABC):
@@ -56,6 +96,14 @@ class Link(abc.ABC):
 
     @abc.abstractmethod
     async def send(self, frames: list[Frame]) -> None: ...
+
+    def render(self, frames: list[Frame]) -> Rendered | None:
+        """`frames` (times from the first) rendered for `send_rendered`, or None where this link
+        renders each batch as it goes."""
+        return None
+
+    async def send_rendered(self, data: memoryview) -> None:
+        raise NotImplementedError
 
     async def close(self) -> None:
         return None
@@ -382,6 +430,9 @@ class UartTcpServer(_TcpServer):
             await self._drain()
 
 
+RENDER_EPOCH: Final = 1_000_000_000.0  # any 10-digit seconds: Rendered.restamp() overwrites them
+
+
 def socketcand_frame(t: float, arbitration_id: int, data: bytes) -> str:
     secs = int(t)
     usecs = min(999999, round((t - secs) * 1e6))
@@ -448,6 +499,17 @@ class SocketcandServer(_TcpServer):
         if frames:
             text = "".join(socketcand_frame(t, *encode_can(m)) for t, m in frames)
             self._broadcast(text.encode("ascii"))
+            await self._drain()
+
+    def render(self, frames: list[Frame]) -> Rendered | None:
+        # "< frame XXX " puts the stamp at 12 (an 11-bit identifier is 3 hex digits)
+        t0 = frames[0][0] if frames else 0.0
+        texts = [socketcand_frame(RENDER_EPOCH, *encode_can(m)).encode("ascii") for _, m in frames]
+        return Rendered(texts, np.array([t - t0 for t, _ in frames], float), stamp_at=12)
+
+    async def send_rendered(self, data: memoryview) -> None:
+        if data:
+            self._broadcast(bytes(data))
             await self._drain()
 
 

@@ -53,6 +53,10 @@ def test_out_of_range_ports_and_times_are_one_line_exit_2() -> None:
             ["--transport", "file", "--out", "x.log", "--temp-ramp", "nan"],
             "--temp-ramp must be a finite number (got nan)",
         ),
+        (
+            ["--transport", "file", "--out", "x.log", "--precompute"],
+            "--precompute sends in real time: not with --transport file or --fast",
+        ),
     ):
         bad = _sim(*argv)
         assert bad.returncode == 2, (argv, bad.stderr)
