@@ -469,7 +469,7 @@ def main() -> int:
         sections.append(("4. Replay", bench_replay(int(1_000_000 * scale), tmp)))
         print(table(sections[-1][1]), flush=True)
         if not args.skip_e2e:
-            sections.append(("5. End to end (a simulated log played over socketcand -> bridge -> Mosquitto -> subscriber, QoS 1, 100 Hz per node published)",
+            sections.append(("5. End to end (simulated boards, precomputed, sent over socketcand -> bridge -> Mosquitto -> subscriber, QoS 1, 100 Hz per node published)",
                              bench_e2e(tmp, 14.0 if not args.quick else 8.0)))  # fmt: skip
             print(table(sections[-1][1]), flush=True)
             from .commands import bench_commands

@@ -2,11 +2,11 @@
 one private Mosquitto, one subscriber: each bridge's CPU, samples/s and published/s, the
 broker's CPU and messages/s, duplicates and loss at the subscriber. Figures for docs/scaling.md.
 
-    python -m benchmarks.scaling [--boards 16] [--rate-hz 1000] [--seconds 10] [--generator live]
+    python -m benchmarks.scaling [--boards 16] [--rate-hz 1000] [--seconds 10] [--generator live] [--bridges 1]
 
 The load: by default the simulator's boards simulated before the run and sent in real time
 (`sim --precompute`: the same frames, a few % of a core to send), so that on a busy machine the
-figures are the bridges' and not the simulator's; `--generator live` simulates them as they go.
+figures are the bridges' and not the simulator's; `--generator live` simulates them as they go. `--bridges 1`: one bridge owns every board.
 The subscriber is mosquitto_sub (C), stamping each estimate on arrival: delivered is the share
 of the 100 Hz slots (one estimate per node per 10 ms, the default publish rate) of the measured
 window that arrived, latency is from the sample's time (its frame's stamp) to that arrival.
@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from tests.support import PrivateBroker, Proc, bridge_config, free_port, scrape, socketcand_source
+from tests.support import PrivateBroker, Proc, bridge_config, free_port, scrape, socketcand_source, until_metrics
 
 FRAMES = 'accelbridge_source_events_total{counter="frames",source="can0"}'  # a bridge's own nodes' frames
 
@@ -55,23 +55,24 @@ def _received(path: pathlib.Path, t0: float, t1: float) -> dict[str, Any]:
     ms = np.array(lat) * 1e3
     p50, p99 = (round(float(np.percentile(ms, q)), 1) if len(ms) else None for q in (50, 99))
     window = range(round(t0 * 100), round(t1 * 100))
-    return {"estimates": n, "duplicates": sum(k - 1 for k in got.values()),
+    return {"estimates": n, "received": sum(got.values()), "duplicates": sum(k - 1 for k in got.values()),
             "slots": sum(len(s.intersection(window)) for s in slots.values()), "slots_per_node": len(window),
             "latency_p50_ms": p50, "latency_p99_ms": p99}  # fmt: skip
 
 
-async def run(boards: int, rate_hz: float, seconds: float, generator: str = "precompute") -> dict[str, Any]:
+async def run(boards: int, rate_hz: float, seconds: float, generator: str = "precompute",
+              bridges: int = 2) -> dict[str, Any]:  # fmt: skip
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="accelbridge-scaling-"))
     broker = PrivateBroker(tmp)
     broker.start()
     nodes = list(range(1, boards + 1))
-    halves = {"a": nodes[: boards // 2], "b": nodes[boards // 2 :]}
+    halves = {"a": nodes[: boards // 2], "b": nodes[boards // 2 :]} if bridges == 2 else {"a": nodes}
     sim = Proc("sim", "--transport", "socketcand", "--port", str(free_port()), "--wait-client", "--realtime",
                "--period-us", str(round(1e6 / rate_hz)), "--duration", str(seconds + 15),
                *(["--precompute"] if generator == "precompute" else []),
                *[a for n in nodes for a in ("--node", str(n))], stderr=tmp / "sim.err")  # fmt: skip
     procs: dict[str, Proc] = {}
-    metrics = {"a": free_port(), "b": free_port()}
+    metrics = {bid: free_port() for bid in halves}
     received = tmp / "received.txt"
     with received.open("w") as sub_out:
         sub = subprocess.Popen(["mosquitto_sub", "-h", "127.0.0.1", "-p", str(broker.port), "-q", "1",
@@ -89,7 +90,8 @@ async def run(boards: int, rate_hz: float, seconds: float, generator: str = "pre
         await asyncio.sleep(5.0)  # started, calibrated, claimed
         assert broker.proc is not None
         pids = {**{bid: p.proc.pid for bid, p in procs.items()}, "mosquitto": broker.proc.pid, "sim": sim.proc.pid}
-        frames0 = {bid: (await asyncio.to_thread(scrape, port))[FRAMES] for bid, port in metrics.items()}
+        frames0 = {bid: (await until_metrics(port, lambda m: FRAMES in m, 60, f"bridge {bid} receiving"))[FRAMES]
+                   for bid, port in metrics.items()}  # fmt: skip
         cpu0, w0, t0 = {k: _cpu_s(p) for k, p in pids.items()}, time.monotonic(), time.time()
         await asyncio.sleep(seconds)
         wall, t1 = time.monotonic() - w0, time.time()
@@ -121,7 +123,7 @@ async def run(boards: int, rate_hz: float, seconds: float, generator: str = "pre
            "delivered_per_s": round(got["estimates"] / wall),
            "delivered_slots": f"{100 * got['slots'] / (boards * got['slots_per_node']):.1f} %",
            "latency_p50_p99_ms": [got["latency_p50_ms"], got["latency_p99_ms"]],
-           "duplicates": got["duplicates"], "broker_cpu": round(cpu["mosquitto"], 3), "bridges": {}}  # fmt: skip
+           "received": got["received"], "duplicates": got["duplicates"], "broker_cpu": round(cpu["mosquitto"], 3), "bridges": {}}  # fmt: skip
     for bid, s in stats.items():
         frames = s["sources"]["can0"].get("frames", 0)
         window = (frames1[bid] - frames0[bid]) / wall  # own frames/s; it reads (and filters) the others too
@@ -132,6 +134,7 @@ async def run(boards: int, rate_hz: float, seconds: float, generator: str = "pre
                                "input_dropped": s["input"]["dropped"],
                                "owned": s["mqtt"]["claims"].get("owned", 0),
                                "states": dict(collections.Counter(v["pipeline_state"] for v in s["nodes"].values()))}  # fmt: skip
+    out["published"] = sum(b["published"] for b in out["bridges"].values())  # the subscriber's "received" (whole run)
     out["sim"] = {"cpu": round(cpu["sim"], 3), "frames": sum(done["frames"].values()), "seconds": done["seconds"],
                   "behind_s": done.get("behind_s"), **done["counters"]}  # fmt: skip
     return out
@@ -143,8 +146,9 @@ def main() -> None:
     p.add_argument("--rate-hz", type=float, default=1000.0)
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--generator", choices=("precompute", "live"), default="precompute")
+    p.add_argument("--bridges", type=int, choices=(1, 2), default=2)
     a = p.parse_args()
-    print(json.dumps(asyncio.run(run(a.boards, a.rate_hz, a.seconds, a.generator)), indent=1))
+    print(json.dumps(asyncio.run(run(a.boards, a.rate_hz, a.seconds, a.generator, a.bridges)), indent=1))
 
 
 if __name__ == "__main__":

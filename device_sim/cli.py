@@ -23,7 +23,7 @@ from protocol import Mode
 from . import adc_trace, gps, scenarios
 from .board import SimBoard, Timing
 from .errors import UsageError
-from .runner import RunResult, TruthWriter, load_log, play, precompute, run_boards
+from .runner import RunResult, TruthWriter, load_log, play, play_rendered, precompute, run_boards
 from .sensor import PROFILES, SensorConfig, profile
 from .transports import (
     FILE_SUFFIXES,
@@ -265,12 +265,20 @@ def _say_end(args: argparse.Namespace, result: RunResult, stop: asyncio.Event) -
 
 
 async def _play(args: argparse.Namespace, frames: list[Any], link: Link, **extra: Any) -> int:
+    """`frames` sent; where the link renders them beforehand (before "ready": then sending costs
+    little), only the rendering is kept."""
     realtime = args.realtime if args.realtime is not None else args.transport != "file"
-    rendered = link.render(frames) if realtime else None  # before "ready": then sending costs little
-    stop = await _open(args, link, sorted({m.node for _, m in frames}), **extra)
+    nodes = sorted({m.node for _, m in frames})
+    rendered = link.render(frames) if realtime else None
+    if rendered is not None:
+        frames.clear()
+    stop = await _open(args, link, nodes, **extra)
     try:
         await _wait_client(args, link, stop)
-        result = await play(frames, link, realtime=realtime, stop=stop, rendered=rendered)
+        if rendered is not None:
+            result = await play_rendered(rendered, link, stop=stop)
+        else:
+            result = await play(frames, link, realtime=realtime, stop=stop)
     finally:
         await link.close()
     _emit_done(result, link)

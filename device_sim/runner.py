@@ -168,11 +168,10 @@ async def precompute(boards: list[SimBoard], *, duration_s: float) -> list[Frame
 
 
 async def play(frames: list[tuple[float, Any]], link: Link, *, realtime: bool,
-               stop: asyncio.Event | None = None, rendered: Rendered | None = None) -> RunResult:  # fmt: skip
+               stop: asyncio.Event | None = None) -> RunResult:  # fmt: skip
     """Send recorded frames over `link` with their original spacing (realtime) or at once,
     re-stamped from now: what canplayer does for a bus, for any of the simulator's links.
-    Commands that arrive are counted and not obeyed (a recording cannot change). `rendered`
-    (`link.render(frames)`, made beforehand): in real time, each batch is a slice of it."""
+    Commands that arrive are counted and not obeyed (a recording cannot change)."""
     loop = asyncio.get_running_loop()
     link.lossless = not realtime
     result = RunResult()
@@ -183,24 +182,6 @@ async def play(frames: list[tuple[float, Any]], link: Link, *, realtime: bool,
     base = loop.time()
     i = 0
     played_s = 0.0
-    if rendered is not None and realtime:
-        rendered.restamp(epoch)
-        while i < len(frames) and not (stop is not None and stop.is_set()):
-            played_s = loop.time() - base
-            j = rendered.upto(played_s)
-            while not link.commands.empty():
-                link.commands.get_nowait()
-                result.commands += 1
-            if j > i:
-                await link.send_rendered(rendered.span(i, j))
-            i = j
-            result.sim_seconds = played_s
-            await asyncio.sleep(REALTIME_TICK_S)
-        for _, m in frames[:i]:
-            result.frames[m.node] += 1
-            if isinstance(m, RawSample):
-                result.samples[m.node] += 1
-        return result
     while i < len(frames) and not (stop is not None and stop.is_set()):
         played_s = loop.time() - base if realtime else played_s + FAST_STEP_S
         until = t_first + played_s
@@ -220,4 +201,32 @@ async def play(frames: list[tuple[float, Any]], link: Link, *, realtime: bool,
         i = j
         result.sim_seconds = played_s
         await asyncio.sleep(REALTIME_TICK_S if realtime else 0)
+    return result
+
+
+async def play_rendered(rendered: Rendered, link: Link, *, stop: asyncio.Event | None = None) -> RunResult:
+    """`play` in real time of frames rendered beforehand (`link.render(frames)`): each batch is a
+    slice of the rendering, which is all this keeps of the frames."""
+    loop = asyncio.get_running_loop()
+    link.lossless = False
+    result = RunResult()
+    n = len(rendered.t_s)
+    epoch = time.time()
+    base = loop.time()
+    rendered.restamp(epoch)
+    i = 0
+    while i < n and not (stop is not None and stop.is_set()):
+        played_s = loop.time() - base
+        j = rendered.upto(played_s)
+        while not link.commands.empty():
+            link.commands.get_nowait()
+            result.commands += 1
+        if j > i:
+            await link.send_rendered(rendered.span(i, j))
+        i = j
+        result.sim_seconds = played_s
+        await asyncio.sleep(REALTIME_TICK_S)
+    for counts, mask in ((result.frames, slice(None)), (result.samples, rendered.is_sample[:i])):
+        nodes, sent = np.unique(rendered.nodes[:i][mask], return_counts=True)
+        counts.update({int(k): int(v) for k, v in zip(nodes, sent, strict=True)})
     return result

@@ -32,7 +32,17 @@ from typing import Any, Final
 
 import numpy as np
 
-from protocol import Command, FrameError, Message, UartDecoder, decode_can, decode_can_message, encode_can, encode_uart
+from protocol import (
+    Command,
+    FrameError,
+    Message,
+    RawSample,
+    UartDecoder,
+    decode_can,
+    decode_can_message,
+    encode_can,
+    encode_uart,
+)
 
 COMMAND_QUEUE: Final = 256
 OUT_BUFFER_MAX: Final = 1 << 16  # bytes held for a slow pty/TCP reader before frames are dropped
@@ -51,12 +61,16 @@ class Rendered:
     same width, so `restamp` moves every frame to a new epoch in one numpy pass, with the digits
     that formatting each frame at that epoch gives (`socketcand_frame`'s rounding)."""
 
-    def __init__(self, texts: list[bytes], t_s: np.ndarray, stamp_at: int) -> None:
+    def __init__(self, frames: list[Frame], texts: list[bytes], stamp_at: int) -> None:
         lengths = np.fromiter((len(x) for x in texts), np.int64, len(texts))
         self.ends = np.cumsum(lengths)
         self.blob = np.frombuffer(bytearray(b"".join(texts)), np.uint8)  # (writable: a bytearray's)
-        self.t_s = t_s  # each frame's time, seconds from the first frame
+        t0 = frames[0][0] if frames else 0.0
+        self.t_s = np.fromiter((t - t0 for t, _ in frames), float, len(frames))  # seconds from the first frame
         self._stamp_at = self.ends - lengths + stamp_at
+        # what the run result counts of the frames sent, so that the frames need not be kept
+        self.nodes = np.fromiter((m.node for _, m in frames), np.int64, len(frames))
+        self.is_sample = np.fromiter((isinstance(m, RawSample) for _, m in frames), bool, len(frames))
 
     def restamp(self, epoch: float) -> None:
         """Every frame at epoch + its time; ValueError where the seconds do not have 10 digits."""
@@ -503,9 +517,8 @@ class SocketcandServer(_TcpServer):
 
     def render(self, frames: list[Frame]) -> Rendered | None:
         # "< frame XXX " puts the stamp at 12 (an 11-bit identifier is 3 hex digits)
-        t0 = frames[0][0] if frames else 0.0
         texts = [socketcand_frame(RENDER_EPOCH, *encode_can(m)).encode("ascii") for _, m in frames]
-        return Rendered(texts, np.array([t - t0 for t, _ in frames], float), stamp_at=12)
+        return Rendered(frames, texts, stamp_at=12)
 
     async def send_rendered(self, data: memoryview) -> None:
         if data:
