@@ -1,6 +1,7 @@
 """Runs boards over a link: paced in real time or as fast as possible, with truth written beside;
 or plays a recorded log over a link (`play`), or boards simulated beforehand (`precompute`, then
-`play`: the frames a live run sends, for a load that costs the simulator no CPU while it runs).
+`play_rendered` or `play`: the frames a live run sends, for a load that costs the simulator little
+CPU while it runs).
 
 Truth files (one row per sample sent, in the calibration frame, see scenarios.py):
 - CSV: `node,seq,sample,t,px,py,pz,vx,vy,vz,ax,ay,az` (t in the same epoch seconds as the
