@@ -1,5 +1,7 @@
 """Runs boards over a link: paced in real time or as fast as possible, with truth written beside;
-or plays a recorded log over a link (`play`).
+or plays a recorded log over a link (`play`), or boards simulated beforehand (`precompute`, then
+`play_rendered` or `play`: the frames a live run sends, for a load that costs the simulator little
+CPU while it runs).
 
 Truth files (one row per sample sent, in the calibration frame, see scenarios.py):
 - CSV: `node,seq,sample,t,px,py,pz,vx,vy,vz,ax,ay,az` (t in the same epoch seconds as the
@@ -22,7 +24,7 @@ import numpy as np
 from protocol import FrameError, RawSample, decode_can_message
 
 from .board import SimBoard, TruthRow
-from .transports import Link
+from .transports import Frame, Link, Rendered
 
 REALTIME_TICK_S: Final = 0.002
 FAST_STEP_S: Final = 0.05  # simulated seconds per batch when running as fast as possible
@@ -144,6 +146,28 @@ def load_log(path: pathlib.Path) -> tuple[list[tuple[float, Any]], Counter[str]]
     return frames, skipped
 
 
+class _Collected(Link):
+    kind = "memory"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.frames: list[Frame] = []
+
+    async def start(self) -> dict[str, Any]:
+        return {}
+
+    async def send(self, frames: list[Frame]) -> None:
+        self.frames += frames
+
+
+async def precompute(boards: list[SimBoard], *, duration_s: float) -> list[Frame]:
+    """Every frame `boards` send in `duration_s` of board time, simulated as fast as possible
+    (times from 0, in order): the frames of a live run that obeys no command."""
+    link = _Collected()
+    await run_boards(boards, link, duration_s=duration_s, realtime=False, epoch=0.0)
+    return link.frames
+
+
 async def play(frames: list[tuple[float, Any]], link: Link, *, realtime: bool,
                stop: asyncio.Event | None = None) -> RunResult:  # fmt: skip
     """Send recorded frames over `link` with their original spacing (realtime) or at once,
@@ -178,4 +202,32 @@ async def play(frames: list[tuple[float, Any]], link: Link, *, realtime: bool,
         i = j
         result.sim_seconds = played_s
         await asyncio.sleep(REALTIME_TICK_S if realtime else 0)
+    return result
+
+
+async def play_rendered(rendered: Rendered, link: Link, *, stop: asyncio.Event | None = None) -> RunResult:
+    """`play` in real time of frames rendered beforehand (`link.render(frames)`): each batch is a
+    slice of the rendering, which is all this keeps of the frames."""
+    loop = asyncio.get_running_loop()
+    link.lossless = False
+    result = RunResult()
+    n = len(rendered.t_s)
+    epoch = time.time()
+    base = loop.time()
+    rendered.restamp(epoch)
+    i = 0
+    while i < n and not (stop is not None and stop.is_set()):
+        played_s = loop.time() - base
+        j = rendered.upto(played_s)
+        while not link.commands.empty():
+            link.commands.get_nowait()
+            result.commands += 1
+        if j > i:
+            await link.send_rendered(rendered.span(i, j))
+        i = j
+        result.sim_seconds = played_s
+        await asyncio.sleep(REALTIME_TICK_S)
+    for counts, mask in ((result.frames, slice(None)), (result.samples, rendered.is_sample[:i])):
+        nodes, sent = np.unique(rendered.nodes[:i][mask], return_counts=True)
+        counts.update({int(k): int(v) for k, v in zip(nodes, sent, strict=True)})
     return result
