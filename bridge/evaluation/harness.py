@@ -72,6 +72,11 @@ PAPER_TABLE: Final = {1: 98.3, 5: 44.9, 10: 20.6, 25: 26.5, 50: 21.9, 100: 29.4,
 EPOCH: Final = 1_700_000_000.0
 NODE: Final = 1
 MEAN_NORM_3D: Final = 2 * math.sqrt(2 / math.pi)
+AXES: Final = ("x", "y", "z")
+#: an honest std (per axis, every sample): this share of the samples within 2 std, and the
+#: median |error| / std in this range (a Gaussian: 95.4 %, 0.67)
+COVER_RANGE: Final = (0.90, 0.99)
+MEDIAN_RANGE: Final = (0.4, 1.0)
 
 
 @dataclasses.dataclass
@@ -397,6 +402,12 @@ def summarise(runs: list[Run]) -> list[dict[str, Any]]:
                 std = np.concatenate([np.maximum(r.stds[m], 1e-12).ravel() for r in mine])
                 row[f"{m}_cover2sd"] = float(np.mean(err <= 2 * std)) if not np.isnan(std).any() else float("nan")
                 row[f"{m}_median_err_over_std"] = float(np.median(err / std))
+                for a, name in enumerate(AXES):  # per axis: the target holds on each
+                    err_a = np.concatenate([np.abs(r.estimates[m][:, a] - r.truth[:, a]) for r in mine])
+                    std_a = np.concatenate([np.maximum(r.stds[m][:, a], 1e-12) for r in mine])
+                    nan = np.isnan(std_a).any()
+                    row[f"{m}_cover2sd_{name}"] = float("nan") if nan else float(np.mean(err_a <= 2 * std_a))
+                    row[f"{m}_median_err_over_std_{name}"] = float(np.median(err_a / std_a))
         if mine[0].path_m:
             row["path_m"] = float(np.mean([r.path_m for r in mine]))
         delays = np.concatenate([r.onset_delays_s for r in mine]) if any(r.onset_delays_s for r in mine) else None
@@ -443,6 +454,7 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
     for r in rows:
         lines.append(f"| {r['rate_hz']:g} | " + " | ".join(
             f"{100 * r[f'{m}_cover2sd']:.1f} % / {r[f'{m}_median_err_over_std']:.2f}" for m in cov) + " |")  # fmt: skip
+    lines += uncertainty_lines(rows, cov)
     if "oracle-smoothed_final" in rows[0]:
         lines += _oracle_lines(rows, est)
     if "onsets" in rows[0]:
@@ -457,6 +469,32 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
             lines.append(f"| {r['rate_hz']:g} | {r['onsets']} | {1e3 * r['onset_delay_median_s']:.0f} | "
                          f"{1e3 * r['onset_delay_p90_s']:.0f} | {100 * r['onset_within_20ms']:.0f} % |")  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def honest(cover: float, median: float) -> bool:
+    """Whether a coverage and median |error| / std are within the honest-std target."""
+    return COVER_RANGE[0] <= cover <= COVER_RANGE[1] and MEDIAN_RANGE[0] <= median <= MEDIAN_RANGE[1]
+
+
+def uncertainty_lines(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:
+    """Per axis (every sample, pooled over seeds): 2-std coverage / median |error| / std, and
+    whether all three axes are within the target."""
+    lines = [
+        "",
+        f"Uncertainty per axis (every sample, pooled over seeds): share within 2 std / median |error| / std; "
+        f"target {100 * COVER_RANGE[0]:g}-{100 * COVER_RANGE[1]:g} % and {MEDIAN_RANGE[0]:g}-{MEDIAN_RANGE[1]:g} "
+        "on every axis:",
+        "",
+        "| rate (Hz) | method | x | y | z | target |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        for m in methods:
+            pairs = [(r[f"{m}_cover2sd_{a}"], r[f"{m}_median_err_over_std_{a}"]) for a in AXES]
+            cells = [f"{100 * c:.1f} % / {q:.2f}" for c, q in pairs]
+            ok = "met" if all(honest(c, q) for c, q in pairs) else "missed"
+            lines.append(f"| {r['rate_hz']:g} | {m} | " + " | ".join(cells) + f" | {ok} |")
+    return lines
 
 
 def _oracle_lines(rows: list[dict[str, Any]], methods: list[str]) -> list[str]:

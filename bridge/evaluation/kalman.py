@@ -102,6 +102,19 @@ class AxisKalman:
         self.x = self.x + k * innovation[:, None]
         self.p = p - k[:, :, None] * p[:, component, None, :]
 
+    def update_with(self, component: int, z: np.ndarray, r: np.ndarray, gain_p: np.ndarray) -> None:
+        """The same measurement with the gain that covariance `gain_p` gives (another filter's),
+        P in Joseph form: (I - K H) P (I - K H)^T + K r K^T, the error covariance of that
+        filter's estimate under this one's process noise (estimator._kf_update_with)."""
+        p = self.p
+        k = gain_p[:, :, component] / (gain_p[:, component, component] + r)[:, None]
+        innovation = z - self.x[:, component]
+        self.x = self.x + k * innovation[:, None]
+        row = p[:, component, :]  # (axes, 3); P symmetric: the column too
+        m = p[:, component, component] + r
+        self.p = (p - k[:, :, None] * row[:, None, :] - row[:, :, None] * k[:, None, :]
+                  + k[:, :, None] * k[:, None, :] * m[:, None, None])  # fmt: skip
+
     def step_record(self) -> Step:
         return Step(self._f, self._x_prior, self._p_prior, self.x, self.p)
 

@@ -487,11 +487,15 @@ class ZuptTracker:
         return (Step(kf.step_record().f, kf.x, kf.p, kf.x, kf.p), Step(pub.step_record().f, pub.x, pub.p, pub.x, pub.p))
 
     def _filter(self, a: np.ndarray, zupt: bool) -> tuple[Step, Step]:
-        for kf in (self.kf, self.pub):
-            kf.predict(self.period_s)
-            kf.update(A, a, self.r)
-            if zupt:
-                kf.update(V, np.zeros(3), self.zupt_r)
+        kf, pub = self.kf, self.pub
+        kf.predict(self.period_s)
+        pub.predict(self.period_s)
+        # the published filter takes the estimate's gain: its P is the estimate's error covariance
+        pub.update_with(A, a, self.r, kf.p)
+        kf.update(A, a, self.r)
+        if zupt:
+            pub.update_with(V, np.zeros(3), self.zupt_r, kf.p)
+            kf.update(V, np.zeros(3), self.zupt_r)
         return self.kf.step_record(), self.pub.step_record()
 
     def _moving_step(self, j: int) -> None:

@@ -144,6 +144,12 @@ cdef void _kf_predict(double[::1] x, double[::1] p, double qc, double dt) noexce
 cdef void _kf_update(double[::1] x, double[::1] p, Py_ssize_t comp, double z0, double z1, double z2, double r0,
                      double r1, double r2) noexcept
 
+@cython.locals(a=Py_ssize_t, b=Py_ssize_t, c=Py_ssize_t, row=Py_ssize_t, i=Py_ssize_t, o=Py_ssize_t, z=double,
+               r=double, c0=double, c1=double, c2=double, s=double, k0=double, k1=double, k2=double, ki=double,
+               ci=double, m=double, innovation=double)
+cdef void _kf_update_with(double[::1] x, double[::1] p, double[::1] gp, Py_ssize_t comp, double z0, double z1,
+                          double z2, double r0, double r1, double r2) noexcept
+
 cdef double _norm3(double a, double b, double c) noexcept
 
 cdef double _clamp(double v, double lo, double hi) noexcept

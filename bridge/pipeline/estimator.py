@@ -1021,6 +1021,44 @@ def _kf_update(x: Any, p: Any, comp: int, z0: float, z1: float, z2: float, r0: f
         p[c + 8] = p[c + 8] - k2 * c2
 
 
+def _kf_update_with(x: Any, p: Any, gp: Any, comp: int, z0: float, z1: float, z2: float, r0: float, r1: float,
+                    r2: float) -> None:  # fmt: skip
+    """The same scalar measurement as _kf_update, taken with the gain another filter computes
+    from its covariance `gp` (the estimate's), P in Joseph form: P = (I - K H) P (I - K H)^T +
+    K r K^T. With the estimate filter's gain, x stays that filter's estimate and P is its error
+    covariance under this filter's own process noise (the published std's, rather than the
+    covariance of an optimal filter for that noise, which is not the estimate published)."""
+    for a in range(3):
+        if a == 0:
+            z, r = z0, r0
+        elif a == 1:
+            z, r = z1, r1
+        else:
+            z, r = z2, r2
+        b = 3 * a
+        c = 9 * a
+        s = gp[c + 4 * comp] + r
+        k0 = gp[c + comp] / s
+        k1 = gp[c + 3 + comp] / s
+        k2 = gp[c + 6 + comp] / s
+        innovation = z - x[b + comp]
+        x[b] = x[b] + k0 * innovation
+        x[b + 1] = x[b + 1] + k1 * innovation
+        x[b + 2] = x[b + 2] + k2 * innovation
+        row = c + 3 * comp
+        c0 = p[row]
+        c1 = p[row + 1]
+        c2 = p[row + 2]
+        m = p[c + 4 * comp] + r  # (H P H^T + r): K K^T's weight
+        for i in range(3):
+            ki = k0 if i == 0 else (k1 if i == 1 else k2)
+            ci = c0 if i == 0 else (c1 if i == 1 else c2)  # P symmetric: column comp = row comp
+            o = c + 3 * i
+            p[o] = p[o] - ki * c0 - ci * k0 + ki * k0 * m
+            p[o + 1] = p[o + 1] - ki * c1 - ci * k1 + ki * k1 * m
+            p[o + 2] = p[o + 2] - ki * c2 - ci * k2 + ki * k2 * m
+
+
 class Detector:
     """zupt.ZuptDetector on this module's arrays (its docstring is the theory): the SHOE
     statistic without the gyroscope term for entry, the short and long mean-vector exits at
@@ -1411,15 +1449,16 @@ def _load_pair(kf: Filter, pub: Filter, buf: Any, o: int) -> None:
 
 def _filter_pair(kf: Filter, pub: Filter, period_s: float, r: Any, zr: float, a0: float, a1: float, a2: float,
                  zupt: bool) -> None:  # fmt: skip
-    """One sample through both filters: predict, the acceleration, and at rest a ZUPT."""
+    """One sample through both filters: predict, the acceleration, and at rest a ZUPT; the
+    published filter takes each measurement with the estimate filter's gain (`_kf_update_with`),
+    so its P is the error covariance of the estimate that goes out."""
     kf.predict(period_s)
+    pub.predict(period_s)
+    _kf_update_with(pub.x, pub.p, kf.p, 2, a0, a1, a2, r[0], r[1], r[2])
     kf.update(2, a0, a1, a2, r[0], r[1], r[2])
     if zupt:
+        _kf_update_with(pub.x, pub.p, kf.p, 1, 0.0, 0.0, 0.0, zr, zr, zr)
         kf.update(1, 0.0, 0.0, 0.0, zr, zr, zr)
-    pub.predict(period_s)
-    pub.update(2, a0, a1, a2, r[0], r[1], r[2])
-    if zupt:
-        pub.update(1, 0.0, 0.0, 0.0, zr, zr, zr)
 
 
 #: what the live path did to its filters while a re-run caught up, one entry per operation, for
@@ -2350,8 +2389,8 @@ class MotionEstimator:
         self._held += tr.settle()
         z0, z1, z2 = float(position[0]), float(position[1]), float(position[2])
         r0, r1, r2 = float(var[0]), float(var[1]), float(var[2])
+        _kf_update_with(tr.pub.x, tr.pub.p, tr.kf.p, 0, z0, z1, z2, r0, r1, r2)
         tr.kf.update(0, z0, z1, z2, r0, r1, r2)
-        tr.pub.update(0, z0, z1, z2, r0, r1, r2)
         self._held += tr.rebase()
         return tr.diverged()
 
