@@ -345,19 +345,22 @@ cdef class Tracker:
     @cython.locals(x=double[::1], total=double, a=Py_ssize_t, dg=double, v=double, model=double, var=double)
     cdef double _gate(self, double[::1] v_var, double dg0, double dg1, double dg2, double seg_s, double share_s)
 
+    @cython.locals(v=tuple, va=tuple)
+    cdef void _candidate(self, Py_ssize_t k, Py_ssize_t count)
+
     @cython.locals(det=Detector, kf=Filter, period_s=double, seg_start=Py_ssize_t, g_seg=double[::1], lost=bint,
                    full_count=Py_ssize_t, j0=Py_ssize_t, m=double[::1], dg0=double, dg1=double, dg2=double,
                    seg_len=Py_ssize_t, moving=Py_ssize_t, total=Py_ssize_t, path=double[::1], speeds=double[::1],
                    acc=double, i=Py_ssize_t, last=double, share=double, share_s=double, v_var=double[::1],
                    n_seg=Py_ssize_t, a=Py_ssize_t, pv=double, rv=double, seg_s=double, d2_tilt=double,
                    d2_level=double, tilt_deg=double, tilt_max=double, t2=double, dg_norm=double, tilt_ok=bint,
-                   level_ok=bint, still=bint)
-    cdef void _candidate(self, Py_ssize_t k, Py_ssize_t count)
+                   level_ok=bint, still=bint, verdict=Py_ssize_t)
+    cdef tuple _verdict(self, Py_ssize_t k, Py_ssize_t count)
 
     @cython.locals(det=Detector, seg_start=Py_ssize_t, g_seg=double[::1], g_new=double[::1], relevel=bint,
                    g_to=double[::1], dot=double, cos_tilt=double)
     cdef void _accept(self, Py_ssize_t k, Py_ssize_t j0, Py_ssize_t count, bint tilt_ok, bint level_ok, double d2_tilt,
-                      double d2_level, bint lost, Py_ssize_t moving)
+                      double d2_level, bint lost, Py_ssize_t moving, Py_ssize_t verdict)
 
 
     @cython.locals(out=list)

@@ -859,6 +859,29 @@ _SV_START = 64
 #: one held sample: specific force (3), t, seq, tagged (1: a real sample, 0: a gap's fill)
 _FS = 6
 
+# --- the rest decisions, in one table ---------------------------------------------------------
+# A candidate's verdict (Tracker._verdict):
+_V_WAIT = 0  # too short to measure gravity yet: the run goes on
+_V_REFUSE = 1  # the gate refuses it: the filter's velocity says the board moves
+_V_LEVEL = 2  # the gate accepts it, gravity where the last rest left it
+_V_TILT = 3  # the gate accepts it, gravity re-levelled over the segment (a hand's tilt)
+_V_OVERRIDE = 4  # accepted against the gate: still for still_s, or no rest for recover_s
+_V_UNGATED = 5  # accepted, no gate (the foot preset)
+_V_FIRST = 6  # the first rest after a start with the velocity unknown
+#: per verdict: it accepts the rest
+_ACCEPTS = (False, False, True, True, True, True, True)
+#: per verdict: an acceptance keeps the competing explanation (the board was moving: the segment
+#: as it was, filtered on as motion) alive for REVISE_S, to be chosen if the later data
+#: contradicts the rest (docs/decisions/revisable-rests.md)
+_KEEP_MOVING = (False, False, False, False, True, False, False)
+#: per verdict of the live branch at a later candidate: a gate acceptance of the moving branch
+#: kept alive replaces it (the earlier rest is revised: it was motion)
+_YIELDS = (False, True, False, False, True, False, False)
+#: per verdict of the moving branch at that candidate: it wins
+_WINS = (False, False, True, True, False, False, False)
+#: seconds the moving branch of an acceptance stays alive (its smoothed pass waits as long)
+REVISE_S = 10.0
+
 
 def _norm3(a: float, b: float, c: float) -> float:
     return sqrt(a * a + b * b + c * c)
@@ -1488,6 +1511,29 @@ class _Rerun:
         self.q_k = k
 
 
+class _Branch:
+    """The competing explanation of an accepted rest: the board was moving. The segment's
+    state as the acceptance found it (its filters, start, anchor, gravity, speeds), filtered on
+    as motion with each later sample (`Tracker._alt_step`) until REVISE_S has passed or a later
+    decision settles it (`Tracker._candidate`)."""
+
+    def __init__(self, kf: Filter, pub: Filter, seg_start: int, seg_state: Any, seg_anchor: Any, has_anchor: bool,
+                 g_seg: Any, brisk: bool, vel_unknown: bool, speeds: Any, born: int) -> None:  # fmt: skip
+        self.kf = kf
+        self.pub = pub
+        self.seg_start = seg_start
+        self.seg_state = seg_state
+        self.seg_anchor = seg_anchor
+        self.has_anchor = has_anchor
+        self.g_seg = g_seg
+        self.brisk = brisk
+        self.vel_unknown = vel_unknown
+        self.speeds = speeds
+        self.path = _zeros(0)
+        self.born = born  # the accepting sample
+        self.held: Any = None  # the rest's smoothed pass, held until the branch is settled
+
+
 class Tracker:
     """zupt.ZuptTracker on this module's filters (its docstring is the theory): the detector,
     the gate, re-levelling, ZUPTs, END's rewind, retraction and the segment smoother, over the
@@ -1575,8 +1621,11 @@ class Tracker:
         self.accepted = 0
         self.refused = 0
         self.retracted = 0
+        self.revised = 0  # rests taken back at a later candidate (the moving branch won)
         self.truncated = 0
         self._path = _zeros(0)
+        self.alt: _Branch | None = None  # the moving branch of the last acceptance, while it lives
+        self.revise_n = round(REVISE_S / period_s)
         self._sb = _zeros(9)
         self._sc = _zeros(9)
         self._sg = _zeros(9)
@@ -1665,9 +1714,83 @@ class Tracker:
         needed sooner than its slices planned) and its pass may go out (in slices, `_advance`)."""
         out = self.settle()
         if self.passes:
-            self.passes[len(self.passes) - 1].final = True
+            if self.alt is not None and self.alt.born == self.accepted_at:
+                self.alt.held = self.passes[len(self.passes) - 1]  # final once the branch is settled
+            else:
+                self.passes[len(self.passes) - 1].final = True
         self.has_undo = False
         return out
+
+    # --- the competing explanation of the last rest ---------------------------------------
+    def _alt_drop(self) -> None:
+        """The moving branch is settled against: the rest stands, its smoothed pass may go out."""
+        b = self.alt
+        if b is None:
+            return
+        if b.held is not None:
+            b.held.final = True
+        self.alt = None
+
+    def _alt_birth(self, k: int) -> None:
+        """The moving branch of the rest accepted at k: the segment as it was (the undo) and the
+        live state the acceptance found, filtered on as motion from the next sample."""
+        kf = Filter(self.kf.qc)
+        pub = Filter(self.pub.qc)
+        _load_pair(kf, pub, self._u_live, 0)
+        state = _zeros(_STATE)
+        _copy(state, 0, self._u_state, 0, _STATE)
+        anchor = _zeros(_STATE)
+        _copy(anchor, 0, self._u_anchor, 0, _STATE)
+        g = _zeros(3)
+        _copy(g, 0, self._u_g, 0, 3)
+        self.alt = _Branch(kf, pub, self._u_seg_start, state, anchor, self._u_has_anchor, g, self._u_brisk,
+                           self._u_vel_unknown, array("d", self.speeds), k)  # fmt: skip
+
+    def _alt_step(self, k: int) -> None:
+        b = self.alt
+        if b is None:
+            return
+        if k - b.born > self.revise_n or k + 1 - b.seg_start >= self.history_steps:
+            self._alt_drop()
+            return
+        f, o, g = self._f, self._fo(k), b.g_seg
+        a0 = f[o] - g[0]
+        a1 = f[o + 1] - g[1]
+        a2 = f[o + 2] - g[2]
+        _filter_pair(b.kf, b.pub, self.period_s, self.r, self.zupt_r, a0, a1, a2, False)
+        x = b.kf.x
+        b.speeds.append(_norm3(x[1], x[4], x[7]))
+        if not b.brisk:
+            b.brisk = _norm3(a0, a1, a2) > self.cfg.brisk_mps2
+
+    def _swap(self, b: _Branch) -> None:
+        """Exchange the live segment's state with the branch's (to judge a candidate in it)."""
+        self.kf, b.kf = b.kf, self.kf
+        self.pub, b.pub = b.pub, self.pub
+        self.seg_start, b.seg_start = b.seg_start, self.seg_start
+        self.seg_state, b.seg_state = b.seg_state, self.seg_state
+        self.seg_anchor, b.seg_anchor = b.seg_anchor, self.seg_anchor
+        self.has_anchor, b.has_anchor = b.has_anchor, self.has_anchor
+        self.g_seg, b.g_seg = b.g_seg, self.g_seg
+        self.brisk, b.brisk = b.brisk, self.brisk
+        self.vel_unknown, b.vel_unknown = b.vel_unknown, self.vel_unknown
+        self.speeds, b.speeds = b.speeds, self.speeds
+        self._path, b.path = b.path, self._path
+
+    def _revise(self, b: _Branch) -> None:
+        """The moving branch won (swapped in): the rest it competed with was motion. Its
+        smoothed pass is dropped (the next acceptance smooths the whole segment again)."""
+        self.alt = None
+        if b.held is not None:
+            for i in range(len(self.passes)):
+                if self.passes[i] is b.held:
+                    del self.passes[i]
+                    break
+        if self.tilts_deg:
+            self.tilts_deg.pop()
+        self.accepted -= 1
+        self.revised += 1
+        self._sv_len = 0
 
     def pending(self) -> int:
         """Smoothed estimates of accepted rests not out yet."""
@@ -1704,6 +1827,7 @@ class Tracker:
             budget -= m
 
     def rebase(self) -> list[Estimate]:
+        self._alt_drop()
         out = self._release()
         self._save_anchor()
         self.seg_start = self.k + 1
@@ -1713,6 +1837,7 @@ class Tracker:
         return out
 
     def drain(self) -> list[Estimate]:
+        self._alt_drop()
         out = self._release()
         self._advance(out, 1 << 62)
         return out
@@ -1748,6 +1873,8 @@ class Tracker:
             self._advance(out, self.smooth_steps)
         if self.has_undo and k - self.accepted_at >= self.det.retract_n:
             out += self._release()  # the rest has lasted: its acceptance is final
+        if self.alt is not None:
+            self._alt_step(k)
         self._decide(k, f0, f1, f2)
         if self._late:  # a retraction's estimates of the samples its re-run held
             out += self._late
@@ -1765,6 +1892,9 @@ class Tracker:
                 self.truncated += 1
                 out += self.rebase()
             keep_from = self.seg_start
+        b = self.alt
+        if b is not None and b.seg_start < keep_from:
+            keep_from = b.seg_start
         if keep_from > self._base:
             self._base = keep_from
 
@@ -1810,6 +1940,7 @@ class Tracker:
         smoothed pass is dropped."""
         det = self.det
         self.has_undo = False
+        self.alt = None  # the retraction is the moving branch's explanation
         if self.passes and not self.passes[len(self.passes) - 1].final:
             self.passes.pop()  # its smoothed pass is dropped
         det.end(count)
@@ -1843,11 +1974,32 @@ class Tracker:
         return total
 
     def _candidate(self, k: int, count: int) -> None:
+        """The decision on a candidate, by the tables above: the live branch's verdict, and while
+        the moving branch of the last rest lives, that branch's where the live one refuses or
+        accepts only against the gate."""
+        v = self._verdict(k, count)
+        b = self.alt
+        if b is not None and _YIELDS[v[0]]:
+            self._swap(b)
+            va = self._verdict(k, count)
+            if _WINS[va[0]]:
+                self._revise(b)
+                v = va
+            else:
+                self._swap(b)
+        if v[0] == _V_REFUSE:
+            self.refused += 1
+            return
+        if _ACCEPTS[v[0]]:
+            self._accept(k, v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[0])
+
+    def _verdict(self, k: int, count: int) -> tuple[int, int, int, bool, bool, float, float, bool, int]:
+        """(verdict, then _accept's arguments) for the live segment's state."""
         det, kf, cfg, period_s = self.det, self.kf, self.cfg, self.period_s
         seg_start = self.seg_start
         g_seg = self.g_seg
         if count < self.rest_n and not self.vel_unknown:
-            return  # too short to measure gravity yet: the run goes on (a first rest: any is better than none)
+            return _V_WAIT, 0, 0, False, False, 0.0, 0.0, False, 0  # (a first rest: any is better than none)
         lost = (k - seg_start) * period_s > cfg.recover_s and count * period_s >= cfg.recover_run_s
         full_count = count
         if lost:
@@ -1905,17 +2057,27 @@ class Tracker:
         level_ok = d2_level <= cfg.gate_chi2 and dg_norm <= tilt_max
         still = full_count * period_s >= cfg.still_s and det.run_still(full_count, cfg.still_sd)
         lost = lost or (still and dg_norm <= tilt_max)
-        if cfg.gate and not lost and not (tilt_ok or level_ok):
-            self.refused += 1
-            return
-        self._accept(k, j0, count, tilt_ok, level_ok, d2_tilt, d2_level, lost, moving)
+        if not cfg.gate:
+            verdict = _V_UNGATED
+        elif self.vel_unknown:
+            verdict = _V_FIRST if lost or tilt_ok or level_ok else _V_REFUSE
+        elif tilt_ok and not (level_ok and d2_level <= d2_tilt):
+            verdict = _V_TILT
+        elif level_ok:
+            verdict = _V_LEVEL
+        elif lost:
+            verdict = _V_OVERRIDE
+        else:
+            verdict = _V_REFUSE
+        return verdict, j0, count, tilt_ok, level_ok, d2_tilt, d2_level, lost, moving
 
     def _accept(self, k: int, j0: int, count: int, tilt_ok: bool, level_ok: bool, d2_tilt: float, d2_level: float,
-                lost: bool, moving: int) -> None:  # fmt: skip
+                lost: bool, moving: int, verdict: int) -> None:  # fmt: skip
         """Re-run the segment with gravity interpolated from the last rest's to this one's,
         the rest from j0 with ZUPTs (in slices: `_rerun_start`); smooth the segment (published
         once final)."""
         det, cfg = self.det, self.cfg
+        self._alt_drop()  # a new decision: the last rest stands
         seg_start = self.seg_start
         g_seg = self.g_seg
         self.has_undo = True
@@ -1941,6 +2103,8 @@ class Tracker:
         self._rerun_start(j0, k, moving, g_to, g_new)
         self.rest_start = j0
         _copy(self.g_seg, 0, g_new, 0, 3)
+        if _KEEP_MOVING[verdict]:
+            self._alt_birth(k)
 
     # --- an acceptance's re-run, in slices -------------------------------------------------
     def settle(self) -> list[Estimate]:
