@@ -276,7 +276,8 @@ cdef class Tracker:
     cdef public Py_ssize_t history_steps, k, rest_start, seg_start, accepted_at, smooth_steps
     cdef public Py_ssize_t accepted, refused, retracted, truncated
     cdef public list tilts_deg
-    cdef public Py_ssize_t rest_n
+    cdef public Py_ssize_t rest_n, revise_n, revised
+    cdef public object alt  # a _Branch (a plain class) or None
     cdef Py_ssize_t _fcap, _base, _sv_cap, _sv_max, _sv_head, _sv_len, _u_seg_start
     cdef double[::1] _f, _saved, _u_state, _u_anchor, _u_g, _path, _sb, _sc, _sg
     cdef bint _u_has_anchor, _u_brisk, _u_vel_unknown

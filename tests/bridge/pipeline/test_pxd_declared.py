@@ -22,7 +22,7 @@ def _declared(body: str) -> set[str]:
     """The attribute names a cdef class body declares (`cdef [public|readonly] TYPE a, b`)."""
     names: set[str] = set()
     for line in body.splitlines():
-        s = line.strip()
+        s = line.split("#", 1)[0].strip()
         if not s.startswith("cdef ") or "(" in s:  # a method, not an attribute
             continue
         decl = re.sub(r"^cdef\s+(public\s+|readonly\s+)?", "", s)
