@@ -7,6 +7,18 @@ from collections.abc import Iterator
 import pytest
 
 from tests.support import PrivateBroker
+from tests.system.package_build import BUILD
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """test_package.py's sdist and wheel start building now, beside the tests before it
+    (tests/system/package_build.py)."""
+    if any(item.path.name == "test_package.py" for item in session.items):
+        BUILD.start()
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    BUILD.close()
 
 
 @pytest.fixture(scope="session", autouse=True)

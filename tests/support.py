@@ -173,6 +173,14 @@ class Proc:
     def wait(self, timeout: float) -> int:
         return self.proc.wait(timeout)
 
+    def finish(self, timeout: float = 30.0) -> dict[str, Any]:
+        """A simulator ended now (SIGTERM: it stops its boards and closes its link, as at the end
+        of its --duration); its "done" event. A test that stops the boards once what it checks has
+        happened waits for a condition, not for a fixed run length."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        return self.event("done", timeout)
+
 
 def read_truth(path: pathlib.Path) -> dict[tuple[int, int], np.ndarray]:
     """(node, seq) -> true position (m), from a simulator truth CSV."""

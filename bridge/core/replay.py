@@ -31,7 +31,7 @@ from ..errors import UsageError
 from ..pipeline.calibration import Calibration, CalibrationStore, FixedStore, ReadOnlyStore, calibration_from_dict
 from ..pipeline.estimate import JSON_LINES_BATCH, write_json_lines
 from ..sinks.recorder import sidecar_path
-from ..sources.candump import Skip
+from ..sources.candump import LogSkip
 from ..sources.logfiles import Frames
 from .dispatch import Dispatcher
 
@@ -221,13 +221,13 @@ def _feed_blocks(frames: Frames, dispatcher: Dispatcher, out: IO[bytes], bar: Pr
         t, others, end = block.t, block.others, len(block)
         start = 0
         for at in [*sorted(others), end]:
-            if at > start:  # a run of RAW_SAMPLEs (never a time of None: only a Skip has none)
+            if at > start:  # a run of RAW_SAMPLEs (never a time of None: only a LogSkip has none)
                 run = slice(start, at)
                 estimates += dispatcher.feed_samples(t[run], block.node[run], block.seq[run], block.x[run],  # type: ignore[arg-type]
                                                      block.y[run], block.z[run])  # fmt: skip
             if at < end:
                 event = others[at]
-                if not isinstance(event, Skip):
+                if not isinstance(event, LogSkip):
                     when = t[at]
                     estimates += dispatcher.feed(0.0 if when is None else when, event)
             start = at + 1

@@ -67,21 +67,22 @@ _ALLOWED_FLAG[[*b"RrTt"]] = True
 
 
 @dataclass(frozen=True, slots=True)
-class Skip:
-    """A line that is not a frame (logfiles.LogSkip carries the reason on)."""
+class LogSkip:
+    """A line of a line-oriented log (candump, csv, asc) that is not a frame: skipped, counted by
+    the caller (logfiles.read_frames yields it for every such format)."""
 
     reason: str
 
 
-Item = tuple[float | None, Message | FrameError | Skip]
+Item = tuple[float | None, Message | FrameError | LogSkip]
 
 
 @dataclass(slots=True)
 class Block:
-    """A block of lines, in line order, one index per frame or Skip (blank lines have none):
-    `t` each one's time (None for a Skip); where `raw` is true a RAW_SAMPLE, given by `node`,
+    """A block of lines, in line order, one index per frame or LogSkip (blank lines have none):
+    `t` each one's time (None for a LogSkip); where `raw` is true a RAW_SAMPLE, given by `node`,
     `seq`, `x`, `y`, `z` at the same index (no RawSample is built for it); every other event
-    and every Skip in `others`, by index."""
+    and every LogSkip in `others`, by index."""
 
     t: list[float | None]
     raw: np.ndarray
@@ -90,7 +91,7 @@ class Block:
     x: list[int]
     y: list[int]
     z: list[int]
-    others: dict[int, Message | FrameError | Skip]
+    others: dict[int, Message | FrameError | LogSkip]
     skips: int
 
     @classmethod
@@ -98,14 +99,14 @@ class Block:
         """A block of events read one by one (the formats read without templates)."""
         zeros = [0] * len(items)
         others = {i: event for i, (_, event) in enumerate(items)}
-        skips = sum(isinstance(e, Skip) for e in others.values())
+        skips = sum(isinstance(e, LogSkip) for e in others.values())
         return cls([t for t, _ in items], np.zeros(len(items), bool), zeros, zeros, zeros, zeros, zeros, others, skips)
 
     def __len__(self) -> int:
         return len(self.t)
 
     def items(self) -> Iterator[Item]:
-        """(time, event or Skip) of each index, a RawSample built for each RAW_SAMPLE."""
+        """(time, event or LogSkip) of each index, a RawSample built for each RAW_SAMPLE."""
         others, raw = self.others, self.raw.tolist()
         for i, t in enumerate(self.t):
             yield t, (RawSample(self.node[i], self.seq[i], self.x[i], self.y[i], self.z[i]) if raw[i] else others[i])
@@ -241,14 +242,14 @@ def _assemble(block: bytes, starts: np.ndarray, ends: np.ndarray, taken: np.ndar
     times_all = np.zeros(len(at))
     times_all[fast_at] = t
     times = cast("list[float | None]", times_all.tolist())
-    others: dict[int, Message | FrameError | Skip] = {}
+    others: dict[int, Message | FrameError | LogSkip] = {}
     for i in np.flatnonzero(~raw).tolist():
         others[int(fast_at[i])] = decode_can(int(ident[i]), data[i, : dlc[i]].tobytes())
     skips = 0
     for pos, (when, event) in zip(extra_at, extra, strict=True):
         times[pos] = when
         others[pos] = event
-        skips += isinstance(event, Skip)
+        skips += isinstance(event, LogSkip)
     n, s, x, y, z = fields.tolist()
     return Block(times, raw_at, n, s, x, y, z, others, skips)
 
@@ -266,7 +267,7 @@ def _one_line(raw: bytes, number: int) -> Item | None:
     try:
         line = raw.decode("ascii")
     except UnicodeDecodeError:
-        return None, Skip(f"line {number}: not text")
+        return None, LogSkip(f"line {number}: not text")
     if not line.strip():
         return None
     try:
@@ -276,7 +277,7 @@ def _one_line(raw: bytes, number: int) -> Item | None:
         msg = msgs[0]  # (one line holds one frame)
         return msg.timestamp, decode_can_message(msg)
     except Exception as exc:  # a corrupt line: report it, read on
-        return None, Skip(f"line {number}: {one_line(exc)}")
+        return None, LogSkip(f"line {number}: {one_line(exc)}")
 
 
 def read_blocks(path: pathlib.Path, block_bytes: int = BLOCK_BYTES) -> Iterator[Block]:

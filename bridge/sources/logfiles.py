@@ -21,7 +21,7 @@ from protocol import FrameError, Message, RawSample, UartDecoder, decode_can, de
 from protocol.messages import ErrorKind
 
 from ..errors import UsageError
-from .candump import Block, Skip, read_blocks
+from .candump import Block, LogSkip, read_blocks
 from .candump import one_line as _one_line
 
 FORMATS: Final = ("auto", "candump", "asc", "blf", "csv", "uart")
@@ -35,13 +35,6 @@ Event = Message | FrameError
 @dataclass(frozen=True, slots=True)
 class LogStop:
     """Why reading a log ended before its end (a corrupt or truncated file)."""
-
-    reason: str
-
-
-@dataclass(frozen=True, slots=True)
-class LogSkip:
-    """A line of a line-oriented log (candump, csv, asc) that is not a frame: skipped, counted by the caller."""
 
     reason: str
 
@@ -106,8 +99,7 @@ def _candump(path: pathlib.Path) -> Iterator[Read]:
     CanutilsLogReader for every other one: both read every line alike). A line neither reads is
     skipped (a LogSkip), like a torn last line after a crash."""
     for block in read_blocks(path):
-        for t, event in block.items():
-            yield t, LogSkip(event.reason) if isinstance(event, Skip) else event
+        yield from block.items()
 
 
 def _csv(path: pathlib.Path) -> Iterator[Read]:
@@ -172,17 +164,17 @@ class _NotALog:
         self.path, self.fmt = path, fmt
         self.frames = self.junk = 0
 
-    def see(self, event: Event | LogStop | LogSkip | Skip) -> None:
-        if isinstance(event, (LogSkip, LogStop, Skip)) or (self.fmt == "uart" and isinstance(event, FrameError)):
+    def see(self, event: Event | LogStop | LogSkip) -> None:
+        if isinstance(event, (LogSkip, LogStop)) or (self.fmt == "uart" and isinstance(event, FrameError)):
             self.junk += 1
             if not self.frames and (self.junk >= NOT_A_LOG_LINES or isinstance(event, LogStop)):
-                raise UsageError(f"{self.path}: not a {self.fmt} file: {_what(event)}")
+                raise UsageError(f"{self.path}: not {_a(self.fmt)} file: {_what(event)}")
         else:
             self.frames += 1
 
     def end(self) -> None:
         if self.junk and not self.frames:
-            raise UsageError(f"{self.path}: not a {self.fmt} file: nothing in it reads as a frame")
+            raise UsageError(f"{self.path}: not {_a(self.fmt)} file: nothing in it reads as a frame")
 
 
 def _reader(path: pathlib.Path, fmt: str) -> tuple[str, Iterator[Read]]:
@@ -226,10 +218,10 @@ class Frames:
 
     def blocks(self) -> Iterator[Block]:
         """The same frames a block at a time (candump.Block: RAW_SAMPLEs as fields, no object
-        each); a block's Skips are counted in `skipped` and stay in it (the caller passes them)."""
+        each); a block's LogSkips are counted in `skipped` and stay in it (the caller passes them)."""
         fmt = resolve_format(self.path, self.fmt)
         if fmt != "candump":
-            items: list[tuple[float | None, Event | Skip]] = []
+            items: list[tuple[float | None, Event | LogSkip]] = []
             for t, event in self:
                 items.append((t, event))
                 if len(items) == BLOCK_FRAMES:
@@ -251,8 +243,13 @@ class Frames:
         rule.end()
 
 
-def _what(event: Message | FrameError | LogSkip | LogStop | Skip) -> str:
-    if isinstance(event, (LogSkip, LogStop, Skip)):
+def _a(fmt: str) -> str:
+    """The format's name with its article, as it is read aloud: an asc, a blf, a candump, a uart."""
+    return f"an {fmt}" if fmt == "asc" else f"a {fmt}"
+
+
+def _what(event: Message | FrameError | LogSkip | LogStop) -> str:
+    if isinstance(event, (LogSkip, LogStop)):
         return event.reason
     if isinstance(event, FrameError):
         return f"{event.kind.value}: {event.detail}"

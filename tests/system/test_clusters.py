@@ -163,7 +163,7 @@ async def _failover_run(tmp: pathlib.Path, brokers: list[Broker], sub_on: Broker
     sub = Subscriber(sub_on.port, qos)
     sub_task = asyncio.create_task(sub.run())
     sim = Proc("sim", "--transport", "socketcand", "--port", str(free_port()), "--wait-client", "--realtime",
-               "--duration", "14", *[a for n in (1, 2, 3, 4) for a in ("--node", str(n))],
+               "--duration", "60", *[a for n in (1, 2, 3, 4) for a in ("--node", str(n))],
                stderr=tmp / "sim.err")  # fmt: skip
     procs: dict[str, Proc] = {}
     metrics = {"a": free_port(), "b": free_port()}
@@ -188,7 +188,12 @@ async def _failover_run(tmp: pathlib.Path, brokers: list[Broker], sub_on: Broker
             brokers[0].kill()
             await until_metrics(metrics["a"], lambda m: m["accelbridge_mqtt_failovers_total"] >= 1
                                 and m["accelbridge_mqtt_connected"] == 1, 40, "bridge a failed over")  # fmt: skip
-        done = await asyncio.to_thread(sim.event, "done", 60)
+        # a second of both halves after the failover, then the boards stop (--duration is only an
+        # upper bound: the run lasts until what it checks has happened)
+        after = {bid: sub.nodes(nodes) for bid, nodes in HALVES.items()}
+        await until(lambda: all(sub.nodes(nodes) > after[bid] + 50 for bid, nodes in HALVES.items()), 40,
+                    "both bridges' estimates after the failover")  # fmt: skip
+        done = await asyncio.to_thread(sim.finish)
         sent = {int(n): c - 1 for n, c in done["samples"].items()}  # the last seq each board sent
 
         def last(node: int) -> int:  # the last one published: every DECIMATION-th from the first heard

@@ -66,7 +66,7 @@ async def _run_with_fault(tmp: pathlib.Path, fault: str) -> tuple[set[int], int,
     subs = [Subscriber(a.port, "a"), Subscriber(b.port, "b")]
     tasks = [asyncio.create_task(s.run()) for s in subs]
     sim = Proc("sim", "--transport", "socketcand", "--port", str(free_port()), "--wait-client", "--node", str(NODE),
-               "--realtime", "--duration", "16", "--scenario", "stop_and_go", stderr=tmp / "sim.err")  # fmt: skip
+               "--realtime", "--duration", "60", "--scenario", "stop_and_go", stderr=tmp / "sim.err")  # fmt: skip
     metrics = free_port()
     bridge = None
     try:
@@ -92,7 +92,8 @@ async def _run_with_fault(tmp: pathlib.Path, fault: str) -> tuple[set[int], int,
         await until(lambda: len(subs[1].seqs) > 50, 20, "streaming to the second broker")
         if fault == "sigstop":
             os.kill(a.proc.pid, signal.SIGCONT)  # what it held goes out to its subscriber now
-        done = await asyncio.to_thread(sim.event, "done", 40)
+        # the boards stop once the second broker has streamed (--duration is only an upper bound)
+        done = await asyncio.to_thread(sim.finish)
         last = done["samples"][str(NODE)] - 1
         await until(lambda: last in subs[1].seqs, 20, "the last estimate delivered")
         assert interrupt(bridge) == 0

@@ -23,6 +23,7 @@ from tests.support import (
     clean_exit,
     cli,
     free_port,
+    interrupt,
     socketcand_source,
     stream_server,
     uart_source,
@@ -70,7 +71,7 @@ async def test_broker_outage_loses_exactly_what_it_reports(tmp_path: pathlib.Pat
     broker.start()
     sim_port = free_port()
     sim = Proc("sim", "--transport", "socketcand", "--port", str(sim_port), "--wait-client", "--node", "7",
-               "--realtime", "--duration", "26", "--scenario", "stop_and_go", stderr=tmp_path / "sim.err")  # fmt: skip
+               "--realtime", "--duration", "60", "--scenario", "stop_and_go", stderr=tmp_path / "sim.err")  # fmt: skip
     sub = PersistentSubscriber(broker.port, "accelbridge/#")
     sub_task = asyncio.create_task(sub.run())
     metrics_port = free_port()
@@ -88,7 +89,13 @@ async def test_broker_outage_loses_exactly_what_it_reports(tmp_path: pathlib.Pat
         # this machine takes to get there
         await until_metrics(metrics_port, lambda m: m["accelbridge_mqtt_dropped_total"] > 0, 30, "an overflow")
         await asyncio.to_thread(broker.start)
-        done = await asyncio.to_thread(sim.event, "done", 40)
+        await until_metrics(metrics_port, lambda m: m["accelbridge_mqtt_connected"] == 1
+                            and m["accelbridge_mqtt_queue_depth"] == 0, 30, "the buffer flushed")  # fmt: skip
+        # the boards go on after the reconnect (a second of live estimates), then stop (the run's
+        # --duration is only an upper bound: the test ends them once this has happened)
+        flushed = max(sub.seqs("/position"))
+        await until(lambda: max(sub.seqs("/position")) > flushed + 100, 30, "streaming after the reconnect")
+        done = await asyncio.to_thread(sim.finish)
         await until_metrics(metrics_port, lambda m: m["accelbridge_mqtt_connected"] == 1
                             and m["accelbridge_mqtt_queue_depth"] == 0, 30, "the buffer flushed")  # fmt: skip
         assert bridge.stop(signal.SIGINT) == 0
@@ -205,7 +212,10 @@ async def test_sources_fail_and_come_back(tmp_path: pathlib.Path, broker: Privat
             tmp_link.symlink_to(ready["device"])
             tmp_link.replace(link)
 
-    sim = Proc(*sim_args, "--duration", "6", stderr=tmp_path / "sim1.err")
+    # each run of the boards lasts until the bridge has read a second of it (--duration is only an
+    # upper bound), however long this machine takes to start the bridge or reopen the link
+    sim = Proc(*sim_args, "--duration", "60", stderr=tmp_path / "sim1.err")
+    sim2: Proc | None = None
     plug(sim.event("ready"))
     live = {"uart-tcp": uart_source(f"socket://127.0.0.1:{live_port}", "live"),
             "uart-pty": uart_source(str(link), "live"),
@@ -213,21 +223,28 @@ async def test_sources_fail_and_come_back(tmp_path: pathlib.Path, broker: Privat
     metrics_port = free_port()
     cfg = _cfg(tmp_path, broker.port, socketcand_source(dead, name="dead") + live,
                bridge=f"metrics_port = {metrics_port}\n")  # fmt: skip
-    bridge = Proc("run", "--config", str(cfg), "--duration", "22", stderr=tmp_path / "bridge.err")
+    bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
     connected = 'accelbridge_source_connected{source="live"}'
+    frames = 'accelbridge_frames_total{type="RawSample",node="12"}'
     try:
-        done1 = await asyncio.to_thread(sim.event, "done", 20)
+        await until_metrics(metrics_port, lambda m: m.get(connected) == 1.0 and m.get(frames, 0) >= 100, 30,
+                            "the first run read")  # fmt: skip
+        done1 = await asyncio.to_thread(sim.finish)
         sim.stop()
         await until_metrics(metrics_port, lambda m: m.get(connected) == 0.0, 15, "the bridge saw the link go")
-        sim2 = Proc(*sim_args, "--duration", "6", "--seed", "1", stderr=tmp_path / "sim2.err")
+        sim2 = Proc(*sim_args, "--duration", "60", "--seed", "1", stderr=tmp_path / "sim2.err")
         plug(sim2.event("ready"))
         await until_metrics(metrics_port, lambda m: m.get(connected) == 1.0, 15, "the link reopened")
-        await asyncio.to_thread(sim2.event, "done", 20)
+        await until_metrics(metrics_port, lambda m: m.get(frames, 0) >= done1["samples"]["12"] + 100, 30,
+                            "the second run read")  # fmt: skip
+        await asyncio.to_thread(sim2.finish)
         sim2.stop()
-        assert await asyncio.to_thread(bridge.wait, 30) == 0
+        assert await asyncio.to_thread(interrupt, bridge) == 0  # (a clean exit, the dead source still retrying)
     finally:
         bridge.stop()
         sim.stop()
+        if sim2 is not None:
+            sim2.stop()
     err = (tmp_path / "bridge.err").read_text()
     assert "Traceback" not in err
     stats = json.loads(err.strip().splitlines()[-1])

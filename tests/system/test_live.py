@@ -111,20 +111,20 @@ def _check_states(collector: Collector) -> None:
         assert node_states[-1]["online"] is False  # the final state on a clean shutdown
 
 
-@pytest.mark.parametrize(("reader", "event_loop"), [("", "asyncio"), ("notifier", "asyncio"), ("", "uvloop")],
-                         ids=["loop-reader", "notifier-reader", "loop-reader-on-uvloop"])  # fmt: skip
-async def test_bridge_over_socketcand(tmp_path: pathlib.Path, broker: PrivateBroker, reader: str,
-                                      event_loop: str) -> None:  # fmt: skip
-    """The socketcand source's readers (the default on the event loop, python-can's Notifier), and
-    the default reader on uvloop's event loop."""
+@pytest.mark.parametrize("event_loop", ["asyncio", "uvloop"], ids=["loop-reader", "loop-reader-on-uvloop"])
+async def test_bridge_over_socketcand(tmp_path: pathlib.Path, broker: PrivateBroker, event_loop: str) -> None:
+    """The socketcand source's default reader (on the event loop), on asyncio's loop and on
+    uvloop's (whose transports are its own). The other reader, python-can's Notifier, hands the
+    same items to the same queue: tests/bridge/sources/test_sources.py runs every source test over
+    both readers, so it is not run end to end here a second time."""
     port = free_port()
-    source = lambda ready: socketcand_source(ready["port"], ready["channel"], reader=reader)  # noqa: E731
+    source = lambda ready: socketcand_source(ready["port"], ready["channel"])  # noqa: E731
     collector, done, info = await _bridge_session(
         tmp_path, broker, ["--transport", "socketcand", "--port", str(port), "--wait-client"], source,
         bridge_keys=f'event_loop = "{event_loop}"\n',
     )  # fmt: skip
     assert f"event loop: {event_loop}" in info["log"]
-    assert ("read on the event loop" in info["log"]) == (reader != "notifier")
+    assert "read on the event loop" in info["log"]
     _check_tracking(collector, info["truth"], done["samples"])
     _check_states(collector)
     assert info["stats"]["errors"] == {}

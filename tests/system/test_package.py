@@ -19,22 +19,17 @@ import zipfile
 
 import pytest
 
-from tests.support import REPO, PrivateBroker, write_config
+from tests.support import PrivateBroker, write_config
+from tests.system.package_build import BUILD
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def dists(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
-    out = tmp_path_factory.mktemp("dist")
-    # --no-isolation: the build requirements come from the test environment (build checks that
-    # pyproject.toml's [build-system] requires are met there) instead of a fresh download per run,
-    # which took 55 s on a quiet machine and 145 s on a loaded one. The isolated build a user's
-    # `pip install` does is what `make venv` runs on every fresh machine.
-    done = subprocess.run([sys.executable, "-m", "build", "--no-isolation", "--sdist", "--wheel", "--outdir",
-                           str(out), str(REPO)], capture_output=True, text=True, timeout=240)  # fmt: skip
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    return out
+def dists() -> pathlib.Path:
+    """The sdist and the wheel of the checkout, built from it (package_build.py: the build starts
+    when these tests are collected and runs beside the tests before them)."""
+    return BUILD.result()
 
 
 @pytest.fixture(scope="module")

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 import pathlib
+import re
 import select
 import subprocess
 import sys
 import time
+import tomllib
 from importlib.metadata import version
 
 import paho.mqtt.client as mqtt
@@ -19,6 +21,17 @@ def test_version_is_the_installed_distributions() -> None:
     done = cli("--version")
     assert done.returncode == 0
     assert done.stdout.strip() == f"accelbridge {version('accelbridge')}"
+
+
+def test_the_version_is_pyprojects_and_the_changelogs_top_section() -> None:
+    """One source, pyproject.toml; while CHANGELOG.md's top section is unreleased the version is
+    that release's .dev0, and a release drops the .dev0 as it dates the section."""
+    declared = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["version"]
+    assert version("accelbridge") == declared, "the installed metadata is stale: pip install -e ."
+    top = re.search(r"^## (\S+) \((.+)\)$", (REPO / "CHANGELOG.md").read_text(), re.MULTILINE)
+    assert top is not None
+    release, when = top.groups()
+    assert declared == (f"{release}.dev0" if when == "unreleased" else release), (declared, top.group(0))
 
 
 def test_unknown_subcommand_is_one_line_exit_2() -> None:

@@ -18,7 +18,7 @@ import can
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.sources.candump import Skip, parse_block, read_blocks
+from bridge.sources.candump import LogSkip, parse_block, read_blocks
 from bridge.sources.logfiles import Frames
 from protocol import decode_can_message
 
@@ -51,7 +51,7 @@ def _reference(data: bytes) -> list[tuple[Any, Any]]:
 def _ours(items: Any) -> list[tuple[Any, Any]]:
     out: list[tuple[Any, Any]] = []
     for t, event in items:
-        if isinstance(event, Skip):
+        if isinstance(event, LogSkip):
             out.append((None, ("skip", int(event.reason.split()[1].rstrip(":")))))
         else:
             out.append((t.hex(), event))

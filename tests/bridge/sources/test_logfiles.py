@@ -61,6 +61,15 @@ def test_binary_junk_log_is_exit_2_in_a_subprocess(tmp_path: pathlib.Path) -> No
         ]
 
 
+@pytest.mark.parametrize(("suffix", "named"), [(".asc", "an asc"), (".csv", "a csv"), (".log", "a candump")])
+def test_a_file_that_is_no_log_is_named_with_its_article(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str],
+                                                         suffix: str, named: str) -> None:  # fmt: skip
+    path = tmp_path / f"words{suffix}"
+    path.write_bytes(b"\xff\xfe not text\n" * 40)  # (an .asc passes over text lines that are not frames)
+    code, err = _run(capsys, "decode", str(path))
+    assert code == 2 and f"{path}: not {named} file: " in err, err
+
+
 def _simulated(tmp: pathlib.Path, suffix: str) -> pathlib.Path:
     log = tmp / f"run{suffix}"
     result = cli("sim", "--transport", "file", "--out", str(log), "--node", "5", "--duration", "4", "--seed", "1")

@@ -83,6 +83,8 @@ def source(port: int, out: DropOldest[Item], reader: str = "loop") -> CanSource:
                           options=(("host", "127.0.0.1"), ("port", port), ("reader", reader)))  # fmt: skip
     src = make_source(config, out)
     assert isinstance(src, CanSource) and isinstance(src, SocketcandSource) == (reader == "loop")
+    # what `accelbridge run` logs for the source says which reader it got
+    assert ("read on the event loop" in src.describe()) == (reader == "loop"), src.describe()
     return src
 
 
