@@ -225,7 +225,7 @@ async def test_sources_fail_and_come_back(tmp_path: pathlib.Path, broker: Privat
                bridge=f"metrics_port = {metrics_port}\n")  # fmt: skip
     bridge = Proc("run", "--config", str(cfg), stderr=tmp_path / "bridge.err")
     connected = 'accelbridge_source_connected{source="live"}'
-    frames = 'accelbridge_frames_total{type="RawSample",node="12"}'
+    frames = 'accelbridge_frames_total{node="12",type="RawSample"}'
     try:
         await until_metrics(metrics_port, lambda m: m.get(connected) == 1.0 and m.get(frames, 0) >= 100, 30,
                             "the first run read")  # fmt: skip
