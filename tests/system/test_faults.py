@@ -23,7 +23,6 @@ from tests.support import (
     clean_exit,
     cli,
     free_port,
-    interrupt,
     socketcand_source,
     stream_server,
     uart_source,
@@ -239,7 +238,7 @@ async def test_sources_fail_and_come_back(tmp_path: pathlib.Path, broker: Privat
                             "the second run read")  # fmt: skip
         await asyncio.to_thread(sim2.finish)
         sim2.stop()
-        assert await asyncio.to_thread(interrupt, bridge) == 0  # (a clean exit, the dead source still retrying)
+        assert await asyncio.to_thread(bridge.stop, signal.SIGINT, 30) == 0  # a clean exit, the dead source retrying
     finally:
         bridge.stop()
         sim.stop()
