@@ -154,16 +154,17 @@ class Subscriber:
 
 
 async def _failover_run(tmp: pathlib.Path, brokers: list[Broker], sub_on: Broker, protocol: str, qos: int,
-                        kill: bool = True) -> None:  # fmt: skip
+                        kill: bool = True, boards_s: float | None = None) -> None:  # fmt: skip
     """Bridge a on brokers[0] (then brokers[1]), bridge b on brokers[1] (then brokers[0]); the
-    subscriber on `sub_on`; brokers[0] killed mid-stream (with `kill`)."""
+    subscriber on `sub_on`; brokers[0] killed mid-stream (with `kill`). The boards run for
+    `boards_s`, or (None) until both halves have delivered a second more after the failover."""
     deadline = time.monotonic() + CLUSTER_READY_S
     for b in brokers:
         await _connectable(b.port, deadline)
     sub = Subscriber(sub_on.port, qos)
     sub_task = asyncio.create_task(sub.run())
     sim = Proc("sim", "--transport", "socketcand", "--port", str(free_port()), "--wait-client", "--realtime",
-               "--duration", "60", *[a for n in (1, 2, 3, 4) for a in ("--node", str(n))],
+               "--duration", str(boards_s or 60), *[a for n in (1, 2, 3, 4) for a in ("--node", str(n))],
                stderr=tmp / "sim.err")  # fmt: skip
     procs: dict[str, Proc] = {}
     metrics = {"a": free_port(), "b": free_port()}
@@ -188,12 +189,13 @@ async def _failover_run(tmp: pathlib.Path, brokers: list[Broker], sub_on: Broker
             brokers[0].kill()
             await until_metrics(metrics["a"], lambda m: m["accelbridge_mqtt_failovers_total"] >= 1
                                 and m["accelbridge_mqtt_connected"] == 1, 40, "bridge a failed over")  # fmt: skip
-        # a second of both halves after the failover, then the boards stop (--duration is only an
-        # upper bound: the run lasts until what it checks has happened)
-        after = {bid: sub.nodes(nodes) for bid, nodes in HALVES.items()}
-        await until(lambda: all(sub.nodes(nodes) > after[bid] + 50 for bid, nodes in HALVES.items()), 40,
-                    "both bridges' estimates after the failover")  # fmt: skip
-        done = await asyncio.to_thread(sim.finish)
+        if boards_s is None:  # a second of both halves after the failover, then the boards stop
+            after = {bid: sub.nodes(nodes) for bid, nodes in HALVES.items()}
+            await until(lambda: all(sub.nodes(nodes) > after[bid] + 50 for bid, nodes in HALVES.items()), 40,
+                        "both bridges' estimates after the failover")  # fmt: skip
+            done = await asyncio.to_thread(sim.finish)
+        else:
+            done = await asyncio.to_thread(sim.event, "done", 60)
         sent = {int(n): c - 1 for n, c in done["samples"].items()}  # the last seq each board sent
 
         def last(node: int) -> int:  # the last one published: every DECIMATION-th from the first heard
@@ -226,7 +228,9 @@ async def _failover_run(tmp: pathlib.Path, brokers: list[Broker], sub_on: Broker
 async def test_a_nats_cluster_delivers_every_estimate_across_nodes_and_survives_one(tmp_path: pathlib.Path) -> None:
     """Every estimate at the subscriber is published at a quarter of the boards' rate (DECIMATION)."""
     with nats_cluster(tmp_path) as nodes:
-        await _failover_run(tmp_path, nodes, nodes[2], "3.1.1", 1)
+        # a fixed 14 s of boards: ended on a condition instead (as the Mosquittos' run is), this
+        # run took longer, not shorter (docs/decisions/suite-time.md)
+        await _failover_run(tmp_path, nodes, nodes[2], "3.1.1", 1, boards_s=14.0)
 
 
 @pytest.mark.slow

@@ -20,7 +20,6 @@ from tests.support import (
     Proc,
     bridge_config,
     free_port,
-    interrupt,
     socketcand_source,
     until,
     until_metrics,
@@ -96,7 +95,7 @@ async def _run_with_fault(tmp: pathlib.Path, fault: str) -> tuple[set[int], int,
         done = await asyncio.to_thread(sim.finish)
         last = done["samples"][str(NODE)] - 1
         await until(lambda: last in subs[1].seqs, 20, "the last estimate delivered")
-        assert interrupt(bridge) == 0
+        assert bridge.stop(signal.SIGINT, 30) == 0  # one SIGINT (bridge/cli/signals.py never loses it)
         if fault == "sigstop":  # what the frozen broker took is on its way to its subscriber now
             text = (tmp / "bridge.err").read_text().strip().splitlines()[-1]
             mqtt = json.loads(text)["mqtt"]
