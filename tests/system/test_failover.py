@@ -20,7 +20,6 @@ from tests.support import (
     Proc,
     bridge_config,
     free_port,
-    interrupt,
     socketcand_source,
     until,
     until_metrics,
@@ -66,7 +65,7 @@ async def _run_with_fault(tmp: pathlib.Path, fault: str) -> tuple[set[int], int,
     subs = [Subscriber(a.port, "a"), Subscriber(b.port, "b")]
     tasks = [asyncio.create_task(s.run()) for s in subs]
     sim = Proc("sim", "--transport", "socketcand", "--port", str(free_port()), "--wait-client", "--node", str(NODE),
-               "--realtime", "--duration", "16", "--scenario", "stop_and_go", stderr=tmp / "sim.err")  # fmt: skip
+               "--realtime", "--duration", "60", "--scenario", "stop_and_go", stderr=tmp / "sim.err")  # fmt: skip
     metrics = free_port()
     bridge = None
     try:
@@ -92,10 +91,11 @@ async def _run_with_fault(tmp: pathlib.Path, fault: str) -> tuple[set[int], int,
         await until(lambda: len(subs[1].seqs) > 50, 20, "streaming to the second broker")
         if fault == "sigstop":
             os.kill(a.proc.pid, signal.SIGCONT)  # what it held goes out to its subscriber now
-        done = await asyncio.to_thread(sim.event, "done", 40)
+        # the boards stop once the second broker has streamed (--duration is only an upper bound)
+        done = await asyncio.to_thread(sim.finish)
         last = done["samples"][str(NODE)] - 1
         await until(lambda: last in subs[1].seqs, 20, "the last estimate delivered")
-        assert interrupt(bridge) == 0
+        assert bridge.stop(signal.SIGINT, 30) == 0  # one SIGINT (bridge/cli/signals.py never loses it)
         if fault == "sigstop":  # what the frozen broker took is on its way to its subscriber now
             text = (tmp / "bridge.err").read_text().strip().splitlines()[-1]
             mqtt = json.loads(text)["mqtt"]
