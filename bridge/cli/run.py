@@ -10,6 +10,7 @@ import json
 import logging
 import os
 import pathlib
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -18,7 +19,7 @@ from typing import Final
 import aiomqtt
 
 from .. import config as config_mod
-from ..config import RANGES, Config, can_interface_problem
+from ..config import RANGES, Config, SourceConfig, can_interface_problem
 from ..core.logs import setup_logging
 from ..core.service import Service
 from ..errors import ConfigError, UsageError
@@ -137,6 +138,43 @@ def _options_problem(interface: str, options: tuple[tuple[str, object], ...]) ->
     return None
 
 
+#: what slcanBus (and bridge/sources/slcan_loop.py) reads of its keywords besides channel and
+#: bitrate; it takes any other and ignores it, so a misspelt one would change nothing, silently
+SLCAN_OPTIONS: Final = frozenset({"tty_baudrate", "btr", "timing", "sleep_after_open", "rtscts", "listen_only",
+                                  "timeout", "can_filters", "receive_own_messages", "reader"})  # fmt: skip
+
+
+def _slcan_device(source: SourceConfig) -> str:
+    """The serial device an slcan source opens (python-can's config may name it), without `@baud`."""
+    import can
+
+    try:
+        channel = can.util.load_config(config={"interface": "slcan", "channel": source.channel}).get("channel")
+    except can.CanError:
+        channel = source.channel
+    return str(channel or "").partition("@")[0]
+
+
+def _slcan_problem(source: SourceConfig) -> str | None:
+    """What python-can's slcanBus (or slcan_loop.py) would refuse at every open, named by key."""
+    from can.interfaces.slcan import slcanBus
+
+    options = dict(source.options)
+    if unknown := sorted(set(options) - SLCAN_OPTIONS):
+        return (f"options.{unknown[0]}: the slcan interface takes no such option "
+                f"(it takes: {', '.join(sorted(SLCAN_OPTIONS))})")  # fmt: skip
+    if not _slcan_device(source):
+        return "channel: missing: slcan needs a serial device (e.g. /dev/ttyACM0)"
+    if "@" in (source.channel or "") and not re.fullmatch(r"[^@]+@[0-9]+", source.channel or ""):
+        return "channel: the baud rate after @ must be a whole number (e.g. /dev/ttyACM0@115200)"
+    codes = slcanBus._BITRATES  # noqa: SLF001  (python-can's table of slcan's S codes)
+    if source.bitrate is not None and source.bitrate not in codes:
+        return f"bitrate: slcan has no code for {source.bitrate} (one of {', '.join(map(str, codes))}; or options.btr)"
+    if source.bitrate is not None and "btr" in options:
+        return "options.btr: give bitrate or btr, not both"
+    return None
+
+
 def loop_factory(event_loop: str) -> Callable[[], asyncio.AbstractEventLoop] | None:
     """`bridge.event_loop`: uvloop's loop when it is named or (auto) installed; None for asyncio's.
     A UsageError when it is named and not installed."""
@@ -177,6 +215,8 @@ def preflight(cfg: Config, path: pathlib.Path) -> list[str]:
             raise ConfigError(f"sources[{i}].interface: {problem}")
         if (problem := _options_problem(str(interface), source.options)) is not None:
             raise ConfigError(f"sources[{i}].options.{problem}")
+        if interface == "slcan" and (problem := _slcan_problem(source)) is not None:
+            raise ConfigError(f"sources[{i}].{problem}")
     loop_factory(cfg.event_loop)  # a named loop that is not installed: refused here, not at start
     if cfg.record is not None:
         if (why := _unwritable(cfg.record.path.parent)) is not None:
@@ -188,6 +228,9 @@ def preflight(cfg: Config, path: pathlib.Path) -> list[str]:
         # not an error: a USB adapter may be plugged in later, and the source retries until it is
         if source.type == "uart" and source.port and "://" not in source.port and not os.path.exists(source.port):
             warnings.append(f"sources[{i}].port: {source.port} does not exist (yet): the source retries until it does")
+        device = _slcan_device(source) if source.type == "can" and source.interface == "slcan" else ""
+        if device and "://" not in device and not os.path.exists(device):
+            warnings.append(f"sources[{i}].channel: {device} does not exist (yet): the source retries until it does")
     if (why := _unwritable(cfg.state_dir)) is not None:
         warnings.append(f"bridge.state_dir: cannot write in {cfg.state_dir}: {why}; "
                         "calibrations will not survive a restart")  # fmt: skip

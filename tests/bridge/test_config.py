@@ -817,3 +817,41 @@ def test_can_options_are_checked_against_the_interface(interface: str, options: 
             "virtual": {"rx_queue_size": 8, "receive_own_messages": True}}[interface]  # fmt: skip
     preflight(config_mod.parse({"mqtt": {"enabled": False}, **_can(interface=interface, options=good)}),
               pathlib.Path("bridge.toml"))  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("keys", "expect"),
+    [
+        ({"channel": ""}, "sources[0].channel: missing: slcan needs a serial device (e.g. /dev/ttyACM0)"),
+        ({"channel": None}, "sources[0].channel: missing: slcan needs a serial device (e.g. /dev/ttyACM0)"),
+        ({"channel": "/dev/ttyACM0@fast"}, "sources[0].channel: the baud rate after @ must be a whole number"),
+        ({"bitrate": 123}, "sources[0].bitrate: slcan has no code for 123 (one of 10000, 20000, 50000"),
+        ({"bitrate": 500000, "options": {"btr": "011C"}}, "sources[0].options.btr: give bitrate or btr, not both"),
+        (
+            {"options": {"listen_onyl": True}},
+            "sources[0].options.listen_onyl: the slcan interface takes no such option",
+        ),
+    ],
+)
+def test_slcan_mistakes_are_refused_before_opening(tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch,
+                                                   keys: dict, expect: str) -> None:  # fmt: skip
+    """Each would fail every reopen (python-can ignores an unknown keyword: a typo changes nothing)."""
+    from bridge.cli.run import preflight
+
+    for key in [k for k in os.environ if k.startswith("CAN_")]:
+        monkeypatch.delenv(key)
+    monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.canrc to name a channel
+    monkeypatch.chdir(tmp_path)
+    source = {k: v for k, v in {"channel": "/dev/ttyACM0", **keys}.items() if v is not None}
+    table = _can(interface="slcan", **source)
+    if "channel" not in source:
+        del table["sources"][0]["channel"]
+    cfg = config_mod.parse({"mqtt": {"enabled": False}, **table})
+    with pytest.raises(ConfigError) as info:
+        preflight(cfg, pathlib.Path("bridge.toml"))
+    assert expect in str(info.value)
+    good = {"channel": "/dev/ttyACM0@921600", "bitrate": 500000,
+            "options": {"listen_only": True, "sleep_after_open": 0, "reader": "loop"}}  # fmt: skip
+    warnings = preflight(config_mod.parse({"mqtt": {"enabled": False}, **_can(interface="slcan", **good)}),
+                         pathlib.Path("bridge.toml"))  # fmt: skip
+    assert warnings == ["sources[0].channel: /dev/ttyACM0 does not exist (yet): the source retries until it does"]
