@@ -81,7 +81,8 @@ SMOOTHED_POLL_S: Final = 0.005
 #: each lane's share of a dispatcher round (Service._dispatch: deficit round robin), taken
 #: DISPATCH_STEP frames at a time; what a lane overran is owed, at most DISPATCH_DEBT_S; what a
 #: lane that emptied left of its quantum is saved, at most DISPATCH_SAVED_S, and pays its next
-#: overrun (a quiet source's own costly frame, a smoothing pass, then costs it no rounds)
+#: overrun (a quiet source's own costly frame, a smoothing pass, then costs it no rounds); a debt
+#: is paid a quantum a round, the rounds a lane sits empty included
 DISPATCH_QUANTUM_S: Final = 0.0005
 DISPATCH_STEP: Final = 8
 DISPATCH_DEBT_S: Final = 0.05
@@ -359,7 +360,11 @@ class Service:
         credit, up to DISPATCH_SAVED_S, and its next overrun is paid from that first: a source that
         uses less than its share is not made to sit out rounds for one costly frame of its own or
         one deschedule, while a lane that always holds frames (a flood) never saves, so its share
-        is as before. Rounds a lane sits out are counted (`dispatch_owed_<source>`). After each
+        is as before. A lane that empties owes what it overran past its savings, as one that holds
+        frames does, and a debt is paid a quantum a round, rounds the lane sits empty included: a
+        flood that empties its lane each turn (one read of costly frames a round) gets no more than
+        its share, and a source back after at most 100 rounds away (DISPATCH_DEBT_S) owes nothing.
+        Rounds a lane sits out are counted (`dispatch_owed_<source>`). After each
         round the loop runs its other tasks (the sources' reads, the sender). A turn is charged
         its wall time: a clock of the thread's CPU time was tried and not kept
         (docs/decisions/fairness-stalls.md; the saving: docs/decisions/fairness-round3.md)."""
@@ -372,6 +377,7 @@ class Service:
         node_source, node_seen = self.node_source, self.node_seen
         raw_sink = self.foxglove.on_raw if self.foxglove is not None else None
         balance = self.balance
+        turned: dict[str, int] = {}  # per lane: the round of its latest turn
         acks = self.acks
         while True:
             await self.input.wait()
@@ -379,6 +385,11 @@ class Service:
             served = False
             for lane_name, lane in self.input.turns():
                 before = balance.get(lane_name, 0.0)
+                if before < 0.0:  # a debt is paid a quantum a round, rounds the lane sat empty included
+                    before = min(
+                        0.0, before + (self.rounds - turned.get(lane_name, self.rounds - 1) - 1) * DISPATCH_QUANTUM_S
+                    )
+                turned[lane_name] = self.rounds
                 credit = DISPATCH_QUANTUM_S + before
                 if credit <= 0.0:  # this round pays back what the lane overran before
                     balance[lane_name] = credit
@@ -428,8 +439,8 @@ class Service:
                 left = credit - spent
                 if len(lane):  # still holds frames: owes what it overran, saves nothing of this turn
                     balance[lane_name] = max(-DISPATCH_DEBT_S, min(left, max(before, 0.0)))
-                else:  # used less than its share: owes nothing, keeps what is left (bounded)
-                    balance[lane_name] = min(max(left, 0.0), DISPATCH_SAVED_S)
+                else:  # emptied: keeps what is left (bounded), owes what it overran past its savings
+                    balance[lane_name] = max(-DISPATCH_DEBT_S, min(left, DISPATCH_SAVED_S))
             self.rounds += 1
             if served:  # (a round of lanes that all pay back debts feeds nothing)
                 self._publish_states()

@@ -268,8 +268,60 @@ async def test_a_quiet_source_sits_out_no_rounds_for_one_costly_frame_of_its_own
     assert dispatcher.flood_s <= share, (dispatcher.flood_s, service.rounds)
 
 
+async def test_a_debt_is_paid_in_the_rounds_a_lane_sits_empty(monkeypatch: pytest.MonkeyPatch) -> None:
+    """On the same fake clock: the quiet source's first frame costs 20 ms with nothing saved, and
+    its lane empties; what it owes is paid a quantum a round while it is away, so its next frame,
+    60 rounds of the flood later, is fed in the round it came in or the next."""
+    service = Service(_config(("flood", "quiet")))
+    dispatcher = _Costly(service, quiet_frames=0, costly=0)
+    service.dispatcher = dispatcher
+    monkeypatch.setattr(service_mod, "_clock", dispatcher.clock)
+    _put(service, "flood", [e for i in range(2_000) for e in _samples(2 + i % 8, 1, start=i)])
+    _put(service, "quiet", _samples(1, 1))
+    async with _running(service._dispatch()):
+        await until(lambda: len(dispatcher.fed_in) == 1, 30, "the costly frame fed")
+        assert service.balance["quiet"] < -0.019, service.balance  # owed, not forgiven
+        back = dispatcher.fed_in[0] + 60  # (40 quanta owed)
+        await until(lambda: service.rounds >= back, 30, "60 rounds of the flood")
+        came_in = service.rounds
+        _put(service, "quiet", _samples(1, 1, start=1))
+        await until(lambda: len(dispatcher.fed_in) == 2, 30, "the next frame fed")
+    assert dispatcher.fed_in[1] - came_in <= 1, (came_in, dispatcher.fed_in)
+    assert service.counters["dispatch_owed_quiet"] == 0, service.counters
+
+
 QUIET_SAMPLES = 200
 SILENCE_S = 1.0  # a flood not read for longer must not be taken for a link gone silent
+
+
+async def test_a_flood_that_empties_its_lane_each_turn_still_gets_only_its_share(
+        monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    """On the same fake clock: the flood's device brings one step of costly frames (8 ms, 16
+    quanta) each time its lane is empty, so the lane empties in each of its turns. What it overran
+    is owed all the same, and paid a quantum a round, rounds it sits empty included: its share is
+    the held flood's. (When an empty lane owed nothing, this flood took 2.0 s against a share of
+    0.13 s: fifteen times it, never owing a round.)"""
+    service = Service(_config(("flood", "quiet")))
+    dispatcher = _Costly(service, quiet_frames=200)
+    service.dispatcher = dispatcher
+    monkeypatch.setattr(service_mod, "_clock", dispatcher.clock)
+    sent = 0
+
+    async def reads() -> None:  # one read of DISPATCH_STEP frames whenever the lane is empty, between rounds
+        nonlocal sent
+        while sent < 400:
+            if not len(service.input.lane("flood")):
+                _put(service, "flood", _samples(2, service_mod.DISPATCH_STEP, start=sent))
+                sent += service_mod.DISPATCH_STEP
+            await asyncio.sleep(0)
+
+    async with _running(service._dispatch(), reads()):
+        await until(lambda: sent >= 400 and not len(service.input), 30, "everything dispatched")
+    share = service.rounds * service_mod.DISPATCH_QUANTUM_S + service_mod.DISPATCH_STEP * FLOOD_COST_S
+    assert dispatcher.flood_s <= share, (dispatcher.flood_s, service.rounds)
+    assert service.counters["dispatch_owed_flood"] > 0, service.counters
+    lag = [fed - put for put, fed in zip(dispatcher.put_in, dispatcher.fed_in, strict=True)]
+    assert max(lag) <= 1, lag
 
 
 def _quiet(dispatcher: _Recording) -> list[RawSample]:
