@@ -14,7 +14,7 @@ Towards the device, as socketcand_loop.py towards a server:
 
 - a line that is not a frame is skipped and counted (`malformed_lines`), warned of once; python-
   can's reader raises on some such lines, and its Notifier then fails the bus and reopens it;
-- the device going away (a pty whose other side closed: readable with nothing to read, or EIO;
+- the device going away (a pty whose other side closed: a hang-up that poll reports, or EIO;
   a USB adapter pulled: EIO) fails the link at once; the silence watchdog covers a device
   that stops sending without going away;
 - while the lane is half full the device is not read (`paused`): the tty's buffer fills and the
@@ -28,6 +28,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import select
 import time
 from typing import Any, Final
 
@@ -123,9 +124,10 @@ class SlcanSource(CanSource):
         except OSError as exc:  # EIO: the pty's other side closed, or the adapter was pulled
             self._lose(f"receive failed: {os.strerror(exc.errno) if exc.errno else exc}")
             return
-        if not data:
-            self._lose("the device hung up")  # (readable, nothing to read: the pty's other side closed)
-            return
+        if not data:  # (pyserial's VMIN = VTIME = 0: an empty tty reads 0 bytes, not EAGAIN)
+            if self._hung_up():  # the pty's other side closed
+                self._lose("the device hung up")
+            return  # else another reader of the tty took the bytes first: the device is still there
         frames = self._lines.feed(data)
         if self._lines.malformed != self._malformed:
             self._sync_malformed()
@@ -149,6 +151,11 @@ class SlcanSource(CanSource):
         if self.out.half_full() and self._resuming is None:
             loop.remove_reader(self._fd)
             self._resuming = loop.create_task(self._resume_reading(), name=f"resume {self.name}")
+
+    def _hung_up(self) -> bool:
+        poller = select.poll()
+        poller.register(self._fd, select.POLLIN)
+        return any(events & (select.POLLHUP | select.POLLERR | select.POLLNVAL) for _, events in poller.poll(0))
 
     def _sync_malformed(self) -> None:
         now = self._lines.malformed

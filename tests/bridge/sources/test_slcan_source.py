@@ -149,6 +149,20 @@ async def test_a_device_that_goes_away_is_noticed_at_once(
     assert "cannot open" in caplog.text or "could not open" in caplog.text, caplog.text
 
 
+async def test_a_wake_up_with_nothing_to_read_is_no_hang_up() -> None:
+    """The descriptor was readable and another reader of the same tty (ModemManager probing it, a
+    `cat`) took the bytes first: the read returns nothing (pyserial's tty settings make an empty
+    read return 0 bytes, not EAGAIN), and the device is still there: the link stays up."""
+    with peer(frame(SAMPLES[0])) as (_, device):
+        src = source(device, DropOldest(16))
+        async with running(src):
+            await until(lambda: src.counters["frames"] >= 1, 20, "a frame")
+            assert isinstance(src, SlcanSource)
+            src._on_readable()  # noqa: SLF001  (the read callback, woken with nothing there to read)
+            await asyncio.sleep(0.05)
+            assert src.counters["failures"] == 0 and src.connected, dict(src.counters)
+
+
 async def test_a_mute_device_is_reopened(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture,
                                          reader: str) -> None:  # fmt: skip
     """Opened, then nothing, the device still there: the silence watchdog fails the link and the
