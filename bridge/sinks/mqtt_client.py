@@ -283,7 +283,7 @@ class MqttClient:
     def _build(self) -> paho.Client:
         s = self.settings
         keep = {"clean_session": False} if s.session_expiry_s > 0 and s.protocol is Protocol.V311 else {}
-        c = paho.Client(CallbackAPIVersion.VERSION2, client_id=s.client_id, protocol=s.protocol.paho,
+        c = _CoalescingClient(CallbackAPIVersion.VERSION2, client_id=s.client_id, protocol=s.protocol.paho,
                         reconnect_on_failure=False, **keep)  # type: ignore[arg-type]  # fmt: skip
         c.max_inflight_messages_set(s.max_inflight)
         if s.username is not None:
@@ -444,7 +444,8 @@ class MqttClient:
                 props.ContentType = properties.content_type
             if properties.user:
                 props.UserProperty = list(properties.user)
-            cached = self._props[properties] = (props, len(props.pack()))  # type: ignore[no-untyped-call]
+            packed = _PackedProperties.of(props)
+            cached = self._props[properties] = (packed, len(packed.pack()))
         return cached
 
     async def publish(self, topic: str, payload: bytes, qos: int = 1, retain: bool = False,
@@ -671,3 +672,104 @@ class MqttClient:
         while self._paho.loop_misc() == paho.MQTT_ERR_SUCCESS:
             await asyncio.sleep(MISC_LOOP_S)
         self._fail(MqttError("connection lost (keepalive)"))
+
+
+class _PackedProperties(Properties):  # type: ignore[misc]  # (paho's Properties is untyped)
+    """paho's Properties whose bytes are packed once: paho packs a publish's properties on every
+    send, and a constant set (an estimate's) cost more than the rest of the publish (issue 25).
+    The bytes are paho's own pack() of the same values, so the wire is unchanged."""
+
+    _packed: bytes
+
+    @classmethod
+    def of(cls, props: Properties) -> _PackedProperties:
+        packed = cls(props.packetType)
+        for name, value in vars(props).items():
+            object.__setattr__(packed, name, value)  # (the values as set, past paho's checks once)
+        object.__setattr__(packed, "_packed", bytes(props.pack()))  # type: ignore[no-untyped-call]
+        return packed
+
+    def pack(self) -> bytes:
+        return self._packed
+
+
+#: bytes gathered before a send() even within one write pass (a bound on what is held here)
+COALESCE_BYTES: Final = 65_536
+_DISCONNECT: Final = bytes([PacketTypes.DISCONNECT << 4])  # a DISCONNECT packet's first byte
+
+
+class _CoalescingClient(paho.Client):
+    """paho's client with one send() per write pass instead of one per packet (issue 25).
+
+    paho's `_packet_write` (the body of `loop_write`, which the loop's writer callback runs) sends
+    each queued packet with a send() of its own. Here the packets of one pass are gathered and sent
+    together at its end (or every COALESCE_BYTES): the same bytes in the same order. What the
+    kernel does not take stays in `_unsent`, and while it does, `want_write()` is True (so paho
+    keeps the writer registered) and no packet is taken from paho's queue: back-pressure is the
+    kernel's, as before, with at most COALESCE_BYTES more held here. A packet is handed to paho's
+    bookkeeping (QoS 0 "written", keepalive) when it joins the gathered bytes, as it was when the
+    kernel took it; a send error surfaces from the pass as paho's own (connection lost). Outside a
+    pass (paho's other callers of _sock_send, if any) packets go out at once, after `_unsent`."""
+
+    _gather: bytearray | None = None
+    _unsent: bytes = b""
+
+    def _flush(self) -> None:
+        """Send what waits (gathered, then unsent); what the kernel does not take stays unsent.
+        Raises BlockingIOError when some stays, OSError as the socket does."""
+        if self._gather:
+            self._unsent += bytes(self._gather)  # (after what waits already: the order is kept)
+            self._gather.clear()
+        while self._unsent:
+            sent = super()._sock_send(self._unsent)  # (paho's: TLS want-read/write as BlockingIOError)
+            self._unsent = self._unsent[sent:]
+            if sent <= 0:
+                raise BlockingIOError
+
+    def _sock_send(self, buf: bytes | bytearray) -> int:
+        if self._unsent:
+            self._flush()  # (BlockingIOError: paho keeps the packet and waits for writable)
+        gather = self._gather
+        if gather is None:
+            return super()._sock_send(buf)
+        if buf[:1] == _DISCONNECT:
+            # paho closes the socket as soon as a DISCONNECT is written: it goes out now, after
+            # what was gathered, or (BlockingIOError) waits in paho's queue as it did before
+            self._flush()
+            return super()._sock_send(buf)
+        gather += buf
+        if len(gather) >= COALESCE_BYTES:
+            try:
+                self._flush()
+            except BlockingIOError:
+                pass  # (taken: held in _unsent, and the next packet waits for it)
+        return len(buf)
+
+    def _packet_write(self) -> paho.MQTTErrorCode:
+        if self._gather is not None:  # (re-entered from a callback: paho's plain pass)
+            return super()._packet_write()
+        self._gather = bytearray()
+        try:
+            rc = super()._packet_write()
+        finally:
+            gather, self._gather = self._gather, None
+        if gather:
+            self._unsent += bytes(gather)
+        try:
+            self._flush()
+        except BlockingIOError:
+            self._call_socket_register_write()  # (want_write() says so too)
+            return paho.MQTTErrorCode.MQTT_ERR_AGAIN if rc == paho.MQTT_ERR_SUCCESS else rc
+        except (AttributeError, ValueError):
+            return rc  # (no socket: as paho's own pass)
+        except OSError as exc:
+            self._easy_log(paho.MQTT_LOG_ERR, "failed to send on socket: %s", exc)
+            return paho.MQTTErrorCode.MQTT_ERR_CONN_LOST
+        return rc
+
+    def want_write(self) -> bool:
+        return bool(self._unsent) or super().want_write()
+
+    def _sock_close(self) -> None:
+        self._unsent = b""  # (a closed socket's: what was in flight is re-sent by the sink, as ever)
+        super()._sock_close()
