@@ -55,7 +55,7 @@ async def measure(url: str, n: int, qos: int, protocol: str, burst: int) -> dict
         await asyncio.sleep(0.001)
     cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
     task.cancel()
-    with_props = sink._properties(topics[0]) is not None  # (the estimate properties are on)
+    with_props = sink._properties(topics[0]) is not None  # noqa: SLF001  (the estimate properties are on)
     import bridge
 
     return {"cpu_us": cpu / n * 1e6, "wall_us": wall / n * 1e6, "properties": with_props, "tree": bridge.__file__}

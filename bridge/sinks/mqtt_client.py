@@ -9,6 +9,9 @@ loop (a reader and, while paho has bytes to write, a writer on the socket; `loop
 second for keepalive pings). paho's blocking `connect()` (TCP connect, TLS handshake, CONNECT)
 runs in a worker thread, so the socket callbacks it fires there are passed to the loop with
 `call_soon_threadsafe`. Every other paho call and callback happens in the loop's thread.
+Two costs of paho's are cut without changing a byte on the wire (docs/decisions/publish-cost.md):
+a publish's constant MQTT 5 properties are packed once (_PackedProperties), and the packets of
+one write pass go out in one send() (_CoalescingClient), with the kernel's back-pressure as before.
 
 Why not aiomqtt: its public `publish()` awaits a task per message and throws away the PUBACK
 reason code, and its SUBACK result needs its private paho client to read in context. Here:
@@ -61,7 +64,7 @@ from dataclasses import dataclass, field
 from typing import Any, Final
 
 import paho.mqtt.client as paho
-from paho.mqtt.enums import CallbackAPIVersion, MQTTProtocolVersion
+from paho.mqtt.enums import CallbackAPIVersion, MQTTErrorCode, MQTTProtocolVersion
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 from paho.mqtt.reasoncodes import ReasonCode
@@ -674,7 +677,7 @@ class MqttClient:
         self._fail(MqttError("connection lost (keepalive)"))
 
 
-class _PackedProperties(Properties):  # type: ignore[misc]  # (paho's Properties is untyped)
+class _PackedProperties(Properties):
     """paho's Properties whose bytes are packed once: paho packs a publish's properties on every
     send, and a constant set (an estimate's) cost more than the rest of the publish (issue 25).
     The bytes are paho's own pack() of the same values, so the wire is unchanged."""
@@ -745,7 +748,7 @@ class _CoalescingClient(paho.Client):
                 pass  # (taken: held in _unsent, and the next packet waits for it)
         return len(buf)
 
-    def _packet_write(self) -> paho.MQTTErrorCode:
+    def _packet_write(self) -> MQTTErrorCode:
         if self._gather is not None:  # (re-entered from a callback: paho's plain pass)
             return super()._packet_write()
         self._gather = bytearray()
@@ -759,12 +762,12 @@ class _CoalescingClient(paho.Client):
             self._flush()
         except BlockingIOError:
             self._call_socket_register_write()  # (want_write() says so too)
-            return paho.MQTTErrorCode.MQTT_ERR_AGAIN if rc == paho.MQTT_ERR_SUCCESS else rc
+            return MQTTErrorCode.MQTT_ERR_AGAIN if rc == paho.MQTT_ERR_SUCCESS else rc
         except (AttributeError, ValueError):
             return rc  # (no socket: as paho's own pass)
         except OSError as exc:
             self._easy_log(paho.MQTT_LOG_ERR, "failed to send on socket: %s", exc)
-            return paho.MQTTErrorCode.MQTT_ERR_CONN_LOST
+            return MQTTErrorCode.MQTT_ERR_CONN_LOST
         return rc
 
     def want_write(self) -> bool:

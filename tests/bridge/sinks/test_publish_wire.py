@@ -102,7 +102,7 @@ async def _session(v5: bool, back_pressure: bool) -> tuple[bytes, int]:
     broker = StandIn(v5)
     port = await broker.start()
     sends = 0
-    real_send = paho.Client._sock_send
+    real_send = paho.Client._sock_send  # noqa: SLF001  counted: the send() calls
 
     def counted(self: paho.Client, buf: Any) -> int:
         nonlocal sends
@@ -111,7 +111,7 @@ async def _session(v5: bool, back_pressure: bool) -> tuple[bytes, int]:
 
     acked: list[int] = []
     settings = ClientSettings("127.0.0.1", port, "wire", Protocol.V5 if v5 else Protocol.V311)
-    real_open = MqttClient._on_socket_open
+    real_open = MqttClient._on_socket_open  # noqa: SLF001  wrapped: a small send buffer
 
     def small_buffer(self: MqttClient, client: paho.Client, userdata: Any, sock: socket.socket) -> None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)  # (the kernel holds little: back-pressure soon)
