@@ -253,6 +253,18 @@ async def until_metrics(port: int, condition: Callable[[dict[str, float]], bool]
         await asyncio.sleep(0.1)
 
 
+@contextlib.asynccontextmanager
+async def source_running(src: Any) -> AsyncIterator[None]:
+    """`src.run()` (a bridge source) as a task for the length of the block, cancelled and awaited
+    on the way out."""
+    task = asyncio.create_task(src.run())
+    try:
+        yield
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+
 @contextlib.contextmanager
 def running(proc: Proc) -> Iterator[Proc]:
     try:

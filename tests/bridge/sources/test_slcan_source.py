@@ -12,11 +12,9 @@ takes others as frames (tests/bridge/sources/test_slcan_lines.py holds the two r
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import signal
 import threading
-from collections.abc import AsyncIterator
 
 import pytest
 
@@ -29,7 +27,7 @@ from bridge.sources.slcan import send_line
 from bridge.sources.slcan_loop import SlcanSource
 from protocol import Command, Opcode, RawSample, Status, encode_can
 from tests.slcan_peer import peer
-from tests.support import Proc, until
+from tests.support import Proc, source_running, until
 
 
 @pytest.fixture(params=["loop", "notifier"])
@@ -43,16 +41,6 @@ def source(device: str, out: DropOldest[Item], reader: str = "loop") -> CanSourc
     src = make_source(config, out)
     assert isinstance(src, CanSource) and isinstance(src, SlcanSource) == (reader == "loop")
     return src
-
-
-@contextlib.asynccontextmanager
-async def running(src: CanSource) -> AsyncIterator[None]:
-    task = asyncio.create_task(src.run())
-    try:
-        yield
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
 
 
 def frame(msg: RawSample | Status) -> bytes:
@@ -79,7 +67,7 @@ async def test_the_simulators_frames_arrive_in_order_and_a_command_reaches_it(re
         out: DropOldest[Item] = DropOldest(100_000)
         src = source(sim.event("ready")["device"], out, reader)
         got: list[object] = []
-        async with running(src):
+        async with source_running(src):
             await until(lambda: src.counters["frames"] >= 100, 20, "100 frames")
             await src.send(Command(3, Opcode.SET_PERIOD, 20000))
 
@@ -104,7 +92,7 @@ async def test_lines_that_are_not_frames_are_skipped_and_counted(caplog: pytest.
     out: DropOldest[Item] = DropOldest(100)
     with peer(stream) as (_, device):
         src = source(device, out)
-        async with running(src):
+        async with source_running(src):
             await until(lambda: src.counters["frames"] >= len(SAMPLES), 20, "every frame")
             await until(lambda: src.counters["malformed_lines"] >= len(NOT_FRAMES), 20, "every line counted")
     assert [e for _, _, e in out.take(100)] == SAMPLES
@@ -119,7 +107,7 @@ async def test_the_open_commands_and_a_command_are_python_cans(reader: str) -> N
     out: DropOldest[Item] = DropOldest(100)
     with peer(frame(SAMPLES[0]) + b"\r") as (proc, device):
         src = source(device, out, reader)
-        async with running(src):
+        async with source_running(src):
             await until(lambda: src.counters["frames"] >= 1, 20, "a frame")
             await src.send(Command(5, Opcode.SET_PERIOD, 2000))
             wrote = [proc.event("wrote")["line"] for _ in range(6)]
@@ -138,7 +126,7 @@ async def test_a_device_that_goes_away_is_noticed_at_once(
     caplog.set_level(logging.WARNING, logger="accelbridge.source")
     with peer(frame(SAMPLES[0]) + b"\r") as (proc, device):
         src = source(device, DropOldest(16), reader)
-        async with running(src):
+        async with source_running(src):
             await until(lambda: src.counters["frames"] >= 1, 20, "a frame")
             proc.proc.send_signal(signal.SIGUSR1)
             await until(lambda: src.counters["failures"] >= 2, 30, "the link failed and a reopen failed")
@@ -155,7 +143,7 @@ async def test_a_wake_up_with_nothing_to_read_is_no_hang_up() -> None:
     read return 0 bytes, not EAGAIN), and the device is still there: the link stays up."""
     with peer(frame(SAMPLES[0])) as (_, device):
         src = source(device, DropOldest(16))
-        async with running(src):
+        async with source_running(src):
             await until(lambda: src.counters["frames"] >= 1, 20, "a frame")
             assert isinstance(src, SlcanSource)
             src._on_readable()  # noqa: SLF001  (the read callback, woken with nothing there to read)
@@ -172,7 +160,7 @@ async def test_a_mute_device_is_reopened(monkeypatch: pytest.MonkeyPatch, caplog
     caplog.set_level(logging.WARNING, logger="accelbridge.source")
     with peer(b"") as (_, device):
         src = source(device, DropOldest(16), reader)
-        async with running(src):
+        async with source_running(src):
             await until(lambda: src.counters["connects"] >= 2, 30, "opened twice")
     assert src.counters["failures"] >= 1, dict(src.counters)
     assert "nothing received" in caplog.text
@@ -188,7 +176,7 @@ async def test_a_flood_pauses_reading_and_drops_nothing() -> None:
     with peer(b"".join(frame(s) + b"\r" for s in sent)) as (_, device):
         src = source(device, out)
         threads = most_threads = threading.active_count()
-        async with running(src):
+        async with source_running(src):
             while len(got) < len(sent) and src.counters["failures"] == 0:
                 got += [e for _, _, e in out.take(200)]
                 await asyncio.sleep(0.002)

@@ -33,7 +33,7 @@ from bridge.sources.can import CanSource
 from bridge.sources.socketcand_loop import SocketcandSource
 from device_sim.transports import socketcand_frame
 from protocol import Command, FrameError, Mode, Opcode, RawSample, Status, StatusFlag, encode_can
-from tests.support import ThreadedSocketcandPeer, until
+from tests.support import ThreadedSocketcandPeer, source_running, until
 
 Session = Callable[[asyncio.StreamReader, asyncio.StreamWriter], Awaitable[None]]
 
@@ -88,17 +88,6 @@ def source(port: int, out: DropOldest[Item], reader: str = "loop") -> CanSource:
     return src
 
 
-@contextlib.asynccontextmanager
-async def running(src: CanSource) -> AsyncIterator[None]:
-    """`src.run()` as a task for the length of the block, cancelled and awaited on the way out."""
-    task = asyncio.create_task(src.run())
-    try:
-        yield
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-
-
 def line(msg: Status | RawSample, t: float = 1.0) -> str:
     return socketcand_frame(t, *encode_can(msg))
 
@@ -148,7 +137,7 @@ async def test_lines_that_are_not_frames_are_skipped_and_counted(reader: str) ->
     out: DropOldest[Item] = DropOldest(10_000)
     async with server(session) as port:
         src = source(port, out, reader)
-        async with running(src):
+        async with source_running(src):
             await until(lambda: len(out) >= 2 * len(good) or src.counters["failures"] > 0, 30,
                         "every frame, or a failure")  # fmt: skip
             await until(lambda: src.counters["malformed_lines"] >= 2 * len(NOT_FRAMES)
@@ -218,7 +207,7 @@ async def test_a_peer_that_never_answers_holds_nothing(
         threads, fds = _threads(), _fds()
         src = source(port, DropOldest(16), reader)
         most_threads = most_fds = 0
-        async with running(src):
+        async with source_running(src):
             while src.counters["failures"] < 6:
                 most_threads, most_fds = max(most_threads, _threads() - threads), max(most_fds, _fds() - fds)
                 await asyncio.sleep(0.02)
@@ -246,7 +235,7 @@ async def test_drops_between_the_notifier_thread_and_the_loop_are_counted(monkey
     out: DropOldest[Item] = DropOldest(10_000)
     src = source(peer.port, out, "notifier")
     try:
-        async with running(src):
+        async with source_running(src):
             await until(lambda: src.connected, 20, "connected")
             feeder = src._feeder  # noqa: SLF001 (the buffer under test)
             assert feeder is not None
@@ -275,7 +264,7 @@ async def test_a_link_failing_the_same_way_is_logged_once_then_with_a_count(
     listener.close()  # nothing listens there now
     src = source(port, DropOldest(16), reader)
     caplog.set_level(logging.WARNING, logger="accelbridge.source")
-    async with running(src):
+    async with source_running(src):
         await until(lambda: src.counters["failures"] >= 8, 30, "eight failures")
         warned = [r for r in caplog.records if r.name == "accelbridge.source"]
         assert len(warned) == 1, [r.getMessage() for r in warned]
@@ -303,7 +292,7 @@ async def test_frames_in_the_same_segment_as_the_last_reply_are_not_held(reader:
     out: DropOldest[Item] = DropOldest(16)
     async with server(session) as port:
         src = source(port, out, reader)
-        async with running(src):
+        async with source_running(src):
             await until(lambda: len(out) > 0 or src.counters["failures"] > 0, 20, "the STATUS")
     assert [e for _, _, e in out.take(16)] == [STATUS], dict(src.counters)
 
@@ -324,7 +313,7 @@ async def test_malformed_lines_are_warned_of_once_per_source(
     out: DropOldest[Item] = DropOldest(100)
     async with server(session) as port:
         src = source(port, out, reader)
-        async with running(src):
+        async with source_running(src):
             await until(lambda: src.counters["malformed_lines"] >= 4, 30, "four connections' lines counted")
     warned = [r.getMessage() for r in caplog.records if "not a frame" in r.getMessage()]
     assert len(warned) == 1, warned
@@ -347,7 +336,7 @@ async def test_a_server_that_hangs_up_is_noticed_at_once(
     out: DropOldest[Item] = DropOldest(100)
     async with server(session) as port:
         src = source(port, out, reader)
-        async with running(src):
+        async with source_running(src):
             await until(lambda: src.counters["connects"] >= 3, 30, "three connections")
     assert src.counters["failures"] >= 2, dict(src.counters)
     assert "closed the connection" in caplog.text, caplog.text
@@ -372,7 +361,7 @@ async def test_a_server_that_goes_mute_after_the_handshake_is_reopened(
 
     async with server(session) as port:
         src = source(port, DropOldest(16), reader)
-        async with running(src):
+        async with source_running(src):
             await until(lambda: closed >= 2, 30, "two connections closed by the source")
     assert src.counters["connects"] >= 2 and src.counters["failures"] >= 1, dict(src.counters)
     assert "nothing received" in caplog.text
@@ -393,7 +382,7 @@ async def test_a_command_reaches_the_server_as_a_send_line(reader: str) -> None:
         src = source(port, out, reader)
         with pytest.raises(SourceError, match="not connected"):
             await src.send(COMMAND)
-        async with running(src):
+        async with source_running(src):
             await until(lambda: len(out) > 0, 20, "connected, the STATUS in")
             await src.send(COMMAND)
             async with asyncio.timeout(20):
@@ -419,7 +408,7 @@ async def test_a_flood_pauses_reading_and_drops_nothing() -> None:
     got: list[object] = []
     async with server(session) as port:
         src = source(port, out, "loop")
-        async with running(src):
+        async with source_running(src):
             while len(got) < sent and src.counters["failures"] == 0:
                 got += [e for _, _, e in out.take(500)]
                 await asyncio.sleep(0.002)
