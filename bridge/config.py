@@ -119,6 +119,7 @@ RANGES: Final[dict[str, Range]] = {
     "estimator.still_sd": Range(0.1, 1000),
     "estimator.gravity_resolution_mps2": Range(0, 100),
     "estimator.rest_memory_s": Range(0.1, 3600),
+    "estimator.revise_s": Range(0, 600),
     "estimator.relevel_model": Range(0, 10),
     "estimator.relevel_lag_s": Range(0, 10),
     "estimator.gravity_sd_mps2": Range(0, 10),
@@ -225,6 +226,7 @@ class EstimatorConfig:
     still_sd: float | None = None
     gravity_resolution_mps2: float | None = None
     rest_memory_s: float | None = None
+    revise_s: float | None = None
     relevel_model: float | None = None
     relevel_lag_s: float | None = None
     gravity_sd_mps2: float | None = None

@@ -871,7 +871,7 @@ _V_FIRST = 6  # the first rest after a start with the velocity unknown
 #: per verdict: it accepts the rest
 _ACCEPTS = (False, False, True, True, True, True, True)
 #: per verdict: an acceptance keeps the competing explanation (the board was moving: the segment
-#: as it was, filtered on as motion) alive for REVISE_S, to be chosen if the later data
+#: as it was, filtered on as motion) alive for ZuptConfig.revise_s, to be chosen if the later data
 #: contradicts the rest (docs/decisions/revisable-rests.md)
 _KEEP_MOVING = (False, False, False, False, True, False, False)
 #: per verdict of the live branch at a later candidate: a gate acceptance of the moving branch
@@ -879,8 +879,6 @@ _KEEP_MOVING = (False, False, False, False, True, False, False)
 _YIELDS = (False, True, False, False, True, False, False)
 #: per verdict of the moving branch at that candidate: it wins
 _WINS = (False, False, True, True, False, False, False)
-#: seconds the moving branch of an acceptance stays alive (its smoothed pass waits as long)
-REVISE_S = 10.0
 
 
 def _norm3(a: float, b: float, c: float) -> float:
@@ -1553,7 +1551,7 @@ class _Rerun:
 class _Branch:
     """The competing explanation of an accepted rest: the board was moving. The segment's
     state as the acceptance found it (its filters, start, anchor, gravity, speeds), filtered on
-    as motion with each later sample (`Tracker._alt_step`) until REVISE_S has passed or a later
+    as motion with each later sample (`Tracker._alt_step`) until ZuptConfig.revise_s has passed or a later
     decision settles it (`Tracker._candidate`)."""
 
     def __init__(self, kf: Filter, pub: Filter, seg_start: int, seg_state: Any, seg_anchor: Any, has_anchor: bool,
@@ -1664,7 +1662,7 @@ class Tracker:
         self.truncated = 0
         self._path = _zeros(0)
         self.alt: _Branch | None = None  # the moving branch of the last acceptance, while it lives
-        self.revise_n = round(REVISE_S / period_s)
+        self.revise_n = round(cfg.revise_s / period_s)
         self._sb = _zeros(9)
         self._sc = _zeros(9)
         self._sg = _zeros(9)

@@ -65,6 +65,10 @@ class ZuptConfig:
     # a rest longer than this levels to about its last rest_memory_s (an exponential memory):
     # a real sensor's bias drifts (a still board's: 2 mg over 100 s, beyond the long exit's floor)
     rest_memory_s: float = 10.0
+    # a rest accepted against the gate (an override) keeps the board-was-moving explanation
+    # alive this long, to be chosen if a later candidate contradicts the rest; its smoothed pass
+    # waits as long (docs/decisions/revisable-rests.md; 0: every decision final)
+    revise_s: float = 10.0
     # the tilt is taken to grow with the distance travelled (a hand turns as it moves), so the
     # re-levelling weight of each sample is the share of the segment's path behind it; the
     # model's error, 1 sd: |dg| x (relevel_model x segment length + relevel_lag_s)

@@ -18,3 +18,10 @@ def test_a_steady_cruise_taken_for_a_rest_is_revised_at_the_next_rest() -> None:
     run = harness.run_case("slow_moves", "datasheet", 100, 0, 60.0, 8, config_mod.parse({}), "six-position")
     assert run.final("smoothed") < 0.2  # main before the change: 0.770 m
     assert run.final("filtered") < 0.2
+
+
+def test_revise_s_zero_makes_every_decision_final() -> None:
+    """`[estimator] revise_s = 0`: the moving branch dies at once, and the false rest stands."""
+    cfg = config_mod.parse({"estimator": {"revise_s": 0.0}})
+    run = harness.run_case("slow_moves", "datasheet", 100, 0, 60.0, 8, cfg, "six-position")
+    assert run.final("smoothed") > 0.5  # the cascade the default revises (0.770 m)
