@@ -679,7 +679,7 @@ class MqttClient:
 
 class _PackedProperties(Properties):
     """paho's Properties whose bytes are packed once: paho packs a publish's properties on every
-    send, and a constant set (an estimate's) cost more than the rest of the publish (issue 25).
+    send, and a constant set (an estimate's) cost more than the rest of the publish (docs/decisions/publish-cost.md).
     The bytes are paho's own pack() of the same values, so the wire is unchanged."""
 
     _packed: bytes
@@ -702,7 +702,7 @@ _DISCONNECT: Final = bytes([PacketTypes.DISCONNECT << 4])  # a DISCONNECT packet
 
 
 class _CoalescingClient(paho.Client):
-    """paho's client with one send() per write pass instead of one per packet (issue 25).
+    """paho's client with one send() per write pass instead of one per packet (docs/decisions/publish-cost.md).
 
     paho's `_packet_write` (the body of `loop_write`, which the loop's writer callback runs) sends
     each queued packet with a send() of its own. Here the packets of one pass are gathered and sent

@@ -1,4 +1,4 @@
-"""The bytes a publish puts on the wire are paho's own (issue 25): the client's pre-packed MQTT 5
+"""The bytes a publish puts on the wire are paho's own: the client's pre-packed MQTT 5
 properties and its one send() per write pass against stock paho (its Properties packed on every
 publish, a send() per packet), both to a stand-in broker on a real loopback TCP socket that
 records every byte and answers CONNECT, PUBLISH (QoS 1 and 2) and PUBREL as a broker does."""
